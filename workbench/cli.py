@@ -1,0 +1,66 @@
+"""Command-line entry point: parses arguments and dispatches; it holds no science.
+
+Each command lives in its own module under :mod:`workbench.commands` and exposes
+
+* ``HELP``: one line for ``workbench --help``;
+* ``add_arguments(parser)``: adds its arguments to an ``argparse`` sub-parser;
+* ``run(args) -> int``: does the work and returns the exit code.
+
+Modules are discovered, so ``workbench --help`` lists exactly the commands that exist.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import pkgutil
+import sys
+from typing import Sequence
+
+from workbench import __version__, commands
+from workbench.errors import InputError
+
+
+def _command_modules():
+    for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
+        if info.name.startswith("_"):
+            continue
+        module = importlib.import_module(f"workbench.commands.{info.name}")
+        yield info.name.replace("_", "-"), module
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Return the top-level parser with one sub-command per module in :mod:`workbench.commands`."""
+    parser = argparse.ArgumentParser(
+        prog="workbench",
+        description="DAMMRL workbench: identify sub-models, design sub-controller banks, "
+        "train the dual-agent policy, deploy to the robot and report.",
+    )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, module in _command_modules():
+        p = sub.add_parser(name, help=module.HELP, description=module.HELP)
+        module.add_arguments(p)
+        p.set_defaults(_run=module.run)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the ``workbench`` command line; returns the process exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not hasattr(args, "_run"):
+        parser.print_help()
+        return 2
+    try:
+        return int(args._run(args) or 0)
+    except InputError as exc:
+        print(f"workbench {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"workbench {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
