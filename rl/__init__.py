@@ -1,0 +1,1 @@
+"""Dual-agent reinforcement learning: the batched simulator, the PettingZoo environment, rewards and PPO."""
