@@ -1,0 +1,81 @@
+"""Pedal-state estimators the environment (and the deployment runtime) observe through.
+
+Every estimator runs batched over ``n`` episodes at the sensor rate and implements::
+
+    reset(n)                      allocate state for n episodes
+    reset_envs(mask)              restart the episodes where mask is true
+    update(angle_meas_rad, motor_torque_nm, pressure_difference_n)
+        -> (angle_rad, velocity_rad_s, human_torque_nm)     each of shape (n,)
+
+``motor_torque_nm`` is the mean torque the motor applied over the last sensor interval
+(machine PID plus human PD drive, known to the controller); ``pressure_difference_n`` the
+measured ``front - back``. ``human_torque_nm`` is the subject's direct torque on the pedal
+(``r * dp`` plus anything the model does not explain).
+
+:func:`make_estimator` builds one by name; ``"finite_difference"`` is the raw baseline.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Protocol
+
+import numpy as np
+
+from submodels.subject import SubjectModel
+from workbench.errors import ConfigError
+
+
+class PedalStateEstimator(Protocol):
+    def reset(self, n: int) -> None: ...
+
+    def reset_envs(self, mask: np.ndarray) -> None: ...
+
+    def update(self, angle_meas_rad: np.ndarray, motor_torque_nm: np.ndarray,
+               pressure_difference_n: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
+
+
+class FiniteDifferenceEstimator:
+    """Baseline: encoder angle as is, backward-difference velocity, ``r * dp`` as human torque.
+
+    Parameters
+    ----------
+    dt_s : float
+        Sensor sample time [s].
+    lever_arm_m : float
+        Lever arm ``r`` from pressure difference to torque [m].
+    """
+
+    def __init__(self, dt_s: float, lever_arm_m: float):
+        self.dt_s = float(dt_s)
+        self.lever_arm_m = float(lever_arm_m)
+        self.reset(1)
+
+    def reset(self, n: int) -> None:
+        self.prev = np.zeros(n)
+        self.fresh = np.ones(n, dtype=bool)
+
+    def reset_envs(self, mask: np.ndarray) -> None:
+        self.fresh[mask] = True
+
+    def update(self, angle_meas_rad, motor_torque_nm, pressure_difference_n):
+        prev = np.where(self.fresh, angle_meas_rad, self.prev)
+        velocity = (angle_meas_rad - prev) / self.dt_s
+        self.prev = np.array(angle_meas_rad, dtype=float)
+        self.fresh[:] = False
+        return self.prev.copy(), velocity, self.lever_arm_m * np.asarray(pressure_difference_n, dtype=float)
+
+
+#: name -> factory(subject, dt_sensor_s, n) -> estimator
+ESTIMATORS: dict[str, Callable[[SubjectModel, float, int], PedalStateEstimator]] = {
+    "finite_difference": lambda subject, dt_s, n: FiniteDifferenceEstimator(dt_s, subject.lever_arm_m),
+}
+DEFAULT_ESTIMATOR = "finite_difference"
+
+
+def make_estimator(name: str, subject: SubjectModel, dt_s: float, n: int) -> PedalStateEstimator:
+    """Build the estimator ``name`` for ``n`` episodes of ``subject`` at sensor period ``dt_s``."""
+    if name not in ESTIMATORS:
+        raise ConfigError(f"unknown estimator {name!r} (available: {sorted(ESTIMATORS)})", column="estimator")
+    est = ESTIMATORS[name](subject, dt_s, n)
+    est.reset(n)
+    return est
