@@ -3,7 +3,10 @@
 Every estimator runs batched over ``n`` episodes at the sensor rate and implements::
 
     reset(n)                      allocate state for n episodes
-    reset_envs(mask)              restart the episodes where mask is true
+    reset_envs(mask, angle_meas_rad)
+                                  restart the episodes where mask is true, at rest at the
+                                  measured angle (zero velocity, zero human torque); the
+                                  other episodes are left untouched
     update(angle_meas_rad, motor_torque_nm, pressure_difference_n)
         -> (angle_rad, velocity_rad_s, human_torque_nm)     each of shape (n,)
 
@@ -28,7 +31,7 @@ from workbench.errors import ConfigError
 class PedalStateEstimator(Protocol):
     def reset(self, n: int) -> None: ...
 
-    def reset_envs(self, mask: np.ndarray) -> None: ...
+    def reset_envs(self, mask: np.ndarray, angle_meas_rad: np.ndarray) -> None: ...
 
     def update(self, angle_meas_rad: np.ndarray, motor_torque_nm: np.ndarray,
                pressure_difference_n: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
@@ -52,17 +55,15 @@ class FiniteDifferenceEstimator:
 
     def reset(self, n: int) -> None:
         self.prev = np.zeros(n)
-        self.fresh = np.ones(n, dtype=bool)
 
-    def reset_envs(self, mask: np.ndarray) -> None:
-        self.fresh[mask] = True
+    def reset_envs(self, mask: np.ndarray, angle_meas_rad: np.ndarray) -> None:
+        self.prev[mask] = np.asarray(angle_meas_rad, dtype=float)[mask]
 
     def update(self, angle_meas_rad, motor_torque_nm, pressure_difference_n):
-        prev = np.where(self.fresh, angle_meas_rad, self.prev)
-        velocity = (angle_meas_rad - prev) / self.dt_s
-        self.prev = np.array(angle_meas_rad, dtype=float)
-        self.fresh[:] = False
-        return self.prev.copy(), velocity, self.lever_arm_m * np.asarray(pressure_difference_n, dtype=float)
+        angle = np.array(angle_meas_rad, dtype=float)
+        velocity = (angle - self.prev) / self.dt_s
+        self.prev = angle
+        return angle.copy(), velocity, self.lever_arm_m * np.asarray(pressure_difference_n, dtype=float)
 
 
 #: name -> factory(subject, dt_sensor_s, n) -> estimator
