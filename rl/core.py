@@ -1,0 +1,595 @@
+"""Batched simulator of the whole DAMMRL signal chain (SPEC section 1), many episodes at once.
+
+Per 1 kHz servo sample, for every episode (all numpy, vectorised over episodes)::
+
+    theta_ref  = A sin(2 pi f t)
+    u_bf       = v(t - L)                                   indicator, delayed (1 ms resolution)
+    dp         = G_h(u_bf) + h,  h coloured force noise     biofeedback sub-model [N]
+    dp_meas    = dp + pressure noise + drift                 front - back sensors [N]
+    tau_hpd    = PD_j(dp_meas / dp_max)                     human PD bank, j from |v| [N m]
+    theta_meas = quantise(theta + encoder noise)
+    tau_m      = PID_i(theta_ref - theta_meas)              machine PID bank [N m]
+    tau_motor  = sat(tau_m + tau_hpd)                        motor limit
+    J theta'' + b theta' + k theta = tau_motor + r dp        exact ZOH step, then mechanical stops
+
+Every 10 samples (100 Hz) the pedal-state estimator (:mod:`rl.estimators`) is updated from the
+encoder, the mean motor torque and the measured pressure difference; every 100 samples (0.1 s)
+the two agents observe and act. All rates are :class:`EnvConfig` fields.
+
+The sub-models come from :mod:`submodels` (plant ZOH matrices, biofeedback ZOH matrices and
+delay, controller banks); nothing here retypes their equations beyond the per-sample
+state update ``x <- Ad x + Bd u`` written out element-wise for speed.
+
+Observations (physical units; :data:`HUMAN_OBS_SCALE` / :data:`MACHINE_OBS_SCALE` are typical
+magnitudes for normalisation)::
+
+    human   [p_deg, e_deg, sm_deg, v_prev, tau_m_nm]
+    machine [r_p_deg, p_m_deg, e_deg, omega_deg_s, a_prev, tau_h_nm]
+
+``p`` and ``p_m`` are the estimated pedal angle, ``e = r_p - p``, ``sm`` the comfort term
+(eq. 3) of the recent window, ``v_prev`` the previous indicator, ``tau_m`` the mean machine
+PID torque over the last decision period, ``omega`` the estimated velocity, ``a_prev`` the
+previous machine action, ``tau_h`` the human torque (human PD drive plus the estimated direct
+torque ``r dp``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import numpy as np
+
+from rl import rewards
+from rl.estimators import DEFAULT_ESTIMATOR, make_estimator
+from submodels.controllers import ControllerBank, PIDGains
+from submodels.settings import Setting, load_setting
+from submodels.subject import SubjectModel
+from workbench.errors import ConfigError
+
+HUMAN_OBS_NAMES = ("p_deg", "e_deg", "sm_deg", "v_prev", "tau_m_nm")
+MACHINE_OBS_NAMES = ("r_p_deg", "p_m_deg", "e_deg", "omega_deg_s", "a_prev", "tau_h_nm")
+HUMAN_OBS_SCALE = np.array([15.0, 5.0, 1.0, 2.0, 10.0])
+MACHINE_OBS_SCALE = np.array([15.0, 15.0, 5.0, 100.0, 1.0, 10.0])
+N_INDICATOR_LEVELS = 5  # v in {-2, -1, 0, 1, 2}; human action i shows indicator i - 2
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Configuration of the simulated exercise (SI units unless the name says otherwise).
+
+    Attributes
+    ----------
+    dt_plant_s : float
+        Plant and sub-controller (servo) sample time [s].
+    dt_sensor_s : float
+        Sensor logging and estimator period [s]; a multiple of ``dt_plant_s``.
+    dt_agent_s : float
+        Agents' decision period [s]; a multiple of ``dt_sensor_s``.
+    episode_s : float
+        Episode length [s]; reaching it is a truncation, not a terminal state.
+    amplitude_deg, frequency_hz : float
+        Reference trajectory ``A sin(2 pi f t)``.
+    reward_window : int
+        ``k``, the number of decision-rate samples the rewards (eqs. 2-4) look back over.
+    indicator_pd_index : tuple of int
+        Human PD used for each indicator value -2..2; -1 means rest (no drive). Default:
+        ``|v| = 2`` -> PD 1 (index 0), ``|v| = 1`` -> PD 2 (index 1), ``v = 0`` rest.
+    derivative_time_constant_s : float
+        First-order filter on every sub-controller's derivative term [s].
+    bumpless_time_constant_s : float
+        Decay of the bumpless-transfer offset after a sub-controller switch [s].
+    human_torque_limit_nm : float
+        Saturation of the human PD drive (per-user strength cap) [N m].
+    pressure_baseline_n : float
+        Resting load on each pressure sensor (only affects logged front/back values) [N].
+    initial_angle_std_deg : float
+        Standard deviation of a random initial pedal angle [deg] (0: start at rest on the reference).
+    estimator : str
+        Pedal-state estimator name (see :mod:`rl.estimators`); empty for the project default.
+    """
+
+    dt_plant_s: float = 1e-3
+    dt_sensor_s: float = 0.01
+    dt_agent_s: float = 0.1
+    episode_s: float = 30.0
+    amplitude_deg: float = 15.0
+    frequency_hz: float = 0.2
+    reward_window: int = 10
+    indicator_pd_index: tuple[int, ...] = (0, 1, -1, 1, 0)
+    derivative_time_constant_s: float = 0.01
+    bumpless_time_constant_s: float = 0.05
+    human_torque_limit_nm: float = 30.0
+    pressure_baseline_n: float = 20.0
+    initial_angle_std_deg: float = 0.0
+    estimator: str = ""
+
+    def __post_init__(self) -> None:
+        for name in ("dt_plant_s", "dt_sensor_s", "dt_agent_s", "episode_s", "frequency_hz",
+                     "human_torque_limit_nm"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+                raise ConfigError(f"must be a finite number > 0, got {v!r}", column=name)
+        for name in ("amplitude_deg", "derivative_time_constant_s", "bumpless_time_constant_s",
+                     "pressure_baseline_n", "initial_angle_std_deg"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise ConfigError(f"must be a finite number >= 0, got {v!r}", column=name)
+        for ratio_name, num, den in (("dt_sensor_s", self.dt_sensor_s, self.dt_plant_s),
+                                     ("dt_agent_s", self.dt_agent_s, self.dt_sensor_s),
+                                     ("episode_s", self.episode_s, self.dt_agent_s)):
+            r = num / den
+            if abs(r - round(r)) > 1e-9 or round(r) < 1:
+                raise ConfigError(f"must be a whole multiple of the faster period (ratio {r:g})", column=ratio_name)
+        if not isinstance(self.reward_window, int) or self.reward_window < 3:
+            raise ConfigError("must be an integer >= 3 (eq. 3 and eq. 4 need k >= 3)", column="reward_window")
+        if len(self.indicator_pd_index) != N_INDICATOR_LEVELS:
+            raise ConfigError("needs one entry per indicator value -2..2", column="indicator_pd_index")
+
+    @property
+    def sensor_decimation(self) -> int:
+        """Servo samples per sensor sample."""
+        return int(round(self.dt_sensor_s / self.dt_plant_s))
+
+    @property
+    def agent_decimation(self) -> int:
+        """Servo samples per agent decision."""
+        return int(round(self.dt_agent_s / self.dt_plant_s))
+
+    @property
+    def max_agent_steps(self) -> int:
+        """Decisions per episode (the truncation limit)."""
+        return int(round(self.episode_s / self.dt_agent_s))
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["indicator_pd_index"] = list(self.indicator_pd_index)
+        return d
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "EnvConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(data) - names
+        if unknown:
+            raise ConfigError(f"unknown environment option(s) {sorted(unknown)}", column="env_config")
+        data = dict(data)
+        if "indicator_pd_index" in data:
+            data["indicator_pd_index"] = tuple(int(i) for i in data["indicator_pd_index"])
+        return cls(**data)
+
+
+def reference_angle_deg(time_s: np.ndarray | float, config: EnvConfig) -> np.ndarray:
+    """The exercise trajectory ``A sin(2 pi f t)`` [deg]."""
+    return config.amplitude_deg * np.sin(2.0 * np.pi * config.frequency_hz * np.asarray(time_s))
+
+
+class DecisionTracker:
+    """Decision-rate windows, observations and the shared reward, batched over episodes.
+
+    Shared by the simulator and the deployment runtime, so that both compute the same
+    observation vectors and reward from the same signals.
+
+    Parameters
+    ----------
+    n : int
+        Number of episodes.
+    config : EnvConfig
+    setting : Setting
+        Supplies the reward weights.
+    """
+
+    def __init__(self, n: int, config: EnvConfig, setting: Setting):
+        self.config = config
+        self.weights = setting.reward
+        k = config.reward_window
+        self.position_deg = np.zeros((n, k))
+        self.reference_deg = np.zeros((n, k))
+        self.indicator = np.zeros((n, k))
+        self.n = n
+
+    def reset_envs(self, mask: np.ndarray, position_deg: np.ndarray, reference_deg: np.ndarray) -> None:
+        """Fill the windows of the masked episodes with their initial sample (no motion, rest)."""
+        self.position_deg[mask] = position_deg[mask, None]
+        self.reference_deg[mask] = reference_deg[mask, None]
+        self.indicator[mask] = 0.0
+
+    def push(self, position_deg: np.ndarray, reference_deg: np.ndarray, indicator: np.ndarray) -> None:
+        """Append one decision-rate sample (newest last) to every window."""
+        for win, new in ((self.position_deg, position_deg), (self.reference_deg, reference_deg),
+                         (self.indicator, indicator)):
+            win[:, :-1] = win[:, 1:]
+            win[:, -1] = new
+
+    def reward_terms(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(r_m, r_c, r_e)`` of eqs. (2)-(4) on the current windows."""
+        return (rewards.tracking_penalty(self.position_deg, self.reference_deg),
+                rewards.comfort_penalty(self.position_deg),
+                rewards.effort_reward(self.indicator))
+
+    def reward(self, speed_deg_s: np.ndarray | float = 0.0) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
+        """Eq. (5) (with the SPEC's signs) and its terms."""
+        r_m, r_c, r_e = self.reward_terms()
+        w = self.weights
+        return rewards.combined_reward(r_m, r_c, r_e, w.tracking, w.comfort, w.effort, speed_deg_s, w.speed), \
+            (r_m, r_c, r_e)
+
+    def observations(self, *, reference_deg: np.ndarray, angle_deg: np.ndarray, velocity_deg_s: np.ndarray,
+                     human_torque_nm: np.ndarray, machine_torque_nm: np.ndarray, prev_indicator: np.ndarray,
+                     prev_machine_action: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Build ``(obs_human (n, 5), obs_machine (n, 6))`` from estimated signals (see module doc)."""
+        error = reference_deg - angle_deg
+        smooth = rewards.comfort_penalty(self.position_deg)
+        obs_h = np.stack([angle_deg, error, smooth, prev_indicator, machine_torque_nm], axis=1)
+        obs_m = np.stack([reference_deg, angle_deg, error, velocity_deg_s, prev_machine_action, human_torque_nm],
+                         axis=1)
+        return obs_h, obs_m
+
+
+class _SubjectTable:
+    """Per-subject constants (ZOH matrices, delays, noise) gathered into per-episode arrays."""
+
+    def __init__(self, subjects: Sequence[SubjectModel], config: EnvConfig):
+        dt = config.dt_plant_s
+        rows = []
+        for s in subjects:
+            ad, bd = s.plant.discrete(dt)
+            bad, bbd, c = s.biofeedback.discrete(dt)
+            if not np.allclose(c, [[1.0, 0.0]]):
+                raise ConfigError("biofeedback models must output their first state", column="biofeedback")
+            nz = s.noise
+            a_h = math.exp(-dt / nz.human_noise_time_constant_s)
+            rows.append(dict(
+                p_a00=ad[0, 0], p_a01=ad[0, 1], p_a10=ad[1, 0], p_a11=ad[1, 1], p_b0=bd[0, 0], p_b1=bd[1, 0],
+                h_a00=bad[0, 0], h_a01=bad[0, 1], h_a10=bad[1, 0], h_a11=bad[1, 1], h_b0=bbd[0, 0], h_b1=bbd[1, 0],
+                delay=s.biofeedback.delay_samples(dt), lever=s.lever_arm_m, dp_max=s.max_pressure_difference_n,
+                lo=s.plant.angle_limits_rad[0], hi=s.plant.angle_limits_rad[1], tau_max=s.plant.torque_limit_nm,
+                enc_sd=nz.encoder_noise_rad, enc_q=nz.encoder_quantum_rad,
+                # front - back white noise: two independent sensors
+                dp_sd=math.sqrt(2.0) * nz.pressure_noise_n, drift_sd=nz.pressure_drift_n_per_s,
+                hn_a=a_h, hn_b=nz.human_noise_n * math.sqrt(1.0 - a_h * a_h),
+                hn_sd=nz.human_noise_n,
+                coulomb=s.plant.coulomb_friction_nm, w_c=s.plant.coulomb_smoothing_rad_s,
+                gravity=s.plant.gravity_torque_nm,
+            ))
+        self.arrays = {k: np.array([r[k] for r in rows]) for k in rows[0]}
+        self.nonlinear = any(not s.plant.is_linear for s in subjects)
+
+    def gather(self, index: np.ndarray) -> dict[str, np.ndarray]:
+        return {k: v[index] for k, v in self.arrays.items()}
+
+
+class BatchedRehabSim:
+    """The whole chain for ``n_envs`` episodes at once, stepped at the agents' decision rate.
+
+    Parameters
+    ----------
+    setting : Setting or int
+        Reward weights and sub-controller banks (an int loads the paper's setting).
+    n_envs : int
+        Number of parallel episodes.
+    seed : int
+        Seed of the one random generator that drives noise, subject draws and initial states.
+    config : EnvConfig, optional
+    subjects : SubjectModel or sequence of SubjectModel, optional
+        The simulated subject, or a bank to draw one from per episode (default: ``SubjectModel()``).
+    subject_weights : sequence of float, optional
+        Draw probabilities for ``subjects`` (default uniform).
+
+    Notes
+    -----
+    Episodes reset automatically when they end: :meth:`step` then returns the first
+    observation of the new episode and puts the last observation of the old one in
+    ``info["final_obs_human"]`` / ``info["final_obs_machine"]`` (rows of ended episodes),
+    so a learner can bootstrap truncated episodes from the critic.
+    """
+
+    def __init__(self, setting: Setting | int = 1, n_envs: int = 1, seed: int = 0,
+                 config: EnvConfig | None = None,
+                 subjects: SubjectModel | Sequence[SubjectModel] | None = None,
+                 subject_weights: Sequence[float] | None = None):
+        self.setting = load_setting(setting) if isinstance(setting, int) else setting
+        self.config = config or EnvConfig()
+        if isinstance(subjects, SubjectModel):
+            subjects = [subjects]
+        self.subjects = tuple(subjects) if subjects else (SubjectModel(),)
+        if subject_weights is None:
+            w = np.full(len(self.subjects), 1.0 / len(self.subjects))
+        else:
+            w = np.asarray(subject_weights, dtype=float)
+            if w.shape != (len(self.subjects),) or np.any(w < 0) or not np.isfinite(w).all() or w.sum() <= 0:
+                raise ConfigError("subject_weights must be one non-negative weight per subject",
+                                  column="subject_weights")
+            w = w / w.sum()
+        self.subject_weights = w
+        if int(n_envs) < 1:
+            raise ConfigError("n_envs must be >= 1", column="n_envs")
+        self.n = int(n_envs)
+        self.seed = int(seed)
+        cfg = self.config
+        self.n_human_actions = N_INDICATOR_LEVELS
+        self.n_machine_actions = len(self.setting.machine_pid)
+        self.n_human_pd = len(self.setting.human_pd)
+        bad = [i for i in cfg.indicator_pd_index if i < -1 or i >= self.n_human_pd]
+        if bad:
+            raise ConfigError(f"indicator_pd_index refers to human PD(s) {bad}, bank has {self.n_human_pd}",
+                              column="indicator_pd_index")
+        # rest (-1) maps to an extra zero-gain controller so that entering rest is bumpless too
+        self._pd_for_action = np.array([i if i >= 0 else self.n_human_pd for i in cfg.indicator_pd_index])
+        self._table = _SubjectTable(self.subjects, cfg)
+        nominal = self.subjects[0]
+        self.machine_bank = ControllerBank(self.setting.machine_pid, cfg.dt_plant_s,
+                                           derivative_time_constant_s=cfg.derivative_time_constant_s,
+                                           output_limit=nominal.plant.torque_limit_nm,
+                                           bumpless_time_constant_s=cfg.bumpless_time_constant_s)
+        self.human_bank = ControllerBank(tuple(self.setting.human_pd) + (PIDGains(0.0, 0.0, 0.0),), cfg.dt_plant_s,
+                                         derivative_time_constant_s=cfg.derivative_time_constant_s,
+                                         output_limit=cfg.human_torque_limit_nm,
+                                         bumpless_time_constant_s=cfg.bumpless_time_constant_s)
+        self.estimator_name = cfg.estimator or DEFAULT_ESTIMATOR
+        # the estimator uses the nominal (first) subject's pedal model for every episode
+        self.estimator = make_estimator(self.estimator_name, nominal, cfg.dt_sensor_s, self.n)
+        self.tracker = DecisionTracker(self.n, cfg, self.setting)
+        max_delay = int(self._table.arrays["delay"].max())
+        self._hist_len = max_delay // cfg.agent_decimation + 2
+        self.rng = np.random.default_rng(self.seed)
+        self._allocate()
+        self.reset()
+
+    # ------------------------------------------------------------------------------------
+    @property
+    def obs_dim_human(self) -> int:
+        return len(HUMAN_OBS_NAMES)
+
+    @property
+    def obs_dim_machine(self) -> int:
+        return len(MACHINE_OBS_NAMES)
+
+    def _allocate(self) -> None:
+        n = self.n
+        self.subject_index = np.zeros(n, dtype=np.int64)
+        self.p: dict[str, np.ndarray] = {}
+        self.theta = np.zeros(n)
+        self.omega = np.zeros(n)
+        self.xb0 = np.zeros(n)
+        self.xb1 = np.zeros(n)
+        self.human_noise = np.zeros(n)
+        self.drift = np.zeros(n)
+        self.step_count = np.zeros(n, dtype=np.int64)
+        self.v_hist = np.zeros((n, self._hist_len))
+        self.prev_indicator = np.zeros(n)
+        self.prev_machine_action = np.zeros(n)
+        self.theta_meas = np.zeros(n)
+        self.dp_meas = np.zeros(n)
+        self.dp_true = np.zeros(n)
+        self.est_angle = np.zeros(n)
+        self.est_velocity = np.zeros(n)
+        self.est_human = np.zeros(n)
+        self.mean_machine_torque = np.zeros(n)
+        self.mean_human_pd_torque = np.zeros(n)
+        self.episode_return = np.zeros(n)
+
+    def _draw_subjects(self, mask: np.ndarray) -> None:
+        m = int(mask.sum())
+        if len(self.subjects) > 1:
+            self.subject_index[mask] = self.rng.choice(len(self.subjects), size=m, p=self.subject_weights)
+        g = self._table.gather(self.subject_index)
+        self.p = g
+        self._delay_q = g["delay"].astype(np.int64) // self.config.agent_decimation
+        self._delay_r = g["delay"].astype(np.int64) % self.config.agent_decimation
+
+    def _measure(self, noise_enc: np.ndarray, noise_dp: np.ndarray) -> None:
+        """Sensor readings of the current state (encoder quantised; pressure with noise and drift)."""
+        p = self.p
+        q = p["enc_q"]
+        self.theta_meas = np.round((self.theta + p["enc_sd"] * noise_enc) / q) * q
+        t = self.step_count * self.config.dt_plant_s
+        self.dp_meas = self.dp_true + p["dp_sd"] * noise_dp + self.drift * t
+
+    def _reset_envs(self, mask: np.ndarray) -> None:
+        cfg = self.config
+        self._draw_subjects(mask)
+        m = int(mask.sum())
+        p = self.p
+        self.step_count[mask] = 0
+        self.theta[mask] = np.deg2rad(cfg.initial_angle_std_deg) * self.rng.standard_normal(m) \
+            if cfg.initial_angle_std_deg > 0 else 0.0
+        self.omega[mask] = 0.0
+        self.xb0[mask] = 0.0
+        self.xb1[mask] = 0.0
+        self.human_noise[mask] = p["hn_sd"][mask] * self.rng.standard_normal(m)
+        self.drift[mask] = p["drift_sd"][mask] * math.sqrt(2.0) * self.rng.standard_normal(m)
+        self.v_hist[mask] = 0.0
+        self.prev_indicator[mask] = 0.0
+        self.prev_machine_action[mask] = 0.0
+        self.dp_true[mask] = self.human_noise[mask]
+        self.mean_machine_torque[mask] = 0.0
+        self.mean_human_pd_torque[mask] = 0.0
+        self.episode_return[mask] = 0.0
+        self.machine_bank.reset_loops(mask, 0)
+        self.human_bank.reset_loops(mask, self.n_human_pd)
+        noise = self.rng.standard_normal((2, self.n))
+        theta_meas, dp_meas = self.theta_meas.copy(), self.dp_meas.copy()
+        self._measure(noise[0], noise[1])
+        self.theta_meas = np.where(mask, self.theta_meas, theta_meas)
+        self.dp_meas = np.where(mask, self.dp_meas, dp_meas)
+        self.estimator.reset_envs(mask, self.theta_meas)
+        self.est_angle = np.where(mask, self.theta_meas, self.est_angle)
+        self.est_velocity = np.where(mask, 0.0, self.est_velocity)
+        self.est_human = np.where(mask, 0.0, self.est_human)
+        ref = reference_angle_deg(0.0, cfg) * np.ones(self.n)
+        self.tracker.reset_envs(mask, np.rad2deg(self.theta_meas), ref)
+
+    def reset(self, seed: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Restart every episode; returns ``(obs_human (n, 5), obs_machine (n, 6))``.
+
+        Passing ``seed`` re-seeds the generator (same seed, same actions: same trajectories).
+        """
+        if seed is not None:
+            self.seed = int(seed)
+            self.rng = np.random.default_rng(self.seed)
+        self.estimator.reset(self.n)
+        self.machine_bank.reset(self.n, 0)
+        self.human_bank.reset(self.n, self.n_human_pd)
+        self._reset_envs(np.ones(self.n, dtype=bool))
+        return self._observe()
+
+    def _observe(self) -> tuple[np.ndarray, np.ndarray]:
+        t = self.step_count * self.config.dt_plant_s
+        return self.tracker.observations(
+            reference_deg=reference_angle_deg(t, self.config), angle_deg=np.rad2deg(self.est_angle),
+            velocity_deg_s=np.rad2deg(self.est_velocity),
+            human_torque_nm=self.mean_human_pd_torque + self.est_human,
+            machine_torque_nm=self.mean_machine_torque, prev_indicator=self.prev_indicator,
+            prev_machine_action=self.prev_machine_action)
+
+    # ------------------------------------------------------------------------------------
+    def step(self, human_action: np.ndarray, machine_action: np.ndarray):
+        """Apply one decision of both agents and simulate one decision period.
+
+        Parameters
+        ----------
+        human_action : ndarray of int, shape (n,)
+            Indicator index 0..4 (indicator = index - 2).
+        machine_action : ndarray of int, shape (n,)
+            Machine PID bank index.
+
+        Returns
+        -------
+        obs_human : ndarray, (n, 5)
+        obs_machine : ndarray, (n, 6)
+        reward : ndarray, (n,)
+            The shared reward, eq. (5).
+        terminated : ndarray of bool, (n,)
+            A mechanical stop (range of motion) was hit.
+        truncated : ndarray of bool, (n,)
+            The episode reached its time limit.
+        info : dict of ndarray
+            Per-episode signals of the period just simulated (see :meth:`_period_info`).
+        """
+        cfg = self.config
+        a_h = np.asarray(human_action, dtype=np.int64).reshape(self.n)
+        a_m = np.asarray(machine_action, dtype=np.int64).reshape(self.n)
+        if a_h.min() < 0 or a_h.max() >= self.n_human_actions:
+            raise ConfigError(f"human action must be in 0..{self.n_human_actions - 1}", column="human_action")
+        if a_m.min() < 0 or a_m.max() >= self.n_machine_actions:
+            raise ConfigError(f"machine action must be in 0..{self.n_machine_actions - 1}", column="machine_action")
+        indicator = (a_h - 2).astype(float)
+        self.human_bank.select(self._pd_for_action[a_h])
+        self.machine_bank.select(a_m)
+        self.v_hist[:, 1:] = self.v_hist[:, :-1]
+        self.v_hist[:, 0] = indicator
+        rows = np.arange(self.n)
+        v_after = self.v_hist[rows, self._delay_q]          # decision in force after the delay boundary
+        v_before = self.v_hist[rows, self._delay_q + 1]
+        v_jump = v_after - v_before
+        stats = self._simulate_period(v_before, v_jump)
+        # decision-rate bookkeeping
+        t = self.step_count * cfg.dt_plant_s
+        ref_deg = reference_angle_deg(t, cfg)
+        self.tracker.push(np.rad2deg(self.theta_meas), ref_deg, indicator)
+        reward, (r_m, r_c, r_e) = self.tracker.reward(np.rad2deg(self.est_velocity))
+        self.prev_indicator = indicator
+        self.prev_machine_action = a_m.astype(float)
+        self.episode_return += reward
+        terminated = stats.pop("hit_stop")
+        truncated = (self.step_count >= cfg.max_agent_steps * cfg.agent_decimation) & ~terminated
+        obs_h, obs_m = self._observe()
+        info = dict(stats)
+        info.update(
+            time_s=t.astype(float), reference_deg=ref_deg, angle_deg=np.rad2deg(self.theta_meas),
+            tracking_error_deg=ref_deg - np.rad2deg(self.theta_meas), human_action_n=self.dp_meas.copy(),
+            indicator=indicator, human_pd_index=self._pd_for_action[a_h], machine_pid_index=a_m,
+            reward_tracking=r_m, reward_comfort=r_c, reward_effort=r_e,
+            subject_index=self.subject_index.copy(),
+        )
+        done = terminated | truncated
+        if done.any():
+            info["final_obs_human"] = obs_h.copy()
+            info["final_obs_machine"] = obs_m.copy()
+            info["episode_return"] = np.where(done, self.episode_return, np.nan)
+            info["episode_length"] = np.where(done, self.step_count // cfg.agent_decimation, 0)
+            self._reset_envs(done)
+            new_h, new_m = self._observe()
+            obs_h = np.where(done[:, None], new_h, obs_h)
+            obs_m = np.where(done[:, None], new_m, obs_m)
+        info["done"] = done
+        return obs_h, obs_m, reward, terminated, truncated, info
+
+    def _simulate_period(self, v_before: np.ndarray, v_jump: np.ndarray) -> dict[str, np.ndarray]:
+        """Run one decision period at the servo rate; returns period statistics."""
+        cfg = self.config
+        p = self.p
+        n, steps, dec = self.n, cfg.agent_decimation, cfg.sensor_decimation
+        dt = cfg.dt_plant_s
+        noise = self.rng.standard_normal((steps, 3, n))
+        w = 2.0 * np.pi * cfg.frequency_hz
+        amp = np.deg2rad(cfg.amplitude_deg)
+        pa00, pa01, pa10, pa11, pb0, pb1 = p["p_a00"], p["p_a01"], p["p_a10"], p["p_a11"], p["p_b0"], p["p_b1"]
+        ha00, ha01, ha10, ha11, hb0, hb1 = p["h_a00"], p["h_a01"], p["h_a10"], p["h_a11"], p["h_b0"], p["h_b1"]
+        hn_a, hn_b, lever, inv_dpmax = p["hn_a"], p["hn_b"], p["lever"], 1.0 / p["dp_max"]
+        tau_max, lo, hi = p["tau_max"], p["lo"], p["hi"]
+        delay_r = self._delay_r
+        theta, omega, xb0, xb1, hn = self.theta, self.omega, self.xb0, self.xb1, self.human_noise
+        time0 = self.step_count * dt
+        sum_m = np.zeros(n)
+        sum_h = np.zeros(n)
+        sum_motor = np.zeros(n)
+        sum_sensor_motor = np.zeros(n)
+        sq_track = np.zeros(n)
+        sq_dp = np.zeros(n)
+        max_abs_torque = np.zeros(n)
+        hit_any = np.zeros(n, dtype=bool)
+        for j in range(steps):
+            t = time0 + j * dt
+            ref = amp * np.sin(w * t)
+            u_bf = v_before + v_jump * (j >= delay_r)
+            tau_hpd = self.human_bank.step(self.dp_meas * inv_dpmax)
+            err = ref - self.theta_meas
+            tau_m = self.machine_bank.step(err)
+            motor = np.clip(tau_m + tau_hpd, -tau_max, tau_max)
+            torque = motor + lever * self.dp_true
+            if self._table.nonlinear:
+                torque = torque - (p["coulomb"] * np.tanh(omega / p["w_c"]) + p["gravity"] * np.cos(theta))
+            theta, omega = (pa00 * theta + pa01 * omega + pb0 * torque,
+                            pa10 * theta + pa11 * omega + pb1 * torque)
+            below = theta <= lo
+            above = theta >= hi
+            hit = below | above
+            if hit.any():
+                theta = np.clip(theta, lo, hi)
+                omega = np.where((below & (omega < 0)) | (above & (omega > 0)), 0.0, omega)
+                hit_any |= hit
+            xb0, xb1 = (ha00 * xb0 + ha01 * xb1 + hb0 * u_bf,
+                        ha10 * xb0 + ha11 * xb1 + hb1 * u_bf)
+            hn = hn_a * hn + hn_b * noise[j, 2]
+            self.theta, self.omega = theta, omega
+            self.dp_true = xb0 + hn
+            self.step_count += 1
+            self._measure(noise[j, 0], noise[j, 1])
+            sum_m += tau_m
+            sum_h += tau_hpd
+            sum_motor += motor
+            sum_sensor_motor += motor
+            np.maximum(max_abs_torque, np.abs(motor), out=max_abs_torque)
+            e_deg = np.rad2deg(ref - self.theta_meas)
+            sq_track += e_deg * e_deg
+            sq_dp += self.dp_meas * self.dp_meas
+            if (j + 1) % dec == 0:
+                self.est_angle, self.est_velocity, self.est_human = self.estimator.update(
+                    self.theta_meas, sum_sensor_motor / dec, self.dp_meas)
+                sum_sensor_motor = np.zeros(n)
+        self.xb0, self.xb1, self.human_noise = xb0, xb1, hn
+        self.mean_machine_torque = sum_m / steps
+        self.mean_human_pd_torque = sum_h / steps
+        return dict(hit_stop=hit_any, motor_torque_nm=sum_motor / steps, machine_torque_nm=self.mean_machine_torque,
+                    human_pd_torque_nm=self.mean_human_pd_torque, peak_motor_torque_nm=max_abs_torque,
+                    tracking_sq_error_deg2=sq_track / steps, human_action_sq_n2=sq_dp / steps)
+
+    # ------------------------------------------------------------------------------------
+    def state_summary(self) -> dict[str, np.ndarray]:
+        """The true state (for tests and diagnostics; agents never see it)."""
+        return {"angle_rad": self.theta.copy(), "velocity_rad_s": self.omega.copy(),
+                "pressure_difference_n": self.dp_true.copy(), "biofeedback_state": np.stack([self.xb0, self.xb1], 1),
+                "integrator": self.machine_bank.integ.copy()}

@@ -1,0 +1,31 @@
+"""Shared helpers for the scripts under benchmarks/: one-core pinning, best-of timing, machine description."""
+
+from __future__ import annotations
+
+import os
+import platform
+import time
+from typing import Callable
+
+
+def pin_one_core() -> None:
+    """Limit BLAS/OpenMP pools to one thread (the benchmarks measure single-core throughput)."""
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+    try:
+        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+    except (AttributeError, OSError):
+        pass
+
+
+def best_of(fn: Callable[[], float], repeats: int = 3) -> float:
+    """Run ``fn`` (returning elapsed seconds) ``repeats`` times and keep the fastest (least disturbed) run."""
+    return min(fn() for _ in range(repeats))
+
+
+def machine() -> dict[str, str | int]:
+    return {"python": platform.python_version(), "machine": platform.machine(), "cpus": os.cpu_count() or 0}
+
+
+def timer() -> float:
+    return time.perf_counter()
