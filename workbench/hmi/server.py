@@ -390,6 +390,7 @@ class _Handler(BaseHTTPRequestHandler):
     server: _HttpServer
     server_version = "workbench-hmi"
     sys_version = ""
+    timeout = 10.0  # socket timeout [s]: a client that stops reading cannot hold a thread forever
 
     def do_GET(self) -> None:  # noqa: N802 (http.server's naming)
         hmi = self.server.hmi

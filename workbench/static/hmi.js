@@ -41,6 +41,7 @@
     openedAt = now();
     source.addEventListener("hello", (e) => {
       cfg = JSON.parse(e.data);
+      body.dataset.connections = String(Number(body.dataset.connections || 0) + 1);
       buildScale();
       heard(null);
     });
@@ -149,8 +150,10 @@
         g.appendChild(svg("text", { x: lx, y: ly, class: "tick-label" }, d < 0 ? "\u2212" + -d : String(d)));
       }
     }
-    g.appendChild(svg("text", { x: 8, y: 16, class: "scale-note" }, "toes up"));
-    g.appendChild(svg("text", { x: 8, y: 232, class: "scale-note" }, "toes down"));
+    const [ux, uy] = point(lo, R + 14);
+    const [dx, dy] = point(hi, R + 14);
+    g.appendChild(svg("text", { x: ux - 20, y: Math.max(12, uy - 22), class: "scale-note" }, "toes up"));
+    g.appendChild(svg("text", { x: dx - 30, y: Math.min(234, dy + 22), class: "scale-note" }, "toes down"));
   }
 
   buildScale();
