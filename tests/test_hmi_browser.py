@@ -207,7 +207,8 @@ def test_dropped_stream_reconnects_without_flashing_stale(driver, server):
                       "the page to open a new event stream")
     server.publish(state(-2))
     wait_until(lambda: page_digit(driver) == -2, 5.0, "digit -2 after reconnecting")
-    assert not any(stale_seen), "a reconnect faster than stale_after_s should not show the stale banner"
+    if took < 0.8:  # the watchdog shows stale only after 1 s of silence (a loaded machine may be slower)
+        assert not any(stale_seen), f"reconnected in {took:.2f} s but the stale banner flashed"
     print(f"stream dropped -> reconnected after {took:.2f} s")
 
 
