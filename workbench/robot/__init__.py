@@ -1,0 +1,13 @@
+"""Redeployment to the robot (Procedure Step 2): the link protocol, a simulated robot, the safety layer,
+the deployment runtime and crash-safe session logs.
+
+* :mod:`workbench.robot.protocol`: framing and messages of the ``dammrl.robot/1`` link (``docs/protocol.md``).
+* :mod:`workbench.robot.sim`: the pedal, servo loop and synthetic subject of the simulated robot.
+* :mod:`workbench.robot.server`: :class:`~workbench.robot.server.RobotSimServer` (``workbench robot-sim``).
+* :mod:`workbench.robot.safety`: :class:`~workbench.robot.safety.SafetyLayer` and per-patient limits.
+* :mod:`workbench.robot.runtime`: :class:`~workbench.robot.runtime.DeployRuntime` (``workbench deploy``).
+* :mod:`workbench.robot.session_log`: the session CSV writer and :func:`~workbench.robot.session_log.read_session_log`.
+
+Only :mod:`~workbench.robot.runtime` imports the RL code, so the protocol, the log reader and
+the robot simulator stay usable without it.
+"""

@@ -1,0 +1,636 @@
+"""The robot link protocol ``dammrl.robot``, version 1: framing, messages, and a socket wrapper.
+
+Every message is one length-prefixed binary frame (all integers big-endian)::
+
+    offset  size  field
+    0       2     magic  b"DM"
+    2       1     protocol version (1)
+    3       1     frame type (:class:`FrameType`)
+    4       2     payload length N [bytes], at most :data:`MAX_PAYLOAD_BYTES`
+    6       4     sequence number (per direction, +1 per frame, first frame 0)
+    10      N     payload
+    10+N    4     CRC-32 (zlib) of bytes 0 .. 10+N-1
+
+Real-time frames (``SENSOR``, ``COMMAND``, ``HEARTBEAT``) have fixed binary payloads
+(:data:`SENSOR_PAYLOAD`, :data:`COMMAND_PAYLOAD`, :data:`HEARTBEAT_PAYLOAD`); session frames
+(``HELLO``, ``WELCOME``, ``CONFIGURE``, ``READY``, ``REJECT``, ``STOP``, ``BYE``) carry one UTF-8
+JSON object (NaN and infinities refused). ``docs/protocol.md`` describes the session and the
+meaning of every field; this module is its executable form.
+
+Rejection rules (:class:`FrameDecoder`): a frame whose CRC, payload size, JSON or field values
+are wrong is *malformed* and rejected, the stream staying in step because its length is known;
+a bad magic, an unknown protocol version or a length beyond the limit (*oversized*) means the
+stream can no longer be split into frames, so the rejection is *fatal*; a sequence number not
+greater than the last accepted one is *out of order* and rejected. Every rejection carries a
+reason that names the frame and the field.
+"""
+
+from __future__ import annotations
+
+import enum
+import errno
+import fcntl
+import json
+import math
+import select
+import socket
+import struct
+import termios
+import time
+import zlib
+from dataclasses import dataclass
+from typing import Any, Iterable, Mapping, Union
+
+PROTOCOL_NAME = "dammrl.robot"
+#: Protocol version spoken by this module (the header's version byte).
+PROTOCOL_VERSION = 1
+MAGIC = b"DM"
+#: Header: magic, version, type, payload length, sequence number.
+HEADER = struct.Struct(">2sBBHI")
+#: Trailer: CRC-32 of header and payload.
+TRAILER = struct.Struct(">I")
+#: Largest payload accepted [bytes]; longer frames are *oversized* (fatal).
+MAX_PAYLOAD_BYTES = 1024
+
+
+class FrameType(enum.IntEnum):
+    """Frame types. Session frames carry JSON, real-time frames a fixed binary payload."""
+
+    HELLO = 0x01        #: controller -> robot: protocol name and the versions the controller speaks
+    WELCOME = 0x02      #: robot -> controller: chosen version, rates, mechanical limits
+    CONFIGURE = 0x03    #: controller -> robot: sub-controller banks and per-patient safety limits
+    READY = 0x04        #: robot -> controller: configuration accepted, sensor stream starts
+    REJECT = 0x05       #: either way: handshake or configuration refused (reason), then close
+    SENSOR = 0x10       #: robot -> controller at the sensor rate (100 Hz)
+    COMMAND = 0x11      #: controller -> robot, one per sensor frame
+    HEARTBEAT = 0x12    #: either way; a request is echoed with the reply flag set
+    STOP = 0x13         #: either way: protective stop, with its cause; the drive is disabled
+    BYE = 0x14          #: either way: orderly end of the session
+
+
+JSON_TYPES = frozenset({FrameType.HELLO, FrameType.WELCOME, FrameType.CONFIGURE, FrameType.READY,
+                        FrameType.REJECT, FrameType.STOP, FrameType.BYE})
+
+#: SENSOR payload: time_s, angle_rad, front_pressure_n, back_pressure_n, motor_torque_nm,
+#: machine_torque_nm, human_pd_torque_nm (f64 each), status (u16), indicator (i8),
+#: command_seq (u32).
+SENSOR_PAYLOAD = struct.Struct(">dddddddHbI")
+#: COMMAND payload: sensor_seq_ack (u32), enable, mode (u8), indicator (i8), machine_index (u8),
+#: human_index (i8), machine_kp, machine_ki, machine_kd, human_kp, human_kd, ref_time_s,
+#: ref_angle_rad, ref_velocity_rad_s, torque_nm (f64 each).
+COMMAND_PAYLOAD = struct.Struct(">IBBbBbddddddddd")
+#: HEARTBEAT payload: time_s (f64, the requester's clock), flags (u8; bit 0 = reply).
+HEARTBEAT_PAYLOAD = struct.Struct(">dB")
+
+MODE_SELECTION = 0  #: the robot runs the selected machine PID and human PD at its servo rate
+MODE_TORQUE = 1     #: the robot applies ``torque_nm`` (held) as the motor command
+INDICATOR_RANGE = (-2, 2)
+
+
+class Status(enum.IntFlag):
+    """Bits of :attr:`SensorFrame.status`."""
+
+    DRIVE_ENABLED = 0x01     #: motor drive powered and following commands
+    PROTECTIVE_STOP = 0x02   #: a robot-side protective stop is latched (drive disabled)
+    DEADMAN_PRESSED = 0x04   #: the therapist's enable (dead-man) switch is held
+    AT_STOP = 0x08           #: the pedal touched a mechanical stop during the last interval
+    TORQUE_SATURATED = 0x10  #: the motor command was clipped at a torque limit during the interval
+    SENSOR_FAULT = 0x20      #: the robot's own sensor self-check failed
+
+
+# ---------------------------------------------------------------------------------------------
+# Messages
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class SensorFrame:
+    """One robot -> controller sample (sensor rate).
+
+    Attributes
+    ----------
+    seq : int
+        Frame sequence number.
+    time_s : float
+        Robot time of the sample [s], from the start of the sensor stream.
+    angle_rad : float
+        Encoder pedal angle [rad], positive in plantarflexion.
+    front_pressure_n, back_pressure_n : float
+        Toe and heel pressure sensors [N].
+    motor_torque_nm : float
+        Mean motor torque applied over the last sensor interval [N m].
+    machine_torque_nm : float
+        Mean machine PID output over the interval [N m] (0 in torque mode).
+    human_pd_torque_nm : float
+        Mean human PD output over the interval [N m] (0 in torque mode).
+    status : int
+        :class:`Status` bits.
+    indicator : int
+        Indicator displayed to the patient during the interval, -2..2.
+    command_seq : int
+        Sequence number of the last command applied (0xFFFFFFFF before the first).
+    """
+
+    seq: int
+    time_s: float
+    angle_rad: float
+    front_pressure_n: float
+    back_pressure_n: float
+    motor_torque_nm: float
+    machine_torque_nm: float
+    human_pd_torque_nm: float
+    status: int
+    indicator: int
+    command_seq: int
+
+    type = FrameType.SENSOR
+
+    def payload(self) -> bytes:
+        return SENSOR_PAYLOAD.pack(self.time_s, self.angle_rad, self.front_pressure_n, self.back_pressure_n,
+                                   self.motor_torque_nm, self.machine_torque_nm, self.human_pd_torque_nm,
+                                   self.status, self.indicator, self.command_seq)
+
+    @property
+    def values(self) -> dict[str, float]:
+        """The physical readings by name (what the safety layer checks for finiteness)."""
+        return {"time_s": self.time_s, "angle_rad": self.angle_rad, "front_pressure_n": self.front_pressure_n,
+                "back_pressure_n": self.back_pressure_n, "motor_torque_nm": self.motor_torque_nm,
+                "machine_torque_nm": self.machine_torque_nm, "human_pd_torque_nm": self.human_pd_torque_nm}
+
+
+@dataclass(frozen=True)
+class CommandFrame:
+    """One controller -> robot command.
+
+    Attributes
+    ----------
+    seq : int
+        Frame sequence number (set by :meth:`Link.send`; 0 until then).
+    sensor_seq_ack : int
+        Sequence number of the newest sensor frame the controller has processed.
+    enable : bool
+        Drive enable; False disables the motor (zero torque).
+    mode : int
+        :data:`MODE_SELECTION` or :data:`MODE_TORQUE`.
+    indicator : int
+        Indicator to display, -2..2.
+    machine_index : int
+        Selected machine PID (index into the configured bank).
+    human_index : int
+        Selected human PD (index into the configured bank), -1 for rest (no drive).
+    machine_kp, machine_ki, machine_kd : float
+        Gains of the selected machine PID [N m/rad, N m/(rad s), N m s/rad]; must equal the
+        configured bank entry (the robot refuses gains it was not configured with).
+    human_kp, human_kd : float
+        Gains of the selected human PD [N m, N m s]; 0 for rest.
+    ref_time_s : float
+        Robot time at which ``ref_angle_rad`` holds [s].
+    ref_angle_rad, ref_velocity_rad_s : float
+        Reference angle [rad] and its rate [rad/s]; the robot follows
+        ``ref_angle_rad + ref_velocity_rad_s (t - ref_time_s)`` until the next command.
+    torque_nm : float
+        Motor torque [N m] in torque mode (ignored in selection mode).
+    """
+
+    sensor_seq_ack: int
+    enable: bool
+    mode: int = MODE_SELECTION
+    indicator: int = 0
+    machine_index: int = 0
+    human_index: int = -1
+    machine_kp: float = 0.0
+    machine_ki: float = 0.0
+    machine_kd: float = 0.0
+    human_kp: float = 0.0
+    human_kd: float = 0.0
+    ref_time_s: float = 0.0
+    ref_angle_rad: float = 0.0
+    ref_velocity_rad_s: float = 0.0
+    torque_nm: float = 0.0
+    seq: int = 0
+
+    type = FrameType.COMMAND
+
+    def payload(self) -> bytes:
+        return COMMAND_PAYLOAD.pack(self.sensor_seq_ack, int(bool(self.enable)), self.mode, self.indicator,
+                                    self.machine_index, self.human_index, self.machine_kp, self.machine_ki,
+                                    self.machine_kd, self.human_kp, self.human_kd, self.ref_time_s,
+                                    self.ref_angle_rad, self.ref_velocity_rad_s, self.torque_nm)
+
+    def reference_rad(self, time_s: float) -> float:
+        """Reference angle at robot time ``time_s`` [rad] (first-order hold from the command)."""
+        return self.ref_angle_rad + self.ref_velocity_rad_s * (time_s - self.ref_time_s)
+
+
+@dataclass(frozen=True)
+class Heartbeat:
+    """Link liveness and round-trip probe; a request (``reply=False``) is echoed unchanged with ``reply=True``.
+
+    Attributes
+    ----------
+    seq : int
+    time_s : float
+        The requester's clock when it sent the request [s].
+    reply : bool
+    """
+
+    time_s: float
+    reply: bool = False
+    seq: int = 0
+
+    type = FrameType.HEARTBEAT
+
+    def payload(self) -> bytes:
+        return HEARTBEAT_PAYLOAD.pack(self.time_s, 1 if self.reply else 0)
+
+
+@dataclass(frozen=True)
+class JsonMessage:
+    """A session frame: a frame type and one JSON object."""
+
+    type: FrameType
+    body: Mapping[str, Any]
+    seq: int = 0
+
+    def payload(self) -> bytes:
+        return json.dumps(dict(self.body), allow_nan=False, separators=(",", ":"), sort_keys=True).encode("utf-8")
+
+
+Frame = Union[SensorFrame, CommandFrame, Heartbeat, JsonMessage]
+
+
+@dataclass(frozen=True)
+class Rejected:
+    """A frame (or byte run) the decoder refused.
+
+    Attributes
+    ----------
+    kind : str
+        ``"malformed"``, ``"oversized"``, ``"out_of_order"``, ``"desync"`` (bad magic) or ``"version"``.
+    reason : str
+        Human-readable reason naming the frame and field.
+    fatal : bool
+        True when the byte stream can no longer be split into frames (the link must be closed).
+    seq : int or None
+        The frame's sequence number, when the header was readable.
+    """
+
+    kind: str
+    reason: str
+    fatal: bool = False
+    seq: int | None = None
+
+
+@dataclass(frozen=True)
+class SequenceGap:
+    """Frames were skipped by the sender: ``received`` arrived when ``expected`` was next."""
+
+    expected: int
+    received: int
+
+    @property
+    def missing(self) -> int:
+        return self.received - self.expected
+
+
+Item = Union[SensorFrame, CommandFrame, Heartbeat, JsonMessage, Rejected, SequenceGap]
+
+
+# ---------------------------------------------------------------------------------------------
+# Encoding and decoding
+# ---------------------------------------------------------------------------------------------
+def encode(frame: Frame, seq: int | None = None, *, version: int = PROTOCOL_VERSION) -> bytes:
+    """Serialise one frame (header, payload, CRC); ``seq`` overrides ``frame.seq``."""
+    payload = frame.payload()
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise ValueError(f"{FrameType(frame.type).name} payload of {len(payload)} bytes exceeds "
+                         f"the {MAX_PAYLOAD_BYTES}-byte limit")
+    head = HEADER.pack(MAGIC, version, int(frame.type), len(payload), (frame.seq if seq is None else seq) & 0xFFFFFFFF)
+    crc = zlib.crc32(payload, zlib.crc32(head))
+    return head + payload + TRAILER.pack(crc)
+
+
+def encode_raw(frame_type: int, seq: int, payload: bytes, *, version: int = PROTOCOL_VERSION,
+               magic: bytes = MAGIC, crc: int | None = None, length: int | None = None) -> bytes:
+    """Build a frame from raw parts, valid or not (for fault injection and tests)."""
+    head = HEADER.pack(magic, version, frame_type, len(payload) if length is None else length, seq & 0xFFFFFFFF)
+    if crc is None:
+        crc = zlib.crc32(payload, zlib.crc32(head))
+    return head + payload + TRAILER.pack(crc & 0xFFFFFFFF)
+
+
+def _reject_constant(name: str) -> Any:
+    raise ValueError(f"non-finite number {name}")
+
+
+def _check_finite_gain(value: float, name: str) -> None:
+    if not math.isfinite(value) or value < 0:
+        raise ValueError(f"field '{name}' must be a finite number >= 0, got {value!r}")
+
+
+def decode_payload(frame_type: int, seq: int, payload: bytes) -> Frame:
+    """Decode a payload whose framing and CRC are valid; raises ``ValueError`` naming the field."""
+    try:
+        ftype = FrameType(frame_type)
+    except ValueError:
+        raise ValueError(f"unknown frame type 0x{frame_type:02x}") from None
+    if ftype in JSON_TYPES:
+        try:
+            body = json.loads(payload.decode("utf-8"), parse_constant=_reject_constant)
+        except UnicodeDecodeError:
+            raise ValueError(f"{ftype.name} payload is not UTF-8") from None
+        except ValueError as exc:
+            raise ValueError(f"{ftype.name} payload is not valid JSON: {exc}") from None
+        if not isinstance(body, dict):
+            raise ValueError(f"{ftype.name} payload must be a JSON object, got {type(body).__name__}")
+        return JsonMessage(ftype, body, seq)
+    layout = {FrameType.SENSOR: SENSOR_PAYLOAD, FrameType.COMMAND: COMMAND_PAYLOAD,
+              FrameType.HEARTBEAT: HEARTBEAT_PAYLOAD}[ftype]
+    if len(payload) != layout.size:
+        raise ValueError(f"{ftype.name} payload is {len(payload)} bytes, expected {layout.size}")
+    fields = layout.unpack(payload)
+    if ftype is FrameType.SENSOR:
+        frame = SensorFrame(seq, *fields)
+        if not INDICATOR_RANGE[0] <= frame.indicator <= INDICATOR_RANGE[1]:
+            raise ValueError(f"SENSOR field 'indicator' must be in -2..2, got {frame.indicator}")
+        return frame
+    if ftype is FrameType.HEARTBEAT:
+        time_s, flags = fields
+        if flags & ~1:
+            raise ValueError(f"HEARTBEAT field 'flags' has unknown bits 0x{flags:02x}")
+        return Heartbeat(time_s, bool(flags & 1), seq)
+    (ack, enable, mode, indicator, m_idx, h_idx, mkp, mki, mkd, hkp, hkd, rt, ra, rv, tq) = fields
+    if enable not in (0, 1):
+        raise ValueError(f"COMMAND field 'enable' must be 0 or 1, got {enable}")
+    if mode not in (MODE_SELECTION, MODE_TORQUE):
+        raise ValueError(f"COMMAND field 'mode' must be 0 (selection) or 1 (torque), got {mode}")
+    if not INDICATOR_RANGE[0] <= indicator <= INDICATOR_RANGE[1]:
+        raise ValueError(f"COMMAND field 'indicator' must be in -2..2, got {indicator}")
+    if h_idx < -1:
+        raise ValueError(f"COMMAND field 'human_index' must be >= -1, got {h_idx}")
+    for name, value in (("machine_kp", mkp), ("machine_ki", mki), ("machine_kd", mkd),
+                        ("human_kp", hkp), ("human_kd", hkd)):
+        _check_finite_gain(value, name)
+    for name, value in (("ref_time_s", rt), ("ref_angle_rad", ra), ("ref_velocity_rad_s", rv), ("torque_nm", tq)):
+        if not math.isfinite(value):
+            raise ValueError(f"COMMAND field '{name}' is not finite ({value!r})")
+    return CommandFrame(ack, bool(enable), mode, indicator, m_idx, h_idx, mkp, mki, mkd, hkp, hkd, rt, ra, rv, tq,
+                        seq)
+
+
+class FrameDecoder:
+    """Incremental decoder of one direction of the byte stream, with sequence checking.
+
+    Parameters
+    ----------
+    max_payload_bytes : int
+        Payload length beyond which a frame is *oversized* (fatal).
+    check_sequence : bool
+        Reject frames whose sequence number does not exceed the last accepted one.
+
+    Notes
+    -----
+    After a fatal rejection the decoder ignores all further bytes (:attr:`fatal` holds it).
+    """
+
+    def __init__(self, max_payload_bytes: int = MAX_PAYLOAD_BYTES, *, check_sequence: bool = True):
+        self.max_payload_bytes = int(max_payload_bytes)
+        self.check_sequence = check_sequence
+        self._buf = bytearray()
+        self.last_seq: int | None = None
+        self.fatal: Rejected | None = None
+        self.accepted = 0
+        self.rejected = 0
+
+    @property
+    def buffered_bytes(self) -> int:
+        """Bytes received but not yet forming a complete frame."""
+        return len(self._buf)
+
+    def feed(self, data: bytes) -> list[Item]:
+        """Add received bytes; return the frames, rejections and sequence gaps they complete."""
+        if self.fatal is not None:
+            return []
+        self._buf += data
+        out: list[Item] = []
+        buf = self._buf
+        pos = 0
+        while len(buf) - pos >= HEADER.size:
+            magic, version, ftype, length, seq = HEADER.unpack_from(buf, pos)
+            if magic != MAGIC:
+                self.fatal = Rejected("desync", f"bad magic {bytes(magic)!r} (expected {MAGIC!r}): "
+                                                f"stream out of step", True, None)
+            elif version != PROTOCOL_VERSION:
+                self.fatal = Rejected("version", f"frame seq {seq}: protocol version {version} not supported "
+                                                 f"(this side speaks {PROTOCOL_VERSION})", True, seq)
+            elif length > self.max_payload_bytes:
+                self.fatal = Rejected("oversized", f"frame seq {seq} type 0x{ftype:02x}: payload of {length} bytes "
+                                                   f"exceeds the {self.max_payload_bytes}-byte limit", True, seq)
+            if self.fatal is not None:
+                self.rejected += 1
+                out.append(self.fatal)
+                self._buf = bytearray()
+                return out
+            end = pos + HEADER.size + length + TRAILER.size
+            if len(buf) < end:
+                break
+            body_end = end - TRAILER.size
+            (crc,) = TRAILER.unpack_from(buf, body_end)
+            raw = memoryview(buf)[pos:body_end]
+            ok_crc = zlib.crc32(raw) == crc
+            raw.release()
+            payload = bytes(buf[pos + HEADER.size:body_end])
+            pos = end
+            if not ok_crc:
+                self.rejected += 1
+                out.append(Rejected("malformed", f"frame seq {seq} type 0x{ftype:02x}: CRC mismatch", False, seq))
+                continue
+            try:
+                frame = decode_payload(ftype, seq, payload)
+            except ValueError as exc:
+                self.rejected += 1
+                out.append(Rejected("malformed", f"frame seq {seq}: {exc}", False, seq))
+                continue
+            if self.check_sequence and self.last_seq is not None:
+                if seq <= self.last_seq:
+                    self.rejected += 1
+                    out.append(Rejected("out_of_order", f"{FrameType(ftype).name} frame seq {seq} after seq "
+                                                        f"{self.last_seq}: out of order", False, seq))
+                    continue
+                if seq != self.last_seq + 1:
+                    out.append(SequenceGap(self.last_seq + 1, seq))
+            self.last_seq = seq
+            self.accepted += 1
+            out.append(frame)
+        del buf[:pos]
+        return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Socket wrapper
+# ---------------------------------------------------------------------------------------------
+class LinkClosed(ConnectionError):
+    """The peer closed the connection or the socket failed."""
+
+
+class Link:
+    """One end of a robot link over a connected TCP socket.
+
+    Parameters
+    ----------
+    sock : socket.socket
+        Connected stream socket (``TCP_NODELAY`` is set).
+    send_timeout_s : float
+        Longest a blocking :meth:`send` may wait for the peer to drain its buffer [s].
+    max_payload_bytes : int
+        Decoder limit (see :class:`FrameDecoder`).
+    """
+
+    def __init__(self, sock: socket.socket, *, send_timeout_s: float = 0.5,
+                 max_payload_bytes: int = MAX_PAYLOAD_BYTES):
+        self.sock = sock
+        with _suppress_oserror():
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.send_timeout_s = float(send_timeout_s)
+        self.decoder = FrameDecoder(max_payload_bytes)
+        self.tx_seq = 0
+        self.closed = False
+        self.bytes_sent = 0
+        self.bytes_received = 0
+
+    def fileno(self) -> int:
+        return self.sock.fileno()
+
+    def next_seq(self) -> int:
+        seq = self.tx_seq
+        self.tx_seq = (self.tx_seq + 1) & 0xFFFFFFFF
+        return seq
+
+    def send(self, frame: Frame) -> int:
+        """Send one frame with the next sequence number; returns that number.
+
+        Raises
+        ------
+        LinkClosed
+            If the peer is gone or does not take the bytes within ``send_timeout_s``.
+        """
+        seq = self.next_seq()
+        self.send_bytes(encode(frame, seq))
+        return seq
+
+    def send_bytes(self, data: bytes) -> None:
+        """Send raw bytes (already framed), blocking at most ``send_timeout_s``."""
+        if self.closed:
+            raise LinkClosed("link already closed")
+        try:
+            self.sock.settimeout(self.send_timeout_s)
+            self.sock.sendall(data)
+        except socket.timeout:
+            raise LinkClosed(f"peer did not take {len(data)} bytes within {self.send_timeout_s:g} s") from None
+        except OSError as exc:
+            raise LinkClosed(f"send failed: {exc.strerror or exc}") from None
+        self.bytes_sent += len(data)
+
+    def receive(self, timeout_s: float) -> list[Item]:
+        """Wait up to ``timeout_s`` for bytes and return the items they complete ([] on timeout).
+
+        Raises
+        ------
+        LinkClosed
+            If the peer closed the connection (EOF) or the socket failed.
+        """
+        if self.closed:
+            raise LinkClosed("link already closed")
+        try:
+            ready, _, _ = select.select([self.sock], [], [], max(0.0, timeout_s))
+        except (OSError, ValueError) as exc:
+            raise LinkClosed(f"select failed: {exc}") from None
+        if not ready:
+            return []
+        try:
+            self.sock.setblocking(False)
+            data = self.sock.recv(65536)
+        except BlockingIOError:
+            return []
+        except OSError as exc:
+            raise LinkClosed(f"connection failed: {exc.strerror or exc}") from None
+        if not data:
+            raise LinkClosed("connection closed by the peer (EOF)")
+        self.bytes_received += len(data)
+        return self.decoder.feed(data)
+
+    def unread_bytes(self) -> int:
+        """Bytes waiting in the kernel receive buffer plus bytes buffered in the decoder."""
+        try:
+            buf = fcntl.ioctl(self.sock.fileno(), termios.FIONREAD, b"\0\0\0\0")
+            pending = struct.unpack("i", buf)[0]
+        except OSError:
+            pending = 0
+        return pending + self.decoder.buffered_bytes
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        with _suppress_oserror():
+            self.sock.shutdown(socket.SHUT_RDWR)
+        with _suppress_oserror():
+            self.sock.close()
+
+
+class _suppress_oserror:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        return exc_type is not None and issubclass(exc_type, OSError)
+
+
+#: Bytes of one encoded SENSOR frame (header, payload, CRC).
+SENSOR_FRAME_BYTES = HEADER.size + SENSOR_PAYLOAD.size + TRAILER.size
+#: Bytes of one encoded COMMAND frame.
+COMMAND_FRAME_BYTES = HEADER.size + COMMAND_PAYLOAD.size + TRAILER.size
+
+
+def parse_robot_url(url: str) -> tuple[str, int]:
+    """Split ``tcp://HOST:PORT`` into ``(host, port)``; raises ``ValueError`` naming the problem."""
+    if not isinstance(url, str) or not url.startswith("tcp://"):
+        raise ValueError(f"robot address must look like tcp://HOST:PORT, got {url!r}")
+    rest = url[len("tcp://"):]
+    host, sep, port_s = rest.rpartition(":")
+    if not sep or not host:
+        raise ValueError(f"robot address {url!r} has no host or port (expected tcp://HOST:PORT)")
+    if host.startswith("[") and host.endswith("]"):
+        host = host[1:-1]
+    try:
+        port = int(port_s)
+    except ValueError:
+        raise ValueError(f"robot address {url!r}: port {port_s!r} is not a number") from None
+    if not 1 <= port <= 65535:
+        raise ValueError(f"robot address {url!r}: port {port} is outside 1..65535")
+    return host, port
+
+
+def wait_readable(socks: Iterable[socket.socket], timeout_s: float) -> list[socket.socket]:
+    """``select`` helper that treats EINTR as a timeout."""
+    try:
+        ready, _, _ = select.select(list(socks), [], [], max(0.0, timeout_s))
+    except InterruptedError:
+        return []
+    except OSError as exc:
+        if exc.errno == errno.EBADF:
+            return []
+        raise
+    return ready
+
+
+def now_s() -> float:
+    """Monotonic wall clock [s] used for every link timing."""
+    return time.monotonic()
+
+
+__all__ = [
+    "PROTOCOL_NAME", "PROTOCOL_VERSION", "MAGIC", "HEADER", "TRAILER", "MAX_PAYLOAD_BYTES", "FrameType",
+    "SENSOR_PAYLOAD", "COMMAND_PAYLOAD", "HEARTBEAT_PAYLOAD", "MODE_SELECTION", "MODE_TORQUE", "Status",
+    "SensorFrame", "CommandFrame", "Heartbeat", "JsonMessage", "Frame", "Rejected", "SequenceGap", "Item",
+    "encode", "encode_raw", "decode_payload", "FrameDecoder", "LinkClosed", "Link", "SENSOR_FRAME_BYTES",
+    "COMMAND_FRAME_BYTES", "parse_robot_url", "wait_readable", "now_s",
+]

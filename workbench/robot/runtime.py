@@ -1,0 +1,694 @@
+"""The deployment runtime (``workbench deploy``): exported actors driving the robot through the safety layer.
+
+Per sensor sample (100 Hz), in one thread, driven by the robot's stream:
+
+1. receive and decode the frame (:mod:`workbench.robot.protocol`); rejected frames and gaps go
+   to the event log and the safety layer's counters;
+2. update the pedal-state estimator (:func:`rl.estimators.make_estimator`, the project default);
+3. check the sample (:meth:`workbench.robot.safety.SafetyLayer.check_sample`);
+4. every decision period (0.1 s) build both observations with the simulator's own
+   :class:`rl.core.DecisionTracker` (same windows, same formulas as training), run both
+   exported actors (greedy action), map the human action to the indicator and human PD and
+   the machine action to the machine PID exactly as :class:`rl.core.BatchedRehabSim` does;
+5. send one command, built by the safety layer from the agents' proposal
+   (:class:`workbench.robot.safety.SafeCommandChannel`);
+6. append the sample to the session log (flushed per block).
+
+Between samples the link watchdog runs; after each sample the backlog check. A trip sends a
+disabling command and a STOP frame, waits briefly for the robot to confirm the drive is off,
+writes the trip to the event log and closes every file: the exit code is 3.
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from rl.core import EnvConfig, DecisionTracker, N_INDICATOR_LEVELS, reference_angle_deg
+from rl.estimators import DEFAULT_ESTIMATOR, make_estimator
+from rl.numpy_policy import ActorsFile
+from submodels.settings import Setting
+from submodels.subject import SubjectModel
+from workbench import __version__
+from workbench.errors import ConfigError, InputError
+from workbench.io import write_json_atomic
+from workbench.robot import protocol as proto
+from workbench.robot.safety import CommandProposal, SafeCommandChannel, SafetyLayer, SafetyLimits, Trip
+from workbench.robot.session_log import EventLog, SESSION_COLUMNS, SessionLogWriter, sidecar_paths
+
+EXIT_OK = 0
+EXIT_PROTECTIVE_STOP = 3
+
+
+@dataclass(frozen=True)
+class DeployConfig:
+    """Settings of one deployment session.
+
+    Attributes
+    ----------
+    robot_url : str
+        ``tcp://HOST:PORT`` of the robot.
+    duration_s : float
+        Session length in robot time [s]; the log gets ``duration_s / dt_sensor_s`` rows.
+    log_path : Path
+        Session CSV; the event log and summary go beside it (:func:`sidecar_paths`).
+    limits : SafetyLimits
+        The patient's limits and the watchdog settings.
+    block_rows : int, default 10
+        Log rows per flushed block (10 = one decision period).
+    fsync_every_blocks : int, default 10
+        ``fsync`` the log every this many blocks.
+    overwrite : bool, default False
+        Allow replacing an existing session log.
+    connect_timeout_s, handshake_timeout_s : float
+        Limits for connecting and for each handshake reply [s].
+    heartbeat_period_s : float, default 1.0
+        Round-trip probes to the robot [s wall].
+    robot_link_timeout_s : float or None
+        Robot-side command watchdog asked for in CONFIGURE (default: ``limits.link_timeout_s``).
+    robot_max_ack_lag_s : float or None
+        Robot-side acknowledgement lag limit (default: twice ``limits.max_backlog_s``).
+    hmi_port : int or None
+        Serve the patient's indicator page on this port (:class:`workbench.hmi.HmiServer`).
+    hmi_rate_hz : float, default 20
+        HMI publish rate [Hz wall].
+    stop_confirm_s : float, default 0.3
+        After a trip, how long to wait for a sample showing the drive disabled [s wall].
+    """
+
+    robot_url: str
+    duration_s: float
+    log_path: Path
+    limits: SafetyLimits = field(default_factory=SafetyLimits)
+    block_rows: int = 10
+    fsync_every_blocks: int = 10
+    overwrite: bool = False
+    connect_timeout_s: float = 5.0
+    handshake_timeout_s: float = 5.0
+    heartbeat_period_s: float = 1.0
+    robot_link_timeout_s: float | None = None
+    robot_max_ack_lag_s: float | None = None
+    hmi_port: int | None = None
+    hmi_rate_hz: float = 20.0
+    stop_confirm_s: float = 0.3
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.duration_s, (int, float)) and math.isfinite(self.duration_s) and self.duration_s > 0):
+            raise ConfigError(f"must be a finite number of seconds > 0, got {self.duration_s!r}", column="duration")
+        try:
+            proto.parse_robot_url(self.robot_url)
+        except ValueError as exc:
+            raise ConfigError(str(exc), column="robot") from None
+        if self.hmi_port is not None and not 0 <= self.hmi_port <= 65535:
+            raise ConfigError(f"must be in 0..65535, got {self.hmi_port!r}", column="hmi_port")
+
+
+def latency_stats(values_s: Any) -> dict[str, float]:
+    """Count, mean, p50, p90, p99 and max of durations given in seconds, reported in microseconds."""
+    v = np.asarray(values_s, dtype=float)
+    if v.size == 0:
+        return {"count": 0}
+    us = v * 1e6
+    return {"count": int(v.size), "mean_us": float(us.mean()), "p50_us": float(np.percentile(us, 50)),
+            "p90_us": float(np.percentile(us, 90)), "p99_us": float(np.percentile(us, 99)),
+            "max_us": float(us.max())}
+
+
+@dataclass
+class DeploymentResult:
+    """Outcome of a session (also written to ``SESSION.summary.json``).
+
+    Attributes
+    ----------
+    outcome : str
+        ``"finished"`` or ``"protective_stop"``.
+    exit_code : int
+        0 or 3.
+    rows : int
+        Samples written to the session log.
+    trip : Trip or None
+    latency : dict
+        ``step`` (compute per sample), ``decision`` (samples with an actor decision),
+        ``round_trip`` (heartbeat RTT), ``inter_arrival`` (wall time between samples); each
+        from :func:`latency_stats`.
+    """
+
+    outcome: str
+    exit_code: int
+    rows: int
+    trip: Trip | None
+    latency: dict[str, dict[str, float]]
+    rejected_frames: int
+    sequence_gaps: int
+    log_path: Path
+    events_path: Path
+    summary_path: Path
+    wall_duration_s: float
+    robot_time_s: float | None
+    drive_disabled_confirmed: bool | None = None
+    notes: list[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"schema": "dammrl.session_summary/1", "outcome": self.outcome, "exit_code": self.exit_code,
+                "rows": self.rows, "trip": None if self.trip is None else self.trip.to_dict(),
+                "drive_disabled_confirmed": self.drive_disabled_confirmed,
+                "latency": self.latency, "rejected_frames": self.rejected_frames,
+                "sequence_gaps": self.sequence_gaps, "log": str(self.log_path), "events": str(self.events_path),
+                "wall_duration_s": self.wall_duration_s, "robot_time_s": self.robot_time_s, "notes": self.notes}
+
+    def report(self) -> str:
+        """Lines for the terminal: outcome, rows, latency statistics."""
+        lines = []
+        if self.trip is None:
+            lines.append(f"session finished: {self.rows} samples logged to {self.log_path}")
+        else:
+            lines.append(f"PROTECTIVE STOP ({self.trip.check}): {self.trip.cause}")
+            confirm = {True: "robot confirmed the drive disabled", False: "no confirmation from the robot "
+                       "(link down)", None: ""}[self.drive_disabled_confirmed]
+            lines.append(f"  drive disable sent; {confirm}; {self.rows} samples logged to {self.log_path}")
+        for name in ("step", "decision", "inter_arrival", "round_trip"):
+            s = self.latency.get(name, {})
+            if s.get("count"):
+                lines.append(f"  latency {name:13s} n={s['count']:6d}  p50 {s['p50_us']:9.1f} us  "
+                             f"p99 {s['p99_us']:9.1f} us  max {s['max_us']:9.1f} us")
+        if self.rejected_frames or self.sequence_gaps:
+            lines.append(f"  rejected frames: {self.rejected_frames}, sequence gaps: {self.sequence_gaps} "
+                         f"(reasons in {self.events_path})")
+        lines.extend(f"  note: {n}" for n in self.notes)
+        return "\n".join(lines)
+
+
+def load_actors(path: str | Path) -> tuple[ActorsFile, Path]:
+    """Load ``RUN/actors.json`` (``path`` a run directory) or ``path`` itself (an actors file)."""
+    p = Path(path)
+    if p.is_dir():
+        p = p / "actors.json"
+        if not p.exists():
+            raise InputError("run directory has no actors.json (export the trained actors first)", path=p)
+    return ActorsFile.load(p), p
+
+
+class _Stop(Exception):
+    """Internal: the session ends (normally or by a trip)."""
+
+
+class DeployRuntime:
+    """Runs one session of the exported actors against a robot.
+
+    Parameters
+    ----------
+    actors : ActorsFile
+        Exported actors with the setting and environment configuration they were trained on.
+    config : DeployConfig
+    subject : SubjectModel, optional
+        The subject's model (lever arm, ``dp_max``, pedal model for the estimator); default
+        :class:`SubjectModel`.
+    estimator : object, optional
+        A pedal-state estimator with the :mod:`rl.estimators` interface, built for one episode
+        (default: ``make_estimator(env_config.estimator or DEFAULT_ESTIMATOR, ...)``).
+    actors_path : str, optional
+        For error messages.
+    clock : callable, default :func:`workbench.robot.protocol.now_s`
+
+    Examples
+    --------
+    >>> actors, path = load_actors("runs/setting4")                              # doctest: +SKIP
+    >>> cfg = DeployConfig("tcp://127.0.0.1:5555", 60.0, Path("session.csv"))    # doctest: +SKIP
+    >>> result = DeployRuntime(actors, cfg).run()                                 # doctest: +SKIP
+    >>> result.exit_code, result.rows                                             # doctest: +SKIP
+    (0, 6000)
+    """
+
+    def __init__(self, actors: ActorsFile, config: DeployConfig, *, subject: SubjectModel | None = None,
+                 estimator: Any = None, actors_path: str = "actors file",
+                 clock: Callable[[], float] = proto.now_s):
+        self.config = config
+        self.clock = clock
+        where = actors_path
+        if not actors.setting:
+            raise InputError("the actors file has no 'setting' (the banks it was trained with)", path=where,
+                             column="setting")
+        try:
+            self.setting = Setting.from_dict(dict(actors.setting), where=where)
+            self.env = EnvConfig.from_dict(dict(actors.env_config or {}))
+        except ConfigError as exc:
+            raise InputError(exc.reason, path=where, column=exc.column) from None
+        for name, dim, n_act in (("human", 5, N_INDICATOR_LEVELS), ("machine", 6, len(self.setting.machine_pid))):
+            if name not in actors.actors:
+                raise InputError(f"missing the {name} agent's actor", path=where, column=f"agents.{name}")
+            a = actors.actors[name]
+            if a.obs_dim != dim or a.n_actions != n_act:
+                raise InputError(f"{name} actor takes {a.obs_dim} observations and gives {a.n_actions} actions; "
+                                 f"deployment needs {dim} and {n_act}", path=where, column=f"agents.{name}")
+        self.human_actor = actors.actors["human"]
+        self.machine_actor = actors.actors["machine"]
+        self.subject = subject or SubjectModel()
+        config.limits.check_against(self.subject.plant)
+        env = self.env
+        self.dt_sensor_s = env.dt_sensor_s
+        self.decision_every = int(round(env.dt_agent_s / env.dt_sensor_s))
+        self.n_samples = int(round(config.duration_s / env.dt_sensor_s))
+        if self.n_samples < 1:
+            raise ConfigError("duration is shorter than one sensor period", column="duration")
+        self.estimator_name = env.estimator or DEFAULT_ESTIMATOR
+        self.estimator = estimator if estimator is not None else make_estimator(
+            self.estimator_name, self.subject, env.dt_sensor_s, 1)
+        self.tracker = DecisionTracker(1, env, self.setting)
+        self.safety = SafetyLayer(config.limits, sensor_period_s=env.dt_sensor_s,
+                                  machine_gains=self.setting.machine_pid, human_gains=self.setting.human_pd,
+                                  clock=clock)
+        self.indicator_pd_index = tuple(env.indicator_pd_index)
+        self.events_path, self.summary_path, self.metadata_path = sidecar_paths(config.log_path)
+        self._amp_rad = math.radians(env.amplitude_deg)
+        self._omega = 2.0 * math.pi * env.frequency_hz
+        self.notes: list[str] = []
+        self._leftover: list = []
+
+    # ---------------------------------------------------------------------------------------
+    def _check_outputs_free(self) -> None:
+        if self.config.overwrite:
+            return
+        for p in (self.config.log_path, self.events_path, self.summary_path, self.metadata_path):
+            if Path(p).exists():
+                raise InputError("exists already; a session log is never overwritten (choose a new --log or "
+                                 "pass --overwrite)", path=p)
+
+    def _connect(self) -> proto.Link:
+        host, port = proto.parse_robot_url(self.config.robot_url)
+        try:
+            sock = socket.create_connection((host, port), timeout=self.config.connect_timeout_s)
+        except OSError as exc:
+            raise InputError(f"cannot connect to the robot at {self.config.robot_url}: {exc.strerror or exc}",
+                             column="robot") from None
+        return proto.Link(sock, send_timeout_s=0.2)
+
+    def _await(self, link: proto.Link, want: proto.FrameType) -> proto.JsonMessage:
+        deadline = self.clock() + self.config.handshake_timeout_s
+        while True:
+            remaining = deadline - self.clock()
+            if remaining <= 0:
+                raise InputError(f"the robot at {self.config.robot_url} sent no {want.name} within "
+                                 f"{self.config.handshake_timeout_s:g} s", column="robot")
+            try:
+                items = link.receive(remaining)
+            except proto.LinkClosed as exc:
+                raise InputError(f"the robot closed the link during the handshake: {exc}", column="robot") from None
+            for i, item in enumerate(items):
+                if isinstance(item, proto.Rejected):
+                    raise InputError(f"bad frame from the robot during the handshake: {item.reason}", column="robot")
+                if isinstance(item, proto.JsonMessage):
+                    if item.type == proto.FrameType.REJECT:
+                        raise InputError(f"the robot refused the session: {item.body.get('reason')}", column="robot")
+                    if item.type == want:
+                        self._leftover = list(items[i + 1:])   # e.g. the first sample, in the same read
+                        return item
+                if isinstance(item, proto.Heartbeat) and not item.reply:
+                    link.send(proto.Heartbeat(item.time_s, True))
+
+    def _handshake(self, link: proto.Link) -> dict[str, Any]:
+        link.send(proto.JsonMessage(proto.FrameType.HELLO, {"protocol": proto.PROTOCOL_NAME,
+                                                            "versions": [proto.PROTOCOL_VERSION],
+                                                            "client": f"workbench deploy {__version__}"}))
+        welcome = self._await(link, proto.FrameType.WELCOME).body
+        if welcome.get("protocol") != proto.PROTOCOL_NAME or welcome.get("version") != proto.PROTOCOL_VERSION:
+            raise InputError(f"the robot speaks {welcome.get('protocol')!r} version {welcome.get('version')!r}, "
+                             f"this controller {proto.PROTOCOL_NAME!r} version {proto.PROTOCOL_VERSION}",
+                             column="robot")
+        env = self.env
+        for key, want in (("sensor_rate_hz", 1.0 / env.dt_sensor_s), ("servo_rate_hz", 1.0 / env.dt_plant_s)):
+            got = welcome.get(key)
+            if not isinstance(got, (int, float)) or abs(got - want) > 1e-6 * want:
+                raise InputError(f"the robot's {key} is {got!r}, the actors were trained at {want:g} Hz",
+                                 column="robot")
+        mech = welcome.get("mechanical", {})
+        lim = self.config.limits
+        try:
+            if not mech["angle_min_deg"] < lim.angle_min_deg < lim.angle_max_deg < mech["angle_max_deg"]:
+                raise InputError(f"the patient's range {lim.angle_min_deg:g} .. {lim.angle_max_deg:g} deg is not "
+                                 f"inside the robot's stops {mech['angle_min_deg']:g} .. {mech['angle_max_deg']:g} deg",
+                                 column="angle_min_deg")
+            if max(-lim.torque_min_nm, lim.torque_max_nm) > mech["torque_limit_nm"]:
+                raise InputError(f"the patient's torque limits exceed the robot's motor limit "
+                                 f"{mech['torque_limit_nm']:g} N m", column="torque_max_nm")
+        except (KeyError, TypeError):
+            raise InputError(f"the robot's WELCOME lacks its mechanical limits: {mech!r}", column="robot") from None
+        return welcome
+
+    def _configure(self, link: proto.Link) -> None:
+        env = self.env
+        lim = self.config.limits
+        cfg = self.config
+        link.send(proto.JsonMessage(proto.FrameType.CONFIGURE, {
+            "machine_pid": [[g.kp, g.ki, g.kd] for g in self.setting.machine_pid],
+            "human_pd": [[g.kp, g.kd] for g in self.setting.human_pd],
+            "derivative_time_constant_s": env.derivative_time_constant_s,
+            "bumpless_time_constant_s": env.bumpless_time_constant_s,
+            "human_torque_limit_nm": env.human_torque_limit_nm,
+            "torque_min_nm": lim.torque_min_nm, "torque_max_nm": lim.torque_max_nm,
+            "pressure_baseline_n": env.pressure_baseline_n,
+            "link_timeout_s": cfg.robot_link_timeout_s if cfg.robot_link_timeout_s is not None else lim.link_timeout_s,
+            "max_ack_lag_s": (cfg.robot_max_ack_lag_s if cfg.robot_max_ack_lag_s is not None
+                              else 2.0 * lim.max_backlog_s)}))
+        self._await(link, proto.FrameType.READY)
+
+    def _warm_up(self) -> None:
+        """One throw-away pass through the pure parts of a decision, so the first sample is not slow."""
+        self.human_actor.act(np.zeros(5))
+        self.machine_actor.act(np.zeros(6))
+        z = np.zeros(1)
+        self.tracker.observations(reference_deg=z, angle_deg=z, velocity_deg_s=z, human_torque_nm=z,
+                                  machine_torque_nm=z, prev_indicator=z, prev_machine_action=z)
+        reference_angle_deg(0.0, self.env)
+        proto.encode(self.safety.disabled_command(0))
+
+    def _start_hmi(self):
+        if self.config.hmi_port is None:
+            return None
+        try:
+            from workbench.hmi import HmiServer
+        except ImportError as exc:
+            raise InputError(f"--hmi-port needs the HMI module workbench.hmi, which cannot be imported: {exc}",
+                             column="hmi_port") from None
+        return HmiServer(host="127.0.0.1", port=self.config.hmi_port).start()
+
+    # ---------------------------------------------------------------------------------------
+    def run(self) -> DeploymentResult:
+        """Connect, run the session, close every file; returns the result (exit code 0 or 3).
+
+        Raises
+        ------
+        InputError
+            Before the session starts: the log exists, the robot cannot be reached or refuses
+            the handshake, the rates or limits do not match.
+        """
+        self._check_outputs_free()
+        hmi = self._start_hmi()
+        wall_start = self.clock()
+        cfg = self.config
+        try:
+            link = self._connect()
+            try:
+                welcome = self._handshake(link)
+                self._warm_up()
+                # the files exist before the stream starts, so opening them cannot delay the first sample
+                log = SessionLogWriter(cfg.log_path, SESSION_COLUMNS, block_rows=cfg.block_rows,
+                                       fsync_every_blocks=cfg.fsync_every_blocks, overwrite=cfg.overwrite)
+                try:
+                    events = EventLog(self.events_path, overwrite=cfg.overwrite, clock=self.clock)
+                except BaseException:
+                    log.close()
+                    cfg.log_path.unlink(missing_ok=True)
+                    raise
+                try:
+                    self._configure(link)
+                except BaseException:
+                    # no session took place: remove the empty files rather than leave a header-only log
+                    log.close()
+                    events.close()
+                    cfg.log_path.unlink(missing_ok=True)
+                    self.events_path.unlink(missing_ok=True)
+                    raise
+                self._write_metadata(welcome)
+                return self._session(link, welcome, hmi, wall_start, log, events)
+            finally:
+                link.close()
+        finally:
+            if hmi is not None:
+                hmi.stop()
+
+    def _write_metadata(self, welcome: dict[str, Any]) -> None:
+        """The recording sidecar ``SESSION.json`` (keys the identification loader accepts)."""
+        subj = self.subject
+        write_json_atomic(self.metadata_path, {
+            "subject": subj.subject,
+            "calibration": {"max_pressure_difference_n": subj.max_pressure_difference_n,
+                            "lever_arm_m": subj.lever_arm_m,
+                            "encoder_counts_per_rev": subj.noise.encoder_counts_per_rev},
+            "generator": f"workbench deploy {__version__}",
+            "session": {"robot": self.config.robot_url, "robot_name": welcome.get("robot"),
+                        "setting": self.setting.number, "duration_s": self.config.duration_s,
+                        "estimator": self.estimator_name, "events": self.events_path.name,
+                        "summary": self.summary_path.name},
+        })
+
+    def _session(self, link: proto.Link, welcome: dict[str, Any], hmi, wall_start: float,
+                 log: SessionLogWriter, events: EventLog) -> DeploymentResult:
+        cfg = self.config
+        events.write("session_start", sync=True, robot=cfg.robot_url, welcome=welcome, duration_s=cfg.duration_s,
+                     samples=self.n_samples, setting=self.setting.number, estimator=self.estimator_name,
+                     limits=cfg.limits.to_dict(), subject=self.subject.subject)
+        channel = SafeCommandChannel(link, self.safety)
+        st = _SessionState()
+        queue: deque = deque(self._leftover)
+        st.queued_samples = sum(1 for it in queue if isinstance(it, proto.SensorFrame))
+        hb_next = self.clock() + cfg.heartbeat_period_s
+        hmi_period = 1.0 / cfg.hmi_rate_hz
+        hmi_next = 0.0
+        first_deadline = self.clock() + cfg.limits.link_timeout_s + cfg.handshake_timeout_s
+        trip: Trip | None = None
+        confirmed: bool | None = None
+        try:
+            while st.last_k < self.n_samples - 1:
+                if not queue:
+                    now = self.clock()
+                    deadline = self.safety.deadline_s() or first_deadline
+                    if now >= deadline:
+                        trip = self.safety.check_link(now) or self.safety.trip(
+                            "link_watchdog", f"no first sensor sample within {first_deadline - wall_start:.2f} s")
+                        break
+                    if now >= hb_next:
+                        link.send(proto.Heartbeat(now))
+                        hb_next = now + cfg.heartbeat_period_s
+                    try:
+                        items = link.receive(min(deadline, hb_next) - now)
+                    except proto.LinkClosed as exc:
+                        trip = self.safety.trip("link_lost", f"link to the robot lost: {exc} (last sample "
+                                                             f"t = {st.last_time_s:.2f} s)")
+                        break
+                    if not items:
+                        trip = self.safety.check_link()
+                        if trip:
+                            break
+                        continue
+                    queue.extend(items)
+                    st.queued_samples += sum(1 for it in items if isinstance(it, proto.SensorFrame))
+                item = queue.popleft()
+                if isinstance(item, proto.SensorFrame):
+                    st.queued_samples -= 1
+                    trip = self._on_sample(item, st, channel, log, link, queue)
+                    if trip:
+                        break
+                    if hmi is not None and self.clock() >= hmi_next:
+                        hmi_next = self.clock() + hmi_period
+                        hmi.publish({"time_s": item.time_s, "indicator": st.indicator,
+                                     "target_angle_deg": st.ref_deg, "actual_angle_deg": math.degrees(item.angle_rad),
+                                     "status": "running", "cause": None})
+                elif isinstance(item, proto.Rejected):
+                    st.rejected += 1
+                    events.write("rejected", kind=item.kind, reason=item.reason, seq=item.seq, fatal=item.fatal)
+                    trip = self.safety.note_rejected(item)
+                    if trip:
+                        break
+                elif isinstance(item, proto.SequenceGap):
+                    st.gaps += 1
+                    events.write("sequence_gap", expected=item.expected, received=item.received,
+                                 missing=item.missing)
+                elif isinstance(item, proto.Heartbeat):
+                    if item.reply:
+                        st.rtt.append(self.clock() - item.time_s)
+                    else:
+                        link.send(proto.Heartbeat(item.time_s, True))
+                elif isinstance(item, proto.JsonMessage):
+                    if item.type == proto.FrameType.STOP:
+                        trip = self.safety.trip("robot_stop", f"the robot stopped: {item.body.get('cause', '?')}")
+                        break
+                    if item.type == proto.FrameType.BYE:
+                        trip = self.safety.trip("link_lost", "the robot ended the session early (BYE)")
+                        break
+                    st.rejected += 1
+                    events.write("rejected", kind="unexpected", reason=f"unexpected {item.type.name} frame "
+                                                                       f"seq {item.seq} during the session")
+                else:
+                    st.rejected += 1
+                    events.write("rejected", kind="unexpected",
+                                 reason=f"unexpected {type(item).__name__} from the robot")
+        except proto.LinkClosed as exc:
+            trip = self.safety.trip("link_lost", f"link to the robot lost while sending: {exc}")
+        except KeyboardInterrupt:
+            trip = self.safety.trip("operator", "interrupted by the operator (Ctrl-C)")
+        finally:
+            log.close()     # everything accepted so far is on disk before anything else happens
+        wall_end = self.clock()
+        if trip is not None:
+            sent = channel.stop(trip.cause, st.last_seq, st.last_time_s)
+            confirmed = self._confirm_disabled(link) if sent else False
+            events.write("trip", sync=True, check=trip.check, cause=trip.cause, robot_time_s=trip.robot_time_s,
+                         sample_seq=trip.sample_seq, drive_disabled_confirmed=confirmed)
+            for later in self.safety.later_trips:
+                events.write("later_trip", check=later.check, cause=later.cause)
+        else:
+            try:
+                link.send(self.safety.disabled_command(st.last_seq, st.last_time_s))
+                link.send(proto.JsonMessage(proto.FrameType.BYE, {"samples": log.rows_written}))
+                self._drain_until_bye(link)
+            except proto.LinkClosed as exc:
+                self.notes.append(f"link closed during the orderly end: {exc}")
+        if hmi is not None:
+            hmi.publish({"time_s": st.last_time_s, "indicator": 0, "target_angle_deg": st.ref_deg,
+                         "actual_angle_deg": st.last_angle_deg,
+                         "status": "finished" if trip is None else "protective_stop",
+                         "cause": None if trip is None else trip.cause})
+        result = DeploymentResult(
+            outcome="finished" if trip is None else "protective_stop",
+            exit_code=EXIT_OK if trip is None else EXIT_PROTECTIVE_STOP, rows=log.rows_written, trip=trip,
+            latency={"step": latency_stats(st.step), "decision": latency_stats(st.decision_step),
+                     "inter_arrival": latency_stats(np.diff(st.arrivals) if len(st.arrivals) > 1 else []),
+                     "round_trip": latency_stats(st.rtt)},
+            rejected_frames=st.rejected, sequence_gaps=st.gaps, log_path=Path(cfg.log_path),
+            events_path=self.events_path, summary_path=self.summary_path, wall_duration_s=wall_end - wall_start,
+            robot_time_s=st.last_time_s if st.last_k >= 0 else None, drive_disabled_confirmed=confirmed,
+            notes=self.notes)
+        events.write("session_end", sync=True, outcome=result.outcome, rows=result.rows,
+                     exit_code=result.exit_code)
+        events.close()
+        write_json_atomic(self.summary_path, result.to_dict())
+        return result
+
+    def _confirm_disabled(self, link: proto.Link) -> bool:
+        """After a trip: wait briefly for a sample whose status shows the drive off."""
+        deadline = self.clock() + self.config.stop_confirm_s
+        while self.clock() < deadline:
+            try:
+                items = link.receive(deadline - self.clock())
+            except proto.LinkClosed:
+                return False
+            for it in items:
+                if isinstance(it, proto.SensorFrame) and not it.status & proto.Status.DRIVE_ENABLED \
+                        and abs(it.motor_torque_nm) <= self.config.limits.torque_tolerance_nm:
+                    return True
+                if isinstance(it, proto.Rejected) and it.fatal:
+                    return False
+        return False
+
+    def _drain_until_bye(self, link: proto.Link, timeout_s: float = 1.0) -> None:
+        deadline = self.clock() + timeout_s
+        while self.clock() < deadline:
+            for it in link.receive(deadline - self.clock()):
+                if isinstance(it, proto.JsonMessage) and it.type == proto.FrameType.BYE:
+                    return
+        self.notes.append("the robot did not answer BYE within 1 s")
+
+    # ---------------------------------------------------------------------------------------
+    def _on_sample(self, frame: proto.SensorFrame, st: "_SessionState", channel: SafeCommandChannel,
+                   log: SessionLogWriter, link: proto.Link, queue: deque) -> Trip | None:
+        t0 = time.perf_counter()
+        st.arrivals.append(self.clock())
+        theta = frame.angle_rad
+        dp = frame.front_pressure_n - frame.back_pressure_n
+        k = int(round(frame.time_s / self.dt_sensor_s)) if math.isfinite(frame.time_s) else st.last_k
+        if st.last_k < 0:
+            self.estimator.reset_envs(np.ones(1, dtype=bool), np.array([theta]))
+            est_angle, est_vel, est_h = theta, 0.0, 0.0
+        else:
+            a, v, h = self.estimator.update(np.array([theta]), np.array([frame.motor_torque_nm]), np.array([dp]))
+            est_angle, est_vel, est_h = float(a[0]), float(v[0]), float(h[0])
+        trip = self.safety.check_sample(frame, est_vel)
+        if trip is not None:
+            if trip.check != "non_finite" and trip.check != "stale":
+                self._log_row(log, st, frame, est_angle, est_vel, est_h, drive=0, latency_s=time.perf_counter() - t0,
+                              ref_deg=float(reference_angle_deg(frame.time_s, self.env)))
+            return trip
+        t = frame.time_s
+        ref_deg = float(reference_angle_deg(t, self.env))
+        st.ref_deg = ref_deg
+        if st.last_k >= 0:
+            st.sum_machine += frame.machine_torque_nm
+            st.sum_human += frame.human_pd_torque_nm
+            st.n_sum += 1
+        else:
+            self.tracker.reset_envs(np.ones(1, dtype=bool), np.array([math.degrees(theta)]), np.array([ref_deg]))
+        decided = False
+        decision_index = k // self.decision_every
+        if decision_index > st.decision_index:
+            st.decision_index = decision_index
+            self._decide(st, math.degrees(theta), ref_deg, est_angle, est_vel, est_h)
+            decided = True
+        st.last_k, st.last_seq, st.last_time_s = k, frame.seq, t
+        st.last_angle_deg = math.degrees(theta)
+        proposal = CommandProposal(sensor_seq_ack=frame.seq, indicator=st.indicator, machine_index=st.machine_action,
+                                   human_index=st.human_index, ref_time_s=t, ref_angle_rad=math.radians(ref_deg),
+                                   ref_velocity_rad_s=self._amp_rad * self._omega * math.cos(self._omega * t))
+        sent = channel.send(proposal)
+        latency = time.perf_counter() - t0
+        st.step.append(latency)
+        if decided:
+            st.decision_step.append(latency)
+        self._log_row(log, st, frame, est_angle, est_vel, est_h, drive=int(sent.enable), latency_s=latency,
+                      ref_deg=ref_deg)
+        unread = st.queued_samples + link.unread_bytes() / proto.SENSOR_FRAME_BYTES
+        return self.safety.check_backlog(unread)
+
+    def _decide(self, st: "_SessionState", theta_meas_deg: float, ref_deg: float, est_angle: float,
+                est_vel: float, est_h: float) -> None:
+        """One decision of both agents, observing exactly as :class:`rl.core.BatchedRehabSim` does."""
+        if st.n_decisions > 0:
+            self.tracker.push(np.array([theta_meas_deg]), np.array([ref_deg]), np.array([float(st.indicator)]))
+        mean_m = st.sum_machine / st.n_sum if st.n_sum else 0.0
+        mean_h = st.sum_human / st.n_sum if st.n_sum else 0.0
+        obs_h, obs_m = self.tracker.observations(
+            reference_deg=np.array([ref_deg]), angle_deg=np.array([math.degrees(est_angle)]),
+            velocity_deg_s=np.array([math.degrees(est_vel)]), human_torque_nm=np.array([mean_h + est_h]),
+            machine_torque_nm=np.array([mean_m]), prev_indicator=np.array([float(st.indicator)]),
+            prev_machine_action=np.array([float(st.machine_action)]))
+        a_h = int(self.human_actor.act(obs_h[0]))
+        a_m = int(self.machine_actor.act(obs_m[0]))
+        st.human_action = a_h
+        st.indicator = a_h - 2
+        st.human_index = self.indicator_pd_index[a_h]
+        st.machine_action = a_m
+        st.sum_machine = st.sum_human = 0.0
+        st.n_sum = 0
+        st.n_decisions += 1
+
+    def _log_row(self, log: SessionLogWriter, st: "_SessionState", frame: proto.SensorFrame, est_angle: float,
+                 est_vel: float, est_h: float, *, drive: int, latency_s: float, ref_deg: float) -> None:
+        log.append((frame.time_s, ref_deg, math.degrees(frame.angle_rad), frame.motor_torque_nm,
+                    frame.front_pressure_n, frame.back_pressure_n, frame.indicator, st.human_action,
+                    st.machine_action, frame.machine_torque_nm, frame.human_pd_torque_nm, math.degrees(est_angle),
+                    math.degrees(est_vel), est_h, frame.seq, frame.status, drive, latency_s * 1e6))
+
+
+@dataclass
+class _SessionState:
+    last_k: int = -1
+    last_seq: int = 0
+    last_time_s: float = 0.0
+    last_angle_deg: float = 0.0
+    ref_deg: float = 0.0
+    decision_index: int = -1
+    n_decisions: int = 0
+    indicator: int = 0
+    human_action: int = 2
+    human_index: int = -1
+    machine_action: int = 0
+    sum_machine: float = 0.0
+    sum_human: float = 0.0
+    n_sum: int = 0
+    queued_samples: int = 0
+    rejected: int = 0
+    gaps: int = 0
+    step: list = field(default_factory=list)
+    decision_step: list = field(default_factory=list)
+    arrivals: list = field(default_factory=list)
+    rtt: list = field(default_factory=list)
+
+
+__all__ = ["EXIT_OK", "EXIT_PROTECTIVE_STOP", "DeployConfig", "DeploymentResult", "DeployRuntime", "latency_stats",
+           "load_actors"]

@@ -1,0 +1,593 @@
+"""The simulated robot server (``workbench robot-sim``): the pedal, its servo loop and a synthetic subject behind the link.
+
+It listens on 127.0.0.1 only, serves one controller at a time, and speaks the protocol of
+:mod:`workbench.robot.protocol` exactly as the hardware side would: handshake, configuration
+(the sub-controller banks and the patient's torque caps), then a sensor frame every 10 ms of
+robot time while it runs :class:`workbench.robot.sim.RobotPhysics` at 1 kHz, paced at
+``speed`` times real time.
+
+Commands take effect at the servo sample after they arrive (their arrival is mapped from the
+wall clock to robot time), as on a real servo that polls its network buffer every sample.
+The robot keeps its own protections, independent of the controller's safety layer: a
+command watchdog, an acknowledgement-lag limit (the controller must keep up with the sensor
+stream), rejection of malformed, out-of-order or unconfigured commands, torque caps, and the
+enable (dead-man) switch. Any of them latches a robot-side protective stop: the drive is
+disabled, a STOP frame with the cause goes out, and the session ends.
+
+Faults for testing the controller are injected with :class:`Fault` (``--fault KIND@T[:ARG]``,
+``T`` in robot seconds): ``stall`` (the robot hangs for ARG wall seconds), ``malformed`` (ARG
+frames with a bad CRC), ``garbage`` (bytes without framing), ``oversized`` (a frame announcing
+a 60000-byte payload), ``nan`` (a NaN in field ARG of the next sample), ``out_of_order`` (ARG
+old frames replayed), ``freeze`` (pressure sensors stuck), ``deadman`` (switch released),
+``disconnect`` (connection reset).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import socket
+import struct
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Sequence
+
+from submodels.controllers import PIDGains
+from submodels.subject import SubjectModel
+from workbench.errors import ConfigError, InputError
+from workbench.robot import protocol as proto
+from workbench.robot.sim import RobotPhysics, ServoCommand, ServoConfig
+
+ROBOT_NAME = "workbench robot-sim"
+FAULT_KINDS = ("stall", "malformed", "garbage", "oversized", "nan", "out_of_order", "freeze", "deadman",
+               "disconnect")
+_SENSOR_FIELDS = ("time_s", "angle_rad", "front_pressure_n", "back_pressure_n", "motor_torque_nm",
+                  "machine_torque_nm", "human_pd_torque_nm")
+
+
+@dataclass(frozen=True)
+class Fault:
+    """A fault to inject at robot time ``at_s``.
+
+    Attributes
+    ----------
+    kind : str
+        One of :data:`FAULT_KINDS`.
+    at_s : float
+        Robot time [s] from the start of the sensor stream.
+    arg : str or None
+        Kind-specific argument (duration in wall seconds, a count, a field name).
+    """
+
+    kind: str
+    at_s: float
+    arg: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.kind not in FAULT_KINDS:
+            raise ConfigError(f"unknown fault {self.kind!r} (expected one of {', '.join(FAULT_KINDS)})",
+                              column="fault")
+        if not math.isfinite(self.at_s) or self.at_s < 0:
+            raise ConfigError(f"fault time must be >= 0 s, got {self.at_s!r}", column="fault")
+        if self.kind == "nan" and self.arg is not None and self.arg not in _SENSOR_FIELDS:
+            raise ConfigError(f"nan fault field must be one of {', '.join(_SENSOR_FIELDS)}, got {self.arg!r}",
+                              column="fault")
+        if self.kind in ("stall", "malformed", "out_of_order") and self.arg is not None:
+            try:
+                v = float(self.arg)
+            except ValueError:
+                raise ConfigError(f"{self.kind} fault argument must be a number, got {self.arg!r}",
+                                  column="fault") from None
+            if not math.isfinite(v) or v <= 0:
+                raise ConfigError(f"{self.kind} fault argument must be > 0, got {self.arg!r}", column="fault")
+
+    @classmethod
+    def parse(cls, spec: str) -> "Fault":
+        """Parse ``KIND@TIME[:ARG]``, e.g. ``stall@2.0:1.5`` or ``nan@3:angle_rad``."""
+        kind, sep, rest = spec.partition("@")
+        if not sep:
+            raise ConfigError(f"fault {spec!r} must look like KIND@TIME[:ARG]", column="fault")
+        t, _, arg = rest.partition(":")
+        try:
+            at = float(t)
+        except ValueError:
+            raise ConfigError(f"fault {spec!r}: time {t!r} is not a number", column="fault") from None
+        return cls(kind.strip(), at, arg or None)
+
+    def number(self, default: float) -> float:
+        return default if self.arg is None else float(self.arg)
+
+
+@dataclass
+class RobotSession:
+    """What happened in one served session (robot side)."""
+
+    outcome: str = "running"          # "finished", "protective_stop", "link_lost", "rejected"
+    stop_cause: str | None = None
+    samples_sent: int = 0
+    commands_applied: int = 0
+    rejected: list[str] = field(default_factory=list)
+    events: list[dict[str, Any]] = field(default_factory=list)
+    overruns: int = 0
+    wall_start_s: float = 0.0
+    wall_end_s: float = 0.0
+    faults_injected: list[dict[str, Any]] = field(default_factory=list)
+
+
+class _RobotStop(Exception):
+    pass
+
+
+class RobotSimServer:
+    """Simulated robot serving the link protocol on ``127.0.0.1``.
+
+    Parameters
+    ----------
+    subject : SubjectModel, optional
+        Simulated subject and pedal (default :class:`SubjectModel`).
+    port : int, default 0
+        TCP port; 0 picks a free one (see :attr:`port` after :meth:`bind`).
+    speed : float, default 1.0
+        Robot time per wall time; 20 runs a 60 s session in 3 s if the CPU keeps up.
+    seed : int, default 0
+        Seed of the subject's and sensors' noise (session ``i`` uses ``seed + i``).
+    faults : sequence of Fault
+    sessions : int or None, default 1
+        Sessions to serve before :meth:`serve` returns; None serves until :meth:`stop`.
+    sensor_period_s : float, default 0.01
+        Robot time between sensor frames [s].
+    servo_dt_s : float, default 1e-3
+        Servo sample time [s].
+    link_timeout_s : float, default 0.25
+        Robot-side command watchdog [s wall]; the controller may ask for another in CONFIGURE.
+    max_ack_lag_s : float, default 0.5
+        Robot time the controller's acknowledgements may lag the stream before the robot stops.
+    stop_linger_s : float, default 0.5
+        After a protective stop, sensor frames keep flowing this long [s wall] so the controller sees it.
+    log : callable, optional
+        ``log(str)`` for one-line messages (the command prints them to stderr).
+    """
+
+    def __init__(self, subject: SubjectModel | None = None, *, port: int = 0, speed: float = 1.0, seed: int = 0,
+                 faults: Sequence[Fault] = (), sessions: int | None = 1, sensor_period_s: float = 0.01,
+                 servo_dt_s: float = 1e-3, link_timeout_s: float = 0.25, max_ack_lag_s: float = 0.5,
+                 stop_linger_s: float = 0.5, log: Callable[[str], None] | None = None):
+        if not (isinstance(speed, (int, float)) and math.isfinite(speed) and 0 < speed <= 1000):
+            raise ConfigError(f"speed must be in (0, 1000], got {speed!r}", column="speed")
+        ratio = sensor_period_s / servo_dt_s
+        if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+            raise ConfigError("sensor_period_s must be a whole multiple of servo_dt_s", column="sensor_period_s")
+        if not isinstance(port, int) or not 0 <= port <= 65535:
+            raise ConfigError(f"port must be in 0..65535, got {port!r}", column="port")
+        self.subject = subject or SubjectModel()
+        self.port = port
+        self.speed = float(speed)
+        self.seed = int(seed)
+        self.faults = tuple(sorted(faults, key=lambda f: f.at_s))
+        self.max_sessions = sessions
+        self.sensor_period_s = float(sensor_period_s)
+        self.servo_dt_s = float(servo_dt_s)
+        self.decimation = int(round(ratio))
+        self.link_timeout_s = float(link_timeout_s)
+        self.max_ack_lag_s = float(max_ack_lag_s)
+        self.stop_linger_s = float(stop_linger_s)
+        self._log = log or (lambda msg: None)
+        self.sessions: list[RobotSession] = []
+        self._listener: socket.socket | None = None
+        self._stopping = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._active: proto.Link | None = None
+
+    # -- life cycle --------------------------------------------------------------------------
+    def bind(self) -> int:
+        """Listen on 127.0.0.1 (loopback only) and return the bound port."""
+        if self._listener is None:
+            s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                s.bind(("127.0.0.1", self.port))
+            except OSError as exc:
+                s.close()
+                raise InputError(f"cannot listen on 127.0.0.1:{self.port}: {exc.strerror or exc}",
+                                 column="port") from None
+            s.listen(1)
+            self._listener = s
+            self.port = s.getsockname()[1]
+        return self.port
+
+    @property
+    def url(self) -> str:
+        return f"tcp://127.0.0.1:{self.port}"
+
+    def start(self) -> "RobotSimServer":
+        """Serve on a background thread (for tests and embedding); returns at once."""
+        self.bind()
+        self._thread = threading.Thread(target=self.serve, name=f"robot-sim-{self.port}", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        """Stop serving: close the listener and any session, then join the thread."""
+        self._stopping.set()
+        if self._active is not None:
+            self._active.close()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+        if self._listener is not None:
+            self._listener.close()
+            self._listener = None
+
+    def join(self, timeout_s: float | None = None) -> None:
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+
+    def __enter__(self) -> "RobotSimServer":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def serve(self) -> int:
+        """Accept and serve sessions; returns 0 if the last one finished cleanly, 3 after a protective stop."""
+        self.bind()
+        assert self._listener is not None
+        self._listener.settimeout(0.2)
+        index = 0
+        while not self._stopping.is_set() and (self.max_sessions is None or index < self.max_sessions):
+            try:
+                sock, addr = self._listener.accept()
+            except socket.timeout:
+                continue
+            except OSError:
+                break
+            sess = RobotSession(wall_start_s=proto.now_s())
+            self.sessions.append(sess)
+            link = proto.Link(sock, send_timeout_s=0.5)
+            self._active = link
+            try:
+                self._serve_session(link, sess, seed=self.seed + index)
+            except proto.LinkClosed as exc:
+                if sess.outcome == "running":
+                    sess.outcome = "link_lost"
+                    sess.stop_cause = f"link lost: {exc}"
+            finally:
+                link.close()
+                self._active = None
+                sess.wall_end_s = proto.now_s()
+                self._log(f"robot-sim: session {index} ended: {sess.outcome}"
+                          + (f" ({sess.stop_cause})" if sess.stop_cause else "")
+                          + f"; {sess.samples_sent} samples sent, {sess.commands_applied} commands applied")
+            index += 1
+        if not self.sessions:
+            return 1
+        return 0 if self.sessions[-1].outcome == "finished" else 3
+
+    # -- one session -------------------------------------------------------------------------
+    def _event(self, sess: RobotSession, kind: str, **fields: Any) -> None:
+        rec = {"event": kind, "wall_time_s": proto.now_s() - sess.wall_start_s, **fields}
+        sess.events.append(rec)
+
+    def _await_json(self, link: proto.Link, sess: RobotSession, want: proto.FrameType,
+                    timeout_s: float) -> proto.JsonMessage:
+        deadline = proto.now_s() + timeout_s
+        while True:
+            remaining = deadline - proto.now_s()
+            if remaining <= 0 or self._stopping.is_set():
+                raise proto.LinkClosed(f"no {want.name} within {timeout_s:g} s")
+            for item in link.receive(min(remaining, 0.2)):
+                if isinstance(item, proto.Rejected):
+                    sess.rejected.append(item.reason)
+                    self._reject(link, sess, f"handshake frame rejected: {item.reason}")
+                if isinstance(item, proto.JsonMessage) and item.type == want:
+                    return item
+                if isinstance(item, (proto.JsonMessage, proto.CommandFrame, proto.SensorFrame)):
+                    self._reject(link, sess, f"expected {want.name}, got {proto.FrameType(item.type).name}")
+
+    def _reject(self, link: proto.Link, sess: RobotSession, reason: str) -> None:
+        sess.outcome = "rejected"
+        sess.stop_cause = reason
+        try:
+            link.send(proto.JsonMessage(proto.FrameType.REJECT, {"reason": reason}))
+        except proto.LinkClosed:
+            pass
+        raise proto.LinkClosed(reason)
+
+    def _handshake(self, link: proto.Link, sess: RobotSession) -> tuple[ServoConfig, dict[str, Any]]:
+        hello = self._await_json(link, sess, proto.FrameType.HELLO, 5.0).body
+        if hello.get("protocol") != proto.PROTOCOL_NAME:
+            self._reject(link, sess, f"unknown protocol {hello.get('protocol')!r} (this robot speaks "
+                                     f"{proto.PROTOCOL_NAME!r})")
+        versions = hello.get("versions")
+        if not isinstance(versions, list) or proto.PROTOCOL_VERSION not in versions:
+            self._reject(link, sess, f"no common protocol version: controller offers {versions!r}, robot speaks "
+                                     f"[{proto.PROTOCOL_VERSION}]")
+        plant = self.subject.plant
+        lo, hi = plant.angle_limits_rad
+        link.send(proto.JsonMessage(proto.FrameType.WELCOME, {
+            "protocol": proto.PROTOCOL_NAME, "version": proto.PROTOCOL_VERSION, "robot": ROBOT_NAME,
+            "sensor_rate_hz": 1.0 / self.sensor_period_s, "servo_rate_hz": 1.0 / self.servo_dt_s,
+            "speed": self.speed, "modes": ["selection", "torque"],
+            "mechanical": {"angle_min_deg": math.degrees(lo), "angle_max_deg": math.degrees(hi),
+                           "torque_limit_nm": plant.torque_limit_nm},
+            "subject": self.subject.subject}))
+        body = self._await_json(link, sess, proto.FrameType.CONFIGURE, 5.0).body
+        try:
+            cfg, extra = self._parse_configure(body)
+        except ConfigError as exc:
+            self._reject(link, sess, f"CONFIGURE refused: {exc}")
+        return cfg, extra
+
+    def _parse_configure(self, body: dict[str, Any]) -> tuple[ServoConfig, dict[str, Any]]:
+        known = {"machine_pid", "human_pd", "derivative_time_constant_s", "bumpless_time_constant_s",
+                 "human_torque_limit_nm", "torque_min_nm", "torque_max_nm", "pressure_baseline_n",
+                 "link_timeout_s", "max_ack_lag_s"}
+        for key in body:
+            if key not in known:
+                raise ConfigError(f"unknown field (expected one of {sorted(known)})", column=key)
+        banks = {}
+        for name in ("machine_pid", "human_pd"):
+            raw = body.get(name)
+            if not isinstance(raw, list) or not raw or len(raw) > 250:
+                raise ConfigError("must be a list of 1..250 gain sets", column=name)
+            banks[name] = tuple(PIDGains.from_any(g, field=f"{name}[{i}]") for i, g in enumerate(raw))
+        nums = {}
+        for name, default, lo in (("derivative_time_constant_s", 0.01, 0.0), ("bumpless_time_constant_s", 0.05, 0.0),
+                                  ("human_torque_limit_nm", 30.0, 1e-9), ("pressure_baseline_n", 20.0, 0.0),
+                                  ("link_timeout_s", self.link_timeout_s, 1e-3),
+                                  ("max_ack_lag_s", self.max_ack_lag_s, self.sensor_period_s),
+                                  ("torque_max_nm", self.subject.plant.torque_limit_nm, 1e-9)):
+            v = body.get(name, default)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < lo:
+                raise ConfigError(f"must be a finite number >= {lo:g}, got {v!r}", column=name)
+            nums[name] = float(v)
+        tmin = body.get("torque_min_nm", -self.subject.plant.torque_limit_nm)
+        if isinstance(tmin, bool) or not isinstance(tmin, (int, float)) or not math.isfinite(tmin) or tmin >= 0:
+            raise ConfigError(f"must be a finite number < 0, got {tmin!r}", column="torque_min_nm")
+        limit = self.subject.plant.torque_limit_nm
+        if nums["torque_max_nm"] > limit or -tmin > limit:
+            raise ConfigError(f"torque caps {tmin:g} .. {nums['torque_max_nm']:g} N m exceed the motor limit "
+                              f"{limit:g} N m", column="torque_max_nm")
+        cfg = ServoConfig(banks["machine_pid"], banks["human_pd"], nums["derivative_time_constant_s"],
+                          nums["bumpless_time_constant_s"], nums["human_torque_limit_nm"], float(tmin),
+                          nums["torque_max_nm"], nums["pressure_baseline_n"])
+        return cfg, {"link_timeout_s": nums["link_timeout_s"], "max_ack_lag_s": nums["max_ack_lag_s"]}
+
+    def _check_command(self, cmd: proto.CommandFrame, cfg: ServoConfig) -> str | None:
+        """Why the robot refuses a command (it was never configured for it), or None."""
+        if cmd.mode == proto.MODE_SELECTION or cmd.enable:
+            if cmd.machine_index >= len(cfg.machine_pid):
+                return f"COMMAND seq {cmd.seq}: machine_index {cmd.machine_index} not configured"
+            if cmd.human_index >= len(cfg.human_pd):
+                return f"COMMAND seq {cmd.seq}: human_index {cmd.human_index} not configured"
+        if cmd.enable and cmd.mode == proto.MODE_SELECTION:
+            g = cfg.machine_pid[cmd.machine_index]
+            if (cmd.machine_kp, cmd.machine_ki, cmd.machine_kd) != (g.kp, g.ki, g.kd):
+                return (f"COMMAND seq {cmd.seq}: machine gains {cmd.machine_kp:g}, {cmd.machine_ki:g}, "
+                        f"{cmd.machine_kd:g} differ from configured machine_pid[{cmd.machine_index}]")
+            hg = cfg.human_pd[cmd.human_index] if cmd.human_index >= 0 else PIDGains(0.0)
+            if (cmd.human_kp, cmd.human_kd) != (hg.kp, hg.kd):
+                return (f"COMMAND seq {cmd.seq}: human gains {cmd.human_kp:g}, {cmd.human_kd:g} differ from "
+                        f"configured human_pd[{cmd.human_index}]")
+        if cmd.enable and cmd.mode == proto.MODE_TORQUE and not cfg.torque_min_nm <= cmd.torque_nm <= cfg.torque_max_nm:
+            return f"COMMAND seq {cmd.seq}: torque {cmd.torque_nm:g} N m outside the configured caps"
+        return None
+
+    def _serve_session(self, link: proto.Link, sess: RobotSession, seed: int) -> None:
+        cfg, extra = self._handshake(link, sess)
+        link_timeout = extra["link_timeout_s"]
+        max_lag_samples = extra["max_ack_lag_s"] / self.sensor_period_s
+        physics = RobotPhysics(self.subject, cfg, dt_s=self.servo_dt_s, seed=seed)
+        link.send(proto.JsonMessage(proto.FrameType.READY, {"start_time_s": 0.0}))
+        self._event(sess, "ready", config={"machine_pid": len(cfg.machine_pid), "human_pd": len(cfg.human_pd)})
+
+        period = self.sensor_period_s
+        dec = self.decimation
+        speed = self.speed
+        cmd = ServoCommand()                      # drive disabled until the first command
+        cmd_seq = 0xFFFFFFFF
+        last_ack: int | None = None
+        pending: list[tuple[float, proto.CommandFrame]] = []
+        faults = list(self.faults)
+        deadman = True
+        frozen: tuple[float, float] | None = None
+        nan_field: str | None = None
+        malformed_left = 0
+        recent: list[bytes] = []                   # last frames sent (for the out-of-order replay)
+        stop_cause: str | None = None
+        stop_wall: float | None = None
+        stop_announced = False
+        k = 0
+        sums = [0.0, 0.0, 0.0]
+        wall0 = proto.now_s()
+        last_rx = wall0
+        sess_status_bits = 0
+        sample_seqs: dict[int, int] = {}           # sequence number -> sample index, recent samples
+
+        def robot_stop(cause: str) -> None:
+            nonlocal stop_cause, stop_wall
+            if stop_cause is None:
+                stop_cause, stop_wall = cause, proto.now_s()
+                sess.stop_cause = cause
+                sess.outcome = "protective_stop"
+                physics.disable()
+                self._event(sess, "protective_stop", cause=cause, robot_time_s=k * period)
+                self._log(f"robot-sim: protective stop at t = {k * period:.2f} s: {cause}")
+
+        def send_sample() -> None:
+            nonlocal malformed_left, nan_field
+            vals = {"time_s": k * period, "angle_rad": physics.theta_meas,
+                    "front_pressure_n": physics.front_n if frozen is None else frozen[0],
+                    "back_pressure_n": physics.back_n if frozen is None else frozen[1],
+                    "motor_torque_nm": sums[0] / dec if k else 0.0,
+                    "machine_torque_nm": sums[1] / dec if k else 0.0,
+                    "human_pd_torque_nm": sums[2] / dec if k else 0.0}
+            if nan_field is not None:
+                vals[nan_field] = math.nan
+                nan_field = None
+            status = sess_status_bits
+            frame = proto.SensorFrame(0, vals["time_s"], vals["angle_rad"], vals["front_pressure_n"],
+                                      vals["back_pressure_n"], vals["motor_torque_nm"], vals["machine_torque_nm"],
+                                      vals["human_pd_torque_nm"], status, cmd.indicator if cmd.enable else 0,
+                                      cmd_seq)
+            seq = link.next_seq()
+            sample_seqs[seq] = k
+            if len(sample_seqs) > 4096:
+                del sample_seqs[next(iter(sample_seqs))]
+            data = proto.encode(frame, seq)
+            if malformed_left > 0:
+                malformed_left -= 1
+                data = data[:-4] + struct.pack(">I", (struct.unpack(">I", data[-4:])[0] ^ 0xDEADBEEF))
+            else:
+                recent.append(data)
+                del recent[:-64]
+            link.send_bytes(data)
+            sess.samples_sent += 1
+
+        sess_status_bits = self._status(cmd, deadman, stop_cause, physics)
+        send_sample()
+        while not self._stopping.is_set():
+            # -- wait for the next sample time, taking commands as they come -----------------
+            target = wall0 + (k + 1) * period / speed
+            t_k = k * period
+            while True:
+                now = proto.now_s()
+                remaining = target - now
+                items = link.receive(remaining if remaining > 0 else 0.0)
+                arrival_robot = (proto.now_s() - wall0) * speed
+                for item in items:
+                    last_rx = proto.now_s()
+                    if isinstance(item, proto.CommandFrame):
+                        why = self._check_command(item, cfg)
+                        if why is not None:
+                            sess.rejected.append(why)
+                            self._event(sess, "rejected", reason=why)
+                            robot_stop(f"refused command: {why}")
+                            continue
+                        pending.append((arrival_robot, item))
+                        last_ack = item.sensor_seq_ack
+                    elif isinstance(item, proto.Heartbeat):
+                        if not item.reply:
+                            link.send(proto.Heartbeat(item.time_s, True))
+                    elif isinstance(item, proto.Rejected):
+                        sess.rejected.append(item.reason)
+                        self._event(sess, "rejected", reason=item.reason)
+                        robot_stop(f"frame from controller rejected: {item.reason}")
+                        if item.fatal:
+                            raise proto.LinkClosed(item.reason)
+                    elif isinstance(item, proto.JsonMessage):
+                        if item.type == proto.FrameType.BYE:
+                            physics.disable()
+                            sess.outcome = "finished" if stop_cause is None else "protective_stop"
+                            link.send(proto.JsonMessage(proto.FrameType.BYE, {"samples": sess.samples_sent}))
+                            return
+                        if item.type == proto.FrameType.STOP:
+                            robot_stop(f"controller protective stop: {item.body.get('cause', '?')}")
+                            stop_announced = True   # the controller knows; no need to tell it
+                    # SequenceGap: TCP delivers everything, so a gap is the controller's business
+                if remaining <= 0:
+                    break
+            now = proto.now_s()
+            if now - target > 0.05:                 # fell behind real time: do not burst to catch up
+                wall0 = now - (k + 1) * period / speed
+                sess.overruns += 1
+            # -- robot-side protections -----------------------------------------------------------
+            if stop_cause is None:
+                if now - last_rx > link_timeout:
+                    robot_stop(f"command watchdog: nothing from the controller for {now - last_rx:.3f} s")
+                elif last_ack is not None and k - sample_seqs.get(last_ack, -1) > max_lag_samples:
+                    acked = sample_seqs.get(last_ack)
+                    robot_stop(f"controller lags: sample {k} sent, last acknowledged "
+                               + (f"sample {acked} ({(k - acked) * period:.2f} s behind)" if acked is not None
+                                  else f"frame seq {last_ack}, not a recent sample"))
+                elif last_ack is None and k > max_lag_samples:
+                    robot_stop(f"no command acknowledged {k * period:.2f} s into the stream")
+                elif not deadman:
+                    robot_stop("enable (dead-man) switch released")
+            if stop_cause is not None and not stop_announced:
+                stop_announced = True
+                try:
+                    link.send(proto.JsonMessage(proto.FrameType.STOP, {"cause": stop_cause, "source": "robot",
+                                                                       "time_s": k * period}))
+                except proto.LinkClosed:
+                    pass
+            if stop_cause is not None and now - (stop_wall or now) > self.stop_linger_s:
+                sess.outcome = "protective_stop"
+                return
+            # -- simulate the period ----------------------------------------------------------------
+            sums = [0.0, 0.0, 0.0]
+            physics.sat_flag = physics.stop_flag = False
+            pending.sort(key=lambda p: p[0])
+            for j in range(dec):
+                t_j = t_k + j * self.servo_dt_s
+                while pending and pending[0][0] <= t_j + 1e-12:
+                    _, c = pending.pop(0)
+                    cmd = ServoCommand(c.enable, c.mode, c.indicator, c.machine_index, c.human_index, c.ref_time_s,
+                                       c.ref_angle_rad, c.ref_velocity_rad_s, c.torque_nm)
+                    cmd_seq = c.seq
+                    sess.commands_applied += 1
+                    if not c.enable:
+                        physics.disable()
+                if stop_cause is not None or not deadman:
+                    if cmd.enable:
+                        cmd = ServoCommand(ref_time_s=cmd.ref_time_s)
+                        physics.disable()
+                motor, tau_m, tau_h = physics.step(cmd)
+                sums[0] += motor
+                sums[1] += tau_m
+                sums[2] += tau_h
+            # commands that arrived after this period's last sample apply from the next one
+            k += 1
+            # -- faults due now ------------------------------------------------------------------------
+            while faults and faults[0].at_s <= k * period + 1e-9:
+                f = faults.pop(0)
+                sess.faults_injected.append({"kind": f.kind, "robot_time_s": k * period, "wall_s": proto.now_s(),
+                                             "arg": f.arg})
+                self._log(f"robot-sim: injecting fault {f.kind} at t = {k * period:.2f} s")
+                if f.kind == "stall":
+                    time.sleep(f.number(2.0))
+                    wall0 = proto.now_s() - k * period / speed
+                elif f.kind == "malformed":
+                    malformed_left = int(f.number(3))
+                elif f.kind == "garbage":
+                    link.send_bytes(b"\x00\x13garbage-bytes\xff\xfe")
+                elif f.kind == "oversized":
+                    link.send_bytes(proto.HEADER.pack(proto.MAGIC, proto.PROTOCOL_VERSION, proto.FrameType.SENSOR,
+                                                      60000, link.next_seq()) + os.urandom(64))
+                elif f.kind == "nan":
+                    nan_field = f.arg or "angle_rad"
+                elif f.kind == "out_of_order":
+                    n = int(f.number(5))
+                    for data in recent[-n - 1:-1][:n]:
+                        link.send_bytes(data)
+                elif f.kind == "freeze":
+                    frozen = (physics.front_n, physics.back_n)
+                elif f.kind == "deadman":
+                    deadman = False
+                elif f.kind == "disconnect":
+                    with proto._suppress_oserror():
+                        link.sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+                    link.close()
+                    sess.outcome = "protective_stop"
+                    sess.stop_cause = "fault injection: connection reset"
+                    return
+            sess_status_bits = self._status(cmd, deadman, stop_cause, physics)
+            send_sample()
+
+    @staticmethod
+    def _status(cmd: ServoCommand, deadman: bool, stop_cause: str | None, physics: RobotPhysics) -> int:
+        s = proto.Status(0)
+        if cmd.enable and deadman and stop_cause is None:
+            s |= proto.Status.DRIVE_ENABLED
+        if stop_cause is not None:
+            s |= proto.Status.PROTECTIVE_STOP
+        if deadman:
+            s |= proto.Status.DEADMAN_PRESSED
+        if physics.stop_flag:
+            s |= proto.Status.AT_STOP
+        if physics.sat_flag:
+            s |= proto.Status.TORQUE_SATURATED
+        return int(s)
+
+
+__all__ = ["ROBOT_NAME", "FAULT_KINDS", "Fault", "RobotSession", "RobotSimServer"]

@@ -1,0 +1,310 @@
+"""Physics of the simulated robot: the pedal, its servo loop and a synthetic subject, one sample at a time.
+
+This is the robot side of the link (the stand-in for the pedal hardware and the paper's
+Simulink servo model). Per 1 kHz servo sample it runs the same chain, in the same order, as
+the training simulator :class:`rl.core.BatchedRehabSim` (see its module docstring)::
+
+    theta_ref  = command's reference, first-order hold from its time stamp
+    u_bf       = displayed indicator, delayed by the subject's reaction time (1 ms resolution)
+    tau_hpd    = PD_j(dp_meas / dp_max)               human PD bank (rest = zero-gain slot)
+    tau_m      = PID_i(theta_ref - theta_meas)        machine PID bank
+    tau_motor  = sat(tau_m + tau_hpd)                 motor limit, then the patient's torque caps
+    J theta'' + b theta' + k theta = tau_motor + r dp  exact ZOH step, mechanical stops
+    dp         = G_h(u_bf) + coloured force noise    biofeedback sub-model [N]
+    front, back = baseline + max(+-dp, 0) + noise + drift   two load cells [N]
+    theta_meas = quantise(theta + encoder noise)
+
+The matrices come from the sub-models (:meth:`submodels.plant.PedalParams.discrete`,
+:meth:`submodels.biofeedback.FOPDT.discrete`). The sub-controllers are :class:`ScalarPidBank`,
+a scalar (per-sample, no numpy) copy of :class:`submodels.controllers.ControllerBank`'s
+difference equations: a robot's firmware has its own implementation of the designed
+controllers, and ``tests/test_robot_sim.py`` checks that it equals the bank to 1e-12 and that
+this whole servo loop reproduces ``BatchedRehabSim`` when noise is off. The scalar form is
+what lets the simulated robot run 20 times faster than real time in pure Python.
+
+The pressure split into front and back sensors differs from the simulator's single
+``dp_meas = dp + sqrt(2) sigma n`` only in form: ``front - back`` has the same distribution.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+from dataclasses import dataclass
+from typing import Sequence
+
+from submodels.controllers import PIDGains
+from submodels.subject import SubjectModel
+
+
+class ScalarPidBank:
+    """One loop of :class:`submodels.controllers.ControllerBank`, in scalar Python floats.
+
+    Same parameters and semantics (filtered derivative, back-calculation anti-windup, shared
+    integrator, bumpless switching through a decaying offset); see that class for the equations.
+
+    Parameters
+    ----------
+    gains : sequence of PIDGains
+    dt_s : float
+        Sample time [s].
+    derivative_time_constant_s, output_limit, bumpless_time_constant_s, tracking_time_constant_s
+        As for ``ControllerBank``.
+    """
+
+    def __init__(self, gains: Sequence[PIDGains], dt_s: float, *, derivative_time_constant_s: float = 0.01,
+                 output_limit: float | None = None, bumpless_time_constant_s: float = 0.05,
+                 tracking_time_constant_s: float = 0.1):
+        if not gains:
+            raise ValueError("a controller bank needs at least one sub-controller")
+        self.gains = tuple(gains)
+        self.dt_s = float(dt_s)
+        tf = float(derivative_time_constant_s)
+        self.filter_pole = tf / (tf + dt_s)
+        self.filter_gain = 1.0 / (tf + dt_s)
+        self.output_limit = None if output_limit is None else float(output_limit)
+        self.offset_decay = math.exp(-dt_s / bumpless_time_constant_s) if bumpless_time_constant_s > 0 else 0.0
+        self._aw = tuple(1.0 / (g.ki * tracking_time_constant_s) if g.ki > 0 else 0.0 for g in self.gains)
+        self.reset(0)
+
+    def reset(self, index: int = 0) -> None:
+        """Zero the state and put the loop on sub-controller ``index``."""
+        self.e_prev = self.deriv = self.integ = self.offset = self.output = 0.0
+        self._set(index)
+
+    def _set(self, index: int) -> None:
+        if not 0 <= index < len(self.gains):
+            raise IndexError(f"sub-controller index {index} outside 0..{len(self.gains) - 1}")
+        self.active = index
+        g = self.gains[index]
+        self.kp, self.ki, self.kd, self.aw = g.kp, g.ki, g.kd, self._aw[index]
+
+    def select(self, index: int) -> None:
+        """Switch to sub-controller ``index`` bumplessly."""
+        if index == self.active:
+            return
+        g = self.gains[index]
+        if self.offset_decay > 0.0:
+            self.offset += ((self.kp - g.kp) * self.e_prev + (self.ki - g.ki) * self.integ
+                            + (self.kd - g.kd) * self.deriv)
+        self._set(index)
+
+    def step(self, error: float) -> float:
+        """Advance one sample; returns the (saturated) output."""
+        self.deriv = self.filter_pole * self.deriv + self.filter_gain * (error - self.e_prev)
+        v = self.kp * error + self.ki * self.integ + self.kd * self.deriv + self.offset
+        lim = self.output_limit
+        if lim is not None:
+            u = -lim if v < -lim else (lim if v > lim else v)
+            self.integ += self.dt_s * (error + self.aw * (u - v))
+        else:
+            u = v
+            self.integ += self.dt_s * error
+        self.offset *= self.offset_decay
+        self.e_prev = error
+        self.output = u
+        return u
+
+
+@dataclass
+class ServoCommand:
+    """The command in force on the robot, as the servo loop uses it (validated by the server)."""
+
+    enable: bool = False
+    mode: int = 0
+    indicator: int = 0
+    machine_index: int = 0
+    human_index: int = -1
+    ref_time_s: float = 0.0
+    ref_angle_rad: float = 0.0
+    ref_velocity_rad_s: float = 0.0
+    torque_nm: float = 0.0
+
+
+@dataclass(frozen=True)
+class ServoConfig:
+    """Sub-controller banks and limits the robot is configured with (from the CONFIGURE frame).
+
+    Attributes
+    ----------
+    machine_pid, human_pd : tuple of PIDGains
+    derivative_time_constant_s, bumpless_time_constant_s : float
+        As in :class:`rl.core.EnvConfig` [s].
+    human_torque_limit_nm : float
+        Saturation of the human PD drive [N m].
+    torque_min_nm, torque_max_nm : float
+        The patient's torque caps applied to the motor command [N m].
+    pressure_baseline_n : float
+        Resting load on each pressure sensor [N].
+    """
+
+    machine_pid: tuple[PIDGains, ...]
+    human_pd: tuple[PIDGains, ...]
+    derivative_time_constant_s: float = 0.01
+    bumpless_time_constant_s: float = 0.05
+    human_torque_limit_nm: float = 30.0
+    torque_min_nm: float = -20.0
+    torque_max_nm: float = 30.0
+    pressure_baseline_n: float = 20.0
+
+
+class RobotPhysics:
+    """Pedal, servo loop and synthetic subject, advanced one servo sample at a time.
+
+    Parameters
+    ----------
+    subject : SubjectModel
+        Plant, biofeedback model, noise levels, ``dp_max`` and lever arm of the simulated subject.
+    config : ServoConfig
+    dt_s : float, default 1e-3
+        Servo sample time [s].
+    seed : int, default 0
+        Seed of the noise generator.
+
+    Attributes
+    ----------
+    theta, omega : float
+        True pedal angle [rad] and velocity [rad/s].
+    theta_meas : float
+        Encoder reading [rad].
+    front_n, back_n : float
+        Pressure sensor readings [N].
+    dp_true : float
+        The subject's true pressure difference [N].
+    step_count : int
+        Servo samples since the start.
+    """
+
+    def __init__(self, subject: SubjectModel, config: ServoConfig, *, dt_s: float = 1e-3, seed: int = 0):
+        self.subject = subject
+        self.config = config
+        self.dt_s = float(dt_s)
+        plant = subject.plant
+        ad, bd = plant.discrete(self.dt_s)
+        self._pa = (float(ad[0, 0]), float(ad[0, 1]), float(ad[1, 0]), float(ad[1, 1]), float(bd[0, 0]),
+                    float(bd[1, 0]))
+        had, hbd, c = subject.biofeedback.discrete(self.dt_s)
+        if abs(c[0, 0] - 1.0) > 1e-12 or abs(c[0, 1]) > 1e-12:
+            raise ValueError("biofeedback models must output their first state")
+        self._ha = (float(had[0, 0]), float(had[0, 1]), float(had[1, 0]), float(had[1, 1]), float(hbd[0, 0]),
+                    float(hbd[1, 0]))
+        self.delay = subject.biofeedback.delay_samples(self.dt_s)
+        self.lo, self.hi = plant.angle_limits_rad
+        self.tau_max = plant.torque_limit_nm
+        self.nonlinear = not plant.is_linear
+        nz = subject.noise
+        self.enc_q = nz.encoder_quantum_rad
+        self.enc_sd = nz.encoder_noise_rad
+        self.p_sd = nz.pressure_noise_n
+        self.hn_a = math.exp(-self.dt_s / nz.human_noise_time_constant_s)
+        self.hn_b = nz.human_noise_n * math.sqrt(1.0 - self.hn_a * self.hn_a)
+        self.lever = subject.lever_arm_m
+        self.inv_dp_max = 1.0 / subject.max_pressure_difference_n
+        self.rng = random.Random(seed)
+        kw = dict(derivative_time_constant_s=config.derivative_time_constant_s,
+                  bumpless_time_constant_s=config.bumpless_time_constant_s)
+        self.machine = ScalarPidBank(config.machine_pid, self.dt_s, output_limit=self.tau_max, **kw)
+        self.rest_index = len(config.human_pd)
+        self.human = ScalarPidBank(tuple(config.human_pd) + (PIDGains(0.0, 0.0, 0.0),), self.dt_s,
+                                   output_limit=config.human_torque_limit_nm, **kw)
+        self.reset()
+
+    def reset(self) -> None:
+        """Start at rest on the reference, noise processes drawn from their stationary laws."""
+        g = self.rng.gauss
+        nz = self.subject.noise
+        self.theta = self.omega = 0.0
+        self.xb0 = self.xb1 = 0.0
+        self.human_noise = nz.human_noise_n * g(0.0, 1.0)
+        self.drift_front = nz.pressure_drift_n_per_s * g(0.0, 1.0)
+        self.drift_back = nz.pressure_drift_n_per_s * g(0.0, 1.0)
+        self.dp_true = self.human_noise
+        self.step_count = 0
+        self._vhist = [0] * (self.delay + 1)   # displayed indicator, newest at _vpos
+        self._vpos = 0
+        self.machine.reset(0)
+        self.human.reset(self.rest_index)
+        self.sat_flag = False
+        self.stop_flag = False
+        self._measure()
+
+    @property
+    def time_s(self) -> float:
+        return self.step_count * self.dt_s
+
+    def _measure(self) -> None:
+        g = self.rng.gauss
+        q = self.enc_q
+        self.theta_meas = round((self.theta + self.enc_sd * g(0.0, 1.0)) / q) * q
+        t = self.step_count * self.dt_s
+        base = self.config.pressure_baseline_n
+        dp = self.dp_true
+        self.front_n = base + (dp if dp > 0 else 0.0) + self.p_sd * g(0.0, 1.0) + self.drift_front * t
+        self.back_n = base + (-dp if dp < 0 else 0.0) + self.p_sd * g(0.0, 1.0) + self.drift_back * t
+
+    @property
+    def dp_meas(self) -> float:
+        """Measured pressure difference ``front - back`` [N]."""
+        return self.front_n - self.back_n
+
+    def disable(self) -> None:
+        """Drive off: hold the sub-controllers reset so that re-enabling starts from rest."""
+        self.machine.reset(self.machine.active)
+        self.human.reset(self.rest_index)
+
+    def step(self, cmd: ServoCommand) -> tuple[float, float, float]:
+        """One servo sample under ``cmd``; returns ``(motor_nm, machine_nm, human_pd_nm)`` applied."""
+        cfg = self.config
+        t = self.step_count * self.dt_s
+        # subject sees the indicator now; responds to the one shown ``delay`` samples ago
+        n = len(self._vhist)
+        self._vpos = (self._vpos + 1) % n
+        self._vhist[self._vpos] = cmd.indicator if cmd.enable else 0
+        u_bf = float(self._vhist[(self._vpos + 1) % n]) if n > 1 else float(self._vhist[self._vpos])
+        if cmd.enable and cmd.mode == 0:
+            self.human.select(cmd.human_index if cmd.human_index >= 0 else self.rest_index)
+            self.machine.select(cmd.machine_index)
+            tau_hpd = self.human.step(self.dp_meas * self.inv_dp_max)
+            ref = cmd.ref_angle_rad + cmd.ref_velocity_rad_s * (t - cmd.ref_time_s)
+            tau_m = self.machine.step(ref - self.theta_meas)
+            raw = tau_m + tau_hpd
+            motor = -self.tau_max if raw < -self.tau_max else (self.tau_max if raw > self.tau_max else raw)
+        elif cmd.enable:
+            tau_hpd = tau_m = 0.0
+            raw = motor = cmd.torque_nm
+        else:
+            tau_hpd = tau_m = 0.0
+            raw = motor = 0.0
+        if motor < cfg.torque_min_nm:
+            motor = cfg.torque_min_nm
+        elif motor > cfg.torque_max_nm:
+            motor = cfg.torque_max_nm
+        if motor != raw:
+            self.sat_flag = True
+        torque = motor + self.lever * self.dp_true
+        theta, omega = self.theta, self.omega
+        if self.nonlinear:
+            p = self.subject.plant
+            torque -= (p.coulomb_friction_nm * math.tanh(omega / p.coulomb_smoothing_rad_s)
+                       + p.gravity_torque_nm * math.cos(theta))
+        a00, a01, a10, a11, b0, b1 = self._pa
+        theta, omega = a00 * theta + a01 * omega + b0 * torque, a10 * theta + a11 * omega + b1 * torque
+        if theta <= self.lo:
+            theta = self.lo
+            omega = 0.0 if omega < 0 else omega
+            self.stop_flag = True
+        elif theta >= self.hi:
+            theta = self.hi
+            omega = 0.0 if omega > 0 else omega
+            self.stop_flag = True
+        self.theta, self.omega = theta, omega
+        h00, h01, h10, h11, hb0, hb1 = self._ha
+        self.xb0, self.xb1 = h00 * self.xb0 + h01 * self.xb1 + hb0 * u_bf, h10 * self.xb0 + h11 * self.xb1 + hb1 * u_bf
+        self.human_noise = self.hn_a * self.human_noise + self.hn_b * self.rng.gauss(0.0, 1.0)
+        self.dp_true = self.xb0 + self.human_noise
+        self.step_count += 1
+        self._measure()
+        return motor, tau_m, tau_hpd
+
+
+__all__ = ["ScalarPidBank", "ServoCommand", "ServoConfig", "RobotPhysics"]

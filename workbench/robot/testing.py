@@ -1,0 +1,49 @@
+"""Helpers shared by the robot tests and ``benchmarks/bench_deploy.py``: a seeded random actors file.
+
+A randomly initialised actor is a legitimate stand-in for a trained one at deployment: the
+runtime, the link and the safety layer do not depend on what the weights are, only on the
+file format (``dammrl.actors/1``) and the observation and action sizes.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from rl.core import HUMAN_OBS_SCALE, MACHINE_OBS_SCALE, N_INDICATOR_LEVELS, EnvConfig
+from rl.numpy_policy import ActorsFile, NumpyActor
+from submodels.settings import load_setting
+
+
+def random_actor(obs_dim: int, n_actions: int, obs_std: np.ndarray, rng: np.random.Generator,
+                 hidden: int = 32, weight_scale: float = 0.5) -> NumpyActor:
+    """A 3-layer tanh MLP actor with Gaussian weights (``weight_scale / sqrt(fan_in)``)."""
+    sizes = (obs_dim, hidden, hidden, n_actions)
+    ws = tuple(rng.normal(0.0, weight_scale / np.sqrt(i), size=(o, i)) for i, o in zip(sizes[:-1], sizes[1:]))
+    bs = tuple(rng.normal(0.0, 0.1, size=o) for o in sizes[1:])
+    return NumpyActor(ws, bs, ("tanh", "tanh", "none"), np.zeros(obs_dim), np.asarray(obs_std, dtype=float))
+
+
+def random_actors_file(path: str | Path, *, setting: int = 4, seed: int = 0, config: EnvConfig | None = None,
+                       hidden: int = 32, rest_bias: float = 0.0) -> Path:
+    """Write a ``dammrl.actors/1`` file with seeded random actors for the paper's ``setting``.
+
+    ``rest_bias`` is added to the human actor's logit of the rest action (indicator 0): an
+    untrained virtual human that keeps asking for sustained effort drives the pedal out of
+    the range of motion (as it should trip), while one biased to rest behaves like a
+    cautious trained policy, with occasional effort cues.
+    """
+    rng = np.random.default_rng(seed)
+    s = load_setting(setting)
+    cfg = config or EnvConfig()
+    human = random_actor(5, N_INDICATOR_LEVELS, HUMAN_OBS_SCALE, rng, hidden)
+    if rest_bias:
+        b = human.biases[-1].copy()
+        b[N_INDICATOR_LEVELS // 2] += rest_bias
+        human = NumpyActor(human.weights, human.biases[:-1] + (b,), human.activations, human.obs_mean, human.obs_std)
+    actors = {"human": human, "machine": random_actor(6, len(s.machine_pid), MACHINE_OBS_SCALE, rng, hidden)}
+    return ActorsFile(actors, s.to_dict(), cfg.to_dict()).save(path)
+
+
+__all__ = ["random_actor", "random_actors_file"]
