@@ -1,0 +1,440 @@
+"""Sweeps over settings x subjects x seeds, on local processes or on a Ray cluster.
+
+A sweep is a list of independent :class:`SweepTask` s, each run by one *task function* that
+takes the task and returns a flat mapping of JSON numbers (the task's result row). The default
+task function, :func:`train_and_evaluate`, trains both agents for the task's budget on the
+task's subject model and setting and evaluates the greedy policies (value, human action MSE,
+tracking MSE), which are the quantities of the paper's Tables 2 and 3.
+
+Backends:
+
+``local`` (default)
+    :class:`concurrent.futures.ProcessPoolExecutor` with at most two worker processes
+    (``spawn`` start method, so no worker inherits the parent's threads or RNG state).
+``ray``
+    One Ray remote task per sweep task: ``ray.init(address=...)`` joins an existing cluster,
+    no address starts a local instance (``num_cpus`` caps it, as in the tests).
+
+Determinism: a task's result depends only on the task (its seed included), never on the
+process, the order or the backend, so the same tasks give the same table on both backends
+(tested). The task function is named by an import string (``"package.module:function"``) so
+that every worker, local or remote, imports the same code instead of unpickling a closure.
+Timings are kept apart from the results (:attr:`SweepResult.timings`) so that tables compare
+equal across backends.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import dataclasses
+import importlib
+import math
+import multiprocessing
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Mapping, Sequence
+
+from workbench.errors import ConfigError, InputError
+
+SCHEMA = "dammrl.sweep/1"
+BACKENDS = ("local", "ray")
+#: Most local worker processes (the project's machines have two cores).
+MAX_LOCAL_WORKERS = 2
+DEFAULT_TASK_FUNCTION = "workbench.sweep:train_and_evaluate"
+#: Result columns aggregated over seeds in :meth:`SweepResult.summary_rows`.
+METRIC_COLUMNS = ("value", "human_action_mse_n2", "tracking_mse_deg2", "completion")
+
+
+# ---------------------------------------------------------------------------------------------
+# Parsing helpers (used by the command line)
+# ---------------------------------------------------------------------------------------------
+def parse_int_list(text: str, *, name: str = "settings", low: int | None = None,
+                   high: int | None = None) -> list[int]:
+    """Parse ``"1-8"``, ``"2,4,6-8"`` into sorted unique integers; errors name ``name``.
+
+    Parameters
+    ----------
+    text : str
+    name : str
+        Field name for error messages.
+    low, high : int, optional
+        Inclusive bounds.
+    """
+    out: set[int] = set()
+    for part in str(text).split(","):
+        part = part.strip()
+        if not part:
+            continue
+        try:
+            if "-" in part:
+                a, b = part.split("-", 1)
+                lo, hi = int(a), int(b)
+                if hi < lo:
+                    raise ValueError
+                out.update(range(lo, hi + 1))
+            else:
+                out.add(int(part))
+        except ValueError:
+            raise InputError(f"cannot read {part!r}: use numbers and ranges like 1-8 or 2,4,6", column=name) from None
+    if not out:
+        raise InputError("empty list", column=name)
+    for v in out:
+        if (low is not None and v < low) or (high is not None and v > high):
+            raise InputError(f"{v} is outside {low}..{high}", column=name)
+    return sorted(out)
+
+
+# ---------------------------------------------------------------------------------------------
+# Tasks and results
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class SweepTask:
+    """One training + evaluation job.
+
+    Attributes
+    ----------
+    setting : int
+        Setting number (the paper's Table 2 by default; see ``settings_path``).
+    subject : str
+        Subject label (for the table).
+    seed : int
+        Seed of everything random in the task (initialisation, rollouts, evaluation).
+    model : dict or None
+        The subject model (``dammrl.submodels/1`` mapping) to train and evaluate on; None is
+        the default :class:`submodels.subject.SubjectModel`.
+    train_steps : int
+        Training budget [environment decisions, summed over parallel episodes].
+    eval_episodes : int
+        Greedy evaluation episodes.
+    env : dict
+        :class:`rl.core.EnvConfig` overrides (e.g. ``{"episode_s": 10.0}`` for short tests).
+    ppo : dict
+        :class:`rl.ppo.PPOConfig` overrides (``total_steps`` is set from ``train_steps``).
+    settings_path : str or None
+        A settings file instead of the paper's Table 2.
+    """
+
+    setting: int
+    subject: str
+    seed: int
+    model: Mapping[str, Any] | None = None
+    train_steps: int = 20_000
+    eval_episodes: int = 2
+    env: Mapping[str, Any] = field(default_factory=dict)
+    ppo: Mapping[str, Any] = field(default_factory=dict)
+    settings_path: str | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("setting", "seed", "train_steps", "eval_episodes"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < (0 if name == "seed" else 1):
+                raise ConfigError(f"must be an integer >= {0 if name == 'seed' else 1}, got {v!r}",
+                                  column=f"task.{name}")
+
+    @property
+    def key(self) -> tuple[int, str, int]:
+        """Sort and identity key ``(setting, subject, seed)``."""
+        return (self.setting, self.subject, self.seed)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["model"] = None if self.model is None else dict(self.model)
+        return d
+
+
+def make_tasks(settings: Iterable[int], subjects: Mapping[str, Mapping[str, Any] | None], seeds: Iterable[int],
+               **common: Any) -> list[SweepTask]:
+    """The full grid ``settings x subjects x seeds`` (``subjects``: label -> model mapping or None)."""
+    return [SweepTask(setting=s, subject=label, seed=k, model=model, **common)
+            for s in settings for label, model in subjects.items() for k in seeds]
+
+
+@dataclass(frozen=True)
+class SweepResult:
+    """The rows of a finished sweep.
+
+    Attributes
+    ----------
+    rows : tuple of dict
+        One per task, sorted by ``(setting, subject, seed)``: the task's key columns plus the
+        task function's result.
+    backend : str
+    task_function : str
+    timings : dict
+        ``wall_s`` of the whole sweep and ``task_s`` per task key (not part of the table).
+    """
+
+    rows: tuple[Mapping[str, Any], ...]
+    backend: str
+    task_function: str
+    tasks: tuple[SweepTask, ...] = ()
+    timings: Mapping[str, Any] = field(default_factory=dict, compare=False)
+
+    def table(self) -> list[dict[str, Any]]:
+        """The result rows (no timings): identical across backends for the same tasks."""
+        return [dict(r) for r in self.rows]
+
+    def summary_rows(self) -> list[dict[str, Any]]:
+        """Mean and sample standard deviation of :data:`METRIC_COLUMNS` over seeds, per (setting, subject)."""
+        groups: dict[tuple[int, str], list[Mapping[str, Any]]] = {}
+        for r in self.rows:
+            groups.setdefault((r["setting"], r["subject"]), []).append(r)
+        out = []
+        for (setting, subject), rs in sorted(groups.items()):
+            row: dict[str, Any] = {"setting": setting, "subject": subject, "n_seeds": len(rs)}
+            for col in METRIC_COLUMNS:
+                vals = [float(r[col]) for r in rs if isinstance(r.get(col), (int, float))]
+                if not vals:
+                    continue
+                mean = sum(vals) / len(vals)
+                row[f"{col}_mean"] = mean
+                row[f"{col}_std"] = (math.sqrt(sum((v - mean) ** 2 for v in vals) / (len(vals) - 1))
+                                     if len(vals) > 1 else 0.0)
+            out.append(row)
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"schema": SCHEMA, "backend": self.backend, "task_function": self.task_function,
+                "tasks": [t.to_dict() for t in self.tasks], "rows": self.table(),
+                "summary": self.summary_rows(), "timings": dict(self.timings)}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], *, where: str | None = None) -> "SweepResult":
+        if not isinstance(data, Mapping) or data.get("schema") != SCHEMA:
+            raise InputError(f"not a sweep result: 'schema' must be {SCHEMA!r}", path=where, column="schema")
+        rows = data.get("rows")
+        if not isinstance(rows, list) or not all(isinstance(r, Mapping) for r in rows):
+            raise InputError("'rows' must be a list of objects", path=where, column="rows")
+        tasks = tuple(SweepTask(**t) for t in data.get("tasks", []))
+        return cls(rows=tuple(dict(r) for r in rows), backend=str(data.get("backend", "")),
+                   task_function=str(data.get("task_function", "")), tasks=tasks,
+                   timings=dict(data.get("timings", {})))
+
+    def save(self, out_dir: str | Path) -> dict[str, Path]:
+        """Write ``sweep.json``, ``sweep.csv`` (rows) and ``sweep-summary.csv`` atomically."""
+        from workbench.io import write_json_atomic, write_text_atomic
+
+        out_dir = Path(out_dir)
+        paths = {"json": write_json_atomic(out_dir / "sweep.json", self.to_dict()),
+                 "csv": write_text_atomic(out_dir / "sweep.csv", rows_to_csv(self.table())),
+                 "summary_csv": write_text_atomic(out_dir / "sweep-summary.csv", rows_to_csv(self.summary_rows()))}
+        return paths
+
+
+def rows_to_csv(rows: Sequence[Mapping[str, Any]]) -> str:
+    """CSV text of ``rows`` (union of keys, first-seen order; floats with 10 significant digits)."""
+    import csv
+    import io
+
+    cols: list[str] = []
+    for r in rows:
+        for k in r:
+            if k not in cols:
+                cols.append(k)
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(cols)
+    for r in rows:
+        w.writerow(["" if r.get(c) is None else (f"{r[c]:.10g}" if isinstance(r[c], float) else r[c]) for c in cols])
+    return buf.getvalue()
+
+
+# ---------------------------------------------------------------------------------------------
+# Running
+# ---------------------------------------------------------------------------------------------
+def resolve_task_function(name: str) -> Callable[[SweepTask], Mapping[str, Any]]:
+    """Import ``"package.module:function"``."""
+    if ":" not in name:
+        raise ConfigError(f"task function must be 'module:function', got {name!r}", column="task_function")
+    mod, _, attr = name.partition(":")
+    try:
+        fn = getattr(importlib.import_module(mod), attr)
+    except (ImportError, AttributeError) as exc:
+        raise ConfigError(f"cannot import task function {name!r}: {exc}", column="task_function") from None
+    if not callable(fn):
+        raise ConfigError(f"{name!r} is not callable", column="task_function")
+    return fn
+
+
+def _run_one(task_function: str, task: SweepTask) -> tuple[dict[str, Any], float]:
+    """Worker entry point (module level, so both backends can import it)."""
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    t0 = time.perf_counter()
+    fn = resolve_task_function(task_function)
+    result = dict(fn(task))
+    row: dict[str, Any] = {"setting": task.setting, "subject": task.subject, "seed": task.seed}
+    for k, v in result.items():
+        if k in row:
+            raise ConfigError(f"task function returned reserved column {k!r}", column="task_function")
+        row[k] = v
+    return row, time.perf_counter() - t0
+
+
+def run_sweep(tasks: Sequence[SweepTask], *, backend: str = "local", task_function: str = DEFAULT_TASK_FUNCTION,
+              max_workers: int = MAX_LOCAL_WORKERS, address: str | None = None, num_cpus: int | None = None,
+              progress: Callable[[str], None] | None = None) -> SweepResult:
+    """Run every task and gather the rows.
+
+    Parameters
+    ----------
+    tasks : sequence of SweepTask
+        Keys ``(setting, subject, seed)`` must be unique.
+    backend : {"local", "ray"}
+    task_function : str
+        ``"module:function"`` taking a :class:`SweepTask` and returning a mapping.
+    max_workers : int
+        Local worker processes (capped at :data:`MAX_LOCAL_WORKERS`; 1 runs in this process).
+    address : str, optional
+        Ray cluster address (``ray://host:10001`` or ``auto``); None starts a local Ray.
+    num_cpus : int, optional
+        CPUs of a local Ray instance (ignored with ``address``).
+    progress : callable, optional
+        Called with one line per finished task.
+
+    Returns
+    -------
+    SweepResult
+    """
+    if backend not in BACKENDS:
+        raise InputError(f"unknown backend {backend!r} (expected one of {list(BACKENDS)})", column="backend")
+    keys = [t.key for t in tasks]
+    if len(set(keys)) != len(keys):
+        raise InputError("duplicate (setting, subject, seed) tasks in the sweep", column="tasks")
+    if not tasks:
+        raise InputError("the sweep has no tasks", column="tasks")
+    resolve_task_function(task_function)  # fail fast, before starting workers
+    say = progress or (lambda _line: None)
+    t0 = time.perf_counter()
+    if backend == "local":
+        pairs = _run_local(tasks, task_function, max(1, min(int(max_workers), MAX_LOCAL_WORKERS)), say)
+    else:
+        pairs = _run_ray(tasks, task_function, address, num_cpus, say)
+    wall = time.perf_counter() - t0
+    order = sorted(range(len(tasks)), key=lambda i: tasks[i].key)
+    rows = tuple(pairs[i][0] for i in order)
+    timings = {"wall_s": wall, "task_s": {f"{t.setting}/{t.subject}/{t.seed}": pairs[i][1]
+                                          for i, t in enumerate(tasks)}}
+    return SweepResult(rows=rows, backend=backend, task_function=task_function,
+                       tasks=tuple(tasks[i] for i in order), timings=timings)
+
+
+def _describe(task: SweepTask, seconds: float) -> str:
+    return f"setting {task.setting} subject {task.subject} seed {task.seed}: done in {seconds:.1f} s"
+
+
+def _run_local(tasks: Sequence[SweepTask], fn: str, workers: int, say: Callable[[str], None]):
+    out: list[Any] = [None] * len(tasks)
+    if workers == 1:
+        for i, t in enumerate(tasks):
+            out[i] = _run_one(fn, t)
+            say(_describe(t, out[i][1]))
+        return out
+    ctx = multiprocessing.get_context("spawn")
+    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        futures = {pool.submit(_run_one, fn, t): i for i, t in enumerate(tasks)}
+        for fut in cf.as_completed(futures):
+            i = futures[fut]
+            out[i] = fut.result()
+            say(_describe(tasks[i], out[i][1]))
+    return out
+
+
+def _run_ray(tasks: Sequence[SweepTask], fn: str, address: str | None, num_cpus: int | None,
+             say: Callable[[str], None]):
+    try:
+        import ray
+    except ImportError:  # pragma: no cover - ray is a test dependency of the project
+        raise InputError("the ray backend needs the 'ray' package (pip install ray)", column="backend") from None
+    started = False
+    if not ray.is_initialized():
+        kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
+        if address:
+            kwargs["address"] = address
+        elif num_cpus:
+            kwargs["num_cpus"] = int(num_cpus)
+        # workers import this project from the same environment; no runtime_env upload needed
+        ray.init(**kwargs)
+        started = True
+    try:
+        remote = ray.remote(num_cpus=1)(_run_one)
+        refs = {remote.remote(fn, t): i for i, t in enumerate(tasks)}
+        out: list[Any] = [None] * len(tasks)
+        pending = list(refs)
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            for ref in done:
+                i = refs[ref]
+                out[i] = ray.get(ref)
+                say(_describe(tasks[i], out[i][1]))
+        return out
+    finally:
+        if started:
+            ray.shutdown()
+
+
+# ---------------------------------------------------------------------------------------------
+# Task functions
+# ---------------------------------------------------------------------------------------------
+def train_and_evaluate(task: SweepTask) -> dict[str, Any]:
+    """Default task: train both agents on the task's model and setting, evaluate greedily.
+
+    Returns ``value`` (mean greedy episode return in reward units), ``human_action_mse_n2``
+    (mean squared pressure difference [N^2]), ``tracking_mse_deg2`` (mean squared tracking
+    error [deg^2]) and ``completion`` (fraction of evaluation episodes that reached the time
+    limit without a mechanical stop), as :func:`workbench.pipeline.train_policy` and
+    :func:`workbench.pipeline.evaluate_policy` compute them.
+    """
+    import tempfile
+
+    from workbench import pipeline
+
+    with tempfile.TemporaryDirectory(prefix="sweep-") as tmp:
+        run = pipeline.train_policy(setting=task.setting, model=task.model, out_dir=Path(tmp) / "run",
+                                    steps=task.train_steps, seed=task.seed, env=task.env, ppo=task.ppo,
+                                    settings_path=task.settings_path)
+        ev = pipeline.evaluate_policy(run, model=task.model, episodes=task.eval_episodes, seed=task.seed,
+                                      env=task.env)
+    return {k: ev[k] for k in ("value", "human_action_mse_n2", "tracking_mse_deg2", "completion")}
+
+
+def fixed_policy_evaluation(task: SweepTask) -> dict[str, Any]:
+    """Task without training: the fixed pair (human rest, machine PID 1) simulated on the task's model.
+
+    A cheap, still seeded and model-dependent task for checking the sweep machinery and for
+    baselines: it runs :class:`rl.core.BatchedRehabSim` for ``eval_episodes`` full episodes.
+    """
+    import numpy as np
+
+    from rl.core import BatchedRehabSim, EnvConfig
+    from submodels.settings import load_setting
+    from submodels.subject import SubjectModel
+
+    setting = load_setting(task.setting, task.settings_path)
+    model = SubjectModel() if task.model is None else SubjectModel.from_dict(task.model, where="task.model")
+    cfg = EnvConfig.from_dict(dict(task.env))
+    sim = BatchedRehabSim(setting, n_envs=task.eval_episodes, seed=task.seed, config=cfg, subjects=model)
+    n = task.eval_episodes
+    sq_track = np.zeros(n)
+    sq_dp = np.zeros(n)
+    ret = np.zeros(n)
+    steps = np.zeros(n)
+    alive = np.ones(n, dtype=bool)
+    completed = np.zeros(n, dtype=bool)
+    for _ in range(cfg.max_agent_steps):
+        _, _, reward, term, trunc, info = sim.step(np.full(n, 2), np.zeros(n, dtype=int))
+        sq_track += np.where(alive, info["tracking_sq_error_deg2"], 0.0)
+        sq_dp += np.where(alive, info["human_action_sq_n2"], 0.0)
+        ret += np.where(alive, reward, 0.0)
+        steps += alive
+        completed |= alive & trunc
+        alive &= ~(term | trunc)
+        if not alive.any():
+            break
+    return {"value": float(ret.mean()), "human_action_mse_n2": float((sq_dp / steps).mean()),
+            "tracking_mse_deg2": float((sq_track / steps).mean()), "completion": float(completed.mean())}
+
+
+__all__ = ["SCHEMA", "BACKENDS", "SweepTask", "SweepResult", "make_tasks", "run_sweep", "parse_int_list",
+           "resolve_task_function", "train_and_evaluate", "fixed_policy_evaluation", "rows_to_csv"]
