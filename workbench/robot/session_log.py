@@ -343,14 +343,14 @@ def read_session_log(path: str | Path, *, recover: bool = False,
         lines = lines[:-1]
     if not lines or not lines[0].strip():
         raise InputError("empty session log (no header line)", path=path, line=1)
+    if len(lines) == 1 and not complete_tail:
+        raise InputError("the header line is torn (no newline after it)", path=path, line=1)
     header = tuple(c.strip() for c in lines[0].split(","))
     if len(set(header)) != len(header):
         raise InputError("duplicate column names in the header", path=path, line=1)
     for col in required:
         if col not in header:
             raise InputError(f"missing column (header has {', '.join(header)})", path=path, line=1, column=col)
-    if len(lines) == 1 and not complete_tail:
-        raise InputError("the header line is torn (no newline after it)", path=path, line=1)
     ncol = len(header)
     rows: list[list[float]] = []
     bad: list[DroppedLine] = []

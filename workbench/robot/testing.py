@@ -47,3 +47,71 @@ def random_actors_file(path: str | Path, *, setting: int = 4, seed: int = 0, con
 
 
 __all__ = ["random_actor", "random_actors_file"]
+
+
+class RobotSimProcess:
+    """``workbench robot-sim`` in a child process on an ephemeral loopback port (a context manager).
+
+    The child is this interpreter running ``-m workbench robot-sim --port 0``; its first stdout
+    line gives the address. On exit the child is waited for, and killed (by its own pid) if it
+    is still running after ``timeout_s``.
+
+    Parameters
+    ----------
+    *args : str
+        Extra ``robot-sim`` arguments (``--speed``, ``--fault``, ...).
+    stderr_path : Path, optional
+        Where the child's messages go (default: discarded).
+    timeout_s : float, default 10
+    """
+
+    def __init__(self, *args: str, stderr_path: Path | None = None, timeout_s: float = 10.0):
+        self.args = args
+        self.stderr_path = stderr_path
+        self.timeout_s = timeout_s
+        self.proc = None
+        self.url: str | None = None
+        self.returncode: int | None = None
+
+    def __enter__(self) -> "RobotSimProcess":
+        import re
+        import subprocess
+        import sys
+
+        err = open(self.stderr_path, "w") if self.stderr_path else subprocess.DEVNULL
+        try:
+            self.proc = subprocess.Popen([sys.executable, "-m", "workbench", "robot-sim", "--port", "0", *self.args],
+                                         stdout=subprocess.PIPE, stderr=err, text=True)
+        finally:
+            if self.stderr_path:
+                err.close()
+        line = self.proc.stdout.readline()
+        m = re.search(r"tcp://127\.0\.0\.1:\d+", line)
+        if not m:
+            self.proc.kill()
+            self.proc.wait()
+            raise RuntimeError(f"robot-sim did not start: {line!r}")
+        self.url = m.group(0)
+        return self
+
+    def wait(self, timeout_s: float | None = None) -> int:
+        import subprocess
+
+        try:
+            self.returncode = self.proc.wait(self.timeout_s if timeout_s is None else timeout_s)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.returncode = self.proc.wait()
+        return self.returncode
+
+    def kill(self) -> None:
+        """SIGKILL the child (a crash: no BYE, no STOP, the kernel closes its sockets)."""
+        self.proc.kill()
+
+    def __exit__(self, *exc) -> None:
+        if self.proc is not None:
+            self.wait()
+            self.proc.stdout.close()
+
+
+__all__ += ["RobotSimProcess"]
