@@ -1,0 +1,255 @@
+"""Evaluation of trained policies (and of baselines) on fresh simulated episodes.
+
+The quantities of the paper's Tables 2 and 3, per episode and averaged:
+
+* **value**: the episode return ``sum_t r_t`` of eq. (5) [reward units] (mean over episodes);
+  beside it the discounted return ``sum_t gamma^t r_t`` and the critics' ``V(s_0)``, which
+  estimates the discounted return (so the two can be compared directly);
+* **human action MSE** [N^2]: mean over the episode's servo samples of the measured pressure
+  difference squared, ``mean(dp^2)`` (the human's action about rest, ``dp = 0``);
+* **tracking error MSE** [deg^2]: mean over the servo samples of ``(theta_ref - theta_meas)^2``.
+
+Every episode runs the full time limit unless it terminates at a range-of-motion stop.
+All policies compared on one setting see the same seeded episodes (common random numbers).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+from rl.core import BatchedRehabSim, EnvConfig
+from rl.ppo import DualAgentPPO
+from submodels.settings import Setting
+from submodels.subject import SubjectModel
+from workbench.errors import ConfigError
+from workbench.io import atomic_open, write_json_atomic
+
+Policy = Callable[[Mapping[str, np.ndarray]], Mapping[str, np.ndarray]]
+DEFAULT_EVAL_SEED = 20_240_228
+EPISODE_COLUMNS = ("episode", "return", "discounted_return", "critic_v0_human", "critic_v0_machine",
+                   "human_action_mse_n2", "tracking_mse_deg2", "length_decisions", "terminated")
+
+
+@dataclass
+class EpisodeStats:
+    """Per-episode arrays from :func:`run_episodes` (each of shape (episodes,))."""
+
+    returns: np.ndarray
+    discounted_returns: np.ndarray
+    human_action_mse_n2: np.ndarray
+    tracking_mse_deg2: np.ndarray
+    lengths: np.ndarray
+    terminated: np.ndarray
+    first_obs: dict[str, np.ndarray]
+
+
+def run_episodes(policy: Policy, setting: Setting, *, subject: SubjectModel | None = None,
+                 env_config: EnvConfig | None = None, episodes: int = 16, seed: int = DEFAULT_EVAL_SEED,
+                 gamma: float = 0.99, batch: int = 64) -> EpisodeStats:
+    """Run ``episodes`` complete episodes of ``policy`` (batched) and measure each.
+
+    Parameters
+    ----------
+    policy : callable
+        ``policy({"human": (n, 5), "machine": (n, 6)}) -> {"human": (n,), "machine": (n,)}``.
+    setting : Setting
+    subject : SubjectModel, optional
+    env_config : EnvConfig, optional
+    episodes : int
+    seed : int
+        Seed of the evaluation episodes; batch ``b`` uses ``seed + b``.
+    gamma : float
+        Discount of the reported discounted return (match the critics' gamma).
+    batch : int
+        Episodes simulated at once.
+    """
+    if episodes < 1:
+        raise ConfigError(f"must be >= 1, got {episodes}", column="episodes")
+    cols: dict[str, list[np.ndarray]] = {k: [] for k in ("ret", "disc", "ha", "tr", "len", "term", "oh", "om")}
+    for b, start in enumerate(range(0, episodes, batch)):
+        n = min(batch, episodes - start)
+        sim = BatchedRehabSim(setting, n_envs=n, seed=seed + b, config=env_config, subjects=subject)
+        obs_h, obs_m = sim.reset(seed=seed + b)
+        cols["oh"].append(obs_h.copy())
+        cols["om"].append(obs_m.copy())
+        alive = np.ones(n, dtype=bool)
+        ret, disc, ha, tr = (np.zeros(n) for _ in range(4))
+        length = np.zeros(n, dtype=np.int64)
+        term = np.zeros(n, dtype=bool)
+        for t in range(sim.config.max_agent_steps):
+            act = policy({"human": obs_h, "machine": obs_m})
+            obs_h, obs_m, r, te, trunc, info = sim.step(act["human"], act["machine"])
+            w = alive.astype(float)
+            ret += w * r
+            disc += w * gamma ** t * r
+            ha += w * info["human_action_sq_n2"]
+            tr += w * info["tracking_sq_error_deg2"]
+            length += alive
+            term |= alive & te
+            alive &= ~(te | trunc)
+            if not alive.any():
+                break
+        for k, v in (("ret", ret), ("disc", disc), ("ha", ha / length), ("tr", tr / length), ("len", length),
+                     ("term", term)):
+            cols[k].append(v)
+    cat = {k: np.concatenate(v) for k, v in cols.items()}
+    return EpisodeStats(cat["ret"], cat["disc"], cat["ha"], cat["tr"], cat["len"], cat["term"],
+                        {"human": cat["oh"], "machine": cat["om"]})
+
+
+def ppo_policy(ppo: DualAgentPPO, greedy: bool = True) -> Policy:
+    """The trained pair as a policy: most probable actions (deployment) or sampled."""
+    return lambda obs: ppo.act(obs, greedy=greedy)
+
+
+def fixed_policy(human_action: int, machine_action: int) -> Policy:
+    """Both agents always take the same action (a fixed sub-controller pair)."""
+    def policy(obs):
+        n = obs["human"].shape[0]
+        return {"human": np.full(n, human_action), "machine": np.full(n, machine_action)}
+    return policy
+
+
+def random_policy(n_machine_actions: int, seed: int = 0, n_human_actions: int = 5) -> Policy:
+    """Uniformly random actions for both agents."""
+    rng = np.random.default_rng(seed)
+
+    def policy(obs):
+        n = obs["human"].shape[0]
+        return {"human": rng.integers(0, n_human_actions, n), "machine": rng.integers(0, n_machine_actions, n)}
+    return policy
+
+
+@dataclass
+class Evaluation:
+    """Evaluation of a training run: the paper's table quantities and per-episode rows.
+
+    Attributes
+    ----------
+    setting : int
+    episodes : int
+    seed : int
+    policy : str
+        ``"greedy"`` (most probable actions, as deployed) or ``"sample"``.
+    value : float
+        Mean episode return [reward units].
+    value_std : float
+        Standard deviation of the episode return over episodes [reward units].
+    discounted_return : float
+        Mean ``sum_t gamma^t r_t`` [reward units].
+    critic_value_s0 : dict
+        Mean critic value ``V(s_0)`` of the episodes' first observations, per agent [reward units].
+    human_action_mse_n2 : float
+        Mean over episodes of ``mean(dp^2)`` [N^2].
+    tracking_mse_deg2 : float
+        Mean over episodes of ``mean((theta_ref - theta)^2)`` [deg^2].
+    rows : list of dict
+        One per episode (columns :data:`EPISODE_COLUMNS`).
+    run_dir : str or None
+    """
+
+    setting: int
+    episodes: int
+    seed: int
+    policy: str
+    value: float
+    value_std: float
+    discounted_return: float
+    critic_value_s0: dict[str, float]
+    human_action_mse_n2: float
+    tracking_mse_deg2: float
+    rows: list[dict[str, Any]] = field(default_factory=list)
+    run_dir: str | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"schema": "dammrl.evaluation/1", "run_dir": self.run_dir, "setting": self.setting,
+                "episodes": self.episodes, "seed": self.seed, "policy": self.policy,
+                "value": self.value, "value_std": self.value_std, "discounted_return": self.discounted_return,
+                "critic_value_s0": self.critic_value_s0, "human_action_mse_n2": self.human_action_mse_n2,
+                "tracking_mse_deg2": self.tracking_mse_deg2,
+                "units": {"value": "reward units (eq. 5, -mu r_m - kappa r_c + rho r_e summed over the episode)",
+                          "human_action_mse_n2": "N^2", "tracking_mse_deg2": "deg^2"},
+                "episodes_table": self.rows}
+
+    def to_csv(self) -> str:
+        buf = io.StringIO()
+        w = csv.DictWriter(buf, fieldnames=list(EPISODE_COLUMNS), lineterminator="\n")
+        w.writeheader()
+        w.writerows(self.rows)
+        return buf.getvalue()
+
+    def save(self, out_dir: str | Path, stem: str = "evaluation") -> dict[str, Path]:
+        """Write ``<stem>.json`` and ``<stem>.csv`` (one row per episode) atomically."""
+        out_dir = Path(out_dir)
+        js = write_json_atomic(out_dir / f"{stem}.json", self.to_dict())
+        with atomic_open(out_dir / f"{stem}.csv", "w", encoding="utf-8", newline="") as fh:
+            fh.write(self.to_csv())
+        return {"json": js, "csv": out_dir / f"{stem}.csv"}
+
+    def plot(self, ax=None):
+        """Episode returns (one dot per episode) with their mean."""
+        import matplotlib.pyplot as plt
+
+        if ax is None:
+            _, ax = plt.subplots(figsize=(5, 3))
+        r = [row["return"] for row in self.rows]
+        ax.plot(range(len(r)), r, "o")
+        ax.axhline(self.value, color="k", lw=1, label=f"mean {self.value:.4g}")
+        ax.set_xlabel("episode")
+        ax.set_ylabel("episode return [reward units]")
+        ax.legend()
+        return ax
+
+
+def evaluate_trainer(ppo: DualAgentPPO, setting: Setting, *, subject: SubjectModel | None = None,
+                     env_config: EnvConfig | None = None, episodes: int = 16, seed: int = DEFAULT_EVAL_SEED,
+                     greedy: bool = True, run_dir: str | None = None) -> Evaluation:
+    """Evaluate trained agents (policy and critics) on ``episodes`` fresh episodes."""
+    stats = run_episodes(ppo_policy(ppo, greedy), setting, subject=subject, env_config=env_config,
+                         episodes=episodes, seed=seed, gamma=ppo.config.gamma)
+    v0 = ppo.values(stats.first_obs)
+    rows = [{"episode": i, "return": float(stats.returns[i]), "discounted_return": float(stats.discounted_returns[i]),
+             "critic_v0_human": float(v0["human"][i]), "critic_v0_machine": float(v0["machine"][i]),
+             "human_action_mse_n2": float(stats.human_action_mse_n2[i]),
+             "tracking_mse_deg2": float(stats.tracking_mse_deg2[i]), "length_decisions": int(stats.lengths[i]),
+             "terminated": bool(stats.terminated[i])} for i in range(episodes)]
+    return Evaluation(setting=setting.number, episodes=episodes, seed=seed, policy="greedy" if greedy else "sample",
+                      value=float(stats.returns.mean()), value_std=float(stats.returns.std()),
+                      discounted_return=float(stats.discounted_returns.mean()),
+                      critic_value_s0={a: float(v.mean()) for a, v in v0.items()},
+                      human_action_mse_n2=float(stats.human_action_mse_n2.mean()),
+                      tracking_mse_deg2=float(stats.tracking_mse_deg2.mean()), rows=rows, run_dir=run_dir)
+
+
+def evaluate_run(run_dir: str | Path, *, episodes: int = 16, seed: int = DEFAULT_EVAL_SEED, greedy: bool = True,
+                 out: str | Path | None = None) -> Evaluation:
+    """Evaluate the run in ``run_dir`` and write ``evaluation.json`` / ``evaluation.csv``.
+
+    Parameters
+    ----------
+    run_dir : path
+        A run directory from :func:`rl.train.train` (``run.json`` and ``checkpoint.pt``).
+    episodes : int
+    seed : int
+    greedy : bool
+        Most probable actions (as deployed) rather than sampled ones.
+    out : path, optional
+        Output directory (default ``run_dir``).
+    """
+    from rl.train import load_trainer
+
+    run, ppo = load_trainer(run_dir)
+    ev = evaluate_trainer(ppo, run.setting_obj(), subject=run.subject_obj(), env_config=run.env_config_obj(),
+                          episodes=episodes, seed=seed, greedy=greedy, run_dir=str(run_dir))
+    ev.save(Path(out) if out is not None else Path(run_dir))
+    return ev
+
+
+__all__ = ["EpisodeStats", "Evaluation", "run_episodes", "ppo_policy", "fixed_policy", "random_policy",
+           "evaluate_trainer", "evaluate_run", "DEFAULT_EVAL_SEED", "EPISODE_COLUMNS"]

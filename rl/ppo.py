@@ -1,0 +1,772 @@
+"""Dual-agent PPO (paper eqs. 6-11), read top to bottom like CleanRL's ``ppo.py``.
+
+Each agent (``"human"``, ``"machine"``) owns an actor (3-layer MLP, softmax over its
+discrete actions) and a critic (3-layer MLP, scalar value). Both learn from the one shared
+reward of eq. (5): independent learners, the paper's scheme. ``centralised_critic=True``
+feeds each critic the concatenation of both agents' observations (MAPPO); the actors always
+see only their own agent's observation, so deployment is unchanged.
+
+Equations, as implemented (SPEC section 3)::
+
+    delta_t = r_t + gamma (1 - term_t) V(s_{t+1}) - V(s_t)
+    A_t     = delta_t + gamma lambda (1 - done_t) A_{t+1}                 GAE(lambda); eq. (6) is lambda = 1
+    R_t     = A_t + V(s_t)                                                eq. (7)
+    L_c     = 1/(2B) sum_n (R_n - V(s_n))^2                               eq. (8)
+    L_clip  = 1/B sum_n -min(rho_n A_n, clip(rho_n, 1-eps, 1+eps) A_n)    eqs. (9)-(10), rho_n = T/T_old
+    K_n     = -sum_l T(a_l | s_n) ln T(a_l | s_n)                          eq. (11)
+    loss    = L_clip - alpha mean(K) + c_v L_c                             entropy *bonus*, see below
+
+Entropy sign: eq. (9) as printed *adds* ``+alpha K`` to the actor loss, and the loss is
+minimised, so that term would drive the entropy *down*, while the paper's text says the term
+keeps exploration up. We implement the bonus (``- alpha K``, as CleanRL and SB3 do) and keep
+the paper's printed sign out (SPEC section 3).
+
+``V(s_{t+1})`` at a time-limit truncation is the critic's value of the *final* observation
+(the environment's auto-reset puts it in the step's ``final_obs``): truncation is not a
+terminal state. ``done_t = term_t or trunc_t`` only cuts the GAE recursion.
+
+CleanRL details kept: orthogonal initialisation (gain sqrt(2), actor head 0.01, critic head
+1), Adam with eps 1e-5, per-minibatch advantage normalisation, global gradient-norm clipping
+(per agent, over its actor and critic), linear learning-rate annealing, several epochs of
+shuffled minibatches, approximate KL ``mean((ratio - 1) - log ratio)`` and clip fraction.
+Added for this task: running observation normalisation (stored normalised in the buffer,
+frozen into the exported actors) and return normalisation for the critics (PopArt, van Hasselt
+et al. 2016): each critic regresses ``(R - mu_R) / sigma_R``, and when ``mu_R, sigma_R`` move its
+output layer is rescaled so that its values in reward units do not change. The rewards of
+this task span four orders of magnitude between a random and a trained pair (returns of
+-1e5 and -1e4 per episode), which a fixed scale cannot follow; every value the code reports
+(:meth:`DualAgentPPO.values`, the metrics) is in reward units.
+
+Every piece (:func:`compute_gae`, :func:`clipped_surrogate_loss`, :func:`critic_loss`,
+:func:`categorical_entropy`, the networks) is importable and unit-tested; the loop
+(:class:`DualAgentPPO`) only strings them together. Seeded and deterministic on CPU.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import inspect
+import math
+import textwrap
+import time
+from dataclasses import dataclass
+from typing import Any, Callable, Mapping, Protocol
+
+import numpy as np
+import torch
+from torch import nn
+
+from workbench.errors import ConfigError
+
+AGENTS: tuple[str, str] = ("human", "machine")
+
+
+# --------------------------------------------------------------------------------------------
+# Hyper-parameters
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class PPOConfig:
+    """Hyper-parameters of dual-agent PPO; each field's docstring is its ``--help`` text."""
+
+    total_steps: int = 300_000
+    """Total environment steps to train for, summed over the parallel episodes [decisions]."""
+    num_envs: int = 32
+    """Episodes simulated in parallel by the batched environment."""
+    num_steps: int = 300
+    """Rollout length per parallel episode and update [decisions] (300 = one 30 s episode at 10 Hz)."""
+    learning_rate: float = 2e-3
+    """Adam learning rate of every actor and critic (start value when annealed)."""
+    anneal_lr: bool = True
+    """Anneal the learning rate linearly to 0 over the updates."""
+    gamma: float = 0.99
+    """Discount factor gamma of eq. (6) [per decision]."""
+    gae_lambda: float = 0.95
+    """GAE lambda; 1 is the paper's eq. (6). Default 0.95: lower final return variance here (docs/rl.md)."""
+    num_minibatches: int = 8
+    """Minibatches per epoch."""
+    update_epochs: int = 10
+    """Epochs over each rollout."""
+    norm_adv: bool = True
+    """Normalise advantages per minibatch (zero mean, unit std)."""
+    clip_coef: float = 0.2
+    """Clip factor epsilon of eq. (10)."""
+    clip_vloss: bool = False
+    """Clip the value update like the policy (CleanRL option); off is the paper's eq. (8)."""
+    ent_coef: float = 0.001
+    """Entropy bonus weight alpha (eq. 9, applied as a bonus: loss - alpha K)."""
+    vf_coef: float = 0.5
+    """Weight of the critic loss eq. (8) in each agent's total loss."""
+    max_grad_norm: float = 0.5
+    """Global gradient-norm clip per agent (actor and critic together)."""
+    target_kl: float | None = None
+    """Stop an update's epochs early when the approximate KL exceeds this; None: never."""
+    hidden_units: int = 64
+    """Hidden units in each of the two hidden layers of every actor and critic."""
+    activation: str = "tanh"
+    """Hidden-layer activation: 'tanh' or 'relu'."""
+    centralised_critic: bool = False
+    """Critics see both agents' observations (MAPPO); False: independent learners (paper)."""
+    normalize_obs: bool = True
+    """Running mean/std normalisation of each agent's observations."""
+    value_norm: bool = True
+    """Critics regress normalised returns (PopArt: output-preserving running mean/std of the targets)."""
+    value_norm_beta: float = 0.9
+    """Per-update decay of the return statistics' exponential average (0: this rollout's alone)."""
+    torch_threads: int = 1
+    """torch intra-op threads (1 or 2 on this project's machines)."""
+
+    def __post_init__(self) -> None:
+        def need(cond: bool, name: str, what: str) -> None:
+            if not cond:
+                raise ConfigError(f"{what}, got {getattr(self, name)!r}", column=f"ppo.{name}")
+
+        for name in ("total_steps", "num_envs", "num_steps", "num_minibatches", "update_epochs",
+                     "hidden_units", "torch_threads"):
+            v = getattr(self, name)
+            need(isinstance(v, int) and not isinstance(v, bool) and v >= 1, name, "must be an integer >= 1")
+        need(0 < self.learning_rate < 1, "learning_rate", "must be in (0, 1)")
+        need(0 <= self.gamma <= 1, "gamma", "must be in [0, 1]")
+        need(0 <= self.gae_lambda <= 1, "gae_lambda", "must be in [0, 1]")
+        need(0 < self.clip_coef < 1, "clip_coef", "must be in (0, 1)")
+        need(self.ent_coef >= 0, "ent_coef", "must be >= 0")
+        need(self.vf_coef > 0, "vf_coef", "must be > 0")
+        need(self.max_grad_norm > 0, "max_grad_norm", "must be > 0")
+        need(self.activation in _ACTIVATIONS, "activation", f"must be one of {sorted(_ACTIVATIONS)}")
+        need(self.batch_size % self.num_minibatches == 0, "num_minibatches",
+             f"must divide num_envs * num_steps = {self.batch_size}")
+        need(self.target_kl is None or self.target_kl > 0, "target_kl", "must be > 0 or None")
+        need(0 <= self.value_norm_beta < 1, "value_norm_beta", "must be in [0, 1)")
+
+    @property
+    def batch_size(self) -> int:
+        """Transitions per update and agent: ``num_envs * num_steps``."""
+        return self.num_envs * self.num_steps
+
+    @property
+    def minibatch_size(self) -> int:
+        return self.batch_size // self.num_minibatches
+
+    @property
+    def num_updates(self) -> int:
+        """Updates needed to reach ``total_steps`` (rounded up)."""
+        return max(1, -(-self.total_steps // self.batch_size))
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], *, where: str | None = None) -> "PPOConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        for key in data:
+            if key not in known:
+                raise ConfigError(f"unknown PPO hyper-parameter (expected one of {sorted(known)})",
+                                  path=where, column=f"ppo.{key}")
+        try:
+            return cls(**dict(data))
+        except ConfigError as exc:
+            raise ConfigError(exc.reason, path=where, column=exc.column) from None
+
+    @classmethod
+    def field_help(cls) -> dict[str, str]:
+        """Each field's docstring (the string literal after it), for ``--help``."""
+        tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+        body = tree.body[0].body
+        out: dict[str, str] = {}
+        for node, nxt in zip(body, body[1:]):
+            if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)
+                    and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)):
+                out[node.target.id] = " ".join(str(nxt.value.value).split())
+        return out
+
+
+# --------------------------------------------------------------------------------------------
+# Advantage, return and losses (pure functions, unit-tested on hand-computed cases)
+# --------------------------------------------------------------------------------------------
+def compute_gae(rewards: np.ndarray, values: np.ndarray, next_values: np.ndarray,
+                terminated: np.ndarray, dones: np.ndarray, gamma: float,
+                gae_lambda: float) -> tuple[np.ndarray, np.ndarray]:
+    """Generalised advantage estimate and returns, eqs. (6)-(7).
+
+    Parameters
+    ----------
+    rewards : ndarray, (T, n)
+        Reward ``r_t`` received after the action at step ``t``.
+    values : ndarray, (T, n)
+        Critic ``V(s_t)``.
+    next_values : ndarray, (T, n)
+        Critic ``V(s_{t+1})`` of the observation that followed step ``t``: at a truncation the
+        *final* observation of the episode (not the auto-reset one); at the buffer end the
+        next rollout's first observation.
+    terminated : ndarray of bool, (T, n)
+        The episode reached a terminal state at step ``t`` (no bootstrap).
+    dones : ndarray of bool, (T, n)
+        The episode ended at step ``t`` (terminated or truncated): the recursion is cut.
+    gamma : float
+        Discount factor.
+    gae_lambda : float
+        GAE lambda; 1 gives the paper's eq. (6) ``Q_t = sum_i gamma^(i-t) delta_i``.
+
+    Returns
+    -------
+    advantages : ndarray, (T, n)
+    returns : ndarray, (T, n)
+        ``advantages + values`` (eq. 7), the critic's regression target.
+    """
+    rewards = np.asarray(rewards, dtype=np.float64)
+    values = np.asarray(values, dtype=np.float64)
+    next_values = np.asarray(next_values, dtype=np.float64)
+    not_term = 1.0 - np.asarray(terminated, dtype=np.float64)
+    not_done = 1.0 - np.asarray(dones, dtype=np.float64)
+    if not (rewards.shape == values.shape == next_values.shape == not_term.shape == not_done.shape):
+        raise ValueError("rewards, values, next_values, terminated and dones must have one shape")
+    # delta_t = r_t + gamma (1 - term_t) V(s_{t+1}) - V(s_t)
+    deltas = rewards + gamma * not_term * next_values - values
+    advantages = np.zeros_like(rewards)
+    last = np.zeros(rewards.shape[1:])
+    for t in range(rewards.shape[0] - 1, -1, -1):
+        # A_t = delta_t + gamma lambda (1 - done_t) A_{t+1}
+        last = deltas[t] + gamma * gae_lambda * not_done[t] * last
+        advantages[t] = last
+    return advantages, advantages + values
+
+
+def clipped_surrogate_loss(new_logprob: torch.Tensor, old_logprob: torch.Tensor,
+                           advantages: torch.Tensor, clip_coef: float) -> torch.Tensor:
+    """Clipped surrogate actor loss, eqs. (9)-(10) without the entropy term.
+
+    ``L = mean(max(-A rho, -A clip(rho, 1 - eps, 1 + eps)))`` with ``rho = exp(new - old)``,
+    which equals eq. (9)'s ``-min(rho A, clip(rho) A)``.
+    """
+    ratio = torch.exp(new_logprob - old_logprob)
+    pg_loss1 = -advantages * ratio
+    pg_loss2 = -advantages * torch.clamp(ratio, 1.0 - clip_coef, 1.0 + clip_coef)
+    return torch.max(pg_loss1, pg_loss2).mean()
+
+
+def critic_loss(new_values: torch.Tensor, returns: torch.Tensor, old_values: torch.Tensor | None = None,
+                clip_coef: float | None = None) -> torch.Tensor:
+    """Critic loss eq. (8): ``1/(2B) sum (R_n - V(s_n))^2``.
+
+    With ``old_values`` and ``clip_coef`` given, CleanRL's clipped variant
+    ``1/(2B) sum max((R - V)^2, (R - V_old - clip(V - V_old, -eps, eps))^2)``.
+    """
+    v_loss_unclipped = (new_values - returns) ** 2
+    if old_values is None or clip_coef is None:
+        return 0.5 * v_loss_unclipped.mean()
+    v_clipped = old_values + torch.clamp(new_values - old_values, -clip_coef, clip_coef)
+    v_loss_clipped = (v_clipped - returns) ** 2
+    return 0.5 * torch.max(v_loss_unclipped, v_loss_clipped).mean()
+
+
+def categorical_entropy(logits: torch.Tensor) -> torch.Tensor:
+    """Entropy eq. (11) ``K = -sum_l T_l ln T_l`` of the softmax of ``logits``, per row [nats]."""
+    logp = torch.log_softmax(logits, dim=-1)
+    return -(logp.exp() * logp).sum(dim=-1)
+
+
+def ppo_loss(pg_loss: torch.Tensor, v_loss: torch.Tensor, entropy: torch.Tensor, ent_coef: float,
+             vf_coef: float) -> torch.Tensor:
+    """Total loss one agent minimises: ``pg_loss - alpha K + c_v v_loss`` (entropy *bonus*).
+
+    The paper's eq. (9) prints ``+ alpha K``; minimising that would lower the entropy, the
+    opposite of what its text asks for, so the sign here is the bonus (SPEC section 3).
+    """
+    entropy_bonus = ent_coef * entropy.mean()
+    return pg_loss - entropy_bonus + vf_coef * v_loss
+
+
+def explained_variance(y_pred: np.ndarray, y_true: np.ndarray) -> float:
+    """``1 - Var(y - y_pred) / Var(y)``; NaN when ``Var(y) = 0``."""
+    var_y = float(np.var(y_true))
+    return float("nan") if var_y == 0 else 1.0 - float(np.var(y_true - y_pred)) / var_y
+
+
+def approx_kl(logratio: torch.Tensor) -> torch.Tensor:
+    """Low-variance KL(old || new) estimate ``mean((rho - 1) - log rho)`` (Schulman's k3)."""
+    return ((logratio.exp() - 1) - logratio).mean()
+
+
+# --------------------------------------------------------------------------------------------
+# Networks
+# --------------------------------------------------------------------------------------------
+_ACTIVATIONS: dict[str, type[nn.Module]] = {"tanh": nn.Tanh, "relu": nn.ReLU}
+
+
+def layer_init(layer: nn.Linear, std: float = math.sqrt(2), bias_const: float = 0.0) -> nn.Linear:
+    """Orthogonal weights with gain ``std`` and constant bias (CleanRL)."""
+    nn.init.orthogonal_(layer.weight, std)
+    nn.init.constant_(layer.bias, bias_const)
+    return layer
+
+
+def mlp3(in_dim: int, hidden: int, out_dim: int, activation: str = "tanh", out_std: float = 1.0) -> nn.Sequential:
+    """Three-layer MLP ``in -> hidden -> hidden -> out`` with orthogonal initialisation."""
+    act = _ACTIVATIONS[activation]
+    return nn.Sequential(layer_init(nn.Linear(in_dim, hidden)), act(),
+                         layer_init(nn.Linear(hidden, hidden)), act(),
+                         layer_init(nn.Linear(hidden, out_dim), std=out_std))
+
+
+class RunningMeanStd(nn.Module):
+    """Running mean and variance of observations (parallel-update formula); float64 buffers.
+
+    ``normalize(x) = (x - mean) / sqrt(var + eps)``, the form the exported actors apply.
+    """
+
+    eps: float = 1e-8
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(dim, dtype=torch.float64))
+        self.register_buffer("var", torch.ones(dim, dtype=torch.float64))
+        self.register_buffer("count", torch.tensor(1e-4, dtype=torch.float64))
+
+    @torch.no_grad()
+    def update(self, x: torch.Tensor) -> None:
+        x = x.to(torch.float64).reshape(-1, self.mean.shape[0])
+        b_mean, b_var, b_count = x.mean(0), x.var(0, unbiased=False), x.shape[0]
+        delta = b_mean - self.mean
+        tot = self.count + b_count
+        m2 = self.var * self.count + b_var * b_count + delta ** 2 * self.count * b_count / tot
+        self.mean += delta * b_count / tot
+        self.var.copy_(m2 / tot)
+        self.count.copy_(tot)
+
+    @property
+    def std(self) -> torch.Tensor:
+        return torch.sqrt(self.var + self.eps)
+
+    def normalize(self, x: torch.Tensor) -> torch.Tensor:
+        return ((x.to(torch.float64) - self.mean) / self.std).to(torch.float32)
+
+
+class PopArtNormalizer(nn.Module):
+    """Running mean/std of a critic's return targets with PopArt's output-preserving update.
+
+    Statistics are a debiased exponential average over updates (decay ``beta``) of the mean
+    and the mean square of the targets. :meth:`update` rescales the critic's output layer
+    ``(W, b)`` so that ``sigma' (W' h + b') + mu' = sigma (W h + b) + mu`` for every ``h``.
+    """
+
+    def __init__(self, beta: float = 0.9):
+        super().__init__()
+        self.beta = float(beta)
+        self.register_buffer("mean", torch.zeros((), dtype=torch.float64))
+        self.register_buffer("mean_sq", torch.ones((), dtype=torch.float64))
+        self.register_buffer("debias", torch.zeros((), dtype=torch.float64))
+
+    @property
+    def std(self) -> torch.Tensor:
+        return torch.sqrt(torch.clamp(self._var(), min=1e-12))
+
+    def _var(self) -> torch.Tensor:
+        if self.debias <= 0:
+            return torch.ones((), dtype=torch.float64)
+        m, sq = self.mean / self.debias, self.mean_sq / self.debias
+        return sq - m ** 2
+
+    @property
+    def mu(self) -> torch.Tensor:
+        return self.mean / self.debias if self.debias > 0 else torch.zeros((), dtype=torch.float64)
+
+    @torch.no_grad()
+    def update(self, targets: torch.Tensor | np.ndarray, head: nn.Linear) -> None:
+        x = torch.as_tensor(targets, dtype=torch.float64).reshape(-1)
+        old_mu, old_std = self.mu.clone(), self.std.clone()
+        b = self.beta
+        self.mean.copy_(b * self.mean + (1 - b) * x.mean())
+        self.mean_sq.copy_(b * self.mean_sq + (1 - b) * (x ** 2).mean())
+        self.debias.copy_(b * self.debias + (1 - b))
+        new_mu, new_std = self.mu, self.std
+        # W' = W sigma / sigma';  b' = (sigma b + mu - mu') / sigma'
+        head.weight.mul_((old_std / new_std).to(head.weight.dtype))
+        head.bias.copy_(((old_std * head.bias.double() + old_mu - new_mu) / new_std).to(head.bias.dtype))
+
+    def normalize(self, x: torch.Tensor) -> torch.Tensor:
+        return ((x.double() - self.mu) / self.std).to(torch.float32)
+
+    def denormalize(self, x: torch.Tensor) -> torch.Tensor:
+        return (x.double() * self.std + self.mu).to(torch.float32)
+
+
+class Actor(nn.Module):
+    """Actor: normalised observation -> logits over the agent's discrete actions."""
+
+    def __init__(self, obs_dim: int, n_actions: int, hidden: int = 64, activation: str = "tanh"):
+        super().__init__()
+        self.activation = activation
+        self.net = mlp3(obs_dim, hidden, n_actions, activation, out_std=0.01)
+
+    def forward(self, obs_n: torch.Tensor) -> torch.Tensor:
+        return self.net(obs_n)
+
+
+class Critic(nn.Module):
+    """Critic: normalised observation (own, or both agents' for MAPPO) -> scalar value."""
+
+    def __init__(self, in_dim: int, hidden: int = 64, activation: str = "tanh"):
+        super().__init__()
+        self.net = mlp3(in_dim, hidden, 1, activation, out_std=1.0)
+
+    def forward(self, obs_n: torch.Tensor) -> torch.Tensor:
+        return self.net(obs_n).squeeze(-1)
+
+
+class AgentModel(nn.Module):
+    """One agent: observation normaliser, actor, critic and the critic's return normaliser.
+
+    ``critic(x)`` is in normalised units; :meth:`value` is in reward units.
+    """
+
+    def __init__(self, obs_dim: int, n_actions: int, critic_dim: int, hidden: int = 64, activation: str = "tanh",
+                 value_norm: bool = True, value_norm_beta: float = 0.9):
+        super().__init__()
+        self.obs_dim, self.n_actions, self.critic_dim = obs_dim, n_actions, critic_dim
+        self.use_value_norm = value_norm
+        self.obs_rms = RunningMeanStd(obs_dim)
+        self.actor = Actor(obs_dim, n_actions, hidden, activation)
+        self.critic = Critic(critic_dim, hidden, activation)
+        self.value_norm = PopArtNormalizer(value_norm_beta)
+
+    @property
+    def critic_head(self) -> nn.Linear:
+        return self.critic.net[-1]
+
+    def value(self, critic_obs_n: torch.Tensor) -> torch.Tensor:
+        """Critic value in reward units."""
+        v = self.critic(critic_obs_n)
+        return self.value_norm.denormalize(v) if self.use_value_norm else v
+
+
+# --------------------------------------------------------------------------------------------
+# The environment interface the trainer drives
+# --------------------------------------------------------------------------------------------
+@dataclass
+class BatchedStep:
+    """One step of a batched two-agent environment (all arrays have leading size ``n``).
+
+    Attributes
+    ----------
+    obs : dict of ndarray, each (n, obs_dim)
+        Next observations (after auto-reset where an episode ended).
+    reward : ndarray, (n,)
+        Shared reward.
+    terminated, truncated : ndarray of bool, (n,)
+    final_obs : dict of ndarray, each (n, obs_dim)
+        Last observation of each episode that ended this step (rows of the others unused).
+    info : dict
+    """
+
+    obs: dict[str, np.ndarray]
+    reward: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    final_obs: dict[str, np.ndarray]
+    info: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+
+class BatchedEnv(Protocol):
+    """What :class:`DualAgentPPO` needs from an environment (see :mod:`rl.train` for the adapter)."""
+
+    num_envs: int
+    obs_dims: Mapping[str, int]
+    n_actions: Mapping[str, int]
+
+    def reset(self, seed: int | None = None) -> dict[str, np.ndarray]: ...
+
+    def step(self, actions: Mapping[str, np.ndarray]) -> BatchedStep: ...
+
+
+# --------------------------------------------------------------------------------------------
+# Rollout buffer and the trainer
+# --------------------------------------------------------------------------------------------
+@dataclass
+class Rollout:
+    """One rollout of ``T`` steps over ``n`` episodes, per agent where it differs."""
+
+    obs_n: dict[str, torch.Tensor]          # (T, n, obs_dim) normalised at collection time
+    actions: dict[str, torch.Tensor]        # (T, n)
+    logprobs: dict[str, torch.Tensor]       # (T, n)
+    values: dict[str, np.ndarray]           # (T, n), reward units
+    next_values: dict[str, np.ndarray]      # (T, n)
+    rewards: np.ndarray                     # (T, n), raw reward units
+    terminated: np.ndarray                  # (T, n) bool
+    dones: np.ndarray                       # (T, n) bool
+    episode_returns: list[float]            # raw returns of episodes finished in this rollout
+    episode_lengths: list[int]
+
+
+class DualAgentPPO:
+    """Two PPO learners (human, machine) on one shared reward.
+
+    Parameters
+    ----------
+    obs_dims, n_actions : mapping agent -> int
+        Observation sizes and numbers of discrete actions.
+    config : PPOConfig
+    seed : int
+        Seeds torch (initialisation, action sampling, minibatch shuffling).
+
+    Attributes
+    ----------
+    models : dict agent -> AgentModel
+    optimizers : dict agent -> torch.optim.Adam
+    update_index : int
+        Updates done so far.
+    global_step : int
+        Environment steps done so far (summed over parallel episodes).
+    """
+
+    def __init__(self, obs_dims: Mapping[str, int], n_actions: Mapping[str, int], config: PPOConfig,
+                 seed: int = 0):
+        self.agents = tuple(obs_dims)
+        self.config = config
+        self.seed = int(seed)
+        torch.set_num_threads(config.torch_threads)
+        torch.manual_seed(self.seed)
+        joint = sum(obs_dims.values())
+        self.models = {a: AgentModel(obs_dims[a], n_actions[a], joint if config.centralised_critic else obs_dims[a],
+                                     config.hidden_units, config.activation, config.value_norm,
+                                     config.value_norm_beta) for a in self.agents}
+        self.optimizers = {a: torch.optim.Adam(self.models[a].parameters(), lr=config.learning_rate, eps=1e-5)
+                           for a in self.agents}
+        self.update_index = 0
+        self.global_step = 0
+        self._next_obs: dict[str, np.ndarray] | None = None
+        self._ep_return: np.ndarray | None = None
+        self._ep_length: np.ndarray | None = None
+
+    # -- observation handling -------------------------------------------------------------
+    def normalize(self, agent: str, obs: np.ndarray | torch.Tensor) -> torch.Tensor:
+        """Normalised observation as the actor sees it (identity when ``normalize_obs`` is off)."""
+        x = torch.as_tensor(obs, dtype=torch.float64)
+        if not self.config.normalize_obs:
+            return x.to(torch.float32)
+        return self.models[agent].obs_rms.normalize(x)
+
+    def critic_input(self, obs_n: Mapping[str, torch.Tensor], agent: str) -> torch.Tensor:
+        """Own normalised observation, or every agent's concatenated (centralised critic)."""
+        if self.config.centralised_critic:
+            return torch.cat([obs_n[a] for a in self.agents], dim=-1)
+        return obs_n[agent]
+
+    @torch.no_grad()
+    def values(self, obs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """Critics' values of raw observations, in reward units."""
+        obs_n = {a: self.normalize(a, obs[a]) for a in self.agents}
+        return {a: self.models[a].value(self.critic_input(obs_n, a)).double().numpy() for a in self.agents}
+
+    @torch.no_grad()
+    def act(self, obs: Mapping[str, np.ndarray], greedy: bool = False) -> dict[str, np.ndarray]:
+        """Actions for raw observations: sampled, or the most probable with ``greedy``."""
+        out = {}
+        for a in self.agents:
+            logits = self.models[a].actor(self.normalize(a, obs[a]))
+            if greedy:
+                out[a] = torch.argmax(logits, dim=-1).numpy()
+            else:
+                out[a] = torch.distributions.Categorical(logits=logits).sample().numpy()
+        return out
+
+    # -- rollout --------------------------------------------------------------------------
+    @torch.no_grad()
+    def collect(self, env: BatchedEnv, num_steps: int | None = None, reset_seed: int | None = None) -> Rollout:
+        """Run the current policies for ``num_steps`` steps on ``env``.
+
+        The environment is reset (with ``reset_seed``, else the trainer's seed) on the first
+        call and whenever ``reset_seed`` is given. Episodes still running at the end of a
+        rollout are bootstrapped from the critic; a reset before the next rollout is then a
+        time-limit truncation, so it changes no estimate's expectation.
+        """
+        cfg = self.config
+        T = num_steps or cfg.num_steps
+        n = env.num_envs
+        if self._next_obs is None or reset_seed is not None:
+            self._next_obs = env.reset(seed=self.seed if reset_seed is None else reset_seed)
+            self._ep_return = np.zeros(n)
+            self._ep_length = np.zeros(n, dtype=np.int64)
+        obs = self._next_obs
+        buf_obs = {a: torch.zeros((T, n, self.models[a].obs_dim)) for a in self.agents}
+        buf_act = {a: torch.zeros((T, n), dtype=torch.long) for a in self.agents}
+        buf_logp = {a: torch.zeros((T, n)) for a in self.agents}
+        buf_val = {a: np.zeros((T, n)) for a in self.agents}
+        buf_next_val = {a: np.zeros((T, n)) for a in self.agents}
+        rewards = np.zeros((T, n))
+        terminated = np.zeros((T, n), dtype=bool)
+        dones = np.zeros((T, n), dtype=bool)
+        ep_returns: list[float] = []
+        ep_lengths: list[int] = []
+
+        def norm_all(o: Mapping[str, np.ndarray], update: bool) -> dict[str, torch.Tensor]:
+            out = {}
+            for a in self.agents:
+                x = torch.as_tensor(o[a], dtype=torch.float64)
+                if update and cfg.normalize_obs:
+                    self.models[a].obs_rms.update(x)
+                out[a] = self.normalize(a, x)
+            return out
+
+        obs_n = norm_all(obs, update=True)
+        v_cur = {a: self.models[a].value(self.critic_input(obs_n, a)).numpy() for a in self.agents}
+        for t in range(T):
+            actions = {}
+            for a in self.agents:
+                logits = self.models[a].actor(obs_n[a])
+                dist = torch.distributions.Categorical(logits=logits)
+                act = dist.sample()
+                buf_obs[a][t] = obs_n[a]
+                buf_act[a][t] = act
+                buf_logp[a][t] = dist.log_prob(act)
+                buf_val[a][t] = v_cur[a]
+                actions[a] = act.numpy()
+            step = env.step(actions)
+            self.global_step += n
+            rewards[t] = step.reward
+            terminated[t] = step.terminated
+            done = np.logical_or(step.terminated, step.truncated)
+            dones[t] = done
+            self._ep_return += step.reward
+            self._ep_length += 1
+            next_obs_n = norm_all(step.obs, update=True)
+            v_next = {a: self.models[a].value(self.critic_input(next_obs_n, a)).numpy() for a in self.agents}
+            for a in self.agents:
+                buf_next_val[a][t] = v_next[a]
+            if done.any():
+                # V(s_{t+1}) of an ended episode is the critic's value of its *final* observation
+                # (zeroed in the GAE where it terminated; bootstrapped where it was truncated)
+                fin = {a: np.where(done[:, None], step.final_obs[a], step.obs[a]) for a in self.agents}
+                fin_n = norm_all(fin, update=False)
+                for a in self.agents:
+                    v_fin = self.models[a].value(self.critic_input(fin_n, a)).numpy()
+                    buf_next_val[a][t] = np.where(done, v_fin, v_next[a])
+                for i in np.flatnonzero(done):
+                    ep_returns.append(float(self._ep_return[i]))
+                    ep_lengths.append(int(self._ep_length[i]))
+                self._ep_return[done] = 0.0
+                self._ep_length[done] = 0
+            obs, obs_n, v_cur = step.obs, next_obs_n, v_next
+        self._next_obs = obs
+        return Rollout(buf_obs, buf_act, buf_logp, buf_val, buf_next_val, rewards, terminated, dones,
+                       ep_returns, ep_lengths)
+
+    # -- update ---------------------------------------------------------------------------
+    def update(self, ro: Rollout) -> dict[str, float]:
+        """Epochs of minibatch PPO updates of both agents on one rollout; returns metrics."""
+        cfg = self.config
+        if cfg.anneal_lr:
+            frac = 1.0 - self.update_index / cfg.num_updates
+            for opt in self.optimizers.values():
+                opt.param_groups[0]["lr"] = max(frac, 0.0) * cfg.learning_rate
+        metrics: dict[str, float] = {"charts/learning_rate": self.optimizers[self.agents[0]].param_groups[0]["lr"]}
+        B = ro.rewards.size
+        for a in self.agents:
+            m, opt = self.models[a], self.optimizers[a]
+            adv, ret = compute_gae(ro.rewards, ro.values[a], ro.next_values[a], ro.terminated, ro.dones,
+                                   cfg.gamma, cfg.gae_lambda)
+            b_obs = ro.obs_n[a].reshape(B, -1)
+            if cfg.centralised_critic:
+                b_cobs = torch.cat([ro.obs_n[x].reshape(B, -1) for x in self.agents], dim=-1)
+            else:
+                b_cobs = b_obs
+            b_act = ro.actions[a].reshape(B)
+            b_logp = ro.logprobs[a].reshape(B)
+            b_adv = torch.as_tensor(adv.reshape(B), dtype=torch.float32)
+            b_ret = torch.as_tensor(ret.reshape(B), dtype=torch.float64)
+            b_val = torch.as_tensor(ro.values[a].reshape(B), dtype=torch.float64)
+            if cfg.value_norm:
+                # PopArt: move the return statistics, keep the critic's reward-unit outputs
+                m.value_norm.update(b_ret, m.critic_head)
+                b_ret, b_val = m.value_norm.normalize(b_ret), m.value_norm.normalize(b_val)
+            else:
+                b_ret, b_val = b_ret.float(), b_val.float()
+            clipfracs, stats = [], {}
+            for _epoch in range(cfg.update_epochs):
+                perm = torch.randperm(B)
+                for start in range(0, B, cfg.minibatch_size):
+                    mb = perm[start:start + cfg.minibatch_size]
+                    logits = m.actor(b_obs[mb])
+                    logp_all = torch.log_softmax(logits, dim=-1)
+                    new_logp = logp_all.gather(-1, b_act[mb, None]).squeeze(-1)
+                    entropy = categorical_entropy(logits)
+                    new_v = m.critic(b_cobs[mb])
+                    logratio = new_logp - b_logp[mb]
+                    with torch.no_grad():
+                        old_kl = (-logratio).mean()
+                        kl = approx_kl(logratio)
+                        clipfracs.append(((logratio.exp() - 1.0).abs() > cfg.clip_coef).float().mean().item())
+                    mb_adv = b_adv[mb]
+                    if cfg.norm_adv:
+                        mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
+                    pg_loss = clipped_surrogate_loss(new_logp, b_logp[mb], mb_adv, cfg.clip_coef)
+                    v_loss = critic_loss(new_v, b_ret[mb], b_val[mb] if cfg.clip_vloss else None,
+                                         cfg.clip_coef if cfg.clip_vloss else None)
+                    loss = ppo_loss(pg_loss, v_loss, entropy, cfg.ent_coef, cfg.vf_coef)
+                    opt.zero_grad()
+                    loss.backward()
+                    nn.utils.clip_grad_norm_(m.parameters(), cfg.max_grad_norm)
+                    opt.step()
+                    stats = {"pg_loss": pg_loss.item(), "v_loss": v_loss.item(),
+                             "entropy": entropy.mean().item(), "old_approx_kl": old_kl.item(),
+                             "approx_kl": kl.item()}
+                if cfg.target_kl is not None and stats["approx_kl"] > cfg.target_kl:
+                    break
+            for k, v in stats.items():
+                metrics[f"losses/{a}/{k}"] = v
+            metrics[f"losses/{a}/clipfrac"] = float(np.mean(clipfracs))
+            metrics[f"losses/{a}/explained_variance"] = explained_variance(ro.values[a].ravel(), ret.ravel())
+            metrics[f"values/{a}/mean_value"] = float(np.mean(ro.values[a]))
+            metrics[f"values/{a}/mean_return_target"] = float(np.mean(ret))
+        self.update_index += 1
+        return metrics
+
+    def train_iteration(self, env: BatchedEnv, reset_seed: int | None = None) -> dict[str, float]:
+        """Collect one rollout (see :meth:`collect` for ``reset_seed``), update on it; returns metrics."""
+        t0 = time.perf_counter()
+        ro = self.collect(env, reset_seed=reset_seed)
+        t1 = time.perf_counter()
+        losses = self.update(ro)
+        t2 = time.perf_counter()
+        metrics: dict[str, Any] = {"update": self.update_index, "global_step": self.global_step}
+        metrics.update({
+            "charts/episodic_return": float(np.mean(ro.episode_returns)) if ro.episode_returns else None,
+            "charts/episodes": len(ro.episode_returns),
+            "charts/rollout_reward_mean": float(np.mean(ro.rewards)),
+            "time/rollout_s": t1 - t0, "time/update_s": t2 - t1,
+            "charts/sps": ro.rewards.size / max(t2 - t0, 1e-9),
+        })
+        metrics.update(losses)
+        return metrics
+
+    # -- checkpoints ----------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to resume: networks, optimisers, counters, RNG (tensors and plain values only)."""
+        return {"models": {a: self.models[a].state_dict() for a in self.agents},
+                "optimizers": {a: self.optimizers[a].state_dict() for a in self.agents},
+                "update_index": self.update_index, "global_step": self.global_step, "seed": self.seed,
+                "torch_rng": torch.get_rng_state(), "config": self.config.to_dict()}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        for a in self.agents:
+            self.models[a].load_state_dict(state["models"][a])
+            self.optimizers[a].load_state_dict(state["optimizers"][a])
+        self.update_index = int(state["update_index"])
+        self.global_step = int(state["global_step"])
+        torch.set_rng_state(state["torch_rng"])
+        self._next_obs = None  # the environment restarts at a resume (see rl.train)
+
+
+def run_ppo(env: BatchedEnv, config: PPOConfig, seed: int = 0,
+            callback: Callable[[DualAgentPPO, dict[str, float]], None] | None = None) -> DualAgentPPO:
+    """Train from scratch for ``config.num_updates`` updates; ``callback(ppo, metrics)`` after each."""
+    ppo = DualAgentPPO(env.obs_dims, env.n_actions, config, seed=seed)
+    for _ in range(config.num_updates):
+        metrics = ppo.train_iteration(env)
+        if callback is not None:
+            callback(ppo, metrics)
+    return ppo
+
+
+__all__ = ["AGENTS", "PPOConfig", "compute_gae", "clipped_surrogate_loss", "critic_loss", "categorical_entropy",
+           "ppo_loss", "explained_variance", "approx_kl", "layer_init", "mlp3", "RunningMeanStd", "Actor", "Critic",
+           "AgentModel", "PopArtNormalizer", "BatchedStep", "BatchedEnv", "Rollout", "DualAgentPPO", "run_ppo"]
