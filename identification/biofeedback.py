@@ -1,0 +1,711 @@
+"""Biofeedback identification: indicator ``v`` -> pressure difference ``dp = front - back`` [N].
+
+Structures: FOPDT ``K e^{-Ls} / (tau s + 1)`` and SOPDT ``K wn^2 e^{-Ls} / (s^2 + 2 zeta wn s + wn^2)``,
+taken from :mod:`submodels.biofeedback` (``FOPDT_SS``, ``SOPDT_SS``), never retyped here.
+
+Measurement model, per experiment ``e`` (one biofeedback segment of one recording)::
+
+    dp_meas[k] = C x[k] + c0_e + c1_e (t_k - t_start_e) / T_e + noise
+    x[k+1]     = Ad x[k] + B1 v[k-d-1] + B2 v[k-d]           (exact, fractional delay)
+
+``v[k]`` is the indicator shown on ``[t_k, t_{k+1})`` (zero before the file starts), the state is at
+rest at the segment start, ``c0_e`` (offset [N]) and ``c1_e`` (drift over the segment [N]) are the
+pressure-sensor nuisance parameters, one pair per experiment, because the sensors are re-zeroed
+per session.
+
+Delay estimation (continuous, ``L = (d + frac) dt``): a grid over integer delays ``d`` and the
+lag parameters (linear least squares for gain and nuisance at each point, vectorised numpy)
+gives the start; IPOPT then refines all parameters with ``frac`` in [0, 1] inside bin ``d``
+using the exact fractional-delay ZOH of :func:`identification.lsq.fractional_delay_zoh`. If the
+optimum sits on a bin edge, ``d`` moves one bin and IPOPT restarts warm (the objective is
+continuous across bins), so the delay is found to a fraction of a sample.
+
+The last ``validation_fraction`` of every experiment is held out: parameters come from the
+estimation part only; the fit % is computed by simulating through to the validation part.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import casadi as ca
+import numpy as np
+import scipy.signal
+
+from identification.lsq import GaussNewtonSolver, bucket_length, cached_solver, fractional_delay_zoh
+from identification.recording import Segment, check_segment
+from identification.statistics import aic, ar1_plus_white, fit_percent, jacobian_std, ljung_box
+from submodels.biofeedback import FOPDT, FOPDT_SS, SOPDT, SOPDT_SS, BiofeedbackModel
+from submodels.lti import zoh_discretize
+from workbench.errors import InputError
+
+
+@dataclass(frozen=True)
+class StructureSpec:
+    """How one biofeedback structure is parametrised for the fit.
+
+    Attributes
+    ----------
+    name : str
+        ``"fopdt"`` or ``"sopdt"``.
+    model_cls : type
+        :class:`~submodels.biofeedback.FOPDT` or :class:`~submodels.biofeedback.SOPDT`.
+    state_space : casadi.Function
+        The sub-model's ``*_SS(p) -> (A, B, C)``.
+    params : tuple of str
+        Lag parameters in the order of ``state_space``'s ``p`` (the delay is separate).
+    scales : tuple of float
+        Decision variable = parameter / scale (keeps the variables about 0.1-100).
+    lower, upper : tuple of float
+        Bounds [parameter units].
+    complexity : int
+        Order used by the parsimony rule of :func:`select_structure`.
+    """
+
+    name: str
+    model_cls: type
+    state_space: ca.Function
+    params: tuple[str, ...]
+    scales: tuple[float, ...]
+    lower: tuple[float, ...]
+    upper: tuple[float, ...]
+    complexity: int
+
+
+STRUCTURES: dict[str, StructureSpec] = {
+    "fopdt": StructureSpec("fopdt", FOPDT, FOPDT_SS, ("gain_n", "time_constant_s"), (10.0, 0.1),
+                           (-500.0, 0.005), (500.0, 5.0), 1),
+    "sopdt": StructureSpec("sopdt", SOPDT, SOPDT_SS, ("gain_n", "natural_frequency_rad_s", "damping_ratio"),
+                           (10.0, 10.0, 1.0), (-500.0, 0.5, 0.05), (500.0, 200.0, 10.0), 2),
+}
+_OFFSET_SCALE_N = 10.0
+_DRIFT_SCALE_N = 10.0
+_NUISANCE_BOUND_N = np.inf
+
+
+# ---------------------------------------------------------------------------------------
+# Data preparation
+# ---------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class BiofeedbackExperiment:
+    """One biofeedback segment prepared for fitting (arrays cover the whole recording).
+
+    Attributes
+    ----------
+    indicator : ndarray
+        The recording's indicator (whole file; the delay reaches back before the segment).
+    dp_n : ndarray
+        The recording's measured pressure difference [N].
+    start, split, stop : int
+        Segment ``[start, stop)``; estimation ``[start, split)``, validation ``[split, stop)``.
+    dt_s : float
+    source : dict
+        Where it came from (file, lines) for reports.
+    """
+
+    indicator: np.ndarray
+    dp_n: np.ndarray
+    start: int
+    split: int
+    stop: int
+    dt_s: float
+    source: dict
+
+    @classmethod
+    def from_segment(cls, seg: Segment, validation_fraction: float) -> "BiofeedbackExperiment":
+        rec = seg.recording
+        return cls(indicator=rec.indicator.astype(float), dp_n=rec.pressure_difference_n, start=seg.start,
+                   split=seg.split(validation_fraction), stop=seg.stop, dt_s=rec.dt_s, source=seg.describe())
+
+    @property
+    def duration_s(self) -> float:
+        return (self.stop - self.start) * self.dt_s
+
+    def normalised_time(self, lo: int, hi: int) -> np.ndarray:
+        """``(t_k - t_start) / T`` for samples ``lo..hi-1`` (drift regressor)."""
+        return (np.arange(lo, hi) - self.start) / (self.stop - self.start)
+
+    def delayed(self, d: int, lo: int, hi: int) -> np.ndarray:
+        """``v[k - d]`` for ``k`` in ``lo..hi-1`` (zero before the file starts)."""
+        idx = np.arange(lo, hi) - d
+        out = np.zeros(hi - lo)
+        ok = idx >= 0
+        out[ok] = self.indicator[idx[ok]]
+        return out
+
+
+_COEFF_FUNCTIONS: dict[str, ca.Function] = {}
+
+
+def coefficient_function(spec: StructureSpec) -> ca.Function:
+    """CasADi ``(theta, frac, dt) -> (Ad, B1, B2, C)``: the fit's own discretisation, evaluated numerically."""
+    fn = _COEFF_FUNCTIONS.get(spec.name)
+    if fn is None:
+        theta = ca.SX.sym("theta", len(spec.params))
+        frac = ca.SX.sym("frac")
+        dt = ca.SX.sym("dt")
+        a, b, c = spec.state_space(theta)
+        ad, b1, b2 = fractional_delay_zoh(a, b, dt, frac)
+        fn = _COEFF_FUNCTIONS[spec.name] = ca.Function(f"{spec.name}_coeffs", [theta, frac, dt], [ad, b1, b2, c],
+                                                       ["theta", "frac", "dt"], ["Ad", "B1", "B2", "C"])
+    return fn
+
+
+def discrete_coefficients(spec: StructureSpec, theta: Sequence[float], frac: float, dt_s: float,
+                          backend: str = "casadi") -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``(Ad, B1, B2, C)`` of the fractional-delay ZOH (see :func:`identification.lsq.fractional_delay_zoh`).
+
+    ``backend="casadi"`` evaluates the fit's symbolic discretisation; ``backend="scipy"`` computes the
+    same matrices independently from the sub-model's numeric ``state_space()`` with
+    :func:`submodels.lti.zoh_discretize` (scipy ``expm``); the scipy baseline uses the latter.
+    """
+    if backend == "casadi":
+        ad, b1, b2, c = coefficient_function(spec)(np.asarray(theta, float), frac, dt_s)
+        return np.asarray(ad), np.asarray(b1).ravel(), np.asarray(b2).ravel(), np.asarray(c).ravel()
+    model = spec.model_cls(**dict(zip(spec.params, theta)), delay_s=0.0)
+    a, b, c = model.state_space()
+    ad, _ = zoh_discretize(a, b, dt_s)
+    ad2, g2 = zoh_discretize(a, b, (1 - frac) * dt_s)
+    _, g1 = zoh_discretize(a, b, frac * dt_s)
+    return ad, (ad2 @ g1)[:, 0], g2[:, 0], c[0]
+
+
+def tf2(ad: np.ndarray, b: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Transfer function ``C (zI - Ad)^{-1} b`` of a 2-state system (closed form, no LAPACK call).
+
+    ``(zI - A)^{-1} = adj(zI - A) / det(zI - A)`` with ``adj = [[z - a22, a12], [a21, z - a11]]``.
+    Returns ``(num, den)`` in powers of ``z^-1`` for :func:`scipy.signal.lfilter`.
+    """
+    (a11, a12), (a21, a22) = ad
+    b1, b2 = b
+    c1, c2 = c
+    den = np.array([1.0, -(a11 + a22), a11 * a22 - a12 * a21])
+    num = np.array([0.0, c1 * b1 + c2 * b2, c1 * (a12 * b2 - a22 * b1) + c2 * (a21 * b1 - a11 * b2)])
+    return num, den
+
+
+def simulate_experiment(spec: StructureSpec, theta: Sequence[float], delay_s: float,
+                        exp: BiofeedbackExperiment, lo: int | None = None, hi: int | None = None,
+                        backend: str = "casadi") -> np.ndarray:
+    """Noise-free ``dp`` (without nuisance) for samples ``lo..hi-1``, from rest at ``exp.start``.
+
+    Exact for the piecewise-constant indicator, fractional delay included
+    (``y = G1(z) v[k-d-1] + G2(z) v[k-d]``, evaluated with :func:`scipy.signal.lfilter`).
+    """
+    lo = exp.start if lo is None else lo
+    hi = exp.stop if hi is None else hi
+    d = int(math.floor(delay_s / exp.dt_s + 1e-9))
+    frac = min(max(delay_s / exp.dt_s - d, 0.0), 1.0)
+    ad, b1, b2, c = discrete_coefficients(spec, theta, frac, exp.dt_s, backend)
+    u1 = exp.delayed(d + 1, exp.start, hi)
+    u2 = exp.delayed(d, exp.start, hi)
+    y = scipy.signal.lfilter(*tf2(ad, b1, c), u1) + scipy.signal.lfilter(*tf2(ad, b2, c), u2)
+    return y[lo - exp.start:]
+
+
+# ---------------------------------------------------------------------------------------
+# CasADi problem
+# ---------------------------------------------------------------------------------------
+_N_DATA_COLS = 6  # u1, u2, y, mask, reset, tn
+
+
+def _build_solver(spec: StructureSpec, n: int, slots: int) -> GaussNewtonSolver:
+    """Unrolled SX least-squares problem for ``n`` samples and ``slots`` experiments."""
+    n_theta = len(spec.params)
+    w = ca.SX.sym("w", n_theta + 1 + 2 * slots)
+    data = ca.SX.sym("data", n, _N_DATA_COLS + slots)
+    dt = ca.SX.sym("dt")
+    rscale = ca.SX.sym("rscale")
+    noise_ab = ca.SX.sym("noise_ab", 2)  # whitening filter (1 - a z^-1) / (1 - b z^-1); zeros: output error
+    theta = ca.vertcat(*[w[i] * spec.scales[i] for i in range(n_theta)])
+    frac = w[n_theta]
+    c0 = w[n_theta + 1: n_theta + 1 + slots] * _OFFSET_SCALE_N
+    c1 = w[n_theta + 1 + slots:] * _DRIFT_SCALE_N
+    a, b, c = spec.state_space(theta)
+    ad, b1, b2 = fractional_delay_zoh(a, b, dt, frac)
+    u1, u2, y, mask, reset, tn = (data[:, j] for j in range(_N_DATA_COLS))
+    onehot = data[:, _N_DATA_COLS:]
+    # One step x[k+1] = Ad (1 - reset_k) x[k] + B1 u1[k] + B2 u2[k], output C (1 - reset_k) x[k],
+    # repeated over the samples with mapaccum (inlined into the SX graph).
+    xs = ca.SX.sym("x", 2)
+    us = ca.SX.sym("u", 3)
+    ads = ca.SX.sym("Ad", 2, 2)
+    b1s = ca.SX.sym("B1", 2)
+    b2s = ca.SX.sym("B2", 2)
+    xr = (1 - us[2]) * xs
+    step = ca.Function("bio_step", [xs, us, ads, b1s, b2s], [ads @ xr + b1s * us[0] + b2s * us[1], c @ xr])
+    _, y_model = step.mapaccum("bio_sim", n)(ca.SX.zeros(2, 1), ca.horzcat(u1, u2, reset).T, ad, b1, b2)
+    y_model = y_model.T
+    nuisance = onehot @ c0 + (onehot * ca.repmat(tn, 1, slots)) @ c1
+    e = mask * (y_model + nuisance - y) / rscale
+    # Prewhitening: eps[k] = b eps[k-1] + e[k] - a e[k-1], restarted at each experiment.
+    zs = ca.SX.sym("z", 2)  # eps[k-1], e[k-1]
+    ins = ca.SX.sym("in", 2)  # e[k], reset[k]
+    keep = 1 - ins[1]
+    eps = noise_ab[1] * keep * zs[0] + ins[0] - noise_ab[0] * keep * zs[1]
+    wstep = ca.Function("whiten_step", [zs, ins, noise_ab], [ca.vertcat(eps, ins[0]), eps])
+    _, r = wstep.mapaccum("whiten", n)(ca.SX.zeros(2, 1), ca.horzcat(e, reset).T, noise_ab)
+    r = r.T
+    p = ca.vertcat(ca.vec(data), dt, rscale, noise_ab)
+    return GaussNewtonSolver(w, p, r, name=f"bio_{spec.name}_{n}_{slots}")
+
+
+def _slots_for(n_exp: int) -> int:
+    return 1 << max(0, math.ceil(math.log2(max(n_exp, 1))))
+
+
+@dataclass
+class _Problem:
+    spec: StructureSpec
+    exps: list[BiofeedbackExperiment]
+    n: int
+    slots: int
+    base: np.ndarray  # data matrix without the delayed inputs
+    rows: list[tuple[int, int]]  # row range per experiment
+    dt_s: float
+    rscale: float
+
+    @classmethod
+    def make(cls, spec: StructureSpec, exps: list[BiofeedbackExperiment]) -> "_Problem":
+        n_used = sum(e.split - e.start for e in exps)
+        n = bucket_length(n_used)
+        slots = _slots_for(len(exps))
+        base = np.zeros((n, _N_DATA_COLS + slots))
+        rows = []
+        r0 = 0
+        ys = []
+        for j, e in enumerate(exps):
+            m = e.split - e.start
+            sl = slice(r0, r0 + m)
+            base[sl, 2] = e.dp_n[e.start:e.split]
+            base[sl, 3] = 1.0
+            base[r0, 4] = 1.0
+            base[sl, 5] = e.normalised_time(e.start, e.split)
+            base[sl, _N_DATA_COLS + j] = 1.0
+            rows.append((r0, r0 + m))
+            ys.append(base[sl, 2])
+            r0 += m
+        if r0 < n:
+            base[r0, 4] = 1.0  # padding starts from rest and is masked out
+        rscale = float(np.std(np.concatenate(ys))) or 1.0
+        return cls(spec, exps, n, slots, base, rows, exps[0].dt_s, rscale)
+
+    def params_vector(self, d: int, noise_ab: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
+        data = self.base.copy()
+        for (r0, r1), e in zip(self.rows, self.exps):
+            data[r0:r1, 0] = e.delayed(d + 1, e.start, e.split)
+            data[r0:r1, 1] = e.delayed(d, e.start, e.split)
+        return np.concatenate([data.ravel(order="F"), [self.dt_s, self.rscale], noise_ab])
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        spec = self.spec
+        nb = _NUISANCE_BOUND_N
+        lb = [lo / s for lo, s in zip(spec.lower, spec.scales)] + [0.0]
+        ub = [hi / s for hi, s in zip(spec.upper, spec.scales)] + [1.0]
+        for scale in (_OFFSET_SCALE_N, _DRIFT_SCALE_N):
+            for j in range(self.slots):
+                used = j < len(self.exps)
+                lb.append(-nb / scale if used else 0.0)
+                ub.append(nb / scale if used else 0.0)
+        return np.array(lb), np.array(ub)
+
+    def pack(self, theta, frac, offsets, drifts) -> np.ndarray:
+        spec = self.spec
+        w = [t / s for t, s in zip(theta, spec.scales)] + [frac]
+        pad = [0.0] * (self.slots - len(self.exps))
+        w += [o / _OFFSET_SCALE_N for o in offsets] + pad + [dr / _DRIFT_SCALE_N for dr in drifts] + pad
+        return np.array(w, float)
+
+    def unpack(self, w: np.ndarray):
+        k = len(self.spec.params)
+        theta = w[:k] * np.array(self.spec.scales)
+        frac = float(w[k])
+        offsets = w[k + 1: k + 1 + len(self.exps)] * _OFFSET_SCALE_N
+        drifts = w[k + 1 + self.slots: k + 1 + self.slots + len(self.exps)] * _DRIFT_SCALE_N
+        return theta, frac, offsets, drifts
+
+    def free_indices(self) -> np.ndarray:
+        k = len(self.spec.params)
+        e = len(self.exps)
+        return np.array(list(range(k + 1)) + list(range(k + 1, k + 1 + e)) +
+                        list(range(k + 1 + self.slots, k + 1 + self.slots + e)))
+
+
+# ---------------------------------------------------------------------------------------
+# Initial guess: grid over (delay, lag parameters), linear least squares for the rest.
+# ---------------------------------------------------------------------------------------
+def _lag_grid(spec: StructureSpec) -> list[tuple[float, ...]]:
+    if spec.name == "fopdt":
+        return [(tau,) for tau in np.geomspace(0.02, 1.0, 14)]
+    return [(wn, z) for wn in np.geomspace(3.0, 60.0, 9) for z in (0.35, 0.5, 0.7, 0.95, 1.4, 2.5, 5.0)]
+
+
+def initial_guess(spec: StructureSpec, exps: Sequence[BiofeedbackExperiment], max_delay_s: float,
+                  lags: Sequence[tuple[float, ...]] | None = None
+                  ) -> tuple[np.ndarray, float, np.ndarray, np.ndarray, float]:
+    """Grid search: for every lag candidate and integer delay, gain and nuisance by linear least squares.
+
+    For a candidate with unit gain the response ``h`` is computed once; the response delayed by
+    ``d`` samples is ``h`` shifted by ``d`` (LTI), so all delays cost one matrix product. Gain,
+    offsets and drifts enter linearly: after projecting out the nuisance regressors ``Z``
+    (``P = I - Q Q'``, ``Q = orth(Z)``), ``SSE(d) = |P y|^2 - ((P r_d)' P y)^2 / |P r_d|^2``.
+
+    ``lags`` replaces the default grid of lag parameters (e.g. by the current estimate, to find
+    the best integer delay for it).
+
+    Returns
+    -------
+    theta, delay_s, offsets_n, drifts_n, sse
+    """
+    dt = exps[0].dt_s
+    d_max = int(round(max_delay_s / dt))
+    blocks = []
+    ys = []
+    for j, e in enumerate(exps):
+        m = e.split - e.start
+        z = np.zeros((m, 2 * len(exps)))
+        z[:, j] = 1.0
+        z[:, len(exps) + j] = e.normalised_time(e.start, e.split)
+        blocks.append(z)
+        ys.append(e.dp_n[e.start:e.split])
+    z = np.vstack(blocks)
+    y = np.concatenate(ys)
+    q, _ = np.linalg.qr(z)
+    y_perp = y - q @ (q.T @ y)
+    yy = float(y_perp @ y_perp)
+    best = (np.inf, None, 0, 0.0, None)
+    for lag in (_lag_grid(spec) if lags is None else lags):
+        theta = (1.0,) + tuple(lag)
+        ad, b1, b2, c = discrete_coefficients(spec, theta, 0.0, dt)
+        num, den = tf2(ad, b2, c)
+        cols = []
+        for e in exps:
+            lo = max(0, e.start - d_max)
+            h = scipy.signal.lfilter(num, den, e.indicator[lo:e.split])
+            hpad = np.concatenate([np.zeros(d_max - (e.start - lo)), h])
+            # column d holds the response delayed by d samples: hpad[d_max + k - d]
+            cols.append(np.lib.stride_tricks.sliding_window_view(hpad, d_max + 1)[: e.split - e.start, ::-1])
+        r = np.vstack(cols) if len(cols) > 1 else np.ascontiguousarray(cols[0])
+        qr_ = q.T @ r
+        num_d = r.T @ y_perp  # (P r)' P y = r' P y
+        den_d = np.einsum("ij,ij->j", r, r) - np.einsum("ij,ij->j", qr_, qr_)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            sse = np.where(den_d > 1e-12, yy - num_d ** 2 / den_d, np.inf)
+        d = int(np.argmin(sse))
+        if sse[d] < best[0]:
+            best = (float(sse[d]), theta, d, float(num_d[d] / den_d[d]), np.array(r[:, d]))
+    sse, theta, d, gain, resp = best
+    coef, *_ = np.linalg.lstsq(z, y - gain * resp, rcond=None)
+    theta = np.array((gain,) + theta[1:])
+    n_exp = len(exps)
+    return theta, d * dt, coef[:n_exp], coef[n_exp:], sse
+
+
+# ---------------------------------------------------------------------------------------
+# Result object and estimator
+# ---------------------------------------------------------------------------------------
+@dataclass
+class BiofeedbackFit:
+    """One fitted biofeedback structure (serialisable with :meth:`to_dict`).
+
+    Attributes
+    ----------
+    structure : str
+    params, std : dict of str to float
+        Physical parameters (``delay_s`` included) and their standard deviations.
+    fit_percent : float
+        NRMSE fit on the held-out validation parts (all experiments together) [%].
+    fit_percent_estimation : float
+        The same on the estimation parts [%].
+    aic : float
+        On the estimation parts (:func:`identification.statistics.aic`).
+    whiteness : dict
+        Ljung-Box test of the estimation residuals.
+    nuisance : list of dict
+        Per experiment: ``offset_n`` and ``drift_n_per_s`` of the pressure difference.
+    noise : dict
+        Residual split into coloured (human variability) and white (sensor) parts.
+    n_estimation, n_validation, n_params : int
+    solver : dict
+        IPOPT status, iterations, wall time, delay bins visited.
+    experiments : list of dict
+        Source segments, each with its own validation fit %.
+    """
+
+    structure: str
+    params: dict[str, float]
+    std: dict[str, float]
+    fit_percent: float
+    fit_percent_estimation: float
+    aic: float
+    whiteness: dict[str, Any]
+    nuisance: list[dict[str, float]]
+    noise: dict[str, float]
+    n_estimation: int
+    n_validation: int
+    n_params: int
+    solver: dict[str, Any]
+    experiments: list[dict[str, Any]]
+
+    def model(self) -> BiofeedbackModel:
+        """The fitted sub-model (:class:`~submodels.biofeedback.FOPDT` or ``SOPDT``)."""
+        return STRUCTURES[self.structure].model_cls(**self.params)
+
+    def to_dict(self) -> dict[str, Any]:
+        return _jsonable(dataclasses.asdict(self))
+
+
+def _jsonable(obj: Any) -> Any:
+    """Replace non-finite floats (JSON has none) by None, recursively."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, (np.floating, np.integer)):
+        return _jsonable(obj.item())
+    return obj
+
+
+class BiofeedbackEstimator:
+    """Fit one biofeedback structure to one or more biofeedback segments (jointly).
+
+    Parameters
+    ----------
+    structure : {"fopdt", "sopdt"}
+    validation_fraction : float
+        Held-out tail of each experiment (default 0.3).
+    max_delay_s : float
+        Largest delay searched [s] (the published range is 0.12-0.3 s).
+    max_bin_moves : int
+        How often the integer part of the delay may move after a bin-edge optimum.
+    prewhiten : bool
+        Refit with the residual whitened by the ARMA(1,1) noise model estimated from the
+        output-error fit (default True; see :func:`whitening_filter`).
+
+    Attributes
+    ----------
+    fit_ : BiofeedbackFit
+    model_ : FOPDT or SOPDT
+    params_, param_std_ : dict
+    """
+
+    def __init__(self, structure: str = "fopdt", *, validation_fraction: float = 0.3, max_delay_s: float = 0.6,
+                 max_bin_moves: int = 6, prewhiten: bool = True):
+        if structure not in STRUCTURES:
+            raise InputError(f"unknown biofeedback structure {structure!r} (expected one of {sorted(STRUCTURES)})",
+                             column="structure")
+        if not 0.05 <= validation_fraction <= 0.6:
+            raise InputError(f"validation_fraction must be in [0.05, 0.6], got {validation_fraction!r}",
+                             column="validation_fraction")
+        self.structure = structure
+        self.validation_fraction = validation_fraction
+        self.max_delay_s = max_delay_s
+        self.max_bin_moves = max_bin_moves
+        self.prewhiten = prewhiten
+
+    def fit(self, segments: Sequence[Segment] | Sequence[BiofeedbackExperiment]) -> "BiofeedbackEstimator":
+        """Fit; ``segments`` are biofeedback :class:`Segment` objects (or prepared experiments)."""
+        t_start = time.perf_counter()
+        exps = self._experiments(segments)
+        spec = STRUCTURES[self.structure]
+        theta0, delay0, off0, dr0, _ = initial_guess(spec, exps, self.max_delay_s)
+        t_grid = time.perf_counter() - t_start
+        prob = _Problem.make(spec, exps)
+        solver = cached_solver(("bio", spec.name, prob.n, prob.slots), lambda: _build_solver(spec, prob.n, prob.slots))
+        lb, ub = prob.bounds()
+        k = len(spec.params)
+        d0 = int(round(delay0 / prob.dt_s))
+        w0 = prob.pack(theta0, 0.5, off0, dr0)
+        iters = 0
+
+        def refine(d_start: int, w_start: np.ndarray, noise_ab: tuple[float, float], two_bins: bool):
+            """IPOPT in the bins around ``d_start``, walking outward while the optimum sits on an outer edge."""
+            nonlocal iters
+            results: dict[int, tuple] = {}
+
+            def solve_bin(d: int, w_init: np.ndarray) -> None:
+                nonlocal iters
+                p = prob.params_vector(d, noise_ab)
+                w, stats = solver.solve(w_init, p, lb, ub)
+                r, _ = solver.residual_and_jacobian(w, p)
+                iters += stats.iterations
+                results[d] = (float(r @ r), d, w, p, stats)
+
+            for d in ((d_start - 1, d_start) if two_bins and d_start > 0 else (d_start,)):
+                solve_bin(d, w_start)
+            best = min(results.values(), key=lambda t: t[0])
+            for _ in range(self.max_bin_moves):
+                frac = best[2][k]
+                step = 1 if frac >= 1 - 1e-6 else -1 if (frac <= 1e-6 and best[1] > 0) else 0
+                if step == 0:
+                    break
+                # Jump to the best integer delay for the current lag parameters (linear least
+                # squares over all shifts) when it lies further out; else move one bin.
+                lag = tuple(prob.unpack(best[2])[0][1:])
+                _, d_jump, _, _, _ = initial_guess(spec, prob.exps, self.max_delay_s, lags=[lag])
+                d_jump = int(round(d_jump / prob.dt_s))
+                nd = d_jump if (d_jump - best[1]) * step > 1 and d_jump not in results else best[1] + step
+                if nd in results:
+                    break
+                w_init = best[2].copy()
+                w_init[k] = 0.5 if nd != best[1] + step else (1e-3 if step > 0 else 1 - 1e-3)
+                solve_bin(nd, w_init)
+                if results[nd][0] >= best[0]:
+                    break
+                best = results[nd]
+            return best, sorted(results)
+
+        # Pass 1, output error. The grid's integer delay d0 lies within half a sample of the
+        # optimum: refine in the two bins around it.
+        best, visited = refine(d0, w0, (0.0, 0.0), two_bins=True)
+        noise_ab = (0.0, 0.0)
+        if self.prewhiten:
+            # Pass 2: whiten the residual with the ARMA(1,1) noise model of pass 1 (coloured force
+            # variability plus white sensor noise) and refit: a Box-Jenkins-type fit with the noise
+            # model fixed, which weights the informative transients properly.
+            theta1, frac1, off1, dr1 = prob.unpack(best[2])
+            res1 = self._oe_residual(spec, prob, theta1, (best[1] + frac1) * prob.dt_s, off1, dr1)
+            noise_ab = whitening_filter(ar1_plus_white(res1, prob.dt_s), prob.dt_s)
+            frac_start = min(max(frac1, 0.02), 0.98)
+            w_start = best[2].copy()
+            w_start[k] = frac_start
+            best, visited2 = refine(best[1], w_start, noise_ab, two_bins=False)
+            visited = sorted(set(visited) | set(visited2))
+        self._noise_ab = noise_ab
+        cost, d, w, p, stats = best
+        self._finish(spec, prob, solver, d, w, p, stats, iters, visited, t_grid, time.perf_counter() - t_start)
+        return self
+
+    # -- internals ------------------------------------------------------------------------
+    def _experiments(self, segments) -> list[BiofeedbackExperiment]:
+        if not segments:
+            raise InputError("no biofeedback segment to fit (the recordings have no indicator-following part)",
+                             column="vr_indicator")
+        exps = []
+        for s in segments:
+            if isinstance(s, BiofeedbackExperiment):
+                exps.append(s)
+            else:
+                if s.kind != "biofeedback":
+                    raise InputError(f"expected a biofeedback segment, got {s.kind!r}", path=s.recording.path)
+                check_segment(s, validation_fraction=self.validation_fraction)
+                exps.append(BiofeedbackExperiment.from_segment(s, self.validation_fraction))
+        return exps
+
+    def _oe_residual(self, spec, prob, theta, delay_s, offsets, drifts) -> np.ndarray:
+        """Output-error residual ``dp - dp_hat`` on the estimation parts [N]."""
+        out = []
+        for e, c0, c1 in zip(prob.exps, offsets, drifts):
+            y_hat = simulate_experiment(spec, theta, delay_s, e, hi=e.split) + c0 + c1 * e.normalised_time(e.start, e.split)
+            out.append(e.dp_n[e.start:e.split] - y_hat)
+        return np.concatenate(out)
+
+    def _finish(self, spec, prob, solver, d, w, p, stats, iters, visited, t_grid, wall) -> None:
+        theta, frac, offsets, drifts = prob.unpack(w)
+        delay_s = (d + frac) * prob.dt_s
+        r, jac = solver.residual_and_jacobian(w, p)
+        rows = np.concatenate([np.arange(r0, r1) for r0, r1 in prob.rows])
+        r, jac = r[rows], jac[rows]
+        free = prob.free_indices()
+        std_w, _ = jacobian_std(jac[:, free], r)
+        k = len(spec.params)
+        std = {name: float(std_w[i] * spec.scales[i]) for i, name in enumerate(spec.params)}
+        std["delay_s"] = float(std_w[k] * prob.dt_s)
+        params = {name: float(v) for name, v in zip(spec.params, theta)}
+        params["delay_s"] = float(delay_s)
+        # Simulation on estimation and validation parts (numpy path).
+        est_res, val_y, val_hat, est_y, est_hat, per_exp, nuisance = [], [], [], [], [], [], []
+        for e, c0, c1 in zip(prob.exps, offsets, drifts):
+            y_hat = simulate_experiment(spec, theta, delay_s, e) + c0 + c1 * e.normalised_time(e.start, e.stop)
+            y = e.dp_n[e.start:e.stop]
+            m = e.split - e.start
+            est_y.append(y[:m]); est_hat.append(y_hat[:m]); est_res.append(y[:m] - y_hat[:m])
+            val_y.append(y[m:]); val_hat.append(y_hat[m:])
+            per_exp.append(dict(e.source, fit_percent=fit_percent(y[m:], y_hat[m:]),
+                                estimation_lines=[e.start + 2, e.split + 1], validation_lines=[e.split + 2, e.stop + 1]))
+            nuisance.append({"offset_n": float(c0), "drift_n_per_s": float(c1 / e.duration_s)})
+        res = np.concatenate(est_res)
+        innovations = r * prob.rscale  # whitened residual [N] (equal to res without prewhitening)
+        n_est = res.size
+        a, b = self._noise_ab
+        n_par = len(free) + (2 if self.prewhiten else 0)
+        self.fit_ = BiofeedbackFit(
+            structure=spec.name, params=params, std=std,
+            fit_percent=fit_percent(np.concatenate(val_y), np.concatenate(val_hat)),
+            fit_percent_estimation=fit_percent(np.concatenate(est_y), np.concatenate(est_hat)),
+            aic=aic(float(innovations @ innovations), n_est, n_par),
+            whiteness=ljung_box(innovations, fitted_params=0),
+            nuisance=nuisance,
+            noise=dict(ar1_plus_white(res, prob.dt_s), noise_model_a=float(a), noise_model_b=float(b),
+                       innovation_std=float(np.std(innovations)),
+                       output_error_autocorrelation_lag1=ljung_box(res)["autocorrelation_lag1"]),
+            n_estimation=n_est, n_validation=int(sum(v.size for v in val_y)), n_params=n_par,
+            solver={"method": "casadi-ipopt-gauss-newton" + (", prewhitened (Box-Jenkins, fixed ARMA(1,1) noise)"
+                                                             if self.prewhiten else ", output error"),
+                    "status": stats.return_status,
+                    "success": stats.success, "iterations": iters, "delay_bins": visited,
+                    "grid_s": t_grid, "wall_s": wall, "build_s": solver.build_s},
+            experiments=per_exp)
+        self.model_ = self.fit_.model()
+        self.params_ = params
+        self.param_std_ = std
+        self.nuisance_ = nuisance
+        self.fit_percent_ = self.fit_.fit_percent
+        self.aic_ = self.fit_.aic
+
+    def predict(self, segment: Segment | BiofeedbackExperiment, experiment: int | None = None) -> np.ndarray:
+        """Simulated ``dp`` over a segment [N]; with ``experiment`` (its index in the fit), nuisance included."""
+        e = segment if isinstance(segment, BiofeedbackExperiment) else \
+            BiofeedbackExperiment.from_segment(segment, self.validation_fraction)
+        spec = STRUCTURES[self.structure]
+        theta = [self.params_[n] for n in spec.params]
+        y = simulate_experiment(spec, theta, self.params_["delay_s"], e)
+        if experiment is not None:
+            nu = self.nuisance_[experiment]
+            y = y + nu["offset_n"] + nu["drift_n_per_s"] * (np.arange(e.start, e.stop) - e.start) * e.dt_s
+        return y
+
+
+def whitening_filter(noise: dict[str, float], dt_s: float) -> tuple[float, float]:
+    """Whitening filter ``(1 - a z^-1) / (1 - b z^-1)`` of AR(1)-plus-white noise (spectral factorisation).
+
+    With ``e = c + w``, ``c`` AR(1) (pole ``a = exp(-dt / tau)``, std ``sigma_c``) and white ``w`` (std
+    ``sigma_w``), the spectrum is ``sigma_eps^2 |1 - b z^-1|^2 / |1 - a z^-1|^2`` where
+    ``b / (1 + b^2) = a sigma_w^2 / S`` and ``S = sigma_c^2 (1 - a^2) + sigma_w^2 (1 + a^2)``
+    (``|b| < 1``). Filtering the residual by the inverse makes it white.
+    """
+    tau = noise.get("time_constant_s")
+    sc, sw = noise.get("coloured_std", 0.0), noise.get("white_std", 0.0)
+    if tau is None or not math.isfinite(tau) or tau <= 0 or sc <= 0:
+        return 0.0, 0.0
+    a = math.exp(-dt_s / tau)
+    if sw <= 0:
+        return a, 0.0
+    s = sc * sc * (1 - a * a) + sw * sw * (1 + a * a)
+    q = s / (a * sw * sw)
+    b = (q - math.sqrt(q * q - 4.0)) / 2.0
+    return a, b
+
+
+def select_structure(fits: Sequence[BiofeedbackFit], min_fit_gain_percent: float = 1.0) -> BiofeedbackFit:
+    """Choose a structure by validation fit and AIC, preferring the simpler one (parsimony).
+
+    Candidates are taken from the simplest up; a more complex one replaces the current choice
+    only if it **both** lowers the AIC and raises the validation fit by at least
+    ``min_fit_gain_percent`` points. (AIC alone over-selects with the coloured residuals of human
+    force variability; the validation margin guards against that.)
+    """
+    if not fits:
+        raise ValueError("no candidate fits")
+    ordered = sorted(fits, key=lambda f: STRUCTURES[f.structure].complexity)
+    choice = ordered[0]
+    for cand in ordered[1:]:
+        if cand.aic < choice.aic and cand.fit_percent >= choice.fit_percent + min_fit_gain_percent:
+            choice = cand
+    return choice

@@ -1,0 +1,182 @@
+"""CasADi building blocks of the fits: exact ZOH of a symbolic LTI model and a Gauss-Newton IPOPT solver.
+
+Why these choices (measured, see ``benchmarks/bench_identify.py``):
+
+* The simulation over the sample grid is unrolled into one CasADi ``SX`` graph (a few thousand
+  steps of a 2-state recursion). Evaluating it is about 50x faster than the equivalent ``MX``
+  ``mapaccum`` graph, so one IPOPT solve takes tens of milliseconds.
+* IPOPT gets the Gauss-Newton Hessian ``J' J`` of the residual (option ``hess_lag``) and the
+  gradient ``J' r`` (option ``grad_f``) instead of the exact Hessian: only first derivatives are
+  built, which halves the set-up time; near a good initial guess Gauss-Newton converges in a
+  few iterations on these small-residual problems.
+* A solver is built once per model structure and data length and cached; the data (inputs,
+  outputs, masks) are NLP parameters, so fitting another subject of the same length reuses it.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import casadi as ca
+import numpy as np
+
+#: Taylor order and scaling-and-squaring steps of :func:`expm_symbolic`.
+EXPM_ORDER = 10
+EXPM_SQUARINGS = 12
+
+
+def expm_symbolic(m: ca.SX, order: int = EXPM_ORDER, squarings: int = EXPM_SQUARINGS) -> ca.SX:
+    """Matrix exponential of a small symbolic matrix by scaling and squaring of a Taylor series.
+
+    ``exp(M) = (sum_{k<=order} (M / 2^s)^k / k!)^(2^s)``. With ``s = 12`` the scaled matrix
+    has norm below 1 for ``||M|| < 4096``; the truncation error is then below
+    ``1 / (order + 1)! = 2.5e-8`` relative and far smaller for the norms met here
+    (``||A dt|| < 20``: error ``< 1e-30``).
+    """
+    n = m.shape[0]
+    scaled = m / (2.0 ** squarings)
+    term = ca.SX.eye(n)
+    out = ca.SX.eye(n)
+    for k in range(1, order + 1):
+        term = term @ scaled / k
+        out = out + term
+    for _ in range(squarings):
+        out = out @ out
+    return out
+
+
+def zoh_symbolic(a: ca.SX, b: ca.SX, h) -> tuple[ca.SX, ca.SX]:
+    """Exact ZOH ``(Ad, Gamma)`` of ``x' = A x + B u`` over a (symbolic) interval ``h``.
+
+    ``Ad = e^{A h}``, ``Gamma = int_0^h e^{A s} ds B``, from the exponential of the augmented
+    matrix ``[[A, B], [0, 0]] h`` (Van Loan), the same construction as
+    :func:`submodels.lti.zoh_discretize` (which evaluates it numerically with scipy).
+    """
+    n = a.shape[0]
+    m = b.shape[1]
+    aug = ca.vertcat(ca.horzcat(a, b), ca.SX.zeros(m, n + m)) * h
+    e = expm_symbolic(aug)
+    return e[:n, :n], e[:n, n:]
+
+
+def fractional_delay_zoh(a: ca.SX, b: ca.SX, dt_s: float, frac) -> tuple[ca.SX, ca.SX, ca.SX]:
+    """Exact discretisation with a delay of ``(d + frac) dt`` (modified z-transform).
+
+    For a piecewise-constant input ``v`` (``v[k]`` on ``[t_k, t_{k+1})``) delayed by
+    ``L = (d + frac) dt`` with ``0 <= frac <= 1``, the delayed input on ``[t_k, t_{k+1})`` is
+    ``v[k-d-1]`` for the first ``frac dt`` and ``v[k-d]`` for the rest, so exactly::
+
+        x[k+1] = Ad x[k] + B1 v[k-d-1] + B2 v[k-d]
+        Ad = e^{A dt},  B1 = e^{A (1-frac) dt} Gamma(frac dt),  B2 = Gamma((1-frac) dt)
+
+    The map is smooth in ``frac`` and continuous across bins (``frac = 1`` with ``d`` equals
+    ``frac = 0`` with ``d + 1``), so the delay is a continuous decision variable.
+
+    Returns
+    -------
+    ad, b1, b2 : SX
+    """
+    ad, _ = zoh_symbolic(a, b, dt_s)
+    ad2, g2 = zoh_symbolic(a, b, (1 - frac) * dt_s)
+    _, g1 = zoh_symbolic(a, b, frac * dt_s)
+    return ad, ad2 @ g1, g2
+
+
+@dataclass
+class SolveStats:
+    """Outcome of one IPOPT solve."""
+
+    success: bool
+    return_status: str
+    iterations: int
+    wall_s: float
+
+
+class GaussNewtonSolver:
+    """Bounded nonlinear least squares ``min 0.5 ||r(w; p)||^2`` with IPOPT and a Gauss-Newton Hessian.
+
+    Parameters
+    ----------
+    w : SX, shape (n, 1)
+        Scaled decision variables (each about 0.1-100).
+    p : SX, shape (m, 1)
+        Data parameters.
+    r : SX, shape (N, 1)
+        Residual vector.
+    name : str
+        Solver name (for CasADi).
+    tol : float
+        IPOPT tolerance.
+    """
+
+    def __init__(self, w: ca.SX, p: ca.SX, r: ca.SX, name: str = "lsq", tol: float = 1e-8,
+                 max_iter: int = 100, print_level: int = 0, mu_init: float = 1e-4,
+                 acceptable_obj_change_tol: float = 1e-9):
+        t0 = time.perf_counter()
+        jac = ca.jacobian(r, w)
+        # One SX function holds the residual graph and its Jacobian; the NLP functions are thin
+        # MX wrappers around it, so CasADi sorts the large graph only once (2x faster set-up).
+        self.residual = ca.Function(f"{name}_res", [w, p], [r, jac], ["w", "p"], ["r", "J"])
+        r_only = ca.Function(f"{name}_r", [w, p], [r])
+        wm = ca.MX.sym("w", w.numel())
+        pm = ca.MX.sym("p", p.numel())
+        rm, jm = self.residual(wm, pm)
+        lam_f = ca.MX.sym("lam_f")
+        lam_g = ca.MX.sym("lam_g", 0)
+        hess = ca.Function(f"{name}_gn", [wm, pm, lam_f, lam_g], [lam_f * ca.triu(jm.T @ jm)],
+                           ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
+        grad = ca.Function(f"{name}_grad", [wm, pm], [0.5 * ca.dot(rm, rm), jm.T @ rm], ["x", "p"],
+                           ["f", "grad_f_x"])
+        rr = r_only(wm, pm)
+        opts = {"ipopt.print_level": print_level, "print_time": False, "ipopt.sb": "yes", "ipopt.tol": tol,
+                "ipopt.max_iter": max_iter, "hess_lag": hess, "grad_f": grad,
+                # Started near the optimum (grid search): a small initial barrier parameter
+                # avoids the long central-path phase (5-10 iterations instead of 15-30).
+                "ipopt.mu_init": mu_init, "ipopt.bound_push": 1e-6, "ipopt.bound_frac": 1e-6,
+                # Gauss-Newton converges linearly on large-residual fits (model mismatch, e.g. an
+                # FOPDT fitted to a second-order response): stop once the objective stalls. A
+                # relative change of 1e-9 leaves the parameters within ~1e-2 standard deviations.
+                "ipopt.acceptable_tol": 1e-2, "ipopt.acceptable_iter": 3,
+                "ipopt.acceptable_obj_change_tol": acceptable_obj_change_tol}
+        self.solver = ca.nlpsol(name, "ipopt", {"x": wm, "p": pm, "f": 0.5 * ca.dot(rr, rr)}, opts)
+        self.n_w = int(w.numel())
+        self.n_p = int(p.numel())
+        self.build_s = time.perf_counter() - t0
+
+    def solve(self, w0: np.ndarray, p: np.ndarray, lbw: np.ndarray, ubw: np.ndarray
+              ) -> tuple[np.ndarray, SolveStats]:
+        t0 = time.perf_counter()
+        w0 = np.clip(np.asarray(w0, float), lbw, ubw)
+        sol = self.solver(x0=w0, p=p, lbx=lbw, ubx=ubw)
+        st = self.solver.stats()
+        stats = SolveStats(success=bool(st.get("success", False)), return_status=str(st.get("return_status")),
+                           iterations=int(st.get("iter_count", -1)), wall_s=time.perf_counter() - t0)
+        return np.asarray(sol["x"]).ravel(), stats
+
+    def residual_and_jacobian(self, w: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        r, jac = self.residual(w, p)
+        return np.asarray(r).ravel(), np.asarray(jac)
+
+
+_CACHE: dict[tuple, GaussNewtonSolver] = {}
+
+
+def cached_solver(key: tuple, build: Callable[[], GaussNewtonSolver]) -> GaussNewtonSolver:
+    """Return the solver for ``key``, building it on first use (see the module docstring)."""
+    solver = _CACHE.get(key)
+    if solver is None:
+        solver = _CACHE[key] = build()
+    return solver
+
+
+def clear_cache() -> None:
+    """Forget all built solvers (the benchmark uses it to time a cold start)."""
+    _CACHE.clear()
+
+
+def bucket_length(n: int, quantum: int = 500) -> int:
+    """Round a data length up to a multiple of ``quantum`` so that similar lengths share a solver."""
+    return int(math.ceil(max(n, 1) / quantum) * quantum)

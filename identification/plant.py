@@ -1,0 +1,376 @@
+"""Pedal-plant identification: torque -> pedal angle, ``J theta'' + b theta' + k theta = tau``.
+
+The model is :data:`submodels.plant.PEDAL_SS` (never retyped here), discretised exactly (ZOH) on
+the recording's sample grid with :func:`identification.lsq.zoh_symbolic`. Per experiment ``e``
+(one plant segment)::
+
+    tau[k]   = motor_torque[k] + r dp_meas[k] + tau0_e + tau1_e (k - start_e) / n_e   (r: lever arm)
+    x[k+1]   = Ad x[k] + Bd tau[k],   x[start_e] = x0_e        (initial state estimated)
+    angle[k] = theta[k] + noise
+
+``tau0_e`` is a torque bias (pressure-sensor offsets through the lever arm, an uncompensated
+gravity or resting torque) and ``tau1_e`` its linear drift over the segment (pressure-sensor
+drift through the lever arm); ``x0_e = (theta0, omega0)`` the initial state. The subject's torque
+is included by default because the relaxed foot still pushes (force variability); pass
+``subject_torque=False`` to fit from the motor torque alone.
+
+Initial guess: an equation-error ARX(2, 2) least-squares fit, converted to ``J, b, k`` through
+its continuous poles and static gain (falls back to the default pedal if that fails), then
+IPOPT refines all parameters on the output error (simulation error).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import casadi as ca
+import numpy as np
+import scipy.signal
+
+from identification.biofeedback import _jsonable, _slots_for, tf2
+from identification.lsq import GaussNewtonSolver, bucket_length, cached_solver, zoh_symbolic
+from identification.recording import Segment, check_segment
+from identification.statistics import aic, ar1_plus_white, fit_percent, jacobian_std, ljung_box
+from submodels.plant import PEDAL_SS, PedalParams
+from workbench.errors import InputError
+
+#: Physical parameters, their decision-variable scales and bounds.
+PARAMS = ("inertia_kg_m2", "damping_nm_s_per_rad", "stiffness_nm_per_rad")
+_SCALES = (0.01, 1.0, 10.0)
+_LOWER = (1e-3, 0.0, 0.0)
+_UPPER = (1.0, 50.0, 500.0)
+_X0_SCALES = (0.01, 0.1)  # theta0 [rad], omega0 [rad/s]
+_BIAS_SCALE_NM = 0.1
+_BIAS_DRIFT_SCALE_NM = 0.1
+_C = np.array([1.0, 0.0])  # the encoder measures the angle
+#: Cut-off of the zero-phase low-pass applied to the measured subject torque [Hz]. The relaxed
+#: subject's force variability is slow (correlation time about 0.2 s), the pressure-sensor noise
+#: white: unfiltered, that noise enters the *input* (errors in variables) and biases J.
+SUBJECT_TORQUE_CUTOFF_HZ = 5.0
+
+
+def lowpass_zero_phase(x: np.ndarray, dt_s: float, cutoff_hz: float) -> np.ndarray:
+    """Second-order Butterworth low-pass run forwards and backwards (no phase lag)."""
+    b, a = scipy.signal.butter(2, cutoff_hz * 2 * dt_s)
+    return scipy.signal.filtfilt(b, a, x)
+
+
+@dataclass(frozen=True)
+class PlantExperiment:
+    """One plant segment prepared for fitting (arrays cover the whole recording).
+
+    Attributes
+    ----------
+    torque_nm : ndarray
+        Input torque held over each interval [N m] (motor, plus the subject's ``r dp`` by default).
+    angle_rad : ndarray
+        Measured pedal angle [rad].
+    start, split, stop : int
+        Segment ``[start, stop)``; estimation ``[start, split)``, validation ``[split, stop)``.
+    dt_s : float
+    source : dict
+    """
+
+    torque_nm: np.ndarray
+    angle_rad: np.ndarray
+    start: int
+    split: int
+    stop: int
+    dt_s: float
+    source: dict
+
+    @classmethod
+    def from_segment(cls, seg: Segment, validation_fraction: float, *, subject_torque: bool = True,
+                     lever_arm_m: float | None = None) -> "PlantExperiment":
+        rec = seg.recording
+        tau = rec.motor_torque_nm.copy()
+        if subject_torque:
+            r = lever_arm_m if lever_arm_m is not None else float(rec.calibration.get("lever_arm_m", 0.1))
+            dp = lowpass_zero_phase(rec.pressure_difference_n, rec.dt_s, SUBJECT_TORQUE_CUTOFF_HZ)
+            # The subject's torque varies continuously; its mean over [t_k, t_k+1) (what a ZOH model
+            # needs) is about the mid-point value (dp[k] + dp[k+1]) / 2.
+            dp_mid = np.concatenate([0.5 * (dp[:-1] + dp[1:]), dp[-1:]])
+            tau = tau + r * dp_mid
+        return cls(torque_nm=tau, angle_rad=rec.angle_rad, start=seg.start, split=seg.split(validation_fraction),
+                   stop=seg.stop, dt_s=rec.dt_s, source=seg.describe())
+
+    def normalised_time(self, hi: int | None = None) -> np.ndarray:
+        """``(k - start) / (stop - start)`` for ``k`` in ``start..hi-1`` (bias-drift regressor)."""
+        hi = self.stop if hi is None else hi
+        return (np.arange(self.start, hi) - self.start) / (self.stop - self.start)
+
+
+_COEFF: dict[str, ca.Function] = {}
+
+
+def coefficient_function() -> ca.Function:
+    """CasADi ``(theta = [J, b, k], dt) -> (Ad, Bd)``, the fit's own exact ZOH, evaluated numerically."""
+    fn = _COEFF.get("plant")
+    if fn is None:
+        theta = ca.SX.sym("theta", 3)
+        dt = ca.SX.sym("dt")
+        a, b = PEDAL_SS(_pedal_p(theta))
+        ad, bd = zoh_symbolic(a, b, dt)
+        fn = _COEFF["plant"] = ca.Function("plant_coeffs", [theta, dt], [ad, bd], ["theta", "dt"], ["Ad", "Bd"])
+    return fn
+
+
+def _pedal_p(theta):
+    """PEDAL_SS parameter vector [J, b, k, Fc, G, w_c] of the linear plant."""
+    return ca.vertcat(theta[0], theta[1], theta[2], 0, 0, 1)
+
+
+def simulate_experiment(theta: Sequence[float], x0: Sequence[float], bias_nm: float, exp: PlantExperiment,
+                        backend: str = "casadi", bias_drift_nm: float = 0.0) -> np.ndarray:
+    """Angle [rad] over ``[start, stop)`` from ``x0`` at ``start`` (exact ZOH of the torque).
+
+    ``backend="scipy"`` discretises with :meth:`submodels.plant.PedalParams.discrete` (scipy ``expm``)
+    instead of the fit's CasADi expression; the scipy baseline uses it.
+    """
+    if backend == "casadi":
+        ad, bd = (np.asarray(m) for m in coefficient_function()(np.asarray(theta, float), exp.dt_s))
+    else:
+        ad, bd = PedalParams(*theta).discrete(exp.dt_s)
+    n = exp.stop - exp.start
+    u = exp.torque_nm[exp.start:exp.stop] + bias_nm + bias_drift_nm * exp.normalised_time()
+    y = scipy.signal.lfilter(*tf2(ad, bd[:, 0], _C), u)
+    num, den = tf2(ad, np.asarray(x0, float), _C)
+    impulse = np.zeros(n + 1)
+    impulse[0] = 1.0
+    y_free = scipy.signal.lfilter(num, den, impulse)[1:]  # C Ad^k x0
+    return y + y_free
+
+
+def _build_solver(n: int, slots: int) -> GaussNewtonSolver:
+    w = ca.SX.sym("w", 3 + 4 * slots)
+    data = ca.SX.sym("data", n, 5 + slots)  # u, y, mask, reset, tn, onehot...
+    dt = ca.SX.sym("dt")
+    rscale = ca.SX.sym("rscale")
+    theta = ca.vertcat(*[w[i] * _SCALES[i] for i in range(3)])
+    x0 = ca.reshape(ca.vertcat(w[3:3 + slots] * _X0_SCALES[0], w[3 + slots:3 + 2 * slots] * _X0_SCALES[1]),
+                    slots, 2).T  # 2 x slots
+    bias = w[3 + 2 * slots:3 + 3 * slots] * _BIAS_SCALE_NM
+    bias_drift = w[3 + 3 * slots:] * _BIAS_DRIFT_SCALE_NM
+    a, b = PEDAL_SS(_pedal_p(theta))
+    ad, bd = zoh_symbolic(a, b, dt)
+    u, y, mask, reset, tn = (data[:, j] for j in range(5))
+    onehot = data[:, 5:]
+    u = u + onehot @ bias + (onehot * ca.repmat(tn, 1, slots)) @ bias_drift
+    # One step: x <- reset ? x0_e : x;  out = C x;  x[k+1] = Ad x + Bd u (u with bias and drift).
+    xs = ca.SX.sym("x", 2)
+    zs = ca.SX.sym("z", 2 + slots)  # u, reset, onehot
+    ads = ca.SX.sym("Ad", 2, 2)
+    bds = ca.SX.sym("Bd", 2)
+    x0s = ca.SX.sym("X0", 2, slots)
+    xr = (1 - zs[1]) * xs + zs[1] * (x0s @ zs[2:])
+    step = ca.Function("plant_step", [xs, zs, ads, bds, x0s], [ads @ xr + bds * zs[0], xr[0]])
+    _, y_model = step.mapaccum("plant_sim", n)(ca.SX.zeros(2, 1), ca.horzcat(u, reset, onehot).T, ad, bd, x0)
+    r = mask * (y_model.T - y) / rscale
+    p = ca.vertcat(ca.vec(data), dt, rscale)
+    return GaussNewtonSolver(w, p, r, name=f"plant_{n}_{slots}")
+
+
+def arx_initial_guess(exps: Sequence[PlantExperiment]) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
+    """Equation-error ARX(2,2) fit -> ``(J, b, k)``, initial states and torque biases (starting point).
+
+    ``theta[k] = a1 theta[k-1] + a2 theta[k-2] + b1 tau[k-1] + b2 tau[k-2] + c_e``; the continuous poles
+    ``s = ln(z) / dt`` give ``k / J = s1 s2`` and ``b / J = -(s1 + s2)``, the static gain
+    ``(b1 + b2) / (1 - a1 - a2) = 1 / k``; the bias is ``c_e / (b1 + b2)``.
+    """
+    rows, ys = [], []
+    n_e = len(exps)
+    for j, e in enumerate(exps):
+        th = e.angle_rad[e.start:e.split]
+        tau = e.torque_nm[e.start:e.split]
+        m = th.size
+        reg = np.zeros((m - 2, 4 + n_e))
+        reg[:, 0] = th[1:-1]
+        reg[:, 1] = th[:-2]
+        reg[:, 2] = tau[1:-1]
+        reg[:, 3] = tau[:-2]
+        reg[:, 4 + j] = 1.0
+        rows.append(reg)
+        ys.append(th[2:])
+    coef, *_ = np.linalg.lstsq(np.vstack(rows), np.concatenate(ys), rcond=None)
+    a1, a2, b1, b2 = coef[:4]
+    dt = exps[0].dt_s
+    fallback = np.array([PedalParams().inertia_kg_m2, PedalParams().damping_nm_s_per_rad,
+                         PedalParams().stiffness_nm_per_rad])
+    theta = fallback
+    try:
+        z = np.roots([1.0, -a1, -a2]).astype(complex)
+        s = np.log(z) / dt
+        prod, ssum = float(np.real(s[0] * s[1])), float(np.real(s[0] + s[1]))
+        gain = (b1 + b2) / (1 - a1 - a2)
+        if gain > 0 and prod > 0 and ssum < 0 and np.all(np.abs(z) < 1):
+            k = 1.0 / gain
+            jj = k / prod
+            cand = np.array([jj, -ssum * jj, k])
+            if np.all(cand > np.array(_LOWER)) and np.all(cand < np.array(_UPPER)):
+                theta = cand
+    except (FloatingPointError, ValueError, ZeroDivisionError):  # pragma: no cover - defensive
+        pass
+    bsum = b1 + b2 if abs(b1 + b2) > 1e-12 else 1.0
+    biases = coef[4:] / bsum
+    x0s = []
+    for e in exps:
+        th = e.angle_rad[e.start:e.start + 3]
+        x0s.append(np.array([th[0], (th[2] - th[0]) / (2 * dt)]))
+    return theta, x0s, biases
+
+
+@dataclass
+class PlantFit:
+    """A fitted pedal plant (serialisable with :meth:`to_dict`); fields as in :class:`BiofeedbackFit`.
+
+    ``nuisance`` holds per experiment the initial state (``angle0_rad``, ``velocity0_rad_s``),
+    the torque bias ``torque_bias_nm`` and its drift ``torque_bias_drift_nm_per_s``.
+    """
+
+    params: dict[str, float]
+    std: dict[str, float]
+    fit_percent: float
+    fit_percent_estimation: float
+    aic: float
+    whiteness: dict[str, Any]
+    nuisance: list[dict[str, float]]
+    noise: dict[str, float]
+    n_estimation: int
+    n_validation: int
+    n_params: int
+    subject_torque: bool
+    solver: dict[str, Any]
+    experiments: list[dict[str, Any]]
+
+    def pedal(self, base: PedalParams | None = None) -> PedalParams:
+        """The identified plant as :class:`PedalParams` (stops and limits from ``base``)."""
+        return dataclasses.replace(base or PedalParams(), **self.params)
+
+    def to_dict(self) -> dict[str, Any]:
+        return _jsonable(dataclasses.asdict(self))
+
+
+class PlantEstimator:
+    """Fit ``J, b, k`` (and per-experiment initial state and torque bias) to plant segments, jointly.
+
+    Parameters
+    ----------
+    validation_fraction : float
+        Held-out tail of each experiment.
+    subject_torque : bool
+        Add the measured subject torque ``r (front - back)`` to the motor torque (default True).
+    lever_arm_m : float, optional
+        Overrides the recordings' calibration (default: sidecar ``calibration.lever_arm_m`` or 0.1 m).
+
+    Attributes
+    ----------
+    fit_ : PlantFit
+    params_, param_std_ : dict
+    pedal_ : PedalParams
+    """
+
+    def __init__(self, *, validation_fraction: float = 0.3, subject_torque: bool = True,
+                 lever_arm_m: float | None = None):
+        if not 0.05 <= validation_fraction <= 0.6:
+            raise InputError(f"validation_fraction must be in [0.05, 0.6], got {validation_fraction!r}",
+                             column="validation_fraction")
+        self.validation_fraction = validation_fraction
+        self.subject_torque = subject_torque
+        self.lever_arm_m = lever_arm_m
+
+    def _experiments(self, segments) -> list[PlantExperiment]:
+        if not segments:
+            raise InputError("no plant segment to fit (the recordings have no torque-excitation part)",
+                             column="motor_torque_nm")
+        out = []
+        for s in segments:
+            if isinstance(s, PlantExperiment):
+                out.append(s)
+                continue
+            if s.kind != "plant":
+                raise InputError(f"expected a plant segment, got {s.kind!r}", path=s.recording.path)
+            check_segment(s, validation_fraction=self.validation_fraction)
+            out.append(PlantExperiment.from_segment(s, self.validation_fraction, subject_torque=self.subject_torque,
+                                                    lever_arm_m=self.lever_arm_m))
+        return out
+
+    def fit(self, segments: Sequence[Segment] | Sequence[PlantExperiment]) -> "PlantEstimator":
+        t_start = time.perf_counter()
+        exps = self._experiments(segments)
+        theta0, x00, bias0 = arx_initial_guess(exps)
+        n_used = sum(e.split - e.start for e in exps)
+        n = bucket_length(n_used)
+        slots = _slots_for(len(exps))
+        data = np.zeros((n, 5 + slots))
+        r0 = 0
+        ys = []
+        for j, e in enumerate(exps):
+            m = e.split - e.start
+            data[r0:r0 + m, 0] = e.torque_nm[e.start:e.split]
+            data[r0:r0 + m, 1] = e.angle_rad[e.start:e.split]
+            data[r0:r0 + m, 2] = 1.0
+            data[r0, 3] = 1.0
+            data[r0:r0 + m, 4] = e.normalised_time(e.split)
+            data[r0:r0 + m, 5 + j] = 1.0
+            ys.append(e.angle_rad[e.start:e.split])
+            r0 += m
+        if r0 < n:
+            data[r0, 3] = 1.0  # padding: reset to the (zero) state of an unused slot, masked out
+        rscale = float(np.std(np.concatenate(ys))) or 1.0
+        dt = exps[0].dt_s
+        p = np.concatenate([data.ravel(order="F"), [dt, rscale]])
+        solver = cached_solver(("plant", n, slots), lambda: _build_solver(n, slots))
+        n_e = len(exps)
+        pad = [0.0] * (slots - n_e)
+        w0 = np.array([t / s for t, s in zip(theta0, _SCALES)]
+                      + [x[0] / _X0_SCALES[0] for x in x00] + pad
+                      + [x[1] / _X0_SCALES[1] for x in x00] + pad
+                      + [b / _BIAS_SCALE_NM for b in bias0] + pad + [0.0] * slots)
+        lb = np.array([lo / s for lo, s in zip(_LOWER, _SCALES)] + ([-np.inf] * n_e + pad) * 4)
+        ub = np.array([hi / s for hi, s in zip(_UPPER, _SCALES)] + ([np.inf] * n_e + pad) * 4)
+        t_init = time.perf_counter() - t_start
+        w, stats = solver.solve(w0, p, lb, ub)
+        r, jac = solver.residual_and_jacobian(w, p)
+        free = np.array(list(range(3)) + [3 + i for i in range(n_e)] + [3 + slots + i for i in range(n_e)]
+                        + [3 + 2 * slots + i for i in range(n_e)] + [3 + 3 * slots + i for i in range(n_e)])
+        std_w, _ = jacobian_std(jac[:, free], r)
+        theta = w[:3] * np.array(_SCALES)
+        params = {name: float(v) for name, v in zip(PARAMS, theta)}
+        std = {name: float(std_w[i] * _SCALES[i]) for i, name in enumerate(PARAMS)}
+        est_res, est_y, est_hat, val_y, val_hat, nuisance, per_exp = [], [], [], [], [], [], []
+        for j, e in enumerate(exps):
+            x0 = (w[3 + j] * _X0_SCALES[0], w[3 + slots + j] * _X0_SCALES[1])
+            bias = w[3 + 2 * slots + j] * _BIAS_SCALE_NM
+            bias_drift = w[3 + 3 * slots + j] * _BIAS_DRIFT_SCALE_NM
+            y_hat = simulate_experiment(theta, x0, bias, e, bias_drift_nm=bias_drift)
+            y = e.angle_rad[e.start:e.stop]
+            m = e.split - e.start
+            est_res.append(y[:m] - y_hat[:m]); est_y.append(y[:m]); est_hat.append(y_hat[:m])
+            val_y.append(y[m:]); val_hat.append(y_hat[m:])
+            nuisance.append({"angle0_rad": float(x0[0]), "velocity0_rad_s": float(x0[1]),
+                             "torque_bias_nm": float(bias),
+                             "torque_bias_drift_nm_per_s": float(bias_drift / ((e.stop - e.start) * dt))})
+            per_exp.append(dict(e.source, fit_percent=fit_percent(y[m:], y_hat[m:]),
+                                estimation_lines=[e.start + 2, e.split + 1], validation_lines=[e.split + 2, e.stop + 1]))
+        res = np.concatenate(est_res)
+        self.fit_ = PlantFit(
+            params=params, std=std,
+            fit_percent=fit_percent(np.concatenate(val_y), np.concatenate(val_hat)),
+            fit_percent_estimation=fit_percent(np.concatenate(est_y), np.concatenate(est_hat)),
+            aic=aic(float(res @ res), res.size, len(free)), whiteness=ljung_box(res), nuisance=nuisance,
+            noise=ar1_plus_white(res, dt), n_estimation=int(res.size), n_validation=int(sum(v.size for v in val_y)),
+            n_params=int(len(free)), subject_torque=self.subject_torque,
+            solver={"method": "casadi-ipopt-gauss-newton", "status": stats.return_status, "success": stats.success,
+                    "iterations": stats.iterations, "init_s": t_init, "wall_s": time.perf_counter() - t_start,
+                    "build_s": solver.build_s},
+            experiments=per_exp)
+        self.params_ = params
+        self.param_std_ = std
+        self.nuisance_ = nuisance
+        self.pedal_ = self.fit_.pedal()
+        self.fit_percent_ = self.fit_.fit_percent
+        return self
