@@ -126,6 +126,45 @@ def random_policy(n_machine_actions: int, seed: int = 0, n_human_actions: int = 
     return policy
 
 
+def compare_policies(policies: Mapping[str, Policy], setting: Setting, *, subject: SubjectModel | None = None,
+                     env_config: EnvConfig | None = None, episodes: int = 4, seed: int = DEFAULT_EVAL_SEED,
+                     gamma: float = 0.99) -> dict[str, EpisodeStats]:
+    """Run every policy for ``episodes`` episodes in one simulator batch (block ``i`` of rows per policy).
+
+    Cheaper than one :func:`run_episodes` per policy: the simulator's cost per step hardly
+    depends on the batch size. Returns ``{name: EpisodeStats}``.
+    """
+    names = list(policies)
+    k = int(episodes)
+
+    def joint(obs):
+        out = {"human": [], "machine": []}
+        for i, name in enumerate(names):
+            act = policies[name]({a: o[i * k:(i + 1) * k] for a, o in obs.items()})
+            for a in out:
+                out[a].append(np.asarray(act[a]).reshape(k))
+        return {a: np.concatenate(v) for a, v in out.items()}
+
+    st = run_episodes(joint, setting, subject=subject, env_config=env_config, episodes=k * len(names), seed=seed,
+                      gamma=gamma, batch=k * len(names))
+    res = {}
+    for i, name in enumerate(names):
+        sl = slice(i * k, (i + 1) * k)
+        res[name] = EpisodeStats(st.returns[sl], st.discounted_returns[sl], st.human_action_mse_n2[sl],
+                                 st.tracking_mse_deg2[sl], st.lengths[sl], st.terminated[sl],
+                                 {a: o[sl] for a, o in st.first_obs.items()})
+    return res
+
+
+def baseline_policies(n_machine_actions: int, seed: int = 0, n_human_actions: int = 5) -> dict[str, Policy]:
+    """Uniformly random actions and every fixed action pair ``"fixed h=i m=j"``."""
+    out: dict[str, Policy] = {"random": random_policy(n_machine_actions, seed, n_human_actions)}
+    for h in range(n_human_actions):
+        for m in range(n_machine_actions):
+            out[f"fixed h={h} m={m}"] = fixed_policy(h, m)
+    return out
+
+
 @dataclass
 class Evaluation:
     """Evaluation of a training run: the paper's table quantities and per-episode rows.
@@ -251,5 +290,5 @@ def evaluate_run(run_dir: str | Path, *, episodes: int = 16, seed: int = DEFAULT
     return ev
 
 
-__all__ = ["EpisodeStats", "Evaluation", "run_episodes", "ppo_policy", "fixed_policy", "random_policy",
+__all__ = ["EpisodeStats", "Evaluation", "run_episodes", "compare_policies", "baseline_policies", "ppo_policy", "fixed_policy", "random_policy",
            "evaluate_trainer", "evaluate_run", "DEFAULT_EVAL_SEED", "EPISODE_COLUMNS"]

@@ -353,7 +353,7 @@ class PopArtNormalizer(nn.Module):
         super().__init__()
         self.beta = float(beta)
         self.register_buffer("mean", torch.zeros((), dtype=torch.float64))
-        self.register_buffer("mean_sq", torch.ones((), dtype=torch.float64))
+        self.register_buffer("mean_sq", torch.zeros((), dtype=torch.float64))
         self.register_buffer("debias", torch.zeros((), dtype=torch.float64))
 
     @property

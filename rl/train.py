@@ -296,7 +296,7 @@ def build_trainer(run: TrainingRun, env: SimEnv) -> DualAgentPPO:
 def train(setting: int | Setting | None = None, out: str | Path = "run", *, model: str | Path | SubjectModel | None = None,
           bank: str | Path | None = None, config: PPOConfig | None = None, seed: int = 0,
           env_config: EnvConfig | None = None, resume: bool = False, checkpoint_every: int = 5,
-          progress: bool = True, log=None) -> TrainingRun:
+          max_updates: int | None = None, progress: bool = True, log=None) -> TrainingRun:
     """Train both agents on one setting and write the run directory ``out``.
 
     Parameters
@@ -318,6 +318,9 @@ def train(setting: int | Setting | None = None, out: str | Path = "run", *, mode
         different one is an error).
     checkpoint_every : int
         Write ``checkpoint.pt`` and ``run.json`` every this many updates (and at the end).
+    max_updates : int, optional
+        Stop after this many updates in this call (checkpointed, status ``"running"``); a
+        later ``resume=True`` call carries on. None: train to ``config.total_steps``.
     progress : bool
         Show a tqdm progress bar on stderr.
     log : callable, optional
@@ -380,7 +383,9 @@ def train(setting: int | Setting | None = None, out: str | Path = "run", *, mode
     wall0 = run.wall_time_s
     try:
         with open(metrics_path, "a", encoding="utf-8") as fh:
-            while ppo.update_index < cfg.num_updates:
+            stop_at = cfg.num_updates if max_updates is None else min(cfg.num_updates,
+                                                                       ppo.update_index + int(max_updates))
+            while ppo.update_index < stop_at:
                 m = ppo.train_iteration(env, reset_seed=rollout_seed(run.seed, ppo.update_index))
                 fh.write(json.dumps(_clean(m), allow_nan=False) + "\n")
                 fh.flush()
@@ -391,11 +396,13 @@ def train(setting: int | Setting | None = None, out: str | Path = "run", *, mode
                 bar.update(1)
                 bar.set_postfix(ret=f"{run.final_return:.4g}" if run.final_return is not None else "-",
                                 sps=f"{m['charts/sps']:.0f}")
-                if ppo.update_index % checkpoint_every == 0 or ppo.update_index == cfg.num_updates:
+                if ppo.update_index % checkpoint_every == 0 or ppo.update_index == stop_at:
                     save_checkpoint(ppo, out / CHECKPOINT)
                     run.save()
     finally:
         bar.close()
+    if ppo.update_index < cfg.num_updates:
+        return run
     from rl.export import export_actors
 
     export_actors(ppo, out / ACTORS, setting=set_obj, env_config=env_cfg)

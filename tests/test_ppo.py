@@ -1,0 +1,362 @@
+"""Tests of rl.ppo: GAE and losses against hand-computed values, the entropy sign, truncation
+bootstrapping, the CleanRL details, determinism, and learning a small game with a known optimum."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from rl.ppo import (BatchedStep, DualAgentPPO, PopArtNormalizer, PPOConfig, RunningMeanStd, approx_kl,
+                    categorical_entropy, clipped_surrogate_loss, compute_gae, critic_loss, explained_variance,
+                    mlp3, ppo_loss, run_ppo)
+from workbench.errors import ConfigError
+
+
+# ------------------------------------------------------------------------------------------
+# Small batched two-agent environments with known answers
+# ------------------------------------------------------------------------------------------
+class CoordinationGame:
+    """Contextual cooperative game: a cue ``s`` in {0, 1, 2} is drawn every step.
+
+    The human sees ``one_hot(s)`` (3), the machine ``one_hot(s % 2)`` plus a constant (3).
+    Shared reward 1 when ``a_human == s`` and ``a_machine == s % 2``, else 0. Episodes are
+    truncated after ``length`` steps, so the optimum episode return is ``length``; a random
+    pair gets ``length / 10`` on average.
+    """
+
+    def __init__(self, num_envs: int = 16, length: int = 8):
+        self.num_envs, self.length = num_envs, length
+        self.obs_dims = {"human": 3, "machine": 3}
+        self.n_actions = {"human": 5, "machine": 2}
+
+    def _obs(self):
+        s = self.cue
+        return {"human": np.eye(3)[s], "machine": np.concatenate([np.eye(2)[s % 2], np.ones((len(s), 1))], 1)}
+
+    def reset(self, seed=None):
+        self.rng = np.random.default_rng(seed)
+        self.t = np.zeros(self.num_envs, dtype=int)
+        self.cue = self.rng.integers(0, 3, self.num_envs)
+        return self._obs()
+
+    def step(self, actions):
+        r = ((actions["human"] == self.cue) & (actions["machine"] == self.cue % 2)).astype(float)
+        self.t += 1
+        trunc = self.t >= self.length
+        self.cue = self.rng.integers(0, 3, self.num_envs)
+        final = self._obs()
+        self.t[trunc] = 0
+        return BatchedStep(self._obs(), r, np.zeros(self.num_envs, bool), trunc, final)
+
+
+class ConstantReward:
+    """Reward 1 every step, a constant observation, episodes end after ``length`` steps.
+
+    ``terminal=False``: the end is a time-limit truncation, and the value of the (only)
+    observation is the fixed point of ``V = 1 + gamma V``, i.e. ``1 / (1 - gamma)``.
+    ``terminal=True``: the end is terminal, and the best constant estimate is the mean over
+    the visited steps of ``(1 - gamma^k) / (1 - gamma)``, ``k = length .. 1`` remaining steps
+    (4.138 for gamma 0.9, length 10).
+    """
+
+    def __init__(self, num_envs: int = 8, length: int = 10, terminal: bool = False):
+        self.num_envs, self.length, self.terminal = num_envs, length, terminal
+        self.obs_dims = {"human": 1, "machine": 1}
+        self.n_actions = {"human": 2, "machine": 2}
+
+    def reset(self, seed=None):
+        self.t = np.zeros(self.num_envs, dtype=int)
+        return {a: np.zeros((self.num_envs, 1)) for a in self.obs_dims}
+
+    def step(self, actions):
+        self.t += 1
+        end = self.t >= self.length
+        self.t[end] = 0
+        obs = {a: np.zeros((self.num_envs, 1)) for a in self.obs_dims}
+        none = np.zeros(self.num_envs, bool)
+        return BatchedStep(obs, np.ones(self.num_envs), end if self.terminal else none,
+                           none if self.terminal else end, obs)
+
+
+class MarkedFinal:
+    """Truncates after 3 steps; the final observation (2.0) differs from every other one (0.0)."""
+
+    num_envs = 2
+    obs_dims = {"human": 1, "machine": 1}
+    n_actions = {"human": 2, "machine": 2}
+
+    def reset(self, seed=None):
+        self.t = 0
+        return {a: np.zeros((2, 1)) for a in self.obs_dims}
+
+    def step(self, actions):
+        self.t += 1
+        trunc = np.full(2, self.t % 3 == 0)
+        obs = {a: np.zeros((2, 1)) for a in self.obs_dims}
+        final = {a: np.full((2, 1), 2.0 if trunc[0] else 0.0) for a in self.obs_dims}
+        return BatchedStep(obs, np.zeros(2), np.zeros(2, bool), trunc, final)
+
+
+def small_config(**kw) -> PPOConfig:
+    base = dict(total_steps=16 * 8 * 25, num_envs=16, num_steps=8, num_minibatches=4, update_epochs=4,
+                learning_rate=3e-3, ent_coef=0.01, hidden_units=32)
+    base.update(kw)
+    return PPOConfig(**base)
+
+
+# ------------------------------------------------------------------------------------------
+# GAE, eqs. (6)-(7)
+# ------------------------------------------------------------------------------------------
+R3 = np.array([[1.0], [2.0], [3.0]])
+V3 = np.array([[0.5], [1.0], [1.5]])
+NV3 = np.array([[1.0], [1.5], [2.0]])     # V(s_{t+1}); the last is the bootstrap at the buffer end
+F3 = np.zeros((3, 1), dtype=bool)
+
+
+def test_gae_lambda_one_is_the_papers_eq6_by_hand():
+    # deltas: 1 + .9*1 - .5 = 1.4;  2 + .9*1.5 - 1 = 2.35;  3 + .9*2 - 1.5 = 3.3
+    # Q_2 = 3.3;  Q_1 = 2.35 + .9*3.3 = 5.32;  Q_0 = 1.4 + .9*5.32 = 6.188
+    adv, ret = compute_gae(R3, V3, NV3, F3, F3, gamma=0.9, gae_lambda=1.0)
+    np.testing.assert_allclose(adv[:, 0], [6.188, 5.32, 3.3], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(ret[:, 0], [6.688, 6.32, 4.8], rtol=0, atol=1e-12)   # eq. (7): R = Q + V
+
+
+def test_gae_lambda_half_by_hand():
+    # gamma lambda = .45:  A_2 = 3.3;  A_1 = 2.35 + .45*3.3 = 3.835;  A_0 = 1.4 + .45*3.835 = 3.12575
+    adv, _ = compute_gae(R3, V3, NV3, F3, F3, gamma=0.9, gae_lambda=0.5)
+    np.testing.assert_allclose(adv[:, 0], [3.12575, 3.835, 3.3], rtol=0, atol=1e-12)
+
+
+def test_gae_equals_eq6_sum_on_random_data():
+    rng = np.random.default_rng(3)
+    T, n, g = 7, 4, 0.97
+    r, v, nv = rng.normal(size=(T, n)), rng.normal(size=(T, n)), rng.normal(size=(T, n))
+    adv, _ = compute_gae(r, v, nv, np.zeros((T, n), bool), np.zeros((T, n), bool), gamma=g, gae_lambda=1.0)
+    delta = r + g * nv - v
+    q = np.array([[sum(g ** (i - t) * delta[i, j] for i in range(t, T)) for j in range(n)] for t in range(T)])
+    np.testing.assert_allclose(adv, q, atol=1e-12)
+
+
+def test_gae_termination_drops_the_bootstrap_and_cuts_the_trace():
+    term = np.array([[False], [True], [False]])
+    # delta_1 = 2 - 1 = 1 (no V(s_2)), A_1 = 1, A_0 = 1.4 + .9*1 = 2.3, A_2 = 3.3
+    adv, _ = compute_gae(R3, V3, NV3, term, term, gamma=0.9, gae_lambda=1.0)
+    np.testing.assert_allclose(adv[:, 0], [2.3, 1.0, 3.3], atol=1e-12)
+
+
+def test_gae_truncation_bootstraps_from_the_final_value_and_cuts_the_trace():
+    trunc = np.array([[False], [True], [False]])
+    # next_values[1] = V(final obs) = 1.5: delta_1 = 2 + .9*1.5 - 1 = 2.35, A_1 = 2.35 (A_2 not added)
+    adv, _ = compute_gae(R3, V3, NV3, F3, trunc, gamma=0.9, gae_lambda=1.0)
+    np.testing.assert_allclose(adv[:, 0], [1.4 + 0.9 * 2.35, 2.35, 3.3], atol=1e-12)
+
+
+def test_gae_shape_mismatch_is_an_error():
+    with pytest.raises(ValueError, match="one shape"):
+        compute_gae(R3, V3, NV3[:2], F3, F3, 0.9, 1.0)
+
+
+# ------------------------------------------------------------------------------------------
+# Losses, eqs. (8)-(11)
+# ------------------------------------------------------------------------------------------
+def test_clipped_surrogate_by_hand():
+    # ratios 1.5, 0.5, 1.0, 0.5 with A = 1, 1, -2, -1 and eps = 0.2:
+    # -min(1.5, 1.2) = -1.2; -min(.5, .8) = -.5; -min(-2, -2) = 2; -min(-.5, -.8) = .8
+    new = torch.log(torch.tensor([1.5, 0.5, 1.0, 0.5]))
+    adv = torch.tensor([1.0, 1.0, -2.0, -1.0])
+    loss = clipped_surrogate_loss(new, torch.zeros(4), adv, clip_coef=0.2)
+    assert loss.item() == pytest.approx((-1.2 - 0.5 + 2.0 + 0.8) / 4, abs=1e-6)
+
+
+def test_clipped_surrogate_has_no_gradient_beyond_the_clip():
+    new = torch.log(torch.tensor([1.5])).requires_grad_()
+    clipped_surrogate_loss(new, torch.zeros(1), torch.tensor([1.0]), 0.2).backward()
+    assert new.grad.item() == 0.0
+
+
+def test_critic_loss_eq8_by_hand():
+    # 1/(2B) sum (R - V)^2 = ((2-1)^2 + (4-2)^2) / 4 = 1.25
+    assert critic_loss(torch.tensor([1.0, 2.0]), torch.tensor([2.0, 4.0])).item() == pytest.approx(1.25)
+    # clipped: V_old = 2, V = 3, eps = .2 -> V_clip = 2.2; max((4-3)^2, (4-2.2)^2) = 3.24; / 2
+    v = critic_loss(torch.tensor([3.0]), torch.tensor([4.0]), torch.tensor([2.0]), 0.2)
+    assert v.item() == pytest.approx(1.62, abs=1e-6)
+
+
+def test_entropy_eq11_by_hand():
+    assert categorical_entropy(torch.zeros(4)).item() == pytest.approx(math.log(4), abs=1e-6)
+    p = torch.tensor([0.5, 0.25, 0.25])
+    assert categorical_entropy(torch.log(p)).item() == pytest.approx(0.5 * math.log(2) + 0.5 * math.log(4), abs=1e-6)
+
+
+def test_entropy_enters_as_a_bonus_not_the_papers_printed_sign():
+    # pg 1, critic 2, entropy .5, alpha .1, c_v .5: 1 - .05 + 1 = 1.95 (eq. 9 as printed would give 2.05)
+    total = ppo_loss(torch.tensor(1.0), torch.tensor(2.0), torch.tensor([0.5]), ent_coef=0.1, vf_coef=0.5)
+    assert total.item() == pytest.approx(1.95)
+    # one gradient step on the loss raises the entropy; the printed sign (+ alpha K) would lower it
+    def step(sign: float) -> float:
+        logits = torch.tensor([3.0, 0.0, -1.0], requires_grad=True)
+        k = categorical_entropy(logits)
+        loss = ppo_loss(torch.tensor(0.0), torch.tensor(0.0), k, 0.1, 0.5) if sign > 0 else 0.1 * k
+        loss.backward()
+        with torch.no_grad():
+            return categorical_entropy(logits - 1.0 * logits.grad).item() - k.item()
+
+    assert step(+1) > 0 > step(-1)
+
+
+def test_explained_variance_and_approx_kl_by_hand():
+    # var([1,2,3]) = 2/3, var([0,0,-1]) = 2/9 -> 1 - 1/3
+    assert explained_variance(np.array([1.0, 2.0, 4.0]), np.array([1.0, 2.0, 3.0])) == pytest.approx(2 / 3)
+    assert math.isnan(explained_variance(np.ones(3), np.ones(3)))
+    # ((1 - 1) - 0 + (2 - 1) - ln 2) / 2
+    kl = approx_kl(torch.tensor([0.0, math.log(2.0)])).item()
+    assert kl == pytest.approx((1 - math.log(2)) / 2, abs=1e-7)
+
+
+# ------------------------------------------------------------------------------------------
+# Networks and normalisers
+# ------------------------------------------------------------------------------------------
+def test_mlp3_orthogonal_init_and_shape():
+    torch.manual_seed(0)
+    net = mlp3(5, 64, 3, out_std=0.01)
+    linears = [m for m in net if isinstance(m, torch.nn.Linear)]
+    assert [tuple(m.weight.shape) for m in linears] == [(64, 5), (64, 64), (3, 64)]
+    w1 = linears[1].weight.detach()
+    torch.testing.assert_close(w1.T @ w1, 2.0 * torch.eye(64), atol=1e-4, rtol=0)   # gain sqrt(2)
+    w3 = linears[2].weight.detach()
+    torch.testing.assert_close(w3 @ w3.T, 1e-4 * torch.eye(3), atol=1e-8, rtol=0)   # gain 0.01
+    assert all(float(m.bias.detach().abs().max()) == 0.0 for m in linears)
+
+
+def test_running_mean_std_matches_numpy():
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(3.0, 2.0, (50, 2)), rng.normal(-1.0, 0.5, (70, 2))
+    rms = RunningMeanStd(2)
+    rms.update(torch.as_tensor(a))
+    rms.update(torch.as_tensor(b))
+    both = np.concatenate([a, b])
+    np.testing.assert_allclose(rms.mean.numpy(), both.mean(0), rtol=1e-5)
+    np.testing.assert_allclose(rms.var.numpy(), both.var(0), rtol=1e-5)
+
+
+def test_popart_statistics_by_hand_and_outputs_preserved():
+    torch.manual_seed(0)
+    head = torch.nn.Linear(4, 1)
+    pop = PopArtNormalizer(beta=0.5)
+    h = torch.randn(6, 4)
+    pop.update(torch.tensor([1.0, 3.0]), head)           # first batch: mean 2, std 1
+    assert pop.mu.item() == pytest.approx(2.0) and pop.std.item() == pytest.approx(1.0)
+    before = pop.denormalize(head(h).squeeze(-1)).detach()
+    pop.update(torch.tensor([5.0, 7.0]), head)
+    # debiased EMA: mean (.25*2 + .5*6)/.75 = 4.6667, mean square (.25*5 + .5*37)/.75 = 26.333
+    assert pop.mu.item() == pytest.approx(14 / 3)
+    assert pop.std.item() == pytest.approx(math.sqrt(79 / 3 - (14 / 3) ** 2))
+    after = pop.denormalize(head(h).squeeze(-1)).detach()
+    torch.testing.assert_close(after, before, atol=1e-5, rtol=1e-6)
+
+
+def test_config_validation_names_the_field():
+    with pytest.raises(ConfigError, match="num_minibatches"):
+        PPOConfig(num_envs=3, num_steps=5, num_minibatches=4)
+    with pytest.raises(ConfigError, match="gae_lambda"):
+        PPOConfig(gae_lambda=1.5)
+    with pytest.raises(ConfigError, match="ppo.bogus"):
+        PPOConfig.from_dict({"bogus": 1})
+    help_ = PPOConfig.field_help()
+    assert "paper" in help_["gae_lambda"] and set(help_) == set(PPOConfig().to_dict())
+
+
+# ------------------------------------------------------------------------------------------
+# The trainer
+# ------------------------------------------------------------------------------------------
+def test_collect_bootstraps_truncation_from_the_final_observation():
+    env = MarkedFinal()
+    ppo = DualAgentPPO(env.obs_dims, env.n_actions, PPOConfig(num_envs=2, num_steps=3, num_minibatches=1,
+                                                             normalize_obs=False), seed=0)
+    ro = ppo.collect(env)
+    assert ro.dones[2].all() and not ro.terminated.any()
+    v_final = ppo.values({a: np.full((2, 1), 2.0) for a in env.obs_dims})
+    v_reset = ppo.values({a: np.zeros((2, 1)) for a in env.obs_dims})
+    for a in env.obs_dims:
+        np.testing.assert_allclose(ro.next_values[a][2], v_final[a], rtol=1e-6)    # V(final), not V(reset)
+        assert not np.allclose(v_final[a], v_reset[a])
+        np.testing.assert_allclose(ro.next_values[a][0], v_reset[a], rtol=1e-6)
+
+
+@pytest.mark.parametrize("terminal", [False, True], ids=["truncated", "terminated"])
+def test_critic_learns_the_bootstrapped_value_of_a_time_limit(terminal):
+    gamma, length = 0.9, 10
+    env = ConstantReward(num_envs=8, length=length, terminal=terminal)
+    # lambda = 1 (the paper's eq. 6): the critic's fixed point is the Monte Carlo one below
+    cfg = PPOConfig(total_steps=8 * 20 * 30, num_envs=8, num_steps=20, num_minibatches=2, update_epochs=8,
+                    gamma=gamma, gae_lambda=1.0, learning_rate=3e-3, anneal_lr=False, hidden_units=16)
+    ppo = run_ppo(env, cfg, seed=0)
+    v = ppo.values({a: np.zeros((1, 1)) for a in env.obs_dims})
+    truncated_value = 1 / (1 - gamma)                                                          # 10
+    terminal_value = np.mean([(1 - gamma ** k) / (1 - gamma) for k in range(1, length + 1)])   # 4.1381
+    assert terminal_value == pytest.approx(4.1381, abs=1e-4)
+    expected = terminal_value if terminal else truncated_value
+    for a in env.obs_dims:
+        assert v[a][0] == pytest.approx(expected, rel=0.02), (a, v[a][0], expected)
+
+
+def test_cleanrl_details_adam_eps_and_lr_annealing():
+    env = CoordinationGame(num_envs=4, length=4)
+    cfg = PPOConfig(total_steps=4 * 4 * 4, num_envs=4, num_steps=4, num_minibatches=2, learning_rate=1e-3)
+    ppo = DualAgentPPO(env.obs_dims, env.n_actions, cfg, seed=0)
+    assert all(opt.param_groups[0]["eps"] == 1e-5 for opt in ppo.optimizers.values())
+    lrs = [ppo.train_iteration(env)["charts/learning_rate"] for _ in range(cfg.num_updates)]
+    np.testing.assert_allclose(lrs, [1e-3, 0.75e-3, 0.5e-3, 0.25e-3])             # (1 - k/N) lr
+
+
+def test_metrics_are_namespaced_per_agent():
+    env = CoordinationGame(num_envs=4, length=4)
+    ppo = DualAgentPPO(env.obs_dims, env.n_actions, small_config(num_envs=4, num_steps=4, num_minibatches=2), seed=0)
+    m = ppo.train_iteration(env)
+    for a in ("human", "machine"):
+        for k in ("pg_loss", "v_loss", "entropy", "approx_kl", "clipfrac", "explained_variance"):
+            assert f"losses/{a}/{k}" in m
+    assert m["charts/episodes"] == 4 and m["global_step"] == 16
+
+
+def test_seeded_runs_are_deterministic():
+    def weights(seed):
+        env = CoordinationGame(num_envs=8, length=4)
+        ppo = run_ppo(env, small_config(total_steps=8 * 8 * 3, num_envs=8), seed=seed)
+        return torch.cat([p.detach().flatten() for m in ppo.models.values() for p in m.parameters()])
+
+    a, b, c = weights(1), weights(1), weights(2)
+    assert torch.equal(a, b)
+    assert not torch.equal(a, c)
+
+
+def test_state_dict_round_trip_through_weights_only_load(tmp_path):
+    env = CoordinationGame(num_envs=4, length=4)
+    cfg = small_config(num_envs=4, num_steps=4, num_minibatches=2)
+    ppo = DualAgentPPO(env.obs_dims, env.n_actions, cfg, seed=0)
+    ppo.train_iteration(env)
+    torch.save(ppo.state_dict(), tmp_path / "c.pt")
+    other = DualAgentPPO(env.obs_dims, env.n_actions, cfg, seed=5)
+    other.load_state_dict(torch.load(tmp_path / "c.pt", weights_only=True))
+    obs = env.reset(seed=0)
+    for a in env.obs_dims:
+        np.testing.assert_array_equal(ppo.values(obs)[a], other.values(obs)[a])
+    assert other.update_index == 1 and other.global_step == 16
+
+
+@pytest.mark.parametrize("centralised", [False, True], ids=["independent", "centralised-critic"])
+def test_learns_the_coordination_game_optimum(centralised):
+    """Known optimum: return = episode length (8); random pair: 0.8."""
+    env = CoordinationGame(num_envs=16, length=8)
+    ppo = run_ppo(env, small_config(centralised_critic=centralised), seed=0)
+    assert ppo.models["human"].critic.net[0].in_features == (6 if centralised else 3)
+    test_env = CoordinationGame(num_envs=64, length=8)
+    obs, ret = test_env.reset(seed=99), np.zeros(64)
+    for _ in range(8):
+        step = test_env.step(ppo.act(obs, greedy=True))
+        ret += step.reward
+        obs = step.obs
+    assert ret.mean() >= 0.95 * 8, ret.mean()
