@@ -65,7 +65,7 @@ class DesignSpec:
 
     name: str = "default"
     max_tracking_mse_deg2: float = 25.0
-    min_human_action_mse_n2: float = 4.0
+    min_human_action_mse_n2: float = 25.0
     max_human_action_mse_n2: float = 900.0
     min_completion: float = 1.0
     planned_duration_s: float = 30.0
@@ -225,8 +225,9 @@ def evaluate_session(path: str | Path, spec: DesignSpec | None = None) -> Sessio
     path = Path(path)
     # the recording loader names file, line and column of any bad cell, and checks the
     # indicator values and the sample times; a session log is a recording plus extra columns
-    rec = load_recording(path, sidecar=False)
-    events_path, summary_path = sidecar_paths(path)
+    rec = load_recording(path)
+    side = sidecar_paths(path)
+    events_path, summary_path = side[0], side[1]
     planned = spec.planned_duration_s
     trips: list[str] = []
     if events_path.exists():
@@ -305,3 +306,102 @@ def check_spec(ev: SessionEvaluation, spec: DesignSpec) -> SpecCheck:
                   ev.safety_trips <= spec.max_safety_trips),
     )
     return SpecCheck(spec=spec, evaluation=ev, items=items)
+
+
+# ---------------------------------------------------------------------------------------------
+# Simulated sessions (the new design on the re-identified model; test sessions)
+# ---------------------------------------------------------------------------------------------
+#: Columns of a simulated session log: the recording format plus the agents' actions and the
+#: machine PID torque (a subset of :data:`workbench.robot.session_log.SESSION_COLUMNS`).
+SIMULATED_SESSION_COLUMNS = ("time_s", "ref_angle_deg", "pedal_angle_deg", "motor_torque_nm", "front_pressure_n",
+                             "back_pressure_n", "vr_indicator", "human_action", "machine_action",
+                             "machine_torque_nm", "human_pd_torque_nm")
+
+
+def simulate_session(actors_path: str | Path, model: Any, out_csv: str | Path, *, seed: int = 0,
+                     setting: Any = None, config_overrides: Mapping[str, Any] | None = None) -> Path:
+    """Run trained actors on a subject model and log it like a robot session.
+
+    The greedy actors drive :class:`rl.core.BatchedRehabSim` (one episode) and every decision
+    period is logged as one row of the recording format plus the agents' actions
+    (:data:`SIMULATED_SESSION_COLUMNS`), with the event log a deployment writes beside it
+    (``session_start`` with the planned duration, a ``trip`` when the pedal reached a
+    mechanical stop, which ends the session as the robot's range-of-motion check would, and
+    ``session_end``). Rows are at the agents' decision rate (the simulator's reporting rate),
+    ``front/back`` pressures are ``baseline + max(+-dp, 0)``.
+
+    Parameters
+    ----------
+    actors_path : path
+        ``actors.json`` of a training run (``dammrl.actors/1``).
+    model : SubjectModel or mapping
+        The simulated subject.
+    out_csv : path
+        The session CSV to create (never overwritten: an existing file is an error).
+    seed : int
+    setting : Setting, optional
+        Banks and reward to run with instead of the ones stored with the actors (same
+        action-space sizes required).
+    config_overrides : mapping, optional
+        :class:`rl.core.EnvConfig` field overrides.
+
+    Returns
+    -------
+    Path
+        ``out_csv``.
+    """
+    from rl.core import BatchedRehabSim, EnvConfig, reference_angle_deg
+    from rl.numpy_policy import ActorsFile
+    from submodels.settings import Setting
+    from submodels.subject import SubjectModel
+    from workbench.robot.session_log import EventLog, SessionLogWriter, sidecar_paths
+
+    actors = ActorsFile.load(actors_path)
+    if setting is None:
+        setting = Setting.from_dict(actors.setting, where=f"{actors_path}: setting")
+    cfg_dict = dict(actors.env_config)
+    cfg_dict.update(config_overrides or {})
+    cfg = EnvConfig.from_dict(cfg_dict)
+    if isinstance(model, Mapping):
+        model = SubjectModel.from_dict(model, where="model")
+    human, machine = actors.actors["human"], actors.actors["machine"]
+    if machine.n_actions != len(setting.machine_pid):
+        raise ConfigError(f"the machine actor has {machine.n_actions} actions, the setting's bank "
+                          f"{len(setting.machine_pid)} PIDs", column="machine_pid")
+    sim = BatchedRehabSim(setting, n_envs=1, seed=seed, config=cfg, subjects=model)
+    obs_h, obs_m = sim.reset(seed=seed)
+    out_csv = Path(out_csv)
+    events_path = sidecar_paths(out_csv)[0]
+    base = cfg.pressure_baseline_n
+    with SessionLogWriter(out_csv, SIMULATED_SESSION_COLUMNS) as log:
+        events = EventLog(events_path, clock=lambda: 0.0)
+        try:
+            events.write("session_start", sync=True, source="simulation", duration_s=cfg.episode_s,
+                         subject=model.subject, setting=setting.number, actors=str(actors_path), seed=seed)
+            # row k: time t_k, the signals measured at t_k, the decision taken at t_k (shown over
+            # [t_k, t_k+1)) and the mean torques over that period, as the recording format defines
+            rows = 0
+            t_k, ref_k = 0.0, float(reference_angle_deg(0.0, cfg))
+            ang_k, dp_k = float(np.rad2deg(sim.theta_meas[0])), float(sim.dp_meas[0])
+            for _ in range(cfg.max_agent_steps):
+                a_h = np.atleast_1d(human.act(obs_h))
+                a_m = np.atleast_1d(machine.act(obs_m))
+                obs_h, obs_m, _r, term, trunc, info = sim.step(a_h, a_m)
+                rows += 1
+                log.append((t_k, ref_k, ang_k, float(info["motor_torque_nm"][0]), base + max(dp_k, 0.0),
+                            base + max(-dp_k, 0.0), int(info["indicator"][0]), int(a_h[0]), int(a_m[0]),
+                            float(info["machine_torque_nm"][0]), float(info["human_pd_torque_nm"][0])))
+                t_k, ref_k = float(info["time_s"][0]), float(info["reference_deg"][0])
+                ang_k, dp_k = float(info["angle_deg"][0]), float(info["human_action_n"][0])
+                if term[0]:
+                    events.write("trip", sync=True, check="range_of_motion",
+                                 cause=f"simulated pedal reached a mechanical stop at "
+                                       f"{float(info['angle_deg'][0]):.1f} deg")
+                    break
+                if trunc[0]:
+                    break
+            events.write("session_end", sync=True, outcome="protective_stop" if term[0] else "finished",
+                         rows=rows)
+        finally:
+            events.close()
+    return out_csv

@@ -151,6 +151,44 @@ def make_tasks(settings: Iterable[int], subjects: Mapping[str, Mapping[str, Any]
             for s in settings for label, model in subjects.items() for k in seeds]
 
 
+def resolve_subjects(spec: str, *, workspace: str | Path | None = None) -> dict[str, dict[str, Any] | None]:
+    """Subject label -> model mapping for a comma-separated ``--subjects`` value.
+
+    Each item is ``default`` (the default :class:`~submodels.subject.SubjectModel`, mapped to
+    None), a model file (``*.json``, ``dammrl.submodels/1``; label = its ``subject``), or a
+    subject id whose newest model is taken from ``workspace`` (``ROOT/subjects/ID/models``).
+    The models are read once here, in the parent, and travel with the tasks.
+    """
+    from submodels.subject import SubjectModel
+
+    out: dict[str, dict[str, Any] | None] = {}
+    for item in (x.strip() for x in str(spec).split(",")):
+        if not item:
+            continue
+        if item == "default":
+            out["default"] = None
+            continue
+        p = Path(item)
+        if p.suffix == ".json" or p.is_file():
+            m = SubjectModel.load(p)
+            out[m.subject] = m.to_dict()
+            continue
+        if workspace is None:
+            raise InputError(f"subject {item!r} is neither 'default' nor a model file; give --workspace ROOT to "
+                             "use a subject id", column="--subjects")
+        from workbench.workspace import SubjectWorkspace
+
+        ws = SubjectWorkspace(workspace, item, create=False)
+        latest = ws.latest("models", suffix=".json")
+        if latest is None:
+            raise InputError("the subject has no identified model yet (run workbench demo or identify)",
+                             path=ws.kind_dir("models"))
+        out[item] = SubjectModel.load(latest).to_dict()
+    if not out:
+        raise InputError("no subjects given", column="--subjects")
+    return out
+
+
 @dataclass(frozen=True)
 class SweepResult:
     """The rows of a finished sweep.
@@ -437,4 +475,4 @@ def fixed_policy_evaluation(task: SweepTask) -> dict[str, Any]:
 
 
 __all__ = ["SCHEMA", "BACKENDS", "SweepTask", "SweepResult", "make_tasks", "run_sweep", "parse_int_list",
-           "resolve_task_function", "train_and_evaluate", "fixed_policy_evaluation", "rows_to_csv"]
+           "resolve_task_function", "resolve_subjects", "train_and_evaluate", "fixed_policy_evaluation", "rows_to_csv"]
