@@ -10,7 +10,8 @@ import pytest
 from workbench.robot import protocol as proto
 
 SENSOR = proto.SensorFrame(0, 1.25, 0.1, 21.5, 19.0, 3.5, 3.0, 0.5, int(proto.Status.DRIVE_ENABLED), -2, 17)
-COMMAND = proto.CommandFrame(41, True, proto.MODE_SELECTION, 1, 1, 0, 12.0, 1.2, 12.0, 5.0, 0.1, 1.25, 0.2, 0.3, 0.0)
+COMMAND = proto.CommandFrame(41, True, proto.MODE_SELECTION, 1, 1, 0, 12.0, 1.2, 12.0, 5.0, 0.1, 1.25, 0.2, 0.3, -0.1,
+                             0.0)
 FRAMES = [SENSOR, COMMAND, proto.Heartbeat(12.5, True),
           proto.JsonMessage(proto.FrameType.HELLO, {"protocol": "dammrl.robot", "versions": [1]})]
 
@@ -34,7 +35,7 @@ def test_header_layout_is_the_documented_one():
     assert data[6:10] == b"\x01\x02\x03\x04"
     assert struct.unpack(">I", data[-4:])[0] == zlib.crc32(data[:-4])
     assert len(data) == proto.SENSOR_FRAME_BYTES == 77
-    assert proto.COMMAND_FRAME_BYTES == 95
+    assert proto.COMMAND_FRAME_BYTES == 103
 
 
 def test_byte_by_byte_feeding_gives_the_same_frames():
@@ -75,13 +76,13 @@ def test_fatal_rejections_stop_the_decoder(data, kind, match):
 @pytest.mark.parametrize("payload, ftype, match", [
     (bytes(40), 0x10, "SENSOR payload is 40 bytes, expected 63"),
     (proto.SENSOR_PAYLOAD.pack(0, 0, 0, 0, 0, 0, 0, 0, 7, 0), 0x10, "'indicator' must be in -2..2"),
-    (proto.COMMAND_PAYLOAD.pack(0, 2, 0, 0, 0, -1, 0, 0, 0, 0, 0, 0, 0, 0, 0), 0x11, "'enable' must be 0 or 1"),
-    (proto.COMMAND_PAYLOAD.pack(0, 1, 5, 0, 0, -1, 0, 0, 0, 0, 0, 0, 0, 0, 0), 0x11, "'mode' must be 0"),
-    (proto.COMMAND_PAYLOAD.pack(0, 1, 0, 3, 0, -1, 0, 0, 0, 0, 0, 0, 0, 0, 0), 0x11, "'indicator' must be in"),
-    (proto.COMMAND_PAYLOAD.pack(0, 1, 0, 0, 0, -2, 0, 0, 0, 0, 0, 0, 0, 0, 0), 0x11, "'human_index' must be >= -1"),
-    (proto.COMMAND_PAYLOAD.pack(0, 1, 0, 0, 0, -1, math.nan, 0, 0, 0, 0, 0, 0, 0, 0), 0x11, "'machine_kp'"),
-    (proto.COMMAND_PAYLOAD.pack(0, 1, 0, 0, 0, -1, 0, -1, 0, 0, 0, 0, 0, 0, 0), 0x11, "'machine_ki'"),
-    (proto.COMMAND_PAYLOAD.pack(0, 1, 0, 0, 0, -1, 0, 0, 0, 0, 0, 0, math.inf, 0, 0), 0x11, "'ref_angle_rad'"),
+    (proto.COMMAND_PAYLOAD.pack(0, 2, 0, 0, 0, -1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0), 0x11, "'enable' must be 0 or 1"),
+    (proto.COMMAND_PAYLOAD.pack(0, 1, 5, 0, 0, -1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0), 0x11, "'mode' must be 0"),
+    (proto.COMMAND_PAYLOAD.pack(0, 1, 0, 3, 0, -1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0), 0x11, "'indicator' must be in"),
+    (proto.COMMAND_PAYLOAD.pack(0, 1, 0, 0, 0, -2, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0), 0x11, "'human_index' must be >= -1"),
+    (proto.COMMAND_PAYLOAD.pack(0, 1, 0, 0, 0, -1, math.nan, 0, 0, 0, 0, 0, 0, 0, 0, 0), 0x11, "'machine_kp'"),
+    (proto.COMMAND_PAYLOAD.pack(0, 1, 0, 0, 0, -1, 0, -1, 0, 0, 0, 0, 0, 0, 0, 0), 0x11, "'machine_ki'"),
+    (proto.COMMAND_PAYLOAD.pack(0, 1, 0, 0, 0, -1, 0, 0, 0, 0, 0, 0, math.inf, 0, 0, 0), 0x11, "'ref_angle_rad'"),
     (proto.HEARTBEAT_PAYLOAD.pack(0.0, 6), 0x12, "unknown bits"),
     (b"[1, 2]", 0x01, "must be a JSON object"),
     (b'{"a": NaN}', 0x01, "not valid JSON"),

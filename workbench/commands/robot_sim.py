@@ -18,6 +18,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="serve this many sessions, then exit (default: until interrupted)")
     parser.add_argument("--link-timeout", type=float, default=0.25, metavar="S",
                         help="robot-side command watchdog [s wall] unless the controller asks for another")
+    parser.add_argument("--strict-timing", action="store_true",
+                        help="faster than real time, never wait for a lagging controller (by default the simulated "
+                             "clock stays within one sample of the controller's acknowledgements when --speed > 1)")
     parser.add_argument("--fault", action="append", default=[], metavar="KIND@T[:ARG]",
                         help="inject a fault at robot time T [s] (repeatable): stall@T:SECONDS, malformed@T:COUNT, "
                              "garbage@T, oversized@T, nan@T[:FIELD], out_of_order@T:COUNT, freeze@T, deadman@T, "
@@ -38,7 +41,8 @@ def run(args: argparse.Namespace) -> int:
         print(msg, file=sys.stderr, flush=True)
 
     server = RobotSimServer(subject, port=args.port, speed=args.speed, seed=args.seed, faults=faults,
-                            sessions=args.sessions, link_timeout_s=args.link_timeout, log=log)
+                            sessions=args.sessions, link_timeout_s=args.link_timeout,
+                            elastic=not args.strict_timing, log=log)
     port = server.bind()
     print(f"robot-sim: listening on tcp://127.0.0.1:{port} (speed {args.speed:g}x, subject "
           f"{subject.subject!r}, {len(faults)} fault(s))", flush=True)

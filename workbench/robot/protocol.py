@@ -77,8 +77,8 @@ JSON_TYPES = frozenset({FrameType.HELLO, FrameType.WELCOME, FrameType.CONFIGURE,
 SENSOR_PAYLOAD = struct.Struct(">dddddddHbI")
 #: COMMAND payload: sensor_seq_ack (u32), enable, mode (u8), indicator (i8), machine_index (u8),
 #: human_index (i8), machine_kp, machine_ki, machine_kd, human_kp, human_kd, ref_time_s,
-#: ref_angle_rad, ref_velocity_rad_s, torque_nm (f64 each).
-COMMAND_PAYLOAD = struct.Struct(">IBBbBbddddddddd")
+#: ref_angle_rad, ref_velocity_rad_s, ref_acceleration_rad_s2, torque_nm (f64 each).
+COMMAND_PAYLOAD = struct.Struct(">IBBbBbdddddddddd")
 #: HEARTBEAT payload: time_s (f64, the requester's clock), flags (u8; bit 0 = reply).
 HEARTBEAT_PAYLOAD = struct.Struct(">dB")
 
@@ -183,9 +183,10 @@ class CommandFrame:
         Gains of the selected human PD [N m, N m s]; 0 for rest.
     ref_time_s : float
         Robot time at which ``ref_angle_rad`` holds [s].
-    ref_angle_rad, ref_velocity_rad_s : float
-        Reference angle [rad] and its rate [rad/s]; the robot follows
-        ``ref_angle_rad + ref_velocity_rad_s (t - ref_time_s)`` until the next command.
+    ref_angle_rad, ref_velocity_rad_s, ref_acceleration_rad_s2 : float
+        Reference angle [rad] and its first two derivatives [rad/s, rad/s^2] at ``ref_time_s``;
+        until the next command the robot follows the second-order hold
+        ``r + r' (t - t0) + r'' (t - t0)^2 / 2`` (so link latency does not step the reference).
     torque_nm : float
         Motor torque [N m] in torque mode (ignored in selection mode).
     """
@@ -204,6 +205,7 @@ class CommandFrame:
     ref_time_s: float = 0.0
     ref_angle_rad: float = 0.0
     ref_velocity_rad_s: float = 0.0
+    ref_acceleration_rad_s2: float = 0.0
     torque_nm: float = 0.0
     seq: int = 0
 
@@ -213,11 +215,13 @@ class CommandFrame:
         return COMMAND_PAYLOAD.pack(self.sensor_seq_ack, int(bool(self.enable)), self.mode, self.indicator,
                                     self.machine_index, self.human_index, self.machine_kp, self.machine_ki,
                                     self.machine_kd, self.human_kp, self.human_kd, self.ref_time_s,
-                                    self.ref_angle_rad, self.ref_velocity_rad_s, self.torque_nm)
+                                    self.ref_angle_rad, self.ref_velocity_rad_s, self.ref_acceleration_rad_s2,
+                                    self.torque_nm)
 
     def reference_rad(self, time_s: float) -> float:
-        """Reference angle at robot time ``time_s`` [rad] (first-order hold from the command)."""
-        return self.ref_angle_rad + self.ref_velocity_rad_s * (time_s - self.ref_time_s)
+        """Reference angle at robot time ``time_s`` [rad] (second-order hold from the command)."""
+        dt = time_s - self.ref_time_s
+        return self.ref_angle_rad + dt * (self.ref_velocity_rad_s + 0.5 * dt * self.ref_acceleration_rad_s2)
 
 
 @dataclass(frozen=True)
@@ -357,7 +361,7 @@ def decode_payload(frame_type: int, seq: int, payload: bytes) -> Frame:
         if flags & ~1:
             raise ValueError(f"HEARTBEAT field 'flags' has unknown bits 0x{flags:02x}")
         return Heartbeat(time_s, bool(flags & 1), seq)
-    (ack, enable, mode, indicator, m_idx, h_idx, mkp, mki, mkd, hkp, hkd, rt, ra, rv, tq) = fields
+    (ack, enable, mode, indicator, m_idx, h_idx, mkp, mki, mkd, hkp, hkd, rt, ra, rv, racc, tq) = fields
     if enable not in (0, 1):
         raise ValueError(f"COMMAND field 'enable' must be 0 or 1, got {enable}")
     if mode not in (MODE_SELECTION, MODE_TORQUE):
@@ -369,11 +373,12 @@ def decode_payload(frame_type: int, seq: int, payload: bytes) -> Frame:
     for name, value in (("machine_kp", mkp), ("machine_ki", mki), ("machine_kd", mkd),
                         ("human_kp", hkp), ("human_kd", hkd)):
         _check_finite_gain(value, name)
-    for name, value in (("ref_time_s", rt), ("ref_angle_rad", ra), ("ref_velocity_rad_s", rv), ("torque_nm", tq)):
+    for name, value in (("ref_time_s", rt), ("ref_angle_rad", ra), ("ref_velocity_rad_s", rv),
+                        ("ref_acceleration_rad_s2", racc), ("torque_nm", tq)):
         if not math.isfinite(value):
             raise ValueError(f"COMMAND field '{name}' is not finite ({value!r})")
-    return CommandFrame(ack, bool(enable), mode, indicator, m_idx, h_idx, mkp, mki, mkd, hkp, hkd, rt, ra, rv, tq,
-                        seq)
+    return CommandFrame(ack, bool(enable), mode, indicator, m_idx, h_idx, mkp, mki, mkd, hkp, hkd, rt, ra, rv, racc,
+                        tq, seq)
 
 
 class FrameDecoder:

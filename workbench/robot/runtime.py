@@ -352,6 +352,7 @@ class DeployRuntime:
             "bumpless_time_constant_s": env.bumpless_time_constant_s,
             "human_torque_limit_nm": env.human_torque_limit_nm,
             "torque_min_nm": lim.torque_min_nm, "torque_max_nm": lim.torque_max_nm,
+            "angle_min_deg": lim.angle_min_deg, "angle_max_deg": lim.angle_max_deg,
             "pressure_baseline_n": env.pressure_baseline_n,
             "link_timeout_s": cfg.robot_link_timeout_s if cfg.robot_link_timeout_s is not None else lim.link_timeout_s,
             "max_ack_lag_s": (cfg.robot_max_ack_lag_s if cfg.robot_max_ack_lag_s is not None
@@ -407,15 +408,19 @@ class DeployRuntime:
                     cfg.log_path.unlink(missing_ok=True)
                     raise
                 try:
+                    self._write_metadata(welcome)
+                    events.write("session_start", sync=True, robot=cfg.robot_url, welcome=welcome,
+                                 duration_s=cfg.duration_s, samples=self.n_samples, setting=self.setting.number,
+                                 estimator=self.estimator_name, limits=cfg.limits.to_dict(),
+                                 subject=self.subject.subject)
                     self._configure(link)
                 except BaseException:
                     # no session took place: remove the empty files rather than leave a header-only log
                     log.close()
                     events.close()
-                    cfg.log_path.unlink(missing_ok=True)
-                    self.events_path.unlink(missing_ok=True)
+                    for p in (cfg.log_path, self.events_path, self.metadata_path):
+                        p.unlink(missing_ok=True)
                     raise
-                self._write_metadata(welcome)
                 return self._session(link, welcome, hmi, wall_start, log, events)
             finally:
                 link.close()
@@ -441,9 +446,6 @@ class DeployRuntime:
     def _session(self, link: proto.Link, welcome: dict[str, Any], hmi, wall_start: float,
                  log: SessionLogWriter, events: EventLog) -> DeploymentResult:
         cfg = self.config
-        events.write("session_start", sync=True, robot=cfg.robot_url, welcome=welcome, duration_s=cfg.duration_s,
-                     samples=self.n_samples, setting=self.setting.number, estimator=self.estimator_name,
-                     limits=cfg.limits.to_dict(), subject=self.subject.subject)
         channel = SafeCommandChannel(link, self.safety)
         st = _SessionState()
         queue: deque = deque(self._leftover)
@@ -624,7 +626,8 @@ class DeployRuntime:
         st.last_angle_deg = math.degrees(theta)
         proposal = CommandProposal(sensor_seq_ack=frame.seq, indicator=st.indicator, machine_index=st.machine_action,
                                    human_index=st.human_index, ref_time_s=t, ref_angle_rad=math.radians(ref_deg),
-                                   ref_velocity_rad_s=self._amp_rad * self._omega * math.cos(self._omega * t))
+                                   ref_velocity_rad_s=self._amp_rad * self._omega * math.cos(self._omega * t),
+                                   ref_acceleration_rad_s2=-self._amp_rad * self._omega ** 2 * math.sin(self._omega * t))
         sent = channel.send(proposal)
         latency = time.perf_counter() - t0
         st.step.append(latency)

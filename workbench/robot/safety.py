@@ -212,7 +212,7 @@ class CommandProposal:
         Machine PID index.
     human_index : int
         Human PD index, -1 for rest.
-    ref_time_s, ref_angle_rad, ref_velocity_rad_s : float
+    ref_time_s, ref_angle_rad, ref_velocity_rad_s, ref_acceleration_rad_s2 : float
         Reference trajectory sample (see :class:`workbench.robot.protocol.CommandFrame`).
     torque_nm : float or None
         A raw torque [N m] (torque mode) instead of the sub-controller selection.
@@ -225,6 +225,7 @@ class CommandProposal:
     ref_time_s: float = 0.0
     ref_angle_rad: float = 0.0
     ref_velocity_rad_s: float = 0.0
+    ref_acceleration_rad_s2: float = 0.0
     torque_nm: float | None = None
 
 
@@ -399,7 +400,7 @@ class SafetyLayer:
         ack = p.sensor_seq_ack & 0xFFFFFFFF
         lim = self.limits
         if self.trip_ is None:
-            for name in ("ref_time_s", "ref_angle_rad", "ref_velocity_rad_s"):
+            for name in ("ref_time_s", "ref_angle_rad", "ref_velocity_rad_s", "ref_acceleration_rad_s2"):
                 if not math.isfinite(getattr(p, name)):
                     self.trip("command", f"command field {name} is not finite ({getattr(p, name)!r})")
             if p.torque_nm is not None and not math.isfinite(p.torque_nm):
@@ -423,9 +424,11 @@ class SafetyLayer:
             if tq != p.torque_nm:
                 self.commands_clamped += 1
             return proto.CommandFrame(ack, True, proto.MODE_TORQUE, p.indicator, p.machine_index, p.human_index,
-                                      mg.kp, mg.ki, mg.kd, hg.kp, hg.kd, p.ref_time_s, ref, vel, tq)
+                                      mg.kp, mg.ki, mg.kd, hg.kp, hg.kd, p.ref_time_s, ref, vel,
+                                      p.ref_acceleration_rad_s2, tq)
         return proto.CommandFrame(ack, True, proto.MODE_SELECTION, p.indicator, p.machine_index, p.human_index,
-                                  mg.kp, mg.ki, mg.kd, hg.kp, hg.kd, p.ref_time_s, ref, vel, 0.0)
+                                  mg.kp, mg.ki, mg.kd, hg.kp, hg.kd, p.ref_time_s, ref, vel, p.ref_acceleration_rad_s2,
+                                  0.0)
 
 
 class SafeCommandChannel:

@@ -6,6 +6,10 @@ It listens on 127.0.0.1 only, serves one controller at a time, and speaks the pr
 robot time while it runs :class:`workbench.robot.sim.RobotPhysics` at 1 kHz, paced at
 ``speed`` times real time.
 
+Faster than real time the simulated clock is *elastic* by default: it never runs more than
+one sample ahead of the controller's acknowledgements (see ``elastic``), so a 20x session
+keeps the latency, in robot time, of a real-time one. At ``speed = 1`` it never waits.
+
 Commands take effect at the servo sample after they arrive (their arrival is mapped from the
 wall clock to robot time), as on a real servo that polls its network buffer every sample.
 The robot keeps its own protections, independent of the controller's safety layer: a
@@ -145,6 +149,14 @@ class RobotSimServer:
         Robot time the controller's acknowledgements may lag the stream before the robot stops.
     stop_linger_s : float, default 0.5
         After a protective stop, sensor frames keep flowing this long [s wall] so the controller sees it.
+    elastic : bool, default True
+        Faster than real time (``speed > 1``) the simulated clock never runs more than
+        ``max_lead_s`` ahead of the controller's acknowledgements: it waits for the controller
+        (at most the command watchdog) instead of letting a CPU hiccup become, at 20x, a
+        fraction of a second of stale commands. Hardware cannot wait, and at ``speed = 1`` this
+        server does not either.
+    max_lead_s : float, default 0.01
+        Largest lead of robot time over the newest acknowledged sample in elastic mode [s robot].
     log : callable, optional
         ``log(str)`` for one-line messages (the command prints them to stderr).
     """
@@ -152,7 +164,8 @@ class RobotSimServer:
     def __init__(self, subject: SubjectModel | None = None, *, port: int = 0, speed: float = 1.0, seed: int = 0,
                  faults: Sequence[Fault] = (), sessions: int | None = 1, sensor_period_s: float = 0.01,
                  servo_dt_s: float = 1e-3, link_timeout_s: float = 0.25, max_ack_lag_s: float = 0.5,
-                 stop_linger_s: float = 0.5, log: Callable[[str], None] | None = None):
+                 stop_linger_s: float = 0.5, elastic: bool = True, max_lead_s: float = 0.01,
+                 log: Callable[[str], None] | None = None):
         if not (isinstance(speed, (int, float)) and math.isfinite(speed) and 0 < speed <= 1000):
             raise ConfigError(f"speed must be in (0, 1000], got {speed!r}", column="speed")
         ratio = sensor_period_s / servo_dt_s
@@ -172,6 +185,8 @@ class RobotSimServer:
         self.link_timeout_s = float(link_timeout_s)
         self.max_ack_lag_s = float(max_ack_lag_s)
         self.stop_linger_s = float(stop_linger_s)
+        self.elastic = bool(elastic)
+        self.max_lead_samples = max(0, int(round(max_lead_s / self.sensor_period_s)))
         self._log = log or (lambda msg: None)
         self.sessions: list[RobotSession] = []
         self._listener: socket.socket | None = None
@@ -321,7 +336,7 @@ class RobotSimServer:
     def _parse_configure(self, body: dict[str, Any]) -> tuple[ServoConfig, dict[str, Any]]:
         known = {"machine_pid", "human_pd", "derivative_time_constant_s", "bumpless_time_constant_s",
                  "human_torque_limit_nm", "torque_min_nm", "torque_max_nm", "pressure_baseline_n",
-                 "link_timeout_s", "max_ack_lag_s"}
+                 "link_timeout_s", "max_ack_lag_s", "angle_min_deg", "angle_max_deg"}
         for key in body:
             if key not in known:
                 raise ConfigError(f"unknown field (expected one of {sorted(known)})", column=key)
@@ -348,9 +363,19 @@ class RobotSimServer:
         if nums["torque_max_nm"] > limit or -tmin > limit:
             raise ConfigError(f"torque caps {tmin:g} .. {nums['torque_max_nm']:g} N m exceed the motor limit "
                               f"{limit:g} N m", column="torque_max_nm")
+        lo, hi = (math.degrees(a) for a in self.subject.plant.angle_limits_rad)
+        rom = []
+        for name, default in (("angle_min_deg", lo), ("angle_max_deg", hi)):
+            v = body.get(name, default)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not lo <= v <= hi:
+                raise ConfigError(f"must be a number inside the mechanical stops {lo:g} .. {hi:g} deg, got {v!r}",
+                                  column=name)
+            rom.append(math.radians(v))
+        if rom[0] >= rom[1]:
+            raise ConfigError("angle_min_deg must be below angle_max_deg", column="angle_min_deg")
         cfg = ServoConfig(banks["machine_pid"], banks["human_pd"], nums["derivative_time_constant_s"],
                           nums["bumpless_time_constant_s"], nums["human_torque_limit_nm"], float(tmin),
-                          nums["torque_max_nm"], nums["pressure_baseline_n"])
+                          nums["torque_max_nm"], nums["pressure_baseline_n"], rom[0], rom[1])
         return cfg, {"link_timeout_s": nums["link_timeout_s"], "max_ack_lag_s": nums["max_ack_lag_s"]}
 
     def _check_command(self, cmd: proto.CommandFrame, cfg: ServoConfig) -> str | None:
@@ -402,6 +427,7 @@ class RobotSimServer:
         wall0 = proto.now_s()
         last_rx = wall0
         sess_status_bits = 0
+        last_arrival = 0.0
         sample_seqs: dict[int, int] = {}           # sequence number -> sample index, recent samples
 
         def robot_stop(cause: str) -> None:
@@ -444,6 +470,42 @@ class RobotSimServer:
             link.send_bytes(data)
             sess.samples_sent += 1
 
+        def take(items: list, arrival_robot: float) -> bool:
+            """Handle received items; True when the controller ended the session (BYE)."""
+            nonlocal last_ack, last_rx, stop_announced
+            for item in items:
+                last_rx = proto.now_s()
+                if isinstance(item, proto.CommandFrame):
+                    why = self._check_command(item, cfg)
+                    if why is not None:
+                        sess.rejected.append(why)
+                        self._event(sess, "rejected", reason=why)
+                        robot_stop(f"refused command: {why}")
+                        continue
+                    pending.append((arrival_robot, item))
+                    last_ack = item.sensor_seq_ack
+                elif isinstance(item, proto.Heartbeat):
+                    if not item.reply:
+                        link.send(proto.Heartbeat(item.time_s, True))
+                elif isinstance(item, proto.Rejected):
+                    sess.rejected.append(item.reason)
+                    self._event(sess, "rejected", reason=item.reason)
+                    robot_stop(f"frame from controller rejected: {item.reason}")
+                    if item.fatal:
+                        raise proto.LinkClosed(item.reason)
+                elif isinstance(item, proto.JsonMessage):
+                    if item.type == proto.FrameType.BYE:
+                        physics.disable()
+                        sess.outcome = "finished" if stop_cause is None else "protective_stop"
+                        link.send(proto.JsonMessage(proto.FrameType.BYE, {"samples": sess.samples_sent}))
+                        return True
+                    if item.type == proto.FrameType.STOP:
+                        robot_stop(f"controller protective stop: {item.body.get('cause', '?')}")
+                        stop_announced = True   # the controller knows; no need to tell it
+                # SequenceGap: TCP delivers everything, so a gap is the controller's business
+            return False
+
+        elastic = self.elastic and speed > 1.0
         sess_status_bits = self._status(cmd, deadman, stop_cause, physics)
         send_sample()
         while not self._stopping.is_set():
@@ -454,39 +516,25 @@ class RobotSimServer:
                 now = proto.now_s()
                 remaining = target - now
                 items = link.receive(remaining if remaining > 0 else 0.0)
-                arrival_robot = (proto.now_s() - wall0) * speed
-                for item in items:
-                    last_rx = proto.now_s()
-                    if isinstance(item, proto.CommandFrame):
-                        why = self._check_command(item, cfg)
-                        if why is not None:
-                            sess.rejected.append(why)
-                            self._event(sess, "rejected", reason=why)
-                            robot_stop(f"refused command: {why}")
-                            continue
-                        pending.append((arrival_robot, item))
-                        last_ack = item.sensor_seq_ack
-                    elif isinstance(item, proto.Heartbeat):
-                        if not item.reply:
-                            link.send(proto.Heartbeat(item.time_s, True))
-                    elif isinstance(item, proto.Rejected):
-                        sess.rejected.append(item.reason)
-                        self._event(sess, "rejected", reason=item.reason)
-                        robot_stop(f"frame from controller rejected: {item.reason}")
-                        if item.fatal:
-                            raise proto.LinkClosed(item.reason)
-                    elif isinstance(item, proto.JsonMessage):
-                        if item.type == proto.FrameType.BYE:
-                            physics.disable()
-                            sess.outcome = "finished" if stop_cause is None else "protective_stop"
-                            link.send(proto.JsonMessage(proto.FrameType.BYE, {"samples": sess.samples_sent}))
-                            return
-                        if item.type == proto.FrameType.STOP:
-                            robot_stop(f"controller protective stop: {item.body.get('cause', '?')}")
-                            stop_announced = True   # the controller knows; no need to tell it
-                    # SequenceGap: TCP delivers everything, so a gap is the controller's business
+                # robot time of arrival, within the period being waited for (when the simulation runs
+                # late, wall time maps beyond it, but the commands still arrived during this period)
+                arrival_robot = min(max((proto.now_s() - wall0) * speed, t_k, last_arrival), t_k + period)
+                last_arrival = arrival_robot
+                if take(items, arrival_robot):
+                    return
                 if remaining <= 0:
                     break
+            # -- faster than real time: never run more than max_lead ahead of the controller ------
+            if elastic and stop_cause is None and last_ack is not None:
+                waited = False
+                while k - sample_seqs.get(last_ack, k) > self.max_lead_samples and stop_cause is None:
+                    if proto.now_s() - last_rx > link_timeout:
+                        break                                   # the watchdog below trips
+                    waited = True
+                    if take(link.receive(min(0.01, link_timeout)), t_k):
+                        return
+                if waited:
+                    wall0 = proto.now_s() - (k + 1) * period / speed
             now = proto.now_s()
             if now - target > 0.05:                 # fell behind real time: do not burst to catch up
                 wall0 = now - (k + 1) * period / speed
@@ -523,7 +571,7 @@ class RobotSimServer:
                 while pending and pending[0][0] <= t_j + 1e-12:
                     _, c = pending.pop(0)
                     cmd = ServoCommand(c.enable, c.mode, c.indicator, c.machine_index, c.human_index, c.ref_time_s,
-                                       c.ref_angle_rad, c.ref_velocity_rad_s, c.torque_nm)
+                                       c.ref_angle_rad, c.ref_velocity_rad_s, c.ref_acceleration_rad_s2, c.torque_nm)
                     cmd_seq = c.seq
                     sess.commands_applied += 1
                     if not c.enable:

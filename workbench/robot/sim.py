@@ -4,7 +4,7 @@ This is the robot side of the link (the stand-in for the pedal hardware and the 
 Simulink servo model). Per 1 kHz servo sample it runs the same chain, in the same order, as
 the training simulator :class:`rl.core.BatchedRehabSim` (see its module docstring)::
 
-    theta_ref  = command's reference, first-order hold from its time stamp
+    theta_ref  = command's reference, second-order hold from its time stamp, clamped to the ROM
     u_bf       = displayed indicator, delayed by the subject's reaction time (1 ms resolution)
     tau_hpd    = PD_j(dp_meas / dp_max)               human PD bank (rest = zero-gain slot)
     tau_m      = PID_i(theta_ref - theta_meas)        machine PID bank
@@ -21,6 +21,10 @@ difference equations: a robot's firmware has its own implementation of the desig
 controllers, and ``tests/test_robot_sim.py`` checks that it equals the bank to 1e-12 and that
 this whole servo loop reproduces ``BatchedRehabSim`` when noise is off. The scalar form is
 what lets the simulated robot run 20 times faster than real time in pure Python.
+
+Enabling the drive is bumpless (the loops are primed with the present error, so a session
+that starts with the pedal off the reference has no derivative kick); in training the loops
+start at rest on the reference, where the two coincide.
 
 The pressure split into front and back sensors differs from the simulator's single
 ``dp_meas = dp + sqrt(2) sigma n`` only in form: ``front - back`` has the same distribution.
@@ -79,6 +83,11 @@ class ScalarPidBank:
         g = self.gains[index]
         self.kp, self.ki, self.kd, self.aw = g.kp, g.ki, g.kd, self._aw[index]
 
+    def prime(self, error: float) -> None:
+        """Bumpless enable: zero the state and take ``error`` as the previous error (no derivative kick)."""
+        self.deriv = self.integ = self.offset = self.output = 0.0
+        self.e_prev = float(error)
+
     def select(self, index: int) -> None:
         """Switch to sub-controller ``index`` bumplessly."""
         if index == self.active:
@@ -118,6 +127,7 @@ class ServoCommand:
     ref_time_s: float = 0.0
     ref_angle_rad: float = 0.0
     ref_velocity_rad_s: float = 0.0
+    ref_acceleration_rad_s2: float = 0.0
     torque_nm: float = 0.0
 
 
@@ -136,6 +146,8 @@ class ServoConfig:
         The patient's torque caps applied to the motor command [N m].
     pressure_baseline_n : float
         Resting load on each pressure sensor [N].
+    angle_min_rad, angle_max_rad : float or None
+        The patient's range of motion; the reference is clamped into it (None: the mechanical stops).
     """
 
     machine_pid: tuple[PIDGains, ...]
@@ -146,6 +158,8 @@ class ServoConfig:
     torque_min_nm: float = -20.0
     torque_max_nm: float = 30.0
     pressure_baseline_n: float = 20.0
+    angle_min_rad: float | None = None
+    angle_max_rad: float | None = None
 
 
 class RobotPhysics:
@@ -190,6 +204,9 @@ class RobotPhysics:
                     float(hbd[1, 0]))
         self.delay = subject.biofeedback.delay_samples(self.dt_s)
         self.lo, self.hi = plant.angle_limits_rad
+        self.ref_lo = self.lo if config.angle_min_rad is None else max(self.lo, config.angle_min_rad)
+        self.ref_hi = self.hi if config.angle_max_rad is None else min(self.hi, config.angle_max_rad)
+        self.max_hold_s = 0.5     # longest extrapolation of one command's reference [s robot]
         self.tau_max = plant.torque_limit_nm
         self.nonlinear = not plant.is_linear
         nz = subject.noise
@@ -226,6 +243,7 @@ class RobotPhysics:
         self.human.reset(self.rest_index)
         self.sat_flag = False
         self.stop_flag = False
+        self._servo_on = False
         self._measure()
 
     @property
@@ -248,9 +266,10 @@ class RobotPhysics:
         return self.front_n - self.back_n
 
     def disable(self) -> None:
-        """Drive off: hold the sub-controllers reset so that re-enabling starts from rest."""
+        """Drive off: hold the sub-controllers reset; re-enabling primes them (bumpless enable)."""
         self.machine.reset(self.machine.active)
         self.human.reset(self.rest_index)
+        self._servo_on = False
 
     def step(self, cmd: ServoCommand) -> tuple[float, float, float]:
         """One servo sample under ``cmd``; returns ``(motor_nm, machine_nm, human_pd_nm)`` applied."""
@@ -264,17 +283,30 @@ class RobotPhysics:
         if cmd.enable and cmd.mode == 0:
             self.human.select(cmd.human_index if cmd.human_index >= 0 else self.rest_index)
             self.machine.select(cmd.machine_index)
-            tau_hpd = self.human.step(self.dp_meas * self.inv_dp_max)
-            ref = cmd.ref_angle_rad + cmd.ref_velocity_rad_s * (t - cmd.ref_time_s)
-            tau_m = self.machine.step(ref - self.theta_meas)
+            x_h = self.dp_meas * self.inv_dp_max
+            dt = t - cmd.ref_time_s
+            if dt > self.max_hold_s:      # a stale command: hold rather than extrapolate further
+                dt = self.max_hold_s
+            ref = cmd.ref_angle_rad + dt * (cmd.ref_velocity_rad_s + 0.5 * dt * cmd.ref_acceleration_rad_s2)
+            ref = self.ref_lo if ref < self.ref_lo else (self.ref_hi if ref > self.ref_hi else ref)
+            err = ref - self.theta_meas
+            if not self._servo_on:
+                # bumpless enable: the loops start from the present error, without a derivative kick
+                self.human.prime(x_h)
+                self.machine.prime(err)
+                self._servo_on = True
+            tau_hpd = self.human.step(x_h)
+            tau_m = self.machine.step(err)
             raw = tau_m + tau_hpd
             motor = -self.tau_max if raw < -self.tau_max else (self.tau_max if raw > self.tau_max else raw)
         elif cmd.enable:
             tau_hpd = tau_m = 0.0
             raw = motor = cmd.torque_nm
+            self._servo_on = False
         else:
             tau_hpd = tau_m = 0.0
             raw = motor = 0.0
+            self._servo_on = False
         if motor < cfg.torque_min_nm:
             motor = cfg.torque_min_nm
         elif motor > cfg.torque_max_nm:

@@ -46,7 +46,47 @@ def random_actors_file(path: str | Path, *, setting: int = 4, seed: int = 0, con
     return ActorsFile(actors, s.to_dict(), cfg.to_dict()).save(path)
 
 
-__all__ = ["random_actor", "random_actors_file"]
+__all__ = ["random_actor", "random_actors_file", "coach_actors_file"]
+
+
+def coach_actors_file(path: str | Path, *, setting: int = 4, config: EnvConfig | None = None,
+                      cue_threshold_deg: float = 2.0, switch_threshold_deg: float = 3.0,
+                      sharpness: float = 8.0) -> Path:
+    """Write a ``dammrl.actors/1`` file with hand-set weights that behave like a sensible coach.
+
+    The virtual human cues ``v = +1`` (press the toes) when the tracking error ``e = r_p - p``
+    exceeds ``cue_threshold_deg``, ``v = -1`` (press the heel) below ``-cue_threshold_deg``, and
+    rest otherwise; the machine picks PID 1 (the stiffer one in Table 2) when ``|e|`` exceeds
+    ``switch_threshold_deg`` and PID 2 otherwise. Two tanh units per agent, in the ordinary
+    actor format, so deployment tests exercise cue changes, the human PD drive, the subject's
+    response and machine switching with a deterministic, bounded policy.
+    """
+    from rl.core import HUMAN_OBS_NAMES, MACHINE_OBS_NAMES
+
+    s = load_setting(setting)
+    if len(s.machine_pid) != 2:
+        raise ValueError("the coach is written for a two-PID machine bank")
+    cfg = config or EnvConfig()
+    k = float(sharpness)
+    h_err = HUMAN_OBS_NAMES.index("e_deg")
+    m_err = MACHINE_OBS_NAMES.index("e_deg")
+
+    def units(obs_dim, err_index, std, threshold):
+        w = np.zeros((2, obs_dim))
+        w[0, err_index], w[1, err_index] = k, -k                  # on e / std
+        b = np.full(2, -k * threshold / std[err_index])
+        return w, b
+
+    w1, b1 = units(5, h_err, HUMAN_OBS_SCALE, cue_threshold_deg)
+    # logits of actions 0..4 (v = -2..2): rest 0; +1 and -1 follow their unit; +-2 never
+    w2 = np.array([[0, 0], [0, 4.0], [0, 0], [4.0, 0], [0, 0]])
+    b2 = np.array([-20.0, -1.0, 0.0, -1.0, -20.0])
+    human = NumpyActor((w1, w2), (b1, b2), ("tanh", "none"), np.zeros(5), np.asarray(HUMAN_OBS_SCALE, float))
+    u1, c1 = units(6, m_err, MACHINE_OBS_SCALE, switch_threshold_deg)
+    v2 = np.array([[2.0, 2.0], [0.0, 0.0]])
+    c2 = np.array([2.0, 0.0])
+    machine = NumpyActor((u1, v2), (c1, c2), ("tanh", "none"), np.zeros(6), np.asarray(MACHINE_OBS_SCALE, float))
+    return ActorsFile({"human": human, "machine": machine}, s.to_dict(), cfg.to_dict()).save(path)
 
 
 class RobotSimProcess:
