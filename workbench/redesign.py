@@ -5,7 +5,7 @@ actions, :mod:`workbench.robot.session_log`) and its event log, and measures wha
 specification constrains: tracking MSE [deg^2], human action MSE [N^2] (mean squared pressure
 difference ``front - back``), completion (fraction of the planned duration logged before the
 session ended) and safety trips. :func:`check_spec` compares those numbers with a
-:class:`DesignSpec` (TOML, default ``workbench/specs/default.toml``).
+:class:`SessionSpec` (TOML, default ``workbench/specs/default.toml``).
 
 :func:`redesign` is the loop (SPEC section 8, Step 3): when the session fails the
 specification it
@@ -45,7 +45,7 @@ REDESIGN_SCHEMA = "dammrl.redesign/1"
 # The design specification
 # ---------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
-class DesignSpec:
+class SessionSpec:
     """What one exercise must achieve (Procedure Step 3).
 
     Attributes
@@ -94,7 +94,7 @@ class DesignSpec:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_mapping(cls, data: Mapping[str, Any], *, where: str | None = None) -> "DesignSpec":
+    def from_mapping(cls, data: Mapping[str, Any], *, where: str | None = None) -> "SessionSpec":
         table = data.get(SPEC_SCHEMA_TABLE) if isinstance(data, Mapping) else None
         if not isinstance(table, Mapping):
             raise ConfigError("missing [spec] table", path=where, column="spec")
@@ -109,7 +109,7 @@ class DesignSpec:
             raise ConfigError(exc.reason, path=where, column=exc.column) from None
 
     @classmethod
-    def load(cls, path: str | Path | None = None) -> "DesignSpec":
+    def load(cls, path: str | Path | None = None) -> "SessionSpec":
         """Read a TOML specification (None: the packaged ``default.toml``); errors name file and line."""
         if path is None:
             text = (resources.files("workbench") / "specs" / "default.toml").read_text(encoding="utf-8")
@@ -202,7 +202,7 @@ def evaluate_signals(time_s: np.ndarray, reference_deg: np.ndarray, angle_deg: n
                              safety_trips=int(safety_trips), trip_causes=tuple(trip_causes), meta=dict(meta or {}))
 
 
-def evaluate_session(path: str | Path, spec: DesignSpec | None = None) -> SessionEvaluation:
+def evaluate_session(path: str | Path, spec: SessionSpec | None = None) -> SessionEvaluation:
     """Measure a session log: tracking and human action MSE, completion and safety trips.
 
     Parameters
@@ -210,7 +210,7 @@ def evaluate_session(path: str | Path, spec: DesignSpec | None = None) -> Sessio
     path : path
         ``SESSION.csv`` (recording format; any extra columns allowed). A torn tail (a crash
         mid-write) is refused: a redesign on a damaged log needs a repaired or recovered file.
-    spec : DesignSpec, optional
+    spec : SessionSpec, optional
         Supplies the planned duration when the session has no event log.
 
     Raises
@@ -221,7 +221,7 @@ def evaluate_session(path: str | Path, spec: DesignSpec | None = None) -> Sessio
     from identification.recording import load_recording
     from workbench.robot.session_log import read_events, sidecar_paths
 
-    spec = spec or DesignSpec.load()
+    spec = spec or SessionSpec.load()
     path = Path(path)
     # the recording loader names file, line and column of any bad cell, and checks the
     # indicator values and the sample times; a session log is a recording plus extra columns
@@ -270,7 +270,7 @@ class CheckItem:
 class SpecCheck:
     """Result of :func:`check_spec`: every item and the verdict."""
 
-    spec: DesignSpec
+    spec: SessionSpec
     evaluation: SessionEvaluation
     items: tuple[CheckItem, ...]
 
@@ -288,11 +288,11 @@ class SpecCheck:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> "SpecCheck":
-        return cls(spec=DesignSpec(**data["spec"]), evaluation=SessionEvaluation.from_dict(data["evaluation"]),
+        return cls(spec=SessionSpec(**data["spec"]), evaluation=SessionEvaluation.from_dict(data["evaluation"]),
                    items=tuple(CheckItem(**i) for i in data["items"]))
 
 
-def check_spec(ev: SessionEvaluation, spec: DesignSpec) -> SpecCheck:
+def check_spec(ev: SessionEvaluation, spec: SessionSpec) -> SpecCheck:
     """Compare a session's (or simulation's) numbers with the specification."""
     items = (
         CheckItem("tracking_mse_deg2", ev.tracking_mse_deg2, f"<= {spec.max_tracking_mse_deg2:g}",

@@ -166,7 +166,9 @@ class SessionTrace:
         ax[2].set_ylim(-2.5, 2.5)
         ax[3].step(t, self.machine_pid_index + 1, where="post", color="tab:green", lw=1.0)
         ax[3].set_ylabel("machine PID")
-        n_pid = int(np.nanmax(self.machine_pid_index)) + 1 if np.isfinite(self.machine_pid_index).any() else 2
+        n_pid = int(self.meta.get("n_machine_pid") or 0)
+        if np.isfinite(self.machine_pid_index).any():
+            n_pid = max(n_pid, int(np.nanmax(self.machine_pid_index)) + 1)
         ax[3].set_yticks(range(1, max(n_pid, 2) + 1))
         ax[3].set_ylim(0.5, max(n_pid, 2) + 0.5)
         ax[3].set_xlabel("time [s]")
@@ -235,7 +237,7 @@ def simulate_trace(actors_path: str | Path, *, model: Any = None, subject: str =
             break
     return SessionTrace(subject=subject or model.subject, setting=setting_label or str(setting.number),
                         source="simulation", completed=completed,
-                        meta={"actors": str(actors_path), "seed": seed},
+                        meta={"actors": str(actors_path), "seed": seed, "n_machine_pid": len(setting.machine_pid)},
                         **{k: np.asarray(v) for k, v in cols.items()})
 
 

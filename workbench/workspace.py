@@ -422,17 +422,18 @@ class SubjectWorkspace:
         with self._locked():
             state = self._read_manifest()
             arts = state["artifacts"]
+            n = self.next_version(st.kind, st.stem, st.suffix)
             while True:
-                n = self.next_version(st.kind, st.stem, st.suffix)
                 final = self.kind_dir(st.kind) / f"{st.stem}-v{n:03d}{st.suffix}"
                 side_finals = {sfx: final.with_name(f"{st.stem}-v{n:03d}{sfx}") for sfx in st.companions}
                 if any(p.exists() for p in side_finals.values()):
+                    n += 1  # a stray file holds this version's companion name: skip the version
                     continue
                 try:
                     _move_no_replace(st.path, final, st.directory)
                     break
                 except FileExistsError:
-                    continue  # someone else took this version between our check and the move
+                    n += 1  # the name is taken (by a file outside the manifest): next version
             new = [Artifact(path=final.relative_to(self.dir).as_posix(), kind=st.kind, sha256=digest,
                             inputs=tuple(inputs), parameters=_jsonable(st.parameters), seed=st.seed,
                             versions=versions, command=st.command, created_utc=utc_now())]
