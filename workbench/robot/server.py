@@ -154,7 +154,8 @@ class RobotSimServer:
         ``max_lead_s`` ahead of the controller's acknowledgements: it waits for the controller
         (at most the command watchdog) instead of letting a CPU hiccup become, at 20x, a
         fraction of a second of stale commands. Hardware cannot wait, and at ``speed = 1`` this
-        server does not either.
+        server does not either; nor after the first injected fault, so that the controller
+        meets every fault with hardware timing.
     max_lead_s : float, default 0.01
         Largest lead of robot time over the newest acknowledged sample in elastic mode [s robot].
     log : callable, optional
@@ -525,7 +526,7 @@ class RobotSimServer:
                 if remaining <= 0:
                     break
             # -- faster than real time: never run more than max_lead ahead of the controller ------
-            if elastic and stop_cause is None and last_ack is not None:
+            if elastic and stop_cause is None and last_ack is not None and not sess.faults_injected:
                 waited = False
                 while k - sample_seqs.get(last_ack, k) > self.max_lead_samples and stop_cause is None:
                     if proto.now_s() - last_rx > link_timeout:
@@ -591,7 +592,8 @@ class RobotSimServer:
                 f = faults.pop(0)
                 sess.faults_injected.append({"kind": f.kind, "robot_time_s": k * period, "wall_s": proto.now_s(),
                                              "arg": f.arg})
-                self._log(f"robot-sim: injecting fault {f.kind} at t = {k * period:.2f} s")
+                self._log(f"robot-sim: injecting fault {f.kind} at t = {k * period:.2f} s "
+                          f"(monotonic {proto.now_s():.6f} s)")
                 if f.kind == "stall":
                     time.sleep(f.number(2.0))
                     wall0 = proto.now_s() - k * period / speed
