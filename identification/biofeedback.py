@@ -36,7 +36,8 @@ import casadi as ca
 import numpy as np
 import scipy.signal
 
-from identification.lsq import GaussNewtonSolver, bucket_length, cached_solver, fractional_delay_zoh
+from identification.lsq import (GaussNewtonSolver, bucket_length, cached_solver, chunked_scan, fractional_delay_zoh,
+                                sensitivity_step)
 from identification.recording import Segment, check_segment
 from identification.statistics import aic, ar1_plus_white, fit_percent, jacobian_std, ljung_box
 from submodels.biofeedback import FOPDT, FOPDT_SS, SOPDT, SOPDT_SS, BiofeedbackModel
@@ -213,45 +214,81 @@ def simulate_experiment(spec: StructureSpec, theta: Sequence[float], delay_s: fl
 _N_DATA_COLS = 6  # u1, u2, y, mask, reset, tn
 
 
+_STEPS: dict[str, tuple[ca.Function, ca.Function]] = {}
+
+
+def _step_functions(spec: StructureSpec) -> tuple[ca.Function, ca.Function]:
+    """``(coefficients, step)`` of the fit, built once per structure.
+
+    ``coefficients(theta, frac, dt) -> q = [vec(Ad); B1; B2]``; ``step(z, in, q)`` advances the
+    model state and the whitening filter by one sample and returns the whitened model residual::
+
+        z = [x (2); eps[k-1]; e[k-1]],  in = [v[k-d-1], v[k-d], reset, mask, dp_meas / rscale, a, b, 1 / rscale]
+        e[k]   = mask (C (1 - reset) x / rscale - dp_meas / rscale)
+        eps[k] = b eps[k-1] + e[k] - a e[k-1]     (restarted at each experiment)
+        x      = Ad (1 - reset) x + B1 v[k-d-1] + B2 v[k-d]
+
+    The nuisance terms (offset, drift) are linear in their parameters: their whitened regressors
+    are computed from the data beforehand (:func:`_whitened_regressors`) and added outside.
+    """
+    if spec.name not in _STEPS:
+        theta = ca.SX.sym("theta", len(spec.params))
+        frac = ca.SX.sym("frac")
+        dt = ca.SX.sym("dt")
+        a, b, c = spec.state_space(theta)
+        ad, b1, b2 = fractional_delay_zoh(a, b, dt, frac)
+        # sparsify: entries that are identically zero (the FOPDT's unused second state) become
+        # structural zeros, so the step below skips them.
+        coeffs = ca.Function(f"{spec.name}_q", [theta, frac, dt], [ca.sparsify(ca.vertcat(ca.vec(ad), b1, b2))])
+        z = ca.SX.sym("z", 4)
+        inp = ca.SX.sym("in", 8)
+        q = ca.SX.sym("q", coeffs.sparsity_out(0))
+        keep = 1 - inp[2]
+        xr = keep * z[:2]
+        e = inp[3] * (c @ xr * inp[7] - inp[4])
+        eps = inp[6] * keep * z[2] + e - inp[5] * keep * z[3]
+        x_next = ca.reshape(q[:4], 2, 2) @ xr + q[4:6] * inp[0] + q[6:8] * inp[1]
+        step = ca.Function(f"{spec.name}_step", [z, inp, q], [ca.vertcat(x_next, eps, e), eps])
+        _STEPS[spec.name] = (coeffs, step)
+    return _STEPS[spec.name]
+
+
+def _whitened_regressors(base: np.ndarray, slots: int, rscale: float, noise_ab: tuple[float, float]) -> np.ndarray:
+    """Offset and drift regressors ``mask [onehot, onehot * tn] / rscale`` through the whitening filter."""
+    a, b = noise_ab
+    mask, reset, tn = base[:, 3], base[:, 4], base[:, 5]
+    onehot = base[:, _N_DATA_COLS:_N_DATA_COLS + slots]
+    reg = np.hstack([onehot, onehot * tn[:, None]]) * (mask / rscale)[:, None]
+    if a == 0.0 and b == 0.0:
+        return reg
+    out = np.empty_like(reg)
+    starts = list(np.flatnonzero(reset)) + [reg.shape[0]]
+    for s0, s1 in zip(starts[:-1], starts[1:]):
+        out[s0:s1] = scipy.signal.lfilter([1.0, -a], [1.0, -b], reg[s0:s1], axis=0)
+    return out
+
+
 def _build_solver(spec: StructureSpec, n: int, slots: int) -> GaussNewtonSolver:
-    """Unrolled SX least-squares problem for ``n`` samples and ``slots`` experiments."""
+    """Least-squares problem for ``n`` samples (a multiple of the chunk length) and ``slots`` experiments.
+
+    Data parameters: the per-sample step inputs (8 x n), the whitened nuisance regressors (n x 2 slots), dt.
+    """
+    coeffs, step = _step_functions(spec)
     n_theta = len(spec.params)
-    w = ca.SX.sym("w", n_theta + 1 + 2 * slots)
-    data = ca.SX.sym("data", n, _N_DATA_COLS + slots)
-    dt = ca.SX.sym("dt")
-    rscale = ca.SX.sym("rscale")
-    noise_ab = ca.SX.sym("noise_ab", 2)  # whitening filter (1 - a z^-1) / (1 - b z^-1); zeros: output error
-    theta = ca.vertcat(*[w[i] * spec.scales[i] for i in range(n_theta)])
-    frac = w[n_theta]
-    c0 = w[n_theta + 1: n_theta + 1 + slots] * _OFFSET_SCALE_N
-    c1 = w[n_theta + 1 + slots:] * _DRIFT_SCALE_N
-    a, b, c = spec.state_space(theta)
-    ad, b1, b2 = fractional_delay_zoh(a, b, dt, frac)
-    u1, u2, y, mask, reset, tn = (data[:, j] for j in range(_N_DATA_COLS))
-    onehot = data[:, _N_DATA_COLS:]
-    # One step x[k+1] = Ad (1 - reset_k) x[k] + B1 u1[k] + B2 u2[k], output C (1 - reset_k) x[k],
-    # repeated over the samples with mapaccum (inlined into the SX graph).
-    xs = ca.SX.sym("x", 2)
-    us = ca.SX.sym("u", 3)
-    ads = ca.SX.sym("Ad", 2, 2)
-    b1s = ca.SX.sym("B1", 2)
-    b2s = ca.SX.sym("B2", 2)
-    xr = (1 - us[2]) * xs
-    step = ca.Function("bio_step", [xs, us, ads, b1s, b2s], [ads @ xr + b1s * us[0] + b2s * us[1], c @ xr])
-    _, y_model = step.mapaccum("bio_sim", n)(ca.SX.zeros(2, 1), ca.horzcat(u1, u2, reset).T, ad, b1, b2)
-    y_model = y_model.T
-    nuisance = onehot @ c0 + (onehot * ca.repmat(tn, 1, slots)) @ c1
-    e = mask * (y_model + nuisance - y) / rscale
-    # Prewhitening: eps[k] = b eps[k-1] + e[k] - a e[k-1], restarted at each experiment.
-    zs = ca.SX.sym("z", 2)  # eps[k-1], e[k-1]
-    ins = ca.SX.sym("in", 2)  # e[k], reset[k]
-    keep = 1 - ins[1]
-    eps = noise_ab[1] * keep * zs[0] + ins[0] - noise_ab[0] * keep * zs[1]
-    wstep = ca.Function("whiten_step", [zs, ins, noise_ab], [ca.vertcat(eps, ins[0]), eps])
-    _, r = wstep.mapaccum("whiten", n)(ca.SX.zeros(2, 1), ca.horzcat(e, reset).T, noise_ab)
-    r = r.T
-    p = ca.vertcat(ca.vec(data), dt, rscale, noise_ab)
-    return GaussNewtonSolver(w, p, r, name=f"bio_{spec.name}_{n}_{slots}")
+    n_model = n_theta + 1
+    w = ca.MX.sym("w", n_model + 2 * slots)
+    inputs = ca.MX.sym("inputs", 8, n)
+    regressors = ca.MX.sym("regressors", n, 2 * slots)
+    dt = ca.MX.sym("dt")
+    w_model = w[:n_model]
+    q = coeffs(w_model[:n_theta] * ca.DM(spec.scales), w_model[n_theta], dt)
+    dq = ca.densify(ca.jacobian(q, w)[:, :n_model])
+    out = chunked_scan(sensitivity_step(step, n_model), ca.MX.zeros(4 * (1 + n_model), 1), inputs, [q, dq]).T
+    c = w[n_model:] * ca.DM([_OFFSET_SCALE_N] * slots + [_DRIFT_SCALE_N] * slots)
+    r = out[:, 0] + regressors @ c
+    jac = ca.horzcat(out[:, 1:], regressors * ca.repmat(ca.DM([_OFFSET_SCALE_N] * slots + [_DRIFT_SCALE_N] * slots).T, n, 1))
+    p = ca.vertcat(ca.vec(inputs), ca.vec(regressors), dt)
+    return GaussNewtonSolver(w, p, r, jac=jac, name=f"bio_{spec.name}_{n}_{slots}")
 
 
 def _slots_for(n_exp: int) -> int:
@@ -295,11 +332,18 @@ class _Problem:
         return cls(spec, exps, n, slots, base, rows, exps[0].dt_s, rscale)
 
     def params_vector(self, d: int, noise_ab: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
-        data = self.base.copy()
+        """NLP data for integer delay ``d`` and whitening filter ``noise_ab`` (see :func:`_build_solver`)."""
+        u1 = np.zeros(self.n)
+        u2 = np.zeros(self.n)
         for (r0, r1), e in zip(self.rows, self.exps):
-            data[r0:r1, 0] = e.delayed(d + 1, e.start, e.split)
-            data[r0:r1, 1] = e.delayed(d, e.start, e.split)
-        return np.concatenate([data.ravel(order="F"), [self.dt_s, self.rscale], noise_ab])
+            u1[r0:r1] = e.delayed(d + 1, e.start, e.split)
+            u2[r0:r1] = e.delayed(d, e.start, e.split)
+        base = self.base
+        ones = np.ones(self.n)
+        inputs = np.vstack([u1, u2, base[:, 4], base[:, 3], base[:, 2] / self.rscale, noise_ab[0] * ones,
+                            noise_ab[1] * ones, ones / self.rscale])
+        reg = _whitened_regressors(base, self.slots, self.rscale, noise_ab)
+        return np.concatenate([inputs.ravel(order="F"), reg.ravel(order="F"), [self.dt_s]])
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         spec = self.spec

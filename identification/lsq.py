@@ -2,9 +2,12 @@
 
 Why these choices (measured, see ``benchmarks/bench_identify.py``):
 
-* The simulation over the sample grid is unrolled into one CasADi ``SX`` graph (a few thousand
-  steps of a 2-state recursion). Evaluating it is about 50x faster than the equivalent ``MX``
-  ``mapaccum`` graph, so one IPOPT solve takes tens of milliseconds.
+* The simulation over the sample grid is a one-sample step function (``SX``) unrolled over a
+  chunk of :data:`CHUNK` samples (one ``SX`` function, built once per structure) and repeated
+  chunk by chunk with an ``MX`` ``mapaccum`` (:func:`chunked_scan`). A per-sample ``MX``
+  ``mapaccum`` is about 50x slower to evaluate; a fully unrolled ``SX`` graph of the whole
+  recording evaluates as fast but takes 3-5x longer to build and must be rebuilt for every
+  data length. Chunking keeps the evaluation speed of ``SX`` and the set-up cost small.
 * IPOPT gets the Gauss-Newton Hessian ``J' J`` of the residual (option ``hess_lag``) and the
   gradient ``J' r`` (option ``grad_f``) instead of the exact Hessian: only first derivatives are
   built, which halves the set-up time; near a good initial guess Gauss-Newton converges in a
@@ -100,25 +103,27 @@ class GaussNewtonSolver:
 
     Parameters
     ----------
-    w : SX, shape (n, 1)
+    w : SX or MX, shape (n, 1)
         Scaled decision variables (each about 0.1-100).
-    p : SX, shape (m, 1)
+    p : SX or MX, shape (m, 1)
         Data parameters.
-    r : SX, shape (N, 1)
+    r : SX or MX, shape (N, 1)
         Residual vector.
+    jac : SX or MX, shape (N, n), optional
+        Its Jacobian, when computed otherwise (forward sensitivities); by default ``ca.jacobian(r, w)``.
     name : str
         Solver name (for CasADi).
     tol : float
         IPOPT tolerance.
     """
 
-    def __init__(self, w: ca.SX, p: ca.SX, r: ca.SX, name: str = "lsq", tol: float = 1e-8,
+    def __init__(self, w, p, r, name: str = "lsq", tol: float = 1e-8, jac=None,
                  max_iter: int = 100, print_level: int = 0, mu_init: float = 1e-4,
                  acceptable_obj_change_tol: float = 1e-9):
         t0 = time.perf_counter()
-        jac = ca.jacobian(r, w)
-        # One SX function holds the residual graph and its Jacobian; the NLP functions are thin
-        # MX wrappers around it, so CasADi sorts the large graph only once (2x faster set-up).
+        jac = ca.jacobian(r, w) if jac is None else jac
+        # One function holds the residual graph and its Jacobian; the NLP functions are thin MX
+        # wrappers around it, so CasADi sorts the graph only once.
         self.residual = ca.Function(f"{name}_res", [w, p], [r, jac], ["w", "p"], ["r", "J"])
         r_only = ca.Function(f"{name}_r", [w, p], [r])
         wm = ca.MX.sym("w", w.numel())
@@ -177,6 +182,56 @@ def clear_cache() -> None:
     _CACHE.clear()
 
 
-def bucket_length(n: int, quantum: int = 500) -> int:
+#: Samples per unrolled chunk of :func:`chunked_scan` (data lengths are padded to a multiple).
+CHUNK = 500
+_CHUNKS: dict[tuple[str, int], ca.Function] = {}
+
+
+def chunked_scan(step: ca.Function, x0, inputs, params: list, chunk: int = CHUNK):
+    """Run ``x[k+1], out[k] = step(x[k], in[k], *params)`` over all columns of ``inputs`` (MX).
+
+    ``step`` is an ``SX`` function ``(x, in_k, *params) -> (x_next, out_k)``; the number of
+    columns of ``inputs`` must be a multiple of ``chunk``. Returns the outputs, one column per sample.
+    """
+    key = (step.name(), chunk)
+    fn = _CHUNKS.get(key)
+    if fn is None:
+        xs = ca.SX.sym("x", step.sparsity_in(0))
+        ins = ca.SX.sym("in", step.size1_in(1), chunk)
+        ps = [ca.SX.sym(f"p{i}", step.sparsity_in(2 + i)) for i in range(len(params))]
+        x_last, outs = step.mapaccum(f"{step.name()}_acc", chunk)(xs, ins, *ps)
+        fn = _CHUNKS[key] = ca.Function(f"{step.name()}_chunk", [xs, ins, *ps], [x_last, outs])
+    n = inputs.shape[1]
+    if n % chunk:
+        raise ValueError(f"{n} samples is not a multiple of the chunk length {chunk}")
+    _, outs = fn.mapaccum(f"{step.name()}_scan", n // chunk)(x0, inputs, *params)
+    return outs
+
+
+def sensitivity_step(step: ca.Function, n_dirs: int) -> ca.Function:
+    """Augment ``step(x, in, q) -> (x_next, out)`` with forward sensitivities along ``n_dirs`` directions.
+
+    With ``Q = dq/dw`` (n_q x n_dirs, a parameter) and ``S = dx/dw``::
+
+        S[k+1] = (d x_next / d x) S[k] + (d x_next / d q) Q,     d out / d w = (d out / d x) S + (d out / d q) Q
+
+    The returned step is ``([x; vec(S)], in, q, Q) -> ([x_next; vec(S_next)], [out, d out / d w])``.
+    Forward sensitivities of the small step replace automatic differentiation of the whole
+    recursion: the Jacobian of the residual comes out of the same scan.
+    """
+    nx = step.size1_in(0)
+    x = ca.SX.sym("x", nx)
+    sens = ca.SX.sym("S", nx, n_dirs)
+    inp = ca.SX.sym("in", step.sparsity_in(1))
+    q = ca.SX.sym("q", step.sparsity_in(2))
+    big_q = ca.SX.sym("Q", q.numel(), n_dirs)
+    x_next, out = step(x, inp, q)
+    s_next = ca.jacobian(x_next, x) @ sens + ca.jacobian(x_next, q) @ big_q
+    d_out = ca.jacobian(out, x) @ sens + ca.jacobian(out, q) @ big_q
+    return ca.Function(f"{step.name()}_sens{n_dirs}", [ca.vertcat(x, ca.vec(sens)), inp, q, big_q],
+                       [ca.vertcat(x_next, ca.vec(s_next)), ca.horzcat(out, d_out).T])
+
+
+def bucket_length(n: int, quantum: int = CHUNK) -> int:
     """Round a data length up to a multiple of ``quantum`` so that similar lengths share a solver."""
     return int(math.ceil(max(n, 1) / quantum) * quantum)

@@ -32,7 +32,8 @@ import numpy as np
 import scipy.signal
 
 from identification.biofeedback import _jsonable, _slots_for, tf2
-from identification.lsq import GaussNewtonSolver, bucket_length, cached_solver, zoh_symbolic
+from identification.lsq import (GaussNewtonSolver, bucket_length, cached_solver, chunked_scan, sensitivity_step,
+                                zoh_symbolic)
 from identification.recording import Segment, check_segment
 from identification.statistics import aic, ar1_plus_white, fit_percent, jacobian_std, ljung_box
 from submodels.plant import PEDAL_SS, PedalParams
@@ -145,33 +146,50 @@ def simulate_experiment(theta: Sequence[float], x0: Sequence[float], bias_nm: fl
     return y + y_free
 
 
+_STEP: dict[int, ca.Function] = {}
+
+
+def _step_function(slots: int) -> ca.Function:
+    """One sample of the output-error residual; every parameter enters through ``q``::
+
+        q  = [vec(Ad); Bd; theta0 (slots); omega0 (slots); tau0 (slots); tau1 (slots)]
+        in = [tau, reset, mask, angle_meas / rscale, 1 / rscale, onehot (slots), tn]
+        x  <- reset ? x0_e : x;   r = mask (theta / rscale - angle_meas / rscale)
+        x  <- Ad x + Bd (tau + tau0_e + tau1_e tn)
+    """
+    if slots not in _STEP:
+        nq = 6 + 4 * slots
+        x = ca.SX.sym("x", 2)
+        inp = ca.SX.sym("in", 6 + slots)
+        q = ca.SX.sym("q", nq)
+        ad = ca.reshape(q[:4], 2, 2)
+        bd = q[4:6]
+        th0, om0, b0, b1 = (q[6 + i * slots: 6 + (i + 1) * slots] for i in range(4))
+        oh = inp[5:5 + slots]
+        tn = inp[5 + slots]
+        x0 = ca.vertcat(ca.dot(th0, oh), ca.dot(om0, oh))
+        xr = (1 - inp[1]) * x + inp[1] * x0
+        r = inp[2] * (xr[0] * inp[4] - inp[3])
+        u = inp[0] + ca.dot(b0, oh) + tn * ca.dot(b1, oh)
+        _STEP[slots] = ca.Function(f"plant_step{slots}", [x, inp, q], [ad @ xr + bd * u, r])
+    return _STEP[slots]
+
+
 def _build_solver(n: int, slots: int) -> GaussNewtonSolver:
-    w = ca.SX.sym("w", 3 + 4 * slots)
-    data = ca.SX.sym("data", n, 5 + slots)  # u, y, mask, reset, tn, onehot...
-    dt = ca.SX.sym("dt")
-    rscale = ca.SX.sym("rscale")
-    theta = ca.vertcat(*[w[i] * _SCALES[i] for i in range(3)])
-    x0 = ca.reshape(ca.vertcat(w[3:3 + slots] * _X0_SCALES[0], w[3 + slots:3 + 2 * slots] * _X0_SCALES[1]),
-                    slots, 2).T  # 2 x slots
-    bias = w[3 + 2 * slots:3 + 3 * slots] * _BIAS_SCALE_NM
-    bias_drift = w[3 + 3 * slots:] * _BIAS_DRIFT_SCALE_NM
-    a, b = PEDAL_SS(_pedal_p(theta))
-    ad, bd = zoh_symbolic(a, b, dt)
-    u, y, mask, reset, tn = (data[:, j] for j in range(5))
-    onehot = data[:, 5:]
-    u = u + onehot @ bias + (onehot * ca.repmat(tn, 1, slots)) @ bias_drift
-    # One step: x <- reset ? x0_e : x;  out = C x;  x[k+1] = Ad x + Bd u (u with bias and drift).
-    xs = ca.SX.sym("x", 2)
-    zs = ca.SX.sym("z", 2 + slots)  # u, reset, onehot
-    ads = ca.SX.sym("Ad", 2, 2)
-    bds = ca.SX.sym("Bd", 2)
-    x0s = ca.SX.sym("X0", 2, slots)
-    xr = (1 - zs[1]) * xs + zs[1] * (x0s @ zs[2:])
-    step = ca.Function("plant_step", [xs, zs, ads, bds, x0s], [ads @ xr + bds * zs[0], xr[0]])
-    _, y_model = step.mapaccum("plant_sim", n)(ca.SX.zeros(2, 1), ca.horzcat(u, reset, onehot).T, ad, bd, x0)
-    r = mask * (y_model.T - y) / rscale
-    p = ca.vertcat(ca.vec(data), dt, rscale)
-    return GaussNewtonSolver(w, p, r, name=f"plant_{n}_{slots}")
+    """Residual and its Jacobian (forward sensitivities) for ``n`` samples and ``slots`` experiments."""
+    step = _step_function(slots)
+    n_w = 3 + 4 * slots
+    w = ca.MX.sym("w", n_w)
+    inputs = ca.MX.sym("inputs", 6 + slots, n)
+    dt = ca.MX.sym("dt")
+    theta = w[:3] * ca.DM(_SCALES)
+    ad, bd = coefficient_function()(theta, dt)
+    scales = [_X0_SCALES[0]] * slots + [_X0_SCALES[1]] * slots + [_BIAS_SCALE_NM] * slots + [_BIAS_DRIFT_SCALE_NM] * slots
+    q = ca.vertcat(ca.vec(ad), bd, w[3:] * ca.DM(scales))
+    dq = ca.densify(ca.jacobian(q, w))
+    out = chunked_scan(sensitivity_step(step, n_w), ca.MX.zeros(2 * (1 + n_w), 1), inputs, [q, dq]).T
+    p = ca.vertcat(ca.vec(inputs), dt)
+    return GaussNewtonSolver(w, p, out[:, 0], jac=out[:, 1:], name=f"plant_{n}_{slots}")
 
 
 def arx_initial_guess(exps: Sequence[PlantExperiment]) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
@@ -305,24 +323,27 @@ class PlantEstimator:
         n_used = sum(e.split - e.start for e in exps)
         n = bucket_length(n_used)
         slots = _slots_for(len(exps))
-        data = np.zeros((n, 5 + slots))
+        inputs = np.zeros((6 + slots, n))
         r0 = 0
         ys = []
+        for e in exps:
+            ys.append(e.angle_rad[e.start:e.split])
+        rscale = float(np.std(np.concatenate(ys))) or 1.0
         for j, e in enumerate(exps):
             m = e.split - e.start
-            data[r0:r0 + m, 0] = e.torque_nm[e.start:e.split]
-            data[r0:r0 + m, 1] = e.angle_rad[e.start:e.split]
-            data[r0:r0 + m, 2] = 1.0
-            data[r0, 3] = 1.0
-            data[r0:r0 + m, 4] = e.normalised_time(e.split)
-            data[r0:r0 + m, 5 + j] = 1.0
-            ys.append(e.angle_rad[e.start:e.split])
+            sl = slice(r0, r0 + m)
+            inputs[0, sl] = e.torque_nm[e.start:e.split]
+            inputs[1, r0] = 1.0
+            inputs[2, sl] = 1.0
+            inputs[3, sl] = e.angle_rad[e.start:e.split] / rscale
+            inputs[5 + j, sl] = 1.0
+            inputs[5 + slots, sl] = e.normalised_time(e.split)
             r0 += m
+        inputs[4, :] = 1.0 / rscale
         if r0 < n:
-            data[r0, 3] = 1.0  # padding: reset to the (zero) state of an unused slot, masked out
-        rscale = float(np.std(np.concatenate(ys))) or 1.0
+            inputs[1, r0] = 1.0  # padding: reset to the (zero) state of no slot, masked out
         dt = exps[0].dt_s
-        p = np.concatenate([data.ravel(order="F"), [dt, rscale]])
+        p = np.concatenate([inputs.ravel(order="F"), [dt]])
         solver = cached_solver(("plant", n, slots), lambda: _build_solver(n, slots))
         n_e = len(exps)
         pad = [0.0] * (slots - n_e)

@@ -182,7 +182,7 @@ class SyntheticRecording:
 
 
 def _indicator_sequence(n_log: int, rng: np.random.Generator, protocol: Protocol) -> np.ndarray:
-    """Random indicator levels held ``hold_range_s``; consecutive levels differ; every level appears."""
+    """Random indicator levels in -2..2 held ``hold_range_s``; consecutive levels differ; ends at rest."""
     levels = np.array([-2, -1, 0, 1, 2])
     out = np.zeros(n_log)
     i = 0
@@ -306,9 +306,10 @@ def _jsonable(obj: Any) -> Any:
     return obj
 
 
-#: Printing precision per column (below the sensor resolution: encoder 0.022 deg, pressure noise 0.5 N).
-_FORMATS = {"time_s": "%.2f", "ref_angle_deg": "%.4f", "pedal_angle_deg": "%.4f", "motor_torque_nm": "%.4f",
-            "front_pressure_n": "%.3f", "back_pressure_n": "%.3f", "vr_indicator": "%d"}
+#: Printing precision per column, below the sensor resolution (encoder quantum 0.022 deg; the 0.1 N
+#: pressure rounding adds 0.03 N rms to 0.5 N of sensor noise); it keeps the bundled data small.
+_FORMATS = {"time_s": "%.2f", "ref_angle_deg": "%.3f", "pedal_angle_deg": "%.3f", "motor_torque_nm": "%.3f",
+            "front_pressure_n": "%.1f", "back_pressure_n": "%.1f", "vr_indicator": "%d"}
 
 
 def recording_csv_text(columns: dict[str, np.ndarray]) -> str:
@@ -320,7 +321,7 @@ def recording_csv_text(columns: dict[str, np.ndarray]) -> str:
     arr = np.column_stack([columns[n] for n in names])
     for row in arr:
         buf.write(",".join(f % (int(x) if f == "%d" else x) for f, x in zip(fmts, row)) + "\n")
-    return buf.getvalue().replace("-0.0000,", "0.0000,")
+    return buf.getvalue().replace(",-0.000,", ",0.000,")
 
 
 def write_recording(path: str | Path, rec: SyntheticRecording, *, truth: bool = True) -> Path:
@@ -342,18 +343,42 @@ def write_recording(path: str | Path, rec: SyntheticRecording, *, truth: bool = 
     return path
 
 
+#: Subjects recorded in more than one session (fitted jointly): the high-noise subject.
+SESSIONS: dict[str, int] = {"subject08": 2}
+
+
 def generate_dataset(out_dir: str | Path, *, seed: int = DEFAULT_SEED, subjects: Sequence[SyntheticSubject] = SUBJECTS,
-                     protocol: Protocol = Protocol(), compress: bool = True) -> list[Path]:
-    """Write one recording per subject into ``out_dir`` (subject ``i`` uses ``default_rng([seed, i])``)."""
+                     protocol: Protocol = Protocol(), compress: bool = True,
+                     sessions: dict[str, int] | None = None) -> list[Path]:
+    """Write the recordings of every subject into ``out_dir``.
+
+    Subject ``i`` (1-based) session 1 uses ``default_rng([seed, i])``, session ``s > 1``
+    ``default_rng([seed, i, s])``; files are ``subjectNN.csv.gz`` and ``subjectNN_sessionS.csv.gz``,
+    each with its sidecar and ground truth.
+    """
     out = Path(out_dir)
+    sessions = SESSIONS if sessions is None else sessions
     paths = []
     for i, subj in enumerate(subjects, start=1):
-        rng = np.random.default_rng([seed, i])
-        rec = generate_recording(subj, rng, protocol)
-        rec.sidecar["generator"] = {"module": "identification.synthetic", "seed": [seed, i]}
-        rec.truth["seed"] = [seed, i]
-        paths.append(write_recording(out / f"{subj.subject}.csv{'.gz' if compress else ''}", rec))
+        for session in range(1, sessions.get(subj.subject, 1) + 1):
+            key = [seed, i] if session == 1 else [seed, i, session]
+            rec = generate_recording(subj, np.random.default_rng(key), protocol)
+            rec.sidecar["generator"] = {"module": "identification.synthetic", "seed": key}
+            rec.sidecar["session"] = session
+            rec.truth["seed"] = key
+            rec.truth["session"] = session
+            name = subj.subject if session == 1 else f"{subj.subject}_session{session}"
+            paths.append(write_recording(out / f"{name}.csv{'.gz' if compress else ''}", rec))
     return paths
+
+
+def recordings_of(data_dir: str | Path, subject: str) -> list[Path]:
+    """The bundled recordings of one subject, session 1 first."""
+    d = Path(data_dir)
+    found = sorted(p for p in d.iterdir() if p.name.startswith(subject) and
+                   (p.name.endswith(".csv.gz") or p.name.endswith(".csv")) and
+                   (p.name.split(".")[0] == subject or p.name.split(".")[0].startswith(subject + "_session")))
+    return found
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -1,0 +1,149 @@
+"""The same fits with scipy ``least_squares``: the peer the CasADi fits are checked and timed against.
+
+Same models, same residuals (output error, then the prewhitened residual for the biofeedback
+fit), same starting points (the shared grid / ARX initial guesses); only the solver and the
+discretisation differ: the model is discretised with :func:`submodels.lti.zoh_discretize`
+(scipy ``expm``) through the sub-models' numeric ``state_space()``, simulated with
+:func:`scipy.signal.lfilter`, and differentiated by finite differences (``least_squares``
+default ``2-point``). The delay is one continuous variable here (the simulation splits it into
+whole and fractional samples itself).
+
+Used by ``tests/test_identification_baseline.py`` (both must agree) and
+``benchmarks/bench_identify.py`` (both are timed on the same data).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import numpy as np
+import scipy.optimize
+import scipy.signal
+
+from identification.biofeedback import (STRUCTURES, BiofeedbackExperiment, initial_guess, simulate_experiment,
+                                        whitening_filter)
+from identification.plant import PARAMS as PLANT_PARAMS
+from identification.plant import PlantExperiment, arx_initial_guess
+from identification.plant import simulate_experiment as simulate_plant
+from identification.statistics import ar1_plus_white, fit_percent
+
+
+@dataclass
+class BaselineFit:
+    """Result of a scipy fit: physical parameters, validation fit and solver statistics."""
+
+    structure: str
+    params: dict[str, float]
+    fit_percent: float
+    nfev: int
+    wall_s: float
+    noise_ab: tuple[float, float] = (0.0, 0.0)
+    extra: dict[str, Any] | None = None
+
+
+def _whiten(e: np.ndarray, noise_ab: tuple[float, float]) -> np.ndarray:
+    a, b = noise_ab
+    if a == 0.0 and b == 0.0:
+        return e
+    return scipy.signal.lfilter([1.0, -a], [1.0, -b], e)
+
+
+def fit_biofeedback(structure: str, exps: Sequence[BiofeedbackExperiment], *, max_delay_s: float = 0.6,
+                    prewhiten: bool = True, noise_ab: tuple[float, float] | None = None,
+                    tol: float = 1e-10) -> BaselineFit:
+    """Fit one biofeedback structure with ``least_squares`` (pass 1 output error, pass 2 prewhitened).
+
+    ``noise_ab`` fixes the whitening filter (skipping pass 1's estimate), so a test can give both
+    solvers the same filter.
+    """
+    t0 = time.perf_counter()
+    spec = STRUCTURES[structure]
+    theta0, delay0, off0, dr0, _ = initial_guess(spec, exps, max_delay_s)
+    n_t = len(spec.params)
+    n_e = len(exps)
+    scale = np.array(list(spec.scales) + [0.01] + [10.0] * (2 * n_e))
+    lower = np.array(list(spec.lower) + [0.0] + [-np.inf] * (2 * n_e)) / scale
+    upper = np.array(list(spec.upper) + [max_delay_s + 0.2] + [np.inf] * (2 * n_e)) / scale
+
+    def unpack(z):
+        q = z * scale
+        return q[:n_t], q[n_t], q[n_t + 1:n_t + 1 + n_e], q[n_t + 1 + n_e:]
+
+    def oe_parts(z):
+        theta, delay, offs, drs = unpack(z)
+        out = []
+        for e, c0, c1 in zip(exps, offs, drs):
+            y_hat = simulate_experiment(spec, theta, delay, e, hi=e.split, backend="scipy") \
+                + c0 + c1 * e.normalised_time(e.start, e.split)
+            out.append(e.dp_n[e.start:e.split] - y_hat)
+        return out
+
+    def residual(z, ab):
+        return np.concatenate([_whiten(p, ab) for p in oe_parts(z)])
+
+    z = np.concatenate([theta0, [delay0 + 0.5 * exps[0].dt_s], off0, dr0]) / scale
+    z = np.clip(z, lower + 1e-9, upper - 1e-9)
+    nfev = 0
+    ab = (0.0, 0.0)
+    passes = [(0.0, 0.0)] if noise_ab is None else [tuple(noise_ab)]
+    sol = scipy.optimize.least_squares(residual, z, bounds=(lower, upper), args=(passes[0],), x_scale="jac",
+                                       ftol=tol, xtol=tol, gtol=tol)
+    nfev += sol.nfev
+    z = sol.x
+    ab = passes[0]
+    if prewhiten and noise_ab is None:
+        ab = whitening_filter(ar1_plus_white(np.concatenate(oe_parts(z)), exps[0].dt_s), exps[0].dt_s)
+        sol = scipy.optimize.least_squares(residual, z, bounds=(lower, upper), args=(ab,), x_scale="jac",
+                                           ftol=tol, xtol=tol, gtol=tol)
+        nfev += sol.nfev
+        z = sol.x
+    theta, delay, offs, drs = unpack(z)
+    params = {n: float(v) for n, v in zip(spec.params, theta)}
+    params["delay_s"] = float(delay)
+    ys, yh = [], []
+    for e, c0, c1 in zip(exps, offs, drs):
+        y_hat = simulate_experiment(spec, theta, delay, e, backend="scipy") + c0 + c1 * e.normalised_time(e.start, e.stop)
+        ys.append(e.dp_n[e.split:e.stop])
+        yh.append(y_hat[e.split - e.start:])
+    return BaselineFit(structure, params, fit_percent(np.concatenate(ys), np.concatenate(yh)), int(nfev),
+                       time.perf_counter() - t0, noise_ab=tuple(ab),
+                       extra={"offsets_n": [float(o) for o in offs],
+                              "drifts_n_per_s": [float(d / e.duration_s) for d, e in zip(drs, exps)],
+                              "cost": float(sol.cost)})
+
+
+def fit_plant(exps: Sequence[PlantExperiment], *, tol: float = 1e-10) -> BaselineFit:
+    """Fit ``J, b, k`` with per-experiment initial state, torque bias and bias drift (as the CasADi fit)."""
+    t0 = time.perf_counter()
+    theta0, x00, bias0 = arx_initial_guess(exps)
+    n_e = len(exps)
+    scale = np.array([0.01, 1.0, 10.0] + [0.01] * n_e + [0.1] * n_e + [0.1] * n_e + [0.1] * n_e)
+    lower = np.array([1e-3, 0.0, 0.0] + [-np.inf] * (4 * n_e)) / scale
+    upper = np.array([1.0, 50.0, 500.0] + [np.inf] * (4 * n_e)) / scale
+
+    def unpack(z):
+        q = z * scale
+        return q[:3], q[3:3 + n_e], q[3 + n_e:3 + 2 * n_e], q[3 + 2 * n_e:3 + 3 * n_e], q[3 + 3 * n_e:]
+
+    def residual(z):
+        theta, th0, om0, bias, drift = unpack(z)
+        out = []
+        for j, e in enumerate(exps):
+            y = simulate_plant(theta, (th0[j], om0[j]), bias[j], e, backend="scipy", bias_drift_nm=drift[j])
+            out.append(e.angle_rad[e.start:e.split] - y[:e.split - e.start])
+        return np.concatenate(out)
+
+    z = np.concatenate([theta0, [x[0] for x in x00], [x[1] for x in x00], bias0, np.zeros(n_e)]) / scale
+    z = np.clip(z, lower + 1e-12, upper - 1e-12)
+    sol = scipy.optimize.least_squares(residual, z, bounds=(lower, upper), x_scale="jac", ftol=tol, xtol=tol, gtol=tol)
+    theta, th0, om0, bias, drift = unpack(sol.x)
+    ys, yh = [], []
+    for j, e in enumerate(exps):
+        y = simulate_plant(theta, (th0[j], om0[j]), bias[j], e, backend="scipy", bias_drift_nm=drift[j])
+        ys.append(e.angle_rad[e.split:e.stop])
+        yh.append(y[e.split - e.start:])
+    return BaselineFit("plant", {n: float(v) for n, v in zip(PLANT_PARAMS, theta)},
+                       fit_percent(np.concatenate(ys), np.concatenate(yh)), int(sol.nfev), time.perf_counter() - t0,
+                       extra={"cost": float(sol.cost)})
