@@ -10,7 +10,6 @@ segments when there are any, estimates the noise levels from the residuals and r
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -265,16 +264,28 @@ def identify(paths: Sequence[str | Path], *, subject: str | None = None,
         say(f"loaded {r.path}: {r.n_samples} samples at {1 / r.dt_s:.4g} Hz")
     cal, counts = _calibration(recs)
     bio_segs, plant_segs, rec_info = [], [], []
+    rejected: dict[str, list[InputError]] = {"biofeedback": [], "plant": []}
     for r in recs:
         segs = find_segments(r, opts.segmentation)
+        info = {"file": r.path, "samples": r.n_samples, "dt_s": r.dt_s, "subject": r.subject,
+                "segments": [], "skipped_segments": []}
         for s in segs:
-            check_segment(s, opts.segmentation, opts.validation_fraction)
+            try:
+                check_segment(s, opts.segmentation, opts.validation_fraction)
+            except InputError as exc:
+                # Too short to fit: reported (here and in the model file), used nowhere. If no
+                # segment of its kind is usable the first of these errors is raised below.
+                rejected[s.kind].append(exc)
+                info["skipped_segments"].append(dict(s.describe(), reason=exc.reason))
+                say(f"  skipped {s.kind} segment: {exc}")
+                continue
+            info["segments"].append(s.describe())
+            (bio_segs if s.kind == "biofeedback" else plant_segs).append(s)
             say(f"  {s.kind} segment: lines {s.lines[0]}-{s.lines[1]} ({s.duration_s:.1f} s)")
-        bio_segs += [s for s in segs if s.kind == "biofeedback"]
-        plant_segs += [s for s in segs if s.kind == "plant"]
-        rec_info.append({"file": r.path, "samples": r.n_samples, "dt_s": r.dt_s, "subject": r.subject,
-                         "segments": [s.describe() for s in segs]})
+        rec_info.append(info)
     if not bio_segs:
+        if rejected["biofeedback"]:
+            raise rejected["biofeedback"][0]
         raise InputError("no biofeedback segment found (the indicator never changes); "
                          "the biofeedback sub-model cannot be identified", path=recs[0].path, column="vr_indicator")
     t1 = time.perf_counter()

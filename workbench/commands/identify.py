@@ -1,0 +1,61 @@
+"""``workbench identify``: Procedure Step 0 for one subject (recordings -> ``MODEL.json`` and a fit plot).
+
+Parses and dispatches only; the science is :func:`identification.identify.identify`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+HELP = "identify a subject's biofeedback and pedal sub-models from recordings (writes MODEL.json and a plot)"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("recordings", nargs="+", metavar="REC.csv",
+                        help="recording CSV file(s) (.csv or .csv.gz); several are fitted jointly")
+    parser.add_argument("--subject", default=None, help="subject identifier (default: the sidecars' 'subject')")
+    parser.add_argument("--out", required=True, metavar="MODEL.json", help="model file to write")
+    parser.add_argument("--plot", default=None, metavar="PNG",
+                        help="measured-vs-simulated plot (default: MODEL.png beside the model file)")
+    parser.add_argument("--no-plot", action="store_true", help="do not write the plot")
+    parser.add_argument("--structures", default="fopdt,sopdt",
+                        help="biofeedback structures to try, comma separated (default fopdt,sopdt)")
+    parser.add_argument("--validation-fraction", type=float, default=0.3,
+                        help="held-out tail of every experiment for the validation fit (default 0.3)")
+    parser.add_argument("--no-subject-torque", action="store_true",
+                        help="fit the plant from the motor torque alone (default: motor + lever arm x dp)")
+    parser.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+def run(args: argparse.Namespace) -> int:
+    from identification.identify import IdentificationOptions, identify
+    from workbench.errors import InputError
+    from workbench.io import atomic_path
+
+    structures = tuple(s.strip() for s in args.structures.split(",") if s.strip())
+    known = ("fopdt", "sopdt")
+    for s in structures:
+        if s not in known:
+            raise InputError(f"unknown structure {s!r} (expected some of {list(known)})", column="--structures")
+    if not structures:
+        raise InputError("no structure given", column="--structures")
+    opts = IdentificationOptions(structures=structures, validation_fraction=args.validation_fraction,
+                                 subject_torque=not args.no_subject_torque)
+    say = (lambda msg: None) if args.quiet else (lambda msg: print(f"identify: {msg}", file=sys.stderr, flush=True))
+    result = identify(args.recordings, subject=args.subject, options=opts, progress=say)
+    out = Path(args.out)
+    if args.no_plot:
+        result.save(out)
+    else:
+        png = Path(args.plot) if args.plot else out.with_suffix(".png")
+        # Both files appear together or not at all: the plot is rendered to a temporary file,
+        # the model written atomically, then the plot renamed into place.
+        with atomic_path(png) as tmp:
+            result.figure().savefig(tmp, format="png", dpi=90)
+            result.save(out)
+        say(f"wrote {png}")
+    say(f"wrote {out}")
+    print(out)
+    return 0
