@@ -24,6 +24,7 @@ from typing import Callable, Protocol
 
 import numpy as np
 
+from submodels.estimation import KalmanEstimator
 from submodels.subject import SubjectModel
 from workbench.errors import ConfigError
 
@@ -69,6 +70,7 @@ class FiniteDifferenceEstimator:
 #: name -> factory(subject, dt_sensor_s, n) -> estimator
 ESTIMATORS: dict[str, Callable[[SubjectModel, float, int], PedalStateEstimator]] = {
     "finite_difference": lambda subject, dt_s, n: FiniteDifferenceEstimator(dt_s, subject.lever_arm_m),
+    "kalman": lambda subject, dt_s, n: KalmanEstimator(subject, dt_s),
 }
 DEFAULT_ESTIMATOR = "finite_difference"
 

@@ -428,7 +428,7 @@ class BatchedKalmanFilter:
     age : ndarray of int (n,)
         Predict/update cycles since each episode's last reset.
     log_likelihood : ndarray (n,)
-        Log-likelihood of each episode's last measurement.
+        Log-likelihood of each episode's last measurement (computed on access).
     """
 
     def __init__(self, model: LinearGaussianModel, tolerance: float = 1e-13):
@@ -443,14 +443,22 @@ class BatchedKalmanFilter:
             self.n, self.model.dim_x)
         self.x_prior = self.x.copy()
         self.age = np.zeros(self.n, dtype=np.int64)
-        self.log_likelihood = np.zeros(self.n)
+        self._age_lo = self._age_hi = 0                  # bounds of ``age`` (fast path: one gain for all)
         self.innovation = np.zeros((self.n, self.model.dim_z))
+        self._rows: np.ndarray | int = 0
+        self._Ft = np.ascontiguousarray(self.model.F.T)
+        self._Bt = np.ascontiguousarray(self.model.B.T)
+        self._Ht = np.ascontiguousarray(self.model.H.T)
 
     def reset_envs(self, mask: np.ndarray, x0: np.ndarray) -> None:
         """Restart the episodes where ``mask`` is true at the rows of ``x0`` (n, nx); others untouched."""
         mask = np.asarray(mask, dtype=bool)
+        if not mask.any():
+            return
         self.x[mask] = np.asarray(x0, dtype=float)[mask]
         self.age[mask] = 0
+        self._age_lo = 0
+        self._age_hi = int(self.age.max())
 
     def step(self, u: np.ndarray, z: np.ndarray) -> np.ndarray:
         """One predict/update cycle for every episode; returns the posterior ``x`` (n, nx).
@@ -462,26 +470,35 @@ class BatchedKalmanFilter:
         z : ndarray (n, nz)
             Measurement at the end of the interval.
         """
-        m = self.model
-        self.x_prior = self.x @ m.F.T + u @ m.B.T                     # x = F x + B u
+        sched = self.schedule
+        self.x_prior = self.x @ self._Ft + u @ self._Bt                 # x = F x + B u
         self.age += 1
-        rows = self.schedule.rows(self.age)
-        y = z - self.x_prior @ m.H.T                                   # y = z - H x
-        r0 = rows[0]
-        if np.all(rows == r0):                                         # common case: one gain for all
-            k = self.schedule.K[r0]
-            self.x = self.x_prior + y @ k.T                            # x = x + K y
-            si = self.schedule.S_inv[r0]
-            maha = np.einsum("ni,ij,nj->n", y, si, y)
-            self.log_likelihood = -0.5 * (maha + self.schedule.log_det_2pi_S[r0])
+        self._age_lo += 1
+        self._age_hi += 1
+        if sched.steady_age is None and self._age_hi >= len(sched.K):
+            sched.extend(self._age_hi)
+        last = len(sched.K) - 1
+        y = z - self.x_prior @ self._Ht                                 # y = z - H x
+        if min(self._age_lo, last) == min(self._age_hi, last):         # one gain for every episode
+            r = min(self._age_lo, last)
+            self.x = self.x_prior + y @ sched.K[r].T                    # x = x + K y
+            self._rows = r
         else:
-            k = self.schedule.K[rows]
-            self.x = self.x_prior + np.einsum("nij,nj->ni", k, y)      # x = x + K y
-            si = self.schedule.S_inv[rows]
-            maha = np.einsum("ni,nij,nj->n", y, si, y)
-            self.log_likelihood = -0.5 * (maha + self.schedule.log_det_2pi_S[rows])
+            rows = np.minimum(self.age, last)
+            self.x = self.x_prior + np.einsum("nij,nj->ni", sched.K[rows], y)   # x = x + K y
+            self._rows = rows
         self.innovation = y
         return self.x
+
+    @property
+    def log_likelihood(self) -> np.ndarray:
+        """Log-likelihood ``log N(y; 0, S)`` of each episode's last measurement, shape (n,)."""
+        sched, y, rows = self.schedule, self.innovation, self._rows
+        if isinstance(rows, (int, np.integer)):
+            maha = np.einsum("ni,ij,nj->n", y, sched.S_inv[rows], y)
+        else:
+            maha = np.einsum("ni,nij,nj->n", y, sched.S_inv[rows], y)
+        return -0.5 * (maha + sched.log_det_2pi_S[rows])
 
     def covariance(self) -> np.ndarray:
         """Posterior covariance of each episode, shape (n, nx, nx)."""
@@ -518,18 +535,25 @@ class KalmanEstimator:
 
     def reset(self, n: int) -> None:
         self.filter.reset(n)
+        self._z = np.zeros((n, self.model.dim_z))
+        self._u = np.zeros((n, 1))
 
     def reset_envs(self, mask: np.ndarray, angle_meas_rad: np.ndarray) -> None:
         angle = np.broadcast_to(np.asarray(angle_meas_rad, dtype=float), (self.filter.n,))
         self.filter.reset_envs(mask, self.model.initial_state(angle))
 
     def update(self, angle_meas_rad, motor_torque_nm, pressure_difference_n):
-        n = self.filter.n
-        angle = np.broadcast_to(np.asarray(angle_meas_rad, dtype=float), (n,))
-        u = self.model.effective_input(np.broadcast_to(np.asarray(motor_torque_nm, dtype=float), (n,)),
-                                       self.filter.x)
-        z = self.model.measurement(angle, pressure_difference_n)
-        x = self.filter.step(u, z)
+        f, m = self.filter, self.model
+        n = f.n
+        z = self._z
+        z[:, 0] = angle_meas_rad
+        if m.dim_z > 1:
+            np.multiply(pressure_difference_n, m.lever_arm_m, out=z[:, 1])
+        u = self._u
+        u[:, 0] = motor_torque_nm
+        if not m.plant.is_linear:
+            u[:, 0] -= m.plant.nonlinear_torque_nm(f.x[:, 0], f.x[:, 1])
+        x = f.step(u, z)
         return x[:, 0].copy(), x[:, 1].copy(), x[:, 2].copy()
 
     def std(self) -> np.ndarray:
@@ -748,8 +772,9 @@ class BatchedMMAE:
     dt_s : float
         Sensor period [s].
     floor : float, default 1e-3
-        Lower bound on every probability after each update (then renormalised), so a model can
-        regain weight after a long stretch of low likelihood. 0 gives filterpy's plain recursion.
+        Lower bound on every probability: after each update ``p <- floor + (1 - M floor) p``
+        (a mixture with the uniform distribution, which keeps the sum 1), so a model can regain
+        weight after a long stretch of low likelihood. 0 gives filterpy's plain recursion.
     prior : sequence of float, optional
         Initial probabilities (default uniform).
     pressure_bias : bool, default True
@@ -811,8 +836,7 @@ class BatchedMMAE:
         p = np.exp(logp)
         p /= p.sum(axis=1, keepdims=True)
         if self.floor > 0:
-            p = np.maximum(p, self.floor)                           # probability floor
-            p /= p.sum(axis=1, keepdims=True)
+            p = self.floor + (1.0 - p.shape[1] * self.floor) * p   # p_i >= floor, sum p = 1
         self.probabilities = p
         return p.copy()
 
