@@ -1,0 +1,157 @@
+"""Control-step latency of the deployment runtime and the highest loop rate it sustains.
+
+Prints JSON. Two measurements per estimator, on the same 20000 recorded sensor samples (200 s of
+a simulated session, from :class:`workbench.robot.sim.RobotPhysics`):
+
+``compute``
+    filter update + safety check of the sample + (every 10th sample) observation building and
+    both actors + command authorisation and encoding: everything the controller computes per
+    sample, no I/O. The issue's target is p99 < 1 ms.
+``step``
+    the runtime's whole per-sample path (:meth:`DeployRuntime._on_sample`): the above plus the
+    command sent over a real loopback TCP socket and the row appended to the session log.
+
+``sustainable_rate_hz`` is ``1 / mean(step)`` (throughput bound of one core) and
+``rate_at_p99_hz`` is ``1 / p99(step)`` (every sample within the period 99 % of the time); the
+control rate needed is 100 Hz.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import socket
+import tempfile
+import time
+from collections import deque
+from pathlib import Path
+
+from workbench.benchmarking import machine, pin_one_core
+
+pin_one_core()
+
+import numpy as np  # noqa: E402
+
+from rl.estimators import DEFAULT_ESTIMATOR, ESTIMATORS  # noqa: E402
+from submodels import SubjectModel, load_setting  # noqa: E402
+from workbench.robot import protocol as proto  # noqa: E402
+from workbench.robot.runtime import DeployConfig, DeployRuntime, _SessionState, latency_stats, load_actors  # noqa: E402
+from workbench.robot.safety import CommandProposal, SafeCommandChannel  # noqa: E402
+from workbench.robot.session_log import SESSION_COLUMNS, SessionLogWriter  # noqa: E402
+from workbench.robot.sim import RobotPhysics, ServoCommand, ServoConfig  # noqa: E402
+from workbench.robot.testing import coach_actors_file  # noqa: E402
+
+SETTING = 3
+N_SAMPLES = 20000
+
+
+def recorded_samples(n: int, seed: int = 0) -> list[proto.SensorFrame]:
+    """Sensor frames of a simulated session: the robot tracking the 15 deg, 0.2 Hz sine with PID 1."""
+    s = load_setting(SETTING)
+    phys = RobotPhysics(SubjectModel(), ServoConfig(s.machine_pid, s.human_pd), seed=seed)
+    amp, w = math.radians(15.0), 2 * math.pi * 0.2
+    status = int(proto.Status.DRIVE_ENABLED | proto.Status.DEADMAN_PRESSED)
+    frames = []
+    for k in range(n):
+        t = k * 0.01
+        sums = [0.0, 0.0, 0.0]
+        if k:
+            cmd = ServoCommand(True, 0, (k // 300) % 3 - 1, 0, 1 if (k // 300) % 3 != 1 else -1, t - 0.01,
+                               amp * math.sin(w * (t - 0.01)), amp * w * math.cos(w * (t - 0.01)),
+                               -amp * w * w * math.sin(w * (t - 0.01)))
+            for _ in range(10):
+                out = phys.step(cmd)
+                sums = [a + b for a, b in zip(sums, out)]
+        frames.append(proto.SensorFrame(k + 3, t, phys.theta_meas, phys.front_n, phys.back_n, sums[0] / 10,
+                                        sums[1] / 10, sums[2] / 10, status, 0, k))
+    return frames
+
+
+def drain(sock: socket.socket) -> None:
+    sock.setblocking(False)
+    try:
+        while sock.recv(1 << 20):
+            pass
+    except BlockingIOError:
+        pass
+
+
+def bench(estimator: str, frames: list[proto.SensorFrame], tmp: Path) -> dict:
+    actors_path = coach_actors_file(tmp / f"actors-{estimator}.json", setting=SETTING)
+    data = json.loads(actors_path.read_text())
+    data["env_config"]["estimator"] = estimator
+    actors_path.write_text(json.dumps(data))
+    actors, _ = load_actors(actors_path)
+    rt = DeployRuntime(actors, DeployConfig("tcp://127.0.0.1:9", N_SAMPLES / 100, tmp / f"{estimator}.csv"))
+    rt._warm_up()
+
+    # -- compute only ------------------------------------------------------------------------
+    st = _SessionState()
+    compute, decision = [], []
+    for i, f in enumerate(frames):
+        t0 = time.perf_counter()
+        if i == 0:
+            rt.estimator.reset_envs(np.ones(1, dtype=bool), np.array([f.angle_rad]))
+            rt.tracker.reset_envs(np.ones(1, dtype=bool), np.array([math.degrees(f.angle_rad)]), np.zeros(1))
+            a, v, h = f.angle_rad, 0.0, 0.0
+        else:
+            ea, ev, eh = rt.estimator.update(np.array([f.angle_rad]), np.array([f.motor_torque_nm]),
+                                             np.array([f.front_pressure_n - f.back_pressure_n]))
+            a, v, h = float(ea[0]), float(ev[0]), float(eh[0])
+        trip = rt.safety.check_sample(f, v)
+        assert trip is None, trip
+        ref_deg = 15.0 * math.sin(2 * math.pi * 0.2 * f.time_s)
+        decided = i % 10 == 0
+        if decided:
+            rt._decide(st, math.degrees(f.angle_rad), ref_deg, a, v, h)
+        cmd = rt.safety.authorise(CommandProposal(f.seq, st.indicator, st.machine_action, st.human_index, f.time_s,
+                                                  math.radians(ref_deg)))
+        proto.encode(cmd, i)
+        dt = time.perf_counter() - t0
+        compute.append(dt)
+        if decided:
+            decision.append(dt)
+
+    # -- the runtime's whole per-sample path, over loopback --------------------------------------
+    rt2 = DeployRuntime(actors, DeployConfig("tcp://127.0.0.1:9", N_SAMPLES / 100, tmp / f"{estimator}-2.csv"))
+    rt2._warm_up()
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(1)
+    link = proto.Link(socket.create_connection(srv.getsockname()))
+    peer, _ = srv.accept()
+    srv.close()
+    log = SessionLogWriter(tmp / f"{estimator}-step.csv", SESSION_COLUMNS)
+    channel = SafeCommandChannel(link, rt2.safety)
+    st2 = _SessionState()
+    total = []
+    for i, f in enumerate(frames):
+        t0 = time.perf_counter()
+        trip = rt2._on_sample(f, st2, channel, log, link, deque())
+        total.append(time.perf_counter() - t0)
+        assert trip is None, trip
+        if i % 500 == 499:
+            drain(peer)                                   # outside the timed region
+    log.close()
+    link.close()
+    peer.close()
+    step = latency_stats(total)
+    return {"estimator": estimator, "compute": latency_stats(compute), "decision_samples": latency_stats(decision),
+            "step": step, "runtime_reported_step": latency_stats(st2.step),
+            "sustainable_rate_hz": 1e6 / step["mean_us"], "rate_at_p99_hz": 1e6 / step["p99_us"]}
+
+
+def main() -> None:
+    frames = recorded_samples(N_SAMPLES)
+    names = [DEFAULT_ESTIMATOR] + [n for n in ("kalman",) if n in ESTIMATORS and n != DEFAULT_ESTIMATOR]
+    with tempfile.TemporaryDirectory() as d:
+        results = [bench(name, frames, Path(d)) for name in names]
+    worst_p99 = max(r["compute"]["p99_us"] for r in results)
+    out = {"benchmark": "bench_deploy", "setting": SETTING, "samples": N_SAMPLES, "results": results,
+           "target_compute_p99_us": 1000.0, "meets_target": worst_p99 < 1000.0, "control_rate_hz": 100.0,
+           "machine": machine()}
+    print(json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    main()
