@@ -6,7 +6,8 @@ discretisation differ: the model is discretised with :func:`submodels.lti.zoh_di
 (scipy ``expm``) through the sub-models' numeric ``state_space()``, simulated with
 :func:`scipy.signal.lfilter`, and differentiated by finite differences (``least_squares``
 default ``2-point``). The delay is one continuous variable here (the simulation splits it into
-whole and fractional samples itself).
+whole and fractional samples itself), bounded to one sample bin at a time like the CasADi fit,
+because the FOPDT response has a kink in the delay at whole samples.
 
 Used by ``tests/test_identification_baseline.py`` (both must agree) and
 ``benchmarks/bench_identify.py`` (both are timed on the same data).
@@ -83,21 +84,46 @@ def fit_biofeedback(structure: str, exps: Sequence[BiofeedbackExperiment], *, ma
     def residual(z, ab):
         return np.concatenate([_whiten(p, ab) for p in oe_parts(z)])
 
-    z = np.concatenate([theta0, [delay0 + 0.5 * exps[0].dt_s], off0, dr0]) / scale
-    z = np.clip(z, lower + 1e-9, upper - 1e-9)
+    dt = exps[0].dt_s
     nfev = 0
-    ab = (0.0, 0.0)
-    passes = [(0.0, 0.0)] if noise_ab is None else [tuple(noise_ab)]
-    sol = scipy.optimize.least_squares(residual, z, bounds=(lower, upper), args=(passes[0],), x_scale="jac",
-                                       ftol=tol, xtol=tol, gtol=tol)
-    nfev += sol.nfev
-    z = sol.x
-    ab = passes[0]
-    if prewhiten and noise_ab is None:
-        ab = whitening_filter(ar1_plus_white(np.concatenate(oe_parts(z)), exps[0].dt_s), exps[0].dt_s)
-        sol = scipy.optimize.least_squares(residual, z, bounds=(lower, upper), args=(ab,), x_scale="jac",
-                                           ftol=tol, xtol=tol, gtol=tol)
+
+    def solve_in_bin(z0, d, ab):
+        """least_squares with the delay bounded to [d dt, (d + 1) dt]: the FOPDT response has a kink
+        in the delay at whole samples, which stalls a finite-difference solver started across it."""
+        nonlocal nfev
+        lo, hi = lower.copy(), upper.copy()
+        lo[n_t], hi[n_t] = d * dt / scale[n_t], (d + 1) * dt / scale[n_t]
+        z0 = z0.copy()
+        z0[n_t] = min(max(z0[n_t], lo[n_t] + 1e-9), hi[n_t] - 1e-9)
+        sol = scipy.optimize.least_squares(residual, np.clip(z0, lo + 1e-12, hi - 1e-12), bounds=(lo, hi),
+                                           args=(ab,), x_scale="jac", ftol=tol, xtol=tol, gtol=tol)
         nfev += sol.nfev
+        return sol
+
+    def solve(z0, d_center, ab, two_bins):
+        results = {}
+        for d in ((d_center - 1, d_center) if two_bins and d_center > 0 else (d_center,)):
+            results[d] = solve_in_bin(z0, d, ab)
+        best_d = min(results, key=lambda d: results[d].cost)
+        for _ in range(6):  # walk outward while the optimum sits on an outer bin edge
+            frac = results[best_d].x[n_t] * scale[n_t] / dt - best_d
+            nd = best_d + 1 if frac > 1 - 1e-6 else best_d - 1 if (frac < 1e-6 and best_d > 0) else None
+            if nd is None or nd in results:
+                break
+            results[nd] = solve_in_bin(results[best_d].x, nd, ab)
+            if results[nd].cost >= results[best_d].cost:
+                break
+            best_d = nd
+        return results[best_d], best_d
+
+    d0 = int(round(delay0 / dt))
+    z = np.concatenate([theta0, [delay0], off0, dr0]) / scale
+    ab = (0.0, 0.0) if noise_ab is None else tuple(noise_ab)
+    sol, d = solve(z, d0, ab, two_bins=True)
+    z = sol.x
+    if prewhiten and noise_ab is None:
+        ab = whitening_filter(ar1_plus_white(np.concatenate(oe_parts(z)), dt), dt)
+        sol, d = solve(z, d, ab, two_bins=False)
         z = sol.x
     theta, delay, offs, drs = unpack(z)
     params = {n: float(v) for n, v in zip(spec.params, theta)}
