@@ -46,6 +46,11 @@ from submodels.subject import SubjectModel
 from workbench.errors import ConfigError
 
 
+#: Longest simulated step response [s]: overshoot is decided within it; a settling time beyond it
+#: is reported from the transfer function only (``sim_settling_time_s`` is then None).
+SIM_STEP_HORIZON_MAX_S = 10.0
+
+
 @dataclass(frozen=True)
 class ExerciseSpec:
     """The exercise and sampling the metrics are computed on (defaults: SPEC section 1).
@@ -482,7 +487,7 @@ def machine_pid_metrics(gains: Sequence[PIDGains], plant: PedalParams, spec: Exe
     step_t = []
     for g in gains:
         _, t_cl = machine_loop(g, plant, spec)
-        step_t.append(_step_horizon_s(t_cl, cap_s=60.0))
+        step_t.append(_step_horizon_s(t_cl, cap_s=SIM_STEP_HORIZON_MAX_S))
     n_step = int(round(max(step_t) / spec.dt_s)) + 1
     a_step = math.radians(spec.step_amplitude_deg)
     s_angles, _ = simulate_machine_loops(gains, plant, spec, np.full(n_step, a_step), saturate=False)
