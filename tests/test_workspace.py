@@ -74,7 +74,7 @@ def test_add_file_with_sidecar_and_existing_names_are_skipped(ws, tmp_path):
     side = tmp_path / "rec.json"
     side.write_text("{}")
     (ws.dir / "recordings" / "rec-v001.csv").write_text("somebody else's file")  # not in the manifest
-    p = ws.add_file(src, "recordings", sidecar=side)
+    p = ws.add_file(src, "recordings", sidecars={".json": side})
     assert p.name == "rec-v002.csv" and p.with_suffix(".json").read_text() == "{}"
     assert (ws.dir / "recordings" / "rec-v001.csv").read_text() == "somebody else's file"
     assert ws.latest("recordings", "rec", ".csv") == p

@@ -147,7 +147,8 @@ def warm_start_run(previous: str | Path, out_dir: str | Path, *, setting: Any = 
     src = Path(previous) / CHECKPOINT
     if not src.exists():
         raise InputError("previous run has no checkpoint to start from", path=src)
-    new_setting = resolve_setting(setting if setting is not None else prev.setting_obj(), bank)
+    new_setting = (resolve_setting(setting, bank) if setting is not None or bank is not None
+                   else prev.setting_obj())
     old_setting = prev.setting_obj()
     if len(new_setting.machine_pid) != len(old_setting.machine_pid):
         raise ConfigError(f"the new machine bank has {len(new_setting.machine_pid)} PIDs, the previous policy "
@@ -335,7 +336,7 @@ def import_recordings(ws: SubjectWorkspace, paths: Sequence[str | Path], *, comm
         side = sidecar_path(p)
         stem = "rec"
         out.append(ws.add_file(p, "recordings", stem, command=command, parameters={"source": str(p)},
-                               sidecar=side if side.is_file() else None))
+                               sidecars={".json": side} if side.is_file() else None))
     return out
 
 
@@ -361,17 +362,20 @@ def identify_step(ws: SubjectWorkspace, recordings: Sequence[Path], *, command: 
 
 
 def design_step(ws: SubjectWorkspace, model_path: Path, *, reward_setting: int | None = None,
-                options: Mapping[str, Any] | None = None, command: str = "design") -> Path:
+                reward: Any = None, options: Mapping[str, Any] | None = None, command: str = "design") -> Path:
     """Design both banks on the identified model; commits ``banks/bank-vNNN.json``.
 
-    ``options`` are :class:`identification.design.DesignSpec` fields (e.g. ``bank_size``).
+    The bank trains under ``reward`` (:class:`submodels.settings.RewardWeights`) or the reward
+    of paper setting ``reward_setting``. ``options`` are
+    :class:`identification.design.DesignSpec` fields (e.g. ``bank_size``).
     """
     from identification.design import DesignSpec, design_bank
     from submodels.settings import load_setting
     from submodels.subject import SubjectModel
 
     model = SubjectModel.load(model_path)
-    reward = load_setting(reward_setting).reward if reward_setting is not None else None
+    if reward is None and reward_setting is not None:
+        reward = load_setting(reward_setting).reward
     opts = dict(options or {})
     for key in ("human_levels", "human_torque_fractions", "human_torque_range_nm", "torque_budgets_nm",
                 "max_gains"):
@@ -383,7 +387,8 @@ def design_step(ws: SubjectWorkspace, model_path: Path, *, reward_setting: int |
         raise ConfigError(f"unknown bank design option: {exc}", column="design") from None
     design = design_bank(model, design=spec, reward=reward, source=ws.relative(model_path))
     with ws.new_artifact("banks", "bank", ".json", inputs=[model_path], command=command,
-                         parameters={"reward_setting": reward_setting, "design": spec.to_dict()}) as st:
+                         parameters={"reward_setting": reward_setting, "design": spec.to_dict(),
+                                     "reward": None if reward is None else dataclasses.asdict(reward)}) as st:
         design.save(st.path)
     return st.final_path
 

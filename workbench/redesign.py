@@ -53,8 +53,13 @@ class SessionSpec:
     name : str
     max_tracking_mse_deg2 : float
         Mean squared tracking error ``mean((ref - angle)^2)`` at most [deg^2].
-    min_human_action_mse_n2, max_human_action_mse_n2 : float
-        Band for the mean squared pressure difference ``mean(dp^2)`` [N^2].
+    min_human_action_rms_fraction, max_human_action_rms_fraction : float
+        Band for the subject's effort: the RMS pressure difference ``sqrt(mean(dp^2))`` as a
+        fraction of the subject's calibrated maximum pressure difference ``dp_max`` [1]. Below
+        the band the subject is passive; above it the subject works at (or past) their maximum.
+    min_human_action_mse_n2, max_human_action_mse_n2 : float or None
+        Optional absolute band on ``mean(dp^2)`` [N^2] (the paper's "human action MSE"); None
+        leaves it unchecked.
     min_completion : float
         Fraction of the planned duration the session must cover, in (0, 1].
     planned_duration_s : float
@@ -65,8 +70,10 @@ class SessionSpec:
 
     name: str = "default"
     max_tracking_mse_deg2: float = 25.0
-    min_human_action_mse_n2: float = 25.0
-    max_human_action_mse_n2: float = 900.0
+    min_human_action_rms_fraction: float = 0.1
+    max_human_action_rms_fraction: float = 0.8
+    min_human_action_mse_n2: float | None = None
+    max_human_action_mse_n2: float | None = None
     min_completion: float = 1.0
     planned_duration_s: float = 30.0
     max_safety_trips: int = 0
@@ -78,13 +85,17 @@ class SessionSpec:
                     raise ConfigError("must be a non-empty string", column="spec.name")
                 continue
             v = getattr(self, f.name)
+            if v is None and f.name in ("min_human_action_mse_n2", "max_human_action_mse_n2"):
+                continue
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
                 raise ConfigError(f"must be a finite number >= 0, got {v!r}", column=f"spec.{f.name}")
         if isinstance(self.max_safety_trips, float) and not self.max_safety_trips.is_integer():
             raise ConfigError("must be a whole number", column="spec.max_safety_trips")
-        if self.min_human_action_mse_n2 > self.max_human_action_mse_n2:
-            raise ConfigError("min_human_action_mse_n2 is above max_human_action_mse_n2",
-                              column="spec.min_human_action_mse_n2")
+        for lo, hi in (("min_human_action_rms_fraction", "max_human_action_rms_fraction"),
+                       ("min_human_action_mse_n2", "max_human_action_mse_n2")):
+            a, b = getattr(self, lo), getattr(self, hi)
+            if a is not None and b is not None and a > b:
+                raise ConfigError(f"{lo} is above {hi}", column=f"spec.{lo}")
         if not 0 < self.min_completion <= 1:
             raise ConfigError(f"must be in (0, 1], got {self.min_completion!r}", column="spec.min_completion")
         if self.planned_duration_s <= 0:
@@ -125,13 +136,10 @@ class SessionSpec:
         try:
             data = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:
-            line = getattr(exc, "lineno", None)
-            if line is None:
-                import re
+            import re
 
-                m = re.search(r"line (\d+)", str(exc))
-                line = int(m.group(1)) if m else None
-            raise InputError(f"invalid TOML: {exc}", path=where, line=line) from None
+            m = re.search(r"line (\d+)", str(exc))
+            raise InputError(f"invalid TOML: {exc}", path=where, line=int(m.group(1)) if m else None) from None
         return cls.from_mapping(data, where=where)
 
 
@@ -155,6 +163,8 @@ class SessionEvaluation:
         ``min(1, duration_s / planned_duration_s)``, and < 1 when the session ended early.
     safety_trips : int
     trip_causes : tuple of str
+    max_pressure_difference_n : float
+        The subject's calibrated ``dp_max`` the session ran with [N].
     meta : dict
         File names, row counts.
     """
@@ -165,12 +175,19 @@ class SessionEvaluation:
     duration_s: float
     planned_duration_s: float
     completion: float
+    max_pressure_difference_n: float = 50.0
     safety_trips: int = 0
     trip_causes: tuple[str, ...] = ()
     meta: Mapping[str, Any] = field(default_factory=dict)
 
+    @property
+    def human_action_rms_fraction(self) -> float:
+        """``sqrt(mean(dp^2)) / dp_max`` [1]."""
+        return math.sqrt(self.human_action_mse_n2) / self.max_pressure_difference_n
+
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
+        d["human_action_rms_fraction"] = self.human_action_rms_fraction
         d["schema"] = EVALUATION_SCHEMA
         d["trip_causes"] = list(self.trip_causes)
         d["meta"] = dict(self.meta)
@@ -178,13 +195,14 @@ class SessionEvaluation:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> "SessionEvaluation":
-        d = {k: v for k, v in data.items() if k != "schema"}
+        d = {k: v for k, v in data.items() if k not in ("schema", "human_action_rms_fraction")}
         d["trip_causes"] = tuple(d.get("trip_causes", ()))
         return cls(**d)
 
 
 def evaluate_signals(time_s: np.ndarray, reference_deg: np.ndarray, angle_deg: np.ndarray,
-                     human_action_n: np.ndarray, *, planned_duration_s: float, safety_trips: int = 0,
+                     human_action_n: np.ndarray, *, planned_duration_s: float, max_pressure_difference_n: float,
+                     safety_trips: int = 0,
                      trip_causes: tuple[str, ...] = (), source: str = "session",
                      meta: Mapping[str, Any] | None = None) -> SessionEvaluation:
     """Spec quantities of one exercise's signals (arrays at one rate, equal length)."""
@@ -199,10 +217,11 @@ def evaluate_signals(time_s: np.ndarray, reference_deg: np.ndarray, angle_deg: n
                              human_action_mse_n2=float(np.mean(dp * dp)), duration_s=duration,
                              planned_duration_s=float(planned_duration_s),
                              completion=float(min(1.0, duration / planned_duration_s + 1e-9)),
-                             safety_trips=int(safety_trips), trip_causes=tuple(trip_causes), meta=dict(meta or {}))
+                             max_pressure_difference_n=float(max_pressure_difference_n), safety_trips=int(safety_trips), trip_causes=tuple(trip_causes), meta=dict(meta or {}))
 
 
-def evaluate_session(path: str | Path, spec: SessionSpec | None = None) -> SessionEvaluation:
+def evaluate_session(path: str | Path, spec: SessionSpec | None = None, *,
+                     max_pressure_difference_n: float | None = None) -> SessionEvaluation:
     """Measure a session log: tracking and human action MSE, completion and safety trips.
 
     Parameters
@@ -212,6 +231,9 @@ def evaluate_session(path: str | Path, spec: SessionSpec | None = None) -> Sessi
         mid-write) is refused: a redesign on a damaged log needs a repaired or recovered file.
     spec : SessionSpec, optional
         Supplies the planned duration when the session has no event log.
+    max_pressure_difference_n : float, optional
+        The subject's calibrated ``dp_max`` [N]; default: the session's metadata sidecar
+        (``SESSION.json`` calibration), else 50 N (the SPEC's default).
 
     Raises
     ------
@@ -244,8 +266,9 @@ def evaluate_session(path: str | Path, spec: SessionSpec | None = None) -> Sessi
         if isinstance(trip, Mapping):
             trips.append(f"{trip.get('check', '?')}: {trip.get('cause', '')}".strip())
     c = rec.columns
+    dp_max = max_pressure_difference_n or rec.calibration.get("max_pressure_difference_n", 50.0)
     return evaluate_signals(rec.time_s, c["ref_angle_deg"], c["pedal_angle_deg"], rec.pressure_difference_n,
-                            planned_duration_s=planned, safety_trips=len(trips), trip_causes=tuple(trips),
+                            planned_duration_s=planned, max_pressure_difference_n=dp_max, safety_trips=len(trips), trip_causes=tuple(trips),
                             source="session", meta={"file": str(path), "rows": rec.n_samples,
                                                     "events": str(events_path) if events_path.exists() else None})
 
@@ -294,17 +317,27 @@ class SpecCheck:
 
 def check_spec(ev: SessionEvaluation, spec: SessionSpec) -> SpecCheck:
     """Compare a session's (or simulation's) numbers with the specification."""
-    items = (
+    items = [
         CheckItem("tracking_mse_deg2", ev.tracking_mse_deg2, f"<= {spec.max_tracking_mse_deg2:g}",
                   ev.tracking_mse_deg2 <= spec.max_tracking_mse_deg2),
-        CheckItem("human_action_mse_n2", ev.human_action_mse_n2,
-                  f"in [{spec.min_human_action_mse_n2:g}, {spec.max_human_action_mse_n2:g}]",
-                  spec.min_human_action_mse_n2 <= ev.human_action_mse_n2 <= spec.max_human_action_mse_n2),
+        CheckItem("human_action_rms_fraction", ev.human_action_rms_fraction,
+                  f"in [{spec.min_human_action_rms_fraction:g}, {spec.max_human_action_rms_fraction:g}] "
+                  f"(dp_max {ev.max_pressure_difference_n:g} N)",
+                  spec.min_human_action_rms_fraction <= ev.human_action_rms_fraction
+                  <= spec.max_human_action_rms_fraction),
+    ]
+    lo, hi = spec.min_human_action_mse_n2, spec.max_human_action_mse_n2
+    if lo is not None or hi is not None:
+        lo_v, hi_v = (lo if lo is not None else 0.0), (hi if hi is not None else math.inf)
+        items.append(CheckItem("human_action_mse_n2", ev.human_action_mse_n2, f"in [{lo_v:g}, {hi_v:g}]",
+                               lo_v <= ev.human_action_mse_n2 <= hi_v))
+    items += [
         CheckItem("completion", ev.completion, f">= {spec.min_completion:g}",
                   ev.completion >= spec.min_completion - 1e-9),
         CheckItem("safety_trips", float(ev.safety_trips), f"<= {spec.max_safety_trips:g}",
                   ev.safety_trips <= spec.max_safety_trips),
-    )
+    ]
+    items = tuple(items)
     return SpecCheck(spec=spec, evaluation=ev, items=items)
 
 
@@ -405,3 +438,277 @@ def simulate_session(actors_path: str | Path, model: Any, out_csv: str | Path, *
         finally:
             events.close()
     return out_csv
+
+
+# ---------------------------------------------------------------------------------------------
+# The loop
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class RedesignResult:
+    """What :func:`redesign` found and made (paths inside the subject workspace).
+
+    Attributes
+    ----------
+    before : SpecCheck
+        The session against the specification.
+    after : SpecCheck or None
+        The new design simulated on the re-identified model (None when the session passed).
+    session : Path
+        The session log as imported into ``sessions/``.
+    model, bank, run, simulated_session : Path or None
+        Re-identified model, redesigned bank, retrained run, simulated session of the new design.
+    report : Path
+        The before/after report directory.
+    """
+
+    before: SpecCheck
+    after: SpecCheck | None
+    session: Path
+    report: Path
+    model: Path | None = None
+    bank: Path | None = None
+    run: Path | None = None
+    simulated_session: Path | None = None
+    previous: Mapping[str, str | None] = field(default_factory=dict)
+
+    @property
+    def redesigned(self) -> bool:
+        return self.after is not None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"schema": REDESIGN_SCHEMA, "before": self.before.to_dict(),
+                "after": None if self.after is None else self.after.to_dict(), "session": str(self.session),
+                "model": _s(self.model), "bank": _s(self.bank), "run": _s(self.run),
+                "simulated_session": _s(self.simulated_session), "report": str(self.report),
+                "previous": dict(self.previous)}
+
+
+def _s(p: Path | None) -> str | None:
+    return None if p is None else str(p)
+
+
+#: Segmentation of a session for re-identification. A session's indicator changes up to every
+#: decision (0.1 s), several times more often than the pre-experiment protocol's holds of
+#: 0.8-2.5 s, so a shorter span holds as many transitions: 3 s with 6 changes (the default
+#: minimum count) is kept, the 10 s minimum of a pre-experiment segment is not. Plant segments
+#: are never taken from a session (closed-loop torque is not an identification experiment).
+SESSION_SEGMENTATION = {"min_biofeedback_s": 3.0, "min_indicator_changes": 6, "min_plant_s": 1e9}
+
+
+def reidentify_biofeedback(session_csv: str | Path, previous_model: Any, *, subject: str | None = None,
+                           max_indicator_level: int = 2):
+    """Re-fit the biofeedback sub-model on a session's closed-loop data; keep the plant and noise.
+
+    The indicator the agent showed is the input and the measured pressure difference the
+    output, as in the pre-experiment; :func:`identification.identify.identify` fits every
+    structure on the session's indicator-following segments (:data:`SESSION_SEGMENTATION`)
+    and picks one. The pedal plant and the sensor noise stay those of ``previous_model``.
+
+    The calibrated maximum pressure difference ``dp_max`` is raised to the re-identified
+    steady response to the most intense cue, ``|K| * max_indicator_level``, when that is larger:
+    the hardest cue asks for the subject's hardest press, so a calibration below it is stale
+    (it is never lowered).
+
+    Returns
+    -------
+    (SubjectModel, IdentificationResult)
+    """
+    from identification.identify import IdentificationOptions, identify
+    from identification.recording import SegmentationOptions
+    from submodels.subject import SubjectModel
+
+    prev = SubjectModel.load(previous_model) if isinstance(previous_model, (str, Path)) else previous_model
+    opts = IdentificationOptions(segmentation=SegmentationOptions(**SESSION_SEGMENTATION))
+    result = identify([str(session_csv)], subject=subject or prev.subject, options=opts)
+    fit = result.to_subject_model()
+    info = {k: v for k, v in fit.fit_info.items() if k in ("biofeedback", "candidates", "identification")}
+    if "plant" in prev.fit_info:
+        info["plant"] = dict(prev.fit_info["plant"])
+    gain = abs(float(fit.biofeedback.to_dict()["params"]["gain_n"]))
+    dp_max = max(prev.max_pressure_difference_n, gain * max_indicator_level)
+    info["reidentified_from"] = {"session": str(session_csv), "previous_biofeedback": prev.biofeedback.to_dict(),
+                                 "previous_max_pressure_difference_n": prev.max_pressure_difference_n,
+                                 "max_pressure_difference_rule": f"max(previous, |gain| * {max_indicator_level})"}
+    model = dataclasses.replace(prev, biofeedback=fit.biofeedback, max_pressure_difference_n=dp_max, fit_info=info)
+    return model, result
+
+
+def redesign(session_csv: str | Path, *, root: str | Path, subject: str, spec: SessionSpec | None = None,
+             run: str | Path | None = None, steps: int = 48_000, seed: int = 0, eval_episodes: int = 4,
+             design_options: Mapping[str, Any] | None = None, ppo: Mapping[str, Any] | None = None,
+             progress: Callable[[str], None] | None = None, command: str = "workbench redesign") -> RedesignResult:
+    """Procedure Step 3 on one session (see the module docstring).
+
+    Parameters
+    ----------
+    session_csv : path
+        The session log (its ``.events.jsonl`` beside it is read for the planned duration and
+        the safety trips).
+    root : path
+        Workspace root; the subject must already have a model and a training run.
+    subject : str
+    spec : SessionSpec, optional
+        Default: the packaged ``default.toml``.
+    run : path, optional
+        The training run whose policies ran the session (default: the subject's newest run).
+    steps : int
+        Retraining budget [decisions summed over parallel episodes].
+    seed : int
+        Seed of the retraining and of the simulated session.
+    eval_episodes : int
+    design_options : mapping, optional
+        :class:`identification.design.DesignSpec` overrides (the bank size always follows the
+        previous policy's machine bank, so the policy can be retrained rather than restarted).
+    ppo : mapping, optional
+        PPO overrides of the retraining (shape fields must match the previous run's).
+
+    Returns
+    -------
+    RedesignResult
+    """
+    from rl.train import TrainingRun
+    from submodels.settings import Setting
+    from submodels.subject import SubjectModel
+    from workbench import pipeline
+    from workbench.report_sections import bank_section, comparison_section, spec_section
+    from workbench.report_traces import SessionTrace
+    from workbench.robot.session_log import sidecar_paths
+    from workbench.workspace import SubjectWorkspace
+
+    say = progress or (lambda _s: None)
+    spec = spec or SessionSpec.load()
+    session_csv = Path(session_csv)
+    ws = SubjectWorkspace(root, subject, create=False)
+    prev_run = Path(run) if run is not None else ws.latest("runs", suffix="")
+    if prev_run is None:
+        raise InputError("the subject has no training run to redesign from (run workbench demo or train first)",
+                         path=ws.kind_dir("runs"))
+    prev = TrainingRun.load(prev_run)
+    prev_setting = prev.setting_obj()
+    # the model and bank the policy was trained with: the run's own record, and their files
+    # from the run's manifest inputs when the run is a workspace artifact
+    prev_model = prev.subject_obj()
+    prev_model_path = prev_bank = None
+    try:
+        for inp in ws.artifact(prev_run).inputs:
+            p = ws.dir / inp["path"]
+            if inp["path"].startswith("models/") and prev_model_path is None:
+                prev_model_path = p
+            elif inp["path"].startswith("banks/") and prev_bank is None:
+                prev_bank = p
+    except InputError:
+        pass
+    previous = {"run": ws.relative(prev_run), "model": None if prev_model_path is None else ws.relative(prev_model_path),
+                "bank": None if prev_bank is None else ws.relative(prev_bank)}
+    # an unreadable session fails here, before anything is copied into the workspace
+    evaluate_session(session_csv, spec, max_pressure_difference_n=prev_model.max_pressure_difference_n)
+    side = sidecar_paths(session_csv)
+    sides = {sfx: p for sfx, p in ((".events.jsonl", side[0]), (".summary.json", side[1]), (".json", side[2]))
+             if p.is_file()}
+    sess = ws.add_file(session_csv, "sessions", "session", command=command, sidecars=sides)
+    before = check_spec(evaluate_session(sess, spec, max_pressure_difference_n=prev_model.max_pressure_difference_n),
+                        spec)
+    say(f"session {sess.name}: " + ("meets the specification" if before.passed else
+                                    "FAILS the specification: " + "; ".join(before.failures)))
+    before_trace = SessionTrace.from_session_log(sess, subject=subject, setting="session (before)",
+                                                 expected_duration_s=before.evaluation.planned_duration_s)
+    if before.passed:
+        report = _redesign_report(ws, checks={"session": before.to_dict()}, traces=[before_trace],
+                                  inputs=[sess, prev_run], command=command, spec=spec)
+        return RedesignResult(before=before, after=None, session=sess, report=report, previous=previous)
+
+    # 1. re-identify the biofeedback model from the session's closed-loop data
+    say("re-identifying the biofeedback sub-model from the session")
+    new_model, _ = reidentify_biofeedback(sess, prev_model, subject=subject)
+    inputs = [sess] + ([prev_model_path] if prev_model_path else [])
+    with ws.new_artifact("models", "model", ".json", inputs=inputs, command=command,
+                         parameters={"reidentified_from_session": ws.relative(sess)}) as st:
+        new_model.save(st.path)
+    model_path = st.final_path
+    say(f"    {prev_model.biofeedback.to_dict()['params']} -> {new_model.biofeedback.to_dict()['params']}; "
+        f"dp_max {prev_model.max_pressure_difference_n:g} -> {new_model.max_pressure_difference_n:g} N")
+    # 2. redesign the banks on it (same sizes as the previous policy's banks; same reward)
+    say("redesigning the sub-controller banks")
+    opts = dict(design_options or {})
+    opts["bank_size"] = len(prev_setting.machine_pid)
+    opts["human_levels"] = list(opts.get("human_levels", [2, 1]))[: len(prev_setting.human_pd)]
+    bank_path = pipeline.design_step(ws, model_path, reward=prev_setting.reward, options=opts, command=command)
+    # 3. retrain from the previous policies
+    say(f"retraining from {ws.relative(prev_run)} ({steps} steps)")
+    runs = pipeline.train_step(ws, [pipeline.TrainSpec("redesign", setting=None, bank=str(bank_path))], model_path,
+                               steps=steps, seed=seed, eval_episodes=eval_episodes, workers=1,
+                               env=prev.env_config, ppo=ppo, init_from={"redesign": prev_run}, command=command,
+                               progress=progress)
+    new_run = runs["redesign"]
+    # 4. simulate the new design on the re-identified model, as a session, and check it
+    say("simulating the new design on the re-identified model")
+    with ws.new_artifact("sessions", "simulated", ".csv", inputs=[new_run / "actors.json", model_path], seed=seed,
+                         command=command, parameters={"source": "simulation"}) as st:
+        st.path.unlink(missing_ok=True)
+        simulate_session(new_run / "actors.json", new_model, st.path, seed=seed)
+        ev_side = sidecar_paths(st.path)[0]
+        st.companions[".events.jsonl"] = ev_side
+    Path(ev_side).unlink(missing_ok=True)
+    sim_sess = st.final_path
+    after = check_spec(dataclasses.replace(evaluate_session(sim_sess, spec, max_pressure_difference_n=new_model
+                                                            .max_pressure_difference_n), source="simulation"), spec)
+    say("new design in simulation: " + ("meets the specification" if after.passed else
+                                        "still FAILS: " + "; ".join(after.failures)))
+    after_trace = SessionTrace.from_session_log(sim_sess, subject=subject, setting="redesign (simulation)",
+                                                expected_duration_s=after.evaluation.planned_duration_s)
+    extra = [bank_section(json_load(prev_bank), section_id="bank-before", title="Controller bank before")] \
+        if prev_bank else []
+    extra.append(bank_section(json_load(bank_path), section_id="bank-after", title="Controller bank after"))
+    report = _redesign_report(ws, checks={"before": before.to_dict(), "after": after.to_dict()},
+                              traces=[before_trace, after_trace], inputs=[sess, model_path, bank_path, new_run,
+                                                                          sim_sess],
+                              command=command, spec=spec, models=(prev_model, new_model), extra=extra,
+                              run=new_run)
+    return RedesignResult(before=before, after=after, session=sess, report=report, model=model_path,
+                          bank=bank_path, run=new_run, simulated_session=sim_sess, previous=previous)
+
+
+def json_load(path: str | Path) -> Any:
+    from workbench.io import read_json
+
+    return read_json(path)
+
+
+def _redesign_report(ws: Any, *, checks: Mapping[str, Any], traces: Sequence[Any], inputs: Sequence[Path],
+                     command: str, spec: SessionSpec, models: tuple[Any, Any] | None = None,
+                     extra: Sequence[Any] = (), run: Path | None = None) -> Path:
+    from rl.train import read_metrics
+    from workbench.report import Report, Section, Table
+    from workbench.report_sections import comparison_section, provenance_section, spec_section, training_section
+    from workbench.workspace import package_versions
+
+    sections = [spec_section(checks)]
+    if models is not None:
+        old, new = (m.biofeedback.to_dict() for m in models)
+        names = list(dict.fromkeys(list(old["params"]) + list(new["params"])))
+        rows = tuple((n, old["params"].get(n), new["params"].get(n)) for n in names)
+        rows = ((("structure", old["structure"], new["structure"]),) + rows
+                + (("max_pressure_difference_n", models[0].max_pressure_difference_n,
+                    models[1].max_pressure_difference_n),))
+        sections.append(Section("reidentification", "Biofeedback model: before and after re-identification",
+                                paragraphs=("Re-fitted on the session's closed-loop data (indicator shown -> "
+                                            "pressure difference measured); plant and calibration kept.",),
+                                tables=(Table("reidentification", "Biofeedback sub-model", ("parameter", "before",
+                                                                                          "after"), rows),)))
+    sections.extend(extra)
+    if run is not None:
+        sections.append(training_section({f"retraining ({ws.relative(run)})": read_metrics(run / "metrics.jsonl")}))
+    sections.append(comparison_section(traces, title="Before and after: comparison plots"))
+    arts = []
+    for p in inputs:
+        try:
+            arts.append(ws.artifact(p).to_dict())
+        except InputError:
+            continue
+    sections.append(provenance_section(arts, versions=package_versions()))
+    report = Report(f"Redesign report: subject {ws.subject}", tuple(sections),
+                    meta={"subject": ws.subject, "spec": spec.to_dict(), "checks": dict(checks)})
+    with ws.new_artifact("reports", "redesign", directory=True, inputs=list(inputs), command=command,
+                         parameters={"spec": spec.to_dict()}) as st:
+        report.write(st.path)
+    return st.final_path

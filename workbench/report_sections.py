@@ -209,7 +209,7 @@ def bank_section(bank: Mapping[str, Any], *, section_id: str = "bank", title: st
         row.update({c: met.get(c) for c in _MACHINE_COLS})
         row["constraints_met"] = None
         rows.append(row)
-    t_m = Table.from_records("bank-machine", "Machine PID bank: designed members and the paper's presets", rows,
+    t_m = Table.from_records(f"{section_id}-machine", "Machine PID bank: designed members and the paper's presets", rows,
                              columns=["controller", "kp", "ki", "kd", "torque_budget_nm", *_MACHINE_COLS,
                                       "constraints_met"],
                              note="Margins of the exact 1 kHz discrete loop; ISE, RMS error and peak torque "
@@ -221,7 +221,7 @@ def bank_section(bank: Mapping[str, Any], *, section_id: str = "bank", title: st
                "target_torque_nm": h.get("target_torque_nm")}
         row.update({c: met.get(c, h.get(c)) for c in _HUMAN_COLS})
         hrows.append(row)
-    t_h = Table.from_records("bank-human", "Human PD bank", hrows,
+    t_h = Table.from_records(f"{section_id}-human", "Human PD bank", hrows,
                              columns=["controller", "kp", "kd", "target_torque_nm", *_HUMAN_COLS])
     figs = []
     mm = [m.get("metrics", {}) or {} for m in bank.get("machine_pid", []) or []]

@@ -453,13 +453,12 @@ class SubjectWorkspace:
 
     def add_file(self, source: str | Path, kind: str, stem: str | None = None, *,
                  parameters: Mapping[str, Any] | None = None, seed: int | None = None,
-                 command: str = "import", sidecar: str | Path | None = None,
-                 sidecar_suffix: str = ".json") -> Path:
+                 command: str = "import", sidecars: Mapping[str, str | Path] | None = None) -> Path:
         """Copy an existing file in as a new version; returns its path in the workspace.
 
-        The source itself is recorded as the input. A ``sidecar`` (e.g. a recording's metadata
-        ``NAME.json``) is copied along under the same versioned name with ``sidecar_suffix``
-        (``recording-v003.csv`` + ``recording-v003.json``) and gets its own manifest entry.
+        The source itself is recorded as the input. ``sidecars`` maps a suffix to a file copied
+        along under the same versioned name (``{".json": "rec.json"}`` puts
+        ``recording-v003.json`` beside ``recording-v003.csv``); each gets its own manifest entry.
         """
         source = Path(source)
         if not source.is_file():
@@ -467,16 +466,17 @@ class SubjectWorkspace:
         name = source.name
         suffix = ".csv.gz" if name.endswith(".csv.gz") else source.suffix
         stem = stem or _clean_stem(name[: len(name) - len(suffix)] if suffix else name)
-        side = Path(sidecar) if sidecar is not None else None
-        if side is not None and not side.is_file():
-            raise InputError("sidecar file not found", path=side)
+        sides = {sfx: Path(p) for sfx, p in (sidecars or {}).items()}
+        for p in sides.values():
+            if not p.is_file():
+                raise InputError("sidecar file not found", path=p)
         with self.new_artifact(kind, stem, suffix, inputs=[source], parameters=parameters, seed=seed,
                                command=command) as st:
             shutil.copyfile(source, st.path)
-            if side is not None:
-                st.companions[sidecar_suffix] = side
+            st.companions.update(sides)
         assert st.final_path is not None
         return st.final_path
+
 
 def _clean_stem(name: str) -> str:
     s = re.sub(r"[^A-Za-z0-9_.]+", "_", name).strip("._") or "file"

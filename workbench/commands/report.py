@@ -1,0 +1,51 @@
+"""``workbench report``: render a report (self-contained HTML, Markdown, CSV) from result files.
+
+Two sources:
+
+* a subject workspace (``--workspace ROOT --subject ID``): its newest model and bank and the
+  newest run of each kind (or the ``--run`` directories given); the report is committed to
+  ``subjects/ID/reports/report-vNNN/``;
+* loose result files (``--tables tables.json`` from ``workbench reproduce``, ``--sweep
+  sweep.json`` from ``workbench sweep``, ``--model``, ``--bank``, ``--run``) into ``--out DIR``.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+HELP = "render a report (one self-contained HTML file, Markdown and CSV) from workspace or result files"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--workspace", metavar="ROOT", help="workspace root (with --subject)")
+    parser.add_argument("--subject", help="subject id in the workspace")
+    parser.add_argument("--model", metavar="MODEL.json", help="subject model (default: the workspace's newest)")
+    parser.add_argument("--bank", metavar="BANK.json", help="controller bank (default: the workspace's newest)")
+    parser.add_argument("--run", action="append", default=[], metavar="RUN",
+                        help="training run directory (repeatable; default: the newest run of each kind)")
+    parser.add_argument("--tables", metavar="tables.json", help="reproduced tables (workbench reproduce)")
+    parser.add_argument("--sweep", metavar="sweep.json", help="sweep result (workbench sweep)")
+    parser.add_argument("--title", default=None, help="report title")
+    parser.add_argument("--out", default=None, help="output directory for a report outside a workspace")
+
+
+def run(args: argparse.Namespace) -> int:
+    from workbench.errors import InputError
+    from workbench.report_build import build_files_report, workspace_report
+
+    if args.workspace or args.subject:
+        if not (args.workspace and args.subject):
+            raise InputError("--workspace and --subject go together", column="--workspace")
+        path = workspace_report(args.workspace, args.subject, model=args.model, bank=args.bank,
+                                runs=args.run, tables=args.tables, sweep=args.sweep, title=args.title)
+        print(path / "report.html")
+        return 0
+    if not args.out:
+        raise InputError("give --workspace ROOT --subject ID, or --out DIR with result files", column="--out")
+    if not any((args.model, args.bank, args.run, args.tables, args.sweep)):
+        raise InputError("nothing to report: give --tables, --sweep, --model, --bank or --run", column="--out")
+    paths = build_files_report(Path(args.out), model=args.model, bank=args.bank, runs=args.run,
+                               tables=args.tables, sweep=args.sweep, title=args.title)
+    print(paths["html"])
+    return 0
