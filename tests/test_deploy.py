@@ -83,9 +83,11 @@ def test_sixty_second_session_completes_with_6000_rows(capsys, run_dir, tmp_path
     from identification.recording import load_recording
 
     log = tmp_path / "session.csv"
-    with RobotSimProcess("--speed", "20", "--sessions", "1", stderr_path=tmp_path / "sim.err") as sim:
-        code, out = deploy(capsys, run_dir, sim.url, log, "--duration", "60")
-    assert code == 0, out
+    # Default limits, except the wall-clock watchdog: on a shared CI machine a 0.25 s watchdog
+    # measures the scheduler, not this code (the stall test checks the 0.25 s watchdog itself).
+    with RobotSimProcess("--speed", "20", "--sessions", "1", stderr_path=tmp_path / "sim.err", via_cli=True) as sim:
+        code, out = deploy(capsys, run_dir, sim.url, log, "--duration", "60", "--watchdog", "1.0")
+    assert code == 0, out + (tmp_path / "sim.err").read_text()
     assert sim.returncode == 0                               # the robot saw an orderly BYE
     assert "session finished: 6000 samples" in out and "latency step" in out
     s = read_session_log(log)

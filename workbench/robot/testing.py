@@ -89,11 +89,35 @@ def coach_actors_file(path: str | Path, *, setting: int = 4, config: EnvConfig |
     return ActorsFile({"human": human, "machine": machine}, s.to_dict(), cfg.to_dict()).save(path)
 
 
+def robot_sim_main(argv: list[str] | None = None) -> int:
+    """The ``workbench robot-sim`` command (its own ``add_arguments`` and ``run``) without the CLI dispatcher.
+
+    ``workbench`` builds every sub-command's parser at start-up, and one of them imports torch
+    (about 2 s); a robot-sim child per test would pay that each time. Errors are handled as
+    :func:`workbench.cli.main` handles them (message, exit code 2).
+    """
+    import argparse
+    import sys
+
+    from workbench.commands import robot_sim
+    from workbench.errors import InputError
+
+    parser = argparse.ArgumentParser(prog="workbench robot-sim", description=robot_sim.HELP)
+    robot_sim.add_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        return int(robot_sim.run(args) or 0)
+    except InputError as exc:
+        print(f"workbench robot-sim: error: {exc}", file=sys.stderr)
+        return 2
+
+
 class RobotSimProcess:
     """``workbench robot-sim`` in a child process on an ephemeral loopback port (a context manager).
 
-    The child is this interpreter running ``-m workbench robot-sim --port 0``; its first stdout
-    line gives the address. On exit the child is waited for, and killed (by its own pid) if it
+    The child is this interpreter running the robot-sim command (through the full ``workbench``
+    CLI with ``via_cli=True``, else through :func:`robot_sim_main`); its first stdout line gives
+    the address. On exit the child is waited for, and killed (by its own pid) if it
     is still running after ``timeout_s``.
 
     Parameters
@@ -105,8 +129,9 @@ class RobotSimProcess:
     timeout_s : float, default 10
     """
 
-    def __init__(self, *args: str, stderr_path: Path | None = None, timeout_s: float = 10.0):
+    def __init__(self, *args: str, stderr_path: Path | None = None, timeout_s: float = 10.0, via_cli: bool = False):
         self.args = args
+        self.via_cli = via_cli
         self.stderr_path = stderr_path
         self.timeout_s = timeout_s
         self.proc = None
@@ -120,7 +145,9 @@ class RobotSimProcess:
 
         err = open(self.stderr_path, "w") if self.stderr_path else subprocess.DEVNULL
         try:
-            self.proc = subprocess.Popen([sys.executable, "-m", "workbench", "robot-sim", "--port", "0", *self.args],
+            entry = (["-m", "workbench", "robot-sim"] if self.via_cli else
+                     ["-c", "import sys; from workbench.robot.testing import robot_sim_main; sys.exit(robot_sim_main())"])
+            self.proc = subprocess.Popen([sys.executable, *entry, "--port", "0", *self.args],
                                          stdout=subprocess.PIPE, stderr=err, text=True)
         finally:
             if self.stderr_path:
@@ -154,4 +181,4 @@ class RobotSimProcess:
             self.proc.stdout.close()
 
 
-__all__ += ["RobotSimProcess"]
+__all__ += ["RobotSimProcess", "robot_sim_main"]
