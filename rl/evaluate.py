@@ -184,6 +184,10 @@ class Evaluation:
         Mean ``sum_t gamma^t r_t`` [reward units].
     critic_value_s0 : dict
         Mean critic value ``V(s_0)`` of the episodes' first observations, per agent [reward units].
+        The critics estimate the discounted return of the *sampling* policy they were trained
+        with, so compare them with ``discounted_return_sampled``.
+    value_sampled, discounted_return_sampled : float
+        Mean episode return and discounted return of the same episodes with sampled actions.
     human_action_mse_n2 : float
         Mean over episodes of ``mean(dp^2)`` [N^2].
     tracking_mse_deg2 : float
@@ -203,6 +207,8 @@ class Evaluation:
     critic_value_s0: dict[str, float]
     human_action_mse_n2: float
     tracking_mse_deg2: float
+    value_sampled: float | None = None
+    discounted_return_sampled: float | None = None
     rows: list[dict[str, Any]] = field(default_factory=list)
     run_dir: str | None = None
 
@@ -210,7 +216,9 @@ class Evaluation:
         return {"schema": "dammrl.evaluation/1", "run_dir": self.run_dir, "setting": self.setting,
                 "episodes": self.episodes, "seed": self.seed, "policy": self.policy,
                 "value": self.value, "value_std": self.value_std, "discounted_return": self.discounted_return,
-                "critic_value_s0": self.critic_value_s0, "human_action_mse_n2": self.human_action_mse_n2,
+                "critic_value_s0": self.critic_value_s0, "value_sampled": self.value_sampled,
+                "discounted_return_sampled": self.discounted_return_sampled,
+                "human_action_mse_n2": self.human_action_mse_n2,
                 "tracking_mse_deg2": self.tracking_mse_deg2,
                 "units": {"value": "reward units (eq. 5, -mu r_m - kappa r_c + rho r_e summed over the episode)",
                           "human_action_mse_n2": "N^2", "tracking_mse_deg2": "deg^2"},
@@ -249,9 +257,21 @@ class Evaluation:
 def evaluate_trainer(ppo: DualAgentPPO, setting: Setting, *, subject: SubjectModel | None = None,
                      env_config: EnvConfig | None = None, episodes: int = 16, seed: int = DEFAULT_EVAL_SEED,
                      greedy: bool = True, run_dir: str | None = None) -> Evaluation:
-    """Evaluate trained agents (policy and critics) on ``episodes`` fresh episodes."""
+    """Evaluate trained agents (policy and critics) on ``episodes`` fresh episodes.
+
+    The table quantities come from the ``greedy`` (or sampled) policy; the same episodes are
+    also run with sampled actions (torch seeded with ``seed``) for the critics' comparison.
+    """
+    import torch
+
     stats = run_episodes(ppo_policy(ppo, greedy), setting, subject=subject, env_config=env_config,
                          episodes=episodes, seed=seed, gamma=ppo.config.gamma)
+    rng_state = torch.get_rng_state()
+    torch.manual_seed(seed)
+    sampled = stats if not greedy else run_episodes(ppo_policy(ppo, False), setting, subject=subject,
+                                                    env_config=env_config, episodes=episodes, seed=seed,
+                                                    gamma=ppo.config.gamma)
+    torch.set_rng_state(rng_state)
     v0 = ppo.values(stats.first_obs)
     rows = [{"episode": i, "return": float(stats.returns[i]), "discounted_return": float(stats.discounted_returns[i]),
              "critic_v0_human": float(v0["human"][i]), "critic_v0_machine": float(v0["machine"][i]),
@@ -263,7 +283,9 @@ def evaluate_trainer(ppo: DualAgentPPO, setting: Setting, *, subject: SubjectMod
                       discounted_return=float(stats.discounted_returns.mean()),
                       critic_value_s0={a: float(v.mean()) for a, v in v0.items()},
                       human_action_mse_n2=float(stats.human_action_mse_n2.mean()),
-                      tracking_mse_deg2=float(stats.tracking_mse_deg2.mean()), rows=rows, run_dir=run_dir)
+                      tracking_mse_deg2=float(stats.tracking_mse_deg2.mean()),
+                      value_sampled=float(sampled.returns.mean()),
+                      discounted_return_sampled=float(sampled.discounted_returns.mean()), rows=rows, run_dir=run_dir)
 
 
 def evaluate_run(run_dir: str | Path, *, episodes: int = 16, seed: int = DEFAULT_EVAL_SEED, greedy: bool = True,

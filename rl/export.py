@@ -87,18 +87,29 @@ def export_onnx(ppo: DualAgentPPO, out_dir: str | Path, *, opset: int = 18) -> d
     The graph takes raw observations ``obs`` (float32, (batch, obs_dim)) and returns
     ``logits`` (float32, (batch, n_actions)); the normalisation is inside.
     """
+    import logging
+    import warnings
+
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = {}
-    for agent in ppo.agents:
-        module = _NormalisedActor(ppo, agent).eval()
-        example = torch.zeros((1, ppo.models[agent].obs_dim), dtype=torch.float32)
-        path = out_dir / f"actor_{agent}.onnx"
-        with atomic_path(path) as tmp:
-            torch.onnx.export(module, (example,), str(tmp), input_names=["obs"], output_names=["logits"],
-                              dynamic_axes={"obs": {0: "batch"}, "logits": {0: "batch"}}, opset_version=opset,
-                              dynamo=False)
-        paths[agent] = path
+    batch = torch.export.Dim("batch", min=1)
+    onnx_log = logging.getLogger("torch.onnx")
+    level = onnx_log.level
+    onnx_log.setLevel(logging.ERROR)          # "torchvision is not installed" notes from the op registry
+    try:
+        for agent in ppo.agents:
+            module = _NormalisedActor(ppo, agent).eval()
+            example = torch.zeros((2, ppo.models[agent].obs_dim), dtype=torch.float32)
+            path = out_dir / f"actor_{agent}.onnx"
+            with atomic_path(path) as tmp, warnings.catch_warnings():
+                warnings.simplefilter("ignore", FutureWarning)
+                torch.onnx.export(module, (example,), str(tmp), input_names=["obs"], output_names=["logits"],
+                                  dynamic_shapes={"obs": {0: batch}}, opset_version=opset, dynamo=True,
+                                  external_data=False, verbose=False)
+            paths[agent] = path
+    finally:
+        onnx_log.setLevel(level)
     return paths
 
 

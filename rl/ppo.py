@@ -276,6 +276,14 @@ def ppo_loss(pg_loss: torch.Tensor, v_loss: torch.Tensor, entropy: torch.Tensor,
     return pg_loss - entropy_bonus + vf_coef * v_loss
 
 
+def sample_categorical(logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Sample from ``softmax(logits)`` per row (Gumbel-max, torch's seeded RNG); returns ``(action, log T(action))``."""
+    u = torch.rand(logits.shape).clamp_(min=1e-20)
+    action = torch.argmax(logits - torch.log(-torch.log(u)), dim=-1)
+    logp = torch.log_softmax(logits, dim=-1).gather(-1, action.unsqueeze(-1)).squeeze(-1)
+    return action, logp
+
+
 def explained_variance(y_pred: np.ndarray, y_true: np.ndarray) -> float:
     """``1 - Var(y - y_pred) / Var(y)``; NaN when ``Var(y) = 0``."""
     var_y = float(np.var(y_true))
@@ -323,22 +331,26 @@ class RunningMeanStd(nn.Module):
         self.register_buffer("count", torch.tensor(1e-4, dtype=torch.float64))
 
     @torch.no_grad()
-    def update(self, x: torch.Tensor) -> None:
-        x = x.to(torch.float64).reshape(-1, self.mean.shape[0])
-        b_mean, b_var, b_count = x.mean(0), x.var(0, unbiased=False), x.shape[0]
-        delta = b_mean - self.mean
-        tot = self.count + b_count
-        m2 = self.var * self.count + b_var * b_count + delta ** 2 * self.count * b_count / tot
-        self.mean += delta * b_count / tot
-        self.var.copy_(m2 / tot)
-        self.count.copy_(tot)
+    def update(self, x: torch.Tensor | np.ndarray) -> None:
+        """Merge a batch ``x`` of shape (..., dim) into the statistics (numpy, in place on the buffers)."""
+        x = np.asarray(x, dtype=np.float64).reshape(-1, self.mean.shape[0])
+        mean, var, count = self.mean.numpy(), self.var.numpy(), self.count.numpy()
+        b_mean, b_var, b_count = x.mean(0), x.var(0), x.shape[0]
+        delta = b_mean - mean
+        tot = count + b_count
+        m2 = var * count + b_var * b_count + delta ** 2 * count * b_count / tot
+        mean += delta * b_count / tot
+        var[...] = m2 / tot
+        count[...] = tot
 
     @property
     def std(self) -> torch.Tensor:
         return torch.sqrt(self.var + self.eps)
 
-    def normalize(self, x: torch.Tensor) -> torch.Tensor:
-        return ((x.to(torch.float64) - self.mean) / self.std).to(torch.float32)
+    def normalize(self, x: torch.Tensor | np.ndarray) -> torch.Tensor:
+        """``(x - mean) / sqrt(var + eps)`` computed in float64, returned as float32."""
+        x = np.asarray(x, dtype=np.float64)
+        return torch.from_numpy(((x - self.mean.numpy()) / np.sqrt(self.var.numpy() + self.eps)).astype(np.float32))
 
 
 class PopArtNormalizer(nn.Module):
@@ -437,6 +449,11 @@ class AgentModel(nn.Module):
         """Critic value in reward units."""
         v = self.critic(critic_obs_n)
         return self.value_norm.denormalize(v) if self.use_value_norm else v
+
+    def value_fn(self) -> Callable[[torch.Tensor], np.ndarray]:
+        """:meth:`value` as numpy, with the return statistics read once (they only move in an update)."""
+        mu, std = (float(self.value_norm.mu), float(self.value_norm.std)) if self.use_value_norm else (0.0, 1.0)
+        return lambda x: self.critic(x).numpy().astype(np.float64) * std + mu
 
 
 # --------------------------------------------------------------------------------------------
@@ -540,10 +557,9 @@ class DualAgentPPO:
     # -- observation handling -------------------------------------------------------------
     def normalize(self, agent: str, obs: np.ndarray | torch.Tensor) -> torch.Tensor:
         """Normalised observation as the actor sees it (identity when ``normalize_obs`` is off)."""
-        x = torch.as_tensor(obs, dtype=torch.float64)
         if not self.config.normalize_obs:
-            return x.to(torch.float32)
-        return self.models[agent].obs_rms.normalize(x)
+            return torch.as_tensor(np.asarray(obs, dtype=np.float32))
+        return self.models[agent].obs_rms.normalize(obs)
 
     def critic_input(self, obs_n: Mapping[str, torch.Tensor], agent: str) -> torch.Tensor:
         """Own normalised observation, or every agent's concatenated (centralised critic)."""
@@ -563,10 +579,7 @@ class DualAgentPPO:
         out = {}
         for a in self.agents:
             logits = self.models[a].actor(self.normalize(a, obs[a]))
-            if greedy:
-                out[a] = torch.argmax(logits, dim=-1).numpy()
-            else:
-                out[a] = torch.distributions.Categorical(logits=logits).sample().numpy()
+            out[a] = (torch.argmax(logits, dim=-1) if greedy else sample_categorical(logits)[0]).numpy()
         return out
 
     # -- rollout --------------------------------------------------------------------------
@@ -601,23 +614,21 @@ class DualAgentPPO:
         def norm_all(o: Mapping[str, np.ndarray], update: bool) -> dict[str, torch.Tensor]:
             out = {}
             for a in self.agents:
-                x = torch.as_tensor(o[a], dtype=torch.float64)
                 if update and cfg.normalize_obs:
-                    self.models[a].obs_rms.update(x)
-                out[a] = self.normalize(a, x)
+                    self.models[a].obs_rms.update(o[a])
+                out[a] = self.normalize(a, o[a])
             return out
 
+        value = {a: self.models[a].value_fn() for a in self.agents}
         obs_n = norm_all(obs, update=True)
-        v_cur = {a: self.models[a].value(self.critic_input(obs_n, a)).numpy() for a in self.agents}
+        v_cur = {a: value[a](self.critic_input(obs_n, a)) for a in self.agents}
         for t in range(T):
             actions = {}
             for a in self.agents:
-                logits = self.models[a].actor(obs_n[a])
-                dist = torch.distributions.Categorical(logits=logits)
-                act = dist.sample()
+                act, logp = sample_categorical(self.models[a].actor(obs_n[a]))
                 buf_obs[a][t] = obs_n[a]
                 buf_act[a][t] = act
-                buf_logp[a][t] = dist.log_prob(act)
+                buf_logp[a][t] = logp
                 buf_val[a][t] = v_cur[a]
                 actions[a] = act.numpy()
             step = env.step(actions)
@@ -629,7 +640,7 @@ class DualAgentPPO:
             self._ep_return += step.reward
             self._ep_length += 1
             next_obs_n = norm_all(step.obs, update=True)
-            v_next = {a: self.models[a].value(self.critic_input(next_obs_n, a)).numpy() for a in self.agents}
+            v_next = {a: value[a](self.critic_input(next_obs_n, a)) for a in self.agents}
             for a in self.agents:
                 buf_next_val[a][t] = v_next[a]
             if done.any():
@@ -638,7 +649,7 @@ class DualAgentPPO:
                 fin = {a: np.where(done[:, None], step.final_obs[a], step.obs[a]) for a in self.agents}
                 fin_n = norm_all(fin, update=False)
                 for a in self.agents:
-                    v_fin = self.models[a].value(self.critic_input(fin_n, a)).numpy()
+                    v_fin = value[a](self.critic_input(fin_n, a))
                     buf_next_val[a][t] = np.where(done, v_fin, v_next[a])
                 for i in np.flatnonzero(done):
                     ep_returns.append(float(self._ep_return[i]))
@@ -768,5 +779,5 @@ def run_ppo(env: BatchedEnv, config: PPOConfig, seed: int = 0,
 
 
 __all__ = ["AGENTS", "PPOConfig", "compute_gae", "clipped_surrogate_loss", "critic_loss", "categorical_entropy",
-           "ppo_loss", "explained_variance", "approx_kl", "layer_init", "mlp3", "RunningMeanStd", "Actor", "Critic",
+           "ppo_loss", "sample_categorical", "explained_variance", "approx_kl", "layer_init", "mlp3", "RunningMeanStd", "Actor", "Critic",
            "AgentModel", "PopArtNormalizer", "BatchedStep", "BatchedEnv", "Rollout", "DualAgentPPO", "run_ppo"]

@@ -1,0 +1,131 @@
+"""Our dual-agent PPO against Stable-Baselines3's PPO on the same task, in one run, on one core.
+
+Prints JSON. All learners train on setting 4 of the paper for the same number of environment
+steps (decisions summed over parallel episodes) with the same networks (actor and critic
+64-64 tanh MLPs), the same PPO hyper-parameters (32 episodes x 300 decisions per rollout,
+8 minibatches, 10 epochs, Adam 2e-3 annealed linearly, gamma 0.99, GAE lambda 0.95, clip 0.2,
+entropy 0.001, value 0.5, gradient norm 0.5) and observation normalisation:
+
+``ours``
+    :class:`rl.ppo.DualAgentPPO`: two decentralised agents (human, machine), the batched simulator.
+``sb3_dummy_vecenv``
+    SB3 PPO, one joint ``MultiDiscrete([5, 2])`` agent that sees both agents' observations, on 32
+    :class:`rl.sb3_wrapper.JointRehabEnv` gymnasium environments in SB3's ``DummyVecEnv`` (the
+    standard way to use SB3), ``VecNormalize`` for observations and rewards.
+``sb3_batched_vecenv``
+    The same SB3 learner on :func:`rl.sb3_wrapper.batched_joint_vec_env`: one batched simulator
+    behind SB3's ``VecEnv`` interface. It separates what batching the simulation buys from what
+    the PPO implementation does.
+
+Returns: ``final_train_return`` is the mean episode return of the last rollout (sampled actions);
+``eval_return`` the mean return of the most probable actions on 16 fresh episodes, the same
+seeded episodes for every learner. ``speedup_*`` are ratios of environment steps per second.
+
+Usage: ``python benchmarks/bench_ppo.py [--steps 96000] [--setting 4] [--seed 0] [--skip-dummy]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+from workbench.benchmarking import machine, pin_one_core
+
+pin_one_core()
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from rl.evaluate import run_episodes  # noqa: E402
+from rl.ppo import DualAgentPPO, PPOConfig  # noqa: E402
+from rl.train import make_env, rollout_seed  # noqa: E402
+from submodels.settings import load_setting  # noqa: E402
+from submodels.subject import SubjectModel  # noqa: E402
+
+EVAL_EPISODES = 16
+EVAL_SEED = 777
+
+
+def config(steps: int) -> PPOConfig:
+    return PPOConfig(total_steps=steps, torch_threads=1)
+
+
+def bench_ours(setting: int, steps: int, seed: int) -> dict:
+    cfg = config(steps)
+    s = load_setting(setting)
+    env = make_env(s, SubjectModel(), cfg.num_envs, rollout_seed(seed, 0))
+    ppo = DualAgentPPO(env.obs_dims, env.n_actions, cfg, seed=seed)
+    t0 = time.perf_counter()
+    last = None
+    for u in range(cfg.num_updates):
+        m = ppo.train_iteration(env, reset_seed=rollout_seed(seed, u))
+        last = m["charts/episodic_return"] if m["charts/episodic_return"] is not None else last
+    wall = time.perf_counter() - t0
+    ev = run_episodes(lambda obs: ppo.act(obs, greedy=True), s, episodes=EVAL_EPISODES, seed=EVAL_SEED)
+    return {"env_steps": ppo.global_step, "wall_s": wall, "env_steps_per_s": ppo.global_step / wall,
+            "final_train_return": last, "eval_return": float(ev.returns.mean()),
+            "eval_tracking_mse_deg2": float(ev.tracking_mse_deg2.mean())}
+
+
+def bench_sb3(setting: int, steps: int, seed: int, batched: bool) -> dict:
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor, VecNormalize
+    from torch import nn
+
+    from rl.sb3_wrapper import JointRehabEnv, batched_joint_vec_env
+
+    cfg = config(steps)
+    s = load_setting(setting)
+    if batched:
+        venv = batched_joint_vec_env(s, cfg.num_envs, seed=rollout_seed(seed, 0))
+    else:
+        venv = DummyVecEnv([lambda i=i: JointRehabEnv(s, seed=rollout_seed(seed, 0) + i) for i in range(cfg.num_envs)])
+    venv = VecNormalize(VecMonitor(venv), norm_obs=True, norm_reward=True, gamma=cfg.gamma)
+    model = PPO("MlpPolicy", venv, n_steps=cfg.num_steps, batch_size=cfg.minibatch_size, n_epochs=cfg.update_epochs,
+                learning_rate=lambda progress_remaining: cfg.learning_rate * progress_remaining, gamma=cfg.gamma,
+                gae_lambda=cfg.gae_lambda, clip_range=cfg.clip_coef, ent_coef=cfg.ent_coef, vf_coef=cfg.vf_coef,
+                max_grad_norm=cfg.max_grad_norm, seed=seed, device="cpu", verbose=0,
+                policy_kwargs=dict(net_arch=dict(pi=[cfg.hidden_units] * 2, vf=[cfg.hidden_units] * 2),
+                                   activation_fn=nn.Tanh))
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=steps)
+    wall = time.perf_counter() - t0
+    recent = [ep["r"] for ep in list(model.ep_info_buffer)[-cfg.num_envs:]]
+    venv.training = False
+
+    def policy(obs):
+        x = venv.normalize_obs(np.concatenate([obs["human"], obs["machine"]], axis=1).astype(np.float32))
+        a, _ = model.predict(x, deterministic=True)
+        return {"human": a[:, 0], "machine": a[:, 1]}
+
+    ev = run_episodes(policy, s, episodes=EVAL_EPISODES, seed=EVAL_SEED)
+    return {"env_steps": int(model.num_timesteps), "wall_s": wall, "env_steps_per_s": model.num_timesteps / wall,
+            "final_train_return": float(np.mean(recent)) if recent else None, "eval_return": float(ev.returns.mean()),
+            "eval_tracking_mse_deg2": float(ev.tracking_mse_deg2.mean())}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--steps", type=int, default=96_000, help="environment steps per learner (default 96000)")
+    p.add_argument("--setting", type=int, default=4)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--skip-dummy", action="store_true", help="skip SB3 on DummyVecEnv (the slow one)")
+    args = p.parse_args()
+    torch.set_num_threads(1)
+    out = {"benchmark": "ppo_vs_sb3", "setting": args.setting, "env_steps": args.steps, "seed": args.seed,
+           "machine": machine(), "torch_threads": 1, "eval_episodes": EVAL_EPISODES}
+    out["ours"] = bench_ours(args.setting, args.steps, args.seed)
+    out["sb3_batched_vecenv"] = bench_sb3(args.setting, args.steps, args.seed, batched=True)
+    if not args.skip_dummy:
+        out["sb3_dummy_vecenv"] = bench_sb3(args.setting, args.steps, args.seed, batched=False)
+    ours = out["ours"]
+    for key in ("sb3_dummy_vecenv", "sb3_batched_vecenv"):
+        if key in out:
+            out[f"speedup_vs_{key}"] = ours["env_steps_per_s"] / out[key]["env_steps_per_s"]
+            out[f"eval_return_minus_{key}"] = ours["eval_return"] - out[key]["eval_return"]
+    print(json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,191 @@
+"""Tests of rl.train and rl.evaluate and of the train/evaluate/export commands: run directories,
+metrics log, checkpoints loaded with weights_only=True, exact resume, errors naming the input,
+and (slow) the trained pair on setting 4 against random and every fixed action pair."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from rl.core import BatchedRehabSim, EnvConfig
+from rl.evaluate import baseline_policies, compare_policies, evaluate_trainer, fixed_policy, run_episodes
+from rl.numpy_policy import ActorsFile
+from rl.ppo import PPOConfig
+from rl.train import TrainingRun, load_checkpoint, load_trainer, read_metrics, train
+from submodels.settings import load_setting
+from workbench import cli
+from workbench.errors import InputError
+
+SHORT = EnvConfig(episode_s=3.0)          # 30 decisions per episode
+
+
+def tiny_config(updates: int = 4) -> PPOConfig:
+    return PPOConfig(total_steps=4 * 30 * updates, num_envs=4, num_steps=30, num_minibatches=2, update_epochs=2,
+                     hidden_units=16)
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    run = train(4, out, config=tiny_config(), seed=3, env_config=SHORT, progress=False, checkpoint_every=2)
+    return out, run
+
+
+def test_run_directory_contents(tiny_run):
+    out, run = tiny_run
+    assert {p.name for p in out.iterdir()} >= {"run.json", "metrics.jsonl", "checkpoint.pt", "actors.json"}
+    assert run.status == "complete" and run.updates == 4 and run.global_step == 4 * 4 * 30
+    rows = read_metrics(out / "metrics.jsonl")
+    assert [r["update"] for r in rows] == [1, 2, 3, 4]
+    for agent in ("human", "machine"):
+        for key in ("pg_loss", "v_loss", "entropy", "approx_kl", "explained_variance"):
+            assert f"losses/{agent}/{key}" in rows[-1]
+    assert rows[-1]["charts/episodic_return"] is not None and rows[-1]["charts/episodes"] == 4
+    loaded = TrainingRun.load(out)
+    assert loaded.to_dict()["config"] == run.config.to_dict() and loaded.setting["number"] == 4
+    data = json.loads((out / "run.json").read_text())
+    assert data["seed"] == 3 and data["versions"]["torch"] == torch.__version__
+    assert data["env_config"]["episode_s"] == 3.0
+
+
+def test_checkpoint_is_plain_state_dicts(tiny_run):
+    out, _ = tiny_run
+    state = torch.load(out / "checkpoint.pt", weights_only=True)        # no pickled objects
+    assert state["update_index"] == 4 and set(state["models"]) == {"human", "machine"}
+    assert "actor.net.0.weight" in state["models"]["human"]
+
+
+def test_actors_json_is_the_trained_policy(tiny_run):
+    out, _ = tiny_run
+    run, ppo = load_trainer(out)
+    actors = ActorsFile.load(out / "actors.json")
+    assert actors.setting["number"] == 4 and actors.env_config["episode_s"] == 3.0
+    sim = BatchedRehabSim(4, n_envs=16, seed=0, config=SHORT)
+    obs = dict(zip(("human", "machine"), sim.reset()))
+    for _ in range(5):
+        obs = dict(zip(("human", "machine"), sim.step(*ppo.act(obs).values())[:2]))
+    with torch.no_grad():
+        for agent in ("human", "machine"):
+            want = ppo.models[agent].actor(ppo.normalize(agent, obs[agent])).numpy()
+            np.testing.assert_allclose(actors.actors[agent].logits(obs[agent]), want, rtol=0, atol=1e-6)
+
+
+def test_resume_is_identical_to_an_uninterrupted_run(tiny_run, tmp_path):
+    out, _ = tiny_run
+    part = tmp_path / "part"
+    first = train(4, part, config=tiny_config(), seed=3, env_config=SHORT, progress=False, max_updates=2)
+    assert first.status == "running" and first.updates == 2 and not (part / "actors.json").exists()
+    with open(part / "metrics.jsonl", "a") as fh:          # a line written after the checkpoint, then a crash
+        fh.write(json.dumps({"update": 3, "torn": True}) + "\n")
+    done = train(None, part, resume=True, progress=False, log=lambda s: None)
+    assert done.status == "complete" and done.updates == 4
+    assert [r["update"] for r in read_metrics(part / "metrics.jsonl")] == [1, 2, 3, 4]
+    assert not any(r.get("torn") for r in read_metrics(part / "metrics.jsonl"))
+    a, b = load_checkpoint(out / "checkpoint.pt"), load_checkpoint(part / "checkpoint.pt")
+    for agent in ("human", "machine"):
+        for k, v in a["models"][agent].items():
+            assert torch.equal(v, b["models"][agent][k]), (agent, k)
+    ra, rb = read_metrics(out / "metrics.jsonl"), read_metrics(part / "metrics.jsonl")
+    assert [r["charts/episodic_return"] for r in ra] == [r["charts/episodic_return"] for r in rb]
+
+
+def test_training_errors_name_the_input(tiny_run, tmp_path):
+    out, _ = tiny_run
+    with pytest.raises(InputError, match="resume"):
+        train(4, out, config=tiny_config(), env_config=SHORT, progress=False)
+    with pytest.raises(InputError, match="run.json"):
+        train(None, tmp_path / "nothing", resume=True, progress=False)
+    with pytest.raises(InputError, match="--setting N"):
+        train(None, tmp_path / "x", progress=False)
+    with pytest.raises(InputError, match="missing_bank.json"):
+        train(None, tmp_path / "y", bank=tmp_path / "missing_bank.json", progress=False)
+    bad = tmp_path / "model.json"
+    bad.write_text('{"schema": "something/else"}')
+    with pytest.raises(InputError, match="model.json"):
+        train(4, tmp_path / "z", model=bad, progress=False)
+    with pytest.raises(InputError, match="checkpoint"):
+        load_checkpoint(tmp_path / "none.pt")
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(InputError, match="junk.pt"):
+        load_checkpoint(tmp_path / "junk.pt")
+
+
+def test_bank_file_supplies_the_sub_controllers(tmp_path):
+    bank = {"schema": "dammrl.controller-bank/1", "subject": "s",
+            "machine_pid": [{"gains": [20, 2, 20]}, {"gains": [10, 1, 10]}, {"gains": [5, 0.5, 5]}],
+            "human_pd": [{"gains": [10, 0.1]}, {"gains": [5, 0.05]}]}
+    (tmp_path / "bank.json").write_text(json.dumps(bank))
+    run = train(4, tmp_path / "run", bank=tmp_path / "bank.json", config=tiny_config(1), env_config=SHORT,
+                progress=False)
+    assert run.setting["machine_pid"] == [[20, 2, 20], [10, 1, 10], [5, 0.5, 5]]
+    assert run.setting["reward"]["effort"] == 5          # setting 4's reward weights
+    assert ActorsFile.load(tmp_path / "run" / "actors.json").actors["machine"].n_actions == 3
+
+
+def test_evaluation_measures_match_the_simulator():
+    """Episode averages of the evaluation equal a direct loop over the simulator's per-period signals."""
+    setting = load_setting(4)
+    stats = run_episodes(fixed_policy(3, 0), setting, env_config=SHORT, episodes=3, seed=11)
+    sim = BatchedRehabSim(setting, n_envs=3, seed=11, config=SHORT)
+    sim.reset(seed=11)
+    ret, ha, tr = np.zeros(3), [], []
+    for _ in range(30):
+        *_, r, te, trunc, info = sim.step(np.full(3, 3), np.zeros(3, int))
+        ret += r
+        ha.append(info["human_action_sq_n2"])
+        tr.append(info["tracking_sq_error_deg2"])
+    assert not stats.terminated.any() and (stats.lengths == 30).all()
+    np.testing.assert_allclose(stats.returns, ret)
+    np.testing.assert_allclose(stats.human_action_mse_n2, np.mean(ha, axis=0))
+    np.testing.assert_allclose(stats.tracking_mse_deg2, np.mean(tr, axis=0))
+    both = compare_policies({"a": fixed_policy(3, 0), "b": fixed_policy(2, 1)}, setting, env_config=SHORT, episodes=2)
+    assert set(both) == {"a", "b"} and both["a"].returns.shape == (2,)
+
+
+def test_cli_train_evaluate_export(tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    args = ["train", "--setting", "4", "--steps", "240", "--num-envs", "4", "--num-steps", "30",
+            "--num-minibatches", "2", "--hidden-units", "16", "--env", "episode_s=3", "--seed", "1",
+            "--out", str(run_dir), "--no-progress"]
+    assert cli.main(args) == 0
+    assert "2 updates, 240 steps" in capsys.readouterr().out
+    assert cli.main(["evaluate", str(run_dir), "--episodes", "3"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["episodes"] == 3 and summary["policy"] == "greedy"
+    assert set(summary["critic_value_s0"]) == {"human", "machine"}
+    rows = (run_dir / "evaluation.csv").read_text().splitlines()
+    assert rows[0].startswith("episode,return,discounted_return") and len(rows) == 4
+    assert json.loads((run_dir / "evaluation.json").read_text())["tracking_mse_deg2"] == summary["tracking_mse_deg2"]
+    assert cli.main(["export", str(run_dir), "--no-onnx"]) == 0
+    assert cli.main(["train", "--setting", "4", "--gae-lambda", "2", "--out", str(tmp_path / "r2")]) == 2
+    assert "gae_lambda" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_setting4_trained_pair_beats_random_and_every_fixed_pair():
+    """Margin: the trained (greedy) pair's mean return is at least 50 % better than the best fixed pair's."""
+    setting = load_setting(4)
+    from rl.ppo import run_ppo
+    from rl.train import make_env, rollout_seed
+    from submodels.subject import SubjectModel
+
+    cfg = PPOConfig(total_steps=8 * 32 * 300)        # 8 updates of 32 full episodes: 76,800 decisions
+    env = make_env(setting, SubjectModel(), cfg.num_envs, rollout_seed(0, 0))
+    ppo = None
+
+    from rl.ppo import DualAgentPPO
+    ppo = DualAgentPPO(env.obs_dims, env.n_actions, cfg, seed=0)
+    for u in range(cfg.num_updates):
+        ppo.train_iteration(env, reset_seed=rollout_seed(0, u))
+    policies = baseline_policies(len(setting.machine_pid))
+    policies["trained"] = lambda obs: ppo.act(obs, greedy=True)
+    res = {k: float(v.returns.mean()) for k, v in compare_policies(policies, setting, episodes=4).items()}
+    trained = res.pop("trained")
+    best_name = max(res, key=res.get)
+    best = res[best_name]
+    print(f"trained {trained:.0f}, best fixed {best_name} {best:.0f}, random {res['random']:.0f}")
+    assert trained > res["random"]
+    assert trained > best + 0.5 * abs(best), (trained, best_name, best)
