@@ -72,7 +72,7 @@ ESTIMATORS: dict[str, Callable[[SubjectModel, float, int], PedalStateEstimator]]
     "finite_difference": lambda subject, dt_s, n: FiniteDifferenceEstimator(dt_s, subject.lever_arm_m),
     "kalman": lambda subject, dt_s, n: KalmanEstimator(subject, dt_s),
 }
-DEFAULT_ESTIMATOR = "finite_difference"
+DEFAULT_ESTIMATOR = "kalman"
 
 
 def make_estimator(name: str, subject: SubjectModel, dt_s: float, n: int) -> PedalStateEstimator:

@@ -23,9 +23,10 @@ states ``[b_nm, b_rate_nm_s]`` model the pressure sensors' linear drift (``z_2 =
 
 Approximations (stated, not hidden): the motor torque enters as its mean over the sensor
 interval held constant (ZOH); the human torque is a random walk, not the biofeedback model (the
-environment's estimator does not see the indicator); at a mechanical stop the stop's reaction
-torque appears in ``tau_h``; Coulomb friction and gravity, when the plant has them, are
-subtracted from the input at the previous estimate.
+environment's estimator does not see the indicator); predictions are projected onto the range
+of motion like the plant's inelastic stops (:attr:`FilterConfig.apply_stops`), but the
+covariances stay those of the linear filter; Coulomb friction and gravity, when the plant has
+them, are subtracted from the input at the previous estimate.
 
 The covariance recursion of a linear time-invariant filter does not depend on the data, so
 :class:`GainSchedule` computes ``P``, ``S`` and ``K`` once per filter age (updates since the last
@@ -54,7 +55,7 @@ import scipy.linalg
 
 from submodels.biofeedback import BiofeedbackModel
 from submodels.lti import zoh_discretize
-from submodels.plant import PedalParams
+from submodels.plant import PedalParams, apply_stops
 from submodels.subject import SensorNoise, SubjectModel
 from workbench.errors import ConfigError, InputError
 
@@ -153,6 +154,11 @@ class FilterConfig:
     initial_human_torque_std_nm : float or None
         Standard deviation of ``tau_h`` at a reset [N m]; None: ``r * human_noise_n``, the
         stationary spread of the subject's force at rest.
+    apply_stops : bool
+        Project each prediction onto the pedal's range of motion the way the plant's inelastic
+        stops act (angle clamped, motion into the stop removed; default True). Without it the
+        linear model drives the estimate through a stop and the stop's reaction torque lands in
+        ``tau_h``. Away from the stops the filter is the plain linear one (filterpy agreement).
     schedule_tolerance : float
         Relative change of the gain below which the covariance recursion counts as converged.
     """
@@ -162,6 +168,7 @@ class FilterConfig:
     pressure_bias: bool = False
     initial_velocity_std_rad_s: float = 0.05
     initial_human_torque_std_nm: float | None = None
+    apply_stops: bool = True
     schedule_tolerance: float = 1e-13
 
     def __post_init__(self) -> None:
@@ -174,7 +181,7 @@ class FilterConfig:
                               or v <= 0):
             raise ConfigError(f"must be a finite number > 0 or null, got {v!r}",
                               column="filter.initial_human_torque_std_nm")
-        for name in ("use_pressure", "pressure_bias"):
+        for name in ("use_pressure", "pressure_bias", "apply_stops"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"must be true or false, got {getattr(self, name)!r}", column=f"filter.{name}")
         if self.pressure_bias and not self.use_pressure:
@@ -326,6 +333,15 @@ class PedalFilterModel(LinearGaussianModel):
         dp = np.broadcast_to(np.asarray(pressure_difference_n, dtype=float), angle.shape)
         return np.stack([angle, self.lever_arm_m * dp], axis=1)
 
+    def constrain_prior(self, x_prior: np.ndarray) -> None:
+        """Apply the plant's stops to predicted states in place (when :attr:`FilterConfig.apply_stops`)."""
+        if self.config.apply_stops:
+            lo, hi = self.plant.angle_limits_rad
+            if np.any(x_prior[:, 0] <= lo) or np.any(x_prior[:, 0] >= hi):
+                th, om = x_prior[:, 0].copy(), x_prior[:, 1].copy()
+                apply_stops(th, om, lo, hi)
+                x_prior[:, 0], x_prior[:, 1] = th, om
+
     def effective_input(self, motor_torque_nm: np.ndarray, x_post: np.ndarray) -> np.ndarray:
         """Input ``u`` (n, 1): motor torque minus the plant's friction and gravity at the estimate."""
         u = np.atleast_1d(np.asarray(motor_torque_nm, dtype=float)).astype(float)
@@ -420,6 +436,9 @@ class BatchedKalmanFilter:
     model : LinearGaussianModel
     tolerance : float
         Convergence tolerance of the :class:`GainSchedule`.
+    constrain_prior : callable, optional
+        ``f(x_prior)`` modifying the predicted states in place before the update (the
+        covariances are left as they are); None gives the plain linear filter.
 
     Attributes
     ----------
@@ -431,9 +450,11 @@ class BatchedKalmanFilter:
         Log-likelihood of each episode's last measurement (computed on access).
     """
 
-    def __init__(self, model: LinearGaussianModel, tolerance: float = 1e-13):
+    def __init__(self, model: LinearGaussianModel, tolerance: float = 1e-13, constrain_prior=None):
         self.model = model
         self.schedule = GainSchedule(model, tolerance)
+        #: optional in-place projection of the predicted states (e.g. mechanical stops); None: linear filter
+        self.constrain_prior = constrain_prior
         self.reset(1)
 
     def reset(self, n: int, x0: np.ndarray | None = None) -> None:
@@ -472,6 +493,8 @@ class BatchedKalmanFilter:
         """
         sched = self.schedule
         self.x_prior = self.x @ self._Ft + u @ self._Bt                 # x = F x + B u
+        if self.constrain_prior is not None:
+            self.constrain_prior(self.x_prior)
         self.age += 1
         self._age_lo += 1
         self._age_hi += 1
@@ -530,7 +553,8 @@ class KalmanEstimator:
 
     def __init__(self, subject: SubjectModel, dt_s: float, config: FilterConfig | None = None):
         self.model = PedalFilterModel.from_subject(subject, dt_s, config)
-        self.filter = BatchedKalmanFilter(self.model, self.model.config.schedule_tolerance)
+        self.filter = BatchedKalmanFilter(self.model, self.model.config.schedule_tolerance,
+                                          constrain_prior=self.model.constrain_prior)
         self.reset(1)
 
     def reset(self, n: int) -> None:
@@ -630,7 +654,7 @@ def filter_log(model: PedalFilterModel, angle_meas_rad: np.ndarray, motor_torque
         raise InputError(f"need equal-length 1-D series of at least 2 samples, got shapes "
                          f"{angle.shape}, {tau.shape}, {dp.shape}")
     n_t = angle.size
-    kf = BatchedKalmanFilter(model, getattr(getattr(model, "config", None), "schedule_tolerance", 1e-13))
+    kf = BatchedKalmanFilter(model, model.config.schedule_tolerance, constrain_prior=model.constrain_prior)
     kf.reset(1, model.initial_state(angle[:1]))
     nx = model.dim_x
     x_prior = np.empty((n_t, nx))

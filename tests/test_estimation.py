@@ -19,6 +19,7 @@ from filterpy.kalman import KalmanFilter, MMAEFilterBank, rts_smoother
 from rl.estimators import ESTIMATORS, FiniteDifferenceEstimator, make_estimator
 from submodels.biofeedback import FOPDT, SOPDT
 from submodels.controllers import ControllerBank, PIDGains
+from submodels.plant import apply_stops
 from submodels.estimation import (BatchedKalmanFilter, BatchedMMAE, FilterConfig, GainSchedule, KalmanEstimator,
                                   PedalFilterModel, biofeedback_filter_model, delayed_zoh,
                                   discretize_process_noise, filter_log, fit_human_torque_intensity,
@@ -102,6 +103,7 @@ def simulate_session(subject: SubjectModel, seconds: float, seed: int, n: int = 
         torque = motor + subject.lever_arm_m * dp_true
         theta, omega = (ad[0, 0] * theta + ad[0, 1] * omega + bd[0, 0] * torque,
                         ad[1, 0] * theta + ad[1, 1] * omega + bd[1, 0] * torque)
+        theta, omega, _ = apply_stops(theta, omega, *plant.angle_limits_rad)
         xb0, xb1 = (bad[0, 0] * xb0 + bad[0, 1] * xb1 + bbd[0, 0] * v_del[j],
                     bad[1, 0] * xb0 + bad[1, 1] * xb1 + bbd[1, 0] * v_del[j])
         hn = a_h * hn + nz.human_noise_n * math.sqrt(1 - a_h * a_h) * rng.standard_normal(n)
@@ -131,7 +133,7 @@ def subject() -> SubjectModel:
 
 @pytest.fixture(scope="module")
 def session(subject):
-    return simulate_session(subject, 20.0, seed=3, n=3)
+    return simulate_session(subject, 20.0, seed=3, n=3, setting=3)        # gentle human PDs: off the stops
 
 
 # ---------------------------------------------------------------------------------------
@@ -203,6 +205,8 @@ def test_batched_filter_agrees_with_filterpy(subject, session, config):
     model = PedalFilterModel.from_subject(subject, DT, config)
     est = KalmanEstimator(subject, DT, config)
     n_t, n = session["angle_meas"].shape
+    lo, hi = subject.plant.angle_limits_rad
+    assert lo + 0.1 < session["angle"].min() and session["angle"].max() < hi - 0.1   # stops not reached
     est.reset(n)
     est.reset_envs(np.ones(n, bool), session["angle_meas"][0])
     # episode 1 restarts at sample 700 (a partial reset must leave the others untouched)
@@ -281,6 +285,24 @@ def test_filter_beats_finite_difference_and_raw_pressure(subject, session):
     assert rmse(kf_x[skip:, 0] - session["angle"][1:][skip:]) <= rmse(fd_x[skip:, 0] - session["angle"][1:][skip:])
 
 
+def test_stop_projection_keeps_the_estimate_on_the_pedal(subject):
+    """Held at a stop by a sustained push, the linear model alone runs through the stop."""
+    v = np.concatenate([np.zeros(100), np.full(1200, 2.0), np.zeros(700)])            # per 10 ms
+    sim = simulate_session(subject, 20.0, seed=9, n=1, setting=1, indicator=np.repeat(v, 10))
+    hi = subject.plant.angle_limits_rad[1]
+    assert np.mean(sim["angle"] >= hi - 1e-9) > 0.05                                # about 1 s at the stop
+    out = {}
+    for stops in (True, False):
+        est = KalmanEstimator(subject, DT, FilterConfig(apply_stops=stops))
+        est.reset_envs(np.ones(1, bool), sim["angle_meas"][0])
+        x = np.array([np.stack(est.update(sim["angle_meas"][k], sim["torque_mean"][k], sim["dp_meas"][k]))
+                      for k in range(1, sim["angle"].shape[0])])[:, :, 0]
+        out[stops] = (rmse(x[:, 0] - sim["angle"][1:, 0]), rmse(x[:, 1] - sim["velocity"][1:, 0]))
+        if stops:
+            assert np.all(x[:, 0] <= hi + 5 * math.sqrt(PedalFilterModel.from_subject(subject, DT).R[0, 0]))
+    assert out[True][0] < 0.5 * out[False][0] and out[True][1] < 0.5 * out[False][1], out
+
+
 def test_smoother_improves_on_filter(subject, session):
     model = PedalFilterModel.from_subject(subject, DT)
     tr = filter_log(model, session["angle_meas"][:, 0], session["torque_mean"][:, 0], session["dp_meas"][:, 0])
@@ -355,7 +377,7 @@ def test_intensity_recovered_by_maximum_likelihood(subject):
             x = model.F @ x + model.B[:, 0] * u[k] + chol_q @ rng.standard_normal(3)
         zk = model.H @ x + np.sqrt(np.diag(model.R)) * rng.standard_normal(2)
         angle[k], dp[k] = zk[0], zk[1] / subject.lever_arm_m
-    q_hat = fit_human_torque_intensity(subject, DT, angle, u, dp)
+    q_hat = fit_human_torque_intensity(subject, DT, angle, u, dp, FilterConfig(apply_stops=False))
     assert q_hat == pytest.approx(q_true, rel=0.25)
 
 
