@@ -368,3 +368,33 @@ def test_missing_hmi_module_is_a_clear_error(capsys, run_dir, tmp_path, monkeypa
     monkeypatch.setitem(sys.modules, "workbench.hmi", None)
     code, out = deploy(capsys, run_dir, "tcp://127.0.0.1:9", tmp_path / "s.csv", "--hmi-port", "0")
     assert code == 2 and "needs the HMI module" in out
+
+
+def test_patient_limits_and_subject_model_reach_the_robot(capsys, run_dir, tmp_path):
+    """--limits caps the motor torque on the robot itself; --model is the subject on both sides."""
+    from submodels import SubjectModel
+    from submodels.biofeedback import FOPDT
+
+    model = SubjectModel(subject="patient7", biofeedback=FOPDT(gain_n=12.0, time_constant_s=0.12, delay_s=0.25))
+    model.save(tmp_path / "patient7.json")
+    (tmp_path / "limits.json").write_text(json.dumps({"schema": "dammrl.safety/1", "torque_min_nm": -1.5,
+                                                      "torque_max_nm": 1.0}))
+    log = tmp_path / "s.csv"
+    with RobotSimProcess("--speed", "5", "--sessions", "1", "--model", str(tmp_path / "patient7.json")) as sim:
+        code, out = deploy(capsys, run_dir, sim.url, log, "--duration", "6", "--model",
+                           str(tmp_path / "patient7.json"), "--limits", str(tmp_path / "limits.json"))
+    assert code == 0, out
+    s = read_session_log(log)
+    assert s["motor_torque_nm"].max() <= 1.0 + 1e-9 and s["motor_torque_nm"].min() >= -1.5 - 1e-9
+    assert np.any(s["robot_status"].astype(int) & int(proto.Status.TORQUE_SATURATED))   # the caps were hit
+    meta = json.loads(sidecar_paths(log).metadata.read_text())
+    assert meta["subject"] == "patient7"
+    start = read_events(sidecar_paths(log).events)[0]
+    assert start["welcome"]["subject"] == "patient7" and start["limits"]["torque_max_nm"] == 1.0
+
+
+def test_robot_sim_argument_errors_are_clean(capsys):
+    assert main(["robot-sim", "--port", "0", "--fault", "explode@1"]) == 2
+    assert "unknown fault 'explode'" in capsys.readouterr().err
+    assert main(["robot-sim", "--port", "0", "--speed", "0"]) == 2
+    assert "speed must be in (0, 1000]" in capsys.readouterr().err

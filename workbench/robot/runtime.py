@@ -484,7 +484,7 @@ class DeployRuntime:
                 item = queue.popleft()
                 if isinstance(item, proto.SensorFrame):
                     st.queued_samples -= 1
-                    trip = self._on_sample(item, st, channel, log, link, queue)
+                    trip = self._on_sample(item, st, channel, log, link)
                     if trip:
                         break
                     if hmi is not None and self.clock() >= hmi_next:
@@ -589,7 +589,7 @@ class DeployRuntime:
 
     # ---------------------------------------------------------------------------------------
     def _on_sample(self, frame: proto.SensorFrame, st: "_SessionState", channel: SafeCommandChannel,
-                   log: SessionLogWriter, link: proto.Link, queue: deque) -> Trip | None:
+                   log: SessionLogWriter, link: proto.Link) -> Trip | None:
         t0 = time.perf_counter()
         st.arrivals.append(self.clock())
         theta = frame.angle_rad
