@@ -22,6 +22,9 @@ for the stiffest. A gentle controller leaves part of the work to the subject; th
 tracks as well as the margins allow. Explicit budgets (e.g. the paper's presets' peak
 torques, :func:`preset_torque_budgets`) design a drop-in bank at the same torque levels.
 
+The design model is the linear part of the pedal; friction and gravity, where the identified
+pedal has them, add at most ``Fc + |G|`` to the torque, and the check allows for that.
+
 Every member is then *checked by simulation*, not by the optimiser's word
 (:func:`identification.metrics.machine_pid_metrics`: margins of the exact discrete loop,
 simulated step overshoot, simulated trajectory with saturation); a member that fails is
@@ -724,23 +727,30 @@ def design_machine_bank(plant: PedalParams, spec: ExerciseSpec | None = None,
                   overshoot_max_percent=design.overshoot_max_percent)
     members: list[MachineMember | None] = [None] * len(budgets)
     problems: dict[bool, PIDDesignProblem] = {}
+    # friction and gravity (absent on a compensated pedal) come on top of the linear design's torque
+    allowance = plant.coulomb_friction_nm + abs(plant.gravity_torque_nm)
+    previous: PIDGains | None = None
     for i in sorted(range(len(budgets)), key=lambda j: -budgets[j]):
         best = None
-        for form in (False, True):
+        # crossover form from the screened start, then from the stiffer neighbour, then the
+        # conservative sensitivity form; the first that meets every constraint by simulation wins
+        attempts = [(False, None)] + ([(False, previous)] if previous is not None else []) + [(True, None)]
+        for form, start in attempts:
             if form not in problems:
                 problems[form] = PIDDesignProblem(plant, spec, design, sensitivity_form=form)
-            sol = problems[form].solve(budgets[i])
+            sol = problems[form].solve(budgets[i], start)
             met = machine_pid_metrics([sol.gains], plant, spec)[0]
-            ok = met.meets(torque_limit_nm=budgets[i] * (1 + 1e-6), **limits)
+            ok = met.meets(torque_limit_nm=(budgets[i] + allowance) * (1 + 1e-6), **limits)
             ok["torque_limit"] = bool(met.peak_torque_nm <= plant.torque_limit_nm)
             cand = MachineMember(sol.gains, budgets[i], met, ok, sol.status, form)
             if best is None or (cand.meets_constraints and not best.meets_constraints) or (
                     cand.meets_constraints == best.meets_constraints
                     and met.tracking_ise_rad2_s < best.metrics.tracking_ise_rad2_s):
                 best = cand
-            if cand.meets_constraints:
+            if cand.meets_constraints and sol.success:
                 break
         members[i] = best
+        previous = best.gains
     return [m for m in members if m is not None]
 
 

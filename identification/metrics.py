@@ -490,7 +490,10 @@ def machine_pid_metrics(gains: Sequence[PIDGains], plant: PedalParams, spec: Exe
         step_t.append(_step_horizon_s(t_cl, cap_s=SIM_STEP_HORIZON_MAX_S))
     n_step = int(round(max(step_t) / spec.dt_s)) + 1
     a_step = math.radians(spec.step_amplitude_deg)
-    s_angles, _ = simulate_machine_loops(gains, plant, spec, np.full(n_step, a_step), saturate=False)
+    # the step is a small-signal check on the linear part (friction and gravity would move the
+    # equilibrium the step starts from)
+    linear = dataclasses.replace(plant, coulomb_friction_nm=0.0, gravity_torque_nm=0.0)
+    s_angles, _ = simulate_machine_loops(gains, linear, spec, np.full(n_step, a_step), saturate=False)
     t_step = np.arange(n_step) * spec.dt_s
     for i, g in enumerate(gains):
         loop, t_cl = machine_loop(g, plant, spec)
