@@ -1,7 +1,7 @@
 """The same fits with scipy ``least_squares``: the peer the CasADi fits are checked and timed against.
 
-Same models, same residuals (output error, then the prewhitened residual for the biofeedback
-fit), same starting points (the shared grid / ARX initial guesses); only the solver and the
+Same models, same residuals (the biofeedback residual prewhitened with the noise model estimated
+from the grid start, then re-estimated once; the plant's output error), same starting points (the shared grid / ARX initial guesses); only the solver and the
 discretisation differ: the model is discretised with :func:`submodels.lti.zoh_discretize`
 (scipy ``expm``) through the sub-models' numeric ``state_space()``, simulated with
 :func:`scipy.signal.lfilter`, and differentiated by finite differences (``least_squares``
@@ -23,8 +23,8 @@ import numpy as np
 import scipy.optimize
 import scipy.signal
 
-from identification.biofeedback import (STRUCTURES, BiofeedbackExperiment, initial_guess, simulate_experiment,
-                                        whitening_filter)
+from identification.biofeedback import (STRUCTURES, BiofeedbackExperiment, _noise_model_changed, initial_guess,
+                                        simulate_experiment, whitening_filter)
 from identification.plant import PARAMS as PLANT_PARAMS
 from identification.plant import PlantExperiment, arx_initial_guess
 from identification.plant import simulate_experiment as simulate_plant
@@ -54,7 +54,7 @@ def _whiten(e: np.ndarray, noise_ab: tuple[float, float]) -> np.ndarray:
 def fit_biofeedback(structure: str, exps: Sequence[BiofeedbackExperiment], *, max_delay_s: float = 0.6,
                     prewhiten: bool = True, noise_ab: tuple[float, float] | None = None,
                     tol: float = 1e-10) -> BaselineFit:
-    """Fit one biofeedback structure with ``least_squares`` (pass 1 output error, pass 2 prewhitened).
+    """Fit one biofeedback structure with ``least_squares``, prewhitened as the CasADi fit.
 
     ``noise_ab`` fixes the whitening filter (skipping pass 1's estimate), so a test can give both
     solvers the same filter.
@@ -116,15 +116,23 @@ def fit_biofeedback(structure: str, exps: Sequence[BiofeedbackExperiment], *, ma
             best_d = nd
         return results[best_d], best_d
 
-    d0 = int(round(delay0 / dt))
-    z = np.concatenate([theta0, [delay0], off0, dr0]) / scale
-    ab = (0.0, 0.0) if noise_ab is None else tuple(noise_ab)
-    sol, d = solve(z, d0, ab, two_bins=True)
+    d0 = int(np.floor(delay0 / dt))  # the bin of the grid's sub-sample delay estimate, as the CasADi fit
+    z = np.concatenate([theta0, [(d0 + min(max(delay0 / dt - d0, 0.05), 0.95)) * dt], off0, dr0]) / scale
+    if noise_ab is not None:
+        ab = tuple(noise_ab)
+    elif prewhiten:  # as the CasADi fit: noise model from the grid start's output-error residual
+        z_grid = np.concatenate([theta0, [round(delay0 / dt) * dt], off0, dr0]) / scale
+        ab = whitening_filter(ar1_plus_white(np.concatenate(oe_parts(z_grid)), dt), dt)
+    else:
+        ab = (0.0, 0.0)
+    sol, d = solve(z, d0, ab, two_bins=False)
     z = sol.x
-    if prewhiten and noise_ab is None:
-        ab = whitening_filter(ar1_plus_white(np.concatenate(oe_parts(z)), dt), dt)
-        sol, d = solve(z, d, ab, two_bins=False)
-        z = sol.x
+    if prewhiten and noise_ab is None:  # re-estimate the noise model once from the fitted model
+        new_ab = whitening_filter(ar1_plus_white(np.concatenate(oe_parts(z)), dt), dt)
+        if _noise_model_changed(ab, new_ab):
+            ab = new_ab
+            sol, d = solve(z, d, ab, two_bins=False)
+            z = sol.x
     theta, delay, offs, drs = unpack(z)
     params = {n: float(v) for n, v in zip(spec.params, theta)}
     params["delay_s"] = float(delay)

@@ -39,7 +39,7 @@ import scipy.signal
 from identification.lsq import (GaussNewtonSolver, bucket_length, cached_solver, chunked_scan, fractional_delay_zoh,
                                 sensitivity_step)
 from identification.recording import Segment, check_segment
-from identification.statistics import aic, ar1_plus_white, fit_percent, jacobian_std, ljung_box
+from identification.statistics import aic, ar1_plus_white, fit_percent, ljung_box, std_from_normal_equations
 from submodels.biofeedback import FOPDT, FOPDT_SS, SOPDT, SOPDT_SS, BiofeedbackModel
 from submodels.lti import zoh_discretize
 from workbench.errors import InputError
@@ -286,9 +286,10 @@ def _build_solver(spec: StructureSpec, n: int, slots: int) -> GaussNewtonSolver:
     out = chunked_scan(sensitivity_step(step, n_model), ca.MX.zeros(4 * (1 + n_model), 1), inputs, [q, dq]).T
     c = w[n_model:] * ca.DM([_OFFSET_SCALE_N] * slots + [_DRIFT_SCALE_N] * slots)
     r = out[:, 0] + regressors @ c
+    r_cheap = chunked_scan(step, ca.MX.zeros(4, 1), inputs, [q]).T + regressors @ c
     jac = ca.horzcat(out[:, 1:], regressors * ca.repmat(ca.DM([_OFFSET_SCALE_N] * slots + [_DRIFT_SCALE_N] * slots).T, n, 1))
     p = ca.vertcat(ca.vec(inputs), ca.vec(regressors), dt)
-    return GaussNewtonSolver(w, p, r, jac=jac, name=f"bio_{spec.name}_{n}_{slots}")
+    return GaussNewtonSolver(w, p, r, jac=jac, r_cheap=r_cheap, name=f"bio_{spec.name}_{n}_{slots}")
 
 
 def _slots_for(n_exp: int) -> int:
@@ -422,31 +423,51 @@ def initial_guess(spec: StructureSpec, exps: Sequence[BiofeedbackExperiment], ma
     y_perp = y - q @ (q.T @ y)
     yy = float(y_perp @ y_perp)
     best = (np.inf, None, 0, 0.0, None)
+    offsets = np.cumsum([0] + [e.split - e.start for e in exps])
+    hpads = []
     for lag in (_lag_grid(spec) if lags is None else lags):
         theta = (1.0,) + tuple(lag)
         ad, b1, b2, c = discrete_coefficients(spec, theta, 0.0, dt)
         num, den = tf2(ad, b2, c)
-        cols = []
-        for e in exps:
+        # The response delayed by d samples, r_d[k] = hpad[k + d_max - d], enters only through
+        # correlations with y_perp and the nuisance basis (np.correlate, O(N d_max)) and through
+        # sliding sums of hpad^2: no N x d_max matrix is formed.
+        num_d = np.zeros(d_max + 1)
+        rr_d = np.zeros(d_max + 1)
+        qr_d = np.zeros((q.shape[1], d_max + 1))
+        hpads.clear()
+        for e, o0, o1 in zip(exps, offsets[:-1], offsets[1:]):
             lo = max(0, e.start - d_max)
             h = scipy.signal.lfilter(num, den, e.indicator[lo:e.split])
             hpad = np.concatenate([np.zeros(d_max - (e.start - lo)), h])
-            # column d holds the response delayed by d samples: hpad[d_max + k - d]
-            cols.append(np.lib.stride_tricks.sliding_window_view(hpad, d_max + 1)[: e.split - e.start, ::-1])
-        r = np.vstack(cols) if len(cols) > 1 else np.ascontiguousarray(cols[0])
-        qr_ = q.T @ r
-        num_d = r.T @ y_perp  # (P r)' P y = r' P y
-        den_d = np.einsum("ij,ij->j", r, r) - np.einsum("ij,ij->j", qr_, qr_)
+            hpads.append(hpad)
+            m = o1 - o0
+            num_d += np.correlate(hpad, y_perp[o0:o1], "valid")
+            c2 = np.concatenate([[0.0], np.cumsum(hpad ** 2)])
+            rr_d += c2[m:m + d_max + 1] - c2[:d_max + 1]
+            for j in range(q.shape[1]):
+                qr_d[j] += np.correlate(hpad, q[o0:o1, j], "valid")
+        # index j of the correlations is the shift d_max - d
+        num_d, rr_d, qr_d = num_d[::-1], rr_d[::-1], qr_d[:, ::-1]
+        den_d = rr_d - np.sum(qr_d ** 2, axis=0)
         with np.errstate(divide="ignore", invalid="ignore"):
-            sse = np.where(den_d > 1e-12, yy - num_d ** 2 / den_d, np.inf)
+            sse = np.where(den_d > 1e-12 * max(rr_d.max(), 1e-300), yy - num_d ** 2 / den_d, np.inf)
         d = int(np.argmin(sse))
         if sse[d] < best[0]:
-            best = (float(sse[d]), theta, d, float(num_d[d] / den_d[d]), np.array(r[:, d]))
+            resp = np.concatenate([hp[d_max - d: d_max - d + (o1 - o0)]
+                                   for hp, o0, o1 in zip(hpads, offsets[:-1], offsets[1:])])
+            # sub-sample delay: vertex of the parabola through SSE(d-1), SSE(d), SSE(d+1)
+            frac = 0.0
+            if 0 < d < d_max and np.all(np.isfinite(sse[d - 1:d + 2])):
+                curv = sse[d - 1] - 2 * sse[d] + sse[d + 1]
+                if curv > 0:
+                    frac = float(np.clip(0.5 * (sse[d - 1] - sse[d + 1]) / curv, -0.5, 0.5))
+            best = (float(sse[d]), theta, d + frac, float(num_d[d] / den_d[d]), resp)
     sse, theta, d, gain, resp = best
     coef, *_ = np.linalg.lstsq(z, y - gain * resp, rcond=None)
     theta = np.array((gain,) + theta[1:])
     n_exp = len(exps)
-    return theta, d * dt, coef[:n_exp], coef[n_exp:], sse
+    return theta, d * dt, coef[:n_exp], coef[n_exp:], sse  # d: whole samples plus the parabolic fraction
 
 
 # ---------------------------------------------------------------------------------------
@@ -564,8 +585,10 @@ class BiofeedbackEstimator:
         solver = cached_solver(("bio", spec.name, prob.n, prob.slots), lambda: _build_solver(spec, prob.n, prob.slots))
         lb, ub = prob.bounds()
         k = len(spec.params)
-        d0 = int(round(delay0 / prob.dt_s))
-        w0 = prob.pack(theta0, 0.5, off0, dr0)
+        # start in the bin of the grid's sub-sample delay estimate
+        d0 = int(math.floor(delay0 / prob.dt_s))
+        w0 = prob.pack(theta0, min(max(delay0 / prob.dt_s - d0, 0.05), 0.95), off0, dr0)
+        d_grid = int(round(delay0 / prob.dt_s))  # the grid's own (whole-sample) solution
         iters = 0
 
         def refine(d_start: int, w_start: np.ndarray, noise_ab: tuple[float, float], two_bins: bool):
@@ -575,11 +598,10 @@ class BiofeedbackEstimator:
 
             def solve_bin(d: int, w_init: np.ndarray) -> None:
                 nonlocal iters
-                p = prob.params_vector(d, noise_ab)
+                p = solver.data(prob.params_vector(d, noise_ab))
                 w, stats = solver.solve(w_init, p, lb, ub)
-                r, _ = solver.residual_and_jacobian(w, p)
                 iters += stats.iterations
-                results[d] = (float(r @ r), d, w, p, stats)
+                results[d] = (2 * solver.gauss_newton_terms(w, p)[0], d, w, p, stats)
 
             for d in ((d_start - 1, d_start) if two_bins and d_start > 0 else (d_start,)):
                 solve_bin(d, w_start)
@@ -605,22 +627,29 @@ class BiofeedbackEstimator:
                 best = results[nd]
             return best, sorted(results)
 
-        # Pass 1, output error. The grid's integer delay d0 lies within half a sample of the
-        # optimum: refine in the two bins around it.
-        best, visited = refine(d0, w0, (0.0, 0.0), two_bins=True)
-        noise_ab = (0.0, 0.0)
         if self.prewhiten:
-            # Pass 2: whiten the residual with the ARMA(1,1) noise model of pass 1 (coloured force
-            # variability plus white sensor noise) and refit: a Box-Jenkins-type fit with the noise
-            # model fixed, which weights the informative transients properly.
+            # The residual is coloured (force variability) plus white (sensor noise). Its ARMA(1,1)
+            # model, estimated from the output-error residual of the grid start, gives the
+            # whitening filter; IPOPT then fits with the residual whitened: a Box-Jenkins-type fit
+            # with the noise model fixed, which weights the informative transients properly.
+            # One more pass re-estimates the noise model from the fitted model's residual.
+            noise_ab = whitening_filter(ar1_plus_white(
+                self._oe_residual(spec, prob, theta0, d_grid * prob.dt_s, off0, dr0), prob.dt_s), prob.dt_s)
+        else:
+            noise_ab = (0.0, 0.0)
+        # IPOPT in bin d0 of the grid's delay estimate, walking to a neighbour bin if the optimum
+        # is on an edge.
+        best, visited = refine(d0, w0, noise_ab, two_bins=False)
+        if self.prewhiten:
             theta1, frac1, off1, dr1 = prob.unpack(best[2])
             res1 = self._oe_residual(spec, prob, theta1, (best[1] + frac1) * prob.dt_s, off1, dr1)
-            noise_ab = whitening_filter(ar1_plus_white(res1, prob.dt_s), prob.dt_s)
-            frac_start = min(max(frac1, 0.02), 0.98)
-            w_start = best[2].copy()
-            w_start[k] = frac_start
-            best, visited2 = refine(best[1], w_start, noise_ab, two_bins=False)
-            visited = sorted(set(visited) | set(visited2))
+            new_ab = whitening_filter(ar1_plus_white(res1, prob.dt_s), prob.dt_s)
+            if _noise_model_changed(noise_ab, new_ab):
+                noise_ab = new_ab
+                w_start = best[2].copy()
+                w_start[k] = min(max(frac1, 0.02), 0.98)
+                best, visited2 = refine(best[1], w_start, noise_ab, two_bins=False)
+                visited = sorted(set(visited) | set(visited2))
         self._noise_ab = noise_ab
         cost, d, w, p, stats = best
         self._finish(spec, prob, solver, d, w, p, stats, iters, visited, t_grid, time.perf_counter() - t_start)
@@ -653,11 +682,11 @@ class BiofeedbackEstimator:
     def _finish(self, spec, prob, solver, d, w, p, stats, iters, visited, t_grid, wall) -> None:
         theta, frac, offsets, drifts = prob.unpack(w)
         delay_s = (d + frac) * prob.dt_s
-        r, jac = solver.residual_and_jacobian(w, p)
+        _, _, jtj = solver.gauss_newton_terms(w, p)
         rows = np.concatenate([np.arange(r0, r1) for r0, r1 in prob.rows])
-        r, jac = r[rows], jac[rows]
+        r = solver.residual_vector(w, p)[rows]  # padding rows are zero in r and J
         free = prob.free_indices()
-        std_w, _ = jacobian_std(jac[:, free], r)
+        std_w, _ = std_from_normal_equations(jtj[np.ix_(free, free)], float(r @ r), r.size)
         k = len(spec.params)
         std = {name: float(std_w[i] * spec.scales[i]) for i, name in enumerate(spec.params)}
         std["delay_s"] = float(std_w[k] * prob.dt_s)
@@ -714,6 +743,19 @@ class BiofeedbackEstimator:
             nu = self.nuisance_[experiment]
             y = y + nu["offset_n"] + nu["drift_n_per_s"] * (np.arange(e.start, e.stop) - e.start) * e.dt_s
         return y
+
+
+def _noise_model_changed(old: tuple[float, float], new: tuple[float, float]) -> bool:
+    """Worth a refit: the whitening zero moved by > 0.02 or the noise correlation time by > 10 %.
+
+    (The noise model only weights the residual; the fit stays consistent under small errors in it.)
+    """
+    if abs(new[1] - old[1]) > 0.02:
+        return True
+    if not (0 < old[0] < 1 and 0 < new[0] < 1):
+        return old[0] != new[0]
+    tau_old, tau_new = -1 / math.log(old[0]), -1 / math.log(new[0])
+    return abs(tau_new - tau_old) > 0.1 * tau_old
 
 
 def whitening_filter(noise: dict[str, float], dt_s: float) -> tuple[float, float]:

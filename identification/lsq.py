@@ -98,6 +98,49 @@ class SolveStats:
     wall_s: float
 
 
+class _GaussNewtonTerms(ca.Callback):
+    """``(f, J' r, J' J)`` from one evaluation of ``(r, J)``, cached for the last ``w``.
+
+    IPOPT asks for the gradient and the Hessian at the same point in separate calls; computing
+    both from one residual-and-Jacobian evaluation halves the cost of an iteration. The data
+    ``p`` (tens of thousands of numbers) is set once per solve by :meth:`GaussNewtonSolver.solve`
+    instead of passing through the callback at every call.
+    """
+
+    def __init__(self, name: str, terms: ca.Function, n_w: int):
+        ca.Callback.__init__(self)
+        self._terms = terms
+        self._n_w = n_w
+        self.data = None
+        self._w = None
+        self._out = None
+        self.construct(name, {})
+
+    def set_data(self, p: ca.DM) -> None:
+        self.data = p
+        self._w = None
+        self._out = None
+
+    def get_n_in(self):
+        return 1
+
+    def get_n_out(self):
+        return 3
+
+    def get_sparsity_in(self, i):
+        return ca.Sparsity.dense(self._n_w, 1)
+
+    def get_sparsity_out(self, i):
+        return [ca.Sparsity.dense(1, 1), ca.Sparsity.dense(self._n_w, 1), ca.Sparsity.dense(self._n_w, self._n_w)][i]
+
+    def eval(self, arg):
+        w = np.asarray(arg[0]).ravel()
+        if self._out is None or not np.array_equal(w, self._w):
+            self._w = w
+            self._out = self._terms(w, self.data)
+        return list(self._out)
+
+
 class GaussNewtonSolver:
     """Bounded nonlinear least squares ``min 0.5 ||r(w; p)||^2`` with IPOPT and a Gauss-Newton Hessian.
 
@@ -111,58 +154,78 @@ class GaussNewtonSolver:
         Residual vector.
     jac : SX or MX, shape (N, n), optional
         Its Jacobian, when computed otherwise (forward sensitivities); by default ``ca.jacobian(r, w)``.
+    r_cheap : SX or MX, optional
+        The same residual computed without the sensitivities (for the line-search objective).
     name : str
         Solver name (for CasADi).
     tol : float
         IPOPT tolerance.
     """
 
-    def __init__(self, w, p, r, name: str = "lsq", tol: float = 1e-8, jac=None,
-                 max_iter: int = 100, print_level: int = 0, mu_init: float = 1e-4,
-                 acceptable_obj_change_tol: float = 1e-9):
+    def __init__(self, w, p, r, name: str = "lsq", tol: float = 1e-8, jac=None, r_cheap=None,
+                 max_iter: int = 100, print_level: int = 0, mu_init: float = 1e-6,
+                 acceptable_obj_change_tol: float = 1e-8):
         t0 = time.perf_counter()
         jac = ca.jacobian(r, w) if jac is None else jac
-        # One function holds the residual graph and its Jacobian; the NLP functions are thin MX
-        # wrappers around it, so CasADi sorts the graph only once.
         self.residual = ca.Function(f"{name}_res", [w, p], [r, jac], ["w", "p"], ["r", "J"])
-        r_only = ca.Function(f"{name}_r", [w, p], [r])
+        r_only = ca.Function(f"{name}_r", [w, p], [r if r_cheap is None else r_cheap])
         wm = ca.MX.sym("w", w.numel())
         pm = ca.MX.sym("p", p.numel())
-        rm, jm = self.residual(wm, pm)
+        # f, J'r and J'J are formed inside CasADi: only small matrices cross into Python.
+        terms = ca.Function(f"{name}_gnterms", [w, p], [0.5 * ca.dot(r, r), jac.T @ r, jac.T @ jac])
+        self._terms_fn = terms
+        self._r_only = r_only
+        self._terms = _GaussNewtonTerms(f"{name}_terms", terms, int(w.numel()))
+        f_gn, g_gn, h_gn = self._terms(wm)
         lam_f = ca.MX.sym("lam_f")
         lam_g = ca.MX.sym("lam_g", 0)
-        hess = ca.Function(f"{name}_gn", [wm, pm, lam_f, lam_g], [lam_f * ca.triu(jm.T @ jm)],
+        hess = ca.Function(f"{name}_gn", [wm, pm, lam_f, lam_g], [lam_f * ca.triu(h_gn)],
                            ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
-        grad = ca.Function(f"{name}_grad", [wm, pm], [0.5 * ca.dot(rm, rm), jm.T @ rm], ["x", "p"],
-                           ["f", "grad_f_x"])
+        grad = ca.Function(f"{name}_grad", [wm, pm], [f_gn, g_gn], ["x", "p"], ["f", "grad_f_x"])
         rr = r_only(wm, pm)
         opts = {"ipopt.print_level": print_level, "print_time": False, "ipopt.sb": "yes", "ipopt.tol": tol,
                 "ipopt.max_iter": max_iter, "hess_lag": hess, "grad_f": grad,
                 # Started near the optimum (grid search): a small initial barrier parameter
-                # avoids the long central-path phase (5-10 iterations instead of 15-30).
+                # avoids a long central-path phase.
                 "ipopt.mu_init": mu_init, "ipopt.bound_push": 1e-6, "ipopt.bound_frac": 1e-6,
                 # Gauss-Newton converges linearly on large-residual fits (model mismatch, e.g. an
                 # FOPDT fitted to a second-order response): stop once the objective stalls. A
-                # relative change of 1e-9 leaves the parameters within ~1e-2 standard deviations.
-                "ipopt.acceptable_tol": 1e-2, "ipopt.acceptable_iter": 3,
+                # relative change of 1e-8 leaves the parameters within a few hundredths of a
+                # standard deviation of the optimum (the scipy comparison test checks 2 %).
+                "ipopt.acceptable_tol": 1e-4, "ipopt.acceptable_iter": 3,
                 "ipopt.acceptable_obj_change_tol": acceptable_obj_change_tol}
         self.solver = ca.nlpsol(name, "ipopt", {"x": wm, "p": pm, "f": 0.5 * ca.dot(rr, rr)}, opts)
         self.n_w = int(w.numel())
         self.n_p = int(p.numel())
         self.build_s = time.perf_counter() - t0
 
-    def solve(self, w0: np.ndarray, p: np.ndarray, lbw: np.ndarray, ubw: np.ndarray
-              ) -> tuple[np.ndarray, SolveStats]:
+    @staticmethod
+    def data(p) -> ca.DM:
+        """The data vector as a CasADi ``DM`` (convert once and reuse: tens of thousands of numbers)."""
+        return p if isinstance(p, ca.DM) else ca.DM(np.asarray(p, float).ravel().tolist())
+
+    def solve(self, w0: np.ndarray, p, lbw: np.ndarray, ubw: np.ndarray) -> tuple[np.ndarray, SolveStats]:
         t0 = time.perf_counter()
         w0 = np.clip(np.asarray(w0, float), lbw, ubw)
+        p = self.data(p)
+        self._terms.set_data(p)  # the gradient and Hessian callbacks read the data from here
         sol = self.solver(x0=w0, p=p, lbx=lbw, ubx=ubw)
         st = self.solver.stats()
         stats = SolveStats(success=bool(st.get("success", False)), return_status=str(st.get("return_status")),
                            iterations=int(st.get("iter_count", -1)), wall_s=time.perf_counter() - t0)
         return np.asarray(sol["x"]).ravel(), stats
 
-    def residual_and_jacobian(self, w: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        r, jac = self.residual(w, p)
+    def gauss_newton_terms(self, w: np.ndarray, p) -> tuple[float, np.ndarray, np.ndarray]:
+        """``(0.5 r'r, J'r, J'J)`` at ``w``."""
+        f, g, h = self._terms_fn(w, self.data(p))
+        return float(f), np.asarray(g).ravel(), np.asarray(h)
+
+    def residual_vector(self, w: np.ndarray, p) -> np.ndarray:
+        """The residual ``r`` at ``w`` (without the Jacobian)."""
+        return np.asarray(self._r_only(w, self.data(p))).ravel()
+
+    def residual_and_jacobian(self, w: np.ndarray, p) -> tuple[np.ndarray, np.ndarray]:
+        r, jac = self.residual(w, self.data(p))
         return np.asarray(r).ravel(), np.asarray(jac)
 
 

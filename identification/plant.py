@@ -35,7 +35,7 @@ from identification.biofeedback import _jsonable, _slots_for, tf2
 from identification.lsq import (GaussNewtonSolver, bucket_length, cached_solver, chunked_scan, sensitivity_step,
                                 zoh_symbolic)
 from identification.recording import Segment, check_segment
-from identification.statistics import aic, ar1_plus_white, fit_percent, jacobian_std, ljung_box
+from identification.statistics import aic, ar1_plus_white, fit_percent, ljung_box, std_from_normal_equations
 from submodels.plant import PEDAL_SS, PedalParams
 from workbench.errors import InputError
 
@@ -188,8 +188,9 @@ def _build_solver(n: int, slots: int) -> GaussNewtonSolver:
     q = ca.vertcat(ca.vec(ad), bd, w[3:] * ca.DM(scales))
     dq = ca.densify(ca.jacobian(q, w))
     out = chunked_scan(sensitivity_step(step, n_w), ca.MX.zeros(2 * (1 + n_w), 1), inputs, [q, dq]).T
+    r_cheap = chunked_scan(step, ca.MX.zeros(2, 1), inputs, [q]).T
     p = ca.vertcat(ca.vec(inputs), dt)
-    return GaussNewtonSolver(w, p, out[:, 0], jac=out[:, 1:], name=f"plant_{n}_{slots}")
+    return GaussNewtonSolver(w, p, out[:, 0], jac=out[:, 1:], r_cheap=r_cheap, name=f"plant_{n}_{slots}")
 
 
 def arx_initial_guess(exps: Sequence[PlantExperiment]) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
@@ -354,11 +355,13 @@ class PlantEstimator:
         lb = np.array([lo / s for lo, s in zip(_LOWER, _SCALES)] + ([-np.inf] * n_e + pad) * 4)
         ub = np.array([hi / s for hi, s in zip(_UPPER, _SCALES)] + ([np.inf] * n_e + pad) * 4)
         t_init = time.perf_counter() - t_start
+        p = solver.data(p)
         w, stats = solver.solve(w0, p, lb, ub)
-        r, jac = solver.residual_and_jacobian(w, p)
+        _, _, jtj = solver.gauss_newton_terms(w, p)
+        r = solver.residual_vector(w, p)
         free = np.array(list(range(3)) + [3 + i for i in range(n_e)] + [3 + slots + i for i in range(n_e)]
                         + [3 + 2 * slots + i for i in range(n_e)] + [3 + 3 * slots + i for i in range(n_e)])
-        std_w, _ = jacobian_std(jac[:, free], r)
+        std_w, _ = std_from_normal_equations(jtj[np.ix_(free, free)], float(r @ r), int(sum(e.split - e.start for e in exps)))
         theta = w[:3] * np.array(_SCALES)
         params = {name: float(v) for name, v in zip(PARAMS, theta)}
         std = {name: float(std_w[i] * _SCALES[i]) for i, name in enumerate(PARAMS)}

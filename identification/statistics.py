@@ -65,9 +65,14 @@ def jacobian_std(jac: np.ndarray, residual: np.ndarray) -> tuple[np.ndarray, np.
     """
     jac = np.asarray(jac, float)
     r = np.asarray(residual, float)
-    n, n_p = jac.shape
-    s2 = float(r @ r) / max(n - n_p, 1)
-    jtj = jac.T @ jac
+    return std_from_normal_equations(jac.T @ jac, float(r @ r), r.size)
+
+
+def std_from_normal_equations(jtj: np.ndarray, sse: float, n_samples: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`jacobian_std` from ``J' J`` and ``SSE`` (what the Gauss-Newton solver already has)."""
+    jtj = np.asarray(jtj, float)
+    n_p = jtj.shape[0]
+    s2 = float(sse) / max(n_samples - n_p, 1)
     try:
         scale = np.sqrt(np.diag(jtj))
         scale[scale == 0] = 1.0
