@@ -22,7 +22,6 @@ IPOPT refines all parameters on the output error (simulation error).
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 from dataclasses import dataclass
 from typing import Any, Sequence
