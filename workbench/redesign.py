@@ -29,7 +29,7 @@ import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -487,22 +487,28 @@ def _s(p: Path | None) -> str | None:
     return None if p is None else str(p)
 
 
-#: Segmentation of a session for re-identification. A session's indicator changes up to every
+#: Segmentation of a session for re-identification. A session's indicator may change at every
 #: decision (0.1 s), several times more often than the pre-experiment protocol's holds of
-#: 0.8-2.5 s, so a shorter span holds as many transitions: 3 s with 6 changes (the default
-#: minimum count) is kept, the 10 s minimum of a pre-experiment segment is not. Plant segments
-#: are never taken from a session (closed-loop torque is not an identification experiment).
-SESSION_SEGMENTATION = {"min_biofeedback_s": 3.0, "min_indicator_changes": 6, "min_plant_s": 1e9}
+#: 0.8-2.5 s, so a shorter span holds as many transitions as a pre-experiment segment: 3 s
+#: with 6 indicator changes in the estimation part (the pre-experiment minimum count) is
+#: required, not the 10 s of a pre-experiment segment; a session that stopped earlier is
+#: refused with the segment check's message. Plant segments are never taken from a session
+#: (closed-loop torque is not an identification experiment for the plant).
+SESSION_SEGMENTATION = {"min_biofeedback_s": 3.0, "min_indicator_changes": 3, "min_plant_s": 1e9}
 
 
 def reidentify_biofeedback(session_csv: str | Path, previous_model: Any, *, subject: str | None = None,
-                           max_indicator_level: int = 2):
+                           max_indicator_level: int = 2, validation_fraction: float = 0.3,
+                           structures: Sequence[str] = ("fopdt", "sopdt")):
     """Re-fit the biofeedback sub-model on a session's closed-loop data; keep the plant and noise.
 
     The indicator the agent showed is the input and the measured pressure difference the
-    output, as in the pre-experiment; :func:`identification.identify.identify` fits every
-    structure on the session's indicator-following segments (:data:`SESSION_SEGMENTATION`)
-    and picks one. The pedal plant and the sensor noise stay those of ``previous_model``.
+    output, as in the pre-experiment. The session's indicator-following segments
+    (:func:`identification.recording.find_segments` with :data:`SESSION_SEGMENTATION`, checked
+    by :func:`identification.recording.check_segment`) are fitted jointly by
+    :class:`identification.biofeedback.BiofeedbackEstimator` for every structure, and
+    :func:`identification.biofeedback.select_structure` picks one, as ``identify`` does for a
+    pre-experiment. The pedal plant, lever arm and sensor noise stay those of ``previous_model``.
 
     The calibrated maximum pressure difference ``dp_max`` is raised to the re-identified
     steady response to the most intense cue, ``|K| * max_indicator_level``, when that is larger:
@@ -511,26 +517,45 @@ def reidentify_biofeedback(session_csv: str | Path, previous_model: Any, *, subj
 
     Returns
     -------
-    (SubjectModel, IdentificationResult)
+    (SubjectModel, list of BiofeedbackFit)
+        The updated model and every candidate fit (the chosen one first).
     """
-    from identification.identify import IdentificationOptions, identify
-    from identification.recording import SegmentationOptions
+    from identification.biofeedback import BiofeedbackEstimator, BiofeedbackExperiment, select_structure
+    from identification.recording import SegmentationOptions, check_segment, find_segments, load_recording
     from submodels.subject import SubjectModel
 
     prev = SubjectModel.load(previous_model) if isinstance(previous_model, (str, Path)) else previous_model
-    opts = IdentificationOptions(segmentation=SegmentationOptions(**SESSION_SEGMENTATION))
-    result = identify([str(session_csv)], subject=subject or prev.subject, options=opts)
-    fit = result.to_subject_model()
-    info = {k: v for k, v in fit.fit_info.items() if k in ("biofeedback", "candidates", "identification")}
+    rec = load_recording(session_csv)
+    seg_opts = SegmentationOptions(**SESSION_SEGMENTATION)
+    segs = [sg for sg in find_segments(rec, seg_opts) if sg.kind == "biofeedback"]
+    if not segs:
+        raise InputError("no indicator-following segment in the session (the indicator never changes); the "
+                         "biofeedback sub-model cannot be re-identified from it", path=session_csv,
+                         column="vr_indicator")
+    for sg in segs:
+        check_segment(sg, seg_opts, validation_fraction)
+    exps = [BiofeedbackExperiment.from_segment(sg, validation_fraction) for sg in segs]
+    fits = [BiofeedbackEstimator(name, validation_fraction=validation_fraction).fit(exps).fit_
+            for name in structures]
+    chosen = select_structure(fits)
+    bio_info = chosen.to_dict()
+    bio_info.pop("structure", None)
+    bio_info.pop("params", None)
+    info: dict[str, Any] = {"biofeedback": bio_info,
+                            "candidates": [{k: f.to_dict().get(k) for k in ("structure", "params", "std",
+                                                                             "fit_percent", "aic")} for f in fits]}
     if "plant" in prev.fit_info:
         info["plant"] = dict(prev.fit_info["plant"])
-    gain = abs(float(fit.biofeedback.to_dict()["params"]["gain_n"]))
+    gain = abs(float(chosen.model().to_dict()["params"]["gain_n"]))
     dp_max = max(prev.max_pressure_difference_n, gain * max_indicator_level)
-    info["reidentified_from"] = {"session": str(session_csv), "previous_biofeedback": prev.biofeedback.to_dict(),
+    info["reidentified_from"] = {"session": str(session_csv), "segments": [sg.describe() for sg in segs],
+                                 "segmentation": dict(SESSION_SEGMENTATION),
+                                 "previous_biofeedback": prev.biofeedback.to_dict(),
                                  "previous_max_pressure_difference_n": prev.max_pressure_difference_n,
                                  "max_pressure_difference_rule": f"max(previous, |gain| * {max_indicator_level})"}
-    model = dataclasses.replace(prev, biofeedback=fit.biofeedback, max_pressure_difference_n=dp_max, fit_info=info)
-    return model, result
+    model = dataclasses.replace(prev, subject=subject or prev.subject, biofeedback=chosen.model(),
+                                max_pressure_difference_n=dp_max, fit_info=info)
+    return model, [chosen] + [f for f in fits if f is not chosen]
 
 
 def redesign(session_csv: str | Path, *, root: str | Path, subject: str, spec: SessionSpec | None = None,
@@ -610,7 +635,7 @@ def redesign(session_csv: str | Path, *, root: str | Path, subject: str, spec: S
                         spec)
     say(f"session {sess.name}: " + ("meets the specification" if before.passed else
                                     "FAILS the specification: " + "; ".join(before.failures)))
-    before_trace = SessionTrace.from_session_log(sess, subject=subject, setting="session (before)",
+    before_trace = SessionTrace.from_session_log(sess, subject=subject, setting=str(prev_setting.number),
                                                  expected_duration_s=before.evaluation.planned_duration_s)
     if before.passed:
         report = _redesign_report(ws, checks={"session": before.to_dict()}, traces=[before_trace],
@@ -654,8 +679,9 @@ def redesign(session_csv: str | Path, *, root: str | Path, subject: str, spec: S
                                                             .max_pressure_difference_n), source="simulation"), spec)
     say("new design in simulation: " + ("meets the specification" if after.passed else
                                         "still FAILS: " + "; ".join(after.failures)))
-    after_trace = SessionTrace.from_session_log(sim_sess, subject=subject, setting="redesign (simulation)",
-                                                expected_duration_s=after.evaluation.planned_duration_s)
+    after_trace = SessionTrace.from_session_log(sim_sess, subject=subject, setting="redesigned",
+                                                expected_duration_s=after.evaluation.planned_duration_s,
+                                                source="simulation on the re-identified model")
     extra = [bank_section(json_load(prev_bank), section_id="bank-before", title="Controller bank before")] \
         if prev_bank else []
     extra.append(bank_section(json_load(bank_path), section_id="bank-after", title="Controller bank after"))

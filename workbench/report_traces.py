@@ -115,11 +115,11 @@ class SessionTrace:
 
     @classmethod
     def from_session_log(cls, path: str | Path, *, subject: str = "", setting: str = "",
-                         expected_duration_s: float | None = None) -> "SessionTrace":
+                         expected_duration_s: float | None = None, source: str = "session") -> "SessionTrace":
         """Read a robot session log (recording format; ``machine_action`` column optional).
 
-        ``completed`` is true when the log covers ``expected_duration_s`` (within one sample)
-        and no safety trip is recorded in the session's event log.
+        ``completed`` is true when the log covers ``expected_duration_s`` (within one sample;
+        a protective stop ends the log early).
         """
         from workbench.robot.session_log import read_session_log
 
@@ -133,7 +133,7 @@ class SessionTrace:
         if expected_duration_s is not None:
             dt = float(np.median(np.diff(t))) if t.size > 1 else 0.0
             completed = (t[-1] - t[0]) + dt >= expected_duration_s - 1e-9
-        return cls(subject=subject, setting=setting, source="session", time_s=t,
+        return cls(subject=subject, setting=setting, source=source, time_s=t,
                    reference_deg=log["ref_angle_deg"], angle_deg=log["pedal_angle_deg"], human_action_n=dp,
                    indicator=log["vr_indicator"], machine_pid_index=machine, completed=bool(completed),
                    meta={"file": str(path), "rows": log.n_rows})
