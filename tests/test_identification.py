@@ -266,3 +266,28 @@ def test_plant_estimator_from_motor_torque_alone(bundled_results):
     for k in ("inertia_kg_m2", "damping_nm_s_per_rad", "stiffness_nm_per_rad"):
         assert with_subject.params_[k] == pytest.approx(getattr(SUBJECTS[10].plant, k), rel=0.05)
     assert isinstance(PlantExperiment.from_segment(segs[0], 0.3), PlantExperiment)
+
+
+def test_reidentification_from_a_session_like_log(tmp_path):
+    """Closed-loop session: the indicator changes every 0.1-1 s throughout, no plant experiment."""
+    rng = np.random.default_rng(7)
+    truth = FOPDT(26.0, 0.1, 0.21)
+    n = 6000
+    v = np.zeros(n)
+    i = 50
+    while i < n:
+        h = int(rng.integers(10, 100))
+        v[i:i + h] = rng.integers(-2, 3)
+        i += h
+    dp = truth.simulate(np.repeat(v, 10), 0.001)[::10] + rng.normal(0, 0.7, n)
+    lines = ["time_s,ref_angle_deg,pedal_angle_deg,motor_torque_nm,front_pressure_n,back_pressure_n,vr_indicator,agent"]
+    ang = 15 * np.sin(2 * np.pi * 0.2 * np.arange(n) * 0.01)
+    for k in range(n):
+        lines.append(f"{k * 0.01:.2f},{ang[k]:.3f},{ang[k]:.3f},{0.3 * ang[k]:.3f},{40 + dp[k]:.2f},40.00,{int(v[k])},a")
+    path = tmp_path / "session.csv"
+    path.write_text("\n".join(lines) + "\n")
+    res = identify([path], subject="S")
+    assert res.plant is None
+    assert res.biofeedback.structure == "fopdt"
+    for k, val in truth.to_dict()["params"].items():
+        assert res.biofeedback.params[k] == pytest.approx(val, rel=0.05, abs=0.005), k

@@ -170,3 +170,16 @@ def test_segment_too_short_names_its_lines(tmp_path, lines):
         check_segment(bio)
     with pytest.raises(InputError, match=r"line 4702, column 'motor_torque_nm': plant segment .* too short"):
         check_segment(plant, SegmentationOptions())
+
+
+def test_session_log_with_extra_columns_and_required_subset(tmp_path):
+    """The deployment runtime's session log: the same columns plus its own (text) ones."""
+    rows = ["time_s,vr_indicator,front_pressure_n,back_pressure_n,machine_controller,safety"]
+    for i in range(50):
+        rows.append(f"{i * 0.01:.2f},{(i // 10) % 3 - 1},{30 + i % 5},{31},{i % 2},ok")
+    path = write(tmp_path, rows, "session.csv")
+    with pytest.raises(InputError, match=r"session\.csv, line 1, column 'ref_angle_deg': missing column"):
+        load_recording(path)
+    rec = load_recording(path, required=("vr_indicator", "front_pressure_n", "back_pressure_n"))
+    assert rec.n_samples == 50 and rec.extra["safety"][0] == "ok"
+    np.testing.assert_array_equal(rec.numeric("machine_controller")[:3], [0, 1, 0])
