@@ -20,3 +20,12 @@ def test_non_finite_numbers_are_refused(tmp_path):
     with pytest.raises(ValueError):
         write_json_atomic(tmp_path / "x.json", {"v": float("nan")})
     assert not (tmp_path / "x.json").exists()
+
+
+def test_written_files_get_ordinary_permissions(tmp_path):
+    import os
+
+    path = write_json_atomic(tmp_path / "perm.json", {"v": 1})
+    mask = os.umask(0)
+    os.umask(mask)
+    assert (path.stat().st_mode & 0o777) == (0o666 & ~mask)
