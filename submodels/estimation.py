@@ -159,6 +159,13 @@ class FilterConfig:
         stops act (angle clamped, motion into the stop removed; default True). Without it the
         linear model drives the estimate through a stop and the stop's reaction torque lands in
         ``tau_h``. Away from the stops the filter is the plain linear one (filterpy agreement).
+    pressure_offset_std_n : float
+        With ``pressure_bias``: prior standard deviation of the pressure difference's offset at a
+        reset [N]. The default (1e-3) assumes sensors tared at the reset, as in the simulator;
+        for untared sensors (the bundled recordings have offsets of up to 2 N per sensor) give
+        their spread, and the encoder identifies the offset through the pedal dynamics while
+        the pedal moves freely (not while it rests on a stop, where a large prior lets the stop's
+        reaction torque leak into the offset).
     schedule_tolerance : float
         Relative change of the gain below which the covariance recursion counts as converged.
     """
@@ -169,10 +176,12 @@ class FilterConfig:
     initial_velocity_std_rad_s: float = 0.05
     initial_human_torque_std_nm: float | None = None
     apply_stops: bool = True
+    pressure_offset_std_n: float = 1e-3
     schedule_tolerance: float = 1e-13
 
     def __post_init__(self) -> None:
-        for name in ("human_torque_intensity_nm2_per_s", "initial_velocity_std_rad_s", "schedule_tolerance"):
+        for name in ("human_torque_intensity_nm2_per_s", "initial_velocity_std_rad_s", "schedule_tolerance",
+                     "pressure_offset_std_n"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
                 raise ConfigError(f"must be a finite number > 0, got {v!r}", column=f"filter.{name}")
@@ -312,7 +321,7 @@ class PedalFilterModel(LinearGaussianModel):
         p0[1, 1] = cfg.initial_velocity_std_rad_s ** 2
         p0[2, 2] = sd_tau ** 2
         if nb:
-            p0[3, 3] = (r_arm * 1e-3) ** 2                                          # no drift yet at a reset
+            p0[3, 3] = (r_arm * cfg.pressure_offset_std_n) ** 2                      # sensor offset
             p0[4, 4] = max(r_arm ** 2 * 2.0 * nz.pressure_drift_n_per_s ** 2, 1e-12)
         names = PEDAL_STATE_NAMES + (BIAS_STATE_NAMES if nb else ())
         return cls(F=f, B=bd, H=h, Q=q, R=r, P0=p0, dt_s=float(dt_s), state_names=names,

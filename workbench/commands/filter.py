@@ -30,7 +30,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="estimate the random-walk intensity from this recording by maximum likelihood")
     parser.add_argument("--no-pressure", action="store_true",
                         help="encoder-only disturbance observer (do not fuse the pressure sensors)")
-    parser.add_argument("--pressure-bias", action="store_true", help="add the pressure-drift states")
+    parser.add_argument("--pressure-bias", action="store_true",
+                        help="add the pressure drift/offset states (recommended for recordings)")
+    parser.add_argument("--pressure-offset-std", type=float, default=None, metavar="N",
+                        help="prior spread of an untared pressure-difference offset [N] (implies --pressure-bias; "
+                             "e.g. 2 for the bundled recordings)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -53,8 +57,16 @@ def run(args: argparse.Namespace) -> int:
                          required=("time_s", "pedal_angle_deg", "motor_torque_nm", "front_pressure_n",
                                    "back_pressure_n"))
     dt = rec.dt_s
-    cfg = FilterConfig(use_pressure=not args.no_pressure, pressure_bias=args.pressure_bias,
-                       **({} if args.intensity is None else {"human_torque_intensity_nm2_per_s": args.intensity}))
+    extra = {} if args.intensity is None else {"human_torque_intensity_nm2_per_s": args.intensity}
+    if args.pressure_offset_std is not None:
+        extra["pressure_offset_std_n"] = args.pressure_offset_std
+    try:
+        cfg = FilterConfig(use_pressure=not args.no_pressure,
+                           pressure_bias=args.pressure_bias or args.pressure_offset_std is not None, **extra)
+    except InputError as exc:
+        raise InputError(exc.reason, column={"filter.pressure_offset_std_n": "--pressure-offset-std",
+                                             "filter.pressure_bias": "--no-pressure"}.get(exc.column, exc.column)
+                         ) from None
     # the log's torque is held over [t_k, t_k+1): the interval ending at sample k used torque[k - 1]
     torque_in = np.concatenate([[0.0], rec.motor_torque_nm[:-1]])
     angle, dp = rec.angle_rad, rec.pressure_difference_n
