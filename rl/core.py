@@ -44,6 +44,7 @@ import numpy as np
 
 from rl import rewards
 from rl.estimators import DEFAULT_ESTIMATOR, make_estimator
+from submodels.biofeedback import BiofeedbackModel
 from submodels.controllers import ControllerBank, PIDGains
 from submodels.settings import Setting, load_setting
 from submodels.subject import SubjectModel
@@ -276,6 +277,10 @@ class BatchedRehabSim:
         The simulated subject, or a bank to draw one from per episode (default: ``SubjectModel()``).
     subject_weights : sequence of float, optional
         Draw probabilities for ``subjects`` (default uniform).
+    observed_model_bank : sequence of FOPDT or SOPDT, optional
+        When given, a multiple-model estimator (:class:`submodels.estimation.BatchedMMAE`) runs
+        over this bank of biofeedback sub-models at the sensor rate, and both agents'
+        observations end with its posterior probabilities (one per sub-model).
 
     Notes
     -----
@@ -288,7 +293,8 @@ class BatchedRehabSim:
     def __init__(self, setting: Setting | int = 1, n_envs: int = 1, seed: int = 0,
                  config: EnvConfig | None = None,
                  subjects: SubjectModel | Sequence[SubjectModel] | None = None,
-                 subject_weights: Sequence[float] | None = None):
+                 subject_weights: Sequence[float] | None = None,
+                 observed_model_bank: Sequence[BiofeedbackModel] | None = None):
         self.setting = load_setting(setting) if isinstance(setting, int) else setting
         self.config = config or EnvConfig()
         if isinstance(subjects, SubjectModel):
@@ -331,6 +337,13 @@ class BatchedRehabSim:
         # the estimator uses the nominal (first) subject's pedal model for every episode
         self.estimator = make_estimator(self.estimator_name, nominal, cfg.dt_sensor_s, self.n)
         self.tracker = DecisionTracker(self.n, cfg, self.setting)
+        self.mmae = None
+        if observed_model_bank:
+            from submodels.estimation import BatchedMMAE
+
+            self.mmae = BatchedMMAE(tuple(observed_model_bank), nominal.noise, cfg.dt_sensor_s)
+            self.mmae.reset(self.n)
+        self.model_probabilities = np.zeros((self.n, len(observed_model_bank or ())))
         max_delay = int(self._table.arrays["delay"].max())
         self._hist_len = max_delay // cfg.agent_decimation + 2
         self.rng = np.random.default_rng(self.seed)
@@ -339,12 +352,27 @@ class BatchedRehabSim:
 
     # ------------------------------------------------------------------------------------
     @property
+    def n_observed_models(self) -> int:
+        """Number of sub-model probabilities appended to each observation (0 without a bank)."""
+        return self.model_probabilities.shape[1]
+
+    @property
     def obs_dim_human(self) -> int:
-        return len(HUMAN_OBS_NAMES)
+        return len(HUMAN_OBS_NAMES) + self.n_observed_models
 
     @property
     def obs_dim_machine(self) -> int:
-        return len(MACHINE_OBS_NAMES)
+        return len(MACHINE_OBS_NAMES) + self.n_observed_models
+
+    @property
+    def obs_scale_human(self) -> np.ndarray:
+        """Typical magnitudes of the human observation entries (for normalisation)."""
+        return np.r_[HUMAN_OBS_SCALE, np.ones(self.n_observed_models)]
+
+    @property
+    def obs_scale_machine(self) -> np.ndarray:
+        """Typical magnitudes of the machine observation entries (for normalisation)."""
+        return np.r_[MACHINE_OBS_SCALE, np.ones(self.n_observed_models)]
 
     def _allocate(self) -> None:
         n = self.n
@@ -418,6 +446,9 @@ class BatchedRehabSim:
         self.est_angle = np.where(mask, self.theta_meas, self.est_angle)
         self.est_velocity = np.where(mask, 0.0, self.est_velocity)
         self.est_human = np.where(mask, 0.0, self.est_human)
+        if self.mmae is not None:
+            self.mmae.reset_envs(mask)
+            self.model_probabilities[mask] = self.mmae.prior
         ref = reference_angle_deg(0.0, cfg) * np.ones(self.n)
         self.tracker.reset_envs(mask, np.rad2deg(self.theta_meas), ref)
 
@@ -430,6 +461,8 @@ class BatchedRehabSim:
             self.seed = int(seed)
             self.rng = np.random.default_rng(self.seed)
         self.estimator.reset(self.n)
+        if self.mmae is not None:
+            self.mmae.reset(self.n)
         self.machine_bank.reset(self.n, 0)
         self.human_bank.reset(self.n, self.n_human_pd)
         self._reset_envs(np.ones(self.n, dtype=bool))
@@ -437,12 +470,16 @@ class BatchedRehabSim:
 
     def _observe(self) -> tuple[np.ndarray, np.ndarray]:
         t = self.step_count * self.config.dt_plant_s
-        return self.tracker.observations(
+        obs_h, obs_m = self.tracker.observations(
             reference_deg=reference_angle_deg(t, self.config), angle_deg=np.rad2deg(self.est_angle),
             velocity_deg_s=np.rad2deg(self.est_velocity),
             human_torque_nm=self.mean_human_pd_torque + self.est_human,
             machine_torque_nm=self.mean_machine_torque, prev_indicator=self.prev_indicator,
             prev_machine_action=self.prev_machine_action)
+        if self.mmae is None:
+            return obs_h, obs_m
+        return (np.concatenate([obs_h, self.model_probabilities], axis=1),
+                np.concatenate([obs_m, self.model_probabilities], axis=1))
 
     # ------------------------------------------------------------------------------------
     def step(self, human_action: np.ndarray, machine_action: np.ndarray):
@@ -484,7 +521,7 @@ class BatchedRehabSim:
         v_after = self.v_hist[rows, self._delay_q]          # decision in force after the delay boundary
         v_before = self.v_hist[rows, self._delay_q + 1]
         v_jump = v_after - v_before
-        stats = self._simulate_period(v_before, v_jump)
+        stats = self._simulate_period(v_before, v_jump, indicator)
         # decision-rate bookkeeping
         t = self.step_count * cfg.dt_plant_s
         ref_deg = reference_angle_deg(t, cfg)
@@ -517,7 +554,8 @@ class BatchedRehabSim:
         info["done"] = done
         return obs_h, obs_m, reward, terminated, truncated, info
 
-    def _simulate_period(self, v_before: np.ndarray, v_jump: np.ndarray) -> dict[str, np.ndarray]:
+    def _simulate_period(self, v_before: np.ndarray, v_jump: np.ndarray, indicator: np.ndarray
+                         ) -> dict[str, np.ndarray]:
         """Run one decision period at the servo rate; returns period statistics."""
         cfg = self.config
         p = self.p
@@ -580,6 +618,8 @@ class BatchedRehabSim:
                 self.est_angle, self.est_velocity, self.est_human = self.estimator.update(
                     self.theta_meas, sum_sensor_motor / dec, self.dp_meas)
                 sum_sensor_motor = np.zeros(n)
+                if self.mmae is not None:   # indicator shown over the interval that just ended
+                    self.model_probabilities = self.mmae.update(indicator, self.dp_meas)
         self.xb0, self.xb1, self.human_noise = xb0, xb1, hn
         self.mean_machine_torque = sum_m / steps
         self.mean_human_pd_torque = sum_h / steps

@@ -21,7 +21,8 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from rl.core import HUMAN_OBS_NAMES, MACHINE_OBS_NAMES, BatchedRehabSim, EnvConfig
+from rl.core import BatchedRehabSim, EnvConfig
+from submodels.biofeedback import BiofeedbackModel
 from submodels.settings import Setting
 from submodels.subject import SubjectModel
 
@@ -44,6 +45,9 @@ class RehabParallelEnv(ParallelEnv):
     subjects : SubjectModel or sequence of SubjectModel, optional
         The simulated subject or a bank to draw from at each reset.
     subject_weights : sequence of float, optional
+    observed_model_bank : sequence of FOPDT or SOPDT, optional
+        Append the posterior probabilities of these biofeedback sub-models (multiple-model
+        estimation) to both agents' observations.
     render_mode : None
         No rendering; reports plot logged episodes instead.
     """
@@ -52,15 +56,16 @@ class RehabParallelEnv(ParallelEnv):
 
     def __init__(self, setting: int | Setting = 1, seed: int = 0, config: EnvConfig | None = None,
                  subjects: SubjectModel | Sequence[SubjectModel] | None = None,
-                 subject_weights: Sequence[float] | None = None, render_mode: str | None = None):
+                 subject_weights: Sequence[float] | None = None,
+                 observed_model_bank: Sequence[BiofeedbackModel] | None = None, render_mode: str | None = None):
         self.sim = BatchedRehabSim(setting, n_envs=1, seed=seed, config=config, subjects=subjects,
-                                   subject_weights=subject_weights)
+                                   subject_weights=subject_weights, observed_model_bank=observed_model_bank)
         self.render_mode = render_mode
         self.possible_agents = list(AGENTS)
         self.agents: list[str] = []
         self._obs_spaces = {
-            "human": spaces.Box(-np.inf, np.inf, shape=(len(HUMAN_OBS_NAMES),), dtype=np.float64),
-            "machine": spaces.Box(-np.inf, np.inf, shape=(len(MACHINE_OBS_NAMES),), dtype=np.float64),
+            "human": spaces.Box(-np.inf, np.inf, shape=(self.sim.obs_dim_human,), dtype=np.float64),
+            "machine": spaces.Box(-np.inf, np.inf, shape=(self.sim.obs_dim_machine,), dtype=np.float64),
         }
         self._act_spaces = {"human": spaces.Discrete(self.sim.n_human_actions),
                             "machine": spaces.Discrete(self.sim.n_machine_actions)}

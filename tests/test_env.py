@@ -123,3 +123,19 @@ def test_invalid_actions_and_config():
         EnvConfig(dt_agent_s=0.105)
     with pytest.raises(ConfigError, match="reward_window"):
         EnvConfig(reward_window=2)
+
+
+def test_model_probabilities_as_optional_observation_identify_the_subject():
+    """With a bank of biofeedback sub-models observed, the posterior favours the simulated subject's."""
+    weak, strong = FOPDT(gain_n=8.0, time_constant_s=0.09, delay_s=0.19), FOPDT(gain_n=40.0, time_constant_s=0.09,
+                                                                                 delay_s=0.19)
+    env = RehabParallelEnv(setting=4, seed=2, subjects=SubjectModel(biofeedback=strong),
+                           observed_model_bank=[weak, strong])
+    assert env.observation_space("human").shape == (7,) and env.observation_space("machine").shape == (8,)
+    obs, _ = env.reset()
+    np.testing.assert_allclose(obs["human"][-2:], [0.5, 0.5])
+    for i in range(30):                     # a few seconds of indicator changes excite the models
+        obs, *_ = env.step({"human": [4, 2, 0, 2][i % 4], "machine": 0})
+    probs = obs["machine"][-2:]
+    assert probs.sum() == pytest.approx(1.0) and probs[1] > 0.95
+    parallel_api_test(env, num_cycles=50)
