@@ -18,9 +18,11 @@ from test_report import decode_report_images  # noqa: E402  (tests dir on sys.pa
 from workbench.cli import main
 from workbench.workspace import SubjectWorkspace
 
-#: Training budget of the test demo: 20 PPO updates of 16 x 150 decisions per run (the default
-#: demo trains 48000 too, on all eight settings; here only setting 2 and the designed bank).
-DEMO_ARGS = ["--settings", "2", "--steps", "48000", "--episodes", "2"]
+#: The test demo trains paper setting 4 only (the default demo: all eight and the designed bank,
+#: 48000 decisions each), for 16 PPO updates of 32 x 300 decisions: the budget of ``workbench
+#: reproduce --quick``, enough for a policy that does the exercise on subject 1, which
+#: ``tests/test_redesign.py`` needs as its previous policy.
+DEMO_ARGS = ["--settings", "4", "--no-bank", "--steps", "153600", "--episodes", "2"]
 _CACHE: dict[str, object] = {}
 
 
@@ -53,15 +55,16 @@ def test_demo_runs_end_to_end_and_writes_a_complete_report():
     assert not re.search(r'(src|href)="(?!data:|#)', html)
     assert "<script" not in html and "@import" not in html and "url(" not in html
     images = decode_report_images(html)
-    assert len(images) >= 6        # fits, bank trade-off, 2 training curves, 2 comparison plots
+    assert len(images) >= 4        # fits, bank trade-off, training curves, comparison plot
     for fig_id in ("identification-fits", "bank-tradeoff", "training-1", "comparison-1"):
         assert f'id="figure-{fig_id}"' in html
     rdir = report_html.parent
     t2 = {r["setting"]: r for r in csv.DictReader((rdir / "table2.csv").open())}
-    assert float(t2["2"]["paper_value"]) == 1940.5 and t2["bank"]["reward"] == "r_m + r_c + 5 r_e"
+    assert float(t2["4"]["paper_value"]) == 2738.69 and t2["4"]["reward"] == "r_m + r_c + 5 r_e"
+    assert t2["4"]["machine_pid_1"] == "12, 1.2, 12" and t2["4"]["human_pd_2"] == "2.5, 0.05"
     t3 = {r["setting"]: r for r in csv.DictReader((rdir / "table3.csv").open())}
-    assert float(t3["2"]["paper_tracking_mse"]) == 308.8
-    assert float(t3["2"]["tracking_mse_deg2"]) >= 0 and float(t3["bank"]["human_action_mse_n2"]) > 0
+    assert float(t3["4"]["paper_tracking_mse"]) == 4.57 and float(t3["4"]["paper_human_action_mse"]) == 468.17
+    assert float(t3["4"]["tracking_mse_deg2"]) >= 0 and float(t3["4"]["human_action_mse_n2"]) > 0
     params = list(csv.DictReader((rdir / "identified-parameters.csv").open()))
     gain = next(r for r in params if r["parameter"] == "gain_n")
     assert abs(float(gain["value"]) - 20.0) < 2.0 and float(gain["std"]) > 0      # subject 1's truth: 20 N

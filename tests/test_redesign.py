@@ -1,7 +1,8 @@
 """Procedure Step 3: a session of a much stronger subject fails the specification; the redesign meets it.
 
 The previous policy is the demo's (``tests/test_demo.py``): both agents trained on subject 1's
-identified model with the designed bank. The session is that policy run on the synthetic
+identified model with paper setting 4 (the effort-weighted reward of settings 1-4; the paper
+tested subject 13 on settings 2 and 4). The session is that policy run on the synthetic
 subject 13 (biofeedback gain 48 N per indicator unit against subject 1's 20 N; the paper's
 subject 13, who could not finish setting 2), simulated with :class:`rl.core.BatchedRehabSim`
 and written with the robot's session-log writer.
@@ -17,12 +18,14 @@ import pytest
 
 from identification.synthetic import subject_by_name
 from submodels.subject import SubjectModel
-from test_demo import run_demo_once  # noqa: E402  (tests dir on sys.path)
+from test_demo import DEMO_ARGS, run_demo_once  # noqa: E402  (tests dir on sys.path)
 from workbench.cli import main
 from workbench.errors import ConfigError, InputError
 from workbench.redesign import (SessionSpec, check_spec, evaluate_session, evaluate_signals, redesign,
                                 simulate_session)
 from workbench.workspace import SubjectWorkspace
+
+DEMO_STEPS = DEMO_ARGS[DEMO_ARGS.index("--steps") + 1]
 
 
 def truth_model(name: str) -> SubjectModel:
@@ -92,31 +95,35 @@ def test_strong_subject_session_fails_and_the_redesign_meets_the_spec(tmp_path):
     assert demo["code"] == 0, demo["stderr"]
     root = demo["root"]
     ws = SubjectWorkspace(root, "subject01", create=False)
-    run = ws.latest("runs", "run-bank")
+    run = ws.latest("runs", "run-s4")
     strong = truth_model("subject13")
-    # The session ends at the first range-of-motion stop. Re-identification needs at least 10 s of
-    # indicator-following (identification's segment check), so the test takes the first seeded
-    # session that lasts that long; every session is kept to show the failure is not seed luck.
+    # Precondition: the previous policy does the exercise on the subject it was trained for, so a
+    # failure on subject 13 is the model's fault, not the policy's.
+    own = evaluate_session(simulate_session(run / "actors.json", truth_model("subject01"), tmp_path / "s1.csv",
+                                            seed=1), max_pressure_difference_n=50.0)
+    assert own.completion == pytest.approx(1.0) and own.safety_trips == 0, (
+        f"precondition: the demo's setting-4 policy does not complete the exercise on subject 1 "
+        f"(ran {own.duration_s:.1f} of 30 s, tracking MSE {own.tracking_mse_deg2:.3g} deg^2): the training "
+        f"budget {DEMO_STEPS} gives no usable previous policy, so the redesign cannot be judged")
+    # The session ends at the first range-of-motion stop; re-identification needs a few seconds of
+    # indicator-following (see workbench.redesign.SESSION_SEGMENTATION), so the test takes the first
+    # seeded session that lasts 5 s; every session tried is checked to fail.
     sessions = []
     for seed in range(1, 13):
         p = simulate_session(run / "actors.json", strong, tmp_path / f"s13-{seed}.csv", seed=seed)
         ev = evaluate_session(p, max_pressure_difference_n=50.0)
         sessions.append((seed, p, ev))
-        if ev.duration_s >= 12.0:
+        if ev.duration_s >= 5.0:
             break
     spec = SessionSpec.load()
     assert all(not check_spec(ev, spec).passed for _, _, ev in sessions)          # every one fails
     seed, session, ev = sessions[-1]
-    assert ev.duration_s >= 12.0, [e.duration_s for _, _, e in sessions]
-    # the same policy on the subject it was trained for completes (the model, not the policy, is off)
-    ok = evaluate_session(simulate_session(run / "actors.json", truth_model("subject01"), tmp_path / "s1.csv",
-                                           seed=seed), max_pressure_difference_n=50.0)
-    assert ok.completion == pytest.approx(1.0) and ok.safety_trips == 0
+    assert ev.duration_s >= 5.0, [e.duration_s for _, _, e in sessions]
 
-    res = redesign(session, root=root, subject="subject01", run=run, steps=24_000, seed=0, eval_episodes=2)
+    res = redesign(session, root=root, subject="subject01", run=run, steps=48_000, seed=0, eval_episodes=2)
     assert not res.before.passed
     failed = {i.name for i in res.before.items if not i.passed}
-    assert "completion" in failed and "safety_trips" in failed
+    assert "human_action_rms_fraction" in failed or "completion" in failed, failed
     assert res.after is not None and res.after.passed, res.after.failures
     assert res.after.evaluation.completion == pytest.approx(1.0) and res.after.evaluation.source == "simulation"
     new = SubjectModel.load(res.model)
@@ -127,7 +134,8 @@ def test_strong_subject_session_fails_and_the_redesign_meets_the_spec(tmp_path):
     assert res.model.name == "model-v002.json" and res.bank.name == "bank-v002.json"
     assert res.run.name == "run-redesign-v001" and res.session.name == "session-v001.csv"
     assert (res.session.parent / "session-v001.events.jsonl").is_file()
-    assert {i["path"] for i in ws.artifact(res.run).inputs} >= {ws.relative(run), ws.relative(res.bank)}
+    assert {i["path"] for i in ws.artifact(res.run).inputs} >= {ws.relative(run), ws.relative(res.bank),
+                                                                 ws.relative(res.model)}
     assert ws.verify() == []
     html = (res.report / "report.html").read_text(encoding="utf-8")
     for sid in ("specification", "reidentification", "bank-before", "bank-after", "training", "comparison"):

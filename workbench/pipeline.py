@@ -59,15 +59,19 @@ class TrainSpec:
     label : str
         ``"s2"`` for paper setting 2, ``"bank"`` for the designed bank (run directory stem
         ``run-<label>``).
-    setting : int or None
-        Paper setting number (with ``bank``: its reward weights and number are used).
+    setting : int, Setting or None
+        Paper setting number (with ``bank``: its reward weights and number are used), or a
+        ready :class:`submodels.settings.Setting` (without ``bank``).
     bank : str or None
         ``BANK.json`` path.
+    extra_inputs : tuple of str
+        Further files the run depends on (recorded in the manifest).
     """
 
     label: str
-    setting: int | None = None
+    setting: Any = None
     bank: str | None = None
+    extra_inputs: tuple[str, ...] = ()
 
 
 def train_policy(*, setting: int | None = None, bank: str | Path | None = None, model: Any = None,
@@ -111,7 +115,7 @@ def train_policy(*, setting: int | None = None, bank: str | Path | None = None, 
     elif isinstance(model, (str, Path)):
         model = SubjectModel.load(model)
     set_arg: Any = setting
-    if setting is not None and settings_path is not None:
+    if isinstance(setting, int) and settings_path is not None:
         set_arg = load_setting(int(setting), settings_path)
     cfg = PPOConfig.from_dict({**dict(ppo or {}), "total_steps": int(steps)})
     env_cfg = EnvConfig.from_dict(dict(env or {}))
@@ -405,13 +409,14 @@ def train_step(ws: SubjectWorkspace, specs: Sequence[TrainSpec], model_path: Pat
         staged = {}
         jobs = []
         for sp in specs:
-            inputs = [model_path] + ([Path(sp.bank)] if sp.bank else [])
+            inputs = [model_path] + ([Path(sp.bank)] if sp.bank else []) + [Path(p) for p in sp.extra_inputs]
             prev = (init_from or {}).get(sp.label)
             if prev is not None:
                 inputs.append(Path(prev))
             st = stack.enter_context(ws.new_artifact(
                 "runs", f"run-{sp.label}", directory=True, inputs=inputs, seed=seed, command=command,
-                parameters={"setting": sp.setting, "bank": sp.bank, "steps": steps, "eval_episodes": eval_episodes,
+                parameters={"setting": sp.setting if isinstance(sp.setting, (int, type(None)))
+                            else sp.setting.to_dict(), "bank": sp.bank, "steps": steps, "eval_episodes": eval_episodes,
                             "env": dict(env or {}), "ppo": dict(ppo or {}),
                             "init_from": None if prev is None else ws.relative(prev)}))
             staged[sp.label] = st

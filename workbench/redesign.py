@@ -561,7 +561,8 @@ def reidentify_biofeedback(session_csv: str | Path, previous_model: Any, *, subj
 def redesign(session_csv: str | Path, *, root: str | Path, subject: str, spec: SessionSpec | None = None,
              run: str | Path | None = None, steps: int = 48_000, seed: int = 0, eval_episodes: int = 4,
              design_options: Mapping[str, Any] | None = None, ppo: Mapping[str, Any] | None = None,
-             progress: Callable[[str], None] | None = None, command: str = "workbench redesign") -> RedesignResult:
+             keep_machine_bank: bool = True, progress: Callable[[str], None] | None = None,
+             command: str = "workbench redesign") -> RedesignResult:
     """Procedure Step 3 on one session (see the module docstring).
 
     Parameters
@@ -586,6 +587,10 @@ def redesign(session_csv: str | Path, *, root: str | Path, subject: str, spec: S
         previous policy's machine bank, so the policy can be retrained rather than restarted).
     ppo : mapping, optional
         PPO overrides of the retraining (shape fields must match the previous run's).
+    keep_machine_bank : bool
+        Retrain with the redesigned human PD bank and the previous machine PID bank (default:
+        the session changes what is known about the subject's biofeedback, not about the pedal,
+        and the machine design depends on the pedal only); False uses both redesigned banks.
 
     Returns
     -------
@@ -658,9 +663,21 @@ def redesign(session_csv: str | Path, *, root: str | Path, subject: str, spec: S
     opts["bank_size"] = len(prev_setting.machine_pid)
     opts["human_levels"] = list(opts.get("human_levels", [2, 1]))[: len(prev_setting.human_pd)]
     bank_path = pipeline.design_step(ws, model_path, reward=prev_setting.reward, options=opts, command=command)
+    from identification.design import load_controller_bank
+
+    designed = load_controller_bank(bank_path)
+    if keep_machine_bank:
+        # the plant is unchanged, so is its machine PID design: only the human PD bank depends on
+        # the biofeedback model; the machine bank stays the one the policy was trained with
+        retrain_setting = dataclasses.replace(prev_setting, human_pd=designed.human_pd, paper_value=None,
+                                              note=f"human PD bank redesigned ({ws.relative(bank_path)}), machine "
+                                                   f"PID bank kept from {ws.relative(prev_run)}")
+    else:
+        retrain_setting = dataclasses.replace(designed, number=prev_setting.number, reward=prev_setting.reward)
     # 3. retrain from the previous policies
     say(f"retraining from {ws.relative(prev_run)} ({steps} steps)")
-    runs = pipeline.train_step(ws, [pipeline.TrainSpec("redesign", setting=None, bank=str(bank_path))], model_path,
+    runs = pipeline.train_step(ws, [pipeline.TrainSpec("redesign", setting=retrain_setting, bank=None,
+                                                         extra_inputs=(str(bank_path),))], model_path,
                                steps=steps, seed=seed, eval_episodes=eval_episodes, workers=1,
                                env=prev.env_config, ppo=ppo, init_from={"redesign": prev_run}, command=command,
                                progress=progress)
