@@ -96,6 +96,14 @@ def main(argv=None) -> int:
         "what": "per subject: load + segment + FOPDT + SOPDT (two passes each) + plant, bundled data",
         "machine": machine(),
         "blas_threads": 1,
+        "stopping": {
+            "ours": "IPOPT tol 1e-8 (scaled KKT), or 'acceptable': relative objective change < 1e-8 "
+                    "(scaled by max(1, |f|)) on 3 consecutive iterations with dual infeasibility < 1e-4",
+            "scipy": "least_squares trf, ftol = xtol = gtol = 1e-10 (relative cost change, step, scaled gradient)",
+            "note": "different solvers, so not identical criteria; both reach the same optimum to within "
+                    "2 % of a standard deviation (tests/test_identification_baseline.py) and the same fit %",
+        },
+        "residual_and_model": "same data, same whitened residual, same structures, same starts, same delay-bin walk",
         "cold_start": cold,
         "summary": {
             "subjects": len(rows),

@@ -12,6 +12,9 @@ Why these choices (measured, see ``benchmarks/bench_identify.py``):
   gradient ``J' r`` (option ``grad_f``) instead of the exact Hessian: only first derivatives are
   built, which halves the set-up time; near a good initial guess Gauss-Newton converges in a
   few iterations on these small-residual problems.
+* The objective IPOPT's line search asks for comes from the same residual-and-Jacobian scan
+  (:class:`_Objective`): full steps are nearly always accepted, so each iteration costs one
+  sensitivity scan instead of that plus a residual-only scan (about 25 % less time per fit).
 * A solver is built once per model structure and data length and cached; the data (inputs,
   outputs, masks) are NLP parameters, so fitting another subject of the same length reuses it.
 """
@@ -141,6 +144,47 @@ class _GaussNewtonTerms(ca.Callback):
         return list(self._out)
 
 
+class _Objective(ca.Callback):
+    """``f(w) = 0.5 r'r`` from the :class:`_GaussNewtonTerms` cache, with its gradient ``J' r`` as derivative.
+
+    IPOPT's trial point is nearly always accepted (full Gauss-Newton steps); evaluating the
+    residual *and* its Jacobian there means the gradient and Hessian at the accepted point are
+    already cached, so an iteration costs one scan instead of a sensitivity scan plus a
+    residual-only scan.
+    """
+
+    def __init__(self, name: str, terms: _GaussNewtonTerms, n_w: int):
+        ca.Callback.__init__(self)
+        self._src = terms
+        self._n_w = n_w
+        self.construct(name, {})
+
+    def get_n_in(self):
+        return 1
+
+    def get_n_out(self):
+        return 1
+
+    def get_sparsity_in(self, i):
+        return ca.Sparsity.dense(self._n_w, 1)
+
+    def get_sparsity_out(self, i):
+        return ca.Sparsity.dense(1, 1)
+
+    def eval(self, arg):
+        return [self._src.eval(arg)[0]]
+
+    def has_reverse(self, nadj):
+        return nadj == 1
+
+    def get_reverse(self, nadj, name, inames, onames, opts):
+        w = ca.MX.sym("w", self._n_w)
+        f = ca.MX.sym("f")
+        adj = ca.MX.sym("adj")
+        _, g, _ = self._src(w)
+        return ca.Function(name, [w, f, adj], [adj * g], inames, onames, opts)
+
+
 class GaussNewtonSolver:
     """Bounded nonlinear least squares ``min 0.5 ||r(w; p)||^2`` with IPOPT and a Gauss-Newton Hessian.
 
@@ -176,15 +220,17 @@ class GaussNewtonSolver:
         self._terms_fn = terms
         self._r_only = r_only
         self._terms = _GaussNewtonTerms(f"{name}_terms", terms, int(w.numel()))
+        self._objective = _Objective(f"{name}_obj", self._terms, int(w.numel()))
         f_gn, g_gn, h_gn = self._terms(wm)
         lam_f = ca.MX.sym("lam_f")
         lam_g = ca.MX.sym("lam_g", 0)
         hess = ca.Function(f"{name}_gn", [wm, pm, lam_f, lam_g], [lam_f * ca.triu(h_gn)],
                            ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
         grad = ca.Function(f"{name}_grad", [wm, pm], [f_gn, g_gn], ["x", "p"], ["f", "grad_f_x"])
-        rr = r_only(wm, pm)
         opts = {"ipopt.print_level": print_level, "print_time": False, "ipopt.sb": "yes", "ipopt.tol": tol,
                 "ipopt.max_iter": max_iter, "hess_lag": hess, "grad_f": grad,
+                # (the multipliers of the data parameters would need derivatives of the callback)
+                "calc_lam_p": False,
                 # Started near the optimum (grid search): a small initial barrier parameter
                 # avoids a long central-path phase.
                 "ipopt.mu_init": mu_init, "ipopt.bound_push": 1e-6, "ipopt.bound_frac": 1e-6,
@@ -194,7 +240,11 @@ class GaussNewtonSolver:
                 # standard deviation of the optimum (the scipy comparison test checks 2 %).
                 "ipopt.acceptable_tol": 1e-4, "ipopt.acceptable_iter": 3,
                 "ipopt.acceptable_obj_change_tol": acceptable_obj_change_tol}
-        self.solver = ca.nlpsol(name, "ipopt", {"x": wm, "p": pm, "f": 0.5 * ca.dot(rr, rr)}, opts)
+        # The objective also comes from the Gauss-Newton callback: IPOPT's trial point is nearly
+        # always accepted (full Gauss-Newton steps), and its gradient and Hessian are then already
+        # cached, so each iteration costs one residual-and-Jacobian evaluation instead of that plus
+        # a residual-only one.
+        self.solver = ca.nlpsol(name, "ipopt", {"x": wm, "p": pm, "f": self._objective(wm)}, opts)
         self.n_w = int(w.numel())
         self.n_p = int(p.numel())
         self.build_s = time.perf_counter() - t0
@@ -216,8 +266,14 @@ class GaussNewtonSolver:
         return np.asarray(sol["x"]).ravel(), stats
 
     def gauss_newton_terms(self, w: np.ndarray, p) -> tuple[float, np.ndarray, np.ndarray]:
-        """``(0.5 r'r, J'r, J'J)`` at ``w``."""
-        f, g, h = self._terms_fn(w, self.data(p))
+        """``(0.5 r'r, J'r, J'J)`` at ``w`` (from the last solve's cache when ``w`` is its solution)."""
+        p = self.data(p)
+        cb = self._terms
+        w = np.asarray(w, float).ravel()
+        if cb._out is not None and cb.data is p and np.array_equal(w, cb._w):
+            f, g, h = cb._out
+        else:
+            f, g, h = self._terms_fn(w, p)
         return float(f), np.asarray(g).ravel(), np.asarray(h)
 
     def residual_vector(self, w: np.ndarray, p) -> np.ndarray:
