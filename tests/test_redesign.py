@@ -121,6 +121,8 @@ def test_strong_subject_session_fails_and_the_redesign_meets_the_spec(tmp_path):
     assert ev.duration_s >= 5.0, [e.duration_s for _, _, e in sessions]
 
     res = redesign(session, root=root, subject="subject01", run=run, steps=48_000, seed=0, eval_episodes=2)
+    print("redesign before:", {i.name: round(i.value, 4) for i in res.before.items},
+          "after:", None if res.after is None else {i.name: round(i.value, 4) for i in res.after.items})
     assert not res.before.passed
     failed = {i.name for i in res.before.items if not i.passed}
     assert "human_action_rms_fraction" in failed or "completion" in failed, failed

@@ -699,9 +699,20 @@ def redesign(session_csv: str | Path, *, root: str | Path, subject: str, spec: S
     after_trace = SessionTrace.from_session_log(sim_sess, subject=subject, setting="redesigned",
                                                 expected_duration_s=after.evaluation.planned_duration_s,
                                                 source="simulation on the re-identified model")
-    extra = [bank_section(json_load(prev_bank), section_id="bank-before", title="Controller bank before")] \
-        if prev_bank else []
-    extra.append(bank_section(json_load(bank_path), section_id="bank-after", title="Controller bank after"))
+    if prev_bank is not None:
+        extra = [bank_section(json_load(prev_bank), section_id="bank-before", title="Controller bank before")]
+    else:
+        from workbench.report_sections import setting_section
+
+        extra = [setting_section(prev.setting, section_id="bank-before", title="Controller bank before",
+                                 note=f"The banks the previous policy ({ws.relative(prev_run)}) was trained with.")]
+    after_sec = bank_section(json_load(bank_path), section_id="bank-after", title="Controller bank after")
+    if keep_machine_bank:
+        after_sec = dataclasses.replace(after_sec, paragraphs=after_sec.paragraphs + (
+            "Retrained with this design's human PD bank and the previous machine PID bank "
+            f"({', '.join(f'[{g.kp:g}, {g.ki:g}, {g.kd:g}]' for g in prev_setting.machine_pid)}): the pedal plant "
+            "is unchanged, and the machine design depends on it alone.",))
+    extra.append(after_sec)
     report = _redesign_report(ws, checks={"before": before.to_dict(), "after": after.to_dict()},
                               traces=[before_trace, after_trace], inputs=[sess, model_path, bank_path, new_run,
                                                                           sim_sess],

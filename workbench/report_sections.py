@@ -250,6 +250,23 @@ def bank_section(bank: Mapping[str, Any], *, section_id: str = "bank", title: st
     return Section(section_id, title, paragraphs=tuple(paras), tables=(t_m, t_h), figures=tuple(figs))
 
 
+def setting_section(setting: Mapping[str, Any], *, section_id: str, title: str, note: str = "") -> Section:
+    """The sub-controller banks and reward of a setting (``Setting.to_dict()``), e.g. a paper preset."""
+    from submodels.settings import RewardWeights
+
+    rows = [{"controller": f"human PD {i + 1}", "kp": g[0], "ki": None, "kd": g[1]}
+            for i, g in enumerate(setting.get("human_pd", []))]
+    rows += [{"controller": f"machine PID {i + 1}", "kp": g[0], "ki": g[1], "kd": g[2]}
+             for i, g in enumerate(setting.get("machine_pid", []))]
+    reward = setting.get("reward") or {}
+    label = RewardWeights(**reward).label() if reward else "?"
+    t = Table.from_records(f"{section_id}-gains", "Sub-controller gains", rows, columns=["controller", "kp", "ki", "kd"])
+    paras = [f"Setting {setting.get('number', '?')}, reward {label}. {setting.get('note', '')}".strip()]
+    if note:
+        paras.append(note)
+    return Section(section_id, title, paragraphs=tuple(paras), tables=(t,))
+
+
 # ---------------------------------------------------------------------------------------------
 # Training curves
 # ---------------------------------------------------------------------------------------------
@@ -475,5 +492,5 @@ def spec_section(checks: Mapping[str, Mapping[str, Any]], *, section_id: str = "
     return Section(section_id, "Design specification check", paragraphs=tuple(paras), tables=(t,))
 
 
-__all__ = ["PAPER_TABLE3", "provenance_section", "fit_replays", "identification_section", "bank_section",
+__all__ = ["PAPER_TABLE3", "provenance_section", "fit_replays", "identification_section", "bank_section", "setting_section",
            "training_section", "tables_section", "relations", "comparison_section", "spec_section"]
