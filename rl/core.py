@@ -90,6 +90,11 @@ class EnvConfig:
         Standard deviation of a random initial pedal angle [deg] (0: start at rest on the reference).
     estimator : str
         Pedal-state estimator name (see :mod:`rl.estimators`); empty for the project default.
+    trip_penalty : str
+        What a range-of-motion trip costs. ``"remaining"`` (default): the trip step's reward, if
+        negative, is charged once more for every decision left in the episode, as if the failed
+        exercise went on at the failure's cost; without it, rewards that are penalties make an
+        early trip look better than finishing. ``"none"``: eq. (5) only.
     """
 
     dt_plant_s: float = 1e-3
@@ -106,6 +111,7 @@ class EnvConfig:
     pressure_baseline_n: float = 20.0
     initial_angle_std_deg: float = 0.0
     estimator: str = ""
+    trip_penalty: str = "remaining"
 
     def __post_init__(self) -> None:
         for name in ("dt_plant_s", "dt_sensor_s", "dt_agent_s", "episode_s", "frequency_hz",
@@ -126,6 +132,8 @@ class EnvConfig:
                 raise ConfigError(f"must be a whole multiple of the faster period (ratio {r:g})", column=ratio_name)
         if not isinstance(self.reward_window, int) or self.reward_window < 3:
             raise ConfigError("must be an integer >= 3 (eq. 3 and eq. 4 need k >= 3)", column="reward_window")
+        if self.trip_penalty not in ("remaining", "none"):
+            raise ConfigError(f"must be 'remaining' or 'none', got {self.trip_penalty!r}", column="trip_penalty")
         if len(self.indicator_pd_index) != N_INDICATOR_LEVELS:
             raise ConfigError("needs one entry per indicator value -2..2", column="indicator_pd_index")
 
@@ -529,16 +537,21 @@ class BatchedRehabSim:
         reward, (r_m, r_c, r_e) = self.tracker.reward(np.rad2deg(self.est_velocity))
         self.prev_indicator = indicator
         self.prev_machine_action = a_m.astype(float)
-        self.episode_return += reward
         terminated = stats.pop("hit_stop")
         truncated = (self.step_count >= cfg.max_agent_steps * cfg.agent_decimation) & ~terminated
+        trip_penalty = np.zeros(self.n)
+        if cfg.trip_penalty == "remaining" and terminated.any():
+            remaining = cfg.max_agent_steps - self.step_count // cfg.agent_decimation
+            trip_penalty = np.where(terminated, np.minimum(reward, 0.0) * remaining, 0.0)
+            reward = reward + trip_penalty
+        self.episode_return += reward
         obs_h, obs_m = self._observe()
         info = dict(stats)
         info.update(
             time_s=t.astype(float), reference_deg=ref_deg, angle_deg=np.rad2deg(self.theta_meas),
             tracking_error_deg=ref_deg - np.rad2deg(self.theta_meas), human_action_n=self.dp_meas.copy(),
             indicator=indicator, human_pd_index=self._pd_for_action[a_h], machine_pid_index=a_m,
-            reward_tracking=r_m, reward_comfort=r_c, reward_effort=r_e,
+            reward_tracking=r_m, reward_comfort=r_c, reward_effort=r_e, trip_penalty=trip_penalty,
             subject_index=self.subject_index.copy(),
         )
         done = terminated | truncated

@@ -27,7 +27,7 @@ from submodels.settings import Setting
 from submodels.subject import SubjectModel
 
 AGENTS = ("human", "machine")
-_INFO_KEYS = ("time_s", "reference_deg", "angle_deg", "tracking_error_deg", "human_action_n", "indicator",
+_INFO_KEYS = ("trip_penalty", "time_s", "reference_deg", "angle_deg", "tracking_error_deg", "human_action_n", "indicator",
               "motor_torque_nm", "machine_torque_nm", "human_pd_torque_nm", "peak_motor_torque_nm",
               "tracking_sq_error_deg2", "human_action_sq_n2", "reward_tracking", "reward_comfort", "reward_effort")
 

@@ -80,17 +80,28 @@ def test_time_limit_is_truncation_and_reward_follows_eq5():
     assert "final_obs_human" in info
 
 
-def test_range_of_motion_trip_is_termination():
+def test_range_of_motion_trip_is_termination_and_costs_the_remaining_episode():
     # a subject pressing the toes far harder than the calibration expects, against the weakest PID
     strong = SubjectModel(biofeedback=FOPDT(gain_n=60.0, time_constant_s=0.1, delay_s=0.15))
     env = RehabParallelEnv(setting=2, seed=0, subjects=strong)
     env.reset()
-    for _ in range(300):
-        _, _, term, trunc, _ = env.step({"human": 4, "machine": 1})
+    for steps in range(1, 301):
+        _, rew, term, trunc, infos = env.step({"human": 4, "machine": 1})
         if term["human"] or trunc["human"]:
             break
     assert term["human"] and not trunc["human"]
     assert env.agents == []
+    info = infos["human"]
+    eq5 = -info["reward_tracking"] - info["reward_comfort"] + 5 * info["reward_effort"]
+    assert eq5 < 0
+    assert info["trip_penalty"] == pytest.approx(eq5 * (300 - steps))
+    assert rew["human"] == pytest.approx(eq5 * (301 - steps))
+    # without the penalty the trip step gets eq. (5) alone
+    plain = RehabParallelEnv(setting=2, seed=0, subjects=strong, config=EnvConfig(trip_penalty="none"))
+    plain.reset()
+    for _ in range(steps):
+        _, rew_plain, term_plain, _, _ = plain.step({"human": 4, "machine": 1})
+    assert term_plain["human"] and rew_plain["human"] == pytest.approx(eq5)
 
 
 def test_autoreset_keeps_other_episodes_running():
