@@ -19,9 +19,11 @@ entropy 0.001, value 0.5, gradient norm 0.5) and observation normalisation:
 
 Returns: ``final_train_return`` is the mean episode return of the last rollout (sampled actions);
 ``eval_return`` the mean return of the most probable actions on 16 fresh episodes, the same
-seeded episodes for every learner. ``speedup_*`` are ratios of environment steps per second.
+seeded episodes for every learner. ``speedup_*`` are ratios of environment steps per second
+within one seed's run. SB3's learning does not depend on which ``VecEnv`` steps the episodes,
+so over several seeds the slow ``DummyVecEnv`` runs only on the first.
 
-Usage: ``python benchmarks/bench_ppo.py [--steps 96000] [--setting 4] [--seed 0] [--skip-dummy]``.
+Usage: ``python benchmarks/bench_ppo.py [--steps 96000] [--setting 4] [--seeds 0 1 2] [--skip-dummy]``.
 """
 
 from __future__ import annotations
@@ -109,21 +111,32 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--steps", type=int, default=96_000, help="environment steps per learner (default 96000)")
     p.add_argument("--setting", type=int, default=4)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seeds", type=int, nargs="+", default=[0],
+                   help="seeds; every learner runs on each, SB3 on DummyVecEnv only on the first (default 0)")
     p.add_argument("--skip-dummy", action="store_true", help="skip SB3 on DummyVecEnv (the slow one)")
     args = p.parse_args()
     torch.set_num_threads(1)
-    out = {"benchmark": "ppo_vs_sb3", "setting": args.setting, "env_steps": args.steps, "seed": args.seed,
-           "machine": machine(), "torch_threads": 1, "eval_episodes": EVAL_EPISODES}
-    out["ours"] = bench_ours(args.setting, args.steps, args.seed)
-    out["sb3_batched_vecenv"] = bench_sb3(args.setting, args.steps, args.seed, batched=True)
-    if not args.skip_dummy:
-        out["sb3_dummy_vecenv"] = bench_sb3(args.setting, args.steps, args.seed, batched=False)
-    ours = out["ours"]
-    for key in ("sb3_dummy_vecenv", "sb3_batched_vecenv"):
-        if key in out:
-            out[f"speedup_vs_{key}"] = ours["env_steps_per_s"] / out[key]["env_steps_per_s"]
-            out[f"eval_return_minus_{key}"] = ours["eval_return"] - out[key]["eval_return"]
+    out = {"benchmark": "ppo_vs_sb3", "setting": args.setting, "env_steps": args.steps, "seeds": args.seeds,
+           "machine": machine(), "torch_threads": 1, "eval_episodes": EVAL_EPISODES, "runs": {}}
+    for i, seed in enumerate(args.seeds):
+        run = {"ours": bench_ours(args.setting, args.steps, seed),
+               "sb3_batched_vecenv": bench_sb3(args.setting, args.steps, seed, batched=True)}
+        if i == 0 and not args.skip_dummy:
+            run["sb3_dummy_vecenv"] = bench_sb3(args.setting, args.steps, seed, batched=False)
+        ours = run["ours"]
+        for key in ("sb3_dummy_vecenv", "sb3_batched_vecenv"):
+            if key in run:
+                run[f"speedup_vs_{key}"] = ours["env_steps_per_s"] / run[key]["env_steps_per_s"]
+        out["runs"][str(seed)] = run
+    summary = {}
+    for learner in ("ours", "sb3_batched_vecenv", "sb3_dummy_vecenv"):
+        rows = [r[learner] for r in out["runs"].values() if learner in r]
+        if rows:
+            summary[learner] = {k: float(np.mean([r[k] for r in rows])) for k in
+                                ("env_steps_per_s", "eval_return", "final_train_return", "eval_tracking_mse_deg2")}
+            summary[learner]["eval_return_std"] = float(np.std([r["eval_return"] for r in rows]))
+            summary[learner]["seeds"] = len(rows)
+    out["summary"] = summary
     print(json.dumps(out, indent=2))
 
 

@@ -589,8 +589,8 @@ class DualAgentPPO:
 
         The environment is reset (with ``reset_seed``, else the trainer's seed) on the first
         call and whenever ``reset_seed`` is given. Episodes still running at the end of a
-        rollout are bootstrapped from the critic; a reset before the next rollout is then a
-        time-limit truncation, so it changes no estimate's expectation.
+        rollout are bootstrapped from the critic, so a reset before the next rollout acts as a
+        time-limit truncation (the default rollout is one whole episode: nothing is cut).
         """
         cfg = self.config
         T = num_steps or cfg.num_steps

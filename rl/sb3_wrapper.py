@@ -45,6 +45,7 @@ class JointRehabEnv(gym.Env):
     """
 
     metadata = {"render_modes": []}
+    render_mode = None
 
     def __init__(self, setting: int | Setting = 1, seed: int = 0, config: EnvConfig | None = None,
                  subjects: SubjectModel | Sequence[SubjectModel] | None = None):
@@ -73,6 +74,8 @@ def batched_joint_vec_env(setting: int | Setting, n_envs: int, seed: int = 0, co
 
     class BatchedJointVecEnv(VecEnv):
         """SB3 ``VecEnv`` over one batched simulator (auto-reset, terminal observations in the infos)."""
+
+        render_mode = None
 
         def __init__(self):
             self.sim = BatchedRehabSim(setting, n_envs=n_envs, seed=seed, config=config, subjects=subjects)

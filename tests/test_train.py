@@ -166,26 +166,25 @@ def test_cli_train_evaluate_export(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_setting4_trained_pair_beats_random_and_every_fixed_pair():
-    """Margin: the trained (greedy) pair's mean return is at least 50 % better than the best fixed pair's."""
-    setting = load_setting(4)
-    from rl.ppo import run_ppo
+    """Margin: the trained pair's (greedy) mean return is at least 75 % closer to zero than the best fixed
+    pair's (returns are negative), and above random. Budget: 8 updates of 32 episodes (76,800 decisions)."""
+    from rl.ppo import DualAgentPPO
     from rl.train import make_env, rollout_seed
     from submodels.subject import SubjectModel
 
-    cfg = PPOConfig(total_steps=8 * 32 * 300)        # 8 updates of 32 full episodes: 76,800 decisions
+    setting = load_setting(4)
+    cfg = PPOConfig(total_steps=8 * 32 * 300)
     env = make_env(setting, SubjectModel(), cfg.num_envs, rollout_seed(0, 0))
-    ppo = None
-
-    from rl.ppo import DualAgentPPO
     ppo = DualAgentPPO(env.obs_dims, env.n_actions, cfg, seed=0)
     for u in range(cfg.num_updates):
         ppo.train_iteration(env, reset_seed=rollout_seed(0, u))
     policies = baseline_policies(len(setting.machine_pid))
+    assert len(policies) == 1 + 5 * 2                     # random and every (indicator, PID) pair
     policies["trained"] = lambda obs: ppo.act(obs, greedy=True)
     res = {k: float(v.returns.mean()) for k, v in compare_policies(policies, setting, episodes=4).items()}
     trained = res.pop("trained")
     best_name = max(res, key=res.get)
     best = res[best_name]
     print(f"trained {trained:.0f}, best fixed {best_name} {best:.0f}, random {res['random']:.0f}")
-    assert trained > res["random"]
-    assert trained > best + 0.5 * abs(best), (trained, best_name, best)
+    assert best < 0 and trained > res["random"]
+    assert trained > best + 0.75 * abs(best), (trained, best_name, best)
