@@ -21,3 +21,13 @@ def test_help_lists_every_command_module():
 def test_no_command_prints_help_and_fails():
     out = subprocess.run([sys.executable, "-m", "workbench"], capture_output=True, text=True)
     assert out.returncode == 2 and "usage" in out.stdout
+
+
+def test_light_commands_do_not_import_torch():
+    """Only the command that runs builds its arguments: `--help` and `hmi --help` stay fast (no torch)."""
+    code = ("import sys\nfrom workbench.cli import main\n"
+            "for argv in (['--help'], ['hmi', '--help']):\n"
+            "    try:\n        main(argv)\n    except SystemExit:\n        pass\n"
+            "print('TORCH' if 'torch' in sys.modules else 'NO-TORCH')")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip().endswith("NO-TORCH")

@@ -29,8 +29,17 @@ def _command_modules():
         yield info.name.replace("_", "-"), module
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """Return the top-level parser with one sub-command per module in :mod:`workbench.commands`."""
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """Return the top-level parser with one sub-command per module in :mod:`workbench.commands`.
+
+    Parameters
+    ----------
+    only : str, optional
+        Add the arguments of this command alone (the others are listed with their help line
+        but their ``add_arguments`` is not called), so that a command whose options come from
+        a heavy module (``train`` builds them from ``rl.ppo.PPOConfig``, which imports torch)
+        does not slow every other command down.
+    """
     parser = argparse.ArgumentParser(
         prog="workbench",
         description="DAMMRL workbench: identify sub-models, design sub-controller banks, "
@@ -40,14 +49,18 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, module in _command_modules():
         p = sub.add_parser(name, help=module.HELP, description=module.HELP)
-        module.add_arguments(p)
+        if only is None or only == name:
+            module.add_arguments(p)
         p.set_defaults(_run=module.run)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the ``workbench`` command line; returns the process exit code."""
-    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = next((a for a in argv if not a.startswith("-")), None)
+    known = {name for name, _ in _command_modules()}
+    parser = build_parser(only=command if command in known else "")
     args = parser.parse_args(argv)
     if not hasattr(args, "_run"):
         parser.print_help()
