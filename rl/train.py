@@ -406,6 +406,7 @@ def train(setting: int | Setting | None = None, out: str | Path = "run", *, mode
     from rl.export import export_actors
 
     export_actors(ppo, out / ACTORS, setting=set_obj, env_config=env_cfg)
+    subject.save(out / "subject.json")     # deploy's default subject model for this run
     run.status = "complete"
     run.wall_time_s = wall0 + time.perf_counter() - t_start
     run.save()

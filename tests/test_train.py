@@ -36,7 +36,11 @@ def tiny_run(tmp_path_factory):
 
 def test_run_directory_contents(tiny_run):
     out, run = tiny_run
-    assert {p.name for p in out.iterdir()} >= {"run.json", "metrics.jsonl", "checkpoint.pt", "actors.json"}
+    assert {p.name for p in out.iterdir()} >= {"run.json", "metrics.jsonl", "checkpoint.pt", "actors.json",
+                                               "subject.json"}
+    from submodels.subject import SubjectModel
+
+    assert SubjectModel.load(out / "subject.json") == SubjectModel()     # what deploy uses by default
     assert run.status == "complete" and run.updates == 4 and run.global_step == 4 * 4 * 30
     rows = read_metrics(out / "metrics.jsonl")
     assert [r["update"] for r in rows] == [1, 2, 3, 4]
