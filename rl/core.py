@@ -502,16 +502,24 @@ class BatchedRehabSim:
 
         Returns
         -------
-        obs_human : ndarray, (n, 5)
-        obs_machine : ndarray, (n, 6)
+        obs_human : ndarray, (n, obs_dim_human)
+        obs_machine : ndarray, (n, obs_dim_machine)
         reward : ndarray, (n,)
-            The shared reward, eq. (5).
+            The shared reward, eq. (5), plus the trip penalty where a stop was hit.
         terminated : ndarray of bool, (n,)
             A mechanical stop (range of motion) was hit.
         truncated : ndarray of bool, (n,)
             The episode reached its time limit.
         info : dict of ndarray
-            Per-episode signals of the period just simulated (see :meth:`_period_info`).
+            Per-episode signals, each of shape (n,): at the decision instant ``time_s``,
+            ``reference_deg``, ``angle_deg`` (measured), ``tracking_error_deg``, ``human_action_n``
+            (measured pressure difference), ``indicator``, ``human_pd_index``, ``machine_pid_index``,
+            ``subject_index``; over the period just simulated (1 kHz means) ``motor_torque_nm``,
+            ``machine_torque_nm``, ``human_pd_torque_nm``, ``peak_motor_torque_nm``,
+            ``tracking_sq_error_deg2``, ``human_action_sq_n2``; the reward terms ``reward_tracking``,
+            ``reward_comfort``, ``reward_effort``, ``trip_penalty``; ``done``. Where an episode ended:
+            ``final_obs_human``, ``final_obs_machine``, ``episode_return``, ``episode_length``
+            (rows of running episodes hold NaN / 0).
         """
         cfg = self.config
         a_h = np.asarray(human_action, dtype=np.int64).reshape(self.n)
