@@ -42,7 +42,7 @@ PAPER_TABLE3: dict[int, tuple[float, float, float]] = {
 # The settings the paper tested on subjects (lowest and highest value per reward, by its own account).
 PAPER_TESTED = {"effort-weighted": (2, 4), "comfort-weighted": (6, 8)}
 
-QUICK_STEPS = 96_000       # 10 updates of 32 episodes x 300 decisions per setting
+QUICK_STEPS = 76_800       # 8 updates of 32 episodes x 300 decisions per setting
 FULL_STEPS = 998_400       # 104 updates
 
 
