@@ -35,7 +35,7 @@ import scipy.cluster.vq
 from submodels.biofeedback import BiofeedbackModel
 from submodels.subject import SubjectModel
 from workbench.errors import InputError
-from workbench.io import read_json, write_json_atomic
+from workbench.io import read_json, write_json_atomic, require_schema
 
 BANK_SCHEMA = "dammrl.model-bank/1"
 FEATURES = ("ln_gain_n", "delay_s", "ln_rise_time_63_s")
@@ -194,8 +194,7 @@ def load_model_bank(path: str | Path) -> tuple[tuple[SubjectModel, ...], np.ndar
     """
     where = str(path)
     data = read_json(path)
-    if not isinstance(data, dict) or data.get("schema") != BANK_SCHEMA:
-        raise InputError(f"not a model bank: 'schema' must be {BANK_SCHEMA!r}", path=where, column="schema")
+    require_schema(data, BANK_SCHEMA, "a model bank", where)
     entries = data.get("entries")
     if not isinstance(entries, list) or not entries:
         raise InputError("'entries' must be a non-empty list", path=where, column="entries")

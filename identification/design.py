@@ -70,6 +70,7 @@ from submodels.plant import PedalParams
 from submodels.settings import RewardWeights, Setting, load_settings
 from submodels.subject import SubjectModel
 from workbench.errors import ConfigError, InputError
+from workbench.io import require_schema
 
 SCHEMA = "dammrl.controller-bank/1"
 
@@ -845,8 +846,7 @@ def load_controller_bank(path: str | Path) -> Setting:
 
     where = str(path)
     data = read_json(path)
-    if not isinstance(data, Mapping) or data.get("schema") != SCHEMA:
-        raise InputError(f"not a controller bank: 'schema' must be {SCHEMA!r}", path=where, column="schema")
+    require_schema(data, SCHEMA, "a controller bank", where)
     banks: dict[str, tuple[PIDGains, ...]] = {}
     for name in ("machine_pid", "human_pd"):
         items = data.get(name)

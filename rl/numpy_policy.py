@@ -19,7 +19,6 @@ the logits. Activations: ``tanh``, ``relu``, ``none``.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
@@ -27,6 +26,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from workbench.errors import InputError
+from workbench.io import require_schema
 
 SCHEMA = "dammrl.actors/1"
 _ACTIVATIONS = {"tanh": np.tanh, "relu": lambda x: np.maximum(x, 0.0), "none": lambda x: x}
@@ -140,8 +140,7 @@ class ActorsFile:
 
         where = str(path)
         data = read_json(path)
-        if not isinstance(data, Mapping) or data.get("schema") != SCHEMA:
-            raise InputError(f"not an actors file: 'schema' must be {SCHEMA!r}", path=where, column="schema")
+        require_schema(data, SCHEMA, "an actors file", where)
         agents = data.get("agents")
         if not isinstance(agents, Mapping) or not agents:
             raise InputError("'agents' must be a non-empty object", path=where, column="agents")

@@ -35,7 +35,7 @@ from rl.ppo import BatchedStep, DualAgentPPO, PPOConfig
 from submodels.settings import Setting, load_setting
 from submodels.subject import SubjectModel
 from workbench.errors import ConfigError, InputError
-from workbench.io import atomic_path, read_json, write_json_atomic
+from workbench.io import atomic_path, read_json, write_json_atomic, require_schema
 
 RUN_SCHEMA = "dammrl.run/1"
 CHECKPOINT = "checkpoint.pt"
@@ -200,8 +200,7 @@ class TrainingRun:
         """Read ``RUN/run.json``; errors name the file and field."""
         path = Path(run_dir) / RUN_JSON
         data = read_json(path)
-        if not isinstance(data, Mapping) or data.get("schema") != RUN_SCHEMA:
-            raise InputError(f"not a training run: 'schema' must be {RUN_SCHEMA!r}", path=path, column="schema")
+        require_schema(data, RUN_SCHEMA, "a training run", path)
         try:
             return cls(run_dir=Path(run_dir), setting=data["setting"], subject=data["subject"],
                        subject_source=data["subject_source"], bank_source=data.get("bank_source"),

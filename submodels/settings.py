@@ -19,13 +19,14 @@ The bundled file is ``submodels/data/paper_settings.json``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 from typing import Any, Mapping
 
 from submodels.controllers import PIDGains
 from workbench.errors import ConfigError, InputError
+from workbench.io import require_schema
 
 SCHEMA = "dammrl.settings/1"
 
@@ -153,8 +154,7 @@ def load_settings(path: str | Path | None = None) -> dict[int, Setting]:
     else:
         where = str(path)
         data = read_json(path)
-    if not isinstance(data, Mapping) or data.get("schema") != SCHEMA:
-        raise InputError(f"not a settings file: 'schema' must be {SCHEMA!r}", path=where, column="schema")
+    require_schema(data, SCHEMA, "a settings file", where)
     items = data.get("settings")
     if not isinstance(items, list) or not items:
         raise InputError("'settings' must be a non-empty list", path=where, column="settings")

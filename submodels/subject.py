@@ -28,6 +28,7 @@ from typing import Any, Mapping
 from submodels.biofeedback import FOPDT, BiofeedbackModel, biofeedback_from_dict
 from submodels.plant import PedalParams
 from workbench.errors import ConfigError, InputError
+from workbench.io import require_schema
 
 SCHEMA = "dammrl.submodels/1"
 
@@ -140,8 +141,7 @@ class SubjectModel:
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], *, where: str | None = None) -> "SubjectModel":
         """Validate a ``dammrl.submodels/1`` mapping; errors name ``where`` and the field."""
-        if not isinstance(data, Mapping) or data.get("schema") != SCHEMA:
-            raise InputError(f"not a subject model file: 'schema' must be {SCHEMA!r}", path=where, column="schema")
+        require_schema(data, SCHEMA, "a subject model file", where)
         subject = data.get("subject")
         if not isinstance(subject, str) or not subject:
             raise InputError("'subject' must be a non-empty string", path=where, column="subject")

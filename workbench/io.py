@@ -91,5 +91,21 @@ def read_json(path: str | Path) -> Any:
         raise InputError(str(exc), path=path) from None
 
 
+def require_schema(data: Any, schema: str, kind: str, where: str | Path | None) -> None:
+    """Check that ``data`` is a JSON object whose ``schema`` field is ``schema``.
+
+    Raises
+    ------
+    InputError
+        ``not <kind>: 'schema' must be '<schema>'``, naming the file ``where`` and the field.
+    """
+    from collections.abc import Mapping
+
+    from workbench.errors import InputError
+
+    if not isinstance(data, Mapping) or data.get("schema") != schema:
+        raise InputError(f"not {kind}: 'schema' must be {schema!r}", path=where, column="schema")
+
+
 def _reject_constant(name: str) -> Any:
     raise ValueError(f"non-finite number {name} is not allowed")

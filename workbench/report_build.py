@@ -14,13 +14,12 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 from workbench.errors import InputError
-from workbench.io import read_json
+from workbench.io import read_json, require_schema
 
 
 def tables_rows(tables: Mapping[str, Any], *, where: str = "tables.json") -> tuple[list[dict[str, Any]], list[str]]:
     """Evaluation rows and the stated relations of a ``dammrl.tables/1`` file."""
-    if not isinstance(tables, Mapping) or tables.get("schema") != "dammrl.tables/1":
-        raise InputError("not a tables file: 'schema' must be 'dammrl.tables/1'", path=where, column="schema")
+    require_schema(tables, "dammrl.tables/1", "a tables file", where)
     rows = []
     for n, r in (tables.get("settings") or {}).items():
         try:

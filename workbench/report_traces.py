@@ -23,6 +23,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from workbench.errors import InputError
+from workbench.io import require_schema
 
 TRACE_SCHEMA = "dammrl.trace/1"
 _SIGNALS = ("time_s", "reference_deg", "angle_deg", "human_action_n", "indicator", "machine_pid_index")
@@ -98,8 +99,7 @@ class SessionTrace:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], *, where: str | None = None) -> "SessionTrace":
-        if not isinstance(data, Mapping) or data.get("schema") != TRACE_SCHEMA:
-            raise InputError(f"not a trace: 'schema' must be {TRACE_SCHEMA!r}", path=where, column="schema")
+        require_schema(data, TRACE_SCHEMA, "a trace", where)
         arrays = {}
         for name in _SIGNALS:
             try:

@@ -37,6 +37,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
 from workbench.errors import ConfigError, InputError
+from workbench.io import require_schema
 
 SCHEMA = "dammrl.sweep/1"
 BACKENDS = ("local", "ray")
@@ -240,8 +241,7 @@ class SweepResult:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], *, where: str | None = None) -> "SweepResult":
-        if not isinstance(data, Mapping) or data.get("schema") != SCHEMA:
-            raise InputError(f"not a sweep result: 'schema' must be {SCHEMA!r}", path=where, column="schema")
+        require_schema(data, SCHEMA, "a sweep result", where)
         rows = data.get("rows")
         if not isinstance(rows, list) or not all(isinstance(r, Mapping) for r in rows):
             raise InputError("'rows' must be a list of objects", path=where, column="rows")

@@ -42,7 +42,7 @@ from pathlib import Path
 from typing import Any, Iterator, Mapping, Sequence
 
 from workbench.errors import InputError
-from workbench.io import read_json, write_json_atomic
+from workbench.io import read_json, write_json_atomic, require_schema
 
 MANIFEST_SCHEMA = "dammrl.workspace/1"
 #: The artifact kinds, one sub-directory each.
@@ -282,9 +282,7 @@ class SubjectWorkspace:
     def _read_manifest(self) -> dict[str, Any]:
         where = str(self.manifest_path)
         data = read_json(self.manifest_path)
-        if not isinstance(data, Mapping) or data.get("schema") != MANIFEST_SCHEMA:
-            raise InputError(f"not a workspace manifest: 'schema' must be {MANIFEST_SCHEMA!r}", path=where,
-                             column="schema")
+        require_schema(data, MANIFEST_SCHEMA, "a workspace manifest", where)
         if data.get("subject") != self.subject:
             raise InputError(f"manifest is for subject {data.get('subject')!r}, not {self.subject!r}",
                              path=where, column="subject")
