@@ -37,7 +37,7 @@ import numpy as np
 import scipy.signal
 
 from identification.lsq import (GaussNewtonSolver, bucket_length, cached_solver, chunked_scan, fractional_delay_zoh,
-                                sensitivity_step)
+                                scan_backend, sensitivity_step)
 from identification.recording import Segment, check_segment
 from identification.statistics import aic, ar1_plus_white, fit_percent, ljung_box, std_from_normal_equations
 from submodels.biofeedback import FOPDT, FOPDT_SS, SOPDT, SOPDT_SS, BiofeedbackModel
@@ -283,13 +283,15 @@ def _build_solver(spec: StructureSpec, n: int, slots: int) -> GaussNewtonSolver:
     w_model = w[:n_model]
     q = coeffs(w_model[:n_theta] * ca.DM(spec.scales), w_model[n_theta], dt)
     dq = ca.densify(ca.jacobian(q, w)[:, :n_model])
-    out = chunked_scan(sensitivity_step(step, n_model), ca.MX.zeros(4 * (1 + n_model), 1), inputs, [q, dq]).T
+    sens = sensitivity_step(step, n_model)
+    out = chunked_scan(sens, ca.MX.zeros(4 * (1 + n_model), 1), inputs, [q, dq]).T
     c = w[n_model:] * ca.DM([_OFFSET_SCALE_N] * slots + [_DRIFT_SCALE_N] * slots)
     r = out[:, 0] + regressors @ c
     r_cheap = chunked_scan(step, ca.MX.zeros(4, 1), inputs, [q]).T + regressors @ c
     jac = ca.horzcat(out[:, 1:], regressors * ca.repmat(ca.DM([_OFFSET_SCALE_N] * slots + [_DRIFT_SCALE_N] * slots).T, n, 1))
     p = ca.vertcat(ca.vec(inputs), ca.vec(regressors), dt)
-    return GaussNewtonSolver(w, p, r, jac=jac, r_cheap=r_cheap, name=f"bio_{spec.name}_{n}_{slots}")
+    return GaussNewtonSolver(w, p, r, jac=jac, r_cheap=r_cheap, name=f"bio_{spec.name}_{n}_{slots}",
+                             evaluation=scan_backend(sens))
 
 
 def _slots_for(n_exp: int) -> int:
@@ -723,7 +725,8 @@ class BiofeedbackEstimator:
                                                              if self.prewhiten else ", output error"),
                     "status": stats.return_status,
                     "success": stats.success, "iterations": iters, "delay_bins": visited,
-                    "grid_s": t_grid, "wall_s": wall, "build_s": solver.build_s},
+                    "grid_s": t_grid, "wall_s": wall, "build_s": solver.build_s,
+                    "evaluation": solver.evaluation},
             experiments=per_exp)
         self.model_ = self.fit_.model()
         self.params_ = params

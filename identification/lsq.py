@@ -29,6 +29,8 @@ from typing import Callable
 import casadi as ca
 import numpy as np
 
+from identification import codegen
+
 #: Taylor order and scaling-and-squaring steps of :func:`expm_symbolic`.
 EXPM_ORDER = 10
 EXPM_SQUARINGS = 12
@@ -204,12 +206,15 @@ class GaussNewtonSolver:
         Solver name (for CasADi).
     tol : float
         IPOPT tolerance.
+    evaluation : str
+        How the residual is evaluated (:func:`scan_backend`), recorded for provenance.
     """
 
     def __init__(self, w, p, r, name: str = "lsq", tol: float = 1e-8, jac=None, r_cheap=None,
                  max_iter: int = 100, print_level: int = 0, mu_init: float = 1e-6,
-                 acceptable_obj_change_tol: float = 1e-8):
+                 acceptable_obj_change_tol: float = 1e-8, evaluation: str = "CasADi virtual machine"):
         t0 = time.perf_counter()
+        self.evaluation = evaluation
         jac = ca.jacobian(r, w) if jac is None else jac
         self.residual = ca.Function(f"{name}_res", [w, p], [r, jac], ["w", "p"], ["r", "J"])
         r_only = ca.Function(f"{name}_r", [w, p], [r if r_cheap is None else r_cheap])
@@ -289,7 +294,12 @@ _CACHE: dict[tuple, GaussNewtonSolver] = {}
 
 
 def cached_solver(key: tuple, build: Callable[[], GaussNewtonSolver]) -> GaussNewtonSolver:
-    """Return the solver for ``key``, building it on first use (see the module docstring)."""
+    """Return the solver for ``key``, building it on first use (see the module docstring).
+
+    The code generation mode (:func:`identification.codegen.mode`) is part of the key: a solver
+    built with interpreted scans is not reused once compilation is switched on, or the reverse.
+    """
+    key = (*key, codegen.mode())
     solver = _CACHE.get(key)
     if solver is None:
         solver = _CACHE[key] = build()
@@ -297,13 +307,14 @@ def cached_solver(key: tuple, build: Callable[[], GaussNewtonSolver]) -> GaussNe
 
 
 def clear_cache() -> None:
-    """Forget all built solvers (the benchmark uses it to time a cold start)."""
+    """Forget all built solvers and chunk functions (the benchmark uses it to time a cold start)."""
     _CACHE.clear()
+    _CHUNKS.clear()
 
 
 #: Samples per unrolled chunk of :func:`chunked_scan` (data lengths are padded to a multiple).
 CHUNK = 500
-_CHUNKS: dict[tuple[str, int], ca.Function] = {}
+_CHUNKS: dict[tuple[str, int, str], ca.Function] = {}
 
 
 def chunked_scan(step: ca.Function, x0, inputs, params: list, chunk: int = CHUNK):
@@ -311,20 +322,52 @@ def chunked_scan(step: ca.Function, x0, inputs, params: list, chunk: int = CHUNK
 
     ``step`` is an ``SX`` function ``(x, in_k, *params) -> (x_next, out_k)``; the number of
     columns of ``inputs`` must be a multiple of ``chunk``. Returns the outputs, one column per sample.
+
+    The chunk function is compiled to native code where a C compiler is available
+    (:func:`identification.codegen.compiled`: a loop over the step, about 3x faster than the
+    virtual machine, same numbers); otherwise it is the step unrolled over the chunk in ``SX``,
+    the fastest form for the virtual machine.
     """
-    key = (step.name(), chunk)
+    key = (step.name(), chunk, codegen.mode())
     fn = _CHUNKS.get(key)
     if fn is None:
-        xs = ca.SX.sym("x", step.sparsity_in(0))
-        ins = ca.SX.sym("in", step.size1_in(1), chunk)
-        ps = [ca.SX.sym(f"p{i}", step.sparsity_in(2 + i)) for i in range(len(params))]
-        x_last, outs = step.mapaccum(f"{step.name()}_acc", chunk)(xs, ins, *ps)
-        fn = _CHUNKS[key] = ca.Function(f"{step.name()}_chunk", [xs, ins, *ps], [x_last, outs])
+        fn = _compiled_chunk(step, chunk, len(params))
+        if fn is None:
+            xs = ca.SX.sym("x", step.sparsity_in(0))
+            ins = ca.SX.sym("in", step.size1_in(1), chunk)
+            ps = [ca.SX.sym(f"p{i}", step.sparsity_in(2 + i)) for i in range(len(params))]
+            x_last, outs = step.mapaccum(f"{step.name()}_acc", chunk)(xs, ins, *ps)
+            fn = ca.Function(f"{step.name()}_chunk", [xs, ins, *ps], [x_last, outs])
+        _CHUNKS[key] = fn
     n = inputs.shape[1]
     if n % chunk:
         raise ValueError(f"{n} samples is not a multiple of the chunk length {chunk}")
     _, outs = fn.mapaccum(f"{step.name()}_scan", n // chunk)(x0, inputs, *params)
     return outs
+
+
+def scan_backend(step: ca.Function, chunk: int = CHUNK) -> str:
+    """How :func:`chunked_scan` runs ``step`` now: ``"compiled C"`` or ``"CasADi virtual machine"``.
+
+    For provenance (the fit's ``solver`` record); the chunk function must have been built.
+    """
+    fn = _CHUNKS.get((step.name(), chunk, codegen.mode()))
+    if fn is None:
+        raise KeyError(f"no chunk function built for {step.name()!r}")
+    return "compiled C" if fn.is_a("External") else "CasADi virtual machine"
+
+
+def _compiled_chunk(step: ca.Function, chunk: int, n_params: int) -> ca.Function | None:
+    """The chunk as a compiled loop over ``step`` (None where code generation is off or impossible)."""
+    if codegen.mode() == "off":
+        return None
+    xs = ca.MX.sym("x", step.sparsity_in(0))
+    ins = ca.MX.sym("in", step.size1_in(1), chunk)
+    ps = [ca.MX.sym(f"p{i}", step.sparsity_in(2 + i)) for i in range(n_params)]
+    x_last, outs = step.mapaccum(f"{step.name()}_acc", chunk)(xs, ins, *ps)
+    loop = ca.Function(f"{step.name()}_chunk{chunk}", [xs, ins, *ps], [x_last, outs])
+    fn = codegen.compiled(loop)
+    return None if fn is loop else fn
 
 
 def sensitivity_step(step: ca.Function, n_dirs: int) -> ca.Function:

@@ -31,8 +31,8 @@ import numpy as np
 import scipy.signal
 
 from identification.biofeedback import _jsonable, _slots_for, tf2
-from identification.lsq import (GaussNewtonSolver, bucket_length, cached_solver, chunked_scan, sensitivity_step,
-                                zoh_symbolic)
+from identification.lsq import (GaussNewtonSolver, bucket_length, cached_solver, chunked_scan, scan_backend,
+                                sensitivity_step, zoh_symbolic)
 from identification.recording import Segment, check_segment
 from identification.statistics import aic, ar1_plus_white, fit_percent, ljung_box, std_from_normal_equations
 from submodels.plant import PEDAL_SS, PedalParams
@@ -186,10 +186,12 @@ def _build_solver(n: int, slots: int) -> GaussNewtonSolver:
     scales = [_X0_SCALES[0]] * slots + [_X0_SCALES[1]] * slots + [_BIAS_SCALE_NM] * slots + [_BIAS_DRIFT_SCALE_NM] * slots
     q = ca.vertcat(ca.vec(ad), bd, w[3:] * ca.DM(scales))
     dq = ca.densify(ca.jacobian(q, w))
-    out = chunked_scan(sensitivity_step(step, n_w), ca.MX.zeros(2 * (1 + n_w), 1), inputs, [q, dq]).T
+    sens = sensitivity_step(step, n_w)
+    out = chunked_scan(sens, ca.MX.zeros(2 * (1 + n_w), 1), inputs, [q, dq]).T
     r_cheap = chunked_scan(step, ca.MX.zeros(2, 1), inputs, [q]).T
     p = ca.vertcat(ca.vec(inputs), dt)
-    return GaussNewtonSolver(w, p, out[:, 0], jac=out[:, 1:], r_cheap=r_cheap, name=f"plant_{n}_{slots}")
+    return GaussNewtonSolver(w, p, out[:, 0], jac=out[:, 1:], r_cheap=r_cheap, name=f"plant_{n}_{slots}",
+                             evaluation=scan_backend(sens))
 
 
 def arx_initial_guess(exps: Sequence[PlantExperiment]) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
@@ -389,7 +391,7 @@ class PlantEstimator:
             n_params=int(len(free)), subject_torque=self.subject_torque,
             solver={"method": "casadi-ipopt-gauss-newton", "status": stats.return_status, "success": stats.success,
                     "iterations": stats.iterations, "init_s": t_init, "wall_s": time.perf_counter() - t_start,
-                    "build_s": solver.build_s},
+                    "build_s": solver.build_s, "evaluation": solver.evaluation},
             experiments=per_exp)
         self.params_ = params
         self.param_std_ = std

@@ -1,0 +1,22 @@
+"""Session-wide test settings."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _compiled_function_cache(tmp_path_factory):
+    """Compile CasADi functions into a per-session cache (not the user's ``~/.cache``).
+
+    Subprocesses (the CLI tests) inherit the variable, so they load what the session compiled.
+    """
+    old = os.environ.get("DAMMRL_CACHE_DIR")
+    os.environ["DAMMRL_CACHE_DIR"] = str(tmp_path_factory.mktemp("dammrl-cache"))
+    yield
+    if old is None:
+        os.environ.pop("DAMMRL_CACHE_DIR", None)
+    else:
+        os.environ["DAMMRL_CACHE_DIR"] = old
