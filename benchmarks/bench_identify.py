@@ -6,21 +6,32 @@ pass) and the pedal plant. Ours is :func:`identification.identify.identify` (whi
 the structure, estimates noise levels and prepares the plots); the peer is
 :mod:`identification.baseline` (finite-difference ``least_squares``, scipy ``expm`` discretisation).
 
-``ours_cold_s`` is the first subject in a fresh process: it includes building the CasADi solvers
-(once per structure and data length; later subjects of the same length reuse them).
-``ours_s`` / ``scipy_s`` are best-of-``--repeat`` wall times per subject with warm solvers.
-``ratio`` = scipy / ours (> 1: ours faster). BLAS pools are pinned to one thread for both
-(tiny matrices; a multi-threaded BLAS only adds contention).
+Ours runs in two modes, each timed on every subject in the same run as scipy:
 
-Usage: ``python benchmarks/bench_identify.py [--subjects N] [--repeat R]``
+* ``compiled`` (the default where a C compiler exists): the fits' sensitivity scans are CasADi
+  functions compiled to C (:mod:`identification.codegen`);
+* ``interpreted``: the same functions in CasADi's virtual machine (``DAMMRL_CASADI_CODEGEN=off``,
+  what a machine without a compiler gets).
+
+Both give the same iterations and parameters (``tests/test_codegen.py``). ``ours_s`` / ``scipy_s``
+are best-of-``--repeat`` wall times per subject with warm solvers; ``ratio`` = scipy / ours (> 1:
+ours faster). The cold start is the first subject in this process: ``empty_cache_s`` with an
+empty library cache (builds the solvers and compiles the scans), ``cached_libraries_s`` after the
+solvers are dropped but the compiled libraries are on disk (what every later process pays).
+The library cache is a fresh temporary directory unless ``--cache-dir`` is given. BLAS pools are
+pinned to one thread for both (tiny matrices; a multi-threaded BLAS only adds contention).
+
+Usage: ``python benchmarks/bench_identify.py [--subjects N] [--repeat R] [--cache-dir DIR]``
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -28,7 +39,7 @@ from workbench.benchmarking import machine, pin_one_core
 
 pin_one_core()
 
-from identification import baseline  # noqa: E402
+from identification import baseline, codegen, lsq  # noqa: E402
 from identification.biofeedback import BiofeedbackExperiment  # noqa: E402
 from identification.identify import identify  # noqa: E402
 from identification.plant import PlantExperiment  # noqa: E402
@@ -58,28 +69,52 @@ def timed(fn):
     return time.perf_counter() - t0, out
 
 
+def _ours(paths, mode: str):
+    codegen.set_mode("on" if mode == "compiled" else "off")
+    return timed(lambda: identify(paths))
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--subjects", type=int, default=len(SUBJECTS), help="how many bundled subjects (default all)")
     parser.add_argument("--repeat", type=int, default=2, help="best-of repeats per subject (default 2)")
+    parser.add_argument("--cache-dir", help="compiled-library cache (default: a fresh temporary directory)")
     args = parser.parse_args(argv)
+    tmp = None
+    if args.cache_dir:
+        os.environ["DAMMRL_CACHE_DIR"] = args.cache_dir
+    else:
+        tmp = tempfile.TemporaryDirectory(prefix="bench-identify-cache-")
+        os.environ["DAMMRL_CACHE_DIR"] = tmp.name
+    modes = ["compiled", "interpreted"] if codegen.compiler() is not None else ["interpreted"]
     rows = []
-    cold = None
+    cold = {}
     for subj in SUBJECTS[: args.subjects]:
         paths = recordings_of(DATA, subj.subject)
-        t_first, res = timed(lambda: identify(paths))
-        if cold is None:
-            cold = {"subject": subj.subject, "ours_cold_s": t_first,
-                    "solver_build_s": {c.structure: c.solver["build_s"] for c in res.candidates}
-                    | ({"plant": res.plant.solver["build_s"]} if res.plant else {})}
-        ours_t = min([t_first] + [timed(lambda: identify(paths))[0] for _ in range(args.repeat - 1)])
+        times, results = {}, {}
+        for mode in modes:
+            t_first, res = _ours(paths, mode)
+            if not rows:  # cold start, first subject
+                lsq.clear_cache()
+                t_cached, _ = _ours(paths, mode)
+                cold[mode] = {"subject": subj.subject, "empty_cache_s": t_first, "cached_libraries_s": t_cached,
+                              "solver_build_s": {c.structure: c.solver["build_s"] for c in res.candidates}
+                              | ({"plant": res.plant.solver["build_s"]} if res.plant else {})}
+                t_first = t_cached
+            times[mode] = min([t_first] + [_ours(paths, mode)[0] for _ in range(args.repeat - 1)])
+            results[mode] = res
+        codegen.set_mode(None)
         peer_runs = [timed(lambda: scipy_pipeline(paths)) for _ in range(args.repeat)]
         peer_t = min(t for t, _ in peer_runs)
         peer = peer_runs[0][1]
+        res = results[modes[0]]
         chosen = res.biofeedback.structure
-        rows.append({
-            "subject": subj.subject, "recordings": len(paths), "structure_true": subj.biofeedback.structure,
-            "structure_chosen": chosen, "ours_s": ours_t, "scipy_s": peer_t, "ratio": peer_t / ours_t,
+        row = {"subject": subj.subject, "recordings": len(paths), "structure_true": subj.biofeedback.structure,
+               "structure_chosen": chosen, "evaluation": res.biofeedback.solver["evaluation"]}
+        row |= {f"ours_{m}_s": times[m] for m in modes}
+        row |= {"scipy_s": peer_t}
+        row |= {f"ratio_{m}": peer_t / times[m] for m in modes}
+        row |= {
             "ours_fit_biofeedback_percent": res.biofeedback.fit_percent,
             "scipy_fit_biofeedback_percent": peer[chosen].fit_percent,
             "ours_fit_plant_percent": res.plant.fit_percent if res.plant else None,
@@ -87,15 +122,31 @@ def main(argv=None) -> int:
             "ours_ipopt_iterations": sum(c.solver["iterations"] for c in res.candidates)
             + (res.plant.solver["iterations"] if res.plant else 0),
             "scipy_function_evaluations": sum(f.nfev for f in peer.values()),
-        })
-        print(f"bench_identify: {subj.subject}: ours {ours_t:.3f} s, scipy {peer_t:.3f} s", file=sys.stderr)
-    ours = [r["ours_s"] for r in rows]
+        }
+        rows.append(row)
+        print(f"bench_identify: {subj.subject}: " + ", ".join(f"ours {m} {times[m]:.3f} s" for m in modes)
+              + f", scipy {peer_t:.3f} s", file=sys.stderr)
     peer = [r["scipy_s"] for r in rows]
+    summary = {"subjects": len(rows), "scipy_median_s": statistics.median(peer), "scipy_max_s": max(peer),
+               "scipy_total_s": sum(peer)}
+    for m in modes:
+        ours = [r[f"ours_{m}_s"] for r in rows]
+        ratios = [r[f"ratio_{m}"] for r in rows]
+        summary[m] = {"ours_median_s": statistics.median(ours), "ours_max_s": max(ours), "ours_total_s": sum(ours),
+                      "ratio_median": statistics.median(ratios), "ratio_min": min(ratios), "ratio_max": max(ratios),
+                      "subjects_faster_than_scipy": sum(x > 1 for x in ratios),
+                      "target_under_1_s_per_subject": max(ours) < 1.0}
+    summary |= {
+        "structures_right": sum(r["structure_true"] == r["structure_chosen"] for r in rows),
+        "ours_fit_biofeedback_median_percent": statistics.median(r["ours_fit_biofeedback_percent"] for r in rows),
+        "scipy_fit_biofeedback_median_percent": statistics.median(r["scipy_fit_biofeedback_percent"] for r in rows),
+    }
     out = {
         "benchmark": "identify",
         "what": "per subject: load + segment + FOPDT + SOPDT (two passes each) + plant, bundled data",
         "machine": machine(),
         "blas_threads": 1,
+        "compiler": " ".join(codegen.compiler() or []) or None,
         "stopping": {
             "ours": "IPOPT tol 1e-8 (scaled KKT), or 'acceptable': relative objective change < 1e-8 "
                     "(scaled by max(1, |f|)) on 3 consecutive iterations with dual infeasibility < 1e-4",
@@ -105,20 +156,12 @@ def main(argv=None) -> int:
         },
         "residual_and_model": "same data, same whitened residual, same structures, same starts, same delay-bin walk",
         "cold_start": cold,
-        "summary": {
-            "subjects": len(rows),
-            "ours_median_s": statistics.median(ours), "ours_max_s": max(ours),
-            "scipy_median_s": statistics.median(peer), "scipy_max_s": max(peer),
-            "ratio_median": statistics.median(r["ratio"] for r in rows),
-            "ours_total_s": sum(ours), "scipy_total_s": sum(peer),
-            "target_under_1_s_per_subject": max(ours) < 1.0,
-            "structures_right": sum(r["structure_true"] == r["structure_chosen"] for r in rows),
-            "ours_fit_biofeedback_median_percent": statistics.median(r["ours_fit_biofeedback_percent"] for r in rows),
-            "scipy_fit_biofeedback_median_percent": statistics.median(r["scipy_fit_biofeedback_percent"] for r in rows),
-        },
+        "summary": summary,
         "subjects": rows,
     }
     print(json.dumps(out, indent=2))
+    if tmp is not None:
+        tmp.cleanup()
     return 0
 
 

@@ -132,9 +132,13 @@ def compiled(fn: ca.Function) -> ca.Function:
         return fn
     name = fn.name()
     with tempfile.TemporaryDirectory(prefix="dammrl-cg-") as tmp:
-        gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
-        gen.add(fn)
-        gen.generate(tmp + os.sep)
+        try:
+            gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+            gen.add(fn)
+            gen.generate(tmp + os.sep)
+        except RuntimeError as exc:  # a function CasADi cannot write out as C
+            _unavailable(f"CasADi cannot generate C for {name}: {str(exc).strip()[-300:]}")
+            return fn
         source = Path(tmp, f"{name}.c")
         key = hashlib.sha256(source.read_bytes() + "\0".join(cc + list(CFLAGS)).encode()).hexdigest()[:24]
         target_dir = cache_dir()

@@ -8,6 +8,10 @@ Why these choices (measured, see ``benchmarks/bench_identify.py``):
   ``mapaccum`` is about 50x slower to evaluate; a fully unrolled ``SX`` graph of the whole
   recording evaluates as fast but takes 3-5x longer to build and must be rebuilt for every
   data length. Chunking keeps the evaluation speed of ``SX`` and the set-up cost small.
+* Where a C compiler exists the chunk is instead a loop over the step, generated as C and
+  compiled once per machine (:mod:`identification.codegen`): about 3x faster again, the same
+  numbers, and what makes the fits faster than the scipy baseline (median 1.37x; without a
+  compiler 0.94x).
 * IPOPT gets the Gauss-Newton Hessian ``J' J`` of the residual (option ``hess_lag``) and the
   gradient ``J' r`` (option ``grad_f``) instead of the exact Hessian: only first derivatives are
   built, which halves the set-up time; near a good initial guess Gauss-Newton converges in a

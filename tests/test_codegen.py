@@ -145,3 +145,25 @@ def test_each_estimator_records_how_it_evaluated(cache):
     assert BiofeedbackEstimator("fopdt").fit(bio).fit_.solver["evaluation"] == "compiled C"
     assert PlantEstimator().fit(plant).fit_.solver["evaluation"] == "compiled C"
     lsq.clear_cache()
+
+
+def test_a_function_without_c_code_falls_back(cache):
+    """A Python callback has no C form (CasADi writes an ``#error``): auto mode keeps it interpreted."""
+
+    class Twice(ca.Callback):
+        def __init__(self):
+            ca.Callback.__init__(self)
+            self.construct("twice_cb", {})
+
+        def eval(self, arg):
+            return [2 * arg[0]]
+
+    cb = Twice()
+    x = ca.MX.sym("x")
+    f = ca.Function("uses_callback", [x], [cb(x)])
+    with pytest.warns(RuntimeWarning, match=r"failed on uses_callback\.c(.|\n)*not supported for CallbackInternal"):
+        assert codegen.compiled(f) is f
+    assert float(f(3.0)) == 6.0
+    codegen.set_mode("on")
+    with pytest.raises(codegen.CodegenError, match="uses_callback"):
+        codegen.compiled(f)
