@@ -21,7 +21,6 @@ import numpy as np
 from identification.biofeedback import (STRUCTURES, BiofeedbackEstimator, BiofeedbackExperiment, BiofeedbackFit,
                                         select_structure)
 from identification.plant import PlantEstimator, PlantExperiment, PlantFit
-from identification.plant import simulate_experiment as simulate_plant
 from identification.recording import (Recording, SegmentationOptions, check_segment, find_segments,
                                       load_recordings)
 from submodels.plant import PedalParams
@@ -49,6 +48,9 @@ class IdentificationOptions:
         Largest biofeedback delay searched [s].
     subject_torque : bool
         Include the measured subject torque in the plant input.
+    plant_terms : tuple of str
+        Nonlinear plant terms to fit as well: some of ``"coulomb"``, ``"gravity"``
+        (see :mod:`identification.plant`).
     segmentation : SegmentationOptions
     """
 
@@ -57,6 +59,7 @@ class IdentificationOptions:
     min_fit_gain_percent: float = 0.2
     max_delay_s: float = 0.6
     subject_torque: bool = True
+    plant_terms: tuple[str, ...] = ()
     segmentation: SegmentationOptions = field(default_factory=SegmentationOptions)
 
 
@@ -305,8 +308,8 @@ def identify(paths: Sequence[str | Path], *, subject: str | None = None,
     plant_est = None
     if plant_segs:
         t2 = time.perf_counter()
-        plant_est = PlantEstimator(validation_fraction=opts.validation_fraction,
-                                   subject_torque=opts.subject_torque).fit(plant_segs)
+        plant_est = PlantEstimator(validation_fraction=opts.validation_fraction, subject_torque=opts.subject_torque,
+                                   terms=opts.plant_terms).fit(plant_segs)
         plant_fit = plant_est.fit_
         timing["plant"] = time.perf_counter() - t2
         say("plant: " + ", ".join(f"{k} = {v:.4g}" for k, v in plant_fit.params.items())
@@ -336,16 +339,13 @@ def _traces(estimators, bio_segs, plant_est, plant_segs, opts) -> list[Trace]:
                             t, e.dp_n[seg.start:seg.stop], sims, float(seg.recording.time_s[e.split]),
                             indicator=e.indicator[seg.start:seg.stop], unit="dp = front - back [N]"))
     if plant_est is not None:
-        theta = [plant_est.params_[k] for k in ("inertia_kg_m2", "damping_nm_s_per_rad", "stiffness_nm_per_rad")]
+        label = "J, b, k" + "".join(f" + {t}" for t in plant_est.terms) + " model"
         for j, seg in enumerate(plant_segs):
             e = PlantExperiment.from_segment(seg, opts.validation_fraction, subject_torque=opts.subject_torque)
-            nu = plant_est.nuisance_[j]
-            drift = nu["torque_bias_drift_nm_per_s"] * (e.stop - e.start) * e.dt_s
-            y = simulate_plant(theta, (nu["angle0_rad"], nu["velocity0_rad_s"]), nu["torque_bias_nm"], e,
-                               bias_drift_nm=drift)
+            y = plant_est.predict(e, j)
             t = seg.recording.time_s[seg.start:seg.stop]
             traces.append(Trace("plant", f"plant: {seg.recording.path} lines {seg.lines[0]}-{seg.lines[1]}", t,
-                                np.degrees(e.angle_rad[seg.start:seg.stop]), {"J, b, k model": np.degrees(y)},
+                                np.degrees(e.angle_rad[seg.start:seg.stop]), {label: np.degrees(y)},
                                 float(seg.recording.time_s[e.split]), unit="pedal angle [deg]"))
     return traces
 

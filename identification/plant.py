@@ -17,11 +17,22 @@ is included by default because the relaxed foot still pushes (force variability)
 Initial guess: an equation-error ARX(2, 2) least-squares fit, converted to ``J, b, k`` through
 its continuous poles and static gain (falls back to the default pedal if that fails), then
 IPOPT refines all parameters on the output error (simulation error).
+
+Optional terms (``PlantEstimator(terms=("coulomb", "gravity"))``, for pedals whose drive does not
+compensate them): the friction and gravity torque of :data:`submodels.plant.PEDAL_NONLINEAR_TORQUE`,
+``Fc tanh(omega / w_c) + G cos(theta)``, is subtracted from the input. The model is then no longer
+linear, so each sample is integrated in ``m`` sub-steps of :data:`NONLINEAR_STEP_S` (exact ZOH of
+the linear part, the nonlinear torque held over each sub-step: the scheme of
+:meth:`submodels.plant.PedalParams.simulate`); with ``Fc = G = 0`` this equals the exact ZOH over
+the sample. ``w_c`` is fixed (``coulomb_smoothing_rad_s``). A constant gravity torque is not
+separable from the torque bias ``tau0_e``: ``G`` is identified only through the variation of
+``cos(theta)`` over the excursion, which its standard deviation shows.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from dataclasses import dataclass
 from typing import Any, Sequence
@@ -31,11 +42,11 @@ import numpy as np
 import scipy.signal
 
 from identification.biofeedback import _jsonable, _slots_for, tf2
-from identification.lsq import (GaussNewtonSolver, bucket_length, cached_solver, chunked_scan, scan_backend,
+from identification.lsq import (CHUNK, GaussNewtonSolver, bucket_length, cached_solver, chunked_scan, scan_backend,
                                 sensitivity_step, zoh_symbolic)
 from identification.recording import Segment, check_segment
 from identification.statistics import aic, ar1_plus_white, fit_percent, ljung_box, std_from_normal_equations
-from submodels.plant import PEDAL_SS, PedalParams
+from submodels.plant import PEDAL_NONLINEAR_TORQUE, PEDAL_SS, PedalParams
 from workbench.errors import InputError
 
 #: Physical parameters, their decision-variable scales and bounds.
@@ -47,6 +58,11 @@ _X0_SCALES = (0.01, 0.1)  # theta0 [rad], omega0 [rad/s]
 _BIAS_SCALE_NM = 0.1
 _BIAS_DRIFT_SCALE_NM = 0.1
 _C = np.array([1.0, 0.0])  # the encoder measures the angle
+#: Optional nonlinear torque terms: name -> (PedalParams field, scale, lower, upper bound [N m]).
+TERMS = {"coulomb": ("coulomb_friction_nm", 1.0, 0.0, 50.0),
+         "gravity": ("gravity_torque_nm", 1.0, -50.0, 50.0)}
+#: Integration sub-step of the fit with friction or gravity [s] (the M1's 1 kHz servo rate).
+NONLINEAR_STEP_S = 1e-3
 #: Cut-off of the zero-phase low-pass applied to the measured subject torque [Hz]. The relaxed
 #: subject's force variability is slow (correlation time about 0.2 s), the pressure-sensor noise
 #: white: unfiltered, that noise enters the *input* (errors in variables) and biases J.
@@ -124,19 +140,54 @@ def _pedal_p(theta):
     return ca.vertcat(theta[0], theta[1], theta[2], 0, 0, 1)
 
 
+@dataclass(frozen=True)
+class NonlinearTerms:
+    """Friction and gravity of a fitted plant and how the fit integrates them (SI units).
+
+    Attributes
+    ----------
+    coulomb_friction_nm, gravity_torque_nm : float
+        ``Fc`` and ``G`` of ``Fc tanh(omega / w_c) + G cos(theta)`` [N m].
+    coulomb_smoothing_rad_s : float
+        ``w_c`` [rad/s].
+    substeps : int
+        Sub-steps per sample (exact ZOH of the linear part over each, the torque held).
+    """
+
+    coulomb_friction_nm: float
+    gravity_torque_nm: float
+    coulomb_smoothing_rad_s: float
+    substeps: int
+
+
 def simulate_experiment(theta: Sequence[float], x0: Sequence[float], bias_nm: float, exp: PlantExperiment,
-                        backend: str = "casadi", bias_drift_nm: float = 0.0) -> np.ndarray:
+                        backend: str = "casadi", bias_drift_nm: float = 0.0,
+                        nonlinear: NonlinearTerms | None = None) -> np.ndarray:
     """Angle [rad] over ``[start, stop)`` from ``x0`` at ``start`` (exact ZOH of the torque).
 
     ``backend="scipy"`` discretises with :meth:`submodels.plant.PedalParams.discrete` (scipy ``expm``)
-    instead of the fit's CasADi expression; the scipy baseline uses it.
+    instead of the fit's CasADi expression; the scipy baseline uses it. With ``nonlinear``, the
+    friction and gravity torque is integrated as in the fit (see the module docstring).
     """
-    if backend == "casadi":
-        ad, bd = (np.asarray(m) for m in coefficient_function()(np.asarray(theta, float), exp.dt_s))
-    else:
-        ad, bd = PedalParams(*theta).discrete(exp.dt_s)
     n = exp.stop - exp.start
     u = exp.torque_nm[exp.start:exp.stop] + bias_nm + bias_drift_nm * exp.normalised_time()
+    h = exp.dt_s / nonlinear.substeps if nonlinear is not None else exp.dt_s
+    if backend == "casadi":
+        ad, bd = (np.asarray(m) for m in coefficient_function()(np.asarray(theta, float), h))
+    else:
+        ad, bd = PedalParams(*theta).discrete(h)
+    if nonlinear is not None:
+        (a00, a01), (a10, a11) = ad
+        b0, b1 = bd[:, 0]
+        fc, grav, wc = nonlinear.coulomb_friction_nm, nonlinear.gravity_torque_nm, nonlinear.coulomb_smoothing_rad_s
+        th, om = float(x0[0]), float(x0[1])
+        out = np.empty(n)
+        for i, ui in enumerate(u.tolist()):
+            out[i] = th
+            for _ in range(nonlinear.substeps):
+                tq = ui - (fc * math.tanh(om / wc) + grav * math.cos(th))
+                th, om = a00 * th + a01 * om + b0 * tq, a10 * th + a11 * om + b1 * tq
+        return out
     y = scipy.signal.lfilter(*tf2(ad, bd[:, 0], _C), u)
     num, den = tf2(ad, np.asarray(x0, float), _C)
     impulse = np.zeros(n + 1)
@@ -145,19 +196,24 @@ def simulate_experiment(theta: Sequence[float], x0: Sequence[float], bias_nm: fl
     return y + y_free
 
 
-_STEP: dict[int, ca.Function] = {}
+_STEP: dict[tuple[int, int], ca.Function] = {}
 
 
-def _step_function(slots: int) -> ca.Function:
+def _step_function(slots: int, substeps: int = 0) -> ca.Function:
     """One sample of the output-error residual; every parameter enters through ``q``::
 
         q  = [vec(Ad); Bd; theta0 (slots); omega0 (slots); tau0 (slots); tau1 (slots)]
         in = [tau, reset, mask, angle_meas / rscale, 1 / rscale, onehot (slots), tn]
         x  <- reset ? x0_e : x;   r = mask (theta / rscale - angle_meas / rscale)
         x  <- Ad x + Bd (tau + tau0_e + tau1_e tn)
+
+    With ``substeps = m > 0`` (friction and gravity), ``q`` ends with ``[Fc, G, w_c]``, ``Ad`` and
+    ``Bd`` are the ZOH over ``dt / m``, and the last line runs ``m`` times as
+    ``x <- Ad x + Bd (u - PEDAL_NONLINEAR_TORQUE(x))``.
     """
-    if slots not in _STEP:
-        nq = 6 + 4 * slots
+    key = (slots, substeps)
+    if key not in _STEP:
+        nq = 6 + 4 * slots + (3 if substeps else 0)
         x = ca.SX.sym("x", 2)
         inp = ca.SX.sym("in", 6 + slots)
         q = ca.SX.sym("q", nq)
@@ -170,28 +226,55 @@ def _step_function(slots: int) -> ca.Function:
         xr = (1 - inp[1]) * x + inp[1] * x0
         r = inp[2] * (xr[0] * inp[4] - inp[3])
         u = inp[0] + ca.dot(b0, oh) + tn * ca.dot(b1, oh)
-        _STEP[slots] = ca.Function(f"plant_step{slots}", [x, inp, q], [ad @ xr + bd * u, r])
-    return _STEP[slots]
+        if substeps:
+            fc, grav, wc = q[nq - 3], q[nq - 2], q[nq - 1]
+            p_nl = ca.vertcat(1, 0, 0, fc, grav, wc)  # PEDAL_ODE's p; J, b, k unused by the torque
+            x_next = xr
+            for _ in range(substeps):
+                x_next = ad @ x_next + bd * (u - PEDAL_NONLINEAR_TORQUE(x_next, p_nl))
+            name = f"plant_nl_step{slots}_m{substeps}"
+        else:
+            x_next = ad @ xr + bd * u
+            name = f"plant_step{slots}"
+        _STEP[key] = ca.Function(name, [x, inp, q], [x_next, r])
+    return _STEP[key]
 
 
-def _build_solver(n: int, slots: int) -> GaussNewtonSolver:
-    """Residual and its Jacobian (forward sensitivities) for ``n`` samples and ``slots`` experiments."""
-    step = _step_function(slots)
-    n_w = 3 + 4 * slots
+#: Samples per scan chunk with friction or gravity (each sample is ``m`` sub-steps; a shorter
+#: chunk keeps the virtual machine's unrolled graph small).
+_NONLINEAR_CHUNK = 100
+
+
+def _build_solver(n: int, slots: int, substeps: int = 0) -> GaussNewtonSolver:
+    """Residual and its Jacobian (forward sensitivities) for ``n`` samples and ``slots`` experiments.
+
+    ``substeps > 0``: with Coulomb friction and gravity (decision variables ``Fc``, ``G`` after the
+    nuisance ones; data ``[inputs; dt; w_c]``).
+    """
+    step = _step_function(slots, substeps)
+    n_lin = 3 + 4 * slots
+    n_w = n_lin + (len(TERMS) if substeps else 0)
     w = ca.MX.sym("w", n_w)
     inputs = ca.MX.sym("inputs", 6 + slots, n)
     dt = ca.MX.sym("dt")
     theta = w[:3] * ca.DM(_SCALES)
-    ad, bd = coefficient_function()(theta, dt)
+    ad, bd = coefficient_function()(theta, dt / substeps if substeps else dt)
     scales = [_X0_SCALES[0]] * slots + [_X0_SCALES[1]] * slots + [_BIAS_SCALE_NM] * slots + [_BIAS_DRIFT_SCALE_NM] * slots
-    q = ca.vertcat(ca.vec(ad), bd, w[3:] * ca.DM(scales))
+    q = ca.vertcat(ca.vec(ad), bd, w[3:n_lin] * ca.DM(scales))
+    data = [ca.vec(inputs), dt]
+    chunk = CHUNK
+    if substeps:
+        wc = ca.MX.sym("wc")
+        q = ca.vertcat(q, w[n_lin:] * ca.DM([t[1] for t in TERMS.values()]), wc)
+        data.append(wc)
+        chunk = _NONLINEAR_CHUNK
     dq = ca.densify(ca.jacobian(q, w))
     sens = sensitivity_step(step, n_w)
-    out = chunked_scan(sens, ca.MX.zeros(2 * (1 + n_w), 1), inputs, [q, dq]).T
-    r_cheap = chunked_scan(step, ca.MX.zeros(2, 1), inputs, [q]).T
-    p = ca.vertcat(ca.vec(inputs), dt)
-    return GaussNewtonSolver(w, p, out[:, 0], jac=out[:, 1:], r_cheap=r_cheap, name=f"plant_{n}_{slots}",
-                             evaluation=scan_backend(sens))
+    out = chunked_scan(sens, ca.MX.zeros(2 * (1 + n_w), 1), inputs, [q, dq], chunk=chunk).T
+    r_cheap = chunked_scan(step, ca.MX.zeros(2, 1), inputs, [q], chunk=chunk).T
+    return GaussNewtonSolver(w, ca.vertcat(*data), out[:, 0], jac=out[:, 1:], r_cheap=r_cheap,
+                             name=f"plant_{n}_{slots}" + (f"_nl{substeps}" if substeps else ""),
+                             evaluation=scan_backend(sens, chunk))
 
 
 def arx_initial_guess(exps: Sequence[PlantExperiment]) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
@@ -285,6 +368,13 @@ class PlantEstimator:
         Add the measured subject torque ``r (front - back)`` to the motor torque (default True).
     lever_arm_m : float, optional
         Overrides the recordings' calibration (default: sidecar ``calibration.lever_arm_m`` or 0.1 m).
+    terms : sequence of {"coulomb", "gravity"}
+        Nonlinear torque terms to fit as well (default none: the compensated pedal of the M1).
+    coulomb_smoothing_rad_s : float
+        ``w_c`` of the Coulomb term (fixed, not fitted) [rad/s].
+    nonlinear_step_s : float
+        Integration sub-step with friction or gravity [s]; the sample is split into
+        ``round(dt / nonlinear_step_s)`` sub-steps.
 
     Attributes
     ----------
@@ -294,13 +384,26 @@ class PlantEstimator:
     """
 
     def __init__(self, *, validation_fraction: float = 0.3, subject_torque: bool = True,
-                 lever_arm_m: float | None = None):
+                 lever_arm_m: float | None = None, terms: Sequence[str] = (),
+                 coulomb_smoothing_rad_s: float = PedalParams().coulomb_smoothing_rad_s,
+                 nonlinear_step_s: float = NONLINEAR_STEP_S):
         if not 0.05 <= validation_fraction <= 0.6:
             raise InputError(f"validation_fraction must be in [0.05, 0.6], got {validation_fraction!r}",
                              column="validation_fraction")
+        for t in terms:
+            if t not in TERMS:
+                raise InputError(f"unknown plant term {t!r} (expected some of {sorted(TERMS)})", column="terms")
+        if not (math.isfinite(coulomb_smoothing_rad_s) and coulomb_smoothing_rad_s > 0):
+            raise InputError(f"coulomb_smoothing_rad_s must be positive, got {coulomb_smoothing_rad_s!r}",
+                             column="coulomb_smoothing_rad_s")
+        if not (math.isfinite(nonlinear_step_s) and nonlinear_step_s > 0):
+            raise InputError(f"nonlinear_step_s must be positive, got {nonlinear_step_s!r}", column="nonlinear_step_s")
         self.validation_fraction = validation_fraction
         self.subject_torque = subject_torque
         self.lever_arm_m = lever_arm_m
+        self.terms = tuple(t for t in TERMS if t in terms)  # canonical order
+        self.coulomb_smoothing_rad_s = float(coulomb_smoothing_rad_s)
+        self.nonlinear_step_s = float(nonlinear_step_s)
 
     def _experiments(self, segments) -> list[PlantExperiment]:
         if not segments:
@@ -345,33 +448,56 @@ class PlantEstimator:
         if r0 < n:
             inputs[1, r0] = 1.0  # padding: reset to the (zero) state of no slot, masked out
         dt = exps[0].dt_s
-        p = np.concatenate([inputs.ravel(order="F"), [dt]])
-        solver = cached_solver(("plant", n, slots), lambda: _build_solver(n, slots))
+        substeps = max(1, int(round(dt / self.nonlinear_step_s))) if self.terms else 0
+        p = np.concatenate([inputs.ravel(order="F"), [dt]] + ([[self.coulomb_smoothing_rad_s]] if substeps else []))
+        solver = cached_solver(("plant", n, slots, substeps), lambda: _build_solver(n, slots, substeps))
         n_e = len(exps)
         pad = [0.0] * (slots - n_e)
+        n_lin = 3 + 4 * slots
         w0 = np.array([t / s for t, s in zip(theta0, _SCALES)]
                       + [x[0] / _X0_SCALES[0] for x in x00] + pad
                       + [x[1] / _X0_SCALES[1] for x in x00] + pad
-                      + [b / _BIAS_SCALE_NM for b in bias0] + pad + [0.0] * slots)
-        lb = np.array([lo / s for lo, s in zip(_LOWER, _SCALES)] + ([-np.inf] * n_e + pad) * 4)
-        ub = np.array([hi / s for hi, s in zip(_UPPER, _SCALES)] + ([np.inf] * n_e + pad) * 4)
+                      + [b / _BIAS_SCALE_NM for b in bias0] + pad + [0.0] * slots
+                      + ([0.0] * len(TERMS) if substeps else []))
+        # terms not asked for are fixed at zero (bounds), as the unused experiment slots are
+        on = [name in self.terms for name in TERMS]
+        lb = np.array([lo / s for lo, s in zip(_LOWER, _SCALES)] + ([-np.inf] * n_e + pad) * 4
+                      + ([lo / sc if use else 0.0 for use, (_, sc, lo, _) in zip(on, TERMS.values())]
+                         if substeps else []))
+        ub = np.array([hi / s for hi, s in zip(_UPPER, _SCALES)] + ([np.inf] * n_e + pad) * 4
+                      + ([hi / sc if use else 0.0 for use, (_, sc, _, hi) in zip(on, TERMS.values())]
+                         if substeps else []))
         t_init = time.perf_counter() - t_start
         p = solver.data(p)
         w, stats = solver.solve(w0, p, lb, ub)
+        w = np.clip(w, lb, ub)  # IPOPT may end a hair outside a bound (its bound relaxation)
         _, _, jtj = solver.gauss_newton_terms(w, p)
         r = solver.residual_vector(w, p)
+        term_idx = [n_lin + i for i, use in enumerate(on) if use] if substeps else []
         free = np.array(list(range(3)) + [3 + i for i in range(n_e)] + [3 + slots + i for i in range(n_e)]
-                        + [3 + 2 * slots + i for i in range(n_e)] + [3 + 3 * slots + i for i in range(n_e)])
+                        + [3 + 2 * slots + i for i in range(n_e)] + [3 + 3 * slots + i for i in range(n_e)]
+                        + term_idx)
         std_w, _ = std_from_normal_equations(jtj[np.ix_(free, free)], float(r @ r), int(sum(e.split - e.start for e in exps)))
         theta = w[:3] * np.array(_SCALES)
         params = {name: float(v) for name, v in zip(PARAMS, theta)}
         std = {name: float(std_w[i] * _SCALES[i]) for i, name in enumerate(PARAMS)}
+        self.nonlinear_ = None
+        if substeps:
+            values = {field: float(w[n_lin + i] * sc) for i, (field, sc, _, _) in enumerate(TERMS.values())}
+            self.nonlinear_ = NonlinearTerms(values["coulomb_friction_nm"], values["gravity_torque_nm"],
+                                             self.coulomb_smoothing_rad_s, substeps)
+            for k, name in enumerate(self.terms):
+                field, sc, _, _ = TERMS[name]
+                params[field] = values[field]
+                std[field] = float(std_w[3 + 4 * n_e + k] * sc)
+            if "coulomb" in self.terms:
+                params["coulomb_smoothing_rad_s"] = self.coulomb_smoothing_rad_s
         est_res, est_y, est_hat, val_y, val_hat, nuisance, per_exp = [], [], [], [], [], [], []
         for j, e in enumerate(exps):
             x0 = (w[3 + j] * _X0_SCALES[0], w[3 + slots + j] * _X0_SCALES[1])
             bias = w[3 + 2 * slots + j] * _BIAS_SCALE_NM
             bias_drift = w[3 + 3 * slots + j] * _BIAS_DRIFT_SCALE_NM
-            y_hat = simulate_experiment(theta, x0, bias, e, bias_drift_nm=bias_drift)
+            y_hat = simulate_experiment(theta, x0, bias, e, bias_drift_nm=bias_drift, nonlinear=self.nonlinear_)
             y = e.angle_rad[e.start:e.stop]
             m = e.split - e.start
             est_res.append(y[:m] - y_hat[:m]); est_y.append(y[:m]); est_hat.append(y_hat[:m])
@@ -391,7 +517,8 @@ class PlantEstimator:
             n_params=int(len(free)), subject_torque=self.subject_torque,
             solver={"method": "casadi-ipopt-gauss-newton", "status": stats.return_status, "success": stats.success,
                     "iterations": stats.iterations, "init_s": t_init, "wall_s": time.perf_counter() - t_start,
-                    "build_s": solver.build_s, "evaluation": solver.evaluation},
+                    "build_s": solver.build_s, "evaluation": solver.evaluation,
+                    "terms": list(self.terms), "substeps": substeps},
             experiments=per_exp)
         self.params_ = params
         self.param_std_ = std
@@ -399,3 +526,12 @@ class PlantEstimator:
         self.pedal_ = self.fit_.pedal()
         self.fit_percent_ = self.fit_.fit_percent
         return self
+
+    def predict(self, exp: PlantExperiment, experiment: int) -> np.ndarray:
+        """Simulated angle [rad] over ``exp`` with the fitted model and experiment ``experiment``'s
+        initial state, torque bias and drift (as in the fit)."""
+        nu = self.nuisance_[experiment]
+        theta = [self.params_[k] for k in PARAMS]
+        drift = nu["torque_bias_drift_nm_per_s"] * (exp.stop - exp.start) * exp.dt_s
+        return simulate_experiment(theta, (nu["angle0_rad"], nu["velocity0_rad_s"]), nu["torque_bias_nm"], exp,
+                                   bias_drift_nm=drift, nonlinear=self.nonlinear_)

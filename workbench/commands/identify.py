@@ -24,6 +24,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="biofeedback structures to try, comma separated (default fopdt,sopdt)")
     parser.add_argument("--validation-fraction", type=float, default=0.3,
                         help="held-out tail of every experiment for the validation fit (default 0.3)")
+    parser.add_argument("--plant-terms", default="", metavar="TERMS",
+                        help="nonlinear plant terms to fit as well, comma separated: coulomb, gravity "
+                             "(default none: a drive that compensates them)")
     parser.add_argument("--no-subject-torque", action="store_true",
                         help="fit the plant from the motor torque alone (default: motor + lever arm x dp)")
     parser.add_argument("--quiet", action="store_true", help="no progress output")
@@ -41,8 +44,14 @@ def run(args: argparse.Namespace) -> int:
             raise InputError(f"unknown structure {s!r} (expected some of {list(known)})", column="--structures")
     if not structures:
         raise InputError("no structure given", column="--structures")
+    from identification.plant import TERMS
+
+    terms = tuple(t.strip() for t in args.plant_terms.split(",") if t.strip())
+    for t in terms:
+        if t not in TERMS:
+            raise InputError(f"unknown plant term {t!r} (expected some of {sorted(TERMS)})", column="--plant-terms")
     opts = IdentificationOptions(structures=structures, validation_fraction=args.validation_fraction,
-                                 subject_torque=not args.no_subject_torque)
+                                 subject_torque=not args.no_subject_torque, plant_terms=terms)
     say = (lambda msg: None) if args.quiet else (lambda msg: print(f"identify: {msg}", file=sys.stderr, flush=True))
     result = identify(args.recordings, subject=args.subject, options=opts, progress=say)
     out = Path(args.out)
