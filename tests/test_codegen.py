@@ -167,3 +167,13 @@ def test_a_function_without_c_code_falls_back(cache):
     codegen.set_mode("on")
     with pytest.raises(codegen.CodegenError, match="uses_callback"):
         codegen.compiled(f)
+
+
+@needs_cc
+def test_unwritable_cache_falls_back_to_the_virtual_machine(cache, monkeypatch):
+    blocker = cache / "a-file"
+    blocker.write_text("not a directory")
+    monkeypatch.setenv("DAMMRL_CACHE_DIR", str(blocker / "cache"))
+    f = _toy()
+    with pytest.warns(RuntimeWarning, match=r"cache directory .*a-file/cache/casadi-.* is not writable"):
+        assert codegen.compiled(f) is f
