@@ -454,26 +454,23 @@ class PlantEstimator:
         n_e = len(exps)
         pad = [0.0] * (slots - n_e)
         n_lin = 3 + 4 * slots
+        term_vars = list(TERMS.items()) if substeps else []  # decision variables after the nuisance ones
         w0 = np.array([t / s for t, s in zip(theta0, _SCALES)]
                       + [x[0] / _X0_SCALES[0] for x in x00] + pad
                       + [x[1] / _X0_SCALES[1] for x in x00] + pad
-                      + [b / _BIAS_SCALE_NM for b in bias0] + pad + [0.0] * slots
-                      + ([0.0] * len(TERMS) if substeps else []))
+                      + [b / _BIAS_SCALE_NM for b in bias0] + pad + [0.0] * slots + [0.0] * len(term_vars))
         # terms not asked for are fixed at zero (bounds), as the unused experiment slots are
-        on = [name in self.terms for name in TERMS]
         lb = np.array([lo / s for lo, s in zip(_LOWER, _SCALES)] + ([-np.inf] * n_e + pad) * 4
-                      + ([lo / sc if use else 0.0 for use, (_, sc, lo, _) in zip(on, TERMS.values())]
-                         if substeps else []))
+                      + [lo / sc if name in self.terms else 0.0 for name, (_, sc, lo, _) in term_vars])
         ub = np.array([hi / s for hi, s in zip(_UPPER, _SCALES)] + ([np.inf] * n_e + pad) * 4
-                      + ([hi / sc if use else 0.0 for use, (_, sc, _, hi) in zip(on, TERMS.values())]
-                         if substeps else []))
+                      + [hi / sc if name in self.terms else 0.0 for name, (_, sc, _, hi) in term_vars])
         t_init = time.perf_counter() - t_start
         p = solver.data(p)
         w, stats = solver.solve(w0, p, lb, ub)
         w = np.clip(w, lb, ub)  # IPOPT may end a hair outside a bound (its bound relaxation)
         _, _, jtj = solver.gauss_newton_terms(w, p)
         r = solver.residual_vector(w, p)
-        term_idx = [n_lin + i for i, use in enumerate(on) if use] if substeps else []
+        term_idx = [n_lin + i for i, (name, _) in enumerate(term_vars) if name in self.terms]
         free = np.array(list(range(3)) + [3 + i for i in range(n_e)] + [3 + slots + i for i in range(n_e)]
                         + [3 + 2 * slots + i for i in range(n_e)] + [3 + 3 * slots + i for i in range(n_e)]
                         + term_idx)
