@@ -34,7 +34,7 @@ pin_one_core()
 
 import numpy as np  # noqa: E402
 
-from rl.estimators import DEFAULT_ESTIMATOR, ESTIMATORS  # noqa: E402
+from submodels.estimation.observers import DEFAULT_ESTIMATOR, ESTIMATORS  # noqa: E402
 from submodels import SubjectModel, load_setting  # noqa: E402
 from workbench.robot import protocol as proto  # noqa: E402
 from workbench.robot.runtime import DeployConfig, DeployRuntime, _SessionState, latency_stats, load_actors  # noqa: E402

@@ -15,7 +15,7 @@ pin_one_core()
 
 import numpy as np  # noqa: E402
 
-from rl.core import BatchedRehabSim  # noqa: E402
+from rl.simulator import BatchedRehabSim  # noqa: E402
 from rl.env import RehabParallelEnv  # noqa: E402
 
 SETTING = 4

@@ -40,9 +40,9 @@ from workbench.benchmarking import machine, pin_one_core
 pin_one_core()
 
 from identification import baseline, codegen, lsq  # noqa: E402
-from identification.biofeedback import BiofeedbackExperiment  # noqa: E402
+from identification.biofeedback_fit import BiofeedbackExperiment  # noqa: E402
 from identification.identify import identify  # noqa: E402
-from identification.plant import PlantExperiment  # noqa: E402
+from identification.plant_fit import PlantExperiment  # noqa: E402
 from identification.recording import check_segment, find_segments, load_recordings  # noqa: E402
 from identification.synthetic import SUBJECTS, recordings_of  # noqa: E402
 

@@ -33,9 +33,9 @@ import numpy as np
 import scipy.cluster.vq
 
 from submodels.biofeedback import BiofeedbackModel
+from submodels.errors import InputError
+from submodels.io import read_json, require_schema, write_json_atomic
 from submodels.subject import SubjectModel
-from workbench.errors import InputError
-from workbench.io import read_json, write_json_atomic, require_schema
 
 BANK_SCHEMA = "dammrl.model-bank/1"
 FEATURES = ("ln_gain_n", "delay_s", "ln_rise_time_63_s")

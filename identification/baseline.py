@@ -23,11 +23,17 @@ import numpy as np
 import scipy.optimize
 import scipy.signal
 
-from identification.biofeedback import (STRUCTURES, BiofeedbackExperiment, _noise_model_changed, initial_guess,
-                                        simulate_experiment, whitening_filter)
-from identification.plant import PARAMS as PLANT_PARAMS
-from identification.plant import PlantExperiment, arx_initial_guess
-from identification.plant import simulate_experiment as simulate_plant
+from identification.biofeedback_fit import (
+    STRUCTURES,
+    BiofeedbackExperiment,
+    _noise_model_changed,
+    initial_guess,
+    simulate_experiment,
+    whitening_filter,
+)
+from identification.plant_fit import PARAMS as PLANT_PARAMS
+from identification.plant_fit import PlantExperiment, arx_initial_guess
+from identification.plant_fit import simulate_experiment as simulate_plant
 from identification.statistics import ar1_plus_white, fit_percent
 
 

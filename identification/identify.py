@@ -2,7 +2,7 @@
 
 :func:`identify` loads and segments the recordings, fits every biofeedback structure jointly over
 all biofeedback segments (FOPDT and SOPDT by default), chooses one with
-:func:`identification.biofeedback.select_structure`, fits the plant jointly over all plant
+:func:`identification.biofeedback_fit.select_structure`, fits the plant jointly over all plant
 segments when there are any, estimates the noise levels from the residuals and returns an
 :class:`IdentificationResult`, which writes the ``dammrl.submodels/1`` file (through
 :class:`submodels.subject.SubjectModel`) and plots measured against simulated signals.
@@ -18,15 +18,25 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from identification.biofeedback import (STRUCTURES, BiofeedbackEstimator, BiofeedbackExperiment, BiofeedbackFit,
-                                        select_structure)
-from identification.plant import PlantEstimator, PlantExperiment, PlantFit
-from identification.recording import (Recording, SegmentationOptions, check_segment, find_segments,
-                                      load_recordings)
+from identification.biofeedback_fit import (
+    STRUCTURES,
+    BiofeedbackEstimator,
+    BiofeedbackExperiment,
+    BiofeedbackFit,
+    select_structure,
+)
+from identification.plant_fit import PlantEstimator, PlantExperiment, PlantFit
+from identification.recording import (
+    Recording,
+    SegmentationOptions,
+    check_segment,
+    find_segments,
+    load_recordings,
+)
+from submodels.errors import InputError
+from submodels.io import atomic_path, write_json_atomic
 from submodels.plant import PedalParams
 from submodels.subject import SensorNoise, SubjectModel
-from workbench.errors import InputError
-from workbench.io import atomic_path, write_json_atomic
 
 #: Fields of a candidate entry in ``MODEL.json`` (the rest of a fit stays in ``biofeedback``).
 _CANDIDATE_KEYS = ("structure", "params", "std", "fit_percent", "fit_percent_estimation", "aic", "whiteness")
@@ -50,7 +60,7 @@ class IdentificationOptions:
         Include the measured subject torque in the plant input.
     plant_terms : tuple of str
         Nonlinear plant terms to fit as well: some of ``"coulomb"``, ``"gravity"``
-        (see :mod:`identification.plant`).
+        (see :mod:`identification.plant_fit`).
     segmentation : SegmentationOptions
     """
 

@@ -12,7 +12,7 @@ extra columns allowed (see ``data/README.md``)::
                      "encoder_counts_per_rev": 16384},
      "segments": {"biofeedback": [[t0_s, t1_s], ...], "plant": [[t0_s, t1_s], ...]}}
 
-Every problem is reported as :class:`~workbench.errors.InputError` naming the file, the line
+Every problem is reported as :class:`~submodels.errors.InputError` naming the file, the line
 (the header is line 1, the first data row line 2) and the column. Nothing is dropped: a row
 that cannot be used stops the load. The deployment runtime's session log uses the same
 columns plus extra ones, so :func:`load_recording` reads it too (extras are kept as text in
@@ -41,8 +41,8 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from workbench.errors import InputError
-from workbench.io import read_json
+from submodels.errors import InputError
+from submodels.io import read_json
 
 #: Columns every recording must have (units in the names).
 REQUIRED_COLUMNS: tuple[str, ...] = (

@@ -42,11 +42,13 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
+import scipy.signal
 
+from identification.recording import sidecar_path
 from submodels.biofeedback import FOPDT, SOPDT, BiofeedbackModel
+from submodels.io import atomic_path, write_json_atomic
 from submodels.plant import PedalParams
 from submodels.subject import SensorNoise
-from workbench.io import atomic_path, write_json_atomic
 
 DEFAULT_SEED = 20240228  # the paper's ethics approval date, R202402280067
 TRUTH_SCHEMA = "dammrl.synthetic-truth/1"
@@ -211,7 +213,6 @@ def _torque_sequence(n_log: int, amplitude_nm: float, rng: np.random.Generator, 
 
 def _coloured_noise(n: int, std: float, tau_s: float, dt_s: float, rng: np.random.Generator) -> np.ndarray:
     """Stationary first-order (AR(1)) noise with standard deviation ``std`` and correlation time ``tau_s``."""
-    import scipy.signal
 
     a = math.exp(-dt_s / tau_s)
     w = rng.normal(0.0, std * math.sqrt(1 - a * a), n)
@@ -326,7 +327,6 @@ def recording_csv_text(columns: dict[str, np.ndarray]) -> str:
 
 def write_recording(path: str | Path, rec: SyntheticRecording, *, truth: bool = True) -> Path:
     """Write ``NAME.csv`` (or ``NAME.csv.gz``), the sidecar ``NAME.json`` and ``NAME.truth.json`` atomically."""
-    from identification.recording import sidecar_path
 
     path = Path(path)
     text = recording_csv_text(rec.columns).encode("utf-8")

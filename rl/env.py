@@ -1,6 +1,6 @@
 """PettingZoo ``ParallelEnv`` of the dual-agent rehabilitation task, one episode at a time.
 
-It is a thin wrapper over :class:`rl.core.BatchedRehabSim` with one episode, so it runs the
+It is a thin wrapper over :class:`rl.simulator.BatchedRehabSim` with one episode, so it runs the
 very same simulation code as the batched trainer (a test checks the trajectories agree).
 
 Agents
@@ -21,7 +21,7 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from rl.core import BatchedRehabSim, EnvConfig
+from rl.simulator import BatchedRehabSim, EnvConfig
 from submodels.biofeedback import BiofeedbackModel
 from submodels.settings import Setting
 from submodels.subject import SubjectModel

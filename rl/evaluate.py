@@ -23,12 +23,13 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from rl.core import BatchedRehabSim, EnvConfig
 from rl.ppo import DualAgentPPO
+from rl.runs import load_trainer
+from rl.simulator import BatchedRehabSim, EnvConfig
+from submodels.errors import ConfigError
+from submodels.io import atomic_open, write_json_atomic
 from submodels.settings import Setting
 from submodels.subject import SubjectModel
-from workbench.errors import ConfigError
-from workbench.io import atomic_open, write_json_atomic
 
 Policy = Callable[[Mapping[str, np.ndarray]], Mapping[str, np.ndarray]]
 DEFAULT_EVAL_SEED = 20_240_228
@@ -303,7 +304,6 @@ def evaluate_run(run_dir: str | Path, *, episodes: int = 16, seed: int = DEFAULT
     out : path, optional
         Output directory (default ``run_dir``).
     """
-    from rl.train import load_trainer
 
     run, ppo = load_trainer(run_dir)
     ev = evaluate_trainer(ppo, run.setting_obj(), subject=run.subject_obj(), env_config=run.env_config_obj(),

@@ -13,6 +13,8 @@ deployment runtime takes the most probable action (:meth:`rl.numpy_policy.NumpyA
 
 from __future__ import annotations
 
+import logging
+import warnings
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -22,9 +24,10 @@ from torch import nn
 
 from rl.numpy_policy import ActorsFile, NumpyActor
 from rl.ppo import DualAgentPPO
+from rl.runs import load_trainer
+from submodels.errors import InputError
+from submodels.io import atomic_path
 from submodels.settings import Setting
-from workbench.errors import InputError
-from workbench.io import atomic_path
 
 _ACT_NAMES = {nn.Tanh: "tanh", nn.ReLU: "relu"}
 
@@ -87,8 +90,6 @@ def export_onnx(ppo: DualAgentPPO, out_dir: str | Path, *, opset: int = 18) -> d
     The graph takes raw observations ``obs`` (float32, (batch, obs_dim)) and returns
     ``logits`` (float32, (batch, n_actions)); the normalisation is inside.
     """
-    import logging
-    import warnings
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -123,7 +124,6 @@ def export_run(run_dir: str | Path, out_dir: str | Path | None = None, *, onnx: 
     out_dir : path, optional
         Where to write (default: ``run_dir``).
     """
-    from rl.train import load_trainer
 
     run, ppo = load_trainer(run_dir)
     out_dir = Path(out_dir) if out_dir is not None else Path(run_dir)

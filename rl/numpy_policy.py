@@ -25,8 +25,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from workbench.errors import InputError
-from workbench.io import require_schema
+from submodels.errors import InputError
+from submodels.io import read_json, require_schema, write_json_atomic
 
 SCHEMA = "dammrl.actors/1"
 _ACTIVATIONS = {"tanh": np.tanh, "relu": lambda x: np.maximum(x, 0.0), "none": lambda x: x}
@@ -127,7 +127,6 @@ class ActorsFile:
     env_config: Mapping[str, Any]
 
     def save(self, path: str | Path) -> Path:
-        from workbench.io import write_json_atomic
 
         return write_json_atomic(path, {"schema": SCHEMA,
                                         "agents": {k: a.to_dict() for k, a in self.actors.items()},
@@ -136,7 +135,6 @@ class ActorsFile:
     @classmethod
     def load(cls, path: str | Path) -> "ActorsFile":
         """Load and validate an actors file (JSON only: no pickle, no code execution)."""
-        from workbench.io import read_json
 
         where = str(path)
         data = read_json(path)

@@ -57,7 +57,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from workbench.errors import ConfigError
+from submodels.errors import ConfigError
 
 AGENTS: tuple[str, str] = ("human", "machine")
 

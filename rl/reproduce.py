@@ -28,12 +28,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
-from rl.core import EnvConfig
+from rl.evaluate import baseline_policies, compare_policies, evaluate_trainer
 from rl.ppo import PPOConfig
+from rl.runs import load_trainer
+from rl.simulator import EnvConfig
+from rl.train import train
+from submodels.errors import InputError
+from submodels.io import write_json_atomic, write_text_atomic
 from submodels.settings import Setting, load_settings
 from submodels.subject import SubjectModel
-from workbench.errors import InputError
-from workbench.io import write_json_atomic, write_text_atomic
 
 # Paper, Table 3 ("Comparison of MSE values of subject 1 for selected settings"), also SPEC section 6:
 # setting -> (human action MSE, tracking error MSE, value)
@@ -290,8 +293,6 @@ def _train_and_evaluate(job: dict[str, Any]) -> dict[str, Any]:
     """One setting: train, evaluate, compare with the fixed-pair and random baselines (worker)."""
     import torch
 
-    from rl.evaluate import baseline_policies, compare_policies, evaluate_trainer
-    from rl.train import load_trainer, train
 
     torch.set_num_threads(1)
     setting = job["setting"]

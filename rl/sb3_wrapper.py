@@ -2,7 +2,7 @@
 
 Used by ``benchmarks/bench_ppo.py`` to run SB3's PPO on the same simulation as ours:
 
-* :class:`JointRehabEnv`: a gymnasium ``Env`` over one episode of :class:`rl.core.BatchedRehabSim`
+* :class:`JointRehabEnv`: a gymnasium ``Env`` over one episode of :class:`rl.simulator.BatchedRehabSim`
   (the standard way to give SB3 an environment; SB3 wraps many in a ``DummyVecEnv``);
 * :class:`BatchedJointVecEnv`: an SB3 ``VecEnv`` over one batched simulator with ``n`` episodes,
   so SB3 steps all its episodes in one numpy call, as our trainer does.
@@ -21,7 +21,13 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from rl.core import HUMAN_OBS_NAMES, MACHINE_OBS_NAMES, N_INDICATOR_LEVELS, BatchedRehabSim, EnvConfig
+from rl.simulator import (
+    HUMAN_OBS_NAMES,
+    MACHINE_OBS_NAMES,
+    N_INDICATOR_LEVELS,
+    BatchedRehabSim,
+    EnvConfig,
+)
 from submodels.settings import Setting
 from submodels.subject import SubjectModel
 

@@ -20,35 +20,38 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import platform
 import sys
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Mapping
 
 import numpy as np
-import torch
 
-from rl.core import HUMAN_OBS_NAMES, MACHINE_OBS_NAMES, N_INDICATOR_LEVELS, BatchedRehabSim, EnvConfig
+from rl.export import export_actors
 from rl.ppo import BatchedStep, DualAgentPPO, PPOConfig
-from submodels.settings import Setting, load_setting
+from rl.runs import (
+    ACTORS,
+    CHECKPOINT,
+    METRICS,
+    RUN_JSON,
+    TrainingRun,
+    clean_metrics,
+    load_checkpoint,
+    read_metrics,
+    save_checkpoint,
+)
+from rl.simulator import BatchedRehabSim, EnvConfig
+from submodels.errors import ConfigError, InputError
+from submodels.io import atomic_path
+from submodels.settings import Setting, load_controller_bank, load_setting
 from submodels.subject import SubjectModel
-from workbench.errors import ConfigError, InputError
-from workbench.io import atomic_path, read_json, write_json_atomic, require_schema
-
-RUN_SCHEMA = "dammrl.run/1"
-CHECKPOINT = "checkpoint.pt"
-METRICS = "metrics.jsonl"
-RUN_JSON = "run.json"
-ACTORS = "actors.json"
 
 
 # --------------------------------------------------------------------------------------------
 # The batched simulator as the trainer's environment
 # --------------------------------------------------------------------------------------------
 class SimEnv:
-    """:class:`rl.core.BatchedRehabSim` behind :class:`rl.ppo.BatchedEnv` (agent-keyed dicts).
+    """:class:`rl.simulator.BatchedRehabSim` behind :class:`rl.ppo.BatchedEnv` (agent-keyed dicts).
 
     Parameters
     ----------
@@ -79,7 +82,7 @@ def resolve_setting(setting: int | Setting | None = None, bank: str | Path | Non
     setting : int or Setting, optional
         Paper setting number (Table 2) or a ready :class:`Setting`.
     bank : path, optional
-        ``BANK.json`` from ``workbench design`` (:func:`identification.design.load_controller_bank`).
+        ``BANK.json`` from ``workbench design`` (:func:`submodels.settings.load_controller_bank`).
         With ``setting`` also given, the bank's sub-controllers are trained under that paper
         setting's reward weights (and number); alone, under the bank file's own reward.
     """
@@ -88,10 +91,6 @@ def resolve_setting(setting: int | Setting | None = None, bank: str | Path | Non
             raise InputError("give a setting number (--setting N) or a controller bank (--bank BANK.json)",
                              column="setting")
         return setting if isinstance(setting, Setting) else load_setting(int(setting))
-    try:
-        from identification.design import load_controller_bank
-    except ImportError as exc:  # pragma: no cover - depends on the identification package being present
-        raise InputError(f"--bank needs identification.design.load_controller_bank ({exc})", path=bank) from None
     banked = load_controller_bank(bank)
     if setting is None:
         return banked
@@ -118,171 +117,6 @@ def make_env(setting: Setting, subject: SubjectModel, num_envs: int, seed: int,
 def rollout_seed(seed: int, update: int) -> int:
     """Environment seed of rollout ``update`` (0-based) of a run seeded ``seed``."""
     return int(seed) * 1_000_003 + int(update)
-
-
-def versions() -> dict[str, str]:
-    """Versions of the interpreter and the libraries a run depends on."""
-    import workbench
-
-    return {"python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__,
-            "workbench": getattr(workbench, "__version__", "?"), "platform": platform.platform()}
-
-
-# --------------------------------------------------------------------------------------------
-# The result object
-# --------------------------------------------------------------------------------------------
-@dataclass
-class TrainingRun:
-    """A training run: what was trained, how, and how far it got (``run.json``).
-
-    Attributes
-    ----------
-    run_dir : Path
-    setting : dict
-        The :class:`Setting` as ``Setting.to_dict()``.
-    subject : dict
-        The simulated subject as ``SubjectModel.to_dict()``; ``subject_source`` says where from.
-    subject_source : str
-        ``MODEL.json`` path, or ``"default SubjectModel()"``.
-    bank_source : str or None
-        ``BANK.json`` path the sub-controllers came from, if any.
-    config : PPOConfig
-    env_config : dict
-        ``EnvConfig.to_dict()``.
-    seed : int
-    updates : int
-        PPO updates done.
-    global_step : int
-        Environment steps done (decisions summed over the parallel episodes).
-    wall_time_s : float
-        Training wall-clock time, summed over resumes [s].
-    final_return : float or None
-        Mean episode return of the last update's rollout [reward units].
-    status : str
-        ``"running"`` or ``"complete"``.
-    versions : dict
-    """
-
-    run_dir: Path
-    setting: dict[str, Any]
-    subject: dict[str, Any]
-    subject_source: str
-    bank_source: str | None
-    config: PPOConfig
-    env_config: dict[str, Any]
-    seed: int
-    updates: int = 0
-    global_step: int = 0
-    wall_time_s: float = 0.0
-    final_return: float | None = None
-    status: str = "running"
-    versions: dict[str, str] = field(default_factory=versions)
-
-    @property
-    def steps_per_second(self) -> float:
-        """Training throughput, environment steps per wall-clock second [1/s]."""
-        return self.global_step / self.wall_time_s if self.wall_time_s > 0 else 0.0
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"schema": RUN_SCHEMA, "setting": self.setting, "subject": self.subject,
-                "subject_source": self.subject_source, "bank_source": self.bank_source,
-                "config": self.config.to_dict(), "env_config": self.env_config, "seed": self.seed,
-                "updates": self.updates, "total_updates": self.config.num_updates, "global_step": self.global_step,
-                "wall_time_s": self.wall_time_s, "steps_per_second": self.steps_per_second,
-                "final_return": self.final_return, "status": self.status, "versions": self.versions,
-                "files": {"metrics": METRICS, "checkpoint": CHECKPOINT, "actors": ACTORS}}
-
-    def save(self) -> Path:
-        return write_json_atomic(Path(self.run_dir) / RUN_JSON, self.to_dict())
-
-    @classmethod
-    def load(cls, run_dir: str | Path) -> "TrainingRun":
-        """Read ``RUN/run.json``; errors name the file and field."""
-        path = Path(run_dir) / RUN_JSON
-        data = read_json(path)
-        require_schema(data, RUN_SCHEMA, "a training run", path)
-        try:
-            return cls(run_dir=Path(run_dir), setting=data["setting"], subject=data["subject"],
-                       subject_source=data["subject_source"], bank_source=data.get("bank_source"),
-                       config=PPOConfig.from_dict(data["config"], where=str(path)), env_config=data["env_config"],
-                       seed=int(data["seed"]), updates=int(data["updates"]), global_step=int(data["global_step"]),
-                       wall_time_s=float(data["wall_time_s"]), final_return=data.get("final_return"),
-                       status=str(data["status"]), versions=dict(data.get("versions", {})))
-        except KeyError as exc:
-            raise InputError("missing field", path=path, column=str(exc.args[0])) from None
-
-    # -- what the run recorded -----------------------------------------------------------
-    def history(self) -> list[dict[str, Any]]:
-        """The per-update metrics (``metrics.jsonl``)."""
-        return read_metrics(Path(self.run_dir) / METRICS)
-
-    def setting_obj(self) -> Setting:
-        return Setting.from_dict(self.setting, where=str(Path(self.run_dir) / RUN_JSON))
-
-    def subject_obj(self) -> SubjectModel:
-        return SubjectModel.from_dict(self.subject, where=str(Path(self.run_dir) / RUN_JSON))
-
-    def env_config_obj(self) -> EnvConfig:
-        return EnvConfig.from_dict(dict(self.env_config))
-
-    def plot(self, ax=None):
-        """Learning curve: mean episode return per update against environment steps."""
-        import matplotlib.pyplot as plt
-
-        if ax is None:
-            _, ax = plt.subplots(figsize=(6, 4))
-        rows = [r for r in self.history() if r.get("charts/episodic_return") is not None]
-        ax.plot([r["global_step"] for r in rows], [r["charts/episodic_return"] for r in rows], "-")
-        ax.set_xlabel("environment steps [decisions]")
-        ax.set_ylabel("mean episode return [reward units]")
-        ax.set_title(f"setting {self.setting.get('number')}, seed {self.seed}")
-        return ax
-
-
-def read_metrics(path: str | Path) -> list[dict[str, Any]]:
-    """Read a ``metrics.jsonl`` (missing file: empty); a torn last line from a crash is skipped."""
-    path = Path(path)
-    if not path.exists():
-        return []
-    rows = []
-    lines = path.read_text(encoding="utf-8").splitlines()
-    for i, line in enumerate(lines):
-        if not line.strip():
-            continue
-        try:
-            rows.append(json.loads(line))
-        except json.JSONDecodeError:
-            if i == len(lines) - 1:
-                break
-            raise InputError("invalid JSON line", path=path, line=i + 1) from None
-    return rows
-
-
-def _clean(metrics: Mapping[str, Any]) -> dict[str, Any]:
-    """JSON-safe metrics: NaN and inf become null."""
-    out = {}
-    for k, v in metrics.items():
-        if isinstance(v, float) and not np.isfinite(v):
-            v = None
-        out[k] = v
-    return out
-
-
-def save_checkpoint(ppo: DualAgentPPO, path: str | Path) -> None:
-    """Write the trainer's state dict atomically (``torch.save`` of tensors and plain values)."""
-    with atomic_path(path) as tmp:
-        torch.save(ppo.state_dict(), tmp)
-
-
-def load_checkpoint(path: str | Path) -> dict[str, Any]:
-    """Load a checkpoint with ``weights_only=True`` (no arbitrary unpickling)."""
-    path = Path(path)
-    if not path.exists():
-        raise InputError("checkpoint not found", path=path)
-    try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises several types for a corrupt or foreign file
-        raise InputError(f"cannot load checkpoint ({type(exc).__name__}: {exc})", path=path) from None
 
 
 def build_trainer(run: TrainingRun, env: SimEnv) -> DualAgentPPO:
@@ -386,7 +220,7 @@ def train(setting: int | Setting | None = None, out: str | Path = "run", *, mode
                                                                        ppo.update_index + int(max_updates))
             while ppo.update_index < stop_at:
                 m = ppo.train_iteration(env, reset_seed=rollout_seed(run.seed, ppo.update_index))
-                fh.write(json.dumps(_clean(m), allow_nan=False) + "\n")
+                fh.write(json.dumps(clean_metrics(m), allow_nan=False) + "\n")
                 fh.flush()
                 run.updates, run.global_step = ppo.update_index, ppo.global_step
                 if m["charts/episodic_return"] is not None:
@@ -402,7 +236,6 @@ def train(setting: int | Setting | None = None, out: str | Path = "run", *, mode
         bar.close()
     if ppo.update_index < cfg.num_updates:
         return run
-    from rl.export import export_actors
 
     export_actors(ppo, out / ACTORS, setting=set_obj, env_config=env_cfg)
     subject.save(out / "subject.json")     # deploy's default subject model for this run
@@ -412,21 +245,4 @@ def train(setting: int | Setting | None = None, out: str | Path = "run", *, mode
     return run
 
 
-def load_trainer(run_dir: str | Path) -> tuple[TrainingRun, DualAgentPPO]:
-    """The run and its trained agents from ``RUN/run.json`` and ``RUN/checkpoint.pt``."""
-    run = TrainingRun.load(run_dir)
-    obs_dims = {"human": len(HUMAN_OBS_NAMES), "machine": len(MACHINE_OBS_NAMES)}
-    setting = run.setting_obj()
-    n_actions = {"human": N_INDICATOR_LEVELS, "machine": len(setting.machine_pid)}
-    ppo = DualAgentPPO(obs_dims, n_actions, run.config, seed=run.seed)
-    state = load_checkpoint(Path(run_dir) / CHECKPOINT)
-    try:
-        ppo.load_state_dict(state)
-    except (KeyError, RuntimeError) as exc:
-        raise InputError(f"checkpoint does not match the run's networks ({exc})",
-                         path=Path(run_dir) / CHECKPOINT) from None
-    return run, ppo
-
-
-__all__ = ["SimEnv", "TrainingRun", "train", "load_trainer", "make_env", "resolve_setting", "load_subject",
-           "read_metrics", "save_checkpoint", "load_checkpoint", "rollout_seed", "versions"]
+__all__ = ["SimEnv", "train", "make_env", "resolve_setting", "load_subject", "rollout_seed", "build_trainer"]

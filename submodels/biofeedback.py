@@ -24,8 +24,8 @@ from typing import Any, ClassVar, Mapping, Union
 import casadi as ca
 import numpy as np
 
+from submodels.errors import ConfigError
 from submodels.lti import casadi_dm_to_numpy, zoh_discretize
-from workbench.errors import ConfigError
 
 # ---------------------------------------------------------------------------------------
 # The models, declared once.

@@ -30,9 +30,10 @@ import math
 from dataclasses import dataclass
 from typing import Any, Sequence
 
+import control as ct
 import numpy as np
 
-from workbench.errors import ConfigError
+from submodels.errors import ConfigError
 
 
 @dataclass(frozen=True)
@@ -206,7 +207,6 @@ class ControllerBank:
         ``C(z) = Kp + Ki dt / (z - 1) + Kd c (z - 1) / (z - a)``, equal to :meth:`step` without
         saturation and switching.
         """
-        import control as ct
 
         g = self.gains[i]
         dt, a, c = self.dt_s, self.filter_pole, self.filter_gain

@@ -18,6 +18,7 @@ The bundled file is ``submodels/data/paper_settings.json``.
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass
 from importlib import resources
@@ -25,10 +26,12 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from submodels.controllers import PIDGains
-from workbench.errors import ConfigError, InputError
-from workbench.io import require_schema
+from submodels.errors import ConfigError, InputError
+from submodels.io import read_json, require_schema
 
 SCHEMA = "dammrl.settings/1"
+#: Schema of a designed controller bank (``CONTROLLERS.json``, written by ``workbench design``).
+CONTROLLERS_SCHEMA = "dammrl.controller-bank/1"
 
 
 @dataclass(frozen=True)
@@ -144,12 +147,10 @@ class Setting:
 
 def load_settings(path: str | Path | None = None) -> dict[int, Setting]:
     """Load every setting of a settings file (default: the paper's Table 2), keyed by number."""
-    from workbench.io import read_json
 
     if path is None:
         ref = resources.files("submodels") / "data" / "paper_settings.json"
         where = "paper_settings.json"
-        import json
         data = json.loads(ref.read_text(encoding="utf-8"))
     else:
         where = str(path)
@@ -174,3 +175,54 @@ def load_setting(number: int, path: str | Path | None = None) -> Setting:
         raise InputError(f"no setting number {number} (available: {sorted(settings)})",
                          path=path or "paper_settings.json", column="number")
     return settings[number]
+
+
+# ---------------------------------------------------------------------------------------
+# CONTROLLERS.json (a designed controller bank) -> Setting
+# ---------------------------------------------------------------------------------------
+def load_controller_bank(path: str | Path) -> Setting:
+    """Read a designed controller bank (``CONTROLLERS.json``, schema ``dammrl.controller-bank/1``;
+    formerly written as ``BANK.json``) as a :class:`Setting`.
+
+    The machine bank is ``machine_pid[*].gains``, the human bank ``human_pd[*].gains`` (most
+    intense first); reward weights come from the optional ``reward`` field, else the defaults;
+    the setting number from the optional ``number`` field, else 0.
+
+    Raises
+    ------
+    InputError
+        Naming the file and the field for a wrong schema, a missing bank or bad gains.
+    """
+    where = str(path)
+    data = read_json(path)
+    require_schema(data, CONTROLLERS_SCHEMA, "a controller bank", where)
+    banks: dict[str, tuple[PIDGains, ...]] = {}
+    for name in ("machine_pid", "human_pd"):
+        items = data.get(name)
+        if not isinstance(items, list) or not items:
+            raise InputError("must be a non-empty list of controllers", path=where, column=name)
+        gains = []
+        for i, item in enumerate(items):
+            if not isinstance(item, Mapping) or "gains" not in item:
+                raise InputError("each controller needs a 'gains' object", path=where, column=f"{name}[{i}]")
+            try:
+                gains.append(PIDGains.from_any(item["gains"], field=f"{name}[{i}].gains"))
+            except ConfigError as exc:
+                raise InputError(exc.reason, path=where, column=exc.column) from None
+        banks[name] = tuple(gains)
+    reward = RewardWeights()
+    if data.get("reward") is not None:
+        raw = data["reward"]
+        if not isinstance(raw, Mapping):
+            raise InputError("must be an object of reward weights", path=where, column="reward")
+        try:
+            reward = RewardWeights(**dict(raw))
+        except TypeError as exc:
+            raise InputError(f"bad reward weights: {exc}", path=where, column="reward") from None
+        except ConfigError as exc:
+            raise InputError(exc.reason, path=where, column=exc.column) from None
+    number = data.get("number", 0)
+    if isinstance(number, bool) or not isinstance(number, int):
+        raise InputError(f"must be an integer, got {number!r}", path=where, column="number")
+    return Setting(number=number, reward=reward, human_pd=banks["human_pd"], machine_pid=banks["machine_pid"],
+                   note=f"controller bank {where} (subject {data.get('subject', '?')})")

@@ -26,9 +26,9 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from submodels.biofeedback import FOPDT, BiofeedbackModel, biofeedback_from_dict
+from submodels.errors import ConfigError, InputError
+from submodels.io import read_json, require_schema, write_json_atomic
 from submodels.plant import PedalParams
-from workbench.errors import ConfigError, InputError
-from workbench.io import require_schema
 
 SCHEMA = "dammrl.submodels/1"
 
@@ -134,7 +134,6 @@ class SubjectModel:
 
     def save(self, path: str | Path) -> Path:
         """Write the model file atomically."""
-        from workbench.io import write_json_atomic
 
         return write_json_atomic(path, self.to_dict())
 
@@ -176,6 +175,5 @@ class SubjectModel:
     @classmethod
     def load(cls, path: str | Path) -> "SubjectModel":
         """Read and validate a model file."""
-        from workbench.io import read_json
 
         return cls.from_dict(read_json(path), where=str(path))

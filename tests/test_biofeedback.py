@@ -5,7 +5,7 @@ import pytest
 import scipy.signal
 
 from submodels.biofeedback import FOPDT, SOPDT, biofeedback_from_dict
-from workbench.errors import ConfigError
+from submodels.errors import ConfigError
 
 DT = 1e-3
 

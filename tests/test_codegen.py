@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from identification import codegen, lsq
-from identification.biofeedback import BiofeedbackEstimator
+from identification.biofeedback_fit import BiofeedbackEstimator
 from identification.identify import identify
-from identification.plant import PlantEstimator
+from identification.plant_fit import PlantEstimator
 from identification.recording import find_segments, load_recordings
 from identification.synthetic import recordings_of
 

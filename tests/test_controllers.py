@@ -5,7 +5,7 @@ import pytest
 import scipy.signal
 
 from submodels.controllers import ControllerBank, PIDGains
-from workbench.errors import ConfigError
+from submodels.errors import ConfigError
 
 DT = 1e-3
 

@@ -30,7 +30,7 @@ import urllib.request
 import numpy as np
 import pytest
 
-from rl import estimators
+from submodels.estimation import observers as estimators
 from workbench.cli import main
 from workbench.robot import protocol as proto
 from workbench.robot import runtime as runtime_mod
@@ -360,14 +360,6 @@ def test_hmi_receives_the_session_state(capsys, run_dir, tmp_path):
     assert len(states) >= 5 and all(st["status"] == "running" for st in states)
     assert {st["indicator"] for st in states} <= {-2, -1, 0, 1, 2}
     assert len({st["time_s"] for st in states}) >= 5
-
-
-def test_missing_hmi_module_is_a_clear_error(capsys, run_dir, tmp_path, monkeypatch):
-    import sys
-
-    monkeypatch.setitem(sys.modules, "workbench.hmi", None)
-    code, out = deploy(capsys, run_dir, "tcp://127.0.0.1:9", tmp_path / "s.csv", "--hmi-port", "0")
-    assert code == 2 and "needs the HMI module" in out
 
 
 def test_patient_limits_and_subject_model_reach_the_robot(capsys, run_dir, tmp_path):

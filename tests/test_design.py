@@ -10,11 +10,11 @@ import pytest
 
 from identification.design import (SCHEMA, DesignSpec, design_bank, design_machine_bank, load_controller_bank,
                                    torque_budgets)
-from identification.metrics import ExerciseSpec, exercise_torque_nm, machine_pid_metrics
+from identification.design.metrics import ExerciseSpec, exercise_torque_nm, machine_pid_metrics
 from submodels.controllers import PIDGains
 from submodels.settings import load_settings
 from submodels.subject import SubjectModel
-from workbench.errors import ConfigError, InputError
+from submodels.errors import ConfigError, InputError
 
 PM_MIN, OS_MAX = 45.0, 10.0
 
@@ -146,7 +146,7 @@ def test_bank_json_errors_name_file_and_field(bank, tmp_path):
 
 
 def test_designed_bank_runs_in_the_environment(bank, tmp_path):
-    from rl.core import BatchedRehabSim
+    from rl.simulator import BatchedRehabSim
 
     setting = load_controller_bank(bank.save(tmp_path / "BANK.json"))
     sim = BatchedRehabSim(setting, n_envs=3, seed=0)

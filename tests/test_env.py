@@ -5,12 +5,12 @@ import pytest
 from pettingzoo.test import parallel_api_test, parallel_seed_test
 
 from rl import rewards
-from rl.core import BatchedRehabSim, EnvConfig
+from rl.simulator import BatchedRehabSim, EnvConfig
 from rl.env import RehabParallelEnv
 from submodels.biofeedback import FOPDT
 from submodels.settings import load_setting
 from submodels.subject import SubjectModel
-from workbench.errors import ConfigError
+from submodels.errors import ConfigError
 
 
 def test_pettingzoo_parallel_api():

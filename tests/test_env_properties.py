@@ -4,7 +4,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rl.core import BatchedRehabSim
+from rl.simulator import BatchedRehabSim
 from submodels.subject import SubjectModel
 
 LIMITS = SubjectModel().plant

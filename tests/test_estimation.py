@@ -16,7 +16,7 @@ import scipy.integrate
 import scipy.linalg
 from filterpy.kalman import KalmanFilter, MMAEFilterBank, rts_smoother
 
-from rl.estimators import ESTIMATORS, FiniteDifferenceEstimator, make_estimator
+from submodels.estimation.observers import ESTIMATORS, FiniteDifferenceEstimator, make_estimator
 from submodels.biofeedback import FOPDT, SOPDT
 from submodels.controllers import ControllerBank, PIDGains
 from submodels.plant import apply_stops
@@ -26,7 +26,7 @@ from submodels.estimation import (BatchedKalmanFilter, BatchedMMAE, FilterConfig
                                   model_probabilities, rts_smooth)
 from submodels.settings import load_setting
 from submodels.subject import SensorNoise, SubjectModel
-from workbench.errors import ConfigError, InputError
+from submodels.errors import ConfigError, InputError
 
 DT = 0.01
 
@@ -36,7 +36,7 @@ DT = 0.01
 # ---------------------------------------------------------------------------------------
 def simulate_session(subject: SubjectModel, seconds: float, seed: int, n: int = 1, setting: int = 1,
                      change_probability: float = 0.5, indicator: np.ndarray | None = None) -> dict[str, np.ndarray]:
-    """1 kHz plant and sub-controllers, 100 Hz sensor log (same chain and order as rl.core).
+    """1 kHz plant and sub-controllers, 100 Hz sensor log (same chain and order as rl.simulator).
 
     Returns arrays of shape (T, n) at the sensor samples: encoder angle, mean motor torque over
     the interval ending at the sample, measured pressure difference, indicator shown over the

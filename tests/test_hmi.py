@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from workbench.cli import main
-from workbench.errors import InputError
+from submodels.errors import InputError
 from workbench.hmi import STATE_KEYS, HmiServer, validate_state
 from workbench.hmi.sources import (DEMO_CYCLE, SessionTrace, demo_state, read_session_trace, replay,
                                    run_demo)

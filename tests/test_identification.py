@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from identification.biofeedback import (STRUCTURES, BiofeedbackEstimator, BiofeedbackExperiment, select_structure,
+from identification.biofeedback_fit import (STRUCTURES, BiofeedbackEstimator, BiofeedbackExperiment, select_structure,
                                         simulate_experiment, whitening_filter)
 from identification.identify import IdentificationOptions, identify
 from identification.lsq import expm_symbolic
-from identification.plant import PlantEstimator, PlantExperiment
+from identification.plant_fit import PlantEstimator, PlantExperiment
 from identification.recording import find_segments, load_recording, sidecar_path
 from identification.statistics import aic, ar1_plus_white, fit_percent, jacobian_std, ljung_box
 from identification.synthetic import SUBJECTS, Protocol, generate_recording, recordings_of, write_recording
@@ -178,7 +178,7 @@ def test_joint_fit_of_two_sessions(bundled_results):
 def test_selection_rule_prefers_parsimony():
     base = dict(params={}, std={}, fit_percent_estimation=0.0, whiteness={}, nuisance=[], noise={},
                 n_estimation=1, n_validation=1, n_params=1, solver={}, experiments=[])
-    from identification.biofeedback import BiofeedbackFit
+    from identification.biofeedback_fit import BiofeedbackFit
     f = BiofeedbackFit(structure="fopdt", fit_percent=90.0, aic=100.0, **base)
     s_small = BiofeedbackFit(structure="sopdt", fit_percent=90.1, aic=90.0, **base)
     s_big = BiofeedbackFit(structure="sopdt", fit_percent=91.0, aic=90.0, **base)

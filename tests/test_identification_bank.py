@@ -11,7 +11,7 @@ from identification.bank import BANK_SCHEMA, build_bank, features, load_model_ba
 from identification.synthetic import SUBJECTS
 from submodels.biofeedback import FOPDT, SOPDT
 from submodels.subject import SubjectModel
-from workbench.errors import InputError
+from submodels.errors import InputError
 
 
 def model(name, bio):

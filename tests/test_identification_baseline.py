@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 
 from identification import baseline, codegen
-from identification.biofeedback import BiofeedbackEstimator, BiofeedbackExperiment
-from identification.plant import PlantEstimator, PlantExperiment
+from identification.biofeedback_fit import BiofeedbackEstimator, BiofeedbackExperiment
+from identification.plant_fit import PlantEstimator, PlantExperiment
 from identification.recording import find_segments, load_recording
 
 DATA = Path(__file__).resolve().parents[1] / "data"

@@ -2,7 +2,7 @@
 
 import pytest
 
-from workbench.io import atomic_open, write_json_atomic
+from submodels.io import atomic_open, write_json_atomic
 
 
 def test_failed_write_keeps_previous_version_and_leaves_no_temp(tmp_path):

@@ -1,4 +1,4 @@
-"""Controller metrics (identification.metrics) against closed-form results and python-control."""
+"""Controller metrics (identification.design.metrics) against closed-form results and python-control."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from identification.design import closed_loop_expressions
-from identification.metrics import (ExerciseSpec, bandwidth_rad_s, exercise_torque_nm, human_pd_metrics,
+from identification.design.metrics import (ExerciseSpec, bandwidth_rad_s, exercise_torque_nm, human_pd_metrics,
                                     loop_margins, machine_loop, machine_pid_metrics, pedal_tf, step_metrics)
 from submodels.controllers import ControllerBank, PIDGains
 from submodels.plant import PedalParams

@@ -8,7 +8,7 @@ import pytest
 import scipy.signal
 
 from submodels.plant import PEDAL_ODE, PedalParams, apply_stops
-from workbench.errors import ConfigError
+from submodels.errors import ConfigError
 
 
 def test_zoh_matches_scipy_cont2discrete():

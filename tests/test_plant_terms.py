@@ -9,13 +9,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from identification.plant import NonlinearTerms, PlantEstimator, PlantExperiment, simulate_experiment
+from identification.plant_fit import NonlinearTerms, PlantEstimator, PlantExperiment, simulate_experiment
 from identification.recording import find_segments, load_recording
 from identification.synthetic import Protocol, generate_recording, subject_by_name, write_recording
 from submodels.plant import PedalParams
 from submodels.subject import SubjectModel
 from workbench.cli import main
-from workbench.errors import InputError
+from submodels.errors import InputError
 
 DATA = Path(__file__).resolve().parents[1] / "data"
 

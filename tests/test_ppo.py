@@ -12,7 +12,7 @@ import torch
 from rl.ppo import (BatchedStep, DualAgentPPO, PopArtNormalizer, PPOConfig, RunningMeanStd, approx_kl,
                     categorical_entropy, clipped_surrogate_loss, compute_gae, critic_loss, explained_variance,
                     mlp3, ppo_loss, run_ppo)
-from workbench.errors import ConfigError
+from submodels.errors import ConfigError
 
 
 # ------------------------------------------------------------------------------------------

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rl.core import BatchedRehabSim, EnvConfig
+from rl.simulator import BatchedRehabSim, EnvConfig
 from rl.sb3_wrapper import OBS_DIM, JointRehabEnv, batched_joint_vec_env
 
 SHORT = EnvConfig(episode_s=0.3)          # 3 decisions per episode

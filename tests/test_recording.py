@@ -11,7 +11,7 @@ import pytest
 
 from identification.recording import (REQUIRED_COLUMNS, SegmentationOptions, check_segment, find_segments,
                                       load_recording, load_recordings, sidecar_path)
-from workbench.errors import InputError
+from submodels.errors import InputError
 
 DATA = Path(__file__).resolve().parents[1] / "data"
 

@@ -4,7 +4,7 @@ The previous policy is the demo's (``tests/test_demo.py``): both agents trained 
 identified model with paper setting 4 (the effort-weighted reward of settings 1-4; the paper
 tested subject 13 on settings 2 and 4). The session is that policy run on the synthetic
 subject 13 (biofeedback gain 48 N per indicator unit against subject 1's 20 N; the paper's
-subject 13, who could not finish setting 2), simulated with :class:`rl.core.BatchedRehabSim`
+subject 13, who could not finish setting 2), simulated with :class:`rl.simulator.BatchedRehabSim`
 and written with the robot's session-log writer.
 """
 
@@ -20,7 +20,7 @@ from identification.synthetic import subject_by_name
 from submodels.subject import SubjectModel
 from test_demo import DEMO_ARGS, run_demo_once  # noqa: E402  (tests dir on sys.path)
 from workbench.cli import main
-from workbench.errors import ConfigError, InputError
+from submodels.errors import ConfigError, InputError
 from workbench.redesign import (SessionSpec, check_spec, evaluate_session, evaluate_signals, redesign,
                                 simulate_session)
 from workbench.workspace import SubjectWorkspace

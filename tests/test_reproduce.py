@@ -7,12 +7,12 @@ import json
 
 import pytest
 
-from rl.core import EnvConfig
+from rl.simulator import EnvConfig
 from rl.ppo import PPOConfig
 from rl.reproduce import (PAPER_TABLE3, TablesResult, _kendall_tau, find_subject1_model, rankings, relations,
                           reproduce, reward_groups)
 from submodels.settings import load_settings
-from workbench.errors import InputError
+from submodels.errors import InputError
 
 SETTINGS = load_settings()
 

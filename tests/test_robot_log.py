@@ -8,7 +8,7 @@ import textwrap
 import numpy as np
 import pytest
 
-from workbench.errors import InputError
+from submodels.errors import InputError
 from workbench.robot.session_log import (RECORDING_COLUMNS, SESSION_COLUMNS, EventLog, SessionLogWriter,
                                          read_events, read_session_log, sidecar_paths)
 

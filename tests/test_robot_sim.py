@@ -5,10 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from rl.core import BatchedRehabSim, EnvConfig
+from rl.simulator import BatchedRehabSim, EnvConfig
 from submodels import ControllerBank, PIDGains, SensorNoise, SubjectModel, load_setting
 from submodels.biofeedback import FOPDT
-from workbench.errors import ConfigError
+from submodels.errors import ConfigError
 from workbench.robot.server import Fault
 from workbench.robot.sim import RobotPhysics, ScalarPidBank, ServoCommand, ServoConfig
 

@@ -8,7 +8,7 @@ import socket
 import pytest
 
 from submodels import PedalParams, load_setting
-from workbench.errors import ConfigError, InputError
+from submodels.errors import ConfigError, InputError
 from workbench.robot import protocol as proto
 from workbench.robot.safety import CommandProposal, SafeCommandChannel, SafetyLayer, SafetyLimits
 

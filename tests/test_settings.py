@@ -6,7 +6,7 @@ import pytest
 
 from submodels.controllers import PIDGains
 from submodels.settings import load_setting, load_settings
-from workbench.errors import InputError
+from submodels.errors import InputError
 
 
 def test_table2_is_loadable_by_number():

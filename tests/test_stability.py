@@ -4,7 +4,7 @@ import control as ct
 import numpy as np
 import pytest
 
-from rl.core import BatchedRehabSim, EnvConfig
+from rl.simulator import BatchedRehabSim, EnvConfig
 from submodels.controllers import ControllerBank
 from submodels.settings import load_setting, load_settings
 from submodels.subject import SubjectModel

@@ -7,7 +7,7 @@ import pytest
 from submodels.biofeedback import SOPDT
 from submodels.plant import PedalParams
 from submodels.subject import SensorNoise, SubjectModel
-from workbench.errors import InputError
+from submodels.errors import InputError
 
 
 def test_round_trip_keeps_fit_information(tmp_path):

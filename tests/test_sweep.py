@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from workbench.errors import InputError
+from submodels.errors import InputError
 from workbench.sweep import SweepResult, make_tasks, parse_int_list, resolve_subjects, run_sweep
 
 FIXED = "workbench.sweep:fixed_policy_evaluation"

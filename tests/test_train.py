@@ -10,14 +10,15 @@ import numpy as np
 import pytest
 import torch
 
-from rl.core import BatchedRehabSim, EnvConfig
+from rl.simulator import BatchedRehabSim, EnvConfig
 from rl.evaluate import baseline_policies, compare_policies, evaluate_trainer, fixed_policy, run_episodes
 from rl.numpy_policy import ActorsFile
 from rl.ppo import PPOConfig
-from rl.train import TrainingRun, load_checkpoint, load_trainer, read_metrics, train
+from rl.train import train
+from rl.runs import TrainingRun, load_checkpoint, load_trainer, read_metrics
 from submodels.settings import load_setting
 from workbench import cli
-from workbench.errors import InputError
+from submodels.errors import InputError
 
 SHORT = EnvConfig(episode_s=3.0)          # 30 decisions per episode
 

@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from workbench.errors import InputError
+from submodels.errors import InputError
 from workbench.workspace import KINDS, MANIFEST_SCHEMA, SubjectWorkspace, sha256_file, sha256_path
 
 

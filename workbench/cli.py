@@ -17,8 +17,8 @@ import pkgutil
 import sys
 from typing import Sequence
 
+from submodels.errors import InputError
 from workbench import __version__, commands
-from workbench.errors import InputError
 
 
 def _command_modules():

@@ -27,14 +27,36 @@ import concurrent.futures as cf
 import contextlib
 import dataclasses
 import multiprocessing
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
-from workbench.errors import ConfigError, InputError
-from workbench.io import read_json, write_json_atomic
-from workbench.workspace import SubjectWorkspace, sha256_file
+from identification.design import DesignSpec, design_bank
+from identification.identify import identify
+from identification.recording import sidecar_path
+from rl.evaluate import DEFAULT_EVAL_SEED, evaluate_run, evaluate_trainer
+from rl.ppo import PPOConfig
+from rl.runs import CHECKPOINT, TrainingRun, load_trainer, read_metrics
+from rl.simulator import EnvConfig
+from rl.train import load_subject, resolve_setting, train
+from submodels.errors import ConfigError, InputError
+from submodels.io import read_json, write_json_atomic
+from submodels.settings import load_setting
+from submodels.subject import SubjectModel
+from workbench.report import Figure, Report
+from workbench.report_sections import (
+    bank_section,
+    comparison_section,
+    fit_replays,
+    identification_section,
+    provenance_section,
+    tables_section,
+    training_section,
+)
+from workbench.report_traces import SessionTrace, simulate_trace
+from workbench.workspace import SubjectWorkspace, package_versions, sha256_file
 
 #: Files a run directory holds after :func:`train_policy` (the trainer's files plus ours).
 EVALUATION_JSON = "evaluation.json"
@@ -94,7 +116,7 @@ def train_policy(*, setting: int | None = None, bank: str | Path | None = None, 
         Training budget [decisions summed over the parallel episodes].
     seed : int
     env, ppo : mapping, optional
-        :class:`rl.core.EnvConfig` / :class:`rl.ppo.PPOConfig` overrides.
+        :class:`rl.simulator.EnvConfig` / :class:`rl.ppo.PPOConfig` overrides.
     settings_path : str, optional
         Settings file for ``setting`` (default: the paper's Table 2).
     init_from : path, optional
@@ -103,11 +125,6 @@ def train_policy(*, setting: int | None = None, bank: str | Path | None = None, 
     """
     import torch
 
-    from rl.core import EnvConfig
-    from rl.ppo import PPOConfig
-    from rl.train import train
-    from submodels.settings import load_setting
-    from submodels.subject import SubjectModel
 
     torch.set_num_threads(1)
     if isinstance(model, Mapping):
@@ -142,10 +159,7 @@ def warm_start_run(previous: str | Path, out_dir: str | Path, *, setting: Any = 
     the previous counters; ``train(out=out_dir, resume=True)`` then carries on from there.
     The action spaces must match (same bank sizes), which this checks.
     """
-    import shutil
 
-    from rl.core import EnvConfig
-    from rl.train import CHECKPOINT, TrainingRun, load_subject, resolve_setting
 
     prev = TrainingRun.load(previous)
     src = Path(previous) / CHECKPOINT
@@ -186,9 +200,6 @@ def evaluate_policy(run_dir: str | Path, *, model: Any = None, episodes: int = 4
         ``human_action_mse_n2``, ``tracking_mse_deg2``, ``completion`` (fraction of episodes
         that reached the time limit without a range-of-motion stop), ``episodes``.
     """
-    from rl.evaluate import DEFAULT_EVAL_SEED, evaluate_run, evaluate_trainer
-    from rl.train import load_trainer
-    from submodels.subject import SubjectModel
 
     seed = DEFAULT_EVAL_SEED if seed is None else int(seed)
     if model is None:
@@ -220,7 +231,6 @@ def _train_job(job: Mapping[str, Any]) -> dict[str, Any]:
                  steps=job["steps"], seed=job["seed"], env=job.get("env"), ppo=job.get("ppo"),
                  init_from=job.get("init_from"))
     row = evaluate_policy(out, episodes=job["episodes"])
-    from workbench.report_traces import simulate_trace
 
     label = job["label"]
     if label.startswith("s") and label[1:].isdigit():
@@ -276,7 +286,7 @@ class PipelineConfig:
     workers : int
         Parallel training processes (1-2).
     env, ppo : dict
-        :class:`rl.core.EnvConfig` / :class:`rl.ppo.PPOConfig` overrides.
+        :class:`rl.simulator.EnvConfig` / :class:`rl.ppo.PPOConfig` overrides.
     design : dict
         :class:`identification.design.DesignSpec` overrides.
     """
@@ -325,7 +335,6 @@ class PipelineResult:
 
 def import_recordings(ws: SubjectWorkspace, paths: Sequence[str | Path], *, command: str = "import") -> list[Path]:
     """Copy recordings into ``recordings/`` (with their sidecars); an identical file already there is reused."""
-    from identification.recording import sidecar_path
 
     out = []
     known = {a.sha256: ws.dir / a.path for a in ws.artifacts("recordings")}
@@ -347,7 +356,6 @@ def import_recordings(ws: SubjectWorkspace, paths: Sequence[str | Path], *, comm
 def identify_step(ws: SubjectWorkspace, recordings: Sequence[Path], *, command: str = "identify",
                   progress: Callable[[str], None] | None = None) -> Path:
     """Identify the subject's sub-models; commits ``models/model-vNNN.json`` and its fit plot ``.png``."""
-    from identification.identify import identify
 
     result = identify([str(p) for p in recordings], subject=ws.subject,
                       progress=(lambda s: _say(progress, "    " + s)) if progress else None)
@@ -373,9 +381,6 @@ def design_step(ws: SubjectWorkspace, model_path: Path, *, reward_setting: int |
     of paper setting ``reward_setting``. ``options`` are
     :class:`identification.design.DesignSpec` fields (e.g. ``bank_size``).
     """
-    from identification.design import DesignSpec, design_bank
-    from submodels.settings import load_setting
-    from submodels.subject import SubjectModel
 
     model = SubjectModel.load(model_path)
     if reward is None and reward_setting is not None:
@@ -402,7 +407,6 @@ def train_step(ws: SubjectWorkspace, specs: Sequence[TrainSpec], model_path: Pat
                ppo: Mapping[str, Any] | None = None, init_from: Mapping[str, Path] | None = None,
                command: str = "train", progress: Callable[[str], None] | None = None) -> dict[str, Path]:
     """Train, evaluate and trace every spec in parallel; commits ``runs/run-<label>-vNNN/`` each."""
-    from submodels.subject import SubjectModel
 
     model = SubjectModel.load(model_path).to_dict()
     with contextlib.ExitStack() as stack:
@@ -445,12 +449,6 @@ def report_step(ws: SubjectWorkspace, *, model: Path | None, bank: Path | None, 
 def build_report(ws: SubjectWorkspace, *, model: Path | None, bank: Path | None, runs: Mapping[str, Path],
                  title: str | None = None, extra_sections: Sequence[Any] = (), budget_note: str = ""):
     """The :class:`workbench.report.Report` of a subject's artifacts (nothing is written)."""
-    from rl.train import TrainingRun, read_metrics
-    from workbench.report import Figure, Report
-    from workbench.report_sections import (bank_section, comparison_section, identification_section,
-                                           provenance_section, tables_section, training_section)
-    from workbench.report_traces import SessionTrace
-    from workbench.workspace import package_versions
 
     sections = []
     if model is not None:
@@ -462,7 +460,6 @@ def build_report(ws: SubjectWorkspace, *, model: Path | None, bank: Path | None,
                                                            png.read_bytes(), "the identification result's own "
                                                            "plot: every experiment, validation part shaded"),))
         else:
-            from workbench.report_sections import fit_replays
 
             recs = [ws.dir / i["path"] for i in ws.artifact(model).inputs]
             sec = identification_section(mdata, fit_replays(mdata, recs), model_label=ws.relative(model))

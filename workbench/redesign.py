@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
@@ -33,7 +34,43 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from workbench.errors import ConfigError, InputError
+from identification.biofeedback_fit import (
+    BiofeedbackEstimator,
+    BiofeedbackExperiment,
+    select_structure,
+)
+from identification.design import load_controller_bank
+from identification.recording import (
+    SegmentationOptions,
+    check_segment,
+    find_segments,
+    load_recording,
+)
+from rl.numpy_policy import ActorsFile
+from rl.runs import TrainingRun, read_metrics
+from rl.simulator import BatchedRehabSim, EnvConfig, reference_angle_deg
+from submodels.errors import ConfigError, InputError
+from submodels.io import read_json
+from submodels.settings import Setting
+from submodels.subject import SubjectModel
+from workbench import pipeline
+from workbench.report import Report, Section, Table
+from workbench.report_sections import (
+    bank_section,
+    comparison_section,
+    provenance_section,
+    setting_section,
+    spec_section,
+    training_section,
+)
+from workbench.report_traces import SessionTrace
+from workbench.robot.session_log import (
+    EventLog,
+    SessionLogWriter,
+    read_events,
+    sidecar_paths,
+)
+from workbench.workspace import SubjectWorkspace, package_versions
 
 SPEC_SCHEMA_TABLE = "spec"
 EVALUATION_SCHEMA = "dammrl.session-evaluation/1"
@@ -136,7 +173,6 @@ class SessionSpec:
         try:
             data = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:
-            import re
 
             m = re.search(r"line (\d+)", str(exc))
             raise InputError(f"invalid TOML: {exc}", path=where, line=int(m.group(1)) if m else None) from None
@@ -240,8 +276,6 @@ def evaluate_session(path: str | Path, spec: SessionSpec | None = None, *,
     InputError
         Bad rows (naming the file, line and column), missing columns, a missing file.
     """
-    from identification.recording import load_recording
-    from workbench.robot.session_log import read_events, sidecar_paths
 
     spec = spec or SessionSpec.load()
     path = Path(path)
@@ -259,7 +293,6 @@ def evaluate_session(path: str | Path, spec: SessionSpec | None = None, *,
             if ev.get("event") in ("trip", "later_trip"):
                 trips.append(f"{ev.get('check', '?')}: {ev.get('cause', '')}".strip())
     elif summary_path.exists():
-        from workbench.io import read_json
 
         summary = read_json(summary_path)
         trip = summary.get("trip") if isinstance(summary, Mapping) else None
@@ -355,7 +388,7 @@ def simulate_session(actors_path: str | Path, model: Any, out_csv: str | Path, *
                      setting: Any = None, config_overrides: Mapping[str, Any] | None = None) -> Path:
     """Run trained actors on a subject model and log it like a robot session.
 
-    The greedy actors drive :class:`rl.core.BatchedRehabSim` (one episode) and every decision
+    The greedy actors drive :class:`rl.simulator.BatchedRehabSim` (one episode) and every decision
     period is logged as one row of the recording format plus the agents' actions
     (:data:`SIMULATED_SESSION_COLUMNS`), with the event log a deployment writes beside it
     (``session_start`` with the planned duration, a ``trip`` when the pedal reached a
@@ -376,18 +409,13 @@ def simulate_session(actors_path: str | Path, model: Any, out_csv: str | Path, *
         Banks and reward to run with instead of the ones stored with the actors (same
         action-space sizes required).
     config_overrides : mapping, optional
-        :class:`rl.core.EnvConfig` field overrides.
+        :class:`rl.simulator.EnvConfig` field overrides.
 
     Returns
     -------
     Path
         ``out_csv``.
     """
-    from rl.core import BatchedRehabSim, EnvConfig, reference_angle_deg
-    from rl.numpy_policy import ActorsFile
-    from submodels.settings import Setting
-    from submodels.subject import SubjectModel
-    from workbench.robot.session_log import EventLog, SessionLogWriter, sidecar_paths
 
     actors = ActorsFile.load(actors_path)
     if setting is None:
@@ -506,8 +534,8 @@ def reidentify_biofeedback(session_csv: str | Path, previous_model: Any, *, subj
     output, as in the pre-experiment. The session's indicator-following segments
     (:func:`identification.recording.find_segments` with :data:`SESSION_SEGMENTATION`, checked
     by :func:`identification.recording.check_segment`) are fitted jointly by
-    :class:`identification.biofeedback.BiofeedbackEstimator` for every structure, and
-    :func:`identification.biofeedback.select_structure` picks one, as ``identify`` does for a
+    :class:`identification.biofeedback_fit.BiofeedbackEstimator` for every structure, and
+    :func:`identification.biofeedback_fit.select_structure` picks one, as ``identify`` does for a
     pre-experiment. The pedal plant, lever arm and sensor noise stay those of ``previous_model``.
 
     The calibrated maximum pressure difference ``dp_max`` is raised to the re-identified
@@ -520,9 +548,6 @@ def reidentify_biofeedback(session_csv: str | Path, previous_model: Any, *, subj
     (SubjectModel, list of BiofeedbackFit)
         The updated model and every candidate fit (the chosen one first).
     """
-    from identification.biofeedback import BiofeedbackEstimator, BiofeedbackExperiment, select_structure
-    from identification.recording import SegmentationOptions, check_segment, find_segments, load_recording
-    from submodels.subject import SubjectModel
 
     prev = SubjectModel.load(previous_model) if isinstance(previous_model, (str, Path)) else previous_model
     rec = load_recording(session_csv)
@@ -596,14 +621,6 @@ def redesign(session_csv: str | Path, *, root: str | Path, subject: str, spec: S
     -------
     RedesignResult
     """
-    from rl.train import TrainingRun
-    from submodels.settings import Setting
-    from submodels.subject import SubjectModel
-    from workbench import pipeline
-    from workbench.report_sections import bank_section, comparison_section, spec_section
-    from workbench.report_traces import SessionTrace
-    from workbench.robot.session_log import sidecar_paths
-    from workbench.workspace import SubjectWorkspace
 
     say = progress or (lambda _s: None)
     spec = spec or SessionSpec.load()
@@ -663,7 +680,6 @@ def redesign(session_csv: str | Path, *, root: str | Path, subject: str, spec: S
     opts["bank_size"] = len(prev_setting.machine_pid)
     opts["human_levels"] = list(opts.get("human_levels", [2, 1]))[: len(prev_setting.human_pd)]
     bank_path = pipeline.design_step(ws, model_path, reward=prev_setting.reward, options=opts, command=command)
-    from identification.design import load_controller_bank
 
     designed = load_controller_bank(bank_path)
     if keep_machine_bank:
@@ -702,7 +718,6 @@ def redesign(session_csv: str | Path, *, root: str | Path, subject: str, spec: S
     if prev_bank is not None:
         extra = [bank_section(json_load(prev_bank), section_id="bank-before", title="Controller bank before")]
     else:
-        from workbench.report_sections import setting_section
 
         extra = [setting_section(prev.setting, section_id="bank-before", title="Controller bank before",
                                  note=f"The banks the previous policy ({ws.relative(prev_run)}) was trained with.")]
@@ -723,7 +738,6 @@ def redesign(session_csv: str | Path, *, root: str | Path, subject: str, spec: S
 
 
 def json_load(path: str | Path) -> Any:
-    from workbench.io import read_json
 
     return read_json(path)
 
@@ -731,10 +745,6 @@ def json_load(path: str | Path) -> Any:
 def _redesign_report(ws: Any, *, checks: Mapping[str, Any], traces: Sequence[Any], inputs: Sequence[Path],
                      command: str, spec: SessionSpec, models: tuple[Any, Any] | None = None,
                      extra: Sequence[Any] = (), run: Path | None = None) -> Path:
-    from rl.train import read_metrics
-    from workbench.report import Report, Section, Table
-    from workbench.report_sections import comparison_section, provenance_section, spec_section, training_section
-    from workbench.workspace import package_versions
 
     sections = [spec_section(checks)]
     if models is not None:

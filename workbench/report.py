@@ -13,7 +13,7 @@ evaluation, reproduced tables, session traces); this module only lays them out:
 * ``report.json``: the report's structure (sections, tables, figure titles and file names)
   with the provenance of its inputs, so a report can be checked without parsing HTML.
 
-Every file is written atomically (:mod:`workbench.io`); :meth:`Report.write` writes into a
+Every file is written atomically (:mod:`submodels.io`); :meth:`Report.write` writes into a
 directory the caller provides (the subject workspace stages it and commits the directory as
 one versioned artifact).
 """
@@ -21,6 +21,7 @@ one versioned artifact).
 from __future__ import annotations
 
 import base64
+import csv
 import html
 import io
 import math
@@ -29,7 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-from workbench.io import write_json_atomic, write_text_atomic
+from submodels.io import atomic_open, write_json_atomic, write_text_atomic
 
 REPORT_SCHEMA = "dammrl.report/1"
 _ID_RE = re.compile(r"^[a-z0-9][a-z0-9_-]*$")
@@ -92,7 +93,6 @@ class Table:
         return cls(id, title, tuple(columns), tuple(tuple(r.get(c) for c in columns) for r in records), note)
 
     def to_csv(self) -> str:
-        import csv
 
         buf = io.StringIO()
         w = csv.writer(buf, lineterminator="\n")
@@ -302,7 +302,6 @@ class Report:
 
         Returns the paths by role (``html``, ``markdown``, ``json`` and ``csv:<table id>``).
         """
-        from workbench.io import atomic_open
 
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)

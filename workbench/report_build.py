@@ -9,12 +9,28 @@ reproduce``) and ``sweep.json`` (``dammrl.sweep/1``).
 
 from __future__ import annotations
 
+import dataclasses
 import re
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-from workbench.errors import InputError
-from workbench.io import read_json, require_schema
+from rl.runs import TrainingRun, read_metrics
+from submodels.errors import InputError
+from submodels.io import read_json, require_schema
+from submodels.settings import load_settings
+from workbench.pipeline import EVALUATION_JSON, TRACE_JSON, evaluation_row, report_step
+from workbench.report import Report, Section, Table
+from workbench.report_sections import (
+    bank_section,
+    comparison_section,
+    identification_section,
+    provenance_section,
+    tables_section,
+    training_section,
+)
+from workbench.report_traces import SessionTrace
+from workbench.sweep import SweepResult
+from workbench.workspace import SubjectWorkspace, package_versions, sha256_path
 
 
 def tables_rows(tables: Mapping[str, Any], *, where: str = "tables.json") -> tuple[list[dict[str, Any]], list[str]]:
@@ -38,12 +54,7 @@ def tables_rows(tables: Mapping[str, Any], *, where: str = "tables.json") -> tup
 
 def sweep_sections(sweep: Mapping[str, Any], *, where: str = "sweep.json") -> list[Any]:
     """A Table 2/3 section per subject of a sweep, and a table of every row."""
-    import dataclasses
 
-    from submodels.settings import load_settings
-    from workbench.report import Section, Table
-    from workbench.report_sections import tables_section
-    from workbench.sweep import SweepResult
 
     res = SweepResult.from_dict(sweep, where=where)
     paths = {t.settings_path for t in res.tasks}
@@ -64,8 +75,6 @@ def sweep_sections(sweep: Mapping[str, Any], *, where: str = "sweep.json") -> li
 
 def _file_sections(model: str | None, bank: str | None, runs: Sequence[str], tables: str | None,
                    sweep: str | None) -> list[Any]:
-    from submodels.settings import load_settings
-    from workbench.report_sections import bank_section, identification_section, tables_section
 
     sections: list[Any] = []
     if model:
@@ -79,7 +88,6 @@ def _file_sections(model: str | None, bank: str | None, runs: Sequence[str], tab
         settings = {n: s.to_dict() for n, s in load_settings().items()}
         sec = tables_section(rows, settings, subject="1 (model)",
                              budget_note=f"From {tables} (workbench reproduce).")
-        import dataclasses
 
         sections.append(dataclasses.replace(
             sec, id="tables-reproduced", title=f"{sec.title} (workbench reproduce)",
@@ -92,10 +100,6 @@ def _file_sections(model: str | None, bank: str | None, runs: Sequence[str], tab
 
 def run_sections(runs: Mapping[str, Path], *, subject: str = "") -> list[Any]:
     """Training curves, Table 2/3 analogues and comparison plots of run directories."""
-    from rl.train import TrainingRun, read_metrics
-    from workbench.pipeline import EVALUATION_JSON, TRACE_JSON, evaluation_row
-    from workbench.report_sections import comparison_section, tables_section, training_section
-    from workbench.report_traces import SessionTrace
 
     metrics, rows, settings, traces = {}, [], {}, []
     for label, rd in runs.items():
@@ -119,9 +123,6 @@ def build_files_report(out: Path, *, model: str | None = None, bank: str | None 
                        tables: str | None = None, sweep: str | None = None, title: str | None = None
                        ) -> dict[str, Path]:
     """Render a report of loose result files into ``out`` (atomically, file by file)."""
-    from workbench.report import Report
-    from workbench.report_sections import provenance_section
-    from workbench.workspace import package_versions, sha256_path
 
     sections = _file_sections(model, bank, runs, tables, sweep)
     files = [p for p in [model, bank, *runs, tables, sweep] if p]
@@ -146,8 +147,6 @@ def workspace_report(root: str | Path, subject: str, *, model: str | None = None
                      runs: Sequence[str] = (), tables: str | None = None, sweep: str | None = None,
                      title: str | None = None) -> Path:
     """Render and commit a report of a subject's artifacts; returns the report directory."""
-    from workbench.pipeline import report_step
-    from workbench.workspace import SubjectWorkspace
 
     ws = SubjectWorkspace(root, subject, create=False)
     model_p = Path(model) if model else ws.latest("models", "model", ".json")

@@ -19,6 +19,9 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
+from identification.recording import find_segments, load_recording
+from submodels.settings import RewardWeights
+from submodels.subject import SubjectModel
 from workbench.report import Figure, Section, Table
 
 #: The paper's Table 3 (subject 1): setting -> (human action MSE [N^2?], tracking MSE [deg^2], value).
@@ -80,8 +83,6 @@ def fit_replays(model: Mapping[str, Any], recordings: Sequence[str | Path], *,
     list of dict
         ``{"kind", "title", "time_s", "measured", "simulated", "ylabel", "fit_percent"}``.
     """
-    from identification.recording import find_segments, load_recording
-    from submodels.subject import SubjectModel
 
     sm = SubjectModel.from_dict(model, where="model")
     out: list[dict[str, Any]] = []
@@ -252,7 +253,6 @@ def bank_section(bank: Mapping[str, Any], *, section_id: str = "bank", title: st
 
 def setting_section(setting: Mapping[str, Any], *, section_id: str, title: str, note: str = "") -> Section:
     """The sub-controller banks and reward of a setting (``Setting.to_dict()``), e.g. a paper preset."""
-    from submodels.settings import RewardWeights
 
     rows = [{"controller": f"human PD {i + 1}", "kp": g[0], "ki": None, "kd": g[1]}
             for i, g in enumerate(setting.get("human_pd", []))]
@@ -352,7 +352,6 @@ def tables_section(rows: Sequence[Mapping[str, Any]], settings: Mapping[Any, Map
         :meth:`submodels.settings.Setting.to_dict` of each setting in ``rows`` (gains, reward,
         ``paper_value``).
     """
-    from submodels.settings import RewardWeights
 
     groups: dict[Any, list[Mapping[str, Any]]] = {}
     for r in rows:

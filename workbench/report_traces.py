@@ -8,7 +8,7 @@ those signals at the sensor rate, from either source:
 * a robot session log (:meth:`SessionTrace.from_session_log`, the recording format plus the
   agents' actions, see :mod:`workbench.robot.session_log`), or
 * a greedy rollout of trained actors on a subject model (:func:`simulate_trace`), using the
-  same simulator (:class:`rl.core.BatchedRehabSim`) the agents were trained in.
+  same simulator (:class:`rl.simulator.BatchedRehabSim`) the agents were trained in.
 
 Both serialise to JSON (:meth:`SessionTrace.to_dict`), and reports plot them only from there.
 """
@@ -22,8 +22,13 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from workbench.errors import InputError
-from workbench.io import require_schema
+from rl.numpy_policy import ActorsFile
+from rl.simulator import BatchedRehabSim, EnvConfig
+from submodels.errors import InputError
+from submodels.io import require_schema
+from submodels.settings import Setting
+from submodels.subject import SubjectModel
+from workbench.robot.session_log import read_session_log
 
 TRACE_SCHEMA = "dammrl.trace/1"
 _SIGNALS = ("time_s", "reference_deg", "angle_deg", "human_action_n", "indicator", "machine_pid_index")
@@ -121,7 +126,6 @@ class SessionTrace:
         ``completed`` is true when the log covers ``expected_duration_s`` (within one sample;
         a protective stop ends the log early).
         """
-        from workbench.robot.session_log import read_session_log
 
         log = read_session_log(path)
         if log.n_rows == 0:
@@ -196,17 +200,13 @@ def simulate_trace(actors_path: str | Path, *, model: Any = None, subject: str =
     seed : int
         Simulator seed (sensor and force noise).
     config_overrides : mapping, optional
-        :class:`rl.core.EnvConfig` fields to change (e.g. a shorter episode).
+        :class:`rl.simulator.EnvConfig` fields to change (e.g. a shorter episode).
 
     Returns
     -------
     SessionTrace
         ``completed`` is False when the episode ended at a mechanical stop.
     """
-    from rl.core import BatchedRehabSim, EnvConfig
-    from rl.numpy_policy import ActorsFile
-    from submodels.settings import Setting
-    from submodels.subject import SubjectModel
 
     actors = ActorsFile.load(actors_path)
     setting = Setting.from_dict(actors.setting, where=f"{actors_path}: setting")

@@ -26,18 +26,28 @@ equal across backends.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import csv
 import dataclasses
 import importlib
+import io
 import math
 import multiprocessing
 import os
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
-from workbench.errors import ConfigError, InputError
-from workbench.io import require_schema
+import numpy as np
+
+from rl.simulator import BatchedRehabSim, EnvConfig
+from submodels.errors import ConfigError, InputError
+from submodels.io import require_schema, write_json_atomic, write_text_atomic
+from submodels.settings import load_setting
+from submodels.subject import SubjectModel
+from workbench import pipeline
+from workbench.workspace import SubjectWorkspace
 
 SCHEMA = "dammrl.sweep/1"
 BACKENDS = ("local", "ray")
@@ -110,7 +120,7 @@ class SweepTask:
     eval_episodes : int
         Greedy evaluation episodes.
     env : dict
-        :class:`rl.core.EnvConfig` overrides (e.g. ``{"episode_s": 10.0}`` for short tests).
+        :class:`rl.simulator.EnvConfig` overrides (e.g. ``{"episode_s": 10.0}`` for short tests).
     ppo : dict
         :class:`rl.ppo.PPOConfig` overrides (``total_steps`` is set from ``train_steps``).
     settings_path : str or None
@@ -160,7 +170,6 @@ def resolve_subjects(spec: str, *, workspace: str | Path | None = None) -> dict[
     subject id whose newest model is taken from ``workspace`` (``ROOT/subjects/ID/models``).
     The models are read once here, in the parent, and travel with the tasks.
     """
-    from submodels.subject import SubjectModel
 
     out: dict[str, dict[str, Any] | None] = {}
     for item in (x.strip() for x in str(spec).split(",")):
@@ -177,7 +186,6 @@ def resolve_subjects(spec: str, *, workspace: str | Path | None = None) -> dict[
         if workspace is None:
             raise InputError(f"subject {item!r} is neither 'default' nor a model file; give --workspace ROOT to "
                              "use a subject id", column="--subjects")
-        from workbench.workspace import SubjectWorkspace
 
         ws = SubjectWorkspace(workspace, item, create=False)
         latest = ws.latest("models", suffix=".json")
@@ -252,7 +260,6 @@ class SweepResult:
 
     def save(self, out_dir: str | Path) -> dict[str, Path]:
         """Write ``sweep.json``, ``sweep.csv`` (rows) and ``sweep-summary.csv`` atomically."""
-        from workbench.io import write_json_atomic, write_text_atomic
 
         out_dir = Path(out_dir)
         paths = {"json": write_json_atomic(out_dir / "sweep.json", self.to_dict()),
@@ -263,8 +270,6 @@ class SweepResult:
 
 def rows_to_csv(rows: Sequence[Mapping[str, Any]]) -> str:
     """CSV text of ``rows`` (union of keys, first-seen order; floats with 10 significant digits)."""
-    import csv
-    import io
 
     cols: list[str] = []
     for r in rows:
@@ -424,9 +429,7 @@ def train_and_evaluate(task: SweepTask) -> dict[str, Any]:
     limit without a mechanical stop), as :func:`workbench.pipeline.train_policy` and
     :func:`workbench.pipeline.evaluate_policy` compute them.
     """
-    import tempfile
 
-    from workbench import pipeline
 
     with tempfile.TemporaryDirectory(prefix="sweep-") as tmp:
         run = pipeline.train_policy(setting=task.setting, model=task.model, out_dir=Path(tmp) / "run",
@@ -441,13 +444,9 @@ def fixed_policy_evaluation(task: SweepTask) -> dict[str, Any]:
     """Task without training: the fixed pair (human rest, machine PID 1) simulated on the task's model.
 
     A cheap, still seeded and model-dependent task for checking the sweep machinery and for
-    baselines: it runs :class:`rl.core.BatchedRehabSim` for ``eval_episodes`` full episodes.
+    baselines: it runs :class:`rl.simulator.BatchedRehabSim` for ``eval_episodes`` full episodes.
     """
-    import numpy as np
 
-    from rl.core import BatchedRehabSim, EnvConfig
-    from submodels.settings import load_setting
-    from submodels.subject import SubjectModel
 
     setting = load_setting(task.setting, task.settings_path)
     model = SubjectModel() if task.model is None else SubjectModel.from_dict(task.model, where="task.model")

@@ -41,8 +41,8 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any, Iterator, Mapping, Sequence
 
-from workbench.errors import InputError
-from workbench.io import read_json, write_json_atomic, require_schema
+from submodels.errors import InputError
+from submodels.io import read_json, require_schema, write_json_atomic
 
 MANIFEST_SCHEMA = "dammrl.workspace/1"
 #: The artifact kinds, one sub-directory each.

@@ -23,8 +23,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from identification.bank import build_bank
+    from submodels.io import atomic_path
     from submodels.subject import SubjectModel
-    from workbench.io import atomic_path
 
     models = [SubjectModel.load(p) for p in args.models]
     labels = [m.subject for m in models]

@@ -35,7 +35,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from workbench.errors import InputError
+    from submodels.errors import InputError
     from workbench.pipeline import PipelineConfig, bundled_recordings, run_pipeline
     from workbench.sweep import parse_int_list
 

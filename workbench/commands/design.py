@@ -37,9 +37,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from identification.design import DesignSpec, design_bank, preset_torque_budgets
+    from submodels.errors import ConfigError, InputError
     from submodels.settings import load_setting
     from submodels.subject import SubjectModel
-    from workbench.errors import ConfigError, InputError
 
     subject = SubjectModel.load(args.model)
     opts = dict(bank_size=args.bank_size, phase_margin_min_deg=args.phase_margin,

@@ -43,10 +43,15 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from identification.recording import load_recording
-    from submodels.estimation import FilterConfig, PedalFilterModel, filter_log, fit_human_torque_intensity
+    from submodels.errors import InputError
+    from submodels.estimation import (
+        FilterConfig,
+        PedalFilterModel,
+        filter_log,
+        fit_human_torque_intensity,
+    )
+    from submodels.io import atomic_open
     from submodels.subject import SubjectModel
-    from workbench.errors import InputError
-    from workbench.io import atomic_open
 
     if args.intensity is not None and args.fit_intensity:
         raise InputError("give --intensity or --fit-intensity, not both", column="--intensity")

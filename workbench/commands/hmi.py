@@ -10,7 +10,7 @@ import argparse
 import sys
 import threading
 
-from workbench.errors import InputError
+from submodels.errors import InputError
 
 HELP = "serve the patient's visual indicator page (HMI): replay a session log or run a demo"
 

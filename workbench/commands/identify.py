@@ -34,8 +34,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from identification.identify import IdentificationOptions, identify
-    from workbench.errors import InputError
-    from workbench.io import atomic_path
+    from submodels.errors import InputError
+    from submodels.io import atomic_path
 
     structures = tuple(s.strip() for s in args.structures.split(",") if s.strip())
     known = ("fopdt", "sopdt")
@@ -44,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
             raise InputError(f"unknown structure {s!r} (expected some of {list(known)})", column="--structures")
     if not structures:
         raise InputError("no structure given", column="--structures")
-    from identification.plant import TERMS
+    from identification.plant_fit import TERMS
 
     terms = tuple(t.strip() for t in args.plant_terms.split(",") if t.strip())
     for t in terms:

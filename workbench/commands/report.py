@@ -31,7 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from workbench.errors import InputError
+    from submodels.errors import InputError
     from workbench.report_build import build_files_report, workspace_report
 
     if args.workspace or args.subject:

@@ -28,8 +28,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from submodels.errors import InputError
     from submodels.subject import SubjectModel
-    from workbench.errors import InputError
     from workbench.robot.server import Fault, RobotSimServer
 
     subject = SubjectModel.load(args.model) if args.model else SubjectModel()

@@ -37,8 +37,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from submodels.errors import InputError
     from workbench import sweep
-    from workbench.errors import InputError
 
     settings = sweep.parse_int_list(args.settings, name="--settings", low=0)
     if args.seeds < 1:

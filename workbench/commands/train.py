@@ -7,7 +7,7 @@ import dataclasses
 import json
 import typing
 
-from workbench.errors import ConfigError, InputError
+from submodels.errors import ConfigError, InputError
 
 HELP = "train the human and machine agents (dual-agent PPO) on one setting; writes RUN/"
 
@@ -58,8 +58,8 @@ def ppo_overrides_given(args: argparse.Namespace) -> bool:
 
 
 def env_config_from_args(pairs):
-    """An :class:`rl.core.EnvConfig` from ``KEY=VALUE`` strings (values parsed as JSON, else text)."""
-    from rl.core import EnvConfig
+    """An :class:`rl.simulator.EnvConfig` from ``KEY=VALUE`` strings (values parsed as JSON, else text)."""
+    from rl.simulator import EnvConfig
 
     data = {}
     for item in pairs or []:
@@ -91,7 +91,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint-every", type=int, default=5, metavar="U",
                         help="write checkpoint.pt every U updates (default 5, and at the end)")
     parser.add_argument("--env", action="append", metavar="KEY=VALUE",
-                        help="environment option (rl.core.EnvConfig field), e.g. --env episode_s=10; repeatable")
+                        help="environment option (rl.simulator.EnvConfig field), e.g. --env episode_s=10; repeatable")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_ppo_arguments(parser)
 

@@ -8,6 +8,6 @@ actual pedal angle, and the session status, pushed live over Server-Sent Events.
 See ``docs/hmi.md`` for the page, the event stream and the ``workbench hmi`` command.
 """
 
-from workbench.hmi.server import HmiServer, STATE_KEYS, STATUSES, validate_state
+from workbench.hmi.server import STATE_KEYS, STATUSES, HmiServer, validate_state
 
 __all__ = ["HmiServer", "STATE_KEYS", "STATUSES", "validate_state"]

@@ -33,7 +33,7 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from importlib import resources
 from typing import Any, Mapping
 
-from workbench.errors import InputError
+from submodels.errors import InputError
 
 log = logging.getLogger(__name__)
 

@@ -16,7 +16,7 @@ from typing import Callable
 
 import numpy as np
 
-from workbench.errors import InputError
+from submodels.errors import InputError
 
 #: Session-log columns the replay needs (the recording has more; they are ignored).
 REPLAY_COLUMNS = ("time_s", "vr_indicator", "ref_angle_deg", "pedal_angle_deg")

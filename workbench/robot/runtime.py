@@ -4,12 +4,12 @@ Per sensor sample (100 Hz), in one thread, driven by the robot's stream:
 
 1. receive and decode the frame (:mod:`workbench.robot.protocol`); rejected frames and gaps go
    to the event log and the safety layer's counters;
-2. update the pedal-state estimator (:func:`rl.estimators.make_estimator`, the project default);
+2. update the pedal-state estimator (:func:`submodels.estimation.observers.make_estimator`, the project default);
 3. check the sample (:meth:`workbench.robot.safety.SafetyLayer.check_sample`);
 4. every decision period (0.1 s) build both observations with the simulator's own
-   :class:`rl.core.DecisionTracker` (same windows, same formulas as training), run both
+   :class:`rl.simulator.DecisionTracker` (same windows, same formulas as training), run both
    exported actors (greedy action), map the human action to the indicator and human PD and
-   the machine action to the machine PID exactly as :class:`rl.core.BatchedRehabSim` does;
+   the machine action to the machine PID exactly as :class:`rl.simulator.BatchedRehabSim` does;
 5. send one command, built by the safety layer from the agents' proposal
    (:class:`workbench.robot.safety.SafeCommandChannel`);
 6. append the sample to the session log (flushed per block).
@@ -31,17 +31,34 @@ from typing import Any, Callable
 
 import numpy as np
 
-from rl.core import EnvConfig, DecisionTracker, N_INDICATOR_LEVELS, reference_angle_deg
-from rl.estimators import DEFAULT_ESTIMATOR, make_estimator
 from rl.numpy_policy import ActorsFile
+from rl.simulator import (
+    N_INDICATOR_LEVELS,
+    DecisionTracker,
+    EnvConfig,
+    reference_angle_deg,
+)
+from submodels.errors import ConfigError, InputError
+from submodels.estimation.observers import DEFAULT_ESTIMATOR, make_estimator
+from submodels.io import write_json_atomic
 from submodels.settings import Setting
 from submodels.subject import SubjectModel
 from workbench import __version__
-from workbench.errors import ConfigError, InputError
-from workbench.io import write_json_atomic
+from workbench.hmi import HmiServer
 from workbench.robot import protocol as proto
-from workbench.robot.safety import CommandProposal, SafeCommandChannel, SafetyLayer, SafetyLimits, Trip
-from workbench.robot.session_log import EventLog, SESSION_COLUMNS, SessionLogWriter, sidecar_paths
+from workbench.robot.safety import (
+    CommandProposal,
+    SafeCommandChannel,
+    SafetyLayer,
+    SafetyLimits,
+    Trip,
+)
+from workbench.robot.session_log import (
+    SESSION_COLUMNS,
+    EventLog,
+    SessionLogWriter,
+    sidecar_paths,
+)
 
 EXIT_OK = 0
 EXIT_PROTECTIVE_STOP = 3
@@ -211,7 +228,7 @@ class DeployRuntime:
         The subject's model (lever arm, ``dp_max``, pedal model for the estimator); default
         :class:`SubjectModel`.
     estimator : object, optional
-        A pedal-state estimator with the :mod:`rl.estimators` interface, built for one episode
+        A pedal-state estimator with the :mod:`submodels.estimation.observers` interface, built for one episode
         (default: ``make_estimator(env_config.estimator or DEFAULT_ESTIMATOR, ...)``).
     actors_path : str, optional
         For error messages.
@@ -372,11 +389,6 @@ class DeployRuntime:
     def _start_hmi(self):
         if self.config.hmi_port is None:
             return None
-        try:
-            from workbench.hmi import HmiServer
-        except ImportError as exc:
-            raise InputError(f"--hmi-port needs the HMI module workbench.hmi, which cannot be imported: {exc}",
-                             column="hmi_port") from None
         return HmiServer(host="127.0.0.1", port=self.config.hmi_port).start()
 
     # ---------------------------------------------------------------------------------------
@@ -640,7 +652,7 @@ class DeployRuntime:
 
     def _decide(self, st: "_SessionState", theta_meas_deg: float, ref_deg: float, est_angle: float,
                 est_vel: float, est_h: float) -> None:
-        """One decision of both agents, observing exactly as :class:`rl.core.BatchedRehabSim` does."""
+        """One decision of both agents, observing exactly as :class:`rl.simulator.BatchedRehabSim` does."""
         if st.n_decisions > 0:
             self.tracker.push(np.array([theta_meas_deg]), np.array([ref_deg]), np.array([float(st.indicator)]))
         mean_m = st.sum_machine / st.n_sum if st.n_sum else 0.0

@@ -33,8 +33,9 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 from submodels.controllers import PIDGains
+from submodels.errors import ConfigError, InputError
+from submodels.io import read_json
 from submodels.plant import PedalParams
-from workbench.errors import ConfigError, InputError
 from workbench.robot import protocol as proto
 
 SCHEMA = "dammrl.safety/1"
@@ -162,7 +163,6 @@ class SafetyLimits:
 
     @classmethod
     def load(cls, path: str | Path) -> "SafetyLimits":
-        from workbench.io import read_json
 
         return cls.from_dict(read_json(path), where=str(path))
 

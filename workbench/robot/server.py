@@ -38,8 +38,8 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Sequence
 
 from submodels.controllers import PIDGains
+from submodels.errors import ConfigError, InputError
 from submodels.subject import SubjectModel
-from workbench.errors import ConfigError, InputError
 from workbench.robot import protocol as proto
 from workbench.robot.sim import RobotPhysics, ServoCommand, ServoConfig
 

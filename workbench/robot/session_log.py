@@ -21,7 +21,7 @@ its suffix):
     The recording sidecar (subject, calibration, session facts), written atomically at the
     start, so ``identification.recording.load_recording`` reads the CSV as a recording.
 ``SESSION.summary.json``
-    Written atomically at the end (:func:`workbench.io.write_json_atomic`): outcome, exit
+    Written atomically at the end (:func:`submodels.io.write_json_atomic`): outcome, exit
     code, latency statistics, counts.
 
 :func:`read_session_log` reads the CSV back. A file whose tail is torn (a crash mid-write)
@@ -35,13 +35,14 @@ import json
 import math
 import os
 import threading
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, NamedTuple, Sequence
 
 import numpy as np
 
-from workbench.errors import InputError
+from submodels.errors import InputError
 
 #: Columns of the recording format (``identification/recording.py``), in order.
 RECORDING_COLUMNS = ("time_s", "ref_angle_deg", "pedal_angle_deg", "motor_torque_nm", "front_pressure_n",
@@ -206,7 +207,6 @@ class EventLog:
     """
 
     def __init__(self, path: str | Path, *, overwrite: bool = False, clock=None):
-        import time
 
         self.path = Path(path)
         self._clock = clock or time.monotonic

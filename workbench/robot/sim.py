@@ -2,7 +2,7 @@
 
 This is the robot side of the link (the stand-in for the pedal hardware and the paper's
 Simulink servo model). Per 1 kHz servo sample it runs the same chain, in the same order, as
-the training simulator :class:`rl.core.BatchedRehabSim` (see its module docstring)::
+the training simulator :class:`rl.simulator.BatchedRehabSim` (see its module docstring)::
 
     theta_ref  = command's reference, second-order hold from its time stamp, clamped to the ROM
     u_bf       = displayed indicator, delayed by the subject's reaction time (1 ms resolution)
@@ -139,7 +139,7 @@ class ServoConfig:
     ----------
     machine_pid, human_pd : tuple of PIDGains
     derivative_time_constant_s, bumpless_time_constant_s : float
-        As in :class:`rl.core.EnvConfig` [s].
+        As in :class:`rl.simulator.EnvConfig` [s].
     human_torque_limit_nm : float
         Saturation of the human PD drive [N m].
     torque_min_nm, torque_max_nm : float

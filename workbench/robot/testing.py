@@ -7,13 +7,26 @@ file format (``dammrl.actors/1``) and the observation and action sizes.
 
 from __future__ import annotations
 
+import argparse
+import re
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 
-from rl.core import HUMAN_OBS_SCALE, MACHINE_OBS_SCALE, N_INDICATOR_LEVELS, EnvConfig
 from rl.numpy_policy import ActorsFile, NumpyActor
+from rl.simulator import (
+    HUMAN_OBS_NAMES,
+    HUMAN_OBS_SCALE,
+    MACHINE_OBS_NAMES,
+    MACHINE_OBS_SCALE,
+    N_INDICATOR_LEVELS,
+    EnvConfig,
+)
+from submodels.errors import InputError
 from submodels.settings import load_setting
+from workbench.commands import robot_sim
 
 
 def random_actor(obs_dim: int, n_actions: int, obs_std: np.ndarray, rng: np.random.Generator,
@@ -61,7 +74,6 @@ def coach_actors_file(path: str | Path, *, setting: int = 4, config: EnvConfig |
     actor format, so deployment tests exercise cue changes, the human PD drive, the subject's
     response and machine switching with a deterministic, bounded policy.
     """
-    from rl.core import HUMAN_OBS_NAMES, MACHINE_OBS_NAMES
 
     s = load_setting(setting)
     if len(s.machine_pid) != 2:
@@ -96,11 +108,7 @@ def robot_sim_main(argv: list[str] | None = None) -> int:
     (about 2 s); a robot-sim child per test would pay that each time. Errors are handled as
     :func:`workbench.cli.main` handles them (message, exit code 2).
     """
-    import argparse
-    import sys
 
-    from workbench.commands import robot_sim
-    from workbench.errors import InputError
 
     parser = argparse.ArgumentParser(prog="workbench robot-sim", description=robot_sim.HELP)
     robot_sim.add_arguments(parser)
@@ -139,9 +147,6 @@ class RobotSimProcess:
         self.returncode: int | None = None
 
     def __enter__(self) -> "RobotSimProcess":
-        import re
-        import subprocess
-        import sys
 
         err = open(self.stderr_path, "w") if self.stderr_path else subprocess.DEVNULL
         try:
@@ -162,7 +167,6 @@ class RobotSimProcess:
         return self
 
     def wait(self, timeout_s: float | None = None) -> int:
-        import subprocess
 
         try:
             self.returncode = self.proc.wait(self.timeout_s if timeout_s is None else timeout_s)

@@ -24,9 +24,9 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from submodels.estimation import KalmanEstimator
+from submodels.errors import ConfigError
+from submodels.estimation.kalman import KalmanEstimator
 from submodels.subject import SubjectModel
-from workbench.errors import ConfigError
 
 
 class PedalStateEstimator(Protocol):

@@ -36,13 +36,26 @@ import casadi as ca
 import numpy as np
 import scipy.signal
 
-from identification.lsq import (GaussNewtonSolver, bucket_length, cached_solver, chunked_scan, fractional_delay_zoh,
-                                scan_backend, sensitivity_step)
+from identification.lsq import (
+    GaussNewtonSolver,
+    bucket_length,
+    cached_solver,
+    chunked_scan,
+    fractional_delay_zoh,
+    scan_backend,
+    sensitivity_step,
+)
 from identification.recording import Segment, check_segment
-from identification.statistics import aic, ar1_plus_white, fit_percent, ljung_box, std_from_normal_equations
+from identification.statistics import (
+    aic,
+    ar1_plus_white,
+    fit_percent,
+    ljung_box,
+    std_from_normal_equations,
+)
 from submodels.biofeedback import FOPDT, FOPDT_SS, SOPDT, SOPDT_SS, BiofeedbackModel
+from submodels.errors import InputError
 from submodels.lti import zoh_discretize
-from workbench.errors import InputError
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,7 @@
 """Metrics of a sub-controller on an identified plant (Procedure Step 0: bank design).
 
 Machine PID sub-controllers close the 1 kHz servo loop on the pedal, exactly as
-:mod:`rl.core` runs it (the controller of :class:`submodels.controllers.ControllerBank` on the
+:mod:`rl.simulator` runs it (the controller of :class:`submodels.controllers.ControllerBank` on the
 encoder angle, the exact ZOH pedal of :meth:`PedalParams.discrete`)::
 
     L(z) = C_i(z) P(z),   T(z) = L / (1 + L)
@@ -41,10 +41,9 @@ import scipy.optimize
 import scipy.signal
 
 from submodels.controllers import ControllerBank, PIDGains
+from submodels.errors import ConfigError
 from submodels.plant import PedalParams, apply_stops
 from submodels.subject import SubjectModel
-from workbench.errors import ConfigError
-
 
 #: Longest simulated step response [s]: overshoot is decided within it; a settling time beyond it
 #: is reported from the transfer function only (``sim_settling_time_s`` is then None).
@@ -108,7 +107,7 @@ class ExerciseSpec:
 
     @classmethod
     def from_env_config(cls, config: Any) -> "ExerciseSpec":
-        """Take trajectory, episode length and servo rate from an :class:`rl.core.EnvConfig`."""
+        """Take trajectory, episode length and servo rate from an :class:`rl.simulator.EnvConfig`."""
         return cls(amplitude_deg=config.amplitude_deg, frequency_hz=config.frequency_hz,
                    duration_s=config.episode_s, dt_s=config.dt_plant_s,
                    derivative_time_constant_s=config.derivative_time_constant_s)
@@ -356,7 +355,7 @@ def simulate_machine_loops(gains: Sequence[PIDGains], plant: PedalParams, spec: 
                            reference_rad: np.ndarray, *, saturate: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Closed-loop simulation of several machine PIDs at once (one loop each, subject passive).
 
-    Same per-sample order as :mod:`rl.core`: the controller reads the angle at the start of the
+    Same per-sample order as :mod:`rl.simulator`: the controller reads the angle at the start of the
     sample, its (saturated) torque is held over the sample, the pedal advances by its exact ZOH
     step and the stops apply.
 

@@ -41,13 +41,27 @@ import casadi as ca
 import numpy as np
 import scipy.signal
 
-from identification.biofeedback import _jsonable, _slots_for, tf2
-from identification.lsq import (CHUNK, GaussNewtonSolver, bucket_length, cached_solver, chunked_scan, scan_backend,
-                                sensitivity_step, zoh_symbolic)
+from identification.biofeedback_fit import _jsonable, _slots_for, tf2
+from identification.lsq import (
+    CHUNK,
+    GaussNewtonSolver,
+    bucket_length,
+    cached_solver,
+    chunked_scan,
+    scan_backend,
+    sensitivity_step,
+    zoh_symbolic,
+)
 from identification.recording import Segment, check_segment
-from identification.statistics import aic, ar1_plus_white, fit_percent, ljung_box, std_from_normal_equations
+from identification.statistics import (
+    aic,
+    ar1_plus_white,
+    fit_percent,
+    ljung_box,
+    std_from_normal_equations,
+)
+from submodels.errors import InputError
 from submodels.plant import PEDAL_NONLINEAR_TORQUE, PEDAL_SS, PedalParams
-from workbench.errors import InputError
 
 #: Physical parameters, their decision-variable scales and bounds.
 PARAMS = ("inertia_kg_m2", "damping_nm_s_per_rad", "stiffness_nm_per_rad")

@@ -12,7 +12,7 @@ Per 1 kHz servo sample, for every episode (all numpy, vectorised over episodes):
     tau_motor  = sat(tau_m + tau_hpd)                        motor limit
     J theta'' + b theta' + k theta = tau_motor + r dp        exact ZOH step, then mechanical stops
 
-Every 10 samples (100 Hz) the pedal-state estimator (:mod:`rl.estimators`) is updated from the
+Every 10 samples (100 Hz) the pedal-state estimator (:mod:`submodels.estimation.observers`) is updated from the
 encoder, the mean motor torque and the measured pressure difference; every 100 samples (0.1 s)
 the two agents observe and act. All rates are :class:`EnvConfig` fields.
 
@@ -43,12 +43,13 @@ from typing import Any, Sequence
 import numpy as np
 
 from rl import rewards
-from rl.estimators import DEFAULT_ESTIMATOR, make_estimator
 from submodels.biofeedback import BiofeedbackModel
 from submodels.controllers import ControllerBank, PIDGains
+from submodels.errors import ConfigError
+from submodels.estimation import BatchedMMAE
+from submodels.estimation.observers import DEFAULT_ESTIMATOR, make_estimator
 from submodels.settings import Setting, load_setting
 from submodels.subject import SubjectModel
-from workbench.errors import ConfigError
 
 HUMAN_OBS_NAMES = ("p_deg", "e_deg", "sm_deg", "v_prev", "tau_m_nm")
 MACHINE_OBS_NAMES = ("r_p_deg", "p_m_deg", "e_deg", "omega_deg_s", "a_prev", "tau_h_nm")
@@ -89,7 +90,7 @@ class EnvConfig:
     initial_angle_std_deg : float
         Standard deviation of a random initial pedal angle [deg] (0: start at rest on the reference).
     estimator : str
-        Pedal-state estimator name (see :mod:`rl.estimators`); empty for the project default.
+        Pedal-state estimator name (see :mod:`submodels.estimation.observers`); empty for the project default.
     trip_penalty : str
         What a range-of-motion trip costs. ``"remaining"`` (default): the trip step's reward, if
         negative, is charged once more for every decision left in the episode, as if the failed
@@ -347,7 +348,6 @@ class BatchedRehabSim:
         self.tracker = DecisionTracker(self.n, cfg, self.setting)
         self.mmae = None
         if observed_model_bank:
-            from submodels.estimation import BatchedMMAE
 
             self.mmae = BatchedMMAE(tuple(observed_model_bank), nominal.noise, cfg.dt_sensor_s)
             self.mmae.reset(self.n)

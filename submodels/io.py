@@ -10,8 +10,11 @@ import contextlib
 import json
 import os
 import tempfile
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Iterator
+
+from submodels.errors import InputError
 
 
 def _umask() -> int:
@@ -73,8 +76,7 @@ def write_json_atomic(path: str | Path, obj: Any, *, indent: int = 2) -> Path:
 
 
 def read_json(path: str | Path) -> Any:
-    """Read a JSON file, raising :class:`~workbench.errors.InputError` naming the file and line on failure."""
-    from workbench.errors import InputError
+    """Read a JSON file, raising :class:`~submodels.errors.InputError` naming the file and line on failure."""
 
     path = Path(path)
     try:
@@ -99,9 +101,7 @@ def require_schema(data: Any, schema: str, kind: str, where: str | Path | None) 
     InputError
         ``not <kind>: 'schema' must be '<schema>'``, naming the file ``where`` and the field.
     """
-    from collections.abc import Mapping
 
-    from workbench.errors import InputError
 
     if not isinstance(data, Mapping) or data.get("schema") != schema:
         raise InputError(f"not {kind}: 'schema' must be {schema!r}", path=where, column="schema")

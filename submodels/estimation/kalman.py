@@ -1,0 +1,244 @@
+"""The batched pedal-state Kalman filter: a gain schedule computed once per filter age, applied to many episodes."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from submodels.estimation.model import (
+    FilterConfig,
+    LinearGaussianModel,
+    PedalFilterModel,
+)
+from submodels.subject import SubjectModel
+
+
+class GainSchedule:
+    """Data-independent covariance recursion of an LTI Kalman filter, indexed by filter age.
+
+    Age 0 is the initial state (``P_post[0] = P0``); age ``k >= 1`` follows ``k`` predict/update
+    cycles (filterpy's equations)::
+
+        P_prior[k] = F P_post[k-1] F' + Q          # P = F P F' + Q
+        S[k]       = H P_prior[k] H' + R           # S = H P H' + R
+        K[k]       = P_prior[k] H' S^-1            # K = P H' S^-1
+        P_post[k]  = (I - K H) P_prior[k] (I - K H)' + K R K'   # Joseph form
+
+    The table grows on demand and stops at the age ``k_ss`` where the gain has converged to
+    :attr:`FilterConfig.schedule_tolerance`; older filters use row ``k_ss``.
+    """
+
+    def __init__(self, model: LinearGaussianModel, tolerance: float = 1e-13, max_age: int = 200_000):
+        self.model = model
+        self.tolerance = float(tolerance)
+        self.max_age = int(max_age)
+        nx, nz = model.dim_x, model.dim_z
+        self._P_prior = [model.P0.copy()]
+        self._P_post = [model.P0.copy()]
+        self._S = [np.full((nz, nz), np.nan)]
+        self._K = [np.zeros((nx, nz))]
+        self.steady_age: int | None = None
+        self._freeze()
+
+    def _freeze(self) -> None:
+        self.P_prior = np.array(self._P_prior)
+        self.P_post = np.array(self._P_post)
+        self.S = np.array(self._S)
+        self.K = np.array(self._K)
+        self.S_inv = np.array([np.linalg.inv(s) if np.all(np.isfinite(s)) else np.full_like(s, np.nan)
+                               for s in self._S])
+        self.log_det_2pi_S = np.array([np.linalg.slogdet(2 * np.pi * s)[1] if np.all(np.isfinite(s)) else np.nan
+                                       for s in self._S])
+
+    def extend(self, age: int) -> None:
+        """Make rows up to ``age`` available (or up to convergence)."""
+        if self.steady_age is not None or age < len(self._K):
+            return
+        m = self.model
+        F, H, Q, R = m.F, m.H, m.Q, m.R
+        eye = np.eye(m.dim_x)
+        target = min(max(age, 2 * len(self._K)), self.max_age)
+        while len(self._K) <= target:
+            p = self._P_post[-1]
+            p_prior = F @ p @ F.T + Q                  # P = F P F' + Q
+            s = H @ p_prior @ H.T + R                  # S = H P H' + R
+            k = p_prior @ H.T @ np.linalg.inv(s)       # K = P H' S^-1
+            i_kh = eye - k @ H
+            p_post = i_kh @ p_prior @ i_kh.T + k @ R @ k.T   # P = (I-KH) P (I-KH)' + K R K'
+            k_prev = self._K[-1]
+            self._P_prior.append(p_prior)
+            self._S.append(s)
+            self._K.append(k)
+            self._P_post.append(p_post)
+            n = len(self._K) - 1
+            if n > 2 and np.max(np.abs(k - k_prev)) <= self.tolerance * max(np.max(np.abs(k)), 1e-300):
+                self.steady_age = n
+                break
+        self._freeze()
+
+    def rows(self, age: np.ndarray) -> np.ndarray:
+        """Row indices for filter ages ``age`` (extending the table if needed)."""
+        age = np.asarray(age, dtype=np.int64)
+        if age.size:
+            self.extend(int(age.max()))
+        last = len(self.K) - 1
+        return np.minimum(age, last)
+
+
+# ---------------------------------------------------------------------------------------
+# Batched filter
+# ---------------------------------------------------------------------------------------
+class BatchedKalmanFilter:
+    """A linear Kalman filter run for ``n`` independent episodes at once.
+
+    Parameters
+    ----------
+    model : LinearGaussianModel
+    tolerance : float
+        Convergence tolerance of the :class:`GainSchedule`.
+    constrain_prior : callable, optional
+        ``f(x_prior)`` modifying the predicted states in place before the update (the
+        covariances are left as they are); None gives the plain linear filter.
+
+    Attributes
+    ----------
+    x : ndarray (n, nx)
+        Posterior state of each episode.
+    age : ndarray of int (n,)
+        Predict/update cycles since each episode's last reset.
+    log_likelihood : ndarray (n,)
+        Log-likelihood of each episode's last measurement (computed on access).
+    """
+
+    def __init__(self, model: LinearGaussianModel, tolerance: float = 1e-13, constrain_prior=None):
+        self.model = model
+        self.schedule = GainSchedule(model, tolerance)
+        #: optional in-place projection of the predicted states (e.g. mechanical stops); None: linear filter
+        self.constrain_prior = constrain_prior
+        self.reset(1)
+
+    def reset(self, n: int, x0: np.ndarray | None = None) -> None:
+        """Allocate ``n`` episodes at ``x0`` (n, nx) (default zeros), covariance ``P0``."""
+        self.n = int(n)
+        self.x = np.zeros((self.n, self.model.dim_x)) if x0 is None else np.array(x0, dtype=float).reshape(
+            self.n, self.model.dim_x)
+        self.x_prior = self.x.copy()
+        self.age = np.zeros(self.n, dtype=np.int64)
+        self._age_lo = self._age_hi = 0                  # bounds of ``age`` (fast path: one gain for all)
+        self.innovation = np.zeros((self.n, self.model.dim_z))
+        self._rows: np.ndarray | int = 0
+        self._Ft = np.ascontiguousarray(self.model.F.T)
+        self._Bt = np.ascontiguousarray(self.model.B.T)
+        self._Ht = np.ascontiguousarray(self.model.H.T)
+
+    def reset_envs(self, mask: np.ndarray, x0: np.ndarray) -> None:
+        """Restart the episodes where ``mask`` is true at the rows of ``x0`` (n, nx); others untouched."""
+        mask = np.asarray(mask, dtype=bool)
+        if not mask.any():
+            return
+        self.x[mask] = np.asarray(x0, dtype=float)[mask]
+        self.age[mask] = 0
+        self._age_lo = 0
+        self._age_hi = int(self.age.max())
+
+    def step(self, u: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """One predict/update cycle for every episode; returns the posterior ``x`` (n, nx).
+
+        Parameters
+        ----------
+        u : ndarray (n, nu)
+            Input held over the interval that ends at this measurement.
+        z : ndarray (n, nz)
+            Measurement at the end of the interval.
+        """
+        sched = self.schedule
+        self.x_prior = self.x @ self._Ft + u @ self._Bt                 # x = F x + B u
+        if self.constrain_prior is not None:
+            self.constrain_prior(self.x_prior)
+        self.age += 1
+        self._age_lo += 1
+        self._age_hi += 1
+        if sched.steady_age is None and self._age_hi >= len(sched.K):
+            sched.extend(self._age_hi)
+        last = len(sched.K) - 1
+        y = z - self.x_prior @ self._Ht                                 # y = z - H x
+        if min(self._age_lo, last) == min(self._age_hi, last):         # one gain for every episode
+            r = min(self._age_lo, last)
+            self.x = self.x_prior + y @ sched.K[r].T                    # x = x + K y
+            self._rows = r
+        else:
+            rows = np.minimum(self.age, last)
+            self.x = self.x_prior + np.einsum("nij,nj->ni", sched.K[rows], y)   # x = x + K y
+            self._rows = rows
+        self.innovation = y
+        return self.x
+
+    @property
+    def log_likelihood(self) -> np.ndarray:
+        """Log-likelihood ``log N(y; 0, S)`` of each episode's last measurement, shape (n,)."""
+        sched, y, rows = self.schedule, self.innovation, self._rows
+        if isinstance(rows, (int, np.integer)):
+            maha = np.einsum("ni,ij,nj->n", y, sched.S_inv[rows], y)
+        else:
+            maha = np.einsum("ni,nij,nj->n", y, sched.S_inv[rows], y)
+        return -0.5 * (maha + sched.log_det_2pi_S[rows])
+
+    def covariance(self) -> np.ndarray:
+        """Posterior covariance of each episode, shape (n, nx, nx)."""
+        return self.schedule.P_post[self.schedule.rows(self.age)]
+
+    def std(self) -> np.ndarray:
+        """Posterior standard deviation of each state, shape (n, nx)."""
+        p = self.schedule.P_post[self.schedule.rows(self.age)]
+        return np.sqrt(np.maximum(np.diagonal(p, axis1=1, axis2=2), 0.0))
+
+
+class KalmanEstimator:
+    """The pedal-state Kalman filter behind :mod:`submodels.estimation.observers`' interface (name ``"kalman"``).
+
+    Parameters
+    ----------
+    subject : SubjectModel
+        Supplies the plant, the lever arm and the noise levels.
+    dt_s : float
+        Sensor period [s].
+    config : FilterConfig, optional
+
+    Notes
+    -----
+    ``update`` is called once per sensor sample with the encoder angle, the mean motor torque
+    over the interval that just ended and the measured pressure difference; it runs one
+    predict/update cycle and returns ``(angle_rad, velocity_rad_s, human_torque_nm)``.
+    """
+
+    def __init__(self, subject: SubjectModel, dt_s: float, config: FilterConfig | None = None):
+        self.model = PedalFilterModel.from_subject(subject, dt_s, config)
+        self.filter = BatchedKalmanFilter(self.model, self.model.config.schedule_tolerance,
+                                          constrain_prior=self.model.constrain_prior)
+        self.reset(1)
+
+    def reset(self, n: int) -> None:
+        self.filter.reset(n)
+        self._z = np.zeros((n, self.model.dim_z))
+        self._u = np.zeros((n, 1))
+
+    def reset_envs(self, mask: np.ndarray, angle_meas_rad: np.ndarray) -> None:
+        angle = np.broadcast_to(np.asarray(angle_meas_rad, dtype=float), (self.filter.n,))
+        self.filter.reset_envs(mask, self.model.initial_state(angle))
+
+    def update(self, angle_meas_rad, motor_torque_nm, pressure_difference_n):
+        f, m = self.filter, self.model
+        n = f.n
+        z = self._z
+        z[:, 0] = angle_meas_rad
+        if m.dim_z > 1:
+            np.multiply(pressure_difference_n, m.lever_arm_m, out=z[:, 1])
+        u = self._u
+        u[:, 0] = motor_torque_nm
+        if not m.plant.is_linear:
+            u[:, 0] -= m.plant.nonlinear_torque_nm(f.x[:, 0], f.x[:, 1])
+        x = f.step(u, z)
+        return x[:, 0].copy(), x[:, 1].copy(), x[:, 2].copy()
+
+    def std(self) -> np.ndarray:
+        """Posterior standard deviations ``(n, nx)`` of the last update."""
+        return self.filter.std()
