@@ -24,6 +24,7 @@ from __future__ import annotations
 import json
 import math
 import socket
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -41,7 +42,10 @@ from workbench.robot.runtime import DeployConfig, DeployRuntime, _SessionState, 
 from workbench.robot.safety import CommandProposal, SafeCommandChannel  # noqa: E402
 from workbench.robot.session_log import SESSION_COLUMNS, SessionLogWriter  # noqa: E402
 from workbench.robot.sim import RobotPhysics, ServoCommand, ServoConfig  # noqa: E402
-from workbench.robot.testing import coach_actors_file  # noqa: E402
+
+# the coach policy is a test fixture (tests/robot_helpers.py), shared with the deployment tests
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from robot_helpers import coach_actors_file  # noqa: E402
 
 SETTING = 3
 N_SAMPLES = 20000

@@ -30,13 +30,17 @@ import urllib.request
 import numpy as np
 import pytest
 
+from identification.recording import load_recording
+from submodels import SubjectModel
+from submodels.biofeedback import FOPDT
 from submodels.estimation import observers as estimators
 from workbench.cli import main
 from workbench.robot import protocol as proto
 from workbench.robot import runtime as runtime_mod
 from workbench.robot.server import RobotSimServer
 from workbench.robot.session_log import read_events, read_session_log, sidecar_paths
-from workbench.robot.testing import RobotSimProcess, coach_actors_file, random_actors_file
+
+from robot_helpers import RobotSimProcess, coach_actors_file, random_actors_file  # tests dir on sys.path
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -80,8 +84,6 @@ def check_log_intact(log, fault_time_s, dt=0.01):
 # -- the done-when run --------------------------------------------------------------------------
 @pytest.mark.slow
 def test_sixty_second_session_completes_with_6000_rows(capsys, run_dir, tmp_path):
-    from identification.recording import load_recording
-
     log = tmp_path / "session.csv"
     # Default limits, except the wall-clock watchdog: on a shared CI machine a 0.25 s watchdog
     # measures the scheduler, not this code (the stall test checks the 0.25 s watchdog itself).
@@ -364,9 +366,6 @@ def test_hmi_receives_the_session_state(capsys, run_dir, tmp_path):
 
 def test_patient_limits_and_subject_model_reach_the_robot(capsys, run_dir, tmp_path):
     """--limits caps the motor torque on the robot itself; --model is the subject on both sides."""
-    from submodels import SubjectModel
-    from submodels.biofeedback import FOPDT
-
     model = SubjectModel(subject="patient7", biofeedback=FOPDT(gain_n=12.0, time_constant_s=0.12, delay_s=0.25))
     model.save(tmp_path / "patient7.json")
     (tmp_path / "limits.json").write_text(json.dumps({"schema": "dammrl.safety/1", "torque_min_nm": -1.5,

@@ -457,123 +457,146 @@ class DeployRuntime:
 
     def _session(self, link: proto.Link, welcome: dict[str, Any], hmi, wall_start: float,
                  log: SessionLogWriter, events: EventLog) -> DeploymentResult:
+        """Run the configured session to its end or a trip, stop or end it, and write the summary."""
         cfg = self.config
-        channel = SafeCommandChannel(link, self.safety)
+        io = _SessionIO(link, SafeCommandChannel(link, self.safety), log, events, hmi, deque(self._leftover),
+                        hb_next_s=self.clock() + cfg.heartbeat_period_s, hmi_period_s=1.0 / cfg.hmi_rate_hz,
+                        first_deadline_s=self.clock() + cfg.limits.link_timeout_s + cfg.handshake_timeout_s,
+                        wall_start_s=wall_start)
         st = _SessionState()
-        queue: deque = deque(self._leftover)
-        st.queued_samples = sum(1 for it in queue if isinstance(it, proto.SensorFrame))
-        hb_next = self.clock() + cfg.heartbeat_period_s
-        hmi_period = 1.0 / cfg.hmi_rate_hz
-        hmi_next = 0.0
-        first_deadline = self.clock() + cfg.limits.link_timeout_s + cfg.handshake_timeout_s
-        trip: Trip | None = None
-        confirmed: bool | None = None
-        try:
-            while st.last_k < self.n_samples - 1:
-                if not queue:
-                    now = self.clock()
-                    deadline = self.safety.deadline_s() or first_deadline
-                    if now >= deadline:
-                        trip = self.safety.check_link(now) or self.safety.trip(
-                            "link_watchdog", f"no first sensor sample within {first_deadline - wall_start:.2f} s")
-                        break
-                    if now >= hb_next:
-                        link.send(proto.Heartbeat(now))
-                        hb_next = now + cfg.heartbeat_period_s
-                    try:
-                        items = link.receive(min(deadline, hb_next) - now)
-                    except proto.LinkClosed as exc:
-                        trip = self.safety.trip("link_lost", f"link to the robot lost: {exc} (last sample "
-                                                             f"t = {st.last_time_s:.2f} s)")
-                        break
-                    if not items:
-                        trip = self.safety.check_link()
-                        if trip:
-                            break
-                        continue
-                    queue.extend(items)
-                    st.queued_samples += sum(1 for it in items if isinstance(it, proto.SensorFrame))
-                item = queue.popleft()
-                if isinstance(item, proto.SensorFrame):
-                    st.queued_samples -= 1
-                    trip = self._on_sample(item, st, channel, log, link)
-                    if trip:
-                        break
-                    if hmi is not None and self.clock() >= hmi_next:
-                        hmi_next = self.clock() + hmi_period
-                        hmi.publish({"time_s": item.time_s, "indicator": st.indicator,
-                                     "target_angle_deg": st.ref_deg, "actual_angle_deg": math.degrees(item.angle_rad),
-                                     "status": "running", "cause": None})
-                elif isinstance(item, proto.Rejected):
-                    st.rejected += 1
-                    events.write("rejected", kind=item.kind, reason=item.reason, seq=item.seq, fatal=item.fatal)
-                    trip = self.safety.note_rejected(item)
-                    if trip:
-                        break
-                elif isinstance(item, proto.SequenceGap):
-                    st.gaps += 1
-                    events.write("sequence_gap", expected=item.expected, received=item.received,
-                                 missing=item.missing)
-                elif isinstance(item, proto.Heartbeat):
-                    if item.reply:
-                        st.rtt.append(self.clock() - item.time_s)
-                    else:
-                        link.send(proto.Heartbeat(item.time_s, True))
-                elif isinstance(item, proto.JsonMessage):
-                    if item.type == proto.FrameType.STOP:
-                        trip = self.safety.trip("robot_stop", f"the robot stopped: {item.body.get('cause', '?')}")
-                        break
-                    if item.type == proto.FrameType.BYE:
-                        trip = self.safety.trip("link_lost", "the robot ended the session early (BYE)")
-                        break
-                    st.rejected += 1
-                    events.write("rejected", kind="unexpected", reason=f"unexpected {item.type.name} frame "
-                                                                       f"seq {item.seq} during the session")
-                else:
-                    st.rejected += 1
-                    events.write("rejected", kind="unexpected",
-                                 reason=f"unexpected {type(item).__name__} from the robot")
-        except proto.LinkClosed as exc:
-            trip = self.safety.trip("link_lost", f"link to the robot lost while sending: {exc}")
-        except KeyboardInterrupt:
-            trip = self.safety.trip("operator", "interrupted by the operator (Ctrl-C)")
-        finally:
-            log.close()     # everything accepted so far is on disk before anything else happens
+        st.queued_samples = sum(1 for it in io.queue if isinstance(it, proto.SensorFrame))
+        trip = self._stream(io, st)
         wall_end = self.clock()
-        if trip is not None:
-            sent = channel.stop(trip.cause, st.last_seq, st.last_time_s)
-            confirmed = self._confirm_disabled(link) if sent else False
-            events.write("trip", sync=True, check=trip.check, cause=trip.cause, robot_time_s=trip.robot_time_s,
-                         sample_seq=trip.sample_seq, drive_disabled_confirmed=confirmed)
-            for later in self.safety.later_trips:
-                events.write("later_trip", check=later.check, cause=later.cause)
-        else:
-            try:
-                link.send(self.safety.disabled_command(st.last_seq, st.last_time_s))
-                link.send(proto.JsonMessage(proto.FrameType.BYE, {"samples": log.rows_written}))
-                self._drain_until_bye(link)
-            except proto.LinkClosed as exc:
-                self.notes.append(f"link closed during the orderly end: {exc}")
+        confirmed = self._end_session(io, st, trip)
         if hmi is not None:
             hmi.publish({"time_s": st.last_time_s, "indicator": 0, "target_angle_deg": st.ref_deg,
                          "actual_angle_deg": st.last_angle_deg,
                          "status": "finished" if trip is None else "protective_stop",
                          "cause": None if trip is None else trip.cause})
-        result = DeploymentResult(
-            outcome="finished" if trip is None else "protective_stop",
-            exit_code=EXIT_OK if trip is None else EXIT_PROTECTIVE_STOP, rows=log.rows_written, trip=trip,
-            latency={"step": latency_stats(st.step), "decision": latency_stats(st.decision_step),
-                     "inter_arrival": latency_stats(np.diff(st.arrivals) if len(st.arrivals) > 1 else []),
-                     "round_trip": latency_stats(st.rtt)},
-            rejected_frames=st.rejected, sequence_gaps=st.gaps, log_path=Path(cfg.log_path),
-            events_path=self.events_path, summary_path=self.summary_path, wall_duration_s=wall_end - wall_start,
-            robot_time_s=st.last_time_s if st.last_k >= 0 else None, drive_disabled_confirmed=confirmed,
-            notes=self.notes)
+        result = self._result(io, st, trip, confirmed, wall_end - wall_start)
         events.write("session_end", sync=True, outcome=result.outcome, rows=result.rows,
                      exit_code=result.exit_code)
         events.close()
         write_json_atomic(self.summary_path, result.to_dict())
         return result
+
+    def _stream(self, io: "_SessionIO", st: "_SessionState") -> Trip | None:
+        """Take the robot's stream sample by sample until the session's last sample or a trip; closes the log."""
+        trip: Trip | None = None
+        try:
+            while st.last_k < self.n_samples - 1:
+                if not io.queue:
+                    trip = self._receive(io, st)
+                    if trip is not None:
+                        break
+                    if not io.queue:
+                        continue
+                trip = self._handle(io.queue.popleft(), io, st)
+                if trip is not None:
+                    break
+        except proto.LinkClosed as exc:
+            trip = self.safety.trip("link_lost", f"link to the robot lost while sending: {exc}")
+        except KeyboardInterrupt:
+            trip = self.safety.trip("operator", "interrupted by the operator (Ctrl-C)")
+        finally:
+            io.log.close()     # everything accepted so far is on disk before anything else happens
+        return trip
+
+    def _receive(self, io: "_SessionIO", st: "_SessionState") -> Trip | None:
+        """Wait for the robot's next items (queued in ``io.queue``), probing it with heartbeats; a watchdog trip."""
+        link = io.link
+        now = self.clock()
+        deadline = self.safety.deadline_s() or io.first_deadline_s
+        if now >= deadline:
+            return self.safety.check_link(now) or self.safety.trip(
+                "link_watchdog", f"no first sensor sample within {io.first_deadline_s - io.wall_start_s:.2f} s")
+        if now >= io.hb_next_s:
+            link.send(proto.Heartbeat(now))
+            io.hb_next_s = now + self.config.heartbeat_period_s
+        try:
+            items = link.receive(min(deadline, io.hb_next_s) - now)
+        except proto.LinkClosed as exc:
+            return self.safety.trip("link_lost", f"link to the robot lost: {exc} (last sample "
+                                                 f"t = {st.last_time_s:.2f} s)")
+        if not items:
+            return self.safety.check_link()
+        io.queue.extend(items)
+        st.queued_samples += sum(1 for it in items if isinstance(it, proto.SensorFrame))
+        return None
+
+    def _handle(self, item: Any, io: "_SessionIO", st: "_SessionState") -> Trip | None:
+        """One item from the robot: a sample to act on, a rejected frame, a gap, a heartbeat, a STOP or BYE."""
+        events = io.events
+        if isinstance(item, proto.SensorFrame):
+            st.queued_samples -= 1
+            trip = self._on_sample(item, st, io.channel, io.log, io.link)
+            if trip:
+                return trip
+            if io.hmi is not None and self.clock() >= io.hmi_next_s:
+                io.hmi_next_s = self.clock() + io.hmi_period_s
+                io.hmi.publish({"time_s": item.time_s, "indicator": st.indicator,
+                                "target_angle_deg": st.ref_deg, "actual_angle_deg": math.degrees(item.angle_rad),
+                                "status": "running", "cause": None})
+        elif isinstance(item, proto.Rejected):
+            st.rejected += 1
+            events.write("rejected", kind=item.kind, reason=item.reason, seq=item.seq, fatal=item.fatal)
+            return self.safety.note_rejected(item)
+        elif isinstance(item, proto.SequenceGap):
+            st.gaps += 1
+            events.write("sequence_gap", expected=item.expected, received=item.received,
+                         missing=item.missing)
+        elif isinstance(item, proto.Heartbeat):
+            if item.reply:
+                st.rtt.append(self.clock() - item.time_s)
+            else:
+                io.link.send(proto.Heartbeat(item.time_s, True))
+        elif isinstance(item, proto.JsonMessage):
+            if item.type == proto.FrameType.STOP:
+                return self.safety.trip("robot_stop", f"the robot stopped: {item.body.get('cause', '?')}")
+            if item.type == proto.FrameType.BYE:
+                return self.safety.trip("link_lost", "the robot ended the session early (BYE)")
+            st.rejected += 1
+            events.write("rejected", kind="unexpected", reason=f"unexpected {item.type.name} frame "
+                                                               f"seq {item.seq} during the session")
+        else:
+            st.rejected += 1
+            events.write("rejected", kind="unexpected",
+                         reason=f"unexpected {type(item).__name__} from the robot")
+        return None
+
+    def _end_session(self, io: "_SessionIO", st: "_SessionState", trip: Trip | None) -> bool | None:
+        """After a trip: stop the drive, wait for the robot's confirmation, log the trip; else end with BYE.
+
+        Returns whether the robot confirmed the drive disabled (None when there was no trip).
+        """
+        if trip is None:
+            try:
+                io.link.send(self.safety.disabled_command(st.last_seq, st.last_time_s))
+                io.link.send(proto.JsonMessage(proto.FrameType.BYE, {"samples": io.log.rows_written}))
+                self._drain_until_bye(io.link)
+            except proto.LinkClosed as exc:
+                self.notes.append(f"link closed during the orderly end: {exc}")
+            return None
+        sent = io.channel.stop(trip.cause, st.last_seq, st.last_time_s)
+        confirmed = self._confirm_disabled(io.link) if sent else False
+        io.events.write("trip", sync=True, check=trip.check, cause=trip.cause, robot_time_s=trip.robot_time_s,
+                        sample_seq=trip.sample_seq, drive_disabled_confirmed=confirmed)
+        for later in self.safety.later_trips:
+            io.events.write("later_trip", check=later.check, cause=later.cause)
+        return confirmed
+
+    def _result(self, io: "_SessionIO", st: "_SessionState", trip: Trip | None, confirmed: bool | None,
+                wall_duration_s: float) -> DeploymentResult:
+        return DeploymentResult(
+            outcome="finished" if trip is None else "protective_stop",
+            exit_code=EXIT_OK if trip is None else EXIT_PROTECTIVE_STOP, rows=io.log.rows_written, trip=trip,
+            latency={"step": latency_stats(st.step), "decision": latency_stats(st.decision_step),
+                     "inter_arrival": latency_stats(np.diff(st.arrivals) if len(st.arrivals) > 1 else []),
+                     "round_trip": latency_stats(st.rtt)},
+            rejected_frames=st.rejected, sequence_gaps=st.gaps, log_path=Path(self.config.log_path),
+            events_path=self.events_path, summary_path=self.summary_path, wall_duration_s=wall_duration_s,
+            robot_time_s=st.last_time_s if st.last_k >= 0 else None, drive_disabled_confirmed=confirmed,
+            notes=self.notes)
 
     def _confirm_disabled(self, link: proto.Link) -> bool:
         """After a trip: wait briefly for a sample whose status shows the drive off."""
@@ -703,6 +726,23 @@ class _SessionState:
     decision_step: list = field(default_factory=list)
     arrivals: list = field(default_factory=list)
     rtt: list = field(default_factory=list)
+
+
+@dataclass
+class _SessionIO:
+    """The link, files and timers of a running session (what the steps of :meth:`DeployRuntime._session` share)."""
+
+    link: proto.Link
+    channel: SafeCommandChannel
+    log: SessionLogWriter
+    events: EventLog
+    hmi: Any                                   # HmiServer or None
+    queue: deque                               # items received and not yet handled
+    hb_next_s: float                           # next heartbeat probe [s wall]
+    hmi_period_s: float
+    first_deadline_s: float                    # the first sample is due by then [s wall]
+    wall_start_s: float
+    hmi_next_s: float = 0.0
 
 
 __all__ = ["EXIT_OK", "EXIT_PROTECTIVE_STOP", "DeployConfig", "DeploymentResult", "DeployRuntime", "latency_stats",

@@ -1,4 +1,4 @@
-"""Helpers shared by the robot tests and ``benchmarks/bench_deploy.py``: a seeded random actors file.
+"""Helpers shared by the robot tests and ``benchmarks/bench_deploy.py``: actors files and a robot-sim child.
 
 A randomly initialised actor is a legitimate stand-in for a trained one at deployment: the
 runtime, the link and the safety layer do not depend on what the weights are, only on the
@@ -59,9 +59,6 @@ def random_actors_file(path: str | Path, *, setting: int = 4, seed: int = 0, con
     return ActorsFile(actors, s.to_dict(), cfg.to_dict()).save(path)
 
 
-__all__ = ["random_actor", "random_actors_file", "coach_actors_file"]
-
-
 def coach_actors_file(path: str | Path, *, setting: int = 4, config: EnvConfig | None = None,
                       cue_threshold_deg: float = 2.0, switch_threshold_deg: float = 3.0,
                       sharpness: float = 8.0) -> Path:
@@ -74,7 +71,6 @@ def coach_actors_file(path: str | Path, *, setting: int = 4, config: EnvConfig |
     actor format, so deployment tests exercise cue changes, the human PD drive, the subject's
     response and machine switching with a deterministic, bounded policy.
     """
-
     s = load_setting(setting)
     if len(s.machine_pid) != 2:
         raise ValueError("the coach is written for a two-PID machine bank")
@@ -108,8 +104,6 @@ def robot_sim_main(argv: list[str] | None = None) -> int:
     (about 2 s); a robot-sim child per test would pay that each time. Errors are handled as
     :func:`workbench.cli.main` handles them (message, exit code 2).
     """
-
-
     parser = argparse.ArgumentParser(prog="workbench robot-sim", description=robot_sim.HELP)
     robot_sim.add_arguments(parser)
     args = parser.parse_args(argv)
@@ -124,9 +118,9 @@ class RobotSimProcess:
     """``workbench robot-sim`` in a child process on an ephemeral loopback port (a context manager).
 
     The child is this interpreter running the robot-sim command (through the full ``workbench``
-    CLI with ``via_cli=True``, else through :func:`robot_sim_main`); its first stdout line gives
-    the address. On exit the child is waited for, and killed (by its own pid) if it
-    is still running after ``timeout_s``.
+    CLI with ``via_cli=True``, else this file as a script, i.e. :func:`robot_sim_main`); its
+    first stdout line gives the address. On exit the child is waited for, and killed (by its
+    own pid) if it is still running after ``timeout_s``.
 
     Parameters
     ----------
@@ -147,11 +141,9 @@ class RobotSimProcess:
         self.returncode: int | None = None
 
     def __enter__(self) -> "RobotSimProcess":
-
         err = open(self.stderr_path, "w") if self.stderr_path else subprocess.DEVNULL
         try:
-            entry = (["-m", "workbench", "robot-sim"] if self.via_cli else
-                     ["-c", "import sys; from workbench.robot.testing import robot_sim_main; sys.exit(robot_sim_main())"])
+            entry = ["-m", "workbench", "robot-sim"] if self.via_cli else [str(Path(__file__).resolve())]
             self.proc = subprocess.Popen([sys.executable, *entry, "--port", "0", *self.args],
                                          stdout=subprocess.PIPE, stderr=err, text=True)
         finally:
@@ -167,7 +159,7 @@ class RobotSimProcess:
         return self
 
     def wait(self, timeout_s: float | None = None) -> int:
-
+        """Wait for the child to exit (killing it after ``timeout_s``, default the instance's); its exit code."""
         try:
             self.returncode = self.proc.wait(self.timeout_s if timeout_s is None else timeout_s)
         except subprocess.TimeoutExpired:
@@ -185,4 +177,8 @@ class RobotSimProcess:
             self.proc.stdout.close()
 
 
-__all__ += ["RobotSimProcess", "robot_sim_main"]
+__all__ = ["random_actor", "random_actors_file", "coach_actors_file", "RobotSimProcess", "robot_sim_main"]
+
+
+if __name__ == "__main__":          # the child of RobotSimProcess
+    sys.exit(robot_sim_main())
