@@ -55,6 +55,7 @@ from identification.statistics import (
 )
 from submodels.biofeedback import FOPDT, FOPDT_SS, SOPDT, SOPDT_SS, BiofeedbackModel
 from submodels.errors import InputError
+from submodels.io import jsonable
 from submodels.lti import zoh_discretize
 
 
@@ -536,20 +537,7 @@ class BiofeedbackFit:
         return STRUCTURES[self.structure].model_cls(**self.params)
 
     def to_dict(self) -> dict[str, Any]:
-        return _jsonable(dataclasses.asdict(self))
-
-
-def _jsonable(obj: Any) -> Any:
-    """Replace non-finite floats (JSON has none) by None, recursively."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, (np.floating, np.integer)):
-        return _jsonable(obj.item())
-    return obj
+        return jsonable(dataclasses.asdict(self))
 
 
 class BiofeedbackEstimator:

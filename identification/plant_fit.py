@@ -41,7 +41,7 @@ import casadi as ca
 import numpy as np
 import scipy.signal
 
-from identification.biofeedback_fit import _jsonable, _slots_for, tf2
+from identification.biofeedback_fit import _slots_for, tf2
 from identification.lsq import (
     CHUNK,
     GaussNewtonSolver,
@@ -61,7 +61,8 @@ from identification.statistics import (
     std_from_normal_equations,
 )
 from submodels.errors import InputError
-from submodels.plant import PEDAL_NONLINEAR_TORQUE, PEDAL_SS, PedalParams
+from submodels.io import jsonable
+from submodels.plant import PEDAL_NONLINEAR_TORQUE, PEDAL_SS, PedalParams, friction_gravity_torque_nm
 
 #: Physical parameters, their decision-variable scales and bounds.
 PARAMS = ("inertia_kg_m2", "damping_nm_s_per_rad", "stiffness_nm_per_rad")
@@ -199,7 +200,7 @@ def simulate_experiment(theta: Sequence[float], x0: Sequence[float], bias_nm: fl
         for i, ui in enumerate(u.tolist()):
             out[i] = th
             for _ in range(nonlinear.substeps):
-                tq = ui - (fc * math.tanh(om / wc) + grav * math.cos(th))
+                tq = ui - friction_gravity_torque_nm(th, om, fc, grav, wc)
                 th, om = a00 * th + a01 * om + b0 * tq, a10 * th + a11 * om + b1 * tq
         return out
     y = scipy.signal.lfilter(*tf2(ad, bd[:, 0], _C), u)
@@ -368,7 +369,7 @@ class PlantFit:
         return dataclasses.replace(base or PedalParams(), **self.params)
 
     def to_dict(self) -> dict[str, Any]:
-        return _jsonable(dataclasses.asdict(self))
+        return jsonable(dataclasses.asdict(self))
 
 
 class PlantEstimator:
@@ -438,10 +439,50 @@ class PlantEstimator:
     def fit(self, segments: Sequence[Segment] | Sequence[PlantExperiment]) -> "PlantEstimator":
         t_start = time.perf_counter()
         exps = self._experiments(segments)
-        theta0, x00, bias0 = arx_initial_guess(exps)
+        slots = _slots_for(len(exps))
+        p, n, substeps = self._solver_data(exps, slots)
+        solver = cached_solver(("plant", n, slots, substeps), lambda: _build_solver(n, slots, substeps))
+        term_vars = list(TERMS.items()) if substeps else []  # decision variables after the nuisance ones
+        w0, lb, ub = self._start_and_bounds(exps, slots, term_vars)
+        t_init = time.perf_counter() - t_start
+        p = solver.data(p)
+        w, stats = solver.solve(w0, p, lb, ub)
+        w = np.clip(w, lb, ub)  # IPOPT may end a hair outside a bound (its bound relaxation)
+        _, _, jtj = solver.gauss_newton_terms(w, p)
+        r = solver.residual_vector(w, p)
+        n_e = len(exps)
+        term_idx = [3 + 4 * slots + i for i, (name, _) in enumerate(term_vars) if name in self.terms]
+        free = np.array(list(range(3)) + [3 + i for i in range(n_e)] + [3 + slots + i for i in range(n_e)]
+                        + [3 + 2 * slots + i for i in range(n_e)] + [3 + 3 * slots + i for i in range(n_e)]
+                        + term_idx)
+        std_w, _ = std_from_normal_equations(jtj[np.ix_(free, free)], float(r @ r), int(sum(e.split - e.start for e in exps)))
+        theta, params, std = self._parameters(w, std_w, n_e, slots, substeps)
+        res, est_y, est_hat, val_y, val_hat, nuisance, per_exp = self._replay(exps, w, theta, slots)
+        dt = exps[0].dt_s
+        self.fit_ = PlantFit(
+            params=params, std=std,
+            fit_percent=fit_percent(np.concatenate(val_y), np.concatenate(val_hat)),
+            fit_percent_estimation=fit_percent(np.concatenate(est_y), np.concatenate(est_hat)),
+            aic=aic(float(res @ res), res.size, len(free)), whiteness=ljung_box(res), nuisance=nuisance,
+            noise=ar1_plus_white(res, dt), n_estimation=int(res.size), n_validation=int(sum(v.size for v in val_y)),
+            n_params=int(len(free)), subject_torque=self.subject_torque,
+            solver={"method": "casadi-ipopt-gauss-newton", "status": stats.return_status, "success": stats.success,
+                    "iterations": stats.iterations, "init_s": t_init, "wall_s": time.perf_counter() - t_start,
+                    "build_s": solver.build_s, "evaluation": solver.evaluation,
+                    "terms": list(self.terms), "substeps": substeps},
+            experiments=per_exp)
+        self.params_ = params
+        self.param_std_ = std
+        self.nuisance_ = nuisance
+        self.pedal_ = self.fit_.pedal()
+        self.fit_percent_ = self.fit_.fit_percent
+        return self
+
+    def _solver_data(self, exps: Sequence[PlantExperiment], slots: int) -> tuple[np.ndarray, int, int]:
+        """The solver's parameter vector (inputs of every experiment laid end to end, the sample
+        time, the friction smoothing), its padded length and the nonlinear sub-steps (0: linear)."""
         n_used = sum(e.split - e.start for e in exps)
         n = bucket_length(n_used)
-        slots = _slots_for(len(exps))
         inputs = np.zeros((6 + slots, n))
         r0 = 0
         ys = []
@@ -464,11 +505,14 @@ class PlantEstimator:
         dt = exps[0].dt_s
         substeps = max(1, int(round(dt / self.nonlinear_step_s))) if self.terms else 0
         p = np.concatenate([inputs.ravel(order="F"), [dt]] + ([[self.coulomb_smoothing_rad_s]] if substeps else []))
-        solver = cached_solver(("plant", n, slots, substeps), lambda: _build_solver(n, slots, substeps))
+        return p, n, substeps
+
+    def _start_and_bounds(self, exps: Sequence[PlantExperiment], slots: int, term_vars: list
+                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Scaled start point (ARX guess) and bounds of the decision variables."""
+        theta0, x00, bias0 = arx_initial_guess(exps)
         n_e = len(exps)
         pad = [0.0] * (slots - n_e)
-        n_lin = 3 + 4 * slots
-        term_vars = list(TERMS.items()) if substeps else []  # decision variables after the nuisance ones
         w0 = np.array([t / s for t, s in zip(theta0, _SCALES)]
                       + [x[0] / _X0_SCALES[0] for x in x00] + pad
                       + [x[1] / _X0_SCALES[1] for x in x00] + pad
@@ -478,17 +522,13 @@ class PlantEstimator:
                       + [lo / sc if name in self.terms else 0.0 for name, (_, sc, lo, _) in term_vars])
         ub = np.array([hi / s for hi, s in zip(_UPPER, _SCALES)] + ([np.inf] * n_e + pad) * 4
                       + [hi / sc if name in self.terms else 0.0 for name, (_, sc, _, hi) in term_vars])
-        t_init = time.perf_counter() - t_start
-        p = solver.data(p)
-        w, stats = solver.solve(w0, p, lb, ub)
-        w = np.clip(w, lb, ub)  # IPOPT may end a hair outside a bound (its bound relaxation)
-        _, _, jtj = solver.gauss_newton_terms(w, p)
-        r = solver.residual_vector(w, p)
-        term_idx = [n_lin + i for i, (name, _) in enumerate(term_vars) if name in self.terms]
-        free = np.array(list(range(3)) + [3 + i for i in range(n_e)] + [3 + slots + i for i in range(n_e)]
-                        + [3 + 2 * slots + i for i in range(n_e)] + [3 + 3 * slots + i for i in range(n_e)]
-                        + term_idx)
-        std_w, _ = std_from_normal_equations(jtj[np.ix_(free, free)], float(r @ r), int(sum(e.split - e.start for e in exps)))
+        return w0, lb, ub
+
+    def _parameters(self, w: np.ndarray, std_w: np.ndarray, n_e: int, slots: int, substeps: int
+                    ) -> tuple[np.ndarray, dict[str, float], dict[str, float]]:
+        """Physical parameters and their standard deviations from the scaled solution; sets
+        :attr:`nonlinear_`."""
+        n_lin = 3 + 4 * slots
         theta = w[:3] * np.array(_SCALES)
         params = {name: float(v) for name, v in zip(PARAMS, theta)}
         std = {name: float(std_w[i] * _SCALES[i]) for i, name in enumerate(PARAMS)}
@@ -503,7 +543,13 @@ class PlantEstimator:
                 std[field] = float(std_w[3 + 4 * n_e + k] * sc)
             if "coulomb" in self.terms:
                 params["coulomb_smoothing_rad_s"] = self.coulomb_smoothing_rad_s
+        return theta, params, std
+
+    def _replay(self, exps: Sequence[PlantExperiment], w: np.ndarray, theta: np.ndarray, slots: int):
+        """Every experiment simulated with the fit: estimation residuals, measured and simulated
+        angles of both parts, the nuisance parameters and a record per experiment."""
         est_res, est_y, est_hat, val_y, val_hat, nuisance, per_exp = [], [], [], [], [], [], []
+        dt = exps[0].dt_s
         for j, e in enumerate(exps):
             x0 = (w[3 + j] * _X0_SCALES[0], w[3 + slots + j] * _X0_SCALES[1])
             bias = w[3 + 2 * slots + j] * _BIAS_SCALE_NM
@@ -518,25 +564,7 @@ class PlantEstimator:
                              "torque_bias_drift_nm_per_s": float(bias_drift / ((e.stop - e.start) * dt))})
             per_exp.append(dict(e.source, fit_percent=fit_percent(y[m:], y_hat[m:]),
                                 estimation_lines=[e.start + 2, e.split + 1], validation_lines=[e.split + 2, e.stop + 1]))
-        res = np.concatenate(est_res)
-        self.fit_ = PlantFit(
-            params=params, std=std,
-            fit_percent=fit_percent(np.concatenate(val_y), np.concatenate(val_hat)),
-            fit_percent_estimation=fit_percent(np.concatenate(est_y), np.concatenate(est_hat)),
-            aic=aic(float(res @ res), res.size, len(free)), whiteness=ljung_box(res), nuisance=nuisance,
-            noise=ar1_plus_white(res, dt), n_estimation=int(res.size), n_validation=int(sum(v.size for v in val_y)),
-            n_params=int(len(free)), subject_torque=self.subject_torque,
-            solver={"method": "casadi-ipopt-gauss-newton", "status": stats.return_status, "success": stats.success,
-                    "iterations": stats.iterations, "init_s": t_init, "wall_s": time.perf_counter() - t_start,
-                    "build_s": solver.build_s, "evaluation": solver.evaluation,
-                    "terms": list(self.terms), "substeps": substeps},
-            experiments=per_exp)
-        self.params_ = params
-        self.param_std_ = std
-        self.nuisance_ = nuisance
-        self.pedal_ = self.fit_.pedal()
-        self.fit_percent_ = self.fit_.fit_percent
-        return self
+        return np.concatenate(est_res), est_y, est_hat, val_y, val_hat, nuisance, per_exp
 
     def predict(self, exp: PlantExperiment, experiment: int) -> np.ndarray:
         """Simulated angle [rad] over ``exp`` with the fitted model and experiment ``experiment``'s

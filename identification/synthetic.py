@@ -46,8 +46,9 @@ import scipy.signal
 
 from identification.recording import sidecar_path
 from submodels.biofeedback import FOPDT, SOPDT, BiofeedbackModel
-from submodels.io import atomic_path, write_json_atomic
+from submodels.io import atomic_path, jsonable, write_json_atomic
 from submodels.plant import PedalParams
+from submodels.settings import INDICATOR_LEVELS
 from submodels.subject import SensorNoise
 
 DEFAULT_SEED = 20240228  # the paper's ethics approval date, R202402280067
@@ -185,7 +186,7 @@ class SyntheticRecording:
 
 def _indicator_sequence(n_log: int, rng: np.random.Generator, protocol: Protocol) -> np.ndarray:
     """Random indicator levels in -2..2 held ``hold_range_s``; consecutive levels differ; ends at rest."""
-    levels = np.array([-2, -1, 0, 1, 2])
+    levels = np.array(INDICATOR_LEVELS)
     out = np.zeros(n_log)
     i = 0
     prev = 0
@@ -294,17 +295,9 @@ def generate_recording(subject: SyntheticSubject, rng: np.random.Generator,
                              "dp_drift_n_per_s": float(drifts[0] - drifts[1])},
         "segments_s": {"biofeedback": [i_bio0 * p.log_dt_s, i_bio1 * p.log_dt_s],
                        "plant": [i_pl0 * p.log_dt_s, i_pl1 * p.log_dt_s]},
-        "protocol": _jsonable(dataclasses.asdict(p)),
+        "protocol": jsonable(dataclasses.asdict(p)),
     }
     return SyntheticRecording(columns=columns, sidecar=sidecar, truth=truth)
-
-
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {k: _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    return obj
 
 
 #: Printing precision per column, below the sensor resolution (encoder quantum 0.022 deg; the 0.1 N

@@ -23,10 +23,9 @@ from pettingzoo import ParallelEnv
 
 from rl.simulator import BatchedRehabSim, EnvConfig
 from submodels.biofeedback import BiofeedbackModel
-from submodels.settings import Setting
+from submodels.settings import AGENTS, Setting
 from submodels.subject import SubjectModel
 
-AGENTS = ("human", "machine")
 _INFO_KEYS = ("trip_penalty", "time_s", "reference_deg", "angle_deg", "tracking_error_deg", "human_action_n", "indicator",
               "motor_torque_nm", "machine_torque_nm", "human_pd_torque_nm", "peak_motor_torque_nm",
               "tracking_sq_error_deg2", "human_action_sq_n2", "reward_tracking", "reward_comfort", "reward_effort")
@@ -63,12 +62,11 @@ class RehabParallelEnv(ParallelEnv):
         self.render_mode = render_mode
         self.possible_agents = list(AGENTS)
         self.agents: list[str] = []
-        self._obs_spaces = {
-            "human": spaces.Box(-np.inf, np.inf, shape=(self.sim.obs_dim_human,), dtype=np.float64),
-            "machine": spaces.Box(-np.inf, np.inf, shape=(self.sim.obs_dim_machine,), dtype=np.float64),
-        }
-        self._act_spaces = {"human": spaces.Discrete(self.sim.n_human_actions),
-                            "machine": spaces.Discrete(self.sim.n_machine_actions)}
+        self._obs_spaces = dict(zip(AGENTS, (
+            spaces.Box(-np.inf, np.inf, shape=(self.sim.obs_dim_human,), dtype=np.float64),
+            spaces.Box(-np.inf, np.inf, shape=(self.sim.obs_dim_machine,), dtype=np.float64))))
+        self._act_spaces = dict(zip(AGENTS, (spaces.Discrete(self.sim.n_human_actions),
+                                             spaces.Discrete(self.sim.n_machine_actions))))
         self._pending_reset = True
 
     @functools.lru_cache(maxsize=None)
@@ -82,7 +80,7 @@ class RehabParallelEnv(ParallelEnv):
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):
         obs_h, obs_m = self.sim.reset(seed=seed)
         self.agents = list(AGENTS)
-        obs = {"human": obs_h[0].copy(), "machine": obs_m[0].copy()}
+        obs = dict(zip(AGENTS, (obs_h[0].copy(), obs_m[0].copy())))
         return obs, {a: {} for a in self.agents}
 
     def step(self, actions: dict[str, int]):
@@ -92,10 +90,10 @@ class RehabParallelEnv(ParallelEnv):
         if missing:
             raise KeyError(f"missing action(s) for agent(s) {missing}")
         obs_h, obs_m, reward, terminated, truncated, info = self.sim.step(
-            np.array([int(actions["human"])]), np.array([int(actions["machine"])]))
+            *(np.array([int(actions[a])]) for a in AGENTS))
         if info["done"][0]:
             obs_h, obs_m = info["final_obs_human"], info["final_obs_machine"]
-        obs = {"human": obs_h[0].copy(), "machine": obs_m[0].copy()}
+        obs = dict(zip(AGENTS, (obs_h[0].copy(), obs_m[0].copy())))
         r = float(reward[0])
         term, trunc = bool(terminated[0]), bool(truncated[0])
         common = {k: float(info[k][0]) for k in _INFO_KEYS}

@@ -59,8 +59,6 @@ from torch import nn
 
 from submodels.errors import ConfigError
 
-AGENTS: tuple[str, str] = ("human", "machine")
-
 
 # --------------------------------------------------------------------------------------------
 # Hyper-parameters
@@ -778,6 +776,6 @@ def run_ppo(env: BatchedEnv, config: PPOConfig, seed: int = 0,
     return ppo
 
 
-__all__ = ["AGENTS", "PPOConfig", "compute_gae", "clipped_surrogate_loss", "critic_loss", "categorical_entropy",
+__all__ = ["PPOConfig", "compute_gae", "clipped_surrogate_loss", "critic_loss", "categorical_entropy",
            "ppo_loss", "sample_categorical", "explained_variance", "approx_kl", "layer_init", "mlp3", "RunningMeanStd", "Actor", "Critic",
            "AgentModel", "PopArtNormalizer", "BatchedStep", "BatchedEnv", "Rollout", "DualAgentPPO", "run_ppo"]

@@ -48,14 +48,15 @@ from submodels.controllers import ControllerBank, PIDGains
 from submodels.errors import ConfigError
 from submodels.estimation import BatchedMMAE
 from submodels.estimation.observers import DEFAULT_ESTIMATOR, make_estimator
-from submodels.settings import Setting, load_setting
+from submodels.plant import friction_gravity_torque_nm
+from submodels.settings import INDICATOR_LEVELS, N_INDICATOR_LEVELS, Setting, load_setting
 from submodels.subject import SubjectModel
 
 HUMAN_OBS_NAMES = ("p_deg", "e_deg", "sm_deg", "v_prev", "tau_m_nm")
 MACHINE_OBS_NAMES = ("r_p_deg", "p_m_deg", "e_deg", "omega_deg_s", "a_prev", "tau_h_nm")
 HUMAN_OBS_SCALE = np.array([15.0, 5.0, 1.0, 2.0, 10.0])
 MACHINE_OBS_SCALE = np.array([15.0, 15.0, 5.0, 100.0, 1.0, 10.0])
-N_INDICATOR_LEVELS = 5  # v in {-2, -1, 0, 1, 2}; human action i shows indicator i - 2
+_INDICATOR_OF_ACTION = np.array(INDICATOR_LEVELS, dtype=float)  # human action i shows INDICATOR_LEVELS[i]
 
 
 @dataclass(frozen=True)
@@ -528,7 +529,7 @@ class BatchedRehabSim:
             raise ConfigError(f"human action must be in 0..{self.n_human_actions - 1}", column="human_action")
         if a_m.min() < 0 or a_m.max() >= self.n_machine_actions:
             raise ConfigError(f"machine action must be in 0..{self.n_machine_actions - 1}", column="machine_action")
-        indicator = (a_h - 2).astype(float)
+        indicator = _INDICATOR_OF_ACTION[a_h]
         self.human_bank.select(self._pd_for_action[a_h])
         self.machine_bank.select(a_m)
         self.v_hist[:, 1:] = self.v_hist[:, :-1]
@@ -610,7 +611,7 @@ class BatchedRehabSim:
             motor = np.clip(tau_m + tau_hpd, -tau_max, tau_max)
             torque = motor + lever * self.dp_true
             if self._table.nonlinear:
-                torque = torque - (p["coulomb"] * np.tanh(omega / p["w_c"]) + p["gravity"] * np.cos(theta))
+                torque = torque - friction_gravity_torque_nm(theta, omega, p["coulomb"], p["gravity"], p["w_c"])
             theta, omega = (pa00 * theta + pa01 * omega + pb0 * torque,
                             pa10 * theta + pa11 * omega + pb1 * torque)
             below = theta <= lo

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import tempfile
 from collections.abc import Mapping
@@ -67,6 +68,49 @@ def write_text_atomic(path: str | Path, text: str) -> Path:
     with atomic_open(path, "w", encoding="utf-8") as fh:
         fh.write(text)
     return Path(path)
+
+
+def jsonable(value: Any, *, non_finite: str = "null") -> Any:
+    """``value`` as plain JSON types, recursively: the project's one JSON encoding (NaN policy included).
+
+    Every file the project writes is valid JSON (``allow_nan=False`` everywhere), so a value is
+    converted as follows:
+
+    * non-finite floats (NaN, inf, -inf; Python or numpy): ``None`` (JSON ``null``: the number is
+      not known), or with ``non_finite="name"`` the strings ``"nan"``, ``"inf"``, ``"-inf"``, for
+      logs where the non-finite value is itself the news (the robot's event log);
+    * numpy (or torch) scalars: the Python ``float``/``int``/``bool``; their arrays: nested lists
+      (anything with a ``tolist()`` method);
+    * mappings: ``dict`` with ``str`` keys; lists and tuples: lists; ``Path``: ``str``;
+    * ``None``, ``bool``, ``int``, ``str`` and finite floats unchanged; anything else: ``str(value)``.
+
+    Parameters
+    ----------
+    value : any
+    non_finite : {"null", "name"}
+        How non-finite floats are written.
+
+    Returns
+    -------
+    any
+        Something ``json.dumps(..., allow_nan=False)`` accepts.
+    """
+    if non_finite not in ("null", "name"):
+        raise ValueError(f"non_finite must be 'null' or 'name', got {non_finite!r}")
+    tolist = getattr(value, "tolist", None)
+    if callable(tolist):  # numpy / torch scalars and arrays
+        value = tolist()
+    if isinstance(value, float):
+        if math.isfinite(value):
+            return value
+        return repr(value) if non_finite == "name" else None
+    if value is None or isinstance(value, (bool, int, str)):
+        return value
+    if isinstance(value, Mapping):
+        return {str(k): jsonable(v, non_finite=non_finite) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v, non_finite=non_finite) for v in value]
+    return str(value)
 
 
 def write_json_atomic(path: str | Path, obj: Any, *, indent: int = 2) -> Path:

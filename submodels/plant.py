@@ -71,6 +71,32 @@ PEDAL_ODE = ca.Function(
 PEDAL_NONLINEAR_TORQUE = ca.Function("pedal_nl_torque", [_x, _p], [_nonlinear_torque], ["x", "p"], ["tau_nm"])
 
 
+def friction_gravity_torque_nm(angle_rad, velocity_rad_s, coulomb_friction_nm, gravity_torque_nm,
+                               coulomb_smoothing_rad_s):
+    """Friction plus gravity torque ``Fc tanh(omega / w_c) + G cos(theta)`` [N m], numerically.
+
+    The numpy / scalar form of :data:`PEDAL_NONLINEAR_TORQUE` (same expression, same order of
+    operations), for the simulators and the fit's replay.
+
+    Parameters
+    ----------
+    angle_rad, velocity_rad_s : float or ndarray
+        Pedal angle [rad] and velocity [rad/s].
+    coulomb_friction_nm, gravity_torque_nm, coulomb_smoothing_rad_s : float or ndarray
+        ``Fc`` [N m], ``G`` [N m] and ``w_c`` [rad/s] (arrays broadcast, e.g. one per environment).
+
+    Returns
+    -------
+    float or ndarray
+        A Python float when the angle and ``omega / w_c`` are floats (``math``, fast in the
+        1 kHz scalar loops), else an array (``numpy``).
+    """
+    ratio = velocity_rad_s / coulomb_smoothing_rad_s
+    if isinstance(ratio, float) and isinstance(angle_rad, float):
+        return coulomb_friction_nm * math.tanh(ratio) + gravity_torque_nm * math.cos(angle_rad)
+    return coulomb_friction_nm * np.tanh(ratio) + gravity_torque_nm * np.cos(angle_rad)
+
+
 @dataclass(frozen=True)
 class PedalParams:
     """Physical parameters of the pedal and its limits (SI units).
@@ -147,10 +173,11 @@ class PedalParams:
         a, b = self.state_space()
         return zoh_discretize(a, b, dt_s)
 
-    def nonlinear_torque_nm(self, angle_rad: np.ndarray, velocity_rad_s: np.ndarray) -> np.ndarray:
-        """Friction plus gravity torque [N m] (same expression as :data:`PEDAL_NONLINEAR_TORQUE`)."""
-        return (self.coulomb_friction_nm * np.tanh(velocity_rad_s / self.coulomb_smoothing_rad_s)
-                + self.gravity_torque_nm * np.cos(angle_rad))
+    def nonlinear_torque_nm(self, angle_rad: float | np.ndarray, velocity_rad_s: float | np.ndarray
+                            ) -> float | np.ndarray:
+        """Friction plus gravity torque [N m] of these parameters (:func:`friction_gravity_torque_nm`)."""
+        return friction_gravity_torque_nm(angle_rad, velocity_rad_s, self.coulomb_friction_nm,
+                                          self.gravity_torque_nm, self.coulomb_smoothing_rad_s)
 
     def to_dict(self) -> dict[str, float]:
         return dataclasses.asdict(self)

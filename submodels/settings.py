@@ -33,6 +33,15 @@ SCHEMA = "dammrl.settings/1"
 #: Schema of a designed controller bank (``CONTROLLERS.json``, written by ``workbench design``).
 CONTROLLERS_SCHEMA = "dammrl.controller-bank/1"
 
+#: The two agents of every setting, in the order of each (human, machine) pair: the human agent
+#: (virtual patient) picks the indicator, the machine agent a PID of the machine bank.
+AGENTS: tuple[str, str] = ("human", "machine")
+#: The visual indicator levels ``v`` shown to the subject (press heel hard, heel, rest, toes, press
+#: toes hard); the human agent's action ``i`` shows ``INDICATOR_LEVELS[i]``.
+INDICATOR_LEVELS: tuple[int, ...] = (-2, -1, 0, 1, 2)
+#: Number of indicator levels (the human agent's actions).
+N_INDICATOR_LEVELS = len(INDICATOR_LEVELS)
+
 
 @dataclass(frozen=True)
 class RewardWeights:

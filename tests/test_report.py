@@ -12,9 +12,12 @@ import numpy as np
 import pytest
 
 from workbench.report import Figure, Report, Section, Table
-from workbench.report_sections import (PAPER_TABLE3, comparison_section, relations, spec_section, tables_section,
-                                       training_section)
+from rl.tables import paper_table3, relation_sentences
+from submodels.settings import load_settings
+from workbench.report_sections import comparison_section, spec_section, tables_section, training_section
 from workbench.report_traces import SessionTrace
+
+PAPER_TABLE3 = paper_table3(load_settings())
 
 
 def decode_report_images(html_text: str) -> list[np.ndarray]:
@@ -89,7 +92,7 @@ def test_relations_are_stated_whichever_way_they_come_out():
              4: {"value": -5.0, "tracking_mse_deg2": 1.0, "human_action_mse_n2": 40.0},
              6: {"value": -1.0, "tracking_mse_deg2": 9.0, "human_action_mse_n2": 60.0},
              8: {"value": -2.0, "tracking_mse_deg2": 2.0, "human_action_mse_n2": 10.0}}
-    text = " ".join(relations(stats))
+    text = " ".join(relation_sentences(stats, load_settings()))
     assert "45 vs 35 N^2 — holds" in text
     assert "setting 4 (-5 vs -10); it tracks better" in text
     assert "higher value is setting 6" in text and "order of the values differs" in text

@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-from submodels.io import atomic_open, write_json_atomic, write_text_atomic
+from submodels.io import atomic_open, jsonable, write_json_atomic, write_text_atomic
 
 REPORT_SCHEMA = "dammrl.report/1"
 _ID_RE = re.compile(r"^[a-z0-9][a-z0-9_-]*$")
@@ -313,20 +313,9 @@ class Report:
         for t in self.tables():
             paths[f"csv:{t.id}"] = write_text_atomic(out / f"{t.id}.csv", t.to_csv())
         paths["markdown"] = write_text_atomic(out / "report.md", self.to_markdown())
-        paths["json"] = write_json_atomic(out / "report.json", _json_safe(self.to_dict()))
+        paths["json"] = write_json_atomic(out / "report.json", jsonable(self.to_dict(), non_finite="name"))
         paths["html"] = write_text_atomic(out / "report.html", self.to_html())
         return paths
-
-
-def _json_safe(obj: Any) -> Any:
-    """Non-finite floats to strings (``report.json`` must be strict JSON)."""
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return str(obj)
-    if isinstance(obj, Mapping):
-        return {str(k): _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_safe(v) for v in obj]
-    return obj
 
 
 __all__ = ["REPORT_SCHEMA", "Table", "Figure", "Section", "Report"]

@@ -7,8 +7,9 @@ arranging numbers and drawing them; the one exception is the measured-versus-sim
 identification plot, which replays the identified model on the recording through the
 sub-models' own ``simulate`` methods (:func:`fit_replays`).
 
-The paper's numbers shown beside ours come from the bundled settings file (Table 2 values) and
-:data:`PAPER_TABLE3` (Table 3, copied from the paper, ``tab:comparison_mse``).
+The paper's numbers shown beside ours and the paper's relations come from :mod:`rl.tables` (the
+bundled settings file's Table 2 values and the paper's Table 3; its settings told by reward weights
+and banks, not by number).
 """
 
 from __future__ import annotations
@@ -20,19 +21,10 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from identification.recording import find_segments, load_recording
-from submodels.settings import RewardWeights
+from rl.tables import as_setting, gains_text, relation_sentences, setting_order, table3_row
+from submodels.settings import AGENTS, RewardWeights
 from submodels.subject import SubjectModel
 from workbench.report import Figure, Section, Table
-
-#: The paper's Table 3 (subject 1): setting -> (human action MSE [N^2?], tracking MSE [deg^2], value).
-#: Source: reference/dammrl-paper.tex, table ``tab:comparison_mse``. The paper gives no units.
-PAPER_TABLE3: dict[int, tuple[float, float, float]] = {
-    2: (502.25, 308.80, 1940.50),
-    4: (468.17, 4.57, 2738.69),
-    6: (419.35, 2.29, 908.92),
-    8: (460.84, 1.46, 1626.40),
-}
-
 
 def _plt():
     import matplotlib
@@ -282,7 +274,6 @@ def training_section(runs: Mapping[str, Sequence[Mapping[str, Any]]], *, section
     plt = _plt()
     figs = []
     rows = []
-    agents = ("human", "machine")
     panels = (("pg_loss", "policy loss (eqs. 9-10)"), ("v_loss", "critic loss (eq. 8)"),
               ("entropy", "entropy K (eq. 11)"), ("explained_variance", "explained variance"))
     for k, (label, metrics) in enumerate(runs.items()):
@@ -303,7 +294,7 @@ def training_section(runs: Mapping[str, Sequence[Mapping[str, Any]]], *, section
         axes[0, 1].set_title("mean reward per decision", fontsize=9)
         axes[0, 1].grid(alpha=0.3)
         for ax, (key, title) in zip(axes[1:].ravel(), panels):
-            for agent, color in zip(agents, ("goldenrod", "tab:green")):
+            for agent, color in zip(AGENTS, ("goldenrod", "tab:green")):
                 y = np.array([_num(m.get(f"losses/{agent}/{key}")) if _num(m.get(f"losses/{agent}/{key}"))
                               is not None else np.nan for m in metrics])
                 ax.plot(x, y, "o-", ms=3, color=color, label=f"{agent} agent")
@@ -336,7 +327,7 @@ def training_section(runs: Mapping[str, Sequence[Mapping[str, Any]]], *, section
 # Tables 2 and 3
 # ---------------------------------------------------------------------------------------------
 def _gains(gs: Iterable[Sequence[float]]) -> list[str]:
-    return [", ".join(f"{v:g}" for v in g) for g in gs]
+    return [gains_text(g) for g in gs]
 
 
 def tables_section(rows: Sequence[Mapping[str, Any]], settings: Mapping[Any, Mapping[str, Any]], *,
@@ -362,14 +353,13 @@ def tables_section(rows: Sequence[Mapping[str, Any]], settings: Mapping[Any, Map
         vals = [v for v in vals if v is not None]
         return sum(vals) / len(vals) if vals else None
 
-    def sort_key(s):
-        return (0, s, "") if isinstance(s, int) else (1, 0, str(s))
-
     t2_rows, t3_rows = [], []
     stats: dict[Any, dict[str, float | None]] = {}
-    for s in sorted(groups, key=sort_key):
+    parsed = {}
+    for s in sorted(groups, key=setting_order):
         rs = groups[s]
         sd = settings.get(s) or settings.get(str(s)) or {}
+        parsed[s] = as_setting(sd)
         reward = sd.get("reward") or {}
         label = RewardWeights(**reward).label() if reward else ""
         hp = _gains(sd.get("human_pd", [])) + ["", ""]
@@ -379,12 +369,12 @@ def tables_section(rows: Sequence[Mapping[str, Any]], settings: Mapping[Any, Map
         t2_rows.append({"setting": s, "reward": label, "human_pd_1": hp[0], "human_pd_2": hp[1],
                         "machine_pid_1": mp[0], "machine_pid_2": mp[1], "value": st["value"],
                         "paper_value": sd.get("paper_value"), "seeds": len(rs)})
-        paper3 = PAPER_TABLE3.get(s) if isinstance(s, int) else None
+        paper3 = table3_row(parsed[s])
         t3_rows.append({"setting": s, "human_action_mse_n2": st["human_action_mse_n2"],
-                        "paper_human_action_mse": paper3[0] if paper3 else None,
+                        "paper_human_action_mse": paper3.human_action_mse if paper3 else None,
                         "tracking_mse_deg2": st["tracking_mse_deg2"],
-                        "paper_tracking_mse": paper3[1] if paper3 else None,
-                        "value": st["value"], "paper_value": paper3[2] if paper3 else sd.get("paper_value"),
+                        "paper_tracking_mse": paper3.tracking_mse_deg2 if paper3 else None,
+                        "value": st["value"], "paper_value": paper3.value if paper3 else sd.get("paper_value"),
                         "completion": st["completion"]})
     note2 = ("value: mean greedy-evaluation episode return of eq. (5) with the SPEC's signs (-mu r_m - kappa r_c "
              "+ rho r_e); the paper's values use offsets and units it does not give, so compare the order, not "
@@ -401,47 +391,7 @@ def tables_section(rows: Sequence[Mapping[str, Any]], settings: Mapping[Any, Map
                                  "mean squared reference - angle [deg^2]; paper columns from its Table 3 "
                                  "(subject 1; units not stated there).")
     return Section("tables", "Tables 2 and 3: ours beside the paper's", tables=(t2, t3),
-                   paragraphs=tuple(relations(stats)))
-
-
-def relations(stats: Mapping[Any, Mapping[str, float | None]]) -> list[str]:
-    """State the paper's relations (SPEC section 6) on our numbers, whichever way they come out."""
-    out = []
-    ints = {s: v for s, v in stats.items() if isinstance(s, int)}
-    effort = [v for s, v in ints.items() if 1 <= s <= 4]
-    comfort = [v for s, v in ints.items() if 5 <= s <= 8]
-
-    def avg(vs, k):
-        xs = [v[k] for v in vs if v.get(k) is not None]
-        return sum(xs) / len(xs) if xs else None
-
-    if effort and comfort:
-        ha_e, ha_c = avg(effort, "human_action_mse_n2"), avg(comfort, "human_action_mse_n2")
-        tr_e, tr_c = avg(effort, "tracking_mse_deg2"), avg(comfort, "tracking_mse_deg2")
-        if None not in (ha_e, ha_c):
-            out.append(f"Paper: human action is larger under the effort-weighted reward (settings 1-4) than under "
-                       f"the comfort-weighted one (5-8). Here: {ha_e:.4g} vs {ha_c:.4g} N^2 — "
-                       f"{'holds' if ha_e > ha_c else 'does not hold'}.")
-        if None not in (tr_e, tr_c):
-            out.append(f"Paper: tracking is worse under the effort-weighted reward. Here: tracking MSE {tr_e:.4g} vs "
-                       f"{tr_c:.4g} deg^2 — {'holds' if tr_e > tr_c else 'does not hold'}.")
-    for lo, hi in ((2, 4), (6, 8)):
-        if lo in ints and hi in ints:
-            a, b = ints[lo], ints[hi]
-            if None in (a.get("value"), b.get("value"), a.get("tracking_mse_deg2"), b.get("tracking_mse_deg2")):
-                continue
-            better = hi if b["value"] > a["value"] else lo
-            worse = lo if better == hi else hi
-            tracks = ints[better]["tracking_mse_deg2"] < ints[worse]["tracking_mse_deg2"]
-            out.append(f"Paper: within one reward the higher-value setting tracks better (setting {hi} over {lo}). "
-                       f"Here the higher value is setting {better} ({ints[better]['value']:.4g} vs "
-                       f"{ints[worse]['value']:.4g}); it tracks {'better' if tracks else 'worse'} "
-                       f"({ints[better]['tracking_mse_deg2']:.4g} vs {ints[worse]['tracking_mse_deg2']:.4g} deg^2)"
-                       f"{'' if better == hi else '; the order of the values differs from the paper'}.")
-    if not out:
-        out.append("The paper's relations need settings from both rewards (1-4 and 5-8) or the pairs 2/4, 6/8; "
-                   "this report has too few settings to test them.")
-    return out
+                   paragraphs=tuple(relation_sentences(stats, parsed)))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -470,7 +420,7 @@ def comparison_section(traces: Sequence[Any], *, section_id: str = "comparison",
 # Specification checks (redesign)
 # ---------------------------------------------------------------------------------------------
 def spec_section(checks: Mapping[str, Mapping[str, Any]], *, section_id: str = "specification") -> Section:
-    """Before/after specification checks (:meth:`workbench.redesign.SpecCheck.to_dict` per label)."""
+    """Before/after specification checks (:meth:`workbench.session_spec.SpecCheck.to_dict` per label)."""
     labels = list(checks)
     names: list[str] = []
     for c in checks.values():
@@ -491,5 +441,5 @@ def spec_section(checks: Mapping[str, Mapping[str, Any]], *, section_id: str = "
     return Section(section_id, "Design specification check", paragraphs=tuple(paras), tables=(t,))
 
 
-__all__ = ["PAPER_TABLE3", "provenance_section", "fit_replays", "identification_section", "bank_section", "setting_section",
-           "training_section", "tables_section", "relations", "comparison_section", "spec_section"]
+__all__ = ["provenance_section", "fit_replays", "identification_section", "bank_section", "setting_section",
+           "training_section", "tables_section", "comparison_section", "spec_section"]

@@ -42,7 +42,7 @@ from pathlib import Path
 from typing import Any, Iterator, Mapping, Sequence
 
 from submodels.errors import InputError
-from submodels.io import read_json, require_schema, write_json_atomic
+from submodels.io import jsonable, read_json, require_schema, write_json_atomic
 
 MANIFEST_SCHEMA = "dammrl.workspace/1"
 #: The artifact kinds, one sub-directory each.
@@ -100,21 +100,6 @@ def utc_now() -> str:
     return _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat().replace("+00:00", "Z")
 
 
-def _jsonable(value: Any) -> Any:
-    """Plain JSON types for manifest parameters (paths to str, numpy scalars to Python)."""
-    if isinstance(value, Path):
-        return str(value)
-    if isinstance(value, Mapping):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if hasattr(value, "item") and callable(value.item):  # numpy scalar
-        return value.item()
-    if value is None or isinstance(value, (bool, int, float, str)):
-        return value
-    return str(value)
-
-
 # ---------------------------------------------------------------------------------------------
 # Manifest entries
 # ---------------------------------------------------------------------------------------------
@@ -161,7 +146,7 @@ class Artifact:
 
     def to_dict(self) -> dict[str, Any]:
         return {"path": self.path, "kind": self.kind, "sha256": self.sha256,
-                "inputs": [dict(i) for i in self.inputs], "parameters": _jsonable(self.parameters),
+                "inputs": [dict(i) for i in self.inputs], "parameters": jsonable(self.parameters),
                 "seed": self.seed, "versions": dict(self.versions), "command": self.command,
                 "created_utc": self.created_utc}
 
@@ -433,7 +418,7 @@ class SubjectWorkspace:
                 except FileExistsError:
                     n += 1  # the name is taken (by a file outside the manifest): next version
             new = [Artifact(path=final.relative_to(self.dir).as_posix(), kind=st.kind, sha256=digest,
-                            inputs=tuple(inputs), parameters=_jsonable(st.parameters), seed=st.seed,
+                            inputs=tuple(inputs), parameters=jsonable(st.parameters), seed=st.seed,
                             versions=versions, command=st.command, created_utc=utc_now())]
             for sfx, src in st.companions.items():
                 tmp = st.path.with_name(st.path.name + sfx)
