@@ -108,7 +108,7 @@ class ModelBank:
         }
 
     def save(self, path: str | Path) -> Path:
-        """Write ``BANK.json`` atomically."""
+        """Write ``MODELBANK.json`` atomically."""
         return write_json_atomic(path, self.to_dict())
 
     def figure(self, all_models: Sequence[SubjectModel] | None = None, labels: Sequence[str] | None = None):
@@ -185,7 +185,7 @@ def build_bank(models: Sequence[SubjectModel], clusters: int, *, seed: int = 0, 
 
 
 def load_model_bank(path: str | Path) -> tuple[tuple[SubjectModel, ...], np.ndarray]:
-    """Read ``BANK.json``: the representative models and their weights (sum 1).
+    """Read ``MODELBANK.json``: the representative models and their weights (sum 1).
 
     Raises
     ------

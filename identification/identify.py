@@ -28,6 +28,7 @@ from identification.biofeedback_fit import (
 from identification.plant_fit import PlantEstimator, PlantExperiment, PlantFit
 from identification.recording import (
     Recording,
+    Segment,
     SegmentationOptions,
     check_segment,
     find_segments,
@@ -266,56 +267,15 @@ def identify(paths: Sequence[str | Path], *, subject: str | None = None,
     t0 = time.perf_counter()
     recs = load_recordings(paths)
     timing["load"] = time.perf_counter() - t0
-    names = {r.subject for r in recs if r.subject}
-    if subject is None:
-        if len(names) != 1:
-            raise InputError("no --subject given and the sidecars name " +
-                             (f"several subjects {sorted(names)}" if names else "no subject"),
-                             path=recs[0].path, column="subject")
-        subject = names.pop()
+    subject = _subject_name(recs, subject)
     for r in recs:
         say(f"loaded {r.path}: {r.n_samples} samples at {1 / r.dt_s:.4g} Hz")
     cal, counts = _calibration(recs)
-    bio_segs, plant_segs, rec_info = [], [], []
-    rejected: dict[str, list[InputError]] = {"biofeedback": [], "plant": []}
-    for r in recs:
-        segs = find_segments(r, opts.segmentation)
-        info = {"file": r.path, "samples": r.n_samples, "dt_s": r.dt_s, "subject": r.subject,
-                "segments": [], "skipped_segments": []}
-        for s in segs:
-            try:
-                check_segment(s, opts.segmentation, opts.validation_fraction)
-            except InputError as exc:
-                # Too short to fit: reported (here and in the model file), used nowhere. If no
-                # segment of its kind is usable the first of these errors is raised below.
-                rejected[s.kind].append(exc)
-                info["skipped_segments"].append(dict(s.describe(), reason=exc.reason))
-                say(f"  skipped {s.kind} segment: {exc}")
-                continue
-            info["segments"].append(s.describe())
-            (bio_segs if s.kind == "biofeedback" else plant_segs).append(s)
-            say(f"  {s.kind} segment: lines {s.lines[0]}-{s.lines[1]} ({s.duration_s:.1f} s)")
-        rec_info.append(info)
-    if not bio_segs:
-        if rejected["biofeedback"]:
-            raise rejected["biofeedback"][0]
-        raise InputError("no biofeedback segment found (the indicator never changes); "
-                         "the biofeedback sub-model cannot be identified", path=recs[0].path, column="vr_indicator")
+    bio_segs, plant_segs, rec_info = _usable_segments(recs, opts, say)
     t1 = time.perf_counter()
-    candidates: list[BiofeedbackFit] = []
-    estimators: dict[str, BiofeedbackEstimator] = {}
-    for name in opts.structures:
-        est = BiofeedbackEstimator(name, validation_fraction=opts.validation_fraction,
-                                   max_delay_s=opts.max_delay_s).fit(bio_segs)
-        estimators[name] = est
-        candidates.append(est.fit_)
-        say(f"biofeedback {name}: " + ", ".join(f"{k} = {v:.4g}" for k, v in est.params_.items())
-            + f"; validation fit {est.fit_percent_:.1f} %, AIC {est.aic_:.1f}")
-    chosen = select_structure(candidates, opts.min_fit_gain_percent)
-    say(f"chosen structure: {chosen.structure}")
+    chosen, candidates, estimators = _fit_biofeedback(bio_segs, opts, say)
     timing["biofeedback"] = time.perf_counter() - t1
-    plant_fit = None
-    plant_est = None
+    plant_fit = plant_est = None
     if plant_segs:
         t2 = time.perf_counter()
         plant_est = PlantEstimator(validation_fraction=opts.validation_fraction, subject_torque=opts.subject_torque,
@@ -337,6 +297,69 @@ def identify(paths: Sequence[str | Path], *, subject: str | None = None,
         timing_s=timing)
     result.traces = _traces(estimators, bio_segs, plant_est, plant_segs, opts)
     return result
+
+
+def _subject_name(recs: Sequence[Recording], subject: str | None) -> str:
+    """The given subject, else the one subject the sidecars name."""
+    if subject is not None:
+        return subject
+    names = {r.subject for r in recs if r.subject}
+    if len(names) != 1:
+        raise InputError("no --subject given and the sidecars name " +
+                         (f"several subjects {sorted(names)}" if names else "no subject"),
+                         path=recs[0].path, column="subject")
+    return names.pop()
+
+
+def _usable_segments(recs: Sequence[Recording], opts: IdentificationOptions, say: Callable[[str], None]
+                     ) -> tuple[list[Segment], list[Segment], list[dict[str, Any]]]:
+    """Every recording's segments that pass the segment check, by kind, and a record per recording.
+
+    A segment too short to fit is reported (here and in the model file) and used nowhere; if no
+    biofeedback segment is usable, the first such error is raised.
+    """
+    bio_segs: list[Segment] = []
+    plant_segs: list[Segment] = []
+    rec_info = []
+    rejected: dict[str, list[InputError]] = {"biofeedback": [], "plant": []}
+    for r in recs:
+        info: dict[str, Any] = {"file": r.path, "samples": r.n_samples, "dt_s": r.dt_s, "subject": r.subject,
+                                "segments": [], "skipped_segments": []}
+        for s in find_segments(r, opts.segmentation):
+            try:
+                check_segment(s, opts.segmentation, opts.validation_fraction)
+            except InputError as exc:
+                rejected[s.kind].append(exc)
+                info["skipped_segments"].append(dict(s.describe(), reason=exc.reason))
+                say(f"  skipped {s.kind} segment: {exc}")
+                continue
+            info["segments"].append(s.describe())
+            (bio_segs if s.kind == "biofeedback" else plant_segs).append(s)
+            say(f"  {s.kind} segment: lines {s.lines[0]}-{s.lines[1]} ({s.duration_s:.1f} s)")
+        rec_info.append(info)
+    if not bio_segs:
+        if rejected["biofeedback"]:
+            raise rejected["biofeedback"][0]
+        raise InputError("no biofeedback segment found (the indicator never changes); "
+                         "the biofeedback sub-model cannot be identified", path=recs[0].path, column="vr_indicator")
+    return bio_segs, plant_segs, rec_info
+
+
+def _fit_biofeedback(bio_segs: Sequence[Segment], opts: IdentificationOptions, say: Callable[[str], None]
+                     ) -> tuple[BiofeedbackFit, list[BiofeedbackFit], dict[str, BiofeedbackEstimator]]:
+    """Every candidate structure fitted jointly on the segments, and the selected one."""
+    candidates: list[BiofeedbackFit] = []
+    estimators: dict[str, BiofeedbackEstimator] = {}
+    for name in opts.structures:
+        est = BiofeedbackEstimator(name, validation_fraction=opts.validation_fraction,
+                                   max_delay_s=opts.max_delay_s).fit(bio_segs)
+        estimators[name] = est
+        candidates.append(est.fit_)
+        say(f"biofeedback {name}: " + ", ".join(f"{k} = {v:.4g}" for k, v in est.params_.items())
+            + f"; validation fit {est.fit_percent_:.1f} %, AIC {est.aic_:.1f}")
+    chosen = select_structure(candidates, opts.min_fit_gain_percent)
+    say(f"chosen structure: {chosen.structure}")
+    return chosen, candidates, estimators
 
 
 def _traces(estimators, bio_segs, plant_est, plant_segs, opts) -> list[Trace]:

@@ -12,9 +12,10 @@ extra columns allowed (see ``data/README.md``)::
                      "encoder_counts_per_rev": 16384},
      "segments": {"biofeedback": [[t0_s, t1_s], ...], "plant": [[t0_s, t1_s], ...]}}
 
-Every problem is reported as :class:`~submodels.errors.InputError` naming the file, the line
-(the header is line 1, the first data row line 2) and the column. Nothing is dropped: a row
-that cannot be used stops the load. The deployment runtime's session log uses the same
+The file itself is read by :func:`submodels.recording_file.read_table`, the format's one
+reader. Every problem is reported as :class:`~submodels.errors.InputError` naming the file, the
+line (the header is line 1, the first data row line 2) and the column. Nothing is dropped: a
+row that cannot be used stops the load. The deployment runtime's session log uses the same
 columns plus extra ones, so :func:`load_recording` reads it too (extras are kept as text in
 :attr:`Recording.extra`; :meth:`Recording.numeric` converts one with the same checks).
 
@@ -31,9 +32,6 @@ A sidecar ``segments`` entry overrides the automatic choice.
 
 from __future__ import annotations
 
-import csv
-import gzip
-import io
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -43,14 +41,17 @@ import numpy as np
 
 from submodels.errors import InputError
 from submodels.io import read_json
-
-#: Columns every recording must have (units in the names).
-REQUIRED_COLUMNS: tuple[str, ...] = (
-    "time_s", "ref_angle_deg", "pedal_angle_deg", "motor_torque_nm",
-    "front_pressure_n", "back_pressure_n", "vr_indicator",
+from submodels.recording_file import (
+    RECORDING_COLUMNS,
+    Table,
+    base_name,
+    is_indicator,
+    parse_floats,
+    read_table,
 )
-#: Allowed indicator values (the HMI's five symbols).
-INDICATOR_VALUES: tuple[int, ...] = (-2, -1, 0, 1, 2)
+
+#: Columns every recording must have (units in the names): the format's columns.
+REQUIRED_COLUMNS: tuple[str, ...] = RECORDING_COLUMNS
 #: Relative tolerance on the sample interval (times printed with limited digits).
 SAMPLE_TIME_RTOL = 0.01
 
@@ -135,7 +136,7 @@ class Recording:
             return self.columns[name]
         if name not in self.extra:
             raise InputError("no such column", path=self.path, column=name)
-        return _to_float(self.extra[name], name, self.path)
+        return parse_floats(self.extra[name], column=name, path=self.path)
 
 
 @dataclass(frozen=True)
@@ -182,43 +183,10 @@ class Segment:
 # ---------------------------------------------------------------------------------------
 # Loading
 # ---------------------------------------------------------------------------------------
-def _open_text(path: Path):
-    if path.suffix == ".gz":
-        return io.TextIOWrapper(gzip.open(path, "rb"), encoding="utf-8", newline="")
-    return open(path, encoding="utf-8", newline="")
-
-
 def sidecar_path(path: str | Path) -> Path:
     """``NAME.json`` beside ``NAME.csv`` or ``NAME.csv.gz``."""
     path = Path(path)
-    name = path.name
-    for suffix in (".csv.gz", ".csv"):
-        if name.endswith(suffix):
-            return path.with_name(name[: -len(suffix)] + ".json")
-    return path.with_suffix(".json")
-
-
-def _to_float(cells: Sequence[str], column: str, path: str, first_line: int = 2) -> np.ndarray:
-    """Convert text cells to finite floats; the first bad cell raises naming its line."""
-    try:
-        values = np.array(cells, dtype=float)
-    except ValueError:
-        values = None
-    if values is None:
-        for i, cell in enumerate(cells):
-            try:
-                float(cell)
-            except ValueError:
-                shown = cell if cell.strip() else "an empty cell"
-                raise InputError(f"not a number: {shown!r}" if cell.strip() else "empty cell, a number is required",
-                                 path=path, line=first_line + i, column=column) from None
-        raise AssertionError("unreachable")  # pragma: no cover
-    bad = np.flatnonzero(~np.isfinite(values))
-    if bad.size:
-        i = int(bad[0])
-        raise InputError(f"non-finite value {cells[i].strip()!r} (NaN and inf are not allowed)",
-                         path=path, line=first_line + i, column=column)
-    return values
+    return path.with_name(base_name(path) + ".json")
 
 
 def _load_sidecar(path: Path) -> dict[str, Any]:
@@ -281,83 +249,45 @@ def load_recording(path: str | Path, *, required: Sequence[str] = REQUIRED_COLUM
     ------
     InputError
         Naming file, line and column: missing or duplicate column, ragged row, non-numeric,
-        empty, NaN or inf value, time not strictly increasing or irregular, indicator not an
-        integer in -2..2, fewer than two samples.
+        empty, NaN or inf value (:func:`submodels.recording_file.read_table`), time not
+        strictly increasing or irregular, indicator not an integer in -2..2, fewer than two
+        samples.
     """
     path = Path(path)
-    where = str(path)
     required = tuple(dict.fromkeys(("time_s",) + tuple(required)))
-    try:
-        with _open_text(path) as fh:
-            rows = list(csv.reader(fh))
-    except FileNotFoundError:
-        raise InputError("file not found", path=where) from None
-    except (OSError, UnicodeDecodeError, csv.Error, EOFError) as exc:
-        raise InputError(f"cannot read as CSV text: {exc}", path=where) from None
-    if not rows:
-        raise InputError("empty file (a header row is required)", path=where, line=1)
-    header = [h.strip() for h in rows[0]]
-    seen: dict[str, int] = {}
-    for j, name in enumerate(header):
-        if not name:
-            raise InputError(f"empty column name in the header (column {j + 1})", path=where, line=1)
-        if name in seen:
-            raise InputError("duplicate column name in the header", path=where, line=1, column=name)
-        seen[name] = j
-    for name in required:
-        if name not in seen:
-            raise InputError(f"missing column (the header has {header})", path=where, line=1, column=name)
-    # Data rows: blank lines carry no data and are skipped, every other row must be complete.
-    data_rows: list[list[str]] = []
-    lines: list[int] = []
-    for i, row in enumerate(rows[1:], start=2):
-        if not row or (len(row) == 1 and not row[0].strip()):
-            continue
-        if len(row) != len(header):
-            raise InputError(f"row has {len(row)} cells, the header has {len(header)}", path=where, line=i)
-        data_rows.append(row)
-        lines.append(i)
-    if len(data_rows) < 2:
-        raise InputError(f"needs at least two data rows, found {len(data_rows)}", path=where,
-                         line=lines[0] if lines else 2)
-    line_arr = np.asarray(lines)
-    contiguous = bool(line_arr[-1] - line_arr[0] == line_arr.size - 1)
-    cols_text = list(zip(*data_rows))
-    columns: dict[str, np.ndarray] = {}
-    for name in required:
-        cells = cols_text[seen[name]]
-        if contiguous:
-            columns[name] = _to_float(cells, name, where, first_line=int(line_arr[0]))
-        else:
-            try:
-                columns[name] = _to_float(cells, name, where, first_line=int(line_arr[0]))
-            except InputError as exc:  # re-locate the line around skipped blank lines
-                idx = (exc.line or 2) - int(line_arr[0])
-                raise InputError(exc.reason, path=where, line=int(line_arr[idx]), column=name) from None
+    table = read_table(path, required=required, numeric=())
+    if table.n_rows < 2:
+        raise InputError(f"needs at least two data rows, found {table.n_rows}", path=table.path,
+                         line=int(table.lines[0]) if table.n_rows else 2)
+    columns = {name: parse_floats(table.text(name), column=name, path=table.path, lines=table.lines)
+               for name in required}
+    _check_samples(table, columns)
+    extra = {name: table.text(name) for name in table.header if name not in columns}
+    metadata = _load_sidecar(path) if sidecar else {}
+    return Recording(path=table.path, time_s=columns["time_s"], columns=columns, extra=extra, metadata=metadata)
+
+
+def _check_samples(table: Table, columns: Mapping[str, np.ndarray]) -> None:
+    """Sample times strictly increasing and regular; indicator values in -2..2."""
     t = columns["time_s"]
     dt = np.diff(t)
     nonpos = np.flatnonzero(dt <= 0)
     if nonpos.size:
         i = int(nonpos[0]) + 1
-        raise InputError(f"time not strictly increasing ({t[i - 1]!r} then {t[i]!r})", path=where,
-                         line=int(line_arr[i]), column="time_s")
+        raise table.error(i, f"time not strictly increasing ({t[i - 1]!r} then {t[i]!r})", "time_s")
     dt0 = float(np.median(dt))
     irregular = np.flatnonzero(np.abs(dt - dt0) > SAMPLE_TIME_RTOL * dt0 + 1e-12)
     if irregular.size:
         i = int(irregular[0]) + 1
         hint = " (missing samples?)" if dt[i - 1] > dt0 else ""
-        raise InputError(f"irregular sample time: step {dt[i - 1]:.6g} s, the recording's sample time is "
-                         f"{dt0:.6g} s{hint}", path=where, line=int(line_arr[i]), column="time_s")
+        raise table.error(i, f"irregular sample time: step {dt[i - 1]:.6g} s, the recording's sample time is "
+                             f"{dt0:.6g} s{hint}", "time_s")
     if "vr_indicator" in columns:
-        v = columns["vr_indicator"]
-        bad = np.flatnonzero((v != np.round(v)) | (v < -2) | (v > 2))
+        bad = np.flatnonzero(~is_indicator(columns["vr_indicator"]))
         if bad.size:
             i = int(bad[0])
-            raise InputError(f"indicator must be an integer in -2..2, got {cols_text[seen['vr_indicator']][i]!r}",
-                             path=where, line=int(line_arr[i]), column="vr_indicator")
-    extra = {name: list(cols_text[j]) for name, j in seen.items() if name not in columns}
-    metadata = _load_sidecar(path) if sidecar else {}
-    return Recording(path=where, time_s=t, columns=columns, extra=extra, metadata=metadata)
+            raise table.error(i, f"indicator must be an integer in -2..2, got {table.text('vr_indicator')[i]!r}",
+                              "vr_indicator")
 
 
 def load_recordings(paths: Sequence[str | Path], **kwargs: Any) -> list[Recording]:

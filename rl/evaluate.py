@@ -19,19 +19,19 @@ import csv
 import io
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any, Mapping
 
 import numpy as np
 
 from rl.ppo import DualAgentPPO
 from rl.runs import load_trainer
-from rl.simulator import BatchedRehabSim, EnvConfig
+from rl.rollout import Policy, Rollout
+from rl.simulator import EnvConfig
 from submodels.errors import ConfigError
 from submodels.io import atomic_open, write_json_atomic
 from submodels.settings import Setting
 from submodels.subject import SubjectModel
 
-Policy = Callable[[Mapping[str, np.ndarray]], Mapping[str, np.ndarray]]
 DEFAULT_EVAL_SEED = 20_240_228
 EPISODE_COLUMNS = ("episode", "return", "discounted_return", "critic_v0_human", "critic_v0_machine",
                    "human_action_mse_n2", "tracking_mse_deg2", "length_decisions", "terminated")
@@ -75,29 +75,18 @@ def run_episodes(policy: Policy, setting: Setting, *, subject: SubjectModel | No
     cols: dict[str, list[np.ndarray]] = {k: [] for k in ("ret", "disc", "ha", "tr", "len", "term", "oh", "om")}
     for b, start in enumerate(range(0, episodes, batch)):
         n = min(batch, episodes - start)
-        sim = BatchedRehabSim(setting, n_envs=n, seed=seed + b, config=env_config, subjects=subject)
-        obs_h, obs_m = sim.reset(seed=seed + b)
-        cols["oh"].append(obs_h.copy())
-        cols["om"].append(obs_m.copy())
-        alive = np.ones(n, dtype=bool)
+        ro = Rollout(policy, setting, subjects=subject, env_config=env_config, episodes=n, seed=seed + b)
+        cols["oh"].append(ro.first_obs["human"])
+        cols["om"].append(ro.first_obs["machine"])
         ret, disc, ha, tr = (np.zeros(n) for _ in range(4))
-        length = np.zeros(n, dtype=np.int64)
-        term = np.zeros(n, dtype=bool)
-        for t in range(sim.config.max_agent_steps):
-            act = policy({"human": obs_h, "machine": obs_m})
-            obs_h, obs_m, r, te, trunc, info = sim.step(act["human"], act["machine"])
-            w = alive.astype(float)
-            ret += w * r
-            disc += w * gamma ** t * r
-            ha += w * info["human_action_sq_n2"]
-            tr += w * info["tracking_sq_error_deg2"]
-            length += alive
-            term |= alive & te
-            alive &= ~(te | trunc)
-            if not alive.any():
-                break
-        for k, v in (("ret", ret), ("disc", disc), ("ha", ha / length), ("tr", tr / length), ("len", length),
-                     ("term", term)):
+        for step in ro:
+            w = step.alive.astype(float)
+            ret += w * step.reward
+            disc += w * gamma ** step.index * step.reward
+            ha += w * step.info["human_action_sq_n2"]
+            tr += w * step.info["tracking_sq_error_deg2"]
+        for k, v in (("ret", ret), ("disc", disc), ("ha", ha / ro.lengths), ("tr", tr / ro.lengths),
+                     ("len", ro.lengths), ("term", ro.terminated)):
             cols[k].append(v)
     cat = {k: np.concatenate(v) for k, v in cols.items()}
     return EpisodeStats(cat["ret"], cat["disc"], cat["ha"], cat["tr"], cat["len"], cat["term"],

@@ -71,7 +71,7 @@ class TrainingRun:
     subject_source : str
         ``MODEL.json`` path, or ``"default SubjectModel()"``.
     bank_source : str or None
-        ``BANK.json`` path the sub-controllers came from, if any.
+        ``CONTROLLERS.json`` path the sub-controllers came from, if any.
     config : PPOConfig
     env_config : dict
         ``EnvConfig.to_dict()``.

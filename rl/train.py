@@ -1,19 +1,15 @@
 """Training runs: dual-agent PPO on the batched simulator, written to a run directory.
 
-A run directory ``RUN/`` holds::
-
-    run.json          the TrainingRun (setting, subject, PPO and environment configuration, seed,
-                      versions, progress, status), rewritten atomically after every checkpoint
-    metrics.jsonl     one JSON object per PPO update (return, losses, entropy, approx KL,
-                      explained variance, per agent), appended and flushed after each update
-    checkpoint.pt     torch state dicts (networks, optimisers, counters, RNG); load with
-                      ``torch.load(path, weights_only=True)`` (no pickled objects)
-    actors.json       the exported actors (``dammrl.actors/1``, see :mod:`rl.numpy_policy`)
+:func:`train` writes the run directory ``RUN/`` that :mod:`rl.runs` describes and reads
+(``run.json``, ``metrics.jsonl`` appended and flushed after each PPO update, ``checkpoint.pt``
+of plain state dicts, ``actors.json``).
 
 Resume (``resume=True``) loads ``checkpoint.pt``, drops metric lines written after it and
 carries on. Each rollout starts fresh episodes from the seed ``seed * 1_000_003 + update``
 (the default rollout is one whole episode, so nothing is cut), which makes a resumed run
-identical to an uninterrupted one.
+identical to an uninterrupted one. A warm start (``init_from=PREVIOUS_RUN``) is a new run whose
+trainer starts from the previous run's checkpoint (weights, normalisers, optimisers, counters,
+RNG) on a new setting, subject or environment, e.g. the retraining after a redesign.
 """
 
 from __future__ import annotations
@@ -22,8 +18,9 @@ import dataclasses
 import json
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Mapping
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
@@ -82,13 +79,13 @@ def resolve_setting(setting: int | Setting | None = None, bank: str | Path | Non
     setting : int or Setting, optional
         Paper setting number (Table 2) or a ready :class:`Setting`.
     bank : path, optional
-        ``BANK.json`` from ``workbench design`` (:func:`submodels.settings.load_controller_bank`).
+        ``CONTROLLERS.json`` from ``workbench design`` (:func:`submodels.settings.load_controller_bank`).
         With ``setting`` also given, the bank's sub-controllers are trained under that paper
         setting's reward weights (and number); alone, under the bank file's own reward.
     """
     if bank is None:
         if setting is None:
-            raise InputError("give a setting number (--setting N) or a controller bank (--bank BANK.json)",
+            raise InputError("give a setting number (--setting N) or a controller bank (--controllers CONTROLLERS.json)",
                              column="setting")
         return setting if isinstance(setting, Setting) else load_setting(int(setting))
     banked = load_controller_bank(bank)
@@ -126,10 +123,128 @@ def build_trainer(run: TrainingRun, env: SimEnv) -> DualAgentPPO:
 # --------------------------------------------------------------------------------------------
 # Training
 # --------------------------------------------------------------------------------------------
+@dataclass
+class _Start:
+    """Where a call of :func:`train` starts: the run record, its setting, subject and environment, and the
+    trainer state to load (None: fresh networks)."""
+
+    run: TrainingRun
+    setting: Setting
+    subject: SubjectModel
+    env_config: EnvConfig
+    state: dict[str, Any] | None = None
+
+
+def _new_run(out: Path, set_obj: Setting, subject: SubjectModel, source: str, bank: str | Path | None,
+             config: PPOConfig, env_cfg: EnvConfig, seed: int) -> TrainingRun:
+    if (out / CHECKPOINT).exists():
+        raise InputError("already holds a checkpoint; use --resume to continue or choose a new --out", path=out)
+    return TrainingRun(run_dir=out, setting=set_obj.to_dict(), subject=subject.to_dict(), subject_source=source,
+                       bank_source=None if bank is None else str(bank), config=config,
+                       env_config=env_cfg.to_dict(), seed=int(seed))
+
+
+def _fresh_start(out: Path, setting: int | Setting | None, model: str | Path | SubjectModel | None,
+                 bank: str | Path | None, config: PPOConfig | None, seed: int, env_config: EnvConfig | None) -> _Start:
+    set_obj = resolve_setting(setting, bank)
+    subject = load_subject(model)
+    env_cfg = env_config or EnvConfig()
+    source = (str(model) if isinstance(model, (str, Path)) else
+              (f"SubjectModel '{subject.subject}'" if model is not None else "default SubjectModel()"))
+    run = _new_run(out, set_obj, subject, source, bank, config or PPOConfig(), env_cfg, seed)
+    return _Start(run, set_obj, subject, env_cfg)
+
+
+def _resumed_start(out: Path, config: PPOConfig | None) -> _Start:
+    """The run in ``out`` and its checkpoint (``state`` None: the run is already complete)."""
+    run = TrainingRun.load(out)
+    if config is not None and config != run.config:
+        raise InputError("resume uses the run's own PPO configuration; drop the overrides or start a new run",
+                         path=out / RUN_JSON, column="config")
+    complete = run.status == "complete" and run.updates >= run.config.num_updates
+    state = None if complete else load_checkpoint(out / CHECKPOINT)
+    return _Start(run, run.setting_obj(), run.subject_obj(), run.env_config_obj(), state)
+
+
+def _warm_start(out: Path, init_from: str | Path, setting: int | Setting | None,
+                model: str | Path | SubjectModel | None, bank: str | Path | None, config: PPOConfig | None,
+                seed: int, env_config: EnvConfig | None) -> _Start:
+    """A new run in ``out`` whose trainer starts as ``init_from``'s last checkpoint left it.
+
+    The checkpoint's network weights (with the observation and return normalisers), optimiser
+    states, update/step counters and torch RNG state are loaded; setting, subject, environment and
+    PPO configuration default to the previous run's, and the budget ``config.total_steps`` is
+    counted on top of the previous run's steps (its counters carry on).
+    """
+    prev = TrainingRun.load(init_from)
+    src = Path(init_from) / CHECKPOINT
+    if not src.exists():
+        raise InputError("previous run has no checkpoint to start from", path=src)
+    set_obj = resolve_setting(setting, bank) if setting is not None or bank is not None else prev.setting_obj()
+    n_prev = len(prev.setting_obj().machine_pid)
+    if len(set_obj.machine_pid) != n_prev:
+        raise ConfigError(f"the new machine bank has {len(set_obj.machine_pid)} PIDs, the previous policy "
+                          f"{n_prev} actions; retrain from scratch instead", column="machine_pid")
+    subject = load_subject(model) if model is not None else prev.subject_obj()
+    env_cfg = env_config if env_config is not None else prev.env_config_obj()
+    cfg = config or prev.config
+    cfg = dataclasses.replace(cfg, total_steps=prev.global_step + cfg.total_steps)
+    run = _new_run(out, set_obj, subject, f"SubjectModel '{subject.subject}' (warm start from {init_from})", bank,
+                   cfg, env_cfg, seed)
+    run.final_return = prev.final_return
+    return _Start(run, set_obj, subject, env_cfg, load_checkpoint(src))
+
+
+def _restore(ppo: DualAgentPPO, start: _Start, out: Path, resume: bool, note: Callable[[str], None]) -> None:
+    """Load the start state into the trainer and prepare ``metrics.jsonl`` (kept up to the checkpoint on resume)."""
+    run, metrics_path = start.run, out / METRICS
+    if start.state is not None:
+        try:
+            ppo.load_state_dict(start.state)
+        except (KeyError, RuntimeError) as exc:
+            raise InputError(f"checkpoint does not match the run's networks ({exc})", path=out) from None
+        run.updates, run.global_step = ppo.update_index, ppo.global_step
+    if resume:
+        kept = [r for r in read_metrics(metrics_path) if r.get("update", 0) <= ppo.update_index]
+        with atomic_path(metrics_path) as tmp:
+            tmp.write_text("".join(json.dumps(r) + "\n" for r in kept), encoding="utf-8")
+        note(f"{out}: resuming at update {ppo.update_index}/{run.config.num_updates}")
+    else:
+        metrics_path.write_text("", encoding="utf-8")
+
+
+def _run_updates(ppo: DualAgentPPO, env: SimEnv, run: TrainingRun, out: Path, *, stop_at: int,
+                 checkpoint_every: int, progress: bool, wall_time: Callable[[], float]) -> None:
+    """PPO updates up to ``stop_at``: one metrics line each, a checkpoint and ``run.json`` every few."""
+    from tqdm import tqdm
+
+    bar = tqdm(total=run.config.num_updates, initial=ppo.update_index, disable=not progress, unit="update",
+               desc=f"setting {run.setting['number']}", file=sys.stderr, dynamic_ncols=True)
+    try:
+        with open(out / METRICS, "a", encoding="utf-8") as fh:
+            while ppo.update_index < stop_at:
+                m = ppo.train_iteration(env, reset_seed=rollout_seed(run.seed, ppo.update_index))
+                fh.write(json.dumps(clean_metrics(m), allow_nan=False) + "\n")
+                fh.flush()
+                run.updates, run.global_step = ppo.update_index, ppo.global_step
+                if m["charts/episodic_return"] is not None:
+                    run.final_return = m["charts/episodic_return"]
+                run.wall_time_s = wall_time()
+                bar.update(1)
+                bar.set_postfix(ret=f"{run.final_return:.4g}" if run.final_return is not None else "-",
+                                sps=f"{m['charts/sps']:.0f}")
+                if ppo.update_index % checkpoint_every == 0 or ppo.update_index == stop_at:
+                    save_checkpoint(ppo, out / CHECKPOINT)
+                    run.save()
+    finally:
+        bar.close()
+
+
 def train(setting: int | Setting | None = None, out: str | Path = "run", *, model: str | Path | SubjectModel | None = None,
           bank: str | Path | None = None, config: PPOConfig | None = None, seed: int = 0,
-          env_config: EnvConfig | None = None, resume: bool = False, checkpoint_every: int = 5,
-          max_updates: int | None = None, progress: bool = True, log=None) -> TrainingRun:
+          env_config: EnvConfig | None = None, resume: bool = False, init_from: str | Path | None = None,
+          checkpoint_every: int = 5, max_updates: int | None = None, progress: bool = True,
+          log=None) -> TrainingRun:
     """Train both agents on one setting and write the run directory ``out``.
 
     Parameters
@@ -141,7 +256,7 @@ def train(setting: int | Setting | None = None, out: str | Path = "run", *, mode
     model : path or SubjectModel, optional
         The simulated subject (``MODEL.json``); default ``SubjectModel()``.
     bank : path, optional
-        ``BANK.json`` with designed sub-controller banks.
+        ``CONTROLLERS.json`` with designed sub-controller banks.
     config : PPOConfig, optional
     seed : int
         Seeds torch and every rollout's environment.
@@ -149,6 +264,12 @@ def train(setting: int | Setting | None = None, out: str | Path = "run", *, mode
     resume : bool
         Continue from ``out/checkpoint.pt`` (the run's own configuration is used; passing a
         different one is an error).
+    init_from : path, optional
+        Warm start: a new run whose trainer starts from this previous run directory's
+        ``checkpoint.pt`` (loaded with ``weights_only=True``): network weights with their
+        normalisers, optimiser states, update/step counters and torch RNG state. Setting,
+        subject, environment and ``config`` default to the previous run's; ``config.total_steps``
+        is trained on top of the previous run's steps. The action spaces must match.
     checkpoint_every : int
         Write ``checkpoint.pt`` and ``run.json`` every this many updates (and at the end).
     max_updates : int, optional
@@ -168,77 +289,29 @@ def train(setting: int | Setting | None = None, out: str | Path = "run", *, mode
     if checkpoint_every < 1:
         raise ConfigError("must be >= 1", column="checkpoint_every")
     if resume:
-        run = TrainingRun.load(out)
-        if config is not None and config != run.config:
-            raise InputError("resume uses the run's own PPO configuration; drop the overrides or start a new run",
-                             path=out / RUN_JSON, column="config")
-        if run.status == "complete" and run.updates >= run.config.num_updates:
-            note(f"{out}: run already complete ({run.updates} updates)")
-            return run
-        subject = run.subject_obj()
-        set_obj = run.setting_obj()
-        env_cfg = run.env_config_obj()
+        start = _resumed_start(out, config)
+        if start.state is None:
+            note(f"{out}: run already complete ({start.run.updates} updates)")
+            return start.run
+    elif init_from is not None:
+        start = _warm_start(out, init_from, setting, model, bank, config, seed, env_config)
     else:
-        set_obj = resolve_setting(setting, bank)
-        subject = load_subject(model)
-        env_cfg = env_config or EnvConfig()
-        config = config or PPOConfig()
-        if (out / CHECKPOINT).exists():
-            raise InputError("already holds a checkpoint; use --resume to continue or choose a new --out",
-                             path=out)
-        run = TrainingRun(run_dir=out, setting=set_obj.to_dict(), subject=subject.to_dict(),
-                          subject_source=str(model) if isinstance(model, (str, Path)) else
-                          (f"SubjectModel '{subject.subject}'" if model is not None else "default SubjectModel()"),
-                          bank_source=None if bank is None else str(bank), config=config,
-                          env_config=env_cfg.to_dict(), seed=int(seed))
+        start = _fresh_start(out, setting, model, bank, config, seed, env_config)
+    run, cfg = start.run, start.run.config
     out.mkdir(parents=True, exist_ok=True)
-    cfg = run.config
-    env = make_env(set_obj, subject, cfg.num_envs, rollout_seed(run.seed, 0), env_cfg)
+    env = make_env(start.setting, start.subject, cfg.num_envs, rollout_seed(run.seed, 0), start.env_config)
     ppo = build_trainer(run, env)
-    metrics_path = out / METRICS
-    if resume:
-        ppo.load_state_dict(load_checkpoint(out / CHECKPOINT))
-        kept = [r for r in read_metrics(metrics_path) if r.get("update", 0) <= ppo.update_index]
-        with atomic_path(metrics_path) as tmp:
-            tmp.write_text("".join(json.dumps(r) + "\n" for r in kept), encoding="utf-8")
-        run.updates, run.global_step = ppo.update_index, ppo.global_step
-        note(f"{out}: resuming at update {ppo.update_index}/{cfg.num_updates}")
-    else:
-        metrics_path.write_text("", encoding="utf-8")
+    _restore(ppo, start, out, resume, note)
     run.status = "running"
     run.save()
-
-    from tqdm import tqdm
-
-    bar = tqdm(total=cfg.num_updates, initial=ppo.update_index, disable=not progress, unit="update",
-               desc=f"setting {set_obj.number}", file=sys.stderr, dynamic_ncols=True)
-    t_start = time.perf_counter()
-    wall0 = run.wall_time_s
-    try:
-        with open(metrics_path, "a", encoding="utf-8") as fh:
-            stop_at = cfg.num_updates if max_updates is None else min(cfg.num_updates,
-                                                                       ppo.update_index + int(max_updates))
-            while ppo.update_index < stop_at:
-                m = ppo.train_iteration(env, reset_seed=rollout_seed(run.seed, ppo.update_index))
-                fh.write(json.dumps(clean_metrics(m), allow_nan=False) + "\n")
-                fh.flush()
-                run.updates, run.global_step = ppo.update_index, ppo.global_step
-                if m["charts/episodic_return"] is not None:
-                    run.final_return = m["charts/episodic_return"]
-                run.wall_time_s = wall0 + time.perf_counter() - t_start
-                bar.update(1)
-                bar.set_postfix(ret=f"{run.final_return:.4g}" if run.final_return is not None else "-",
-                                sps=f"{m['charts/sps']:.0f}")
-                if ppo.update_index % checkpoint_every == 0 or ppo.update_index == stop_at:
-                    save_checkpoint(ppo, out / CHECKPOINT)
-                    run.save()
-    finally:
-        bar.close()
+    t_start, wall0 = time.perf_counter(), run.wall_time_s
+    stop_at = cfg.num_updates if max_updates is None else min(cfg.num_updates, ppo.update_index + int(max_updates))
+    _run_updates(ppo, env, run, out, stop_at=stop_at, checkpoint_every=checkpoint_every, progress=progress,
+                 wall_time=lambda: wall0 + time.perf_counter() - t_start)
     if ppo.update_index < cfg.num_updates:
         return run
-
-    export_actors(ppo, out / ACTORS, setting=set_obj, env_config=env_cfg)
-    subject.save(out / "subject.json")     # deploy's default subject model for this run
+    export_actors(ppo, out / ACTORS, setting=start.setting, env_config=start.env_config)
+    start.subject.save(out / "subject.json")     # deploy's default subject model for this run
     run.status = "complete"
     run.wall_time_s = wall0 + time.perf_counter() - t_start
     run.save()

@@ -11,7 +11,6 @@ and written with the robot's session-log writer.
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,8 +20,8 @@ from submodels.subject import SubjectModel
 from test_demo import DEMO_ARGS, run_demo_once  # noqa: E402  (tests dir on sys.path)
 from workbench.cli import main
 from submodels.errors import ConfigError, InputError
-from workbench.redesign import (SessionSpec, check_spec, evaluate_session, evaluate_signals, redesign,
-                                simulate_session)
+from workbench.redesign import redesign, simulate_session
+from workbench.session_spec import SessionSpec, check_spec, evaluate_session, evaluate_signals
 from workbench.workspace import SubjectWorkspace
 
 DEMO_STEPS = DEMO_ARGS[DEMO_ARGS.index("--steps") + 1]
@@ -106,7 +105,7 @@ def test_strong_subject_session_fails_and_the_redesign_meets_the_spec(tmp_path):
         f"(ran {own.duration_s:.1f} of 30 s, tracking MSE {own.tracking_mse_deg2:.3g} deg^2): the training "
         f"budget {DEMO_STEPS} gives no usable previous policy, so the redesign cannot be judged")
     # The session ends at the first range-of-motion stop; re-identification needs a few seconds of
-    # indicator-following (see workbench.redesign.SESSION_SEGMENTATION), so the test takes the first
+    # indicator-following (see identification.reidentify.SESSION_SEGMENTATION), so the test takes the first
     # seeded session that lasts 5 s; every session tried is checked to fail.
     sessions = []
     for seed in range(1, 13):

@@ -1,5 +1,5 @@
-"""Tests of rl.reproduce: the relations, rankings and tables on hand-made numbers, and a tiny
-end-to-end reproduction through the command line."""
+"""Tests of rl.reproduce and rl.tables: the relations, rankings and tables on hand-made numbers, and
+a tiny end-to-end reproduction through the command line."""
 
 from __future__ import annotations
 
@@ -9,12 +9,13 @@ import pytest
 
 from rl.simulator import EnvConfig
 from rl.ppo import PPOConfig
-from rl.reproduce import (PAPER_TABLE3, TablesResult, _kendall_tau, find_subject1_model, rankings, relations,
-                          reproduce, reward_groups)
+from rl.reproduce import find_subject1_model, reproduce
+from rl.tables import TablesResult, kendall_tau, paper_table3, rankings, relations, reward_groups
 from submodels.settings import load_settings
 from submodels.errors import InputError
 
 SETTINGS = load_settings()
+PAPER_TABLE3 = paper_table3(SETTINGS)
 
 
 def paper_like() -> dict[int, dict[str, float]]:
@@ -62,9 +63,9 @@ def test_relations_report_a_reversal():
 
 
 def test_rankings_and_kendall_tau_by_hand():
-    assert _kendall_tau([1, 2, 3], [1, 2, 3]) == 1.0
-    assert _kendall_tau([1, 2, 3], [3, 2, 1]) == -1.0
-    assert _kendall_tau([1, 2, 3], [1, 3, 2]) == pytest.approx(1 / 3)      # 2 concordant, 1 discordant pair
+    assert kendall_tau([1, 2, 3], [1, 2, 3]) == 1.0
+    assert kendall_tau([1, 2, 3], [3, 2, 1]) == -1.0
+    assert kendall_tau([1, 2, 3], [1, 3, 2]) == pytest.approx(1 / 3)      # 2 concordant, 1 discordant pair
     res = paper_like()
     rk = rankings(res, SETTINGS)
     assert rk["r_m + r_c + 5 r_e"]["here"] == [4, 3, 1, 2] == rk["r_m + r_c + 5 r_e"]["paper"]

@@ -11,14 +11,14 @@ import pytest
 import torch
 
 from rl.simulator import BatchedRehabSim, EnvConfig
-from rl.evaluate import baseline_policies, compare_policies, evaluate_trainer, fixed_policy, run_episodes
+from rl.evaluate import baseline_policies, compare_policies, fixed_policy, run_episodes
 from rl.numpy_policy import ActorsFile
 from rl.ppo import PPOConfig
 from rl.train import train
 from rl.runs import TrainingRun, load_checkpoint, load_trainer, read_metrics
 from submodels.settings import load_setting
 from workbench import cli
-from submodels.errors import InputError
+from submodels.errors import ConfigError, InputError
 
 SHORT = EnvConfig(episode_s=3.0)          # 30 decisions per episode
 
@@ -95,6 +95,44 @@ def test_resume_is_identical_to_an_uninterrupted_run(tiny_run, tmp_path):
             assert torch.equal(v, b["models"][agent][k]), (agent, k)
     ra, rb = read_metrics(out / "metrics.jsonl"), read_metrics(part / "metrics.jsonl")
     assert [r["charts/episodic_return"] for r in ra] == [r["charts/episodic_return"] for r in rb]
+
+
+def test_warm_start_loads_the_previous_trainer_exactly(tiny_run, tmp_path, monkeypatch):
+    """init_from: before its first update the new run's trainer is the previous checkpoint, tensor for tensor."""
+    import rl.train
+
+    out, _ = tiny_run
+    seen = {}
+    monkeypatch.setattr(rl.train, "_run_updates", lambda ppo, *a, **k: seen.setdefault("state", ppo.state_dict()))
+    run = train(2, tmp_path / "warm", config=tiny_config(2), seed=3, env_config=SHORT, init_from=out, progress=False)
+    prev = load_checkpoint(out / "checkpoint.pt")
+    state = seen["state"]
+    assert run.status == "running" and state["update_index"] == prev["update_index"] == 4
+    assert state["global_step"] == prev["global_step"] and torch.equal(state["torch_rng"], prev["torch_rng"])
+    for agent in ("human", "machine"):
+        for k, v in prev["models"][agent].items():
+            assert torch.equal(v, state["models"][agent][k]), (agent, k)
+        for i, st in prev["optimizers"][agent]["state"].items():
+            for k, v in st.items():
+                assert torch.equal(torch.as_tensor(v), torch.as_tensor(state["optimizers"][agent]["state"][i][k]))
+
+
+def test_warm_start_continues_the_counters_on_the_new_setting(tiny_run, tmp_path):
+    out, prev = tiny_run
+    run = train(2, tmp_path / "warm", config=tiny_config(2), seed=3, env_config=SHORT, init_from=out,
+                progress=False)
+    assert run.status == "complete" and run.updates == 6 and run.setting["number"] == 2
+    assert run.config.total_steps == prev.global_step + tiny_config(2).total_steps
+    assert "warm start from" in run.subject_source
+    assert [r["update"] for r in read_metrics(tmp_path / "warm" / "metrics.jsonl")] == [5, 6]
+    bank = {"schema": "dammrl.controller-bank/1", "subject": "s",
+            "machine_pid": [{"gains": [20, 2, 20]}, {"gains": [10, 1, 10]}, {"gains": [5, 0.5, 5]}],
+            "human_pd": [{"gains": [10, 0.1]}, {"gains": [5, 0.05]}]}
+    (tmp_path / "bank.json").write_text(json.dumps(bank))
+    with pytest.raises(ConfigError, match="3 PIDs, the previous policy 2 actions"):
+        train(4, tmp_path / "w2", bank=tmp_path / "bank.json", init_from=out, progress=False)
+    with pytest.raises(InputError, match="run.json"):
+        train(4, tmp_path / "w3", init_from=tmp_path / "nothing", progress=False)
 
 
 def test_training_errors_name_the_input(tiny_run, tmp_path):

@@ -10,24 +10,22 @@ step       does                                                                a
 import     copies the recordings (and their metadata sidecars) in              ``recordings/rec-vNNN.csv.gz``
 identify   :func:`identification.identify.identify` (CasADi fits)             ``models/model-vNNN.json`` (+ ``.png``)
 design     :func:`identification.design.design_bank` on the identified model  ``banks/bank-vNNN.json``
-train      :func:`rl.train.train` per setting (designed bank and/or paper)    ``runs/run-<label>-vNNN/``
-evaluate   :func:`rl.evaluate.evaluate_run` + a greedy trace                   inside the run directory
+train      :func:`rl.jobs.run_jobs`: :func:`rl.train.train` per setting       ``runs/run-<label>-vNNN/``
+evaluate   :func:`rl.evaluate.evaluate_run` + a greedy trace (same job)        inside the run directory
 report     :mod:`workbench.report_sections` from the artifacts above           ``reports/report-vNNN/``
 =========  ==================================================================  =============================
 
-Training runs are independent and run in up to two worker processes (``spawn``; each sets
-``torch.set_num_threads(1)``). Each worker trains, evaluates and records the greedy trace in the
-run's staging directory, so a run directory is complete before it is committed and never
-written to afterwards (its checksum in the manifest stays valid).
+Training runs are independent jobs of :func:`rl.jobs.run_jobs`, in up to two worker processes
+(``spawn``; each sets ``torch.set_num_threads(1)``). Each job trains, evaluates and records the
+greedy trace of its run in the run's staging directory (``trace.json`` is written there as each
+job returns), so a run directory is complete before it is committed and never written to
+afterwards (its checksum in the manifest stays valid).
 """
 
 from __future__ import annotations
 
-import concurrent.futures as cf
 import contextlib
 import dataclasses
-import multiprocessing
-import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,11 +34,8 @@ from typing import Any, Callable, Mapping, Sequence
 from identification.design import DesignSpec, design_bank
 from identification.identify import identify
 from identification.recording import sidecar_path
-from rl.evaluate import DEFAULT_EVAL_SEED, evaluate_run, evaluate_trainer
-from rl.ppo import PPOConfig
-from rl.runs import CHECKPOINT, TrainingRun, load_trainer, read_metrics
-from rl.simulator import EnvConfig
-from rl.train import load_subject, resolve_setting, train
+from rl.jobs import EvaluatePart, Job, TracePart, TrainPart, run_jobs
+from rl.runs import TrainingRun, read_metrics
 from submodels.errors import ConfigError, InputError
 from submodels.io import read_json, write_json_atomic
 from submodels.settings import load_setting
@@ -55,10 +50,10 @@ from workbench.report_sections import (
     tables_section,
     training_section,
 )
-from workbench.report_traces import SessionTrace, simulate_trace
+from workbench.report_traces import SessionTrace, trace_from_record
 from workbench.workspace import SubjectWorkspace, package_versions, sha256_file
 
-#: Files a run directory holds after :func:`train_policy` (the trainer's files plus ours).
+#: Files a run directory holds after :func:`train_step` (the trainer's files plus ours).
 EVALUATION_JSON = "evaluation.json"
 TRACE_JSON = "trace.json"
 DEFAULT_DATA_DIR = Path(__file__).resolve().parent.parent / "data"
@@ -96,168 +91,12 @@ class TrainSpec:
     extra_inputs: tuple[str, ...] = ()
 
 
-def train_policy(*, setting: int | None = None, bank: str | Path | None = None, model: Any = None,
-                 out_dir: str | Path, steps: int, seed: int = 0, env: Mapping[str, Any] | None = None,
-                 ppo: Mapping[str, Any] | None = None, settings_path: str | None = None,
-                 init_from: str | Path | None = None) -> Path:
-    """Train both agents into ``out_dir`` (:func:`rl.train.train`); returns the run directory.
-
-    Parameters
-    ----------
-    setting : int, optional
-        Paper setting number (Table 2), or with ``bank`` the setting whose reward is used.
-    bank : path, optional
-        Designed ``BANK.json``.
-    model : SubjectModel, mapping, path or None
-        The simulated subject.
-    out_dir : path
-        New run directory.
-    steps : int
-        Training budget [decisions summed over the parallel episodes].
-    seed : int
-    env, ppo : mapping, optional
-        :class:`rl.simulator.EnvConfig` / :class:`rl.ppo.PPOConfig` overrides.
-    settings_path : str, optional
-        Settings file for ``setting`` (default: the paper's Table 2).
-    init_from : path, optional
-        A previous run directory whose trained networks (``checkpoint.pt``) start this run
-        (:func:`warm_start_run`), e.g. retraining after a redesign.
-    """
-    import torch
-
-
-    torch.set_num_threads(1)
-    if isinstance(model, Mapping):
-        model = SubjectModel.from_dict(model, where="model")
-    elif isinstance(model, (str, Path)):
-        model = SubjectModel.load(model)
-    set_arg: Any = setting
-    if isinstance(setting, int) and settings_path is not None:
-        set_arg = load_setting(int(setting), settings_path)
-    cfg = PPOConfig.from_dict({**dict(ppo or {}), "total_steps": int(steps)})
-    env_cfg = EnvConfig.from_dict(dict(env or {}))
-    out_dir = Path(out_dir)
-    if init_from is not None:
-        warm_start_run(init_from, out_dir, setting=set_arg, bank=bank, model=model, extra_steps=int(steps),
-                       env_config=env_cfg)
-        train(out=out_dir, resume=True, progress=False, log=lambda _s: None)
-    else:
-        train(set_arg, out_dir, model=model, bank=bank, config=cfg, seed=seed, env_config=env_cfg,
-              progress=False, log=lambda _s: None)
-    return out_dir
-
-
-def warm_start_run(previous: str | Path, out_dir: str | Path, *, setting: Any = None, bank: str | Path | None = None,
-                   model: Any = None, extra_steps: int, env_config: Any = None) -> None:
-    """Prepare ``out_dir`` to continue training ``previous``'s networks on a new setting and subject.
-
-    ADAPTER (workbench, issue 6): :func:`rl.train.train` has no "initialise from another run"
-    option, so this uses its resume path: it copies ``previous/checkpoint.pt`` (networks,
-    optimisers, observation and return normalisers, counters) into ``out_dir`` and writes a
-    ``run.json`` (:class:`rl.train.TrainingRun`) that names the *new* setting and subject
-    model, the previous PPO configuration with ``total_steps`` raised by ``extra_steps``, and
-    the previous counters; ``train(out=out_dir, resume=True)`` then carries on from there.
-    The action spaces must match (same bank sizes), which this checks.
-    """
-
-
-    prev = TrainingRun.load(previous)
-    src = Path(previous) / CHECKPOINT
-    if not src.exists():
-        raise InputError("previous run has no checkpoint to start from", path=src)
-    new_setting = (resolve_setting(setting, bank) if setting is not None or bank is not None
-                   else prev.setting_obj())
-    old_setting = prev.setting_obj()
-    if len(new_setting.machine_pid) != len(old_setting.machine_pid):
-        raise ConfigError(f"the new machine bank has {len(new_setting.machine_pid)} PIDs, the previous policy "
-                          f"{len(old_setting.machine_pid)} actions; retrain from scratch instead",
-                          column="machine_pid")
-    subject = load_subject(model) if model is not None else prev.subject_obj()
-    env_cfg = env_config if env_config is not None else EnvConfig.from_dict(dict(prev.env_config))
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(src, out_dir / CHECKPOINT)
-    cfg = dataclasses.replace(prev.config, total_steps=prev.global_step + int(extra_steps))
-    TrainingRun(run_dir=out_dir, setting=new_setting.to_dict(), subject=subject.to_dict(),
-                subject_source=f"SubjectModel '{subject.subject}' (warm start from {previous})",
-                bank_source=None if bank is None else str(bank), config=cfg, env_config=env_cfg.to_dict(),
-                seed=prev.seed, updates=prev.updates, global_step=prev.global_step, wall_time_s=0.0,
-                final_return=prev.final_return, status="running").save()
-
-
-def evaluate_policy(run_dir: str | Path, *, model: Any = None, episodes: int = 4, seed: int | None = None,
-                    env: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """Evaluate a run greedily (:mod:`rl.evaluate`); returns the table row.
-
-    With ``model`` None the run's own subject is used and ``evaluation.json`` is written into
-    the run directory (:func:`rl.evaluate.evaluate_run`); with another model the run is
-    evaluated on it and nothing is written.
-
-    Returns
-    -------
-    dict
-        ``value`` (mean greedy episode return [reward units]), ``value_std``,
-        ``human_action_mse_n2``, ``tracking_mse_deg2``, ``completion`` (fraction of episodes
-        that reached the time limit without a range-of-motion stop), ``episodes``.
-    """
-
-    seed = DEFAULT_EVAL_SEED if seed is None else int(seed)
-    if model is None:
-        ev = evaluate_run(run_dir, episodes=episodes, seed=seed)
-    else:
-        run, ppo = load_trainer(run_dir)
-        sm = SubjectModel.from_dict(model, where="model") if isinstance(model, Mapping) else model
-        ev = evaluate_trainer(ppo, run.setting_obj(), subject=sm, env_config=run.env_config_obj(),
-                              episodes=episodes, seed=seed, run_dir=str(run_dir))
-    return evaluation_row(ev.to_dict())
-
-
 def evaluation_row(ev: Mapping[str, Any]) -> dict[str, Any]:
     """The table row of an ``evaluation.json`` (``dammrl.evaluation/1``)."""
     eps = ev.get("episodes_table") or []
     completion = (sum(1 for r in eps if not r.get("terminated")) / len(eps)) if eps else None
     return {"value": ev["value"], "value_std": ev.get("value_std"), "human_action_mse_n2": ev["human_action_mse_n2"],
             "tracking_mse_deg2": ev["tracking_mse_deg2"], "completion": completion, "episodes": ev.get("episodes")}
-
-
-def _train_job(job: Mapping[str, Any]) -> dict[str, Any]:
-    """Worker: train, evaluate and record a greedy trace in the staging directory ``job['out']``."""
-    import torch
-
-    torch.set_num_threads(1)
-    t0 = time.perf_counter()
-    out = Path(job["out"])
-    train_policy(setting=job.get("setting"), bank=job.get("bank"), model=job.get("model"), out_dir=out,
-                 steps=job["steps"], seed=job["seed"], env=job.get("env"), ppo=job.get("ppo"),
-                 init_from=job.get("init_from"))
-    row = evaluate_policy(out, episodes=job["episodes"])
-
-    label = job["label"]
-    if label.startswith("s") and label[1:].isdigit():
-        label = label[1:]
-    tr = simulate_trace(out / "actors.json", model=job.get("model"), subject=job.get("subject", ""),
-                        setting_label=label, seed=job["seed"])
-    write_json_atomic(out / TRACE_JSON, tr.to_dict())
-    return {"label": job["label"], "row": row, "seconds": time.perf_counter() - t0}
-
-
-def run_training_jobs(jobs: Sequence[Mapping[str, Any]], *, workers: int = 2,
-                      progress: Callable[[str], None] | None = None) -> list[dict[str, Any]]:
-    """Run :func:`_train_job` for every job, in up to two spawned worker processes."""
-    workers = max(1, min(int(workers), 2))
-    results: list[Any] = [None] * len(jobs)
-    if workers == 1 or len(jobs) == 1:
-        for i, j in enumerate(jobs):
-            results[i] = _train_job(j)
-            _say(progress, f"  trained {j['label']} in {results[i]['seconds']:.0f} s")
-        return results
-    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-        futs = {pool.submit(_train_job, dict(j)): i for i, j in enumerate(jobs)}
-        for fut in cf.as_completed(futs):
-            i = futs[fut]
-            results[i] = fut.result()
-            _say(progress, f"  trained {jobs[i]['label']} in {results[i]['seconds']:.0f} s")
-    return results
 
 
 # ---------------------------------------------------------------------------------------------
@@ -406,7 +245,12 @@ def train_step(ws: SubjectWorkspace, specs: Sequence[TrainSpec], model_path: Pat
                eval_episodes: int, workers: int = 2, env: Mapping[str, Any] | None = None,
                ppo: Mapping[str, Any] | None = None, init_from: Mapping[str, Path] | None = None,
                command: str = "train", progress: Callable[[str], None] | None = None) -> dict[str, Path]:
-    """Train, evaluate and trace every spec in parallel; commits ``runs/run-<label>-vNNN/`` each."""
+    """Train, evaluate and trace every spec in parallel; commits ``runs/run-<label>-vNNN/`` each.
+
+    ``init_from`` maps a spec's label to a previous run directory its training starts from (a
+    warm start, :func:`rl.train.train` ``init_from``; that run's PPO hyper-parameters and seed
+    carry on, ``steps`` further steps).
+    """
 
     model = SubjectModel.load(model_path).to_dict()
     with contextlib.ExitStack() as stack:
@@ -424,12 +268,17 @@ def train_step(ws: SubjectWorkspace, specs: Sequence[TrainSpec], model_path: Pat
                             "env": dict(env or {}), "ppo": dict(ppo or {}),
                             "init_from": None if prev is None else ws.relative(prev)}))
             staged[sp.label] = st
-            jobs.append({"label": sp.label, "setting": sp.setting, "bank": sp.bank, "model": model,
-                         "subject": ws.subject, "out": str(st.path), "steps": steps, "seed": seed,
-                         "episodes": eval_episodes, "env": dict(env or {}), "ppo": dict(ppo or {}),
-                         "init_from": None if prev is None else str(prev)})
+            jobs.append(Job(sp.label, str(st.path), train=TrainPart(
+                setting=sp.setting, bank=sp.bank, model=model, steps=steps, seed=seed, env=dict(env or {}),
+                ppo=dict(ppo or {}), init_from=None if prev is None else str(prev)),
+                evaluate=EvaluatePart(episodes=eval_episodes), trace=TracePart(seed=seed, model=model)))
         _say(progress, f"  {len(jobs)} run(s) of {steps} steps each, {min(workers, 2)} worker(s)")
-        run_training_jobs(jobs, workers=workers, progress=progress)
+        results = run_jobs(jobs, workers=max(1, min(int(workers), 2)),
+                           progress=lambda job, r: _say(progress, f"  trained {job.label} in {r['seconds']:.0f} s"))
+        for job, r in zip(jobs, results):
+            label = job.label[1:] if job.label.startswith("s") and job.label[1:].isdigit() else job.label
+            trace = trace_from_record(r["trace"], subject=ws.subject, setting_label=label)
+            write_json_atomic(Path(job.run_dir) / TRACE_JSON, trace.to_dict())
     return {label: st.final_path for label, st in staged.items()}
 
 
@@ -546,6 +395,5 @@ def bundled_recordings(subject: str = "subject01", data_dir: str | Path | None =
     return found
 
 
-__all__ = ["TrainSpec", "PipelineConfig", "PipelineResult", "train_policy", "warm_start_run", "evaluate_policy",
-           "evaluation_row", "run_training_jobs", "import_recordings", "identify_step", "design_step", "train_step",
+__all__ = ["TrainSpec", "PipelineConfig", "PipelineResult", "evaluation_row", "import_recordings", "identify_step", "design_step", "train_step",
            "report_step", "build_report", "run_pipeline", "bundled_recordings"]

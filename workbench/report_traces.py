@@ -15,23 +15,25 @@ Both serialise to JSON (:meth:`SessionTrace.to_dict`), and reports plot them onl
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
 
-from rl.numpy_policy import ActorsFile
-from rl.simulator import BatchedRehabSim, EnvConfig
+from rl.rollout import TRACE_SIGNALS, greedy_trace
 from submodels.errors import InputError
 from submodels.io import require_schema
-from submodels.settings import Setting
-from submodels.subject import SubjectModel
 from workbench.robot.session_log import read_session_log
+from workbench.session_spec import (
+    human_action_mse_n2,
+    logged_duration_s,
+    time_span_s,
+    tracking_mse_deg2,
+)
 
 TRACE_SCHEMA = "dammrl.trace/1"
-_SIGNALS = ("time_s", "reference_deg", "angle_deg", "human_action_n", "indicator", "machine_pid_index")
+_SIGNALS = TRACE_SIGNALS
 
 
 @dataclass(frozen=True)
@@ -81,18 +83,18 @@ class SessionTrace:
     # -- statistics (same definitions as the paper's Table 3) ----------------------------------
     @property
     def tracking_mse_deg2(self) -> float:
-        """Mean squared tracking error ``mean((ref - angle)^2)`` [deg^2]."""
-        e = self.reference_deg - self.angle_deg
-        return float(np.mean(e * e)) if e.size else math.nan
+        """``mean((ref - angle)^2)`` [deg^2]: :func:`workbench.session_spec.tracking_mse_deg2`."""
+        return tracking_mse_deg2(self.reference_deg, self.angle_deg)
 
     @property
     def human_action_mse_n2(self) -> float:
-        """Mean squared human action (pressure difference) ``mean(dp^2)`` [N^2]."""
-        return float(np.mean(self.human_action_n ** 2)) if self.human_action_n.size else math.nan
+        """``mean(dp^2)`` [N^2]: :func:`workbench.session_spec.human_action_mse_n2`."""
+        return human_action_mse_n2(self.human_action_n)
 
     @property
     def duration_s(self) -> float:
-        return float(self.time_s[-1] - self.time_s[0]) if len(self.time_s) > 1 else 0.0
+        """Last minus first sample time [s]: :func:`workbench.session_spec.time_span_s`."""
+        return time_span_s(self.time_s)
 
     # -- serialisation ------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
@@ -135,8 +137,7 @@ class SessionTrace:
         machine = log["machine_action"] if "machine_action" in log.columns else np.full(t.size, np.nan)
         completed = True
         if expected_duration_s is not None:
-            dt = float(np.median(np.diff(t))) if t.size > 1 else 0.0
-            completed = (t[-1] - t[0]) + dt >= expected_duration_s - 1e-9
+            completed = logged_duration_s(t) >= expected_duration_s - 1e-9
         return cls(subject=subject, setting=setting, source=source, time_s=t,
                    reference_deg=log["ref_angle_deg"], angle_deg=log["pedal_angle_deg"], human_action_n=dp,
                    indicator=log["vr_indicator"], machine_pid_index=machine, completed=bool(completed),
@@ -207,38 +208,17 @@ def simulate_trace(actors_path: str | Path, *, model: Any = None, subject: str =
     SessionTrace
         ``completed`` is False when the episode ended at a mechanical stop.
     """
-
-    actors = ActorsFile.load(actors_path)
-    setting = Setting.from_dict(actors.setting, where=f"{actors_path}: setting")
-    cfg_dict = dict(actors.env_config)
-    cfg_dict.update(config_overrides or {})
-    cfg = EnvConfig.from_dict(cfg_dict)
-    if model is None:
-        model = SubjectModel()
-    elif isinstance(model, Mapping):
-        model = SubjectModel.from_dict(model, where="model")
-    sim = BatchedRehabSim(setting, n_envs=1, seed=seed, config=cfg, subjects=model)
-    obs_h, obs_m = sim.reset(seed=seed)
-    human, machine = actors.actors["human"], actors.actors["machine"]
-    cols: dict[str, list[float]] = {k: [] for k in _SIGNALS}
-    completed = False
-    for _ in range(cfg.max_agent_steps):
-        a_h = np.atleast_1d(human.act(obs_h))
-        a_m = np.atleast_1d(machine.act(obs_m))
-        obs_h, obs_m, _r, term, trunc, info = sim.step(a_h, a_m)
-        cols["time_s"].append(float(info["time_s"][0]))
-        cols["reference_deg"].append(float(info["reference_deg"][0]))
-        cols["angle_deg"].append(float(info["angle_deg"][0]))
-        cols["human_action_n"].append(float(info["human_action_n"][0]))
-        cols["indicator"].append(float(info["indicator"][0]))
-        cols["machine_pid_index"].append(float(info["machine_pid_index"][0]))
-        if term[0] or trunc[0]:
-            completed = bool(trunc[0]) and not bool(term[0])
-            break
-    return SessionTrace(subject=subject or model.subject, setting=setting_label or str(setting.number),
-                        source="simulation", completed=completed,
-                        meta={"actors": str(actors_path), "seed": seed, "n_machine_pid": len(setting.machine_pid)},
-                        **{k: np.asarray(v) for k, v in cols.items()})
+    return trace_from_record(greedy_trace(actors_path, model=model, seed=seed, config_overrides=config_overrides),
+                             subject=subject, setting_label=setting_label)
 
 
-__all__ = ["TRACE_SCHEMA", "SessionTrace", "simulate_trace"]
+def trace_from_record(record: Mapping[str, Any], *, subject: str = "", setting_label: str = "") -> SessionTrace:
+    """The :class:`SessionTrace` of a :func:`rl.rollout.greedy_trace` record (labels default to its own)."""
+    return SessionTrace(subject=subject or record["subject"], setting=setting_label or str(record["setting"]),
+                        source="simulation", completed=record["completed"],
+                        meta={"actors": record["actors"], "seed": record["seed"],
+                              "n_machine_pid": record["n_machine_pid"]},
+                        **{k: np.asarray(record["signals"][k]) for k in _SIGNALS})
+
+
+__all__ = ["TRACE_SCHEMA", "SessionTrace", "simulate_trace", "trace_from_record"]

@@ -6,7 +6,7 @@ task function, :func:`train_and_evaluate`, trains both agents for the task's bud
 task's subject model and setting and evaluates the greedy policies (value, human action MSE,
 tracking MSE), which are the quantities of the paper's Tables 2 and 3.
 
-Backends:
+The tasks run on the project's one job runner, :func:`rl.jobs.run_jobs`. Backends:
 
 ``local`` (default)
     :class:`concurrent.futures.ProcessPoolExecutor` with at most two worker processes
@@ -25,32 +25,29 @@ equal across backends.
 
 from __future__ import annotations
 
-import concurrent.futures as cf
 import csv
 import dataclasses
+import functools
 import importlib
 import io
 import math
-import multiprocessing
 import os
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
-import numpy as np
-
-from rl.simulator import BatchedRehabSim, EnvConfig
+from rl.evaluate import fixed_policy, run_episodes
+from rl.jobs import BACKENDS, EvaluatePart, Job, TrainPart, run_job, run_jobs
+from rl.simulator import EnvConfig
 from submodels.errors import ConfigError, InputError
 from submodels.io import require_schema, write_json_atomic, write_text_atomic
 from submodels.settings import load_setting
 from submodels.subject import SubjectModel
-from workbench import pipeline
+from workbench.pipeline import evaluation_row
 from workbench.workspace import SubjectWorkspace
 
 SCHEMA = "dammrl.sweep/1"
-BACKENDS = ("local", "ray")
 #: Most local worker processes (the project's machines have two cores).
 MAX_LOCAL_WORKERS = 2
 DEFAULT_TASK_FUNCTION = "workbench.sweep:train_and_evaluate"
@@ -350,10 +347,9 @@ def run_sweep(tasks: Sequence[SweepTask], *, backend: str = "local", task_functi
     resolve_task_function(task_function)  # fail fast, before starting workers
     say = progress or (lambda _line: None)
     t0 = time.perf_counter()
-    if backend == "local":
-        pairs = _run_local(tasks, task_function, max(1, min(int(max_workers), MAX_LOCAL_WORKERS)), say)
-    else:
-        pairs = _run_ray(tasks, task_function, address, num_cpus, say)
+    pairs = run_jobs(tasks, functools.partial(_run_one, task_function), backend=backend,
+                     workers=max(1, min(int(max_workers), MAX_LOCAL_WORKERS)), address=address, num_cpus=num_cpus,
+                     progress=lambda task, pair: say(_describe(task, pair[1])))
     wall = time.perf_counter() - t0
     order = sorted(range(len(tasks)), key=lambda i: tasks[i].key)
     rows = tuple(pairs[i][0] for i in order)
@@ -367,56 +363,6 @@ def _describe(task: SweepTask, seconds: float) -> str:
     return f"setting {task.setting} subject {task.subject} seed {task.seed}: done in {seconds:.1f} s"
 
 
-def _run_local(tasks: Sequence[SweepTask], fn: str, workers: int, say: Callable[[str], None]):
-    out: list[Any] = [None] * len(tasks)
-    if workers == 1:
-        for i, t in enumerate(tasks):
-            out[i] = _run_one(fn, t)
-            say(_describe(t, out[i][1]))
-        return out
-    ctx = multiprocessing.get_context("spawn")
-    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-        futures = {pool.submit(_run_one, fn, t): i for i, t in enumerate(tasks)}
-        for fut in cf.as_completed(futures):
-            i = futures[fut]
-            out[i] = fut.result()
-            say(_describe(tasks[i], out[i][1]))
-    return out
-
-
-def _run_ray(tasks: Sequence[SweepTask], fn: str, address: str | None, num_cpus: int | None,
-             say: Callable[[str], None]):
-    try:
-        import ray
-    except ImportError:  # pragma: no cover - ray is a test dependency of the project
-        raise InputError("the ray backend needs the 'ray' package (pip install ray)", column="backend") from None
-    started = False
-    if not ray.is_initialized():
-        kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
-        if address:
-            kwargs["address"] = address
-        elif num_cpus:
-            kwargs["num_cpus"] = int(num_cpus)
-        # workers import this project from the same environment; no runtime_env upload needed
-        ray.init(**kwargs)
-        started = True
-    try:
-        remote = ray.remote(num_cpus=1)(_run_one)
-        refs = {remote.remote(fn, t): i for i, t in enumerate(tasks)}
-        out: list[Any] = [None] * len(tasks)
-        pending = list(refs)
-        while pending:
-            done, pending = ray.wait(pending, num_returns=1)
-            for ref in done:
-                i = refs[ref]
-                out[i] = ray.get(ref)
-                say(_describe(tasks[i], out[i][1]))
-        return out
-    finally:
-        if started:
-            ray.shutdown()
-
-
 # ---------------------------------------------------------------------------------------------
 # Task functions
 # ---------------------------------------------------------------------------------------------
@@ -426,51 +372,30 @@ def train_and_evaluate(task: SweepTask) -> dict[str, Any]:
     Returns ``value`` (mean greedy episode return in reward units), ``human_action_mse_n2``
     (mean squared pressure difference [N^2]), ``tracking_mse_deg2`` (mean squared tracking
     error [deg^2]) and ``completion`` (fraction of evaluation episodes that reached the time
-    limit without a mechanical stop), as :func:`workbench.pipeline.train_policy` and
-    :func:`workbench.pipeline.evaluate_policy` compute them.
+    limit without a mechanical stop): one :func:`rl.jobs.run_job` in a temporary run directory,
+    its evaluation as :func:`workbench.pipeline.evaluation_row` reads it.
     """
-
-
-    with tempfile.TemporaryDirectory(prefix="sweep-") as tmp:
-        run = pipeline.train_policy(setting=task.setting, model=task.model, out_dir=Path(tmp) / "run",
-                                    steps=task.train_steps, seed=task.seed, env=task.env, ppo=task.ppo,
-                                    settings_path=task.settings_path)
-        ev = pipeline.evaluate_policy(run, model=task.model, episodes=task.eval_episodes, seed=task.seed,
-                                      env=task.env)
-    return {k: ev[k] for k in ("value", "human_action_mse_n2", "tracking_mse_deg2", "completion")}
+    job = Job(f"{task.setting}/{task.subject}/{task.seed}", train=TrainPart(
+        setting=task.setting, settings_path=task.settings_path, model=task.model, steps=task.train_steps,
+        seed=task.seed, env=task.env, ppo=task.ppo),
+        evaluate=EvaluatePart(episodes=task.eval_episodes, seed=task.seed, model=task.model))
+    ev = evaluation_row(run_job(job)["evaluation"])
+    return {k: ev[k] for k in METRIC_COLUMNS}
 
 
 def fixed_policy_evaluation(task: SweepTask) -> dict[str, Any]:
     """Task without training: the fixed pair (human rest, machine PID 1) simulated on the task's model.
 
     A cheap, still seeded and model-dependent task for checking the sweep machinery and for
-    baselines: it runs :class:`rl.simulator.BatchedRehabSim` for ``eval_episodes`` full episodes.
+    baselines: :func:`rl.evaluate.run_episodes` of that pair for ``eval_episodes`` full episodes
+    (one batch seeded with the task's seed).
     """
-
-
     setting = load_setting(task.setting, task.settings_path)
     model = SubjectModel() if task.model is None else SubjectModel.from_dict(task.model, where="task.model")
-    cfg = EnvConfig.from_dict(dict(task.env))
-    sim = BatchedRehabSim(setting, n_envs=task.eval_episodes, seed=task.seed, config=cfg, subjects=model)
-    n = task.eval_episodes
-    sq_track = np.zeros(n)
-    sq_dp = np.zeros(n)
-    ret = np.zeros(n)
-    steps = np.zeros(n)
-    alive = np.ones(n, dtype=bool)
-    completed = np.zeros(n, dtype=bool)
-    for _ in range(cfg.max_agent_steps):
-        _, _, reward, term, trunc, info = sim.step(np.full(n, 2), np.zeros(n, dtype=int))
-        sq_track += np.where(alive, info["tracking_sq_error_deg2"], 0.0)
-        sq_dp += np.where(alive, info["human_action_sq_n2"], 0.0)
-        ret += np.where(alive, reward, 0.0)
-        steps += alive
-        completed |= alive & trunc
-        alive &= ~(term | trunc)
-        if not alive.any():
-            break
-    return {"value": float(ret.mean()), "human_action_mse_n2": float((sq_dp / steps).mean()),
-            "tracking_mse_deg2": float((sq_track / steps).mean()), "completion": float(completed.mean())}
+    st = run_episodes(fixed_policy(2, 0), setting, subject=model, env_config=EnvConfig.from_dict(dict(task.env)),
+                      episodes=task.eval_episodes, seed=task.seed, batch=task.eval_episodes)
+    return {"value": float(st.returns.mean()), "human_action_mse_n2": float(st.human_action_mse_n2.mean()),
+            "tracking_mse_deg2": float(st.tracking_mse_deg2.mean()), "completion": float((~st.terminated).mean())}
 
 
 __all__ = ["SCHEMA", "BACKENDS", "SweepTask", "SweepResult", "make_tasks", "run_sweep", "parse_int_list",

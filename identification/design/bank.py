@@ -69,7 +69,7 @@ class HumanMember:
 
 @dataclass
 class BankDesign:
-    """A designed controller bank: the result object behind ``BANK.json``.
+    """A designed controller bank: the result object behind ``CONTROLLERS.json``.
 
     Attributes
     ----------
@@ -125,7 +125,7 @@ class BankDesign:
         return out
 
     def save(self, path: str | Path) -> Path:
-        """Write ``BANK.json`` atomically."""
+        """Write ``CONTROLLERS.json`` atomically."""
 
         return write_json_atomic(path, self.to_dict())
 

@@ -9,13 +9,13 @@ import argparse
 import sys
 from pathlib import Path
 
-HELP = "cluster identified models (MODEL.json ...) into K representatives with weights (writes BANK.json)"
+HELP = "cluster identified models (MODEL.json ...) into K representatives with weights (writes MODELBANK.json)"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("models", nargs="+", metavar="MODEL.json", help="identified subject model files")
     parser.add_argument("--clusters", type=int, default=3, metavar="K", help="number of representatives (default 3)")
-    parser.add_argument("--out", required=True, metavar="BANK.json", help="bank file to write")
+    parser.add_argument("--out", required=True, metavar="MODELBANK.json", help="bank file to write")
     parser.add_argument("--seed", type=int, default=0, help="seed of the k-means restarts (default 0)")
     parser.add_argument("--plot", default=None, metavar="PNG", help="also write a scatter plot of the bank")
     parser.add_argument("--quiet", action="store_true", help="no summary output")

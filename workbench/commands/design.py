@@ -1,8 +1,8 @@
 """``workbench design``: design the machine PID and human PD banks for a subject (CasADi, python-control).
 
-Writes ``BANK.json`` (schema ``dammrl.controller-bank/1``): each controller's gains and metrics,
+Writes ``CONTROLLERS.json`` (schema ``dammrl.controller-bank/1``): each controller's gains and metrics,
 the constraints and whether each member meets them (checked by simulation), and the paper's
-presets evaluated with the same metrics. ``workbench train --bank BANK.json`` and the
+presets evaluated with the same metrics. ``workbench train --bank CONTROLLERS.json`` and the
 environment accept it in place of a preset (:func:`identification.design.load_controller_bank`).
 """
 
@@ -11,12 +11,12 @@ from __future__ import annotations
 import argparse
 import sys
 
-HELP = "design the PID/PD sub-controller banks for a subject model; writes BANK.json with metrics"
+HELP = "design the PID/PD sub-controller banks for a subject model; writes CONTROLLERS.json with metrics"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", required=True, metavar="MODEL.json", help="subject model file (dammrl.submodels/1)")
-    parser.add_argument("--out", required=True, metavar="BANK.json", help="output bank file (written atomically)")
+    parser.add_argument("--out", required=True, metavar="CONTROLLERS.json", help="output bank file (written atomically)")
     parser.add_argument("--bank-size", type=int, default=3, metavar="N",
                         help="machine PID sub-controllers, gentle to stiff (default 3)")
     parser.add_argument("--match-presets", action="store_true",

@@ -23,7 +23,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from workbench.redesign import SessionSpec, check_spec, evaluate_session, redesign
+    from workbench.redesign import redesign
+    from workbench.session_spec import SessionSpec, check_spec, evaluate_session
 
     spec = SessionSpec.load(args.spec)
     if args.check_only:

@@ -21,7 +21,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workspace", metavar="ROOT", help="workspace root (with --subject)")
     parser.add_argument("--subject", help="subject id in the workspace")
     parser.add_argument("--model", metavar="MODEL.json", help="subject model (default: the workspace's newest)")
-    parser.add_argument("--bank", metavar="BANK.json", help="controller bank (default: the workspace's newest)")
+    parser.add_argument("--bank", metavar="CONTROLLERS.json", help="controller bank (default: the workspace's newest)")
     parser.add_argument("--run", action="append", default=[], metavar="RUN",
                         help="training run directory (repeatable; default: the newest run of each kind)")
     parser.add_argument("--tables", metavar="tables.json", help="reproduced tables (workbench reproduce)")

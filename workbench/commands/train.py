@@ -80,11 +80,12 @@ def env_config_from_args(pairs):
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--setting", type=int, default=None,
-                        help="paper setting 1-8 (Table 2); with --bank, whose reward weights to use")
+                        help="paper setting 1-8 (Table 2); with --controllers, whose reward weights to use")
     parser.add_argument("--model", default=None, metavar="MODEL.json",
                         help="subject model (dammrl.submodels/1); default: the default SubjectModel()")
-    parser.add_argument("--bank", default=None, metavar="BANK.json",
-                        help="designed sub-controller banks (dammrl.controller-bank/1) instead of the paper's")
+    parser.add_argument("--controllers", "--bank", dest="bank", default=None, metavar="CONTROLLERS.json",
+                        help="designed sub-controller banks (dammrl.controller-bank/1, from workbench design) instead "
+                             "of the paper's; --bank is the old name of this option, still accepted")
     parser.add_argument("--seed", type=int, default=0, help="seed of torch and of every rollout (default 0)")
     parser.add_argument("--out", required=True, metavar="RUN", help="run directory to write")
     parser.add_argument("--resume", action="store_true", help="continue the run in RUN/ from its checkpoint")
@@ -100,7 +101,7 @@ def run(args: argparse.Namespace) -> int:
     from rl.train import train
 
     if args.setting is None and args.bank is None and not args.resume:
-        raise InputError("give --setting N (paper setting 1-8) or --bank BANK.json", column="--setting")
+        raise InputError("give --setting N (paper setting 1-8) or --controllers CONTROLLERS.json", column="--setting")
     # on --resume the run's own configuration is used unless options are given (then they must agree)
     config = None if args.resume and not ppo_overrides_given(args) else ppo_config_from_args(args)
     result = train(args.setting, args.out, model=args.model, bank=args.bank, config=config, seed=args.seed,

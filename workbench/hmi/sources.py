@@ -6,7 +6,6 @@ The live source is the deployment runtime (``workbench deploy --hmi-port P``), w
 
 from __future__ import annotations
 
-import csv
 import math
 import threading
 import time
@@ -17,6 +16,7 @@ from typing import Callable
 import numpy as np
 
 from submodels.errors import InputError
+from submodels.recording_file import INDICATOR_VALUES, is_indicator, read_table
 
 #: Session-log columns the replay needs (the recording has more; they are ignored).
 REPLAY_COLUMNS = ("time_s", "vr_indicator", "ref_angle_deg", "pedal_angle_deg")
@@ -66,55 +66,24 @@ def read_session_trace(path: str | Path) -> SessionTrace:
     Raises
     ------
     InputError
-        Naming the file, line and column of a missing column, a non-numeric or non-finite value,
-        an indicator outside ``{-2, ..., 2}``, decreasing time, or an empty file.
+        Naming the file, line and column of a missing column, a row too short to hold them, a
+        non-numeric or non-finite value (:func:`submodels.recording_file.read_table`), an indicator outside
+        ``{-2, ..., 2}``, decreasing time, or an empty file.
     """
-    path = Path(path)
-    try:
-        fh = open(path, newline="", encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError("file not found", path=path) from None
-    except OSError as exc:
-        raise InputError(f"cannot read file: {exc.strerror}", path=path) from None
-    with fh:
-        reader = csv.reader(fh)
-        header = next(reader, None)
-        if header is None:
-            raise InputError("empty file (expected a header line)", path=path, line=1)
-        names = [h.strip() for h in header]
-        missing = [c for c in REPLAY_COLUMNS if c not in names]
-        if missing:
-            raise InputError(f"missing column(s) {', '.join(missing)} (header has: {', '.join(names)})",
-                             path=path, line=1, column=missing[0])
-        index = {c: names.index(c) for c in REPLAY_COLUMNS}
-        rows: list[tuple[float, int, float, float]] = []
-        for line_no, row in enumerate(reader, start=2):
-            if not row or all(not cell.strip() for cell in row):
-                continue
-            values = {}
-            for col, j in index.items():
-                if j >= len(row):
-                    raise InputError(f"row has {len(row)} fields, expected at least {j + 1}",
-                                     path=path, line=line_no, column=col)
-                try:
-                    x = float(row[j])
-                except ValueError:
-                    raise InputError(f"not a number: {row[j]!r}", path=path, line=line_no, column=col) from None
-                if not math.isfinite(x):
-                    raise InputError(f"non-finite value {row[j]!r}", path=path, line=line_no, column=col)
-                values[col] = x
-            v = values["vr_indicator"]
-            if not float(v).is_integer() or int(v) not in (-2, -1, 0, 1, 2):
-                raise InputError(f"indicator must be one of -2, -1, 0, 1, 2, got {row[index['vr_indicator']]!r}",
-                                 path=path, line=line_no, column="vr_indicator")
-            if rows and values["time_s"] < rows[-1][0]:
-                raise InputError(f"time goes backwards ({values['time_s']} after {rows[-1][0]})",
-                                 path=path, line=line_no, column="time_s")
-            rows.append((values["time_s"], int(v), values["ref_angle_deg"], values["pedal_angle_deg"]))
-    if not rows:
-        raise InputError("no samples after the header", path=path, line=2)
-    t, v, ref, pedal = zip(*rows)
-    return SessionTrace(np.asarray(t, float), np.asarray(v, int), np.asarray(ref, float), np.asarray(pedal, float))
+    table = read_table(path, required=REPLAY_COLUMNS, numeric=REPLAY_COLUMNS, ragged=True)
+    if table.n_rows == 0:
+        raise InputError("no samples after the header", path=table.path, line=2)
+    t, v = table.values["time_s"], table.values["vr_indicator"]
+    bad = np.flatnonzero(~is_indicator(v))
+    if bad.size:
+        i = int(bad[0])
+        raise table.error(i, f"indicator must be one of {', '.join(map(str, INDICATOR_VALUES))}, "
+                             f"got {table.text('vr_indicator')[i]!r}", column="vr_indicator")
+    back = np.flatnonzero(np.diff(t) < 0)
+    if back.size:
+        i = int(back[0]) + 1
+        raise table.error(i, f"time goes backwards ({float(t[i])} after {float(t[i - 1])})", column="time_s")
+    return SessionTrace(t, v.astype(int), table.values["ref_angle_deg"], table.values["pedal_angle_deg"])
 
 
 def replay(publish: Publish, trace: SessionTrace, *, speed: float = 1.0, tick_s: float = 0.02,

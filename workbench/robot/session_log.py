@@ -32,7 +32,6 @@ is refused unless ``recover=True``, in which case the torn rows are dropped and 
 from __future__ import annotations
 
 import json
-import math
 import os
 import threading
 import time
@@ -43,10 +42,14 @@ from typing import Any, Iterable, NamedTuple, Sequence
 import numpy as np
 
 from submodels.errors import InputError
+from submodels.io import jsonable
+from submodels.recording_file import (
+    RECORDING_COLUMNS,
+    DroppedLine,
+    base_name,
+    read_table,
+)
 
-#: Columns of the recording format (``identification/recording.py``), in order.
-RECORDING_COLUMNS = ("time_s", "ref_angle_deg", "pedal_angle_deg", "motor_torque_nm", "front_pressure_n",
-                     "back_pressure_n", "vr_indicator")
 #: Extra columns of a deployment session log, after :data:`RECORDING_COLUMNS`.
 SESSION_EXTRA_COLUMNS = (
     "human_action",          # human agent's action index 0..4 in force (indicator = action - 2)
@@ -77,13 +80,7 @@ class SessionPaths(NamedTuple):
 def sidecar_paths(log_path: str | Path) -> SessionPaths:
     """The event log, summary and recording-sidecar paths beside a session CSV."""
     p = Path(log_path)
-    name = p.name
-    for suffix in (".csv.gz", ".csv"):
-        if name.endswith(suffix):
-            name = name[: -len(suffix)]
-            break
-    else:
-        name = p.stem if p.suffix else name
+    name = base_name(p)
     return SessionPaths(p.with_name(name + ".events.jsonl"), p.with_name(name + ".summary.json"),
                         p.with_name(name + ".json"))
 
@@ -223,7 +220,7 @@ class EventLog:
     def write(self, event: str, *, sync: bool = False, **fields: Any) -> dict[str, Any]:
         """Append one event; ``sync=True`` also fsyncs (used for trips and the end)."""
         record = {"event": event, "wall_time_s": round(self._clock() - self._t0, 6)}
-        record.update({k: _jsonable(v) for k, v in fields.items()})
+        record.update({k: jsonable(v, non_finite="name") for k, v in fields.items()})  # "nan" stays readable
         if not self._fh.closed:
             self._fh.write(json.dumps(record, allow_nan=False, separators=(",", ":")) + "\n")
             self._fh.flush()
@@ -239,31 +236,9 @@ class EventLog:
             self._fh.close()
 
 
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, (np.floating, float)):
-        v = float(value)
-        return v if math.isfinite(v) else repr(v)
-    if isinstance(value, np.integer):
-        return int(value)
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    return value
-
-
 # ---------------------------------------------------------------------------------------------
 # Readers
 # ---------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class DroppedLine:
-    """A line :func:`read_session_log` dropped while recovering a torn tail."""
-
-    line: int
-    reason: str
-    text: str
-
-
 @dataclass(frozen=True)
 class SessionLog:
     """A session CSV read back.
@@ -324,74 +299,16 @@ def read_session_log(path: str | Path, *, recover: bool = False,
     ------
     InputError
         Missing file or header, missing column, a bad line before the tail, a torn tail
-        without ``recover``, or non-increasing ``time_s``.
+        without ``recover`` (:func:`submodels.recording_file.read_table` reads the file), or
+        non-increasing ``time_s``.
     """
     path = Path(path)
-    try:
-        raw = path.read_bytes()
-    except FileNotFoundError:
-        raise InputError("session log not found", path=path) from None
-    except OSError as exc:
-        raise InputError(f"cannot read session log: {exc.strerror or exc}", path=path) from None
-    try:
-        text = raw.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise InputError(f"not UTF-8 text (byte {exc.start})", path=path) from None
-    lines = text.split("\n")
-    complete_tail = text.endswith("\n")
-    if complete_tail:
-        lines = lines[:-1]
-    if not lines or not lines[0].strip():
-        raise InputError("empty session log (no header line)", path=path, line=1)
-    if len(lines) == 1 and not complete_tail:
-        raise InputError("the header line is torn (no newline after it)", path=path, line=1)
-    header = tuple(c.strip() for c in lines[0].split(","))
-    if len(set(header)) != len(header):
-        raise InputError("duplicate column names in the header", path=path, line=1)
-    for col in required:
-        if col not in header:
-            raise InputError(f"missing column (header has {', '.join(header)})", path=path, line=1, column=col)
-    ncol = len(header)
-    rows: list[list[float]] = []
-    bad: list[DroppedLine] = []
-    for i, line in enumerate(lines[1:], start=2):
-        is_last = i == len(lines)
-        reason = None
-        if is_last and not complete_tail:
-            reason = "torn write: last line has no newline"
-        else:
-            fields = line.split(",")
-            if len(fields) != ncol:
-                reason = f"{len(fields)} fields, header has {ncol}"
-            else:
-                try:
-                    values = [float(f) for f in fields]
-                except ValueError:
-                    reason = "unparsable number"
-                else:
-                    if not all(math.isfinite(v) for v in values):
-                        reason = "non-finite value"
-        if reason is not None:
-            bad.append(DroppedLine(i, reason, line[:80]))
-            continue
-        if bad:
-            # a good line after a bad one: the damage is not a torn tail
-            first = bad[0]
-            raise InputError(f"damaged line ({first.reason}) followed by valid data: not a torn tail, "
-                             f"refusing to guess", path=path, line=first.line)
-        rows.append(values)
-    if bad and not recover:
-        first = bad[0]
-        raise InputError(f"torn tail ({first.reason}; {len(bad)} line(s)); read with recover=True "
-                         f"to drop it", path=path, line=first.line)
-    arr = np.array(rows, dtype=float).reshape(len(rows), ncol)
-    data = {c: arr[:, j].copy() for j, c in enumerate(header)}
-    if "time_s" in data and arr.shape[0] > 1:
-        dt = np.diff(data["time_s"])
+    table = read_table(path, required=required, noun="session log", append_only=True, recover=recover)
+    if "time_s" in table.values and table.n_rows > 1:
+        dt = np.diff(table.values["time_s"])
         if np.any(dt <= 0):
-            k = int(np.argmax(dt <= 0))
-            raise InputError("time_s does not increase", path=path, line=k + 3, column="time_s")
-    return SessionLog(path, header, data, tuple(bad))
+            raise table.error(int(np.argmax(dt <= 0)) + 1, "time_s does not increase", column="time_s")
+    return SessionLog(path, table.header, table.values, table.dropped)
 
 
 def read_events(path: str | Path, *, recover: bool = True) -> list[dict[str, Any]]:

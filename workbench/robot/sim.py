@@ -317,8 +317,7 @@ class RobotPhysics:
         theta, omega = self.theta, self.omega
         if self.nonlinear:
             p = self.subject.plant
-            torque -= (p.coulomb_friction_nm * math.tanh(omega / p.coulomb_smoothing_rad_s)
-                       + p.gravity_torque_nm * math.cos(theta))
+            torque -= p.nonlinear_torque_nm(theta, omega)
         a00, a01, a10, a11, b0, b1 = self._pa
         theta, omega = a00 * theta + a01 * omega + b0 * torque, a10 * theta + a11 * omega + b1 * torque
         if theta <= self.lo:
