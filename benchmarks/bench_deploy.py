@@ -4,12 +4,18 @@ Prints JSON. Two measurements per estimator (the project default first), on the 
 a simulated session, from :class:`workbench.robot.sim.RobotPhysics`):
 
 ``compute``
-    filter update + safety check of the sample + (every 10th sample) observation building and
-    both actors + command authorisation and encoding: everything the controller computes per
-    sample, no I/O. The issue's target is p99 < 1 ms.
+    decoding the sample with its authentication tag verified (HMAC-SHA256, the link of a keyed
+    session) + filter update + safety check of the sample and of the robot's echo of the
+    commands + (every 10th sample) observation building and both actors + command
+    authorisation and encoding with its tag: everything the controller computes per sample, no
+    I/O. The issue's target is p99 < 1 ms.
 ``step``
-    the runtime's whole per-sample path (:meth:`DeployRuntime._on_sample`): the above plus the
-    command sent over a real loopback TCP socket and the row appended to the session log.
+    the runtime's whole per-sample path: the sample's decoding (tag verified) and
+    :meth:`DeployRuntime._on_sample`, i.e. the above plus the command sent over a real loopback
+    TCP socket of an authenticated link and the row appended to the session log.
+
+The recorded samples echo the controller's commands (``command_seq``, ``indicator``) as the
+robot does; that rewrite happens outside the timed region.
 
 Each estimator is measured three times and the least disturbed run (lowest compute p99) is
 reported, with every run's p99 beside it: on a shared machine the tail belongs to other processes.
@@ -21,6 +27,7 @@ control rate needed is 100 Hz.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import socket
@@ -73,6 +80,21 @@ def recorded_samples(n: int, seed: int = 0) -> list[proto.SensorFrame]:
     return frames
 
 
+def session_auth() -> tuple[proto.LinkAuth, proto.LinkAuth]:
+    """Controller and robot ends of an authenticated link with the session keys established."""
+    key = b"bench-deploy-session-key-0123456789"
+    ctl, rob = proto.LinkAuth(key, "controller"), proto.LinkAuth(key, "robot")
+    rob.observe(proto.JsonMessage(proto.FrameType.HELLO, ctl.hello_fields()))
+    ctl.observe(proto.JsonMessage(proto.FrameType.WELCOME, rob.welcome_fields()))
+    return ctl, rob
+
+
+def echoed(f: proto.SensorFrame, sent: dict, last_seq: int | None, rob: proto.LinkAuth) -> bytes:
+    """The sample as the robot sends it: echoing the last command, tagged (not timed)."""
+    seq = 0xFFFFFFFF if last_seq is None else last_seq
+    return proto.encode(dataclasses.replace(f, command_seq=seq, indicator=sent.get(seq, 0)), f.seq, auth=rob)
+
+
 def drain(sock: socket.socket) -> None:
     sock.setblocking(False)
     try:
@@ -96,8 +118,14 @@ def bench(estimator: str, frames: list[proto.SensorFrame], tmp: Path) -> dict:
     # -- compute only ------------------------------------------------------------------------
     st = _SessionState()
     compute, decision = [], []
+    ctl, rob = session_auth()
+    decoder = proto.FrameDecoder(auth=ctl)
+    sent: dict[int, int] = {}
+    last = None
     for i, f in enumerate(frames):
+        data = echoed(f, sent, last, rob)
         t0 = time.perf_counter()
+        (f,) = decoder.feed(data)
         if i == 0:
             rt.estimator.reset_envs(np.ones(1, dtype=bool), np.array([f.angle_rad]))
             rt.tracker.reset_envs(np.ones(1, dtype=bool), np.array([math.degrees(f.angle_rad)]), np.zeros(1))
@@ -106,7 +134,7 @@ def bench(estimator: str, frames: list[proto.SensorFrame], tmp: Path) -> dict:
             ea, ev, eh = rt.estimator.update(np.array([f.angle_rad]), np.array([f.motor_torque_nm]),
                                              np.array([f.front_pressure_n - f.back_pressure_n]))
             a, v, h = float(ea[0]), float(ev[0]), float(eh[0])
-        trip = rt.safety.check_sample(f, v)
+        trip = rt.safety.check_sample(f, v) or rt.safety.check_echo(f, sent)
         assert trip is None, trip
         ref_deg = 15.0 * math.sin(2 * math.pi * 0.2 * f.time_s)
         decided = i % 10 == 0
@@ -114,7 +142,9 @@ def bench(estimator: str, frames: list[proto.SensorFrame], tmp: Path) -> dict:
             rt._decide(st, math.degrees(f.angle_rad), ref_deg, a, v, h)
         cmd = rt.safety.authorise(CommandProposal(f.seq, st.indicator, st.machine_action, st.human_index, f.time_s,
                                                   math.radians(ref_deg)))
-        proto.encode(cmd, i)
+        proto.encode(cmd, i, auth=ctl)
+        sent[i] = cmd.indicator if cmd.enable else 0
+        last = i
         dt = time.perf_counter() - t0
         compute.append(dt)
         if decided:
@@ -126,7 +156,8 @@ def bench(estimator: str, frames: list[proto.SensorFrame], tmp: Path) -> dict:
     srv = socket.socket()
     srv.bind(("127.0.0.1", 0))
     srv.listen(1)
-    link = proto.Link(socket.create_connection(srv.getsockname()))
+    ctl2, rob2 = session_auth()
+    link = proto.Link(socket.create_connection(srv.getsockname()), auth=ctl2)
     peer, _ = srv.accept()
     srv.close()
     log = SessionLogWriter(tmp / f"{estimator}-step.csv", SESSION_COLUMNS)
@@ -134,7 +165,9 @@ def bench(estimator: str, frames: list[proto.SensorFrame], tmp: Path) -> dict:
     st2 = _SessionState()
     total = []
     for i, f in enumerate(frames):
+        data = echoed(f, channel.sent, channel.last_seq, rob2)
         t0 = time.perf_counter()
+        (f,) = link.decoder.feed(data)
         trip = rt2._on_sample(f, st2, channel, log, link)
         total.append(time.perf_counter() - t0)
         assert trip is None, trip

@@ -26,7 +26,7 @@ from rl.simulator import (
 )
 from submodels.errors import InputError
 from submodels.settings import load_setting
-from workbench.commands import robot_sim
+from workbench.commands import deploy, robot_sim
 
 
 def random_actor(obs_dim: int, n_actions: int, obs_std: np.ndarray, rng: np.random.Generator,
@@ -97,21 +97,33 @@ def coach_actors_file(path: str | Path, *, setting: int = 4, config: EnvConfig |
     return ActorsFile({"human": human, "machine": machine}, s.to_dict(), cfg.to_dict()).save(path)
 
 
-def robot_sim_main(argv: list[str] | None = None) -> int:
-    """The ``workbench robot-sim`` command (its own ``add_arguments`` and ``run``) without the CLI dispatcher.
+def command_main(command, name: str, argv: list[str] | None = None) -> int:
+    """One ``workbench`` command (its own ``add_arguments`` and ``run``) without the CLI dispatcher.
 
     ``workbench`` builds every sub-command's parser at start-up, and one of them imports torch
-    (about 2 s); a robot-sim child per test would pay that each time. Errors are handled as
-    :func:`workbench.cli.main` handles them (message, exit code 2).
+    (about 2 s); a child process per test would pay that each time. Errors are handled as
+    :func:`workbench.cli.main` handles them (message, exit code 2; Ctrl-C 130).
     """
-    parser = argparse.ArgumentParser(prog="workbench robot-sim", description=robot_sim.HELP)
-    robot_sim.add_arguments(parser)
+    parser = argparse.ArgumentParser(prog=f"workbench {name}", description=command.HELP)
+    command.add_arguments(parser)
     args = parser.parse_args(argv)
     try:
-        return int(robot_sim.run(args) or 0)
+        return int(command.run(args) or 0)
     except InputError as exc:
-        print(f"workbench robot-sim: error: {exc}", file=sys.stderr)
+        print(f"workbench {name}: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+def robot_sim_main(argv: list[str] | None = None) -> int:
+    """The ``workbench robot-sim`` command without the CLI dispatcher (see :func:`command_main`)."""
+    return command_main(robot_sim, "robot-sim", argv)
+
+
+def deploy_main(argv: list[str] | None = None) -> int:
+    """The ``workbench deploy`` command without the CLI dispatcher (see :func:`command_main`)."""
+    return command_main(deploy, "deploy", argv)
 
 
 class RobotSimProcess:
@@ -177,8 +189,11 @@ class RobotSimProcess:
             self.proc.stdout.close()
 
 
-__all__ = ["random_actor", "random_actors_file", "coach_actors_file", "RobotSimProcess", "robot_sim_main"]
+__all__ = ["random_actor", "random_actors_file", "coach_actors_file", "RobotSimProcess", "robot_sim_main",
+           "deploy_main", "command_main"]
 
 
-if __name__ == "__main__":          # the child of RobotSimProcess
+if __name__ == "__main__":          # the child of RobotSimProcess, or ``robot_helpers.py deploy ...``
+    if sys.argv[1:2] == ["deploy"]:
+        sys.exit(deploy_main(sys.argv[2:]))
     sys.exit(robot_sim_main())

@@ -87,7 +87,9 @@ def test_sixty_second_session_completes_with_6000_rows(capsys, run_dir, tmp_path
     log = tmp_path / "session.csv"
     # Default limits, except the wall-clock watchdog: on a shared CI machine a 0.25 s watchdog
     # measures the scheduler, not this code (the stall test checks the 0.25 s watchdog itself).
-    with RobotSimProcess("--speed", "20", "--sessions", "1", stderr_path=tmp_path / "sim.err", via_cli=True) as sim:
+    # The robot's own watchdog is its configuration (a controller can only shorten it), so both get 1 s.
+    with RobotSimProcess("--speed", "20", "--sessions", "1", "--link-timeout", "1.0", stderr_path=tmp_path / "sim.err",
+                         via_cli=True) as sim:
         code, out = deploy(capsys, run_dir, sim.url, log, "--duration", "60", "--watchdog", "1.0")
     assert code == 0, out + (tmp_path / "sim.err").read_text()
     assert sim.returncode == 0                               # the robot saw an orderly BYE

@@ -406,3 +406,86 @@ def test_hmi_command_reports_bad_replay_file(tmp_path, capsys):
     assert main(["hmi", "--port", "0", "--replay", str(missing)]) == 2
     assert f"workbench hmi: error: {missing}: file not found" in capsys.readouterr().err
     assert main(["hmi", "--port", "0", "--demo", "--speed", "-1"]) == 2
+
+
+# -- hardening: Host header, connection cap, request deadline (issue 16) ---------------------------------
+
+
+def _raw_get(port: int, path: str, host: str | None):
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=3)
+    conn.putrequest("GET", path, skip_host=True)
+    if host is not None:
+        conn.putheader("Host", host)
+    conn.endheaders()
+    resp = conn.getresponse()
+    body = resp.read()
+    conn.close()
+    return resp.status, body
+
+
+def test_foreign_host_header_is_refused_with_421():
+    hmi = HmiServer(port=0, allowed_hosts=("tablet.local",)).start()
+    try:
+        hmi.publish(make_state())
+        port = hmi.port
+        for path in ("/state", "/", "/events", "/static/hmi.js"):
+            status, body = _raw_get(port, path, "evil.example")          # DNS rebinding: the attacker's name
+            assert status == 421 and b"state" not in body and b"<html" not in body.lower()
+        for host in (f"127.0.0.1:{port}", f"localhost:{port}", "[::1]", f"192.168.1.5:{port}", "tablet.local",
+                     "LOCALHOST.", None):
+            assert _raw_get(port, "/state", host)[0] == 200, host
+    finally:
+        hmi.stop()
+
+
+def test_connections_beyond_the_cap_get_503():
+    hmi = HmiServer(port=0, max_connections=2, request_deadline_s=5.0).start()
+    idle = [socket.create_connection(("127.0.0.1", hmi.port), timeout=3) for _ in range(2)]
+    try:
+        assert _wait_for(lambda: hmi._httpd.active == 2)
+        extra = socket.create_connection(("127.0.0.1", hmi.port), timeout=3)
+        reply = extra.recv(200)
+        extra.close()
+        assert reply.startswith(b"HTTP/1.0 503")
+    finally:
+        for s in idle:
+            s.close()
+    assert _wait_for(lambda: hmi._httpd.active == 0)
+    assert _get(hmi.port, "/state")[0].status == 200                    # served again once they left
+    hmi.stop()
+
+
+def test_slow_request_is_cut_at_the_deadline():
+    hmi = HmiServer(port=0, request_deadline_s=0.5).start()
+    s = socket.create_connection(("127.0.0.1", hmi.port), timeout=3)
+    try:
+        t0 = time.monotonic()
+        s.sendall(b"GET /state HTTP/1.1\r\nHost: 127.0.0.1\r\n")
+        closed = None
+        while time.monotonic() - t0 < 3 and closed is None:
+            try:
+                s.sendall(b"X")                                          # one header byte every 0.1 s
+                time.sleep(0.1)
+            except OSError:
+                closed = time.monotonic() - t0
+            if closed is None:
+                s.setblocking(False)
+                try:
+                    if s.recv(100) == b"":
+                        closed = time.monotonic() - t0
+                except BlockingIOError:
+                    pass
+                except OSError:
+                    closed = time.monotonic() - t0
+                s.setblocking(True)
+        assert closed is not None and 0.4 <= closed <= 2.0
+    finally:
+        s.close()
+        hmi.stop()
+
+
+def test_hardening_settings_are_validated():
+    with pytest.raises(InputError, match="max_connections"):
+        HmiServer(max_connections=0)
+    with pytest.raises(InputError, match="request_deadline_s"):
+        HmiServer(request_deadline_s=math.nan)

@@ -150,3 +150,39 @@ def test_link_over_loopback_counts_unread_bytes_and_detects_eof(loopback_pair):
     a.close()
     with pytest.raises(proto.LinkClosed, match="EOF"):
         b.receive(1.0)
+
+
+# -- invalid heartbeat content; authenticated framing (issue 16) ---------------------------------------
+@pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf])
+def test_heartbeat_with_a_non_finite_time_is_malformed(value):
+    items = proto.FrameDecoder().feed(proto.encode_raw(0x12, 0, proto.HEARTBEAT_PAYLOAD.pack(value, 1))
+                                      + proto.encode(SENSOR, 1))
+    assert isinstance(items[0], proto.Rejected) and items[0].kind == "malformed" and not items[0].fatal
+    assert "HEARTBEAT field 'time_s' is not finite" in items[0].reason
+    assert isinstance(items[-1], proto.SensorFrame)
+
+
+def test_authenticated_frames_carry_a_tag_after_the_crc():
+    key = b"k" * 32
+    ctl, rob = proto.LinkAuth(key, "controller"), proto.LinkAuth(key, "robot")
+    hello = proto.JsonMessage(proto.FrameType.HELLO, {"protocol": "dammrl.robot", "versions": [1], **ctl.hello_fields()})
+    data = proto.encode(hello, 0, auth=ctl)
+    assert data[3] == proto.FrameType.HELLO | proto.AUTH_FLAG
+    assert struct.unpack(">I", data[-20:-16])[0] == zlib.crc32(data[:-20])          # CRC, then the 16-byte tag
+    dec = proto.FrameDecoder(auth=rob)
+    (item,) = dec.feed(data)
+    assert item.body["nonce"] == ctl.client_nonce.hex() and rob.client_nonce == ctl.client_nonce
+    welcome = proto.JsonMessage(proto.FrameType.WELCOME, rob.welcome_fields())
+    (item,) = proto.FrameDecoder(auth=ctl).feed(proto.encode(welcome, 0, auth=rob))
+    assert ctl.established and rob.established
+    assert len(proto.encode(SENSOR, 1, auth=rob)) == proto.SENSOR_FRAME_BYTES + proto.TAG_BYTES
+    assert proto.FrameDecoder(auth=rob).feed(proto.encode(COMMAND, 1, auth=ctl))[0].type == proto.FrameType.COMMAND
+
+
+def test_reject_frames_are_read_with_or_without_a_tag():
+    key = b"k" * 32
+    reject = proto.JsonMessage(proto.FrameType.REJECT, {"reason": "no"})
+    assert proto.FrameDecoder(auth=proto.LinkAuth(key, "controller")).feed(proto.encode(reject, 0))[0].body == {
+        "reason": "no"}
+    tagged = proto.encode(reject, 0, auth=proto.LinkAuth(key, "robot"))
+    assert proto.FrameDecoder().feed(tagged)[0].body == {"reason": "no"}

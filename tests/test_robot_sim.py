@@ -112,3 +112,44 @@ def test_fault_parse(spec, kind, at, arg):
 def test_fault_parse_errors(spec, match):
     with pytest.raises(ConfigError, match=match):
         Fault.parse(spec)
+
+
+# -- NaN-safe servo, reference bounds (issue 16) ------------------------------------------------------
+def test_nan_reference_is_a_fault_not_a_motion():
+    s = load_setting(1)
+    robot = RobotPhysics(SubjectModel(noise=QUIET), ServoConfig(s.machine_pid, s.human_pd), seed=0)
+    for _ in range(5):
+        motor, _, _ = robot.step(ServoCommand(True, 0, 0, 0, -1, 0.0, math.nan, 0.0))
+        assert math.isfinite(motor) and math.isfinite(robot.theta)
+    assert robot.fault == "non-finite reference"
+
+
+def test_nan_torque_is_a_fault_and_zero_torque():
+    s = load_setting(1)
+    robot = RobotPhysics(SubjectModel(noise=QUIET), ServoConfig(s.machine_pid, s.human_pd), seed=0)
+    out = robot.step(ServoCommand(True, 1, torque_nm=math.nan))
+    assert out == (0.0, 0.0, 0.0) and robot.fault.startswith("non-finite motor torque")
+    assert math.isfinite(robot.theta_meas)
+
+
+def test_a_reference_time_in_the_future_holds_its_sample():
+    """No backward extrapolation: the 'ref_time_s 1000 s ahead' command cannot sweep the reference."""
+    s = load_setting(1)
+    cfg = ServoConfig(s.machine_pid, s.human_pd, angle_min_rad=-0.2, angle_max_rad=0.2)
+    robot = RobotPhysics(SubjectModel(noise=QUIET), cfg, seed=0)
+    assert robot._reference(ServoCommand(True, ref_time_s=1000.0, ref_angle_rad=0.05, ref_velocity_rad_s=0.1,
+                                         ref_acceleration_rad_s2=1.0), 0.0) == 0.05
+
+
+def test_reference_rate_limit_bounds_the_followed_reference():
+    s = load_setting(1)
+    rate = math.radians(60.0)
+    cfg = ServoConfig(s.machine_pid, s.human_pd, reference_rate_limit_rad_s=rate)
+    robot = RobotPhysics(SubjectModel(noise=QUIET), cfg, seed=0)
+    refs = [robot._reference(ServoCommand(True, ref_angle_rad=math.radians(30.0)), k * 1e-3) for k in range(600)]
+    steps = np.diff([robot.theta_meas] + refs)
+    assert np.all(np.abs(steps) <= rate * 1e-3 + 1e-15)
+    assert refs[-1] == pytest.approx(math.radians(30.0))             # reached after 0.5 s at 60 deg/s
+    robot.disable()                                                  # re-enabling starts from the pedal again
+    assert robot._reference(ServoCommand(True, ref_angle_rad=math.radians(30.0)), 0.6) == pytest.approx(
+        robot.theta_meas + rate * 1e-3)

@@ -273,3 +273,74 @@ def test_channel_sends_only_authorised_commands_over_loopback():
     finally:
         a.close()
         b.close()
+
+
+# -- every forwarded field bounded; the robot's echo checked (issue 16) ------------------------------
+def test_authorise_clamps_the_reference_acceleration():
+    sl = layer()
+    run_ok(sl, 2)
+    cmd = sl.authorise(CommandProposal(1, ref_time_s=0.01, ref_acceleration_rad_s2=1e6))
+    assert cmd.enable and cmd.ref_acceleration_rad_s2 == pytest.approx(math.radians(300))
+    cmd = sl.authorise(CommandProposal(1, ref_time_s=0.01, ref_acceleration_rad_s2=-1e6))
+    assert cmd.ref_acceleration_rad_s2 == pytest.approx(-math.radians(300)) and sl.commands_clamped == 2
+
+
+@pytest.mark.parametrize("proposal, match", [
+    (CommandProposal(1, ref_time_s=1000.01), "ref_time_s 1000.01 outside the window"),
+    (CommandProposal(1, ref_time_s=-5.0), "ref_time_s -5.0 outside the window"),
+    (CommandProposal(7), "acknowledges sample seq 7, the newest checked is 1"),
+    (CommandProposal(1, ref_acceleration_rad_s2=math.inf), "ref_acceleration_rad_s2 is not finite"),
+])
+def test_authorise_trips_on_fields_it_cannot_bound(proposal, match):
+    sl = layer()
+    run_ok(sl, 2)
+    cmd = sl.authorise(proposal)
+    assert not cmd.enable and sl.tripped.check == "command" and match in sl.tripped.cause
+    assert math.isfinite(cmd.ref_time_s) and abs(cmd.ref_time_s - 0.01) < 1.0
+
+
+def echo_sample(k, command_seq, indicator):
+    return proto.SensorFrame(k, k * 0.01, 0.0, 21.0, 19.0, 1.0, 1.0, 0.0, OK_STATUS, indicator, command_seq)
+
+
+def test_a_faithful_echo_passes():
+    sl = layer()
+    sent = {10: 1, 12: 0, 14: -2}
+    assert sl.check_echo(echo_sample(0, 0xFFFFFFFF, 0), sent) is None          # nothing applied yet
+    for k, (seq, ind) in enumerate(((10, 1), (10, 1), (12, 0), (14, -2)), start=1):
+        assert sl.check_echo(echo_sample(k, seq, ind), sent) is None
+    assert sl.tripped is None
+
+
+@pytest.mark.parametrize("frames, match", [
+    ([echo_sample(1, 11, 0)], "applying command seq 11, which this controller did not send"),
+    ([echo_sample(1, 10, 2)], "displays indicator 2, command seq 10 asked for 1"),
+    ([echo_sample(1, 12, 0), echo_sample(2, 10, 1)], "went back from seq 12 to 10"),
+    ([echo_sample(1, 10, 1), echo_sample(2, 0xFFFFFFFF, 0)], "no command applied after command seq 10"),
+    ([echo_sample(1, 0xFFFFFFFF, -1)], "displays indicator -1 before any command"),
+])
+def test_a_wrong_echo_trips(frames, match):
+    sl = layer()
+    sent = {10: 1, 12: 0}
+    trips = [sl.check_echo(f, sent) for f in frames]
+    assert trips[-1] is not None and trips[-1].check == "echo" and match in trips[-1].cause
+
+
+def test_channel_remembers_what_each_command_asked_the_robot_to_show():
+    class Sink:
+        seq = 0
+
+        def send(self, frame):
+            self.seq += 1
+            return self.seq
+
+    sl = layer()
+    run_ok(sl, 2)
+    ch = SafeCommandChannel(Sink(), sl)
+    ch.send(CommandProposal(1, indicator=2, ref_time_s=0.01))
+    sl.check_sample(sample(2, status=int(proto.Status.DRIVE_ENABLED)))       # dead-man released: disabling
+    ch.send(CommandProposal(2, indicator=-1, ref_time_s=0.02))
+    assert ch.sent == {1: 2, 2: 0}
+    for i in range(300):
+        ch.send(CommandProposal(2, ref_time_s=0.02))
+    assert len(ch.sent) == 256 and min(ch.sent) == 47

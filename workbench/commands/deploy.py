@@ -24,6 +24,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-backlog", type=float, metavar="S",
                         help="unread sensor data that trips, in robot seconds (overrides the limits file)")
     parser.add_argument("--hmi-port", type=int, metavar="P", help="serve the patient's indicator page on 127.0.0.1:P")
+    parser.add_argument("--key-file", metavar="KEY", help="shared session key file (mode 600); default: the "
+                        "DAMMRL_ROBOT_KEY environment variable; without a key only a loopback robot is allowed")
     parser.add_argument("--block-rows", type=int, default=10, help="log rows per flushed block (default 10)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing session log")
 
@@ -32,6 +34,7 @@ def run(args: argparse.Namespace) -> int:
     import dataclasses
 
     from submodels.subject import SubjectModel
+    from workbench.robot.protocol import load_session_key
     from workbench.robot.runtime import DeployConfig, DeployRuntime, load_actors
     from workbench.robot.safety import SafetyLimits
 
@@ -52,7 +55,8 @@ def run(args: argparse.Namespace) -> int:
     if overrides:
         limits = dataclasses.replace(limits, **overrides)
     config = DeployConfig(robot_url=args.robot, duration_s=args.duration, log_path=Path(args.log), limits=limits,
-                          block_rows=args.block_rows, overwrite=args.overwrite, hmi_port=args.hmi_port)
+                          block_rows=args.block_rows, overwrite=args.overwrite, hmi_port=args.hmi_port,
+                          session_key=load_session_key(args.key_file))
     runtime = DeployRuntime(actors, config, subject=subject, actors_path=str(actors_path))
     runtime.notes.append(subject_note)
     print(f"deploy: {actors_path} (setting {runtime.setting.number}, estimator {runtime.estimator_name}) -> "

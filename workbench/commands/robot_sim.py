@@ -1,4 +1,9 @@
-"""``workbench robot-sim``: the simulated robot server (pedal, servo loop, synthetic subject) on loopback."""
+"""``workbench robot-sim``: the simulated robot server (pedal, servo loop, synthetic subject) on loopback.
+
+The robot's own hard limits come from ``--limits LIMITS.toml`` (built-in defaults from the
+subject's pedal otherwise); a controller may only tighten them. A protective stop stays latched
+until the operator resets it locally: ``kill -USR1 PID`` (the reset button of the simulated robot).
+"""
 
 from __future__ import annotations
 
@@ -9,15 +14,23 @@ HELP = "serve a simulated robot (pedal, 1 kHz servo, synthetic subject) on 127.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--port", type=int, required=True, help="TCP port on 127.0.0.1 (0 picks a free one, printed)")
+    parser.add_argument("--port", type=int, required=True, help="TCP port (0 picks a free one, printed)")
+    parser.add_argument("--host", default="127.0.0.1",
+                        help="address to listen on (default 127.0.0.1; any other needs the session key)")
+    parser.add_argument("--limits", metavar="LIMITS.toml",
+                        help="the robot's hard limits (dammrl.robot_limits/1, TOML); default: the pedal's stops "
+                             "and motor limit, 150 deg/s, 0.25 s watchdog")
+    parser.add_argument("--key-file", metavar="KEY", help="shared session key file (mode 600); default: the "
+                        "DAMMRL_ROBOT_KEY environment variable, else none (loopback only)")
     parser.add_argument("--model", metavar="MODEL.json", help="subject model file (dammrl.submodels/1); default: "
                         "the default subject")
     parser.add_argument("--speed", type=float, default=1.0, help="robot time per wall time (default 1 = real time)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the subject and sensor noise (default 0)")
     parser.add_argument("--sessions", type=int, default=None,
                         help="serve this many sessions, then exit (default: until interrupted)")
-    parser.add_argument("--link-timeout", type=float, default=0.25, metavar="S",
-                        help="robot-side command watchdog [s wall] unless the controller asks for another")
+    parser.add_argument("--link-timeout", type=float, default=None, metavar="S",
+                        help="robot-side command watchdog [s wall] (overrides the limits file; default 0.25); a "
+                             "controller may only ask for a shorter one")
     parser.add_argument("--strict-timing", action="store_true",
                         help="faster than real time, never wait for a lagging controller (by default the simulated "
                              "clock stays within one sample of the controller's acknowledgements when --speed > 1)")
@@ -28,25 +41,35 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
     from submodels.errors import InputError
     from submodels.subject import SubjectModel
-    from workbench.robot.server import Fault, RobotSimServer
+    from workbench.robot.protocol import load_session_key
+    from workbench.robot.server import Fault, RobotLimits, RobotSimServer
 
     subject = SubjectModel.load(args.model) if args.model else SubjectModel()
     if args.sessions is not None and args.sessions < 1:
         raise InputError("must be >= 1", column="sessions")
     faults = [Fault.parse(spec) for spec in args.fault]
+    limits = RobotLimits.load(args.limits, subject.plant) if args.limits else None
+    key = load_session_key(args.key_file)
 
     def log(msg: str) -> None:
         print(msg, file=sys.stderr, flush=True)
 
     server = RobotSimServer(subject, port=args.port, speed=args.speed, seed=args.seed, faults=faults,
-                            sessions=args.sessions, link_timeout_s=args.link_timeout,
-                            elastic=not args.strict_timing, log=log)
-    port = server.bind()
-    print(f"robot-sim: listening on tcp://127.0.0.1:{port} (speed {args.speed:g}x, subject "
-          f"{subject.subject!r}, {len(faults)} fault(s))", flush=True)
+                            sessions=args.sessions, link_timeout_s=args.link_timeout, limits=limits, key=key,
+                            host=args.host, elastic=not args.strict_timing, log=log)
+    server.bind()
+    main = threading.current_thread() is threading.main_thread()
+    old = signal.signal(signal.SIGUSR1, lambda *_: server.operator_reset()) if main else None   # the reset button
+    print(f"robot-sim: listening on {server.url} (speed {args.speed:g}x, subject {subject.subject!r}, "
+          f"{len(faults)} fault(s), {'authenticated' if key else 'no key, loopback only'})", flush=True)
     try:
         return server.serve()
     finally:
         server.stop()
+        if main:
+            signal.signal(signal.SIGUSR1, old)

@@ -18,20 +18,28 @@ Routes (all ``GET``):
 The server is :class:`http.server.ThreadingHTTPServer` on a background thread; each event-stream
 client has its own thread, which waits on a condition variable that :meth:`HmiServer.publish`
 notifies, so publishing never waits for a client.
+
+Hardening: a request whose ``Host`` header names neither this server (an IP address,
+``localhost``, the bound host) nor one of ``allowed_hosts`` is answered ``421 Misdirected
+Request`` (a page of another site reached through DNS rebinding cannot read ``/state``); at most
+``max_connections`` connections are served at once (more get ``503``); a request's line and
+headers must arrive within ``request_deadline_s`` (a slow client cannot hold a thread).
 """
 
 from __future__ import annotations
 
+import ipaddress
 import json
 import logging
 import math
 import numbers
+import socket
 import threading
 import time
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from importlib import resources
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 from submodels.errors import InputError
 
@@ -167,6 +175,13 @@ class HmiServer:
         coalesced (the page always gets the latest).
     angle_range_deg : tuple of float, default (-30.0, 40.0)
         Range of the pedal-angle gauge [deg]: dorsiflexion stop to plantarflexion stop.
+    allowed_hosts : sequence of str, default ()
+        Host names (besides IP addresses, ``localhost`` and ``host``) a request's ``Host`` header
+        may name; any other name gets ``421``.
+    max_connections : int, default 16
+        Connections served at once (event streams included); more are answered ``503``.
+    request_deadline_s : float, default 5.0
+        Time a client has to send its request line and headers [s]; then the connection is closed.
 
     Attributes
     ----------
@@ -186,7 +201,8 @@ class HmiServer:
 
     def __init__(self, host: str = "127.0.0.1", port: int = 0, *, heartbeat_s: float = 0.25,
                  stale_after_s: float = 1.0, max_event_rate_hz: float = 50.0,
-                 angle_range_deg: tuple[float, float] = (-30.0, 40.0)):
+                 angle_range_deg: tuple[float, float] = (-30.0, 40.0), allowed_hosts: Sequence[str] = (),
+                 max_connections: int = 16, request_deadline_s: float = 5.0):
         if not isinstance(port, int) or isinstance(port, bool) or not 0 <= port <= 65535:
             raise InputError(f"port must be an integer in 0..65535, got {port!r}", column="port")
         if not heartbeat_s > 0:
@@ -201,8 +217,18 @@ class HmiServer:
         if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
             raise InputError(f"angle_range_deg must be two finite angles, low < high, got {angle_range_deg!r}",
                              column="angle_range_deg")
+        if isinstance(max_connections, bool) or not isinstance(max_connections, int) or max_connections < 1:
+            raise InputError(f"max_connections must be an integer >= 1, got {max_connections!r}",
+                             column="max_connections")
+        if not (isinstance(request_deadline_s, (int, float)) and 0 < request_deadline_s <= 3600):
+            raise InputError(f"request_deadline_s must be in (0, 3600] s, got {request_deadline_s!r}",
+                             column="request_deadline_s")
         self.host = host
         self.port = port
+        self.allowed_hosts = frozenset(h.lower() for h in allowed_hosts) | {"localhost"} | (
+            {host.lower()} if host not in ("", "0.0.0.0", "::") else set())
+        self.max_connections = max_connections
+        self.request_deadline_s = float(request_deadline_s)
         self.heartbeat_s = float(heartbeat_s)
         self.stale_after_s = float(stale_after_s)
         self.min_event_interval_s = 1.0 / float(max_event_rate_hz)
@@ -328,6 +354,22 @@ class HmiServer:
             self._generation += 1
             self._cond.notify_all()
 
+    def host_allowed(self, host_header: str | None) -> bool:
+        """Whether a request's ``Host`` header names this server: an IP address, ``localhost``, the bound host,
+        or one of ``allowed_hosts`` (a missing header, HTTP/1.0, is allowed)."""
+        if host_header is None:
+            return True
+        value = host_header.strip().lower()
+        if value.startswith("["):
+            name = value[1:value.find("]")] if "]" in value else value
+        else:
+            name = value.rsplit(":", 1)[0] if value.count(":") == 1 else value
+        try:
+            ipaddress.ip_address(name)
+            return True
+        except ValueError:
+            return name.rstrip(".") in self.allowed_hosts
+
     def hello(self) -> dict[str, Any]:
         """The configuration sent to each page as its first event."""
         return {"heartbeat_s": self.heartbeat_s, "stale_after_s": self.stale_after_s,
@@ -384,6 +426,43 @@ class _HttpServer(ThreadingHTTPServer):
     daemon_threads = True      # a stuck client never keeps the process alive
     allow_reuse_address = True
     hmi: HmiServer
+    _BUSY = (b"HTTP/1.0 503 Service Unavailable\r\nContent-Type: text/plain\r\nContent-Length: 13\r\n"
+             b"Connection: close\r\n\r\ntoo many tabs")
+
+    def __init__(self, *args: Any, **kwargs: Any):
+        super().__init__(*args, **kwargs)
+        self._active_lock = threading.Lock()
+        self.active = 0
+
+    def process_request(self, request: Any, client_address: Any) -> None:
+        """Serve on a new thread, or answer 503 at once when ``max_connections`` are being served."""
+        with self._active_lock:
+            full = self.active >= self.hmi.max_connections
+            if not full:
+                self.active += 1
+        if full:
+            try:
+                request.settimeout(0.5)
+                request.sendall(self._BUSY)
+            except OSError:
+                pass
+            self.shutdown_request(request)
+            return
+        try:
+            super().process_request(request, client_address)
+        except BaseException:
+            self._release()
+            raise
+
+    def process_request_thread(self, request: Any, client_address: Any) -> None:
+        try:
+            super().process_request_thread(request, client_address)
+        finally:
+            self._release()
+
+    def _release(self) -> None:
+        with self._active_lock:
+            self.active -= 1
 
 
 class _Handler(BaseHTTPRequestHandler):
@@ -392,8 +471,30 @@ class _Handler(BaseHTTPRequestHandler):
     sys_version = ""
     timeout = 10.0  # socket timeout [s]: a client that stops reading cannot hold a thread forever
 
+    def setup(self) -> None:
+        super().setup()
+        # the request line and headers must arrive within the deadline (a slowloris cannot hold a thread)
+        self._deadline = threading.Timer(self.server.hmi.request_deadline_s, self._expire)
+        self._deadline.daemon = True
+        self._deadline.start()
+
+    def _expire(self) -> None:
+        try:
+            self.connection.shutdown(socket.SHUT_RDWR)
+        except OSError:
+            pass
+
+    def finish(self) -> None:
+        self._deadline.cancel()
+        super().finish()
+
     def do_GET(self) -> None:  # noqa: N802 (http.server's naming)
+        self._deadline.cancel()
         hmi = self.server.hmi
+        if not hmi.host_allowed(self.headers.get("Host")):
+            self._reply(HTTPStatus.MISDIRECTED_REQUEST, b"misdirected request: unknown Host\n",
+                        "text/plain; charset=utf-8")
+            return
         path = self.path.split("?", 1)[0]
         if path in hmi._assets:
             body, ctype = hmi._assets[path]

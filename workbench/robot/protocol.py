@@ -10,6 +10,8 @@ Every message is one length-prefixed binary frame (all integers big-endian)::
     6       4     sequence number (per direction, +1 per frame, first frame 0)
     10      N     payload
     10+N    4     CRC-32 (zlib) of bytes 0 .. 10+N-1
+    14+N    16    authentication tag (only when the type byte has :data:`AUTH_FLAG`): the first
+                  16 bytes of HMAC-SHA256 of bytes 0 .. 10+N-1 under the link's session key
 
 Real-time frames (``SENSOR``, ``COMMAND``, ``HEARTBEAT``) have fixed binary payloads
 (:data:`SENSOR_PAYLOAD`, :data:`COMMAND_PAYLOAD`, :data:`HEARTBEAT_PAYLOAD`); session frames
@@ -23,6 +25,15 @@ a bad magic, an unknown protocol version or a length beyond the limit (*oversize
 stream can no longer be split into frames, so the rejection is *fatal*; a sequence number not
 greater than the last accepted one is *out of order* and rejected. Every rejection carries a
 reason that names the frame and the field.
+
+Authentication (:class:`LinkAuth`): with a shared key (:func:`load_session_key`, a file or the
+``DAMMRL_ROBOT_KEY`` environment variable) every frame carries a tag over its header (type,
+length, sequence number) and payload. The keys are derived per direction and per session from
+the shared key and two nonces (the controller's in HELLO, the robot's in WELCOME), so a frame
+cannot be forged, reflected back to its sender, or replayed into another session; a replay
+within the session fails the sequence check. A side without a key accepts no tagged frame, a
+side with one no untagged frame (REJECT excepted: it can only end a session). Without a key
+only loopback peers are allowed (:func:`require_key_for`).
 """
 
 from __future__ import annotations
@@ -30,16 +41,24 @@ from __future__ import annotations
 import enum
 import errno
 import fcntl
+import hashlib
+import hmac
+import ipaddress
 import json
 import math
+import os
 import select
 import socket
+import stat
 import struct
 import termios
 import time
 import zlib
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Iterable, Mapping, Union
+
+from submodels.errors import InputError
 
 PROTOCOL_NAME = "dammrl.robot"
 #: Protocol version spoken by this module (the header's version byte).
@@ -51,6 +70,16 @@ HEADER = struct.Struct(">2sBBHI")
 TRAILER = struct.Struct(">I")
 #: Largest payload accepted [bytes]; longer frames are *oversized* (fatal).
 MAX_PAYLOAD_BYTES = 1024
+#: Bit of the header's type byte: an authentication tag follows the CRC.
+AUTH_FLAG = 0x80
+#: Bytes of the authentication tag (HMAC-SHA256, truncated).
+TAG_BYTES = 16
+#: Environment variable holding the shared session key (when no key file is given).
+KEY_ENV = "DAMMRL_ROBOT_KEY"
+#: Shortest shared key accepted [bytes].
+MIN_KEY_BYTES = 16
+#: The tags' hash: SHA-256, named so that :func:`hmac.digest` takes OpenSSL's one-shot path.
+_DIGEST = hashlib.sha256().name
 
 
 class FrameType(enum.IntEnum):
@@ -268,7 +297,8 @@ class Rejected:
     Attributes
     ----------
     kind : str
-        ``"malformed"``, ``"oversized"``, ``"out_of_order"``, ``"desync"`` (bad magic) or ``"version"``.
+        ``"malformed"``, ``"unauthenticated"`` (tag missing, unexpected or wrong), ``"oversized"``,
+        ``"out_of_order"``, ``"desync"`` (bad magic) or ``"version"``.
     reason : str
         Human-readable reason naming the frame and field.
     fatal : bool
@@ -299,26 +329,213 @@ Item = Union[SensorFrame, CommandFrame, Heartbeat, JsonMessage, Rejected, Sequen
 
 
 # ---------------------------------------------------------------------------------------------
+# Authentication
+# ---------------------------------------------------------------------------------------------
+class LinkAuth:
+    """Per-frame authentication of one end of a link: HMAC-SHA256 under keys derived from a shared key.
+
+    Keys, each ``HMAC-SHA256(shared_key, "dammrl.robot/1|" dir "|" phase "|" cn "|" sn)`` with
+    ``dir`` ``c2r`` (controller to robot) or ``r2c``: HELLO uses phase ``hello`` (no nonces),
+    WELCOME phase ``welcome`` with the controller's nonce ``cn`` (so a WELCOME answers this
+    HELLO only), every later frame phase ``session`` with both nonces (``sn`` the robot's, from
+    WELCOME). A REJECT takes the most specific key there is and is accepted unverified (it only
+    ends a session). The nonces travel in the HELLO (``nonce``) and WELCOME (``client_nonce``,
+    ``nonce``) bodies: :meth:`hello_fields`, :meth:`welcome_fields`.
+
+    Parameters
+    ----------
+    key : bytes
+        The shared session key (at least :data:`MIN_KEY_BYTES`).
+    role : {"controller", "robot"}
+    """
+
+    def __init__(self, key: bytes, role: str):
+        if role not in ("controller", "robot"):
+            raise ValueError(f"role must be 'controller' or 'robot', got {role!r}")
+        if not isinstance(key, (bytes, bytearray)) or len(key) < MIN_KEY_BYTES:
+            raise ValueError(f"a session key needs at least {MIN_KEY_BYTES} bytes")
+        self._key = bytes(key)
+        self.role = role
+        self.tx_dir, self.rx_dir = (b"c2r", b"r2c") if role == "controller" else (b"r2c", b"c2r")
+        self.client_nonce: bytes | None = os.urandom(16) if role == "controller" else None
+        self.server_nonce: bytes | None = None
+        self._cache: dict[tuple, bytes] = {}
+
+    def __repr__(self) -> str:
+        return f"LinkAuth(role={self.role!r}, established={self.established})"
+
+    @property
+    def established(self) -> bool:
+        """True once both nonces are known (the session keys exist)."""
+        return self.client_nonce is not None and self.server_nonce is not None
+
+    def _derive(self, direction: bytes, phase: bytes, cn: bytes, sn: bytes) -> bytes:
+        k = (direction, phase, cn, sn)
+        key = self._cache.get(k)
+        if key is None:
+            key = self._cache[k] = hmac.digest(self._key, b"dammrl.robot/1|" + b"|".join(k), _DIGEST)
+        return key
+
+    def key(self, direction: bytes, frame_type: int) -> bytes | None:
+        """The key of a frame of ``frame_type`` in ``direction`` now (None: not established yet)."""
+        cn, sn = self.client_nonce, self.server_nonce
+        if frame_type == FrameType.HELLO:
+            return self._derive(direction, b"hello", b"", b"")
+        if frame_type == FrameType.WELCOME:
+            return None if cn is None else self._derive(direction, b"welcome", cn, b"")
+        if cn is not None and sn is not None:
+            return self._derive(direction, b"session", cn, sn)
+        if frame_type == FrameType.REJECT:
+            return self._derive(direction, b"welcome", cn, b"") if cn else self._derive(direction, b"hello", b"", b"")
+        return None
+
+    def tag(self, frame_type: int, data: bytes) -> bytes:
+        """Tag of an outgoing frame (``data``: its header and payload)."""
+        key = self.key(self.tx_dir, frame_type)
+        if key is None:
+            raise LinkClosed(f"cannot send {FrameType(frame_type).name} before the session keys exist")
+        return hmac.digest(key, data, _DIGEST)[:TAG_BYTES]
+
+    def verify(self, frame_type: int, data: bytes, tag: bytes) -> str | None:
+        """Why an incoming frame's tag is refused, or None when it is authentic."""
+        key = self.key(self.rx_dir, frame_type)
+        if key is None:
+            return "no session key yet (a session frame before the handshake)"
+        if not hmac.compare_digest(hmac.digest(key, data, _DIGEST)[:TAG_BYTES], tag):
+            return "authentication failed (wrong key, forged or from another session)"
+        return None
+
+    def hello_fields(self) -> dict[str, str]:
+        """Fields the controller adds to its HELLO."""
+        return {"nonce": (self.client_nonce or b"").hex()}
+
+    def welcome_fields(self) -> dict[str, str]:
+        """Fields the robot adds to its WELCOME; the session keys exist from here on."""
+        if self.client_nonce is None:
+            raise ValueError("WELCOME before an authenticated HELLO")
+        self.server_nonce = os.urandom(16)
+        self._cache.clear()
+        return {"client_nonce": self.client_nonce.hex(), "nonce": self.server_nonce.hex()}
+
+    def observe(self, frame: "JsonMessage") -> str | None:
+        """Take the nonces from a received HELLO (robot) or WELCOME (controller); a reason to refuse it, or None."""
+        body = frame.body
+        if frame.type == FrameType.HELLO and self.role == "robot":
+            if self.client_nonce is not None:
+                return "a second HELLO in one session"
+            nonce = _nonce(body.get("nonce"))
+            if nonce is None:
+                return "HELLO field 'nonce' must be 32 hex digits on an authenticated link"
+            self.client_nonce = nonce
+        elif frame.type == FrameType.WELCOME and self.role == "controller":
+            if self.server_nonce is not None:
+                return "a second WELCOME in one session"
+            if _nonce(body.get("client_nonce")) != self.client_nonce:
+                return "WELCOME field 'client_nonce' does not answer this session's HELLO (replayed?)"
+            nonce = _nonce(body.get("nonce"))
+            if nonce is None:
+                return "WELCOME field 'nonce' must be 32 hex digits on an authenticated link"
+            self.server_nonce = nonce
+            self._cache.clear()
+        return None
+
+
+def _nonce(value: Any) -> bytes | None:
+    if not isinstance(value, str) or len(value) != 32:
+        return None
+    try:
+        return bytes.fromhex(value)
+    except ValueError:
+        return None
+
+
+def load_session_key(path: str | Path | None = None, *, environ: Mapping[str, str] | None = None) -> bytes | None:
+    """The shared session key: from the file ``path``, else the :data:`KEY_ENV` variable, else None.
+
+    The file holds the key as text (surrounding whitespace ignored) and must be readable by its
+    owner only (like an ssh key); either source needs at least :data:`MIN_KEY_BYTES` bytes.
+
+    Raises
+    ------
+    InputError
+        The file is missing, unreadable, readable by others, or the key is too short.
+    """
+    if path is not None:
+        p = Path(path)
+        try:
+            mode = p.stat().st_mode
+            key = p.read_bytes().strip()
+        except OSError as exc:
+            raise InputError(f"cannot read the session key: {exc.strerror or exc}", path=p) from None
+        if mode & (stat.S_IRWXG | stat.S_IRWXO):
+            raise InputError("the session key file is accessible by other users (chmod 600 it)", path=p)
+        where = str(p)
+    else:
+        env = os.environ if environ is None else environ
+        text = env.get(KEY_ENV)
+        if not text:
+            return None
+        key, where = text.strip().encode("utf-8"), KEY_ENV
+    if len(key) < MIN_KEY_BYTES:
+        raise InputError(f"the session key in {where} has {len(key)} bytes; at least {MIN_KEY_BYTES} are needed")
+    return key
+
+
+def is_loopback(host: str) -> bool:
+    """True for a loopback address (127.0.0.0/8, ::1, an IPv4-mapped loopback) or the name ``localhost``."""
+    name = str(host).strip("[]").split("%", 1)[0]
+    if name.lower() in ("localhost", "localhost."):
+        return True
+    try:
+        ip = ipaddress.ip_address(name)
+    except ValueError:
+        return False
+    if isinstance(ip, ipaddress.IPv6Address) and ip.ipv4_mapped is not None:
+        ip = ip.ipv4_mapped
+    return ip.is_loopback
+
+
+def require_key_for(host: str, key: bytes | None, *, what: str = "a robot link with") -> None:
+    """The link policy: without a session key only loopback peers are allowed.
+
+    Raises
+    ------
+    InputError
+        ``host`` is not a loopback address (or ``localhost``) and ``key`` is None.
+    """
+    if key is None and not is_loopback(host):
+        raise InputError(f"{what} {host} is not on loopback: it needs the shared session key "
+                         f"(--key-file or the {KEY_ENV} environment variable)", column="key")
+
+
+# ---------------------------------------------------------------------------------------------
 # Encoding and decoding
 # ---------------------------------------------------------------------------------------------
-def encode(frame: Frame, seq: int | None = None, *, version: int = PROTOCOL_VERSION) -> bytes:
-    """Serialise one frame (header, payload, CRC); ``seq`` overrides ``frame.seq``."""
+def encode(frame: Frame, seq: int | None = None, *, version: int = PROTOCOL_VERSION,
+           auth: LinkAuth | None = None) -> bytes:
+    """Serialise one frame (header, payload, CRC, and the tag when ``auth`` is given); ``seq`` overrides ``frame.seq``."""
     payload = frame.payload()
     if len(payload) > MAX_PAYLOAD_BYTES:
         raise ValueError(f"{FrameType(frame.type).name} payload of {len(payload)} bytes exceeds "
                          f"the {MAX_PAYLOAD_BYTES}-byte limit")
-    head = HEADER.pack(MAGIC, version, int(frame.type), len(payload), (frame.seq if seq is None else seq) & 0xFFFFFFFF)
-    crc = zlib.crc32(payload, zlib.crc32(head))
-    return head + payload + TRAILER.pack(crc)
+    ftype = int(frame.type)
+    head = HEADER.pack(MAGIC, version, ftype | AUTH_FLAG if auth is not None else ftype, len(payload),
+                       (frame.seq if seq is None else seq) & 0xFFFFFFFF)
+    body = head + payload
+    data = body + TRAILER.pack(zlib.crc32(body))
+    return data if auth is None else data + auth.tag(ftype, body)
 
 
 def encode_raw(frame_type: int, seq: int, payload: bytes, *, version: int = PROTOCOL_VERSION,
-               magic: bytes = MAGIC, crc: int | None = None, length: int | None = None) -> bytes:
-    """Build a frame from raw parts, valid or not (for fault injection and tests)."""
-    head = HEADER.pack(magic, version, frame_type, len(payload) if length is None else length, seq & 0xFFFFFFFF)
+               magic: bytes = MAGIC, crc: int | None = None, length: int | None = None,
+               auth: LinkAuth | None = None) -> bytes:
+    """Build a frame from raw parts, valid or not (for fault injection and tests); ``auth`` appends a valid tag."""
+    ftype = frame_type | AUTH_FLAG if auth is not None else frame_type
+    head = HEADER.pack(magic, version, ftype, len(payload) if length is None else length, seq & 0xFFFFFFFF)
     if crc is None:
         crc = zlib.crc32(payload, zlib.crc32(head))
-    return head + payload + TRAILER.pack(crc & 0xFFFFFFFF)
+    data = head + payload + TRAILER.pack(crc & 0xFFFFFFFF)
+    return data if auth is None else data + auth.tag(frame_type & ~AUTH_FLAG, head + payload)
 
 
 def _reject_constant(name: str) -> Any:
@@ -360,6 +577,8 @@ def decode_payload(frame_type: int, seq: int, payload: bytes) -> Frame:
         time_s, flags = fields
         if flags & ~1:
             raise ValueError(f"HEARTBEAT field 'flags' has unknown bits 0x{flags:02x}")
+        if not math.isfinite(time_s):
+            raise ValueError(f"HEARTBEAT field 'time_s' is not finite ({time_s!r})")
         return Heartbeat(time_s, bool(flags & 1), seq)
     (ack, enable, mode, indicator, m_idx, h_idx, mkp, mki, mkd, hkp, hkd, rt, ra, rv, racc, tq) = fields
     if enable not in (0, 1):
@@ -390,15 +609,19 @@ class FrameDecoder:
         Payload length beyond which a frame is *oversized* (fatal).
     check_sequence : bool
         Reject frames whose sequence number does not exceed the last accepted one.
+    auth : LinkAuth, optional
+        Verify every frame's tag (untagged frames are refused); without it tagged frames are refused.
 
     Notes
     -----
     After a fatal rejection the decoder ignores all further bytes (:attr:`fatal` holds it).
     """
 
-    def __init__(self, max_payload_bytes: int = MAX_PAYLOAD_BYTES, *, check_sequence: bool = True):
+    def __init__(self, max_payload_bytes: int = MAX_PAYLOAD_BYTES, *, check_sequence: bool = True,
+                 auth: LinkAuth | None = None):
         self.max_payload_bytes = int(max_payload_bytes)
         self.check_sequence = check_sequence
+        self.auth = auth
         self._buf = bytearray()
         self.last_seq: int | None = None
         self.fatal: Rejected | None = None
@@ -410,6 +633,31 @@ class FrameDecoder:
         """Bytes received but not yet forming a complete frame."""
         return len(self._buf)
 
+    def _header_fault(self, magic: bytes, version: int, ftype: int, length: int, seq: int) -> Rejected | None:
+        if magic != MAGIC:
+            return Rejected("desync", f"bad magic {bytes(magic)!r} (expected {MAGIC!r}): stream out of step", True, None)
+        if version != PROTOCOL_VERSION:
+            return Rejected("version", f"frame seq {seq}: protocol version {version} not supported "
+                                       f"(this side speaks {PROTOCOL_VERSION})", True, seq)
+        if length > self.max_payload_bytes:
+            return Rejected("oversized", f"frame seq {seq} type 0x{ftype:02x}: payload of {length} bytes "
+                                         f"exceeds the {self.max_payload_bytes}-byte limit", True, seq)
+        return None
+
+    def _auth_fault(self, ftype: int, seq: int, body: bytes, tag: bytes | None) -> str | None:
+        base = ftype & ~AUTH_FLAG
+        if base == FrameType.REJECT:
+            return None                        # accepted either way: it can only end the session
+        if self.auth is None:
+            if tag is not None:
+                return (f"frame seq {seq} type 0x{base:02x} carries an authentication tag, but this side has "
+                        f"no session key")
+            return None
+        if tag is None:
+            return f"frame seq {seq} type 0x{base:02x}: unauthenticated frame refused (this link needs the key)"
+        why = self.auth.verify(base, body, tag)
+        return None if why is None else f"frame seq {seq} type 0x{base:02x}: {why}"
+
     def feed(self, data: bytes) -> list[Item]:
         """Add received bytes; return the frames, rejections and sequence gaps they complete."""
         if self.fatal is not None:
@@ -420,53 +668,57 @@ class FrameDecoder:
         pos = 0
         while len(buf) - pos >= HEADER.size:
             magic, version, ftype, length, seq = HEADER.unpack_from(buf, pos)
-            if magic != MAGIC:
-                self.fatal = Rejected("desync", f"bad magic {bytes(magic)!r} (expected {MAGIC!r}): "
-                                                f"stream out of step", True, None)
-            elif version != PROTOCOL_VERSION:
-                self.fatal = Rejected("version", f"frame seq {seq}: protocol version {version} not supported "
-                                                 f"(this side speaks {PROTOCOL_VERSION})", True, seq)
-            elif length > self.max_payload_bytes:
-                self.fatal = Rejected("oversized", f"frame seq {seq} type 0x{ftype:02x}: payload of {length} bytes "
-                                                   f"exceeds the {self.max_payload_bytes}-byte limit", True, seq)
+            self.fatal = self._header_fault(magic, version, ftype, length, seq)
             if self.fatal is not None:
                 self.rejected += 1
                 out.append(self.fatal)
                 self._buf = bytearray()
                 return out
-            end = pos + HEADER.size + length + TRAILER.size
+            tag_len = TAG_BYTES if ftype & AUTH_FLAG else 0
+            body_end = pos + HEADER.size + length
+            end = body_end + TRAILER.size + tag_len
             if len(buf) < end:
                 break
-            body_end = end - TRAILER.size
             (crc,) = TRAILER.unpack_from(buf, body_end)
-            raw = memoryview(buf)[pos:body_end]
-            ok_crc = zlib.crc32(raw) == crc
-            raw.release()
-            payload = bytes(buf[pos + HEADER.size:body_end])
+            body = bytes(buf[pos:body_end])
+            tag = bytes(buf[end - tag_len:end]) if tag_len else None
             pos = end
-            if not ok_crc:
+            item = self._frame(ftype, seq, body, crc, tag)
+            if isinstance(item, Rejected):
                 self.rejected += 1
-                out.append(Rejected("malformed", f"frame seq {seq} type 0x{ftype:02x}: CRC mismatch", False, seq))
-                continue
-            try:
-                frame = decode_payload(ftype, seq, payload)
-            except ValueError as exc:
-                self.rejected += 1
-                out.append(Rejected("malformed", f"frame seq {seq}: {exc}", False, seq))
-                continue
-            if self.check_sequence and self.last_seq is not None:
-                if seq <= self.last_seq:
-                    self.rejected += 1
-                    out.append(Rejected("out_of_order", f"{FrameType(ftype).name} frame seq {seq} after seq "
-                                                        f"{self.last_seq}: out of order", False, seq))
-                    continue
-                if seq != self.last_seq + 1:
-                    out.append(SequenceGap(self.last_seq + 1, seq))
-            self.last_seq = seq
-            self.accepted += 1
-            out.append(frame)
+            elif isinstance(item, tuple):       # (gap, frame)
+                out.append(item[0])
+                item = item[1]
+            out.append(item)
         del buf[:pos]
         return out
+
+    def _frame(self, ftype: int, seq: int, body: bytes, crc: int, tag: bytes | None):
+        """One complete frame: the decoded frame, a (gap, frame) pair, or a rejection."""
+        if zlib.crc32(body) != crc:
+            return Rejected("malformed", f"frame seq {seq} type 0x{ftype & ~AUTH_FLAG:02x}: CRC mismatch", False, seq)
+        why = self._auth_fault(ftype, seq, body, tag)
+        if why is not None:
+            return Rejected("unauthenticated", why, False, seq)
+        base = ftype & ~AUTH_FLAG
+        try:
+            frame = decode_payload(base, seq, body[HEADER.size:])
+        except ValueError as exc:
+            return Rejected("malformed", f"frame seq {seq}: {exc}", False, seq)
+        gap = None
+        if self.check_sequence and self.last_seq is not None:
+            if seq <= self.last_seq:
+                return Rejected("out_of_order", f"{FrameType(base).name} frame seq {seq} after seq "
+                                                f"{self.last_seq}: out of order", False, seq)
+            if seq != self.last_seq + 1:
+                gap = SequenceGap(self.last_seq + 1, seq)
+        if self.auth is not None and isinstance(frame, JsonMessage):
+            why = self.auth.observe(frame)
+            if why is not None:
+                return Rejected("unauthenticated", f"frame seq {seq}: {why}", False, seq)
+        self.last_seq = seq
+        self.accepted += 1
+        return frame if gap is None else (gap, frame)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -487,15 +739,20 @@ class Link:
         Longest a blocking :meth:`send` may wait for the peer to drain its buffer [s].
     max_payload_bytes : int
         Decoder limit (see :class:`FrameDecoder`).
+    auth : LinkAuth, optional
+        Tag every frame sent and verify every frame received (see :class:`LinkAuth`).
     """
 
     def __init__(self, sock: socket.socket, *, send_timeout_s: float = 0.5,
-                 max_payload_bytes: int = MAX_PAYLOAD_BYTES):
+                 max_payload_bytes: int = MAX_PAYLOAD_BYTES, auth: LinkAuth | None = None):
         self.sock = sock
         with _suppress_oserror():
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self.send_timeout_s = float(send_timeout_s)
-        self.decoder = FrameDecoder(max_payload_bytes)
+        self.auth = auth
+        #: Bytes a tag adds to every frame on this link.
+        self.tag_bytes = TAG_BYTES if auth is not None else 0
+        self.decoder = FrameDecoder(max_payload_bytes, auth=auth)
         self.tx_seq = 0
         self.closed = False
         self.bytes_sent = 0
@@ -518,7 +775,7 @@ class Link:
             If the peer is gone or does not take the bytes within ``send_timeout_s``.
         """
         seq = self.next_seq()
-        self.send_bytes(encode(frame, seq))
+        self.send_bytes(encode(frame, seq, auth=self.auth))
         return seq
 
     def send_bytes(self, data: bytes) -> None:
@@ -633,7 +890,8 @@ def now_s() -> float:
 
 
 __all__ = [
-    "PROTOCOL_NAME", "PROTOCOL_VERSION", "MAGIC", "HEADER", "TRAILER", "MAX_PAYLOAD_BYTES", "FrameType",
+    "PROTOCOL_NAME", "PROTOCOL_VERSION", "MAGIC", "HEADER", "TRAILER", "MAX_PAYLOAD_BYTES", "AUTH_FLAG", "TAG_BYTES",
+    "KEY_ENV", "MIN_KEY_BYTES", "LinkAuth", "load_session_key", "is_loopback", "require_key_for", "FrameType",
     "SENSOR_PAYLOAD", "COMMAND_PAYLOAD", "HEARTBEAT_PAYLOAD", "MODE_SELECTION", "MODE_TORQUE", "Status",
     "SensorFrame", "CommandFrame", "Heartbeat", "JsonMessage", "Frame", "Rejected", "SequenceGap", "Item",
     "encode", "encode_raw", "decode_payload", "FrameDecoder", "LinkClosed", "Link", "SENSOR_FRAME_BYTES",

@@ -14,16 +14,23 @@ Per sensor sample (100 Hz), in one thread, driven by the robot's stream:
    (:class:`workbench.robot.safety.SafeCommandChannel`);
 6. append the sample to the session log (flushed per block).
 
-Between samples the link watchdog runs; after each sample the backlog check. A trip sends a
-disabling command and a STOP frame, waits briefly for the robot to confirm the drive is off,
-writes the trip to the event log and closes every file: the exit code is 3.
+Between samples the link watchdog runs; after each sample the backlog check and the check of
+the robot's echo of the commands. Every way out of a session goes through one protective-stop
+path: a trip of the safety layer, the link lost, an invalid frame, SIGTERM or SIGINT (taken as a
+flag, acted on at the next loop pass), a full disk or failed ``fsync`` of the log, or any
+exception of the controller's own (an estimator, a bug). It sends a disabling command and a
+STOP frame, waits briefly for the robot to confirm the drive is off, writes the trip with its
+cause to the event log, writes the summary and closes every file: the exit code is 3.
 """
 
 from __future__ import annotations
 
 import math
+import signal
 import socket
+import threading
 import time
+import traceback
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,7 +47,7 @@ from rl.simulator import (
 )
 from submodels.errors import ConfigError, InputError
 from submodels.estimation.observers import DEFAULT_ESTIMATOR, make_estimator
-from submodels.io import write_json_atomic
+from submodels.io import jsonable, write_json_atomic
 from submodels.settings import Setting
 from submodels.subject import SubjectModel
 from workbench import __version__
@@ -98,6 +105,9 @@ class DeployConfig:
         HMI publish rate [Hz wall].
     stop_confirm_s : float, default 0.3
         After a trip, how long to wait for a sample showing the drive disabled [s wall].
+    session_key : bytes or None
+        The shared session key (:func:`workbench.robot.protocol.load_session_key`): every frame
+        authenticated. Without it only a loopback robot is allowed.
     """
 
     robot_url: str
@@ -115,6 +125,7 @@ class DeployConfig:
     hmi_port: int | None = None
     hmi_rate_hz: float = 20.0
     stop_confirm_s: float = 0.3
+    session_key: bytes | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         if not (isinstance(self.duration_s, (int, float)) and math.isfinite(self.duration_s) and self.duration_s > 0):
@@ -216,6 +227,49 @@ class _Stop(Exception):
     """Internal: the session ends (normally or by a trip)."""
 
 
+class _Interrupted(KeyboardInterrupt):
+    """SIGTERM or SIGINT before the session streams (the command then exits as for Ctrl-C)."""
+
+    def __init__(self, signame: str):
+        super().__init__(signame)
+        self.signame = signame
+
+
+class _StopSignals:
+    """SIGTERM and SIGINT as protective stops (installed in the main thread only).
+
+    ``mode`` ``"raise"`` (handshake): a signal raises :class:`_Interrupted`; ``"flag"`` (the
+    stream): it is recorded in :attr:`pending` and the loop trips at its next pass, so no frame
+    is cut in half; ``"ignore"`` (the stop path): recorded only, nothing cuts the stop short.
+    """
+
+    SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+    def __init__(self) -> None:
+        self.mode = "raise"
+        self.pending: str | None = None
+        self._old: dict = {}
+
+    def __enter__(self) -> "_StopSignals":
+        if threading.current_thread() is threading.main_thread():
+            for sig in self.SIGNALS:
+                self._old[sig] = signal.signal(sig, self._handler)
+        return self
+
+    def _handler(self, signum: int, frame: Any) -> None:
+        name = signal.Signals(signum).name
+        if self.pending is None:
+            self.pending = name
+        if self.mode == "raise":
+            self.mode = "ignore"
+            raise _Interrupted(name)
+
+    def __exit__(self, *exc: Any) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+        self._old.clear()
+
+
 class DeployRuntime:
     """Runs one session of the exported actors against a robot.
 
@@ -287,6 +341,7 @@ class DeployRuntime:
         self._omega = 2.0 * math.pi * env.frequency_hz
         self.notes: list[str] = []
         self._leftover: list = []
+        self._signals = _StopSignals()
 
     # ---------------------------------------------------------------------------------------
     def _check_outputs_free(self) -> None:
@@ -298,13 +353,22 @@ class DeployRuntime:
                                  "pass --overwrite)", path=p)
 
     def _connect(self) -> proto.Link:
+        """Connect (without a session key only to loopback, checked before any byte is sent and again on the peer)."""
         host, port = proto.parse_robot_url(self.config.robot_url)
+        key = self.config.session_key
+        proto.require_key_for(host, key, what="a robot link with")
         try:
             sock = socket.create_connection((host, port), timeout=self.config.connect_timeout_s)
         except OSError as exc:
             raise InputError(f"cannot connect to the robot at {self.config.robot_url}: {exc.strerror or exc}",
                              column="robot") from None
-        return proto.Link(sock, send_timeout_s=0.2)
+        try:
+            proto.require_key_for(sock.getpeername()[0], key, what="a robot link with")
+        except InputError:
+            sock.close()
+            raise
+        return proto.Link(sock, send_timeout_s=0.2,
+                          auth=proto.LinkAuth(key, "controller") if key is not None else None)
 
     def _await(self, link: proto.Link, want: proto.FrameType) -> proto.JsonMessage:
         deadline = self.clock() + self.config.handshake_timeout_s
@@ -332,7 +396,8 @@ class DeployRuntime:
     def _handshake(self, link: proto.Link) -> dict[str, Any]:
         link.send(proto.JsonMessage(proto.FrameType.HELLO, {"protocol": proto.PROTOCOL_NAME,
                                                             "versions": [proto.PROTOCOL_VERSION],
-                                                            "client": f"workbench deploy {__version__}"}))
+                                                            "client": f"workbench deploy {__version__}",
+                                                            **(link.auth.hello_fields() if link.auth else {})}))
         welcome = self._await(link, proto.FrameType.WELCOME).body
         if welcome.get("protocol") != proto.PROTOCOL_NAME or welcome.get("version") != proto.PROTOCOL_VERSION:
             raise InputError(f"the robot speaks {welcome.get('protocol')!r} version {welcome.get('version')!r}, "
@@ -358,11 +423,12 @@ class DeployRuntime:
             raise InputError(f"the robot's WELCOME lacks its mechanical limits: {mech!r}", column="robot") from None
         return welcome
 
-    def _configure(self, link: proto.Link) -> None:
+    def _configure(self, link: proto.Link, welcome: dict[str, Any]) -> None:
+        """CONFIGURE: the banks, the patient's limits, and robot-side watchdogs no longer than the robot's own."""
         env = self.env
         lim = self.config.limits
         cfg = self.config
-        link.send(proto.JsonMessage(proto.FrameType.CONFIGURE, {
+        body = {
             "machine_pid": [[g.kp, g.ki, g.kd] for g in self.setting.machine_pid],
             "human_pd": [[g.kp, g.kd] for g in self.setting.human_pd],
             "derivative_time_constant_s": env.derivative_time_constant_s,
@@ -373,7 +439,15 @@ class DeployRuntime:
             "pressure_baseline_n": env.pressure_baseline_n,
             "link_timeout_s": cfg.robot_link_timeout_s if cfg.robot_link_timeout_s is not None else lim.link_timeout_s,
             "max_ack_lag_s": (cfg.robot_max_ack_lag_s if cfg.robot_max_ack_lag_s is not None
-                              else 2.0 * lim.max_backlog_s)}))
+                              else 2.0 * lim.max_backlog_s)}
+        robot = welcome.get("limits")
+        if isinstance(robot, dict):          # a robot with hard limits: ask only for what it allows
+            for name in ("link_timeout_s", "max_ack_lag_s"):
+                own = robot.get(name)
+                if isinstance(own, (int, float)) and not isinstance(own, bool) and 0 < own < body[name]:
+                    body[name] = float(own)
+            body["velocity_limit_deg_s"] = lim.velocity_limit_deg_s
+        link.send(proto.JsonMessage(proto.FrameType.CONFIGURE, body))
         self._await(link, proto.FrameType.READY)
 
     def _warm_up(self) -> None:
@@ -395,12 +469,19 @@ class DeployRuntime:
     def run(self) -> DeploymentResult:
         """Connect, run the session, close every file; returns the result (exit code 0 or 3).
 
+        SIGTERM and SIGINT are handled while it runs (main thread): during the session each is a
+        protective stop (exit code 3); before it, they end the command as Ctrl-C does.
+
         Raises
         ------
         InputError
             Before the session starts: the log exists, the robot cannot be reached or refuses
-            the handshake, the rates or limits do not match.
+            the handshake, the rates or limits do not match, a non-loopback robot without a key.
         """
+        with self._signals:
+            return self._run()
+
+    def _run(self) -> DeploymentResult:
         self._check_outputs_free()
         hmi = self._start_hmi()
         wall_start = self.clock()
@@ -425,7 +506,7 @@ class DeployRuntime:
                                  duration_s=cfg.duration_s, samples=self.n_samples, setting=self.setting.number,
                                  estimator=self.estimator_name, limits=cfg.limits.to_dict(),
                                  subject=self.subject.subject)
-                    self._configure(link)
+                    self._configure(link, welcome)
                 except BaseException:
                     # no session took place: remove the empty files rather than leave a header-only log
                     log.close()
@@ -457,7 +538,11 @@ class DeployRuntime:
 
     def _session(self, link: proto.Link, welcome: dict[str, Any], hmi, wall_start: float,
                  log: SessionLogWriter, events: EventLog) -> DeploymentResult:
-        """Run the configured session to its end or a trip, stop or end it, and write the summary."""
+        """Run the configured session to its end or a trip, stop or end it, and write the summary.
+
+        Whatever ended the stream, the same path follows: the stop (or BYE), the trip event, the
+        summary; a failing disk on this path is noted, never an exception.
+        """
         cfg = self.config
         io = _SessionIO(link, SafeCommandChannel(link, self.safety), log, events, hmi, deque(self._leftover),
                         hb_next_s=self.clock() + cfg.heartbeat_period_s, hmi_period_s=1.0 / cfg.hmi_rate_hz,
@@ -465,26 +550,58 @@ class DeployRuntime:
                         wall_start_s=wall_start)
         st = _SessionState()
         st.queued_samples = sum(1 for it in io.queue if isinstance(it, proto.SensorFrame))
+        self._signals.mode = "flag"
         trip = self._stream(io, st)
+        self._signals.mode = "ignore"          # nothing interrupts the stop path
         wall_end = self.clock()
-        confirmed = self._end_session(io, st, trip)
-        if hmi is not None:
-            hmi.publish({"time_s": st.last_time_s, "indicator": 0, "target_angle_deg": st.ref_deg,
-                         "actual_angle_deg": st.last_angle_deg,
-                         "status": "finished" if trip is None else "protective_stop",
-                         "cause": None if trip is None else trip.cause})
+        try:
+            confirmed = self._end_session(io, st, trip)
+        except Exception as exc:               # the stop frames went out first; record what failed after
+            confirmed = None if trip is None else False
+            self.notes.append(f"ending the session failed: {type(exc).__name__}: {exc}")
+        if st.fault_traceback:
+            self._stop_path_event(events, "controller_fault", traceback=st.fault_traceback)
+        self._publish_end(io, st, trip)
         result = self._result(io, st, trip, confirmed, wall_end - wall_start)
-        events.write("session_end", sync=True, outcome=result.outcome, rows=result.rows,
-                     exit_code=result.exit_code)
-        events.close()
-        write_json_atomic(self.summary_path, result.to_dict())
+        self._stop_path_event(events, "session_end", outcome=result.outcome, rows=result.rows,
+                              exit_code=result.exit_code)
+        try:
+            events.close()
+            write_json_atomic(self.summary_path, jsonable(result.to_dict(), non_finite="name"))
+        except OSError as exc:
+            result.notes.append(f"summary not written: {exc}")
         return result
 
+    def _publish_end(self, io: "_SessionIO", st: "_SessionState", trip: Trip | None) -> None:
+        if io.hmi is None:
+            return
+        try:
+            io.hmi.publish({"time_s": st.last_time_s, "indicator": 0, "target_angle_deg": st.ref_deg,
+                            "actual_angle_deg": st.last_angle_deg,
+                            "status": "finished" if trip is None else "protective_stop",
+                            "cause": None if trip is None else trip.cause})
+        except InputError as exc:
+            self.notes.append(f"HMI not told of the end: {exc}")
+
+    def _stop_path_event(self, events: EventLog, kind: str, **fields: Any) -> None:
+        """An event written on the stop path: a failing disk is noted, never raised."""
+        try:
+            events.write(kind, sync=True, **fields)
+        except (OSError, ValueError) as exc:
+            self.notes.append(f"event {kind!r} not written: {exc}")
+
     def _stream(self, io: "_SessionIO", st: "_SessionState") -> Trip | None:
-        """Take the robot's stream sample by sample until the session's last sample or a trip; closes the log."""
+        """Take the robot's stream until the session's last sample or a trip; closes the log.
+
+        Every way out is a trip: the safety layer's, the link lost, SIGTERM/SIGINT, the log's disk
+        (write or fsync), or any exception of the controller's own.
+        """
         trip: Trip | None = None
         try:
             while st.last_k < self.n_samples - 1:
+                if self._signals.pending is not None:
+                    trip = self._signal_trip(self._signals.pending)
+                    break
                 if not io.queue:
                     trip = self._receive(io, st)
                     if trip is not None:
@@ -496,11 +613,24 @@ class DeployRuntime:
                     break
         except proto.LinkClosed as exc:
             trip = self.safety.trip("link_lost", f"link to the robot lost while sending: {exc}")
-        except KeyboardInterrupt:
-            trip = self.safety.trip("operator", "interrupted by the operator (Ctrl-C)")
-        finally:
+        except KeyboardInterrupt as exc:
+            trip = self._signal_trip(getattr(exc, "signame", "SIGINT"))
+        except OSError as exc:                   # the session log: disk full, I/O error, failed fsync
+            trip = self.safety.trip("log", f"session log failed: {exc}")
+        except Exception as exc:                 # the estimator, the actors, a bug: the same protective stop
+            trip = self.safety.trip("controller_fault", f"controller fault: {type(exc).__name__}: {exc}")
+            st.fault_traceback = traceback.format_exc(limit=8)[-4000:]      # logged after the stop frames
+        try:
             io.log.close()     # everything accepted so far is on disk before anything else happens
+        except OSError as exc:
+            closing = self.safety.trip("log", f"session log failed while closing: {exc}")
+            trip = trip or closing
         return trip
+
+    def _signal_trip(self, signame: str) -> Trip:
+        if signame == "SIGINT":
+            return self.safety.trip("operator", "interrupted by the operator (Ctrl-C)")
+        return self.safety.trip("operator", f"terminated by {signame}")
 
     def _receive(self, io: "_SessionIO", st: "_SessionState") -> Trip | None:
         """Wait for the robot's next items (queued in ``io.queue``), probing it with heartbeats; a watchdog trip."""
@@ -512,6 +642,7 @@ class DeployRuntime:
                 "link_watchdog", f"no first sensor sample within {io.first_deadline_s - io.wall_start_s:.2f} s")
         if now >= io.hb_next_s:
             link.send(proto.Heartbeat(now))
+            io.hb_sent.append(now)
             io.hb_next_s = now + self.config.heartbeat_period_s
         try:
             items = link.receive(min(deadline, io.hb_next_s) - now)
@@ -546,10 +677,18 @@ class DeployRuntime:
             events.write("sequence_gap", expected=item.expected, received=item.received,
                          missing=item.missing)
         elif isinstance(item, proto.Heartbeat):
-            if item.reply:
-                st.rtt.append(self.clock() - item.time_s)
-            else:
+            if not item.reply:
                 io.link.send(proto.Heartbeat(item.time_s, True))
+            elif item.time_s in io.hb_sent:          # the echo of a request of ours: a round trip
+                io.hb_sent.remove(item.time_s)
+                st.rtt.append(self.clock() - item.time_s)
+            else:                                    # invalid content: rejected like a malformed frame
+                bad = proto.Rejected("malformed", f"HEARTBEAT reply seq {item.seq} echoes time_s = "
+                                                  f"{item.time_s!r}, not a request of this controller", False,
+                                     item.seq)
+                st.rejected += 1
+                events.write("rejected", kind=bad.kind, reason=bad.reason, seq=bad.seq, fatal=False)
+                return self.safety.note_rejected(bad)
         elif isinstance(item, proto.JsonMessage):
             if item.type == proto.FrameType.STOP:
                 return self.safety.trip("robot_stop", f"the robot stopped: {item.body.get('cause', '?')}")
@@ -579,10 +718,10 @@ class DeployRuntime:
             return None
         sent = io.channel.stop(trip.cause, st.last_seq, st.last_time_s)
         confirmed = self._confirm_disabled(io.link) if sent else False
-        io.events.write("trip", sync=True, check=trip.check, cause=trip.cause, robot_time_s=trip.robot_time_s,
-                        sample_seq=trip.sample_seq, drive_disabled_confirmed=confirmed)
+        self._stop_path_event(io.events, "trip", check=trip.check, cause=trip.cause, robot_time_s=trip.robot_time_s,
+                              sample_seq=trip.sample_seq, drive_disabled_confirmed=confirmed)
         for later in self.safety.later_trips:
-            io.events.write("later_trip", check=later.check, cause=later.cause)
+            self._stop_path_event(io.events, "later_trip", check=later.check, cause=later.cause)
         return confirmed
 
     def _result(self, io: "_SessionIO", st: "_SessionState", trip: Trip | None, confirmed: bool | None,
@@ -636,7 +775,7 @@ class DeployRuntime:
         else:
             a, v, h = self.estimator.update(np.array([theta]), np.array([frame.motor_torque_nm]), np.array([dp]))
             est_angle, est_vel, est_h = float(a[0]), float(v[0]), float(h[0])
-        trip = self.safety.check_sample(frame, est_vel)
+        trip = self.safety.check_sample(frame, est_vel) or self.safety.check_echo(frame, channel.sent)
         if trip is not None:
             if trip.check != "non_finite" and trip.check != "stale":
                 self._log_row(log, st, frame, est_angle, est_vel, est_h, drive=0, latency_s=time.perf_counter() - t0,
@@ -670,7 +809,7 @@ class DeployRuntime:
             st.decision_step.append(latency)
         self._log_row(log, st, frame, est_angle, est_vel, est_h, drive=int(sent.enable), latency_s=latency,
                       ref_deg=ref_deg)
-        unread = st.queued_samples + link.unread_bytes() / proto.SENSOR_FRAME_BYTES
+        unread = st.queued_samples + link.unread_bytes() / (proto.SENSOR_FRAME_BYTES + link.tag_bytes)
         return self.safety.check_backlog(unread)
 
     def _decide(self, st: "_SessionState", theta_meas_deg: float, ref_deg: float, est_angle: float,
@@ -726,6 +865,7 @@ class _SessionState:
     decision_step: list = field(default_factory=list)
     arrivals: list = field(default_factory=list)
     rtt: list = field(default_factory=list)
+    fault_traceback: str | None = None
 
 
 @dataclass
@@ -743,6 +883,7 @@ class _SessionIO:
     first_deadline_s: float                    # the first sample is due by then [s wall]
     wall_start_s: float
     hmi_next_s: float = 0.0
+    hb_sent: deque = field(default_factory=lambda: deque(maxlen=16))   # heartbeat requests awaiting their echo
 
 
 __all__ = ["EXIT_OK", "EXIT_PROTECTIVE_STOP", "DeployConfig", "DeploymentResult", "DeployRuntime", "latency_stats",

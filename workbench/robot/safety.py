@@ -13,14 +13,17 @@ of the Fourier M1 controller (CANOpenRobotController), the layer holds per-patie
   (a frozen sensor), a controller that keeps up with the stream (backlog);
 * NaN/inf in any reading;
 * the enable (dead-man) switch held, no robot-side protective stop, no sensor fault;
-* the link itself: a closed connection, a desynchronised stream, too many rejected frames.
+* the link itself: a closed connection, a desynchronised stream, too many rejected frames;
+* the robot's echo of the commands (:meth:`SafetyLayer.check_echo`): the ``command_seq`` it
+  reports applying is one this controller sent, never going back, and the indicator it
+  displays is the one that command asked for.
 
 A failed check *trips* the layer: the trip (its cause, the check's name, the sample) is
 latched, and from then on :meth:`SafetyLayer.authorise` returns only commands that disable
 the drive. The agents never build commands themselves: the runtime hands the layer a
 :class:`CommandProposal` (the agents' choices) and sends only what :meth:`authorise` returns,
-which fills the gains from the configured banks, checks every index, and clamps the reference
-and torque into the limits. :class:`SafeCommandChannel` is the only path from the runtime to
+which fills the gains from the configured banks, checks every index and the reference time
+and acknowledgement, and clamps the reference, its rate and acceleration, and torque into the limits. :class:`SafeCommandChannel` is the only path from the runtime to
 the link's command stream.
 """
 
@@ -39,6 +42,12 @@ from submodels.plant import PedalParams
 from workbench.robot import protocol as proto
 
 SCHEMA = "dammrl.safety/1"
+#: ``command_seq`` of a sensor sample before the robot applied any command.
+NO_COMMAND = 0xFFFFFFFF
+#: Oldest reference time a command may carry, before the newest sample's time [s robot].
+REFERENCE_MAX_AGE_S = 0.5
+#: Commands remembered for checking the robot's echo of them.
+ECHO_WINDOW = 256
 
 
 @dataclass(frozen=True)
@@ -60,6 +69,8 @@ class SafetyLimits:
         Most positive (plantarflexing) motor torque [N m]; the M1's per-user plantarflexion cap.
     velocity_limit_deg_s : float, default 120
         Largest allowed |angular velocity| [deg/s] (the 0.2 Hz, 15 deg exercise peaks at 19 deg/s).
+    acceleration_limit_deg_s2 : float, default 300
+        Largest |reference acceleration| a command carries [deg/s^2] (the exercise peaks at 24).
     link_timeout_s : float, default 0.25
         Longest wall-clock gap between two sensor samples before the link watchdog trips [s].
     max_sample_gap : int, default 5
@@ -85,6 +96,7 @@ class SafetyLimits:
     torque_min_nm: float = -20.0
     torque_max_nm: float = 30.0
     velocity_limit_deg_s: float = 120.0
+    acceleration_limit_deg_s2: float = 300.0
     link_timeout_s: float = 0.25
     max_sample_gap: int = 5
     frozen_samples: int = 30
@@ -102,7 +114,8 @@ class SafetyLimits:
             v = getattr(self, name)
             if not float(v).is_integer() or v < 1:
                 raise ConfigError(f"must be an integer >= 1, got {v!r}", column=name)
-        for name in ("velocity_limit_deg_s", "link_timeout_s", "rejected_window_s", "max_backlog_s"):
+        for name in ("velocity_limit_deg_s", "acceleration_limit_deg_s2", "link_timeout_s", "rejected_window_s",
+                     "max_backlog_s"):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"must be > 0, got {getattr(self, name)!r}", column=name)
         if self.torque_tolerance_nm < 0:
@@ -126,6 +139,10 @@ class SafetyLimits:
     @property
     def velocity_limit_rad_s(self) -> float:
         return math.radians(self.velocity_limit_deg_s)
+
+    @property
+    def acceleration_limit_rad_s2(self) -> float:
+        return math.radians(self.acceleration_limit_deg_s2)
 
     def check_against(self, plant: PedalParams, *, where: str | None = None) -> None:
         """Refuse limits outside the pedal's mechanical stops or beyond its motor limit."""
@@ -177,7 +194,7 @@ class Trip:
         Name of the failed check (``"range_of_motion"``, ``"torque"``, ``"velocity"``,
         ``"link_watchdog"``, ``"link_lost"``, ``"stale"``, ``"frozen"``, ``"non_finite"``,
         ``"deadman"``, ``"robot_stop"``, ``"rejected_frames"``, ``"desync"``, ``"backlog"``,
-        ``"command"``, ``"operator"``).
+        ``"command"``, ``"echo"``, ``"operator"``, ``"log"``, ``"controller_fault"``).
     cause : str
         Human-readable cause.
     wall_time_s : float
@@ -258,6 +275,7 @@ class SafetyLayer:
         self._last_front = self._last_back = None
         self._same_front = self._same_back = 0
         self._rejections: list[float] = []
+        self._echo_seq: int | None = None
         self.deadman_pressed = False
         self.samples_checked = 0
         self.commands_authorised = 0
@@ -383,39 +401,87 @@ class SafetyLayer:
                                         f"{self.limits.max_backlog_s:g} s)")
         return None
 
+    def check_echo(self, frame: proto.SensorFrame, sent: Mapping[int, int]) -> Trip | None:
+        """Check the robot's echo: ``command_seq`` a command this controller sent (``sent``: sequence number ->
+        indicator it asked the robot to display), never going back, and the indicator displayed the one asked for.
+        """
+        seq, shown = frame.command_seq, frame.indicator
+        if seq == NO_COMMAND:
+            if self._echo_seq is not None:
+                return self.trip("echo", f"the robot reports no command applied after command seq {self._echo_seq} "
+                                         f"(sample seq {frame.seq})", sample_seq=frame.seq)
+            if shown != 0:
+                return self.trip("echo", f"the robot displays indicator {shown} before any command (sample seq "
+                                         f"{frame.seq})", sample_seq=frame.seq)
+            return None
+        asked = sent.get(seq)
+        if asked is None:
+            return self.trip("echo", f"the robot reports applying command seq {seq}, which this controller did not "
+                                     f"send (or sent more than {ECHO_WINDOW} commands ago), in sample seq {frame.seq}",
+                             sample_seq=frame.seq)
+        if self._echo_seq is not None and seq < self._echo_seq:
+            return self.trip("echo", f"the robot's applied command went back from seq {self._echo_seq} to {seq} "
+                                     f"(sample seq {frame.seq})", sample_seq=frame.seq)
+        if shown != asked:
+            return self.trip("echo", f"the robot displays indicator {shown}, command seq {seq} asked for {asked} "
+                                     f"(sample seq {frame.seq})", sample_seq=frame.seq)
+        self._echo_seq = seq
+        return None
+
     # -- commands ----------------------------------------------------------------------------
     def disabled_command(self, sensor_seq_ack: int, ref_time_s: float = 0.0) -> proto.CommandFrame:
         """The command that disables the drive (what every command becomes after a trip)."""
         return proto.CommandFrame(sensor_seq_ack=sensor_seq_ack & 0xFFFFFFFF, enable=False, ref_time_s=ref_time_s)
 
+    def _ref_time_ok(self, ref_time_s: float) -> bool:
+        last = self.last_time_s
+        if last is None:
+            return ref_time_s == 0.0
+        return last - REFERENCE_MAX_AGE_S <= ref_time_s <= last + self.sensor_period_s   # NaN fails
+
+    def _check_proposal(self, p: CommandProposal) -> None:
+        """Trip on a proposal field the layer cannot bound: non-finite values, indices, reference time, ack."""
+        for name in ("ref_time_s", "ref_angle_rad", "ref_velocity_rad_s", "ref_acceleration_rad_s2"):
+            if not math.isfinite(getattr(p, name)):
+                self.trip("command", f"command field {name} is not finite ({getattr(p, name)!r})")
+        if p.torque_nm is not None and not math.isfinite(p.torque_nm):
+            self.trip("command", f"commanded torque is not finite ({p.torque_nm!r})")
+        if not proto.INDICATOR_RANGE[0] <= p.indicator <= proto.INDICATOR_RANGE[1]:
+            self.trip("command", f"indicator {p.indicator} outside -2..2")
+        if not 0 <= p.machine_index < len(self.machine_gains):
+            self.trip("command", f"machine PID index {p.machine_index} outside 0..{len(self.machine_gains) - 1}")
+        if not -1 <= p.human_index < len(self.human_gains):
+            self.trip("command", f"human PD index {p.human_index} outside -1..{len(self.human_gains) - 1}")
+        if self.trip_ is None and not self._ref_time_ok(p.ref_time_s):
+            self.trip("command", f"command field ref_time_s {p.ref_time_s!r} outside the window of the newest "
+                                 f"sample's time {self.last_time_s!r} s (-{REFERENCE_MAX_AGE_S:g} .. "
+                                 f"+{self.sensor_period_s:g} s)")
+        if not 0 <= p.sensor_seq_ack <= (self.last_seq if self.last_seq is not None else 0):
+            self.trip("command", f"command acknowledges sample seq {p.sensor_seq_ack}, the newest checked is "
+                                 f"{self.last_seq!r}")
+
     def authorise(self, p: CommandProposal) -> proto.CommandFrame:
         """Turn a proposal into the command actually sent.
 
         After a trip, or while the dead-man switch is not held, the result disables the drive.
-        A bad index or non-finite value trips the layer (the result then disables the drive);
-        the reference is clamped into the range of motion and its rate to the velocity limit,
-        a raw torque into the torque limits.
+        A bad index, a non-finite value, a reference time outside the window of the newest
+        sample (-0.5 s .. +1 sensor period) or an acknowledgement of a sample not checked trips
+        the layer (the result then disables the drive); the reference is clamped into the range
+        of motion, its rate to the velocity limit and its acceleration to the acceleration
+        limit, a raw torque into the torque limits.
         """
         self.commands_authorised += 1
         ack = p.sensor_seq_ack & 0xFFFFFFFF
         lim = self.limits
         if self.trip_ is None:
-            for name in ("ref_time_s", "ref_angle_rad", "ref_velocity_rad_s", "ref_acceleration_rad_s2"):
-                if not math.isfinite(getattr(p, name)):
-                    self.trip("command", f"command field {name} is not finite ({getattr(p, name)!r})")
-            if p.torque_nm is not None and not math.isfinite(p.torque_nm):
-                self.trip("command", f"commanded torque is not finite ({p.torque_nm!r})")
-            if not proto.INDICATOR_RANGE[0] <= p.indicator <= proto.INDICATOR_RANGE[1]:
-                self.trip("command", f"indicator {p.indicator} outside -2..2")
-            if not 0 <= p.machine_index < len(self.machine_gains):
-                self.trip("command", f"machine PID index {p.machine_index} outside 0..{len(self.machine_gains) - 1}")
-            if not -1 <= p.human_index < len(self.human_gains):
-                self.trip("command", f"human PD index {p.human_index} outside -1..{len(self.human_gains) - 1}")
+            self._check_proposal(p)
         if self.trip_ is not None or not self.deadman_pressed:
-            return self.disabled_command(ack, p.ref_time_s if math.isfinite(p.ref_time_s) else 0.0)
+            ref_time = p.ref_time_s if self._ref_time_ok(p.ref_time_s) else (self.last_time_s or 0.0)
+            return self.disabled_command(ack, ref_time)
         ref = min(max(p.ref_angle_rad, lim.angle_min_rad), lim.angle_max_rad)
         vel = min(max(p.ref_velocity_rad_s, -lim.velocity_limit_rad_s), lim.velocity_limit_rad_s)
-        if ref != p.ref_angle_rad or vel != p.ref_velocity_rad_s:
+        acc = min(max(p.ref_acceleration_rad_s2, -lim.acceleration_limit_rad_s2), lim.acceleration_limit_rad_s2)
+        if ref != p.ref_angle_rad or vel != p.ref_velocity_rad_s or acc != p.ref_acceleration_rad_s2:
             self.commands_clamped += 1
         mg = self.machine_gains[p.machine_index]
         hg = self.human_gains[p.human_index] if p.human_index >= 0 else PIDGains(0.0, 0.0, 0.0)
@@ -424,11 +490,9 @@ class SafetyLayer:
             if tq != p.torque_nm:
                 self.commands_clamped += 1
             return proto.CommandFrame(ack, True, proto.MODE_TORQUE, p.indicator, p.machine_index, p.human_index,
-                                      mg.kp, mg.ki, mg.kd, hg.kp, hg.kd, p.ref_time_s, ref, vel,
-                                      p.ref_acceleration_rad_s2, tq)
+                                      mg.kp, mg.ki, mg.kd, hg.kp, hg.kd, p.ref_time_s, ref, vel, acc, tq)
         return proto.CommandFrame(ack, True, proto.MODE_SELECTION, p.indicator, p.machine_index, p.human_index,
-                                  mg.kp, mg.ki, mg.kd, hg.kp, hg.kd, p.ref_time_s, ref, vel, p.ref_acceleration_rad_s2,
-                                  0.0)
+                                  mg.kp, mg.ki, mg.kd, hg.kp, hg.kd, p.ref_time_s, ref, vel, acc, 0.0)
 
 
 class SafeCommandChannel:
@@ -445,23 +509,31 @@ class SafeCommandChannel:
         self._safety = safety
         self.last_sent: proto.CommandFrame | None = None
         self.last_seq: int | None = None
+        #: The last :data:`ECHO_WINDOW` commands sent: sequence number -> indicator the robot should display.
+        self.sent: dict[int, int] = {}
 
     def send(self, proposal: CommandProposal) -> proto.CommandFrame:
         """Authorise and send; returns the frame that went out (raises LinkClosed if the link is gone)."""
         frame = self._safety.authorise(proposal)
-        self.last_seq = self._link.send(frame)
+        seq = self._link.send(frame)
+        self.last_seq = seq
         self.last_sent = frame
+        sent = self.sent
+        sent[seq] = frame.indicator if frame.enable else 0
+        if len(sent) > ECHO_WINDOW:
+            del sent[next(iter(sent))]
         return frame
 
     def stop(self, cause: str, sensor_seq_ack: int, robot_time_s: float | None) -> bool:
         """Best effort after a trip: send a disabling command and a STOP frame; True if both went out."""
         try:
             self._link.send(self._safety.disabled_command(sensor_seq_ack))
-            self._link.send(proto.JsonMessage(proto.FrameType.STOP, {"cause": cause, "source": "controller",
-                                                                     "time_s": robot_time_s}))
+            t = robot_time_s if robot_time_s is not None and math.isfinite(robot_time_s) else None
+            self._link.send(proto.JsonMessage(proto.FrameType.STOP, {"cause": cause[:400], "source": "controller",
+                                                                     "time_s": t}))
             return True
         except proto.LinkClosed:
             return False
 
 
-__all__ = ["SCHEMA", "SafetyLimits", "Trip", "CommandProposal", "SafetyLayer", "SafeCommandChannel"]
+__all__ = ["SCHEMA", "NO_COMMAND", "REFERENCE_MAX_AGE_S", "ECHO_WINDOW", "SafetyLimits", "Trip", "CommandProposal", "SafetyLayer", "SafeCommandChannel"]

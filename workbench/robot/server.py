@@ -1,6 +1,7 @@
 """The simulated robot server (``workbench robot-sim``): the pedal, its servo loop and a synthetic subject behind the link.
 
-It listens on 127.0.0.1 only, serves one controller at a time, and speaks the protocol of
+It listens on 127.0.0.1 by default (another address only with a session key), serves one
+controller at a time, and speaks the protocol of
 :mod:`workbench.robot.protocol` exactly as the hardware side would: handshake, configuration
 (the sub-controller banks and the patient's torque caps), then a sensor frame every 10 ms of
 robot time while it runs :class:`workbench.robot.sim.RobotPhysics` at 1 kHz, paced at
@@ -12,11 +13,17 @@ keeps the latency, in robot time, of a real-time one. At ``speed = 1`` it never 
 
 Commands take effect at the servo sample after they arrive (their arrival is mapped from the
 wall clock to robot time), as on a real servo that polls its network buffer every sample.
-The robot keeps its own protections, independent of the controller's safety layer: a
-command watchdog, an acknowledgement-lag limit (the controller must keep up with the sensor
-stream), rejection of malformed, out-of-order or unconfigured commands, torque caps, and the
-enable (dead-man) switch. Any of them latches a robot-side protective stop: the drive is
-disabled, a STOP frame with the cause goes out, and the session ends.
+The robot keeps its own protections, independent of the controller's safety layer, within
+hard limits of its own (:class:`RobotLimits`, the robot's configuration file; CONFIGURE may
+tighten them, never loosen them): a command watchdog (fed by commands only), an
+acknowledgement-lag limit (the controller must keep up with the sensor stream), rejection of
+malformed, unauthenticated, out-of-order or unconfigured commands and of references beyond
+their time window, rate or acceleration bound, the range of motion and the speed limit on
+every servo sample in every mode, non-finite servo values, torque caps, and the enable
+(dead-man) switch. Any of them is a robot-side protective stop: the drive is disabled, a STOP
+frame with the cause goes out, and the session ends. The stop stays *latched*: the robot
+refuses every new session until an operator resets it locally (:meth:`RobotSimServer.operator_reset`;
+``SIGUSR1`` to ``workbench robot-sim``); no message on the link can clear it.
 
 Faults for testing the controller are injected with :class:`Fault` (``--fault KIND@T[:ARG]``,
 ``T`` in robot seconds): ``stall`` (the robot hangs for ARG wall seconds), ``malformed`` (ARG
@@ -28,17 +35,21 @@ old frames replayed), ``freeze`` (pressure sensors stuck), ``deadman`` (switch r
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import socket
 import struct
 import threading
 import time
+import tomllib
 from dataclasses import dataclass, field
-from typing import Any, Callable, Sequence
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
 
 from submodels.controllers import PIDGains
 from submodels.errors import ConfigError, InputError
+from submodels.plant import PedalParams
 from submodels.subject import SubjectModel
 from workbench.robot import protocol as proto
 from workbench.robot.sim import RobotPhysics, ServoCommand, ServoConfig
@@ -48,6 +59,141 @@ FAULT_KINDS = ("stall", "malformed", "garbage", "oversized", "nan", "out_of_orde
                "disconnect")
 _SENSOR_FIELDS = ("time_s", "angle_rad", "front_pressure_n", "back_pressure_n", "motor_torque_nm",
                   "machine_torque_nm", "human_pd_torque_nm")
+ROBOT_LIMITS_SCHEMA = "dammrl.robot_limits/1"
+#: Smallest non-zero integral gain accepted (its anti-windup gain ``1 / (ki T_t)`` must stay finite).
+MIN_INTEGRAL_GAIN = 1e-6
+
+
+def checked_number(value: Any, name: str, lo: float = -math.inf, hi: float = math.inf) -> float:
+    """``value`` as a float in ``lo .. hi``; anything else (NaN, a string, a 400-digit integer) raises naming ``name``.
+
+    Raises
+    ------
+    ConfigError
+        With ``column = name``.
+    """
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(f"must be a number, got {type(value).__name__} {str(value)[:40]!r}", column=name)
+    try:
+        x = float(value)
+    except OverflowError:
+        raise ConfigError(f"must be a number in {lo:g} .. {hi:g}, got an integer of {value.bit_length()} bits",
+                          column=name) from None
+    if not lo <= x <= hi:                        # NaN fails this too
+        raise ConfigError(f"must be a number in {lo:g} .. {hi:g}, got {x!r}", column=name)
+    return x
+
+
+#: Range of each robot limit (a limits file outside it is refused).
+_LIMIT_RANGES = {"angle_min_deg": (-180.0, 0.0), "angle_max_deg": (0.0, 180.0), "torque_min_nm": (-1e4, 0.0),
+                 "torque_max_nm": (0.0, 1e4), "speed_limit_deg_s": (1e-3, 1e4),
+                 "reference_rate_limit_deg_s": (1e-3, 1e4), "reference_acceleration_limit_deg_s2": (1e-3, 1e6),
+                 "reference_lead_s": (0.0, 1.0), "reference_age_s": (1e-3, 10.0), "link_timeout_s": (1e-3, 10.0),
+                 "max_ack_lag_s": (1e-3, 10.0), "max_gain": (1e-6, 1e6)}
+
+
+@dataclass(frozen=True)
+class RobotLimits:
+    """The robot's own hard limits: its configuration file, never the link (a client may only tighten them).
+
+    Attributes
+    ----------
+    angle_min_deg, angle_max_deg : float
+        Range of motion enforced on every servo sample, in every mode [deg]; inside the
+        mechanical stops (default: the stops). The patient's range in CONFIGURE must lie inside.
+    torque_min_nm, torque_max_nm : float
+        Motor torque caps [N m] (default: the motor limit).
+    speed_limit_deg_s : float, default 150
+        Largest pedal speed [deg/s]; the robot stops when the speed, extrapolated one servo
+        sample ahead, exceeds it.
+    reference_rate_limit_deg_s : float, default 150
+        Slew-rate limit of the reference the servo follows, and the largest ``ref_velocity`` a
+        command may carry [deg/s].
+    reference_acceleration_limit_deg_s2 : float, default 600
+        Largest ``ref_acceleration`` a command may carry [deg/s^2].
+    reference_lead_s, reference_age_s : float, default 0.05, 1.0
+        A command's ``ref_time_s`` must lie within ``[t - age, t + lead]`` of the robot time ``t``
+        of its arrival [s].
+    link_timeout_s : float, default 0.25
+        Command watchdog [s wall]: longest time without a COMMAND frame.
+    max_ack_lag_s : float, default 0.5
+        Longest lag of the controller's acknowledgements behind the stream [s robot].
+    max_gain : float, default 1000
+        Largest sub-controller gain CONFIGURE may carry.
+    """
+
+    angle_min_deg: float
+    angle_max_deg: float
+    torque_min_nm: float
+    torque_max_nm: float
+    speed_limit_deg_s: float = 150.0
+    reference_rate_limit_deg_s: float = 150.0
+    reference_acceleration_limit_deg_s2: float = 600.0
+    reference_lead_s: float = 0.05
+    reference_age_s: float = 1.0
+    link_timeout_s: float = 0.25
+    max_ack_lag_s: float = 0.5
+    max_gain: float = 1000.0
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            lo, hi = _LIMIT_RANGES[f.name]
+            object.__setattr__(self, f.name, checked_number(getattr(self, f.name), f.name, lo, hi))
+        if not self.angle_min_deg < 0.0 < self.angle_max_deg:
+            raise ConfigError("the range of motion must contain 0 deg", column="angle_min_deg")
+        if not self.torque_min_nm < 0.0 < self.torque_max_nm:
+            raise ConfigError("the torque caps must straddle 0 N m", column="torque_min_nm")
+
+    @classmethod
+    def for_plant(cls, plant: PedalParams, **overrides: Any) -> "RobotLimits":
+        """The built-in limits of ``plant``: its mechanical stops and motor limit, the defaults above."""
+        lo, hi = (math.degrees(a) for a in plant.angle_limits_rad)
+        base = {"angle_min_deg": lo, "angle_max_deg": hi, "torque_min_nm": -plant.torque_limit_nm,
+                "torque_max_nm": plant.torque_limit_nm}
+        return cls(**{**base, **overrides})
+
+    def check_against(self, plant: PedalParams, *, where: str | None = None) -> None:
+        """Refuse limits beyond the pedal's mechanical stops or its motor limit."""
+        lo, hi = (math.degrees(a) for a in plant.angle_limits_rad)
+        motor = f"beyond the motor limit {plant.torque_limit_nm:g} N m"
+        for name, ok, text in (("angle_min_deg", self.angle_min_deg >= lo - 1e-9, f"below the mechanical stop {lo:g} deg"),
+                               ("angle_max_deg", self.angle_max_deg <= hi + 1e-9, f"beyond the mechanical stop {hi:g} deg"),
+                               ("torque_min_nm", -self.torque_min_nm <= plant.torque_limit_nm, motor),
+                               ("torque_max_nm", self.torque_max_nm <= plant.torque_limit_nm, motor)):
+            if not ok:
+                raise ConfigError(f"{getattr(self, name):g} is {text}", path=where, column=name)
+
+    @classmethod
+    def from_mapping(cls, data: Mapping[str, Any], plant: PedalParams, *, where: str | None = None) -> "RobotLimits":
+        """The built-in limits of ``plant`` with the entries of ``data`` (a ``dammrl.robot_limits/1`` table)."""
+        if data.get("schema", ROBOT_LIMITS_SCHEMA) != ROBOT_LIMITS_SCHEMA:
+            raise InputError(f"'schema' must be {ROBOT_LIMITS_SCHEMA!r}", path=where, column="schema")
+        values = {k: v for k, v in data.items() if k != "schema"}
+        for key in values:
+            if key not in _LIMIT_RANGES:
+                raise InputError(f"unknown robot limit (expected one of {sorted(_LIMIT_RANGES)})", path=where,
+                                 column=key)
+        try:
+            limits = cls.for_plant(plant, **values)
+            limits.check_against(plant, where=where)
+        except ConfigError as exc:
+            raise ConfigError(exc.reason, path=where, column=exc.column) from None
+        return limits
+
+    @classmethod
+    def load(cls, path: str | Path, plant: PedalParams) -> "RobotLimits":
+        """Read the robot's limits file (TOML, ``dammrl.robot_limits/1``); missing entries take the built-in values."""
+        p = Path(path)
+        try:
+            data = tomllib.loads(p.read_text(encoding="utf-8"))
+        except OSError as exc:
+            raise InputError(f"cannot read the robot limits file: {exc.strerror or exc}", path=p) from None
+        except (tomllib.TOMLDecodeError, ValueError, UnicodeDecodeError) as exc:
+            raise InputError(f"invalid TOML: {exc}", path=p) from None
+        return cls.from_mapping(data, plant, where=str(p))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"schema": ROBOT_LIMITS_SCHEMA, **dataclasses.asdict(self)}
 
 
 @dataclass(frozen=True)
@@ -117,6 +263,7 @@ class RobotSession:
     wall_start_s: float = 0.0
     wall_end_s: float = 0.0
     faults_injected: list[dict[str, Any]] = field(default_factory=list)
+    configured: bool = False          # READY was sent: the sensor stream (and the drive's readiness) began
 
 
 class _RobotStop(Exception):
@@ -124,7 +271,7 @@ class _RobotStop(Exception):
 
 
 class RobotSimServer:
-    """Simulated robot serving the link protocol on ``127.0.0.1``.
+    """Simulated robot serving the link protocol (on ``127.0.0.1`` unless given a key and another ``host``).
 
     Parameters
     ----------
@@ -143,10 +290,18 @@ class RobotSimServer:
         Robot time between sensor frames [s].
     servo_dt_s : float, default 1e-3
         Servo sample time [s].
-    link_timeout_s : float, default 0.25
-        Robot-side command watchdog [s wall]; the controller may ask for another in CONFIGURE.
-    max_ack_lag_s : float, default 0.5
-        Robot time the controller's acknowledgements may lag the stream before the robot stops.
+    link_timeout_s : float, optional
+        Robot-side command watchdog [s wall] (replaces ``limits.link_timeout_s``); the controller
+        may ask for a shorter one in CONFIGURE, never a longer one.
+    max_ack_lag_s : float, optional
+        Robot time the controller's acknowledgements may lag the stream before the robot stops
+        (replaces ``limits.max_ack_lag_s``; CONFIGURE may only shorten it).
+    limits : RobotLimits, optional
+        The robot's hard limits (default :meth:`RobotLimits.for_plant` of the subject's pedal).
+    key : bytes, optional
+        Shared session key: every frame is authenticated (:class:`workbench.robot.protocol.LinkAuth`).
+    host : str, default "127.0.0.1"
+        Address to listen on; anything but loopback needs ``key``.
     stop_linger_s : float, default 0.5
         After a protective stop, sensor frames keep flowing this long [s wall] so the controller sees it.
     elastic : bool, default True
@@ -164,7 +319,8 @@ class RobotSimServer:
 
     def __init__(self, subject: SubjectModel | None = None, *, port: int = 0, speed: float = 1.0, seed: int = 0,
                  faults: Sequence[Fault] = (), sessions: int | None = 1, sensor_period_s: float = 0.01,
-                 servo_dt_s: float = 1e-3, link_timeout_s: float = 0.25, max_ack_lag_s: float = 0.5,
+                 servo_dt_s: float = 1e-3, link_timeout_s: float | None = None, max_ack_lag_s: float | None = None,
+                 limits: RobotLimits | None = None, key: bytes | None = None, host: str = "127.0.0.1",
                  stop_linger_s: float = 0.5, elastic: bool = True, max_lead_s: float = 0.01,
                  log: Callable[[str], None] | None = None):
         if not (isinstance(speed, (int, float)) and math.isfinite(speed) and 0 < speed <= 1000):
@@ -174,7 +330,17 @@ class RobotSimServer:
             raise ConfigError("sensor_period_s must be a whole multiple of servo_dt_s", column="sensor_period_s")
         if not isinstance(port, int) or not 0 <= port <= 65535:
             raise ConfigError(f"port must be in 0..65535, got {port!r}", column="port")
+        proto.require_key_for(host, key, what="listening on")
         self.subject = subject or SubjectModel()
+        base = limits or RobotLimits.for_plant(self.subject.plant)
+        overrides = {k: v for k, v in (("link_timeout_s", link_timeout_s), ("max_ack_lag_s", max_ack_lag_s))
+                     if v is not None}
+        self.limits = dataclasses.replace(base, **overrides) if overrides else base
+        self.limits.check_against(self.subject.plant)
+        self.key = key
+        self.host = host
+        #: Cause of the latched protective stop (None: none latched); only :meth:`operator_reset` clears it.
+        self.latched_stop: str | None = None
         self.port = port
         self.speed = float(speed)
         self.seed = int(seed)
@@ -183,8 +349,6 @@ class RobotSimServer:
         self.sensor_period_s = float(sensor_period_s)
         self.servo_dt_s = float(servo_dt_s)
         self.decimation = int(round(ratio))
-        self.link_timeout_s = float(link_timeout_s)
-        self.max_ack_lag_s = float(max_ack_lag_s)
         self.stop_linger_s = float(stop_linger_s)
         self.elastic = bool(elastic)
         self.max_lead_samples = max(0, int(round(max_lead_s / self.sensor_period_s)))
@@ -197,15 +361,15 @@ class RobotSimServer:
 
     # -- life cycle --------------------------------------------------------------------------
     def bind(self) -> int:
-        """Listen on 127.0.0.1 (loopback only) and return the bound port."""
+        """Listen on ``host`` (127.0.0.1 by default) and return the bound port."""
         if self._listener is None:
-            s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            s = socket.socket(socket.AF_INET6 if ":" in self.host else socket.AF_INET, socket.SOCK_STREAM)
             s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             try:
-                s.bind(("127.0.0.1", self.port))
+                s.bind((self.host, self.port))
             except OSError as exc:
                 s.close()
-                raise InputError(f"cannot listen on 127.0.0.1:{self.port}: {exc.strerror or exc}",
+                raise InputError(f"cannot listen on {self.host}:{self.port}: {exc.strerror or exc}",
                                  column="port") from None
             s.listen(1)
             self._listener = s
@@ -214,7 +378,18 @@ class RobotSimServer:
 
     @property
     def url(self) -> str:
-        return f"tcp://127.0.0.1:{self.port}"
+        host = "127.0.0.1" if self.host in ("", "0.0.0.0") else self.host
+        return f"tcp://[{host}]:{self.port}" if ":" in host else f"tcp://{host}:{self.port}"
+
+    def operator_reset(self) -> str | None:
+        """The operator's local reset of a latched protective stop (the reset button; no link message does this).
+
+        Returns the cause that was cleared, or None if no stop was latched.
+        """
+        cause, self.latched_stop = self.latched_stop, None
+        if cause is not None:
+            self._log(f"robot-sim: operator reset of the protective stop ({cause})")
+        return cause
 
     def start(self) -> "RobotSimServer":
         """Serve on a background thread (for tests and embedding); returns at once."""
@@ -259,7 +434,13 @@ class RobotSimServer:
                 break
             sess = RobotSession(wall_start_s=proto.now_s())
             self.sessions.append(sess)
-            link = proto.Link(sock, send_timeout_s=0.5)
+            if self.key is None and not proto.is_loopback(addr[0]):
+                sess.outcome, sess.stop_cause = "rejected", f"peer {addr[0]} is not on loopback and has no key"
+                sock.close()
+                index += 1
+                continue
+            link = proto.Link(sock, send_timeout_s=0.5,
+                              auth=proto.LinkAuth(self.key, "robot") if self.key is not None else None)
             self._active = link
             try:
                 self._serve_session(link, sess, seed=self.seed + index)
@@ -267,17 +448,36 @@ class RobotSimServer:
                 if sess.outcome == "running":
                     sess.outcome = "link_lost"
                     sess.stop_cause = f"link lost: {exc}"
+            except Exception as exc:        # a fault of the robot's own: a protective stop; keep serving
+                self._fault_stop(link, sess, exc)
             finally:
-                link.close()
-                self._active = None
-                sess.wall_end_s = proto.now_s()
-                self._log(f"robot-sim: session {index} ended: {sess.outcome}"
-                          + (f" ({sess.stop_cause})" if sess.stop_cause else "")
-                          + f"; {sess.samples_sent} samples sent, {sess.commands_applied} commands applied")
+                self._end_served(link, sess, index)
             index += 1
         if not self.sessions:
             return 1
         return 0 if self.sessions[-1].outcome == "finished" else 3
+
+    def _fault_stop(self, link: proto.Link, sess: RobotSession, exc: Exception) -> None:
+        sess.outcome = "protective_stop"
+        sess.stop_cause = f"robot fault: {type(exc).__name__}: {exc}"
+        self._log(f"robot-sim: {sess.stop_cause}")
+        try:
+            link.send(proto.JsonMessage(proto.FrameType.STOP, {"cause": sess.stop_cause[:400], "source": "robot",
+                                                               "time_s": None}))
+        except (proto.LinkClosed, ValueError):
+            pass
+
+    def _end_served(self, link: proto.Link, sess: RobotSession, index: int) -> None:
+        """Close a served session; a protective stop or a lost link after READY latches (operator reset needed)."""
+        link.close()
+        self._active = None
+        if sess.configured and sess.outcome in ("protective_stop", "link_lost") and self.latched_stop is None:
+            self.latched_stop = sess.stop_cause or sess.outcome
+        sess.wall_end_s = proto.now_s()          # last: who waits for the end sees the latch
+        self._log(f"robot-sim: session {index} ended: {sess.outcome}"
+                  + (f" ({sess.stop_cause})" if sess.stop_cause else "")
+                  + f"; {sess.samples_sent} samples sent, {sess.commands_applied} commands applied"
+                  + ("; protective stop latched until an operator reset" if self.latched_stop else ""))
 
     # -- one session -------------------------------------------------------------------------
     def _event(self, sess: RobotSession, kind: str, **fields: Any) -> None:
@@ -316,68 +516,88 @@ class RobotSimServer:
                                      f"{proto.PROTOCOL_NAME!r})")
         versions = hello.get("versions")
         if not isinstance(versions, list) or proto.PROTOCOL_VERSION not in versions:
-            self._reject(link, sess, f"no common protocol version: controller offers {versions!r}, robot speaks "
-                                     f"[{proto.PROTOCOL_VERSION}]")
+            self._reject(link, sess, f"no common protocol version: controller offers {str(versions)[:80]}, robot "
+                                     f"speaks [{proto.PROTOCOL_VERSION}]")
+        if self.latched_stop is not None:
+            self._reject(link, sess, f"protective stop latched ({self.latched_stop[:300]}): an operator must reset "
+                                     f"the robot first")
         plant = self.subject.plant
         lo, hi = plant.angle_limits_rad
+        lim = self.limits
         link.send(proto.JsonMessage(proto.FrameType.WELCOME, {
             "protocol": proto.PROTOCOL_NAME, "version": proto.PROTOCOL_VERSION, "robot": ROBOT_NAME,
             "sensor_rate_hz": 1.0 / self.sensor_period_s, "servo_rate_hz": 1.0 / self.servo_dt_s,
             "speed": self.speed, "modes": ["selection", "torque"],
             "mechanical": {"angle_min_deg": math.degrees(lo), "angle_max_deg": math.degrees(hi),
                            "torque_limit_nm": plant.torque_limit_nm},
-            "subject": self.subject.subject}))
+            "limits": {k: v for k, v in dataclasses.asdict(lim).items() if k != "max_gain"},
+            "authenticated": link.auth is not None,
+            "subject": self.subject.subject[:100], **(link.auth.welcome_fields() if link.auth else {})}))
         body = self._await_json(link, sess, proto.FrameType.CONFIGURE, 5.0).body
         try:
             cfg, extra = self._parse_configure(body)
-        except ConfigError as exc:
-            self._reject(link, sess, f"CONFIGURE refused: {exc}")
+        except (ValueError, TypeError, ArithmeticError) as exc:     # ConfigError names the field
+            self._reject(link, sess, f"CONFIGURE refused: {str(exc)[:600]}")
         return cfg, extra
 
-    def _parse_configure(self, body: dict[str, Any]) -> tuple[ServoConfig, dict[str, Any]]:
-        known = {"machine_pid", "human_pd", "derivative_time_constant_s", "bumpless_time_constant_s",
-                 "human_torque_limit_nm", "torque_min_nm", "torque_max_nm", "pressure_baseline_n",
-                 "link_timeout_s", "max_ack_lag_s", "angle_min_deg", "angle_max_deg"}
-        for key in body:
-            if key not in known:
-                raise ConfigError(f"unknown field (expected one of {sorted(known)})", column=key)
+    def _parse_banks(self, body: dict[str, Any]) -> dict[str, tuple[PIDGains, ...]]:
+        """The sub-controller banks of CONFIGURE: 1..250 gain sets, each gain in 0 .. ``max_gain``."""
         banks = {}
         for name in ("machine_pid", "human_pd"):
             raw = body.get(name)
             if not isinstance(raw, list) or not raw or len(raw) > 250:
                 raise ConfigError("must be a list of 1..250 gain sets", column=name)
-            banks[name] = tuple(PIDGains.from_any(g, field=f"{name}[{i}]") for i, g in enumerate(raw))
+            gains = []
+            for i, g in enumerate(raw):
+                where = f"{name}[{i}]"
+                for v in (g.values() if isinstance(g, dict) else g if isinstance(g, list) else ()):
+                    checked_number(v, where, 0.0, self.limits.max_gain)
+                gain = PIDGains.from_any(g, field=where)
+                if 0.0 < gain.ki < MIN_INTEGRAL_GAIN:
+                    raise ConfigError(f"ki must be 0 or at least {MIN_INTEGRAL_GAIN:g}, got {gain.ki!r}",
+                                      column=f"{where}.ki")
+                gains.append(gain)
+            banks[name] = tuple(gains)
+        return banks
+
+    def _parse_configure(self, body: dict[str, Any]) -> tuple[ServoConfig, dict[str, Any]]:
+        """Validate CONFIGURE against the robot's hard limits: every value inside them (tighter is fine)."""
+        lim = self.limits
+        known = {"machine_pid", "human_pd", "derivative_time_constant_s", "bumpless_time_constant_s",
+                 "human_torque_limit_nm", "torque_min_nm", "torque_max_nm", "pressure_baseline_n",
+                 "link_timeout_s", "max_ack_lag_s", "angle_min_deg", "angle_max_deg", "velocity_limit_deg_s"}
+        for key in body:
+            if key not in known:
+                raise ConfigError(f"unknown field (expected one of {sorted(known)})", column=str(key)[:40])
+        banks = self._parse_banks(body)
+        motor = self.subject.plant.torque_limit_nm
         nums = {}
-        for name, default, lo in (("derivative_time_constant_s", 0.01, 0.0), ("bumpless_time_constant_s", 0.05, 0.0),
-                                  ("human_torque_limit_nm", 30.0, 1e-9), ("pressure_baseline_n", 20.0, 0.0),
-                                  ("link_timeout_s", self.link_timeout_s, 1e-3),
-                                  ("max_ack_lag_s", self.max_ack_lag_s, self.sensor_period_s),
-                                  ("torque_max_nm", self.subject.plant.torque_limit_nm, 1e-9)):
-            v = body.get(name, default)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < lo:
-                raise ConfigError(f"must be a finite number >= {lo:g}, got {v!r}", column=name)
-            nums[name] = float(v)
-        tmin = body.get("torque_min_nm", -self.subject.plant.torque_limit_nm)
-        if isinstance(tmin, bool) or not isinstance(tmin, (int, float)) or not math.isfinite(tmin) or tmin >= 0:
-            raise ConfigError(f"must be a finite number < 0, got {tmin!r}", column="torque_min_nm")
-        limit = self.subject.plant.torque_limit_nm
-        if nums["torque_max_nm"] > limit or -tmin > limit:
-            raise ConfigError(f"torque caps {tmin:g} .. {nums['torque_max_nm']:g} N m exceed the motor limit "
-                              f"{limit:g} N m", column="torque_max_nm")
-        lo, hi = (math.degrees(a) for a in self.subject.plant.angle_limits_rad)
-        rom = []
-        for name, default in (("angle_min_deg", lo), ("angle_max_deg", hi)):
-            v = body.get(name, default)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not lo <= v <= hi:
-                raise ConfigError(f"must be a number inside the mechanical stops {lo:g} .. {hi:g} deg, got {v!r}",
-                                  column=name)
-            rom.append(math.radians(v))
-        if rom[0] >= rom[1]:
+        for name, default, lo, hi in (
+                ("derivative_time_constant_s", 0.01, 0.0, 1.0), ("bumpless_time_constant_s", 0.05, 0.0, 10.0),
+                ("human_torque_limit_nm", 30.0, 1e-9, motor), ("pressure_baseline_n", 20.0, 0.0, 1e4),
+                ("link_timeout_s", lim.link_timeout_s, 1e-3, lim.link_timeout_s),
+                ("max_ack_lag_s", lim.max_ack_lag_s, self.sensor_period_s, lim.max_ack_lag_s),
+                ("velocity_limit_deg_s", lim.speed_limit_deg_s, 1e-3, lim.speed_limit_deg_s),
+                ("torque_max_nm", lim.torque_max_nm, 1e-9, math.inf), ("torque_min_nm", lim.torque_min_nm, -math.inf,
+                                                                       -1e-9),
+                ("angle_min_deg", lim.angle_min_deg, lim.angle_min_deg, lim.angle_max_deg),
+                ("angle_max_deg", lim.angle_max_deg, lim.angle_min_deg, lim.angle_max_deg)):
+            nums[name] = checked_number(body.get(name, default), name, lo, hi)
+        tmin, tmax = nums["torque_min_nm"], nums["torque_max_nm"]
+        if tmax > lim.torque_max_nm or tmin < lim.torque_min_nm:
+            beyond = (f"exceed the motor limit {motor:g} N m" if max(tmax, -tmin) > motor else
+                      f"exceed the robot's limits {lim.torque_min_nm:g} .. {lim.torque_max_nm:g} N m")
+            raise ConfigError(f"torque caps {tmin:g} .. {tmax:g} N m {beyond}",
+                              column="torque_max_nm" if tmax > lim.torque_max_nm else "torque_min_nm")
+        if nums["angle_min_deg"] >= nums["angle_max_deg"]:
             raise ConfigError("angle_min_deg must be below angle_max_deg", column="angle_min_deg")
         cfg = ServoConfig(banks["machine_pid"], banks["human_pd"], nums["derivative_time_constant_s"],
-                          nums["bumpless_time_constant_s"], nums["human_torque_limit_nm"], float(tmin),
-                          nums["torque_max_nm"], nums["pressure_baseline_n"], rom[0], rom[1])
-        return cfg, {"link_timeout_s": nums["link_timeout_s"], "max_ack_lag_s": nums["max_ack_lag_s"]}
+                          nums["bumpless_time_constant_s"], nums["human_torque_limit_nm"], tmin, tmax,
+                          nums["pressure_baseline_n"], math.radians(nums["angle_min_deg"]),
+                          math.radians(nums["angle_max_deg"]),
+                          math.radians(min(lim.reference_rate_limit_deg_s, nums["velocity_limit_deg_s"])))
+        return cfg, {"link_timeout_s": nums["link_timeout_s"], "max_ack_lag_s": nums["max_ack_lag_s"],
+                     "speed_limit_rad_s": math.radians(nums["velocity_limit_deg_s"])}
 
     def _check_command(self, cmd: proto.CommandFrame, cfg: ServoConfig) -> str | None:
         """Why the robot refuses a command (it was never configured for it), or None."""
@@ -399,14 +619,34 @@ class RobotSimServer:
             return f"COMMAND seq {cmd.seq}: torque {cmd.torque_nm:g} N m outside the configured caps"
         return None
 
+    def _check_reference(self, cmd: proto.CommandFrame, cfg: ServoConfig, arrival_s: float) -> str | None:
+        """Why the robot refuses an enabling command's reference (time window, rate, acceleration), or None."""
+        if not cmd.enable:
+            return None
+        lim = self.limits
+        lead = cmd.ref_time_s - arrival_s
+        if not -lim.reference_age_s <= lead <= lim.reference_lead_s:
+            return (f"COMMAND seq {cmd.seq}: ref_time_s {cmd.ref_time_s:.4g} s is {lead:+.4g} s from robot time "
+                    f"{arrival_s:.3f} s (allowed {-lim.reference_age_s:g} .. +{lim.reference_lead_s:g} s)")
+        rate = cfg.reference_rate_limit_rad_s
+        if rate is not None and not abs(cmd.ref_velocity_rad_s) <= rate:
+            return (f"COMMAND seq {cmd.seq}: ref_velocity_rad_s {cmd.ref_velocity_rad_s:.4g} rad/s beyond the "
+                    f"reference rate limit {math.degrees(rate):g} deg/s")
+        if not abs(cmd.ref_acceleration_rad_s2) <= math.radians(lim.reference_acceleration_limit_deg_s2):
+            return (f"COMMAND seq {cmd.seq}: ref_acceleration_rad_s2 {cmd.ref_acceleration_rad_s2:.4g} rad/s^2 "
+                    f"beyond the limit {lim.reference_acceleration_limit_deg_s2:g} deg/s^2")
+        return None
+
     def _serve_session(self, link: proto.Link, sess: RobotSession, seed: int) -> None:
         """Handshake and configure, then run the servo loop until BYE, a protective stop or a reset link."""
         cfg, extra = self._handshake(link, sess)
         physics = RobotPhysics(self.subject, cfg, dt_s=self.servo_dt_s, seed=seed)
         link.send(proto.JsonMessage(proto.FrameType.READY, {"start_time_s": 0.0}))
+        sess.configured = True
         self._event(sess, "ready", config={"machine_pid": len(cfg.machine_pid), "human_pd": len(cfg.human_pd)})
         _ServoLoop(self, link, sess, cfg, physics, link_timeout_s=extra["link_timeout_s"],
-                   max_lag_samples=extra["max_ack_lag_s"] / self.sensor_period_s).run()
+                   max_lag_samples=extra["max_ack_lag_s"] / self.sensor_period_s,
+                   speed_limit_rad_s=extra["speed_limit_rad_s"]).run()
 
     @staticmethod
     def _status(cmd: ServoCommand, deadman: bool, stop_cause: str | None, physics: RobotPhysics) -> int:
@@ -523,7 +763,9 @@ class _FaultInjector:
         """The encoded sample as sent: with a bad CRC while ``malformed`` lasts, else kept for a replay."""
         if self.malformed_left > 0:
             self.malformed_left -= 1
-            return data[:-4] + struct.pack(">I", (struct.unpack(">I", data[-4:])[0] ^ 0xDEADBEEF))
+            at = len(data) - proto.TRAILER.size - self.link.tag_bytes         # the CRC (a tag, if any, follows)
+            crc = struct.unpack_from(">I", data, at)[0] ^ 0xDEADBEEF
+            return data[:at] + struct.pack(">I", crc) + data[at + proto.TRAILER.size:]
         self.recent.append(data)
         del self.recent[:-64]
         return data
@@ -537,7 +779,7 @@ class _ServoState:
     cmd: ServoCommand = field(default_factory=ServoCommand)   # drive disabled until the first command
     cmd_seq: int = 0xFFFFFFFF
     last_ack: int | None = None
-    last_rx_s: float = 0.0                         # wall time of the last item from the controller
+    last_rx_s: float = 0.0                         # wall time of the last COMMAND (the command watchdog's input)
     last_arrival_s: float = 0.0                    # robot time of the last arrival
     pending: list[tuple[float, proto.CommandFrame]] = field(default_factory=list)
     sums: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
@@ -552,7 +794,7 @@ class _ServoLoop:
     """One configured session of :class:`RobotSimServer`: the paced servo loop and the robot-side protections."""
 
     def __init__(self, server: RobotSimServer, link: proto.Link, sess: RobotSession, cfg: ServoConfig,
-                 physics: RobotPhysics, *, link_timeout_s: float, max_lag_samples: float):
+                 physics: RobotPhysics, *, link_timeout_s: float, max_lag_samples: float, speed_limit_rad_s: float):
         self.server = server
         self.link = link
         self.sess = sess
@@ -560,6 +802,9 @@ class _ServoLoop:
         self.physics = physics
         self.link_timeout_s = link_timeout_s
         self.max_lag_samples = max_lag_samples
+        self.speed_limit_rad_s = speed_limit_rad_s
+        self.rom_rad = (physics.ref_lo, physics.ref_hi)   # the patient's range inside the robot's
+        self._omega_prev = 0.0
         self.period_s = server.sensor_period_s
         self.elastic = server.elastic and server.speed > 1.0
         self.clock = _PacedClock(self.period_s, server.speed)
@@ -630,9 +875,13 @@ class _ServoLoop:
         """Handle received items; True when the controller ended the session (BYE)."""
         st, sess, link = self.st, self.sess, self.link
         for item in items:
-            st.last_rx_s = proto.now_s()
             if isinstance(item, proto.CommandFrame):
-                why = self.server._check_command(item, self.cfg)
+                st.last_rx_s = proto.now_s()          # only commands feed the command watchdog
+                why = (self.server._check_command(item, self.cfg)
+                       or self.server._check_reference(item, self.cfg, arrival_robot)
+                       or (None if item.sensor_seq_ack in st.sample_seqs else
+                           f"COMMAND seq {item.seq} acknowledges sensor seq {item.sensor_seq_ack}, which this robot "
+                           f"did not send (recently)"))
                 if why is not None:
                     sess.rejected.append(why)
                     self.server._event(sess, "rejected", reason=why)
@@ -647,7 +896,8 @@ class _ServoLoop:
                 sess.rejected.append(item.reason)
                 self.server._event(sess, "rejected", reason=item.reason)
                 self._robot_stop(f"frame from controller rejected: {item.reason}")
-                if item.fatal:
+                if item.fatal:                  # the stream cannot be read any more: say why, then close
+                    self._announce_stop()
                     raise proto.LinkClosed(item.reason)
             elif isinstance(item, proto.JsonMessage):
                 if item.type == proto.FrameType.BYE:
@@ -679,7 +929,7 @@ class _ServoLoop:
         st.sample_seqs[seq] = k
         if len(st.sample_seqs) > 4096:
             del st.sample_seqs[next(iter(st.sample_seqs))]
-        self.link.send_bytes(self.faults.wire_bytes(proto.encode(frame, seq)))
+        self.link.send_bytes(self.faults.wire_bytes(proto.encode(frame, seq, auth=self.link.auth)))
         self.sess.samples_sent += 1
 
     # -- robot-side protections ---------------------------------------------------------------
@@ -745,6 +995,31 @@ class _ServoLoop:
             sums[0] += motor
             sums[1] += tau_m
             sums[2] += tau_h
+            if st.stop_cause is None:
+                self._check_servo(t_k + (j + 1) * self.server.servo_dt_s)
+
+    def _check_servo(self, t_s: float) -> None:
+        """Every servo sample, in every mode: non-finite servo values, the range of motion, the speed limit.
+
+        The speed, and the speed extrapolated one servo sample ahead (``w + (w - w_prev)``), must
+        stay under the limit, so the drive is off before the limit is crossed while the
+        acceleration is steady. NaN fails every check.
+        """
+        physics = self.physics
+        omega = physics.omega
+        ahead = omega + (omega - self._omega_prev)
+        self._omega_prev = omega
+        lo, hi = self.rom_rad
+        theta = physics.theta_meas
+        if physics.fault is not None:
+            self._robot_stop(f"servo fault at t = {t_s:.3f} s: {physics.fault}")
+        elif not lo <= theta <= hi:
+            self._robot_stop(f"range of motion: pedal at {math.degrees(theta):.2f} deg outside "
+                             f"{math.degrees(lo):g} .. {math.degrees(hi):g} deg at t = {t_s:.3f} s")
+        elif not (abs(omega) <= self.speed_limit_rad_s and abs(ahead) <= self.speed_limit_rad_s):
+            self._robot_stop(f"speed limit: pedal at {math.degrees(omega):.1f} deg/s (heading for "
+                             f"{math.degrees(ahead):.1f}) beyond {math.degrees(self.speed_limit_rad_s):g} deg/s at "
+                             f"t = {t_s:.3f} s")
 
     def _apply_commands_due(self, t_j: float) -> None:
         st = self.st

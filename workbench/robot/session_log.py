@@ -104,6 +104,11 @@ class SessionLogWriter:
     ------
     InputError
         If the file exists (without ``overwrite``) or cannot be created.
+
+    Notes
+    -----
+    A failed ``fsync`` on the helper thread is kept in :attr:`sync_error` and raised (as
+    ``OSError``) by the next :meth:`flush_block`, so the control loop learns of it at once.
     """
 
     def __init__(self, path: str | Path, columns: Sequence[str] = SESSION_COLUMNS, *, block_rows: int = 10,
@@ -120,6 +125,8 @@ class SessionLogWriter:
         self.blocks_written = 0
         self._sync_wanted = threading.Event()
         self._sync_stop = False
+        #: The error of a failed ``fsync`` on the helper thread (None while every one succeeded).
+        self.sync_error: OSError | None = None
         self._syncer: threading.Thread | None = None
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -143,9 +150,15 @@ class SessionLogWriter:
             if self._sync_stop:
                 return
             try:
-                os.fsync(self._fh.fileno())
-            except (OSError, ValueError):
+                self._fsync()
+            except OSError as exc:
+                self.sync_error = exc          # raised by the next flush_block, on the control thread
                 return
+            except ValueError:                 # the file was closed under us: close() is running
+                return
+
+    def _fsync(self) -> None:
+        os.fsync(self._fh.fileno())
 
     def append(self, row: Sequence[float]) -> None:
         """Buffer one row (values in :attr:`columns` order); writes a block when it is full."""
@@ -156,7 +169,16 @@ class SessionLogWriter:
             self.flush_block()
 
     def flush_block(self) -> None:
-        """Write the buffered rows (if any) in one call and flush them to the OS."""
+        """Write the buffered rows (if any) in one call and flush them to the OS.
+
+        Raises
+        ------
+        OSError
+            The write failed (e.g. the disk is full), or an earlier ``fsync`` did (:attr:`sync_error`).
+        """
+        err = self.sync_error
+        if err is not None:
+            raise OSError(err.errno, f"fsync of the session log failed: {err.strerror or err}")
         if not self._pending:
             return
         self._fh.write("".join(self._pending))
@@ -169,7 +191,7 @@ class SessionLogWriter:
 
     def _sync(self) -> None:
         self._fh.flush()
-        os.fsync(self._fh.fileno())
+        self._fsync()
 
     @property
     def closed(self) -> bool:
@@ -180,11 +202,13 @@ class SessionLogWriter:
         if self._fh.closed:
             return
         try:
-            self.flush_block()
-            if self._syncer is not None:
-                self._sync_stop = True
-                self._sync_wanted.set()
-                self._syncer.join()
+            try:
+                self.flush_block()
+            finally:
+                if self._syncer is not None:        # stopped even when the last write failed
+                    self._sync_stop = True
+                    self._sync_wanted.set()
+                    self._syncer.join()
             self._sync()
         finally:
             self._fh.close()

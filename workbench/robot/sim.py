@@ -148,6 +148,9 @@ class ServoConfig:
         Resting load on each pressure sensor [N].
     angle_min_rad, angle_max_rad : float or None
         The patient's range of motion; the reference is clamped into it (None: the mechanical stops).
+    reference_rate_limit_rad_s : float or None
+        Slew-rate limit of the reference the servo follows [rad/s]; on enabling, the reference
+        starts from the measured angle (None: no limit, the reference is followed as commanded).
     """
 
     machine_pid: tuple[PIDGains, ...]
@@ -160,6 +163,7 @@ class ServoConfig:
     pressure_baseline_n: float = 20.0
     angle_min_rad: float | None = None
     angle_max_rad: float | None = None
+    reference_rate_limit_rad_s: float | None = None
 
 
 class RobotPhysics:
@@ -187,6 +191,8 @@ class RobotPhysics:
         The subject's true pressure difference [N].
     step_count : int
         Servo samples since the start.
+    fault : str or None
+        Set when a servo value was not finite (the motor then applied 0 N m); the server stops on it.
     """
 
     def __init__(self, subject: SubjectModel, config: ServoConfig, *, dt_s: float = 1e-3, seed: int = 0):
@@ -207,6 +213,8 @@ class RobotPhysics:
         self.ref_lo = self.lo if config.angle_min_rad is None else max(self.lo, config.angle_min_rad)
         self.ref_hi = self.hi if config.angle_max_rad is None else min(self.hi, config.angle_max_rad)
         self.max_hold_s = 0.5     # longest extrapolation of one command's reference [s robot]
+        rate = config.reference_rate_limit_rad_s
+        self.ref_step = None if rate is None else rate * self.dt_s   # largest reference change per sample [rad]
         self.tau_max = plant.torque_limit_nm
         self.nonlinear = not plant.is_linear
         nz = subject.noise
@@ -244,6 +252,8 @@ class RobotPhysics:
         self.sat_flag = False
         self.stop_flag = False
         self._servo_on = False
+        self._ref_prev: float | None = None    # reference of the previous servo sample (rate limiting)
+        self.fault: str | None = None
         self._measure()
 
     @property
@@ -270,6 +280,31 @@ class RobotPhysics:
         self.machine.reset(self.machine.active)
         self.human.reset(self.rest_index)
         self._servo_on = False
+        self._ref_prev = None
+
+    def _reference(self, cmd: ServoCommand, t: float) -> float:
+        """The reference at ``t``: the command's hold (never backwards in time), clamped and rate-limited (NaN-safe)."""
+        dt = t - cmd.ref_time_s
+        if dt > self.max_hold_s:      # a stale command: hold rather than extrapolate further
+            dt = self.max_hold_s
+        elif not dt >= 0.0:           # a reference time in the future: hold its sample
+            dt = 0.0
+        ref = cmd.ref_angle_rad + dt * (cmd.ref_velocity_rad_s + 0.5 * dt * cmd.ref_acceleration_rad_s2)
+        if not self.ref_lo <= ref <= self.ref_hi:
+            if ref != ref:
+                self.fault = "non-finite reference"
+                ref = self.theta_meas if self._ref_prev is None else self._ref_prev
+            else:
+                ref = self.ref_lo if ref < self.ref_lo else self.ref_hi
+        step = self.ref_step
+        if step is not None:
+            prev = self.theta_meas if self._ref_prev is None else self._ref_prev
+            if ref > prev + step:
+                ref = prev + step
+            elif ref < prev - step:
+                ref = prev - step
+        self._ref_prev = ref
+        return ref
 
     def step(self, cmd: ServoCommand) -> tuple[float, float, float]:
         """One servo sample under ``cmd``; returns ``(motor_nm, machine_nm, human_pd_nm)`` applied."""
@@ -284,12 +319,7 @@ class RobotPhysics:
             self.human.select(cmd.human_index if cmd.human_index >= 0 else self.rest_index)
             self.machine.select(cmd.machine_index)
             x_h = self.dp_meas * self.inv_dp_max
-            dt = t - cmd.ref_time_s
-            if dt > self.max_hold_s:      # a stale command: hold rather than extrapolate further
-                dt = self.max_hold_s
-            ref = cmd.ref_angle_rad + dt * (cmd.ref_velocity_rad_s + 0.5 * dt * cmd.ref_acceleration_rad_s2)
-            ref = self.ref_lo if ref < self.ref_lo else (self.ref_hi if ref > self.ref_hi else ref)
-            err = ref - self.theta_meas
+            err = self._reference(cmd, t) - self.theta_meas
             if not self._servo_on:
                 # bumpless enable: the loops start from the present error, without a derivative kick
                 self.human.prime(x_h)
@@ -303,14 +333,18 @@ class RobotPhysics:
             tau_hpd = tau_m = 0.0
             raw = motor = cmd.torque_nm
             self._servo_on = False
+            self._ref_prev = None
         else:
             tau_hpd = tau_m = 0.0
             raw = motor = 0.0
             self._servo_on = False
-        if motor < cfg.torque_min_nm:
-            motor = cfg.torque_min_nm
-        elif motor > cfg.torque_max_nm:
-            motor = cfg.torque_max_nm
+            self._ref_prev = None
+        if not cfg.torque_min_nm <= motor <= cfg.torque_max_nm:      # NaN-safe: a NaN torque becomes 0 and a fault
+            if motor != motor:
+                motor = tau_m = tau_hpd = 0.0
+                self.fault = "non-finite motor torque (sub-controller output)"
+            else:
+                motor = cfg.torque_min_nm if motor < cfg.torque_min_nm else cfg.torque_max_nm
         if motor != raw:
             self.sat_flag = True
         torque = motor + self.lever * self.dp_true
