@@ -255,12 +255,11 @@ def load_recording(path: str | Path, *, required: Sequence[str] = REQUIRED_COLUM
     """
     path = Path(path)
     required = tuple(dict.fromkeys(("time_s",) + tuple(required)))
-    table = read_table(path, required=required, numeric=())
+    table = read_table(path, required=required, numeric=required)  # streamed: stops at the first bad row
     if table.n_rows < 2:
         raise InputError(f"needs at least two data rows, found {table.n_rows}", path=table.path,
                          line=int(table.lines[0]) if table.n_rows else 2)
-    columns = {name: parse_floats(table.text(name), column=name, path=table.path, lines=table.lines)
-               for name in required}
+    columns = dict(table.values)
     _check_samples(table, columns)
     extra = {name: table.text(name) for name in table.header if name not in columns}
     metadata = _load_sidecar(path) if sidecar else {}
@@ -274,7 +273,7 @@ def _check_samples(table: Table, columns: Mapping[str, np.ndarray]) -> None:
     nonpos = np.flatnonzero(dt <= 0)
     if nonpos.size:
         i = int(nonpos[0]) + 1
-        raise table.error(i, f"time not strictly increasing ({t[i - 1]!r} then {t[i]!r})", "time_s")
+        raise table.error(i, f"time not strictly increasing ({float(t[i - 1])!r} then {float(t[i])!r})", "time_s")
     dt0 = float(np.median(dt))
     irregular = np.flatnonzero(np.abs(dt - dt0) > SAMPLE_TIME_RTOL * dt0 + 1e-12)
     if irregular.size:

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import csv
 import gzip
-import io
 import math
 import zlib
 from dataclasses import dataclass, field
@@ -170,40 +169,104 @@ def parse_floats(cells: Sequence[str], *, column: str, path: str, lines: Sequenc
     raise InputError(reason, path=path, line=line, column=column)
 
 
-def _read_text(path: Path, noun: str) -> str:
-    try:
-        raw = path.read_bytes()
-        if path.suffix == ".gz":
-            raw = gzip.decompress(raw)
-    except FileNotFoundError:
-        raise InputError(f"{noun} not found", path=path) from None
-    except (OSError, EOFError, zlib.error) as exc:
-        raise InputError(f"cannot read {noun}: {getattr(exc, 'strerror', None) or exc}", path=path) from None
-    try:
-        return raw.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise InputError(f"not UTF-8 text (byte {exc.start})", path=path) from None
+#: Rows converted and checked together: a bad row stops the read within this many rows of it.
+CHUNK_ROWS = 20_000
 
 
-def _split_rows(text: str, where: str, noun: str) -> tuple[list[str], list[list[str]], list[int]]:
-    """The text's lines, its CSV rows and the line each row starts on."""
-    raw = io.StringIO(text, newline="").readlines()
-    reader = csv.reader(raw)
-    rows: list[list[str]] = []
-    starts: list[int] = []
-    next_line = 1
-    try:
-        for row in reader:
+class _Rows:
+    """The CSV rows of a text stream, one chunk at a time, with each row's first line and raw text.
+
+    Reading stops at the first chunk the caller rejects, so a bad line near the start of a very
+    long file costs one chunk, not the file.
+    """
+
+    def __init__(self, path: Path, noun: str):
+        self.path, self.where, self.noun = path, str(path), noun
+        self.last_raw = ""          # the raw text of the last line read
+        self.line = 0               # lines read so far
+        self._fh = None
+        self._pushed: list[tuple[list[str], int, str]] = []
+
+    def __enter__(self) -> "_Rows":
+        try:
+            self._fh = gzip.open(self.path, "rt", encoding="utf-8", newline="") if self.path.suffix == ".gz" \
+                else open(self.path, encoding="utf-8", newline="")
+        except FileNotFoundError:
+            raise InputError(f"{self.noun} not found", path=self.path) from None
+        except OSError as exc:
+            raise InputError(f"cannot read {self.noun}: {exc.strerror or exc}", path=self.path) from None
+        self._reader = csv.reader(self._lines())
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._fh.close()
+
+    def _lines(self):
+        for raw in self._fh:
+            self.line += 1
+            self.last_raw = raw
+            yield raw
+
+    def at_end(self) -> bool:
+        """Whether the stream is exhausted (peeks one row ahead, which is pushed back)."""
+        if self._pushed:
+            return False
+        item = self.next_row()
+        if item is None:
+            return True
+        self._pushed.insert(0, item)
+        return False
+
+    def pushback(self, items: Sequence[tuple[list[str], int, str]]) -> None:
+        """Return rows taken by :meth:`chunk` to the front of the stream, in order."""
+        self._pushed = list(items) + self._pushed
+
+    def next_row(self) -> tuple[list[str], int, str] | None:
+        """The next row, the line it starts on and its raw last line (None at the end)."""
+        if self._pushed:
+            return self._pushed.pop(0)
+        start = self.line + 1
+        try:
+            row = next(self._reader)
+        except StopIteration:
+            return None
+        except csv.Error as exc:
+            raise InputError(f"cannot read {self.noun} as CSV: {exc}", path=self.where, line=self.line) from None
+        except UnicodeDecodeError:
+            raise InputError(f"not UTF-8 text (line {self.line + 1})", path=self.where, line=self.line + 1) from None
+        except (OSError, EOFError, zlib.error) as exc:
+            raise InputError(f"cannot read {self.noun}: {getattr(exc, 'strerror', None) or exc}",
+                             path=self.where) from None
+        return row, start, self.last_raw
+
+    def chunk(self, n: int, skip_blank: bool) -> tuple[list[list[str]], list[int], str]:
+        """Up to ``n`` rows (blank ones left out with ``skip_blank``), the line each starts on, and
+        the raw text of the last line read (to tell a torn last line)."""
+        rows: list[list[str]] = []
+        starts: list[int] = []
+        while self._pushed and len(rows) < n:
+            row, start, _raw = self._pushed.pop(0)
             rows.append(row)
-            starts.append(next_line)
-            next_line = reader.line_num + 1
-    except csv.Error as exc:
-        raise InputError(f"cannot read {noun} as CSV: {exc}", path=where, line=reader.line_num) from None
-    return raw, rows, starts
-
-
-def _is_blank(row: list[str]) -> bool:
-    return not row or (len(row) == 1 and not row[0].strip())
+            starts.append(start)
+        reader = self._reader
+        try:
+            while len(rows) < n:
+                start = self.line + 1
+                row = next(reader, None)
+                if row is None:
+                    break
+                if skip_blank and (not row or (len(row) == 1 and not row[0].strip())):
+                    continue
+                rows.append(row)
+                starts.append(start)
+        except csv.Error as exc:
+            raise InputError(f"cannot read {self.noun} as CSV: {exc}", path=self.where, line=self.line) from None
+        except UnicodeDecodeError:
+            raise InputError(f"not UTF-8 text (line {self.line + 1})", path=self.where, line=self.line + 1) from None
+        except (OSError, EOFError, zlib.error) as exc:
+            raise InputError(f"cannot read {self.noun}: {getattr(exc, 'strerror', None) or exc}",
+                             path=self.where) from None
+        return rows, starts, self.last_raw
 
 
 def _header(rows: list[list[str]], where: str, required: Iterable[str]) -> tuple[str, ...]:
@@ -225,59 +288,93 @@ def _ragged(n_cells: int, n_columns: int) -> str:
     return f"row has {n_cells} cells, the header has {n_columns}"
 
 
-def _refuse_ragged(path: str, rows: list[list[str]], lines: list[int], n_columns: int,
-                   n_cells: tuple[int, float]) -> None:
-    """Raise at the first row whose number of cells is outside ``n_cells`` (lowest, highest)."""
-    for row, line in zip(rows, lines):
-        if not n_cells[0] <= len(row) <= n_cells[1]:
-            raise InputError(_ragged(len(row), n_columns), path=path, line=line)
+def _row_problem(row: list[str], raw: str, header: tuple[str, ...], numeric_idx: Sequence[tuple[str, int]],
+                 n_cells: tuple[int, float], append_only: bool) -> tuple[str, str | None] | None:
+    """Why one row is bad and the column at fault (torn, ragged, or its first bad numeric cell), else None."""
+    if append_only and not raw.endswith(("\n", "\r")):
+        return "torn write: last line has no newline", None
+    if not n_cells[0] <= len(row) <= n_cells[1]:
+        return _ragged(len(row), len(header)), None
+    for name, j in numeric_idx:
+        reason = _cell_problem(row[j])
+        if reason is not None:
+            return reason, name
+    return None
 
 
-def _row_problems(rows: list[list[str]], header: tuple[str, ...], numeric: Sequence[str],
-                  torn_last: bool) -> tuple[dict[int, str], dict[str, np.ndarray]]:
-    """Why each bad row is bad (torn, ragged, or its first bad numeric cell); the numeric columns
-    as floats when no row is."""
-    problems = {len(rows) - 1: "torn write: last line has no newline"} if torn_last else {}
-    for k, row in enumerate(rows):
-        if k not in problems and len(row) != len(header):
-            problems[k] = _ragged(len(row), len(header))
-    whole = [k for k in range(len(rows)) if k not in problems]
-    values: dict[str, np.ndarray] = {}
-    for name in numeric:
-        j = header.index(name)
-        cells = [rows[k][j] for k in whole]
+def _drop_reason(problem: tuple[str, str | None]) -> str:
+    reason, column = problem
+    return reason if column is None else f"column '{column}': {reason}"
+
+
+def _convert(rows: list[list[str]], numeric_idx: Sequence[tuple[str, int]]) -> dict[str, np.ndarray] | None:
+    """The numeric columns of a chunk as floats, or None if some cell is not a finite number."""
+    out = {}
+    for name, j in numeric_idx:
         try:
-            values[name] = np.array(cells, dtype=float)
-            suspects = np.flatnonzero(~np.isfinite(values[name]))
-        except ValueError:
-            suspects = range(len(cells))
-        for i in suspects:
-            reason = _cell_problem(cells[i])
-            if reason is not None and whole[i] not in problems:
-                problems[whole[i]] = f"column '{name}': {reason}"
-    return problems, ({} if problems else values)
+            col = np.array([r[j] for r in rows], dtype=float)
+        except (ValueError, IndexError):
+            return None
+        if not np.isfinite(col).all():
+            return None
+        out[name] = col
+    return out
 
 
-def _torn_tail(path: str, raw: list[str], n_rows: int, lines: list[int], problems: dict[int, str],
-               recover: bool) -> tuple[DroppedLine, ...]:
-    """The bad rows that end the file, to drop (``recover``); damage anywhere else is refused."""
-    if not problems:
-        return ()
-    first = min(problems)
-    bad = tuple(DroppedLine(lines[k], problems[k], raw[lines[k] - 1].removesuffix("\n")[:80]) for k in sorted(problems))
-    if len(problems) != n_rows - first:  # a good row after a bad one: the damage is not a torn tail
-        raise InputError(f"damaged line ({bad[0].reason}) followed by valid data: not a torn tail, "
-                         f"refusing to guess", path=path, line=bad[0].line)
+@dataclass
+class _Body:
+    """The data rows read so far and their numeric columns, chunk by chunk."""
+
+    rows: list[list[str]] = field(default_factory=list)
+    lines: list[int] = field(default_factory=list)
+    parts: dict[str, list[np.ndarray]] = field(default_factory=dict)
+
+    def add(self, rows: list[list[str]], lines: list[int], values: dict[str, np.ndarray]) -> None:
+        self.rows.extend(rows)
+        self.lines.extend(lines)
+        for name, col in values.items():
+            self.parts.setdefault(name, []).append(col)
+
+    def values(self, numeric: Sequence[str]) -> dict[str, np.ndarray]:
+        return {name: np.concatenate(self.parts[name]) if self.parts.get(name) else np.zeros(0)
+                for name in numeric}
+
+
+def _tail(where: str, stream: _Rows, first: DroppedLine, header: tuple[str, ...],
+          numeric_idx: Sequence[tuple[str, int]], recover: bool) -> tuple[DroppedLine, ...]:
+    """An append-only log's bad row ``first`` and every row after it: all bad and at the end
+    (a torn tail, dropped with ``recover``), else the file is refused at ``first``."""
+    bad = [first]
+    while (item := stream.next_row()) is not None:
+        row, line, raw = item
+        problem = _row_problem(row, raw, header, numeric_idx, (len(header),) * 2, True)
+        if problem is None:  # a good row after a bad one: the damage is not a torn tail
+            raise InputError(f"damaged line ({first.reason}) followed by valid data: not a torn tail, "
+                             f"refusing to guess", path=where, line=first.line)
+        bad.append(DroppedLine(line, _drop_reason(problem), raw.removesuffix("\n")[:80]))
     if not recover:
-        raise InputError(f"torn tail ({bad[0].reason}; {len(bad)} line(s)); read with recover=True "
-                         f"to drop it", path=path, line=bad[0].line)
-    return bad
+        raise InputError(f"torn tail ({first.reason}; {len(bad)} line(s)); read with recover=True "
+                         f"to drop it", path=where, line=first.line)
+    return tuple(bad)
+
+
+def _read_header(stream: _Rows, where: str, noun: str, required: Iterable[str], append_only: bool
+                 ) -> tuple[str, ...]:
+    item = stream.next_row()
+    if item is None or not any(cell.strip() for cell in item[0]):
+        raise InputError(f"empty {noun} (a header row is required)", path=where, line=1)
+    if append_only and not item[2].endswith(("\n", "\r")) and stream.next_row() is None:
+        raise InputError("the header line is torn (no newline after it)", path=where, line=1)
+    return _header([item[0]], where, required)
 
 
 def read_table(path: str | Path, *, required: Iterable[str] = (), numeric: Sequence[str] | None = None,
                noun: str = "file", ragged: bool = False, append_only: bool = False,
                recover: bool = False) -> Table:
     """Read a recording-format CSV (``.csv`` or ``.csv.gz``) and check it (see the module docstring).
+
+    The file is streamed :data:`CHUNK_ROWS` rows at a time and the read stops at the first bad
+    row, so an error near the start of a very long file is reported at once.
 
     Parameters
     ----------
@@ -308,31 +405,40 @@ def read_table(path: str | Path, *, required: Iterable[str] = (), numeric: Seque
         ``append_only``, a torn tail (unless ``recover``) or a bad row before good ones.
     """
     where = str(path)
-    text = _read_text(Path(path), noun)
-    raw, rows, starts = _split_rows(text, where, noun)
-    if not rows or not any(cell.strip() for cell in rows[0]):
-        raise InputError(f"empty {noun} (a header row is required)", path=where, line=1)
-    if append_only and len(raw) == 1 and not raw[0].endswith(("\n", "\r")):
-        raise InputError("the header line is torn (no newline after it)", path=where, line=1)
     numeric = None if numeric is None else tuple(dict.fromkeys(numeric))
-    header = _header(rows, where, tuple(dict.fromkeys((*required, *(numeric or ())))))
-    numeric = header if numeric is None else numeric
-    kept = [k for k in range(1, len(rows)) if append_only or not _is_blank(rows[k])]
-    body, lines = [rows[k] for k in kept], [starts[k] for k in kept]
-    dropped: tuple[DroppedLine, ...] = ()
-    values: dict[str, np.ndarray] = {}
-    if append_only:
-        problems, values = _row_problems(body, header, numeric, not text.endswith(("\n", "\r")) and bool(kept))
-        dropped = _torn_tail(where, raw, len(body), lines, problems, recover)
-        del body[len(body) - len(dropped):], lines[len(lines) - len(dropped):]
-    else:
-        n_needed = max((header.index(name) + 1 for name in numeric), default=0)
-        _refuse_ragged(where, body, lines, len(header), (n_needed, math.inf) if ragged else (len(header),) * 2)
-    table = Table(where, header, body, np.asarray(lines, dtype=int), values, dropped)
-    if not values:  # converted here unless the append-only check above did it (no bad row)
-        values.update({name: parse_floats(table.text(name), column=name, path=where, lines=lines)
-                       for name in numeric})
-    return table
+    with _Rows(Path(path), noun) as stream:
+        header = _read_header(stream, where, noun, tuple(dict.fromkeys((*required, *(numeric or ())))),
+                              append_only)
+        numeric = header if numeric is None else numeric
+        numeric_idx = [(name, header.index(name)) for name in numeric]
+        n_needed = max((j + 1 for _, j in numeric_idx), default=0)
+        n_cells = (n_needed, math.inf) if ragged and not append_only else (len(header),) * 2
+        body, dropped = _Body(), ()
+        while True:
+            rows, starts, last_raw = stream.chunk(CHUNK_ROWS, skip_blank=not append_only)
+            if not rows:
+                break
+            torn_last = append_only and not last_raw.endswith(("\n", "\r")) and stream.at_end()
+            lengths = set(map(len, rows))
+            fits = not torn_last and n_cells[0] <= min(lengths) and max(lengths) <= n_cells[1]
+            values = _convert(rows, numeric_idx) if fits else None
+            if values is not None:
+                body.add(rows, starts, values)
+                continue
+            # some row of the chunk is bad: keep the rows before the first, stop there
+            raws = [""] * (len(rows) - 1) + [last_raw if torn_last else "\n"]
+            k, problem = next((k, pr) for k, row in enumerate(rows)
+                              if (pr := _row_problem(row, raws[k] or "\n", header, numeric_idx, n_cells,
+                                                     append_only)))
+            body.add(rows[:k], starts[:k], _convert(rows[:k], numeric_idx) or {})
+            if not append_only:
+                raise InputError(problem[0], path=where, line=starts[k], column=problem[1])
+            stream.pushback([(r, ln, "\n") for r, ln in zip(rows[k + 1:], starts[k + 1:])])
+            text = ",".join(rows[k]) if k < len(rows) - 1 else last_raw.removesuffix("\n")
+            dropped = _tail(where, stream, DroppedLine(starts[k], _drop_reason(problem), text[:80]), header,
+                            numeric_idx, recover)
+            break
+    return Table(where, header, body.rows, np.asarray(body.lines, dtype=int), body.values(numeric), dropped)
 
 
 __all__ = ["RECORDING_COLUMNS", "INDICATOR_VALUES", "base_name", "is_indicator", "DroppedLine", "Table",

@@ -183,3 +183,27 @@ def test_session_log_with_extra_columns_and_required_subset(tmp_path):
     rec = load_recording(path, required=("vr_indicator", "front_pressure_n", "back_pressure_n"))
     assert rec.n_samples == 50 and rec.extra["safety"][0] == "ok"
     np.testing.assert_array_equal(rec.numeric("machine_controller")[:3], [0, 1, 0])
+
+
+def test_a_bad_early_line_stops_the_read_before_the_rest_of_the_file(tmp_path, lines):
+    """The reader streams: a bad 3rd line is reported without reading on. The file's far end is
+    not UTF-8 at all, which a reader that read the whole file first would report instead."""
+    bad = lines[:2] + [lines[2].replace(lines[2].split(",")[1], "abc", 1)]
+    p = tmp_path / "long.csv"
+    with p.open("wb") as fh:
+        fh.write(("\n".join(bad + lines[3:] * 4) + "\n").encode())
+        fh.write(b"\xff\xfe not text \xff\n")
+    with pytest.raises(InputError, match="not a number: 'abc'") as exc:
+        load_recording(p)
+    assert exc.value.line == 3 and exc.value.column == "ref_angle_deg"
+    p.write_bytes(("\n".join(lines[:3]) + "\n").encode() + b"\xff\xfe\n")   # ... while a bad tail is still found
+    with pytest.raises(InputError, match="not UTF-8"):
+        load_recording(p)
+
+
+def test_time_order_message_prints_plain_numbers(tmp_path, lines):
+    t = [ln.split(",") for ln in lines[1:4]]
+    swapped = [lines[0], ",".join(t[1]), ",".join(t[0])] + lines[4:50]
+    with pytest.raises(InputError, match=r"time not strictly increasing \(0\.01 then 0\.0\)") as exc:
+        load_recording(write(tmp_path, swapped))
+    assert "np.float64" not in str(exc.value)
