@@ -42,13 +42,15 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from rl import kernel as _kernel
 from rl import rewards
-from submodels.biofeedback import BiofeedbackModel
-from submodels.controllers import ControllerBank, PIDGains
+from submodels.biofeedback import BiofeedbackModel, delayed_indicator, human_force_noise_step, pressure_reading_n
+from submodels.controllers import ControllerBank, PIDGains, saturate
 from submodels.errors import ConfigError
 from submodels.estimation import BatchedMMAE
 from submodels.estimation.observers import DEFAULT_ESTIMATOR, make_estimator
-from submodels.plant import friction_gravity_torque_nm
+from submodels.lti import zoh_step_2
+from submodels.plant import encoder_reading_rad, friction_gravity_torque_nm, pedal_stops
 from submodels.settings import INDICATOR_LEVELS, N_INDICATOR_LEVELS, Setting, load_setting
 from submodels.subject import SubjectModel
 
@@ -199,12 +201,14 @@ class DecisionTracker:
         self.reference_deg = np.zeros((n, k))
         self.indicator = np.zeros((n, k))
         self.n = n
+        self._comfort: np.ndarray | None = None      # eq. (3) of the current window, computed once per push
 
     def reset_envs(self, mask: np.ndarray, position_deg: np.ndarray, reference_deg: np.ndarray) -> None:
         """Fill the windows of the masked episodes with their initial sample (no motion, rest)."""
         self.position_deg[mask] = position_deg[mask, None]
         self.reference_deg[mask] = reference_deg[mask, None]
         self.indicator[mask] = 0.0
+        self._comfort = None
 
     def push(self, position_deg: np.ndarray, reference_deg: np.ndarray, indicator: np.ndarray) -> None:
         """Append one decision-rate sample (newest last) to every window."""
@@ -212,11 +216,17 @@ class DecisionTracker:
                          (self.indicator, indicator)):
             win[:, :-1] = win[:, 1:]
             win[:, -1] = new
+        self._comfort = None
+
+    def comfort(self) -> np.ndarray:
+        """``r_c`` (eq. 3) of the current position window."""
+        if self._comfort is None:
+            self._comfort = rewards.comfort_penalty(self.position_deg)
+        return self._comfort
 
     def reward_terms(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(r_m, r_c, r_e)`` of eqs. (2)-(4) on the current windows."""
-        return (rewards.tracking_penalty(self.position_deg, self.reference_deg),
-                rewards.comfort_penalty(self.position_deg),
+        return (rewards.tracking_penalty(self.position_deg, self.reference_deg), self.comfort(),
                 rewards.effort_reward(self.indicator))
 
     def reward(self, speed_deg_s: np.ndarray | float = 0.0) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
@@ -231,7 +241,7 @@ class DecisionTracker:
                      prev_machine_action: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Build ``(obs_human (n, 5), obs_machine (n, 6))`` from estimated signals (see module doc)."""
         error = reference_deg - angle_deg
-        smooth = rewards.comfort_penalty(self.position_deg)
+        smooth = self.comfort()
         obs_h = np.stack([angle_deg, error, smooth, prev_indicator, machine_torque_nm], axis=1)
         obs_m = np.stack([reference_deg, angle_deg, error, velocity_deg_s, prev_machine_action, human_torque_nm],
                          axis=1)
@@ -291,6 +301,11 @@ class BatchedRehabSim:
         When given, a multiple-model estimator (:class:`submodels.estimation.BatchedMMAE`) runs
         over this bank of biofeedback sub-models at the sensor rate, and both agents'
         observations end with its posterior probabilities (one per sub-model).
+    kernel : {"auto", "compiled", "numpy"}, optional
+        Inner loop: the compiled one (:mod:`rl.kernel`, numba) or the numpy reference; default
+        the environment variable ``DAMMRL_SIM_KERNEL``, else ``"auto"`` (compiled when numba
+        imports). Both give the same results to rounding. With ``observed_model_bank`` (or an
+        estimator the kernel does not know) the numpy loop runs.
 
     Notes
     -----
@@ -304,7 +319,7 @@ class BatchedRehabSim:
                  config: EnvConfig | None = None,
                  subjects: SubjectModel | Sequence[SubjectModel] | None = None,
                  subject_weights: Sequence[float] | None = None,
-                 observed_model_bank: Sequence[BiofeedbackModel] | None = None):
+                 observed_model_bank: Sequence[BiofeedbackModel] | None = None, kernel: str | None = None):
         self.setting = load_setting(setting) if isinstance(setting, int) else setting
         self.config = config or EnvConfig()
         if isinstance(subjects, SubjectModel):
@@ -353,6 +368,13 @@ class BatchedRehabSim:
             self.mmae = BatchedMMAE(tuple(observed_model_bank), nominal.noise, cfg.dt_sensor_s)
             self.mmae.reset(self.n)
         self.model_probabilities = np.zeros((self.n, len(observed_model_bank or ())))
+        #: True when the decision period runs compiled (:mod:`rl.kernel`), False for the numpy loop
+        self.compiled = _kernel.use_compiled(kernel) and _kernel.supports(self.estimator, self.mmae is not None)
+        if self.compiled:
+            self._kernel_state = _kernel.ArrayBlock([(self, k) for k in _kernel.STATE_FIELDS], self.n)
+            self._kernel_banks = tuple((_kernel.ArrayBlock([(bank, k) for k in _kernel.BANK_FIELDS], self.n),
+                                        _kernel.bank_constants(bank)) for bank in (self.machine_bank, self.human_bank))
+            self._kernel_estimator = _kernel.EstimatorBinding(self.estimator, self.n)
         max_delay = int(self._table.arrays["delay"].max())
         self._hist_len = max_delay // cfg.agent_decimation + 2
         self.rng = np.random.default_rng(self.seed)
@@ -394,6 +416,7 @@ class BatchedRehabSim:
         self.human_noise = np.zeros(n)
         self.drift = np.zeros(n)
         self.step_count = np.zeros(n, dtype=np.int64)
+        self._rows = np.arange(n)
         self.v_hist = np.zeros((n, self._hist_len))
         self.prev_indicator = np.zeros(n)
         self.prev_machine_action = np.zeros(n)
@@ -415,14 +438,15 @@ class BatchedRehabSim:
         self.p = g
         self._delay_q = g["delay"].astype(np.int64) // self.config.agent_decimation
         self._delay_r = g["delay"].astype(np.int64) % self.config.agent_decimation
+        if self.compiled:
+            self._subject_matrix = _kernel.subject_matrix(g)
 
     def _measure(self, noise_enc: np.ndarray, noise_dp: np.ndarray) -> None:
         """Sensor readings of the current state (encoder quantised; pressure with noise and drift)."""
         p = self.p
-        q = p["enc_q"]
-        self.theta_meas = np.round((self.theta + p["enc_sd"] * noise_enc) / q) * q
+        self.theta_meas = encoder_reading_rad(self.theta, p["enc_sd"], p["enc_q"], noise_enc)
         t = self.step_count * self.config.dt_plant_s
-        self.dp_meas = self.dp_true + p["dp_sd"] * noise_dp + self.drift * t
+        self.dp_meas = pressure_reading_n(self.dp_true, p["dp_sd"], noise_dp, self.drift, t)
 
     def _reset_envs(self, mask: np.ndarray) -> None:
         cfg = self.config
@@ -477,10 +501,11 @@ class BatchedRehabSim:
         self._reset_envs(np.ones(self.n, dtype=bool))
         return self._observe()
 
-    def _observe(self) -> tuple[np.ndarray, np.ndarray]:
-        t = self.step_count * self.config.dt_plant_s
+    def _observe(self, reference_deg: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        if reference_deg is None:
+            reference_deg = reference_angle_deg(self.step_count * self.config.dt_plant_s, self.config)
         obs_h, obs_m = self.tracker.observations(
-            reference_deg=reference_angle_deg(t, self.config), angle_deg=np.rad2deg(self.est_angle),
+            reference_deg=reference_deg, angle_deg=np.rad2deg(self.est_angle),
             velocity_deg_s=np.rad2deg(self.est_velocity),
             human_torque_nm=self.mean_human_pd_torque + self.est_human,
             machine_torque_nm=self.mean_machine_torque, prev_indicator=self.prev_indicator,
@@ -534,15 +559,15 @@ class BatchedRehabSim:
         self.machine_bank.select(a_m)
         self.v_hist[:, 1:] = self.v_hist[:, :-1]
         self.v_hist[:, 0] = indicator
-        rows = np.arange(self.n)
-        v_after = self.v_hist[rows, self._delay_q]          # decision in force after the delay boundary
-        v_before = self.v_hist[rows, self._delay_q + 1]
+        v_after = self.v_hist[self._rows, self._delay_q]          # decision in force after the delay boundary
+        v_before = self.v_hist[self._rows, self._delay_q + 1]
         v_jump = v_after - v_before
         stats = self._simulate_period(v_before, v_jump, indicator)
         # decision-rate bookkeeping
         t = self.step_count * cfg.dt_plant_s
         ref_deg = reference_angle_deg(t, cfg)
-        self.tracker.push(np.rad2deg(self.theta_meas), ref_deg, indicator)
+        angle_deg = np.rad2deg(self.theta_meas)
+        self.tracker.push(angle_deg, ref_deg, indicator)
         reward, (r_m, r_c, r_e) = self.tracker.reward(np.rad2deg(self.est_velocity))
         self.prev_indicator = indicator
         self.prev_machine_action = a_m.astype(float)
@@ -554,76 +579,71 @@ class BatchedRehabSim:
             trip_penalty = np.where(terminated, np.minimum(reward, 0.0) * remaining, 0.0)
             reward = reward + trip_penalty
         self.episode_return += reward
-        obs_h, obs_m = self._observe()
+        obs_h, obs_m = self._observe(ref_deg)
         info = dict(stats)
         info.update(
-            time_s=t.astype(float), reference_deg=ref_deg, angle_deg=np.rad2deg(self.theta_meas),
-            tracking_error_deg=ref_deg - np.rad2deg(self.theta_meas), human_action_n=self.dp_meas.copy(),
+            time_s=t.astype(float), reference_deg=ref_deg, angle_deg=angle_deg,
+            tracking_error_deg=ref_deg - angle_deg, human_action_n=self.dp_meas.copy(),
             indicator=indicator, human_pd_index=self._pd_for_action[a_h], machine_pid_index=a_m,
             reward_tracking=r_m, reward_comfort=r_c, reward_effort=r_e, trip_penalty=trip_penalty,
             subject_index=self.subject_index.copy(),
         )
         done = terminated | truncated
         if done.any():
-            info["final_obs_human"] = obs_h.copy()
-            info["final_obs_machine"] = obs_m.copy()
-            info["episode_return"] = np.where(done, self.episode_return, np.nan)
-            info["episode_length"] = np.where(done, self.step_count // cfg.agent_decimation, 0)
-            self._reset_envs(done)
-            new_h, new_m = self._observe()
-            obs_h = np.where(done[:, None], new_h, obs_h)
-            obs_m = np.where(done[:, None], new_m, obs_m)
+            obs_h, obs_m = self._restart_ended(done, obs_h, obs_m, info)
         info["done"] = done
         return obs_h, obs_m, reward, terminated, truncated, info
 
+    def _restart_ended(self, done: np.ndarray, obs_h: np.ndarray, obs_m: np.ndarray, info: dict
+                       ) -> tuple[np.ndarray, np.ndarray]:
+        """Record the ended episodes' last observations and results in ``info``, restart them; new observations."""
+        info["final_obs_human"] = obs_h.copy()
+        info["final_obs_machine"] = obs_m.copy()
+        info["episode_return"] = np.where(done, self.episode_return, np.nan)
+        info["episode_length"] = np.where(done, self.step_count // self.config.agent_decimation, 0)
+        self._reset_envs(done)
+        new_h, new_m = self._observe()
+        return np.where(done[:, None], new_h, obs_h), np.where(done[:, None], new_m, obs_m)
+
     def _simulate_period(self, v_before: np.ndarray, v_jump: np.ndarray, indicator: np.ndarray
                          ) -> dict[str, np.ndarray]:
-        """Run one decision period at the servo rate; returns period statistics."""
+        """Run one decision period at the servo rate (compiled or numpy, see ``kernel``); returns period statistics."""
+        noise = self.rng.standard_normal((self.config.agent_decimation, 3, self.n))
+        if self.compiled:
+            return self._simulate_period_compiled(v_before, v_jump, noise)
+        return self._simulate_period_numpy(v_before, v_jump, indicator, noise)
+
+    def _simulate_period_numpy(self, v_before: np.ndarray, v_jump: np.ndarray, indicator: np.ndarray,
+                               noise: np.ndarray) -> dict[str, np.ndarray]:
+        """The decision period in numpy, vectorised over episodes: the reference :mod:`rl.kernel` is tested against."""
         cfg = self.config
         p = self.p
         n, steps, dec = self.n, cfg.agent_decimation, cfg.sensor_decimation
         dt = cfg.dt_plant_s
-        noise = self.rng.standard_normal((steps, 3, n))
         w = 2.0 * np.pi * cfg.frequency_hz
         amp = np.deg2rad(cfg.amplitude_deg)
-        pa00, pa01, pa10, pa11, pb0, pb1 = p["p_a00"], p["p_a01"], p["p_a10"], p["p_a11"], p["p_b0"], p["p_b1"]
-        ha00, ha01, ha10, ha11, hb0, hb1 = p["h_a00"], p["h_a01"], p["h_a10"], p["h_a11"], p["h_b0"], p["h_b1"]
-        hn_a, hn_b, lever, inv_dpmax = p["hn_a"], p["hn_b"], p["lever"], 1.0 / p["dp_max"]
-        tau_max, lo, hi = p["tau_max"], p["lo"], p["hi"]
-        delay_r = self._delay_r
+        plant_zoh = (p["p_a00"], p["p_a01"], p["p_a10"], p["p_a11"], p["p_b0"], p["p_b1"])
+        biofeedback_zoh = (p["h_a00"], p["h_a01"], p["h_a10"], p["h_a11"], p["h_b0"], p["h_b1"])
+        inv_dpmax = 1.0 / p["dp_max"]
         theta, omega, xb0, xb1, hn = self.theta, self.omega, self.xb0, self.xb1, self.human_noise
         time0 = self.step_count * dt
-        sum_m = np.zeros(n)
-        sum_h = np.zeros(n)
-        sum_motor = np.zeros(n)
-        sum_sensor_motor = np.zeros(n)
-        sq_track = np.zeros(n)
-        sq_dp = np.zeros(n)
-        max_abs_torque = np.zeros(n)
+        sum_m, sum_h, sum_motor, sum_sensor_motor, sq_track, sq_dp, max_abs_torque = np.zeros((7, n))
         hit_any = np.zeros(n, dtype=bool)
         for j in range(steps):
             t = time0 + j * dt
             ref = amp * np.sin(w * t)
-            u_bf = v_before + v_jump * (j >= delay_r)
+            u_bf = delayed_indicator(v_before, v_jump, j, self._delay_r)
             tau_hpd = self.human_bank.step(self.dp_meas * inv_dpmax)
-            err = ref - self.theta_meas
-            tau_m = self.machine_bank.step(err)
-            motor = np.clip(tau_m + tau_hpd, -tau_max, tau_max)
-            torque = motor + lever * self.dp_true
+            tau_m = self.machine_bank.step(ref - self.theta_meas)
+            motor = saturate(tau_m + tau_hpd, p["tau_max"])
+            torque = motor + p["lever"] * self.dp_true
             if self._table.nonlinear:
                 torque = torque - friction_gravity_torque_nm(theta, omega, p["coulomb"], p["gravity"], p["w_c"])
-            theta, omega = (pa00 * theta + pa01 * omega + pb0 * torque,
-                            pa10 * theta + pa11 * omega + pb1 * torque)
-            below = theta <= lo
-            above = theta >= hi
-            hit = below | above
-            if hit.any():
-                theta = np.clip(theta, lo, hi)
-                omega = np.where((below & (omega < 0)) | (above & (omega > 0)), 0.0, omega)
-                hit_any |= hit
-            xb0, xb1 = (ha00 * xb0 + ha01 * xb1 + hb0 * u_bf,
-                        ha10 * xb0 + ha11 * xb1 + hb1 * u_bf)
-            hn = hn_a * hn + hn_b * noise[j, 2]
+            theta, omega = zoh_step_2(theta, omega, torque, *plant_zoh)
+            theta, omega, hit = pedal_stops(theta, omega, p["lo"], p["hi"])
+            hit_any |= hit
+            xb0, xb1 = zoh_step_2(xb0, xb1, u_bf, *biofeedback_zoh)
+            hn = human_force_noise_step(hn, p["hn_a"], p["hn_b"], noise[j, 2])
             self.theta, self.omega = theta, omega
             self.dp_true = xb0 + hn
             self.step_count += 1
@@ -643,10 +663,33 @@ class BatchedRehabSim:
                 if self.mmae is not None:   # indicator shown over the interval that just ended
                     self.model_probabilities = self.mmae.update(indicator, self.dp_meas)
         self.xb0, self.xb1, self.human_noise = xb0, xb1, hn
+        return self._period_stats(hit_any, sum_m, sum_h, sum_motor, max_abs_torque, sq_track, sq_dp)
+
+    def _simulate_period_compiled(self, v_before: np.ndarray, v_jump: np.ndarray, noise: np.ndarray
+                                  ) -> dict[str, np.ndarray]:
+        """The decision period as one call of the compiled kernel (:func:`rl.kernel.simulate_period`)."""
+        cfg = self.config
+        n, steps, dec = self.n, cfg.agent_decimation, cfg.sensor_decimation
+        (machine, machine_const), (human, human_const) = self._kernel_banks
+        est = np.empty((3, n))
+        stats = np.zeros((len(_kernel.STAT_FIELDS), n))
+        _kernel.simulate_period(steps, dec, cfg.dt_plant_s, 2.0 * np.pi * cfg.frequency_hz,
+                                np.deg2rad(cfg.amplitude_deg), self._table.nonlinear, self._subject_matrix,
+                                self._delay_r, v_before, v_jump, noise, self._kernel_state.gather(), self.step_count,
+                                machine.gather(), machine_const, human.gather(), human_const,
+                                *self._kernel_estimator.args(steps // dec), est, stats)
+        self._kernel_estimator.done(steps // dec)
+        self.est_angle, self.est_velocity, self.est_human = est
+        return self._period_stats(stats[6] > 0.0, *stats[:6])
+
+    def _period_stats(self, hit_stop: np.ndarray, sum_m: np.ndarray, sum_h: np.ndarray, sum_motor: np.ndarray,
+                      peak_motor: np.ndarray, sq_track: np.ndarray, sq_dp: np.ndarray) -> dict[str, np.ndarray]:
+        """Period means from the sums over its servo samples (and the torque means kept for the observations)."""
+        steps = self.config.agent_decimation
         self.mean_machine_torque = sum_m / steps
         self.mean_human_pd_torque = sum_h / steps
-        return dict(hit_stop=hit_any, motor_torque_nm=sum_motor / steps, machine_torque_nm=self.mean_machine_torque,
-                    human_pd_torque_nm=self.mean_human_pd_torque, peak_motor_torque_nm=max_abs_torque,
+        return dict(hit_stop=hit_stop, motor_torque_nm=sum_motor / steps, machine_torque_nm=self.mean_machine_torque,
+                    human_pd_torque_nm=self.mean_human_pd_torque, peak_motor_torque_nm=peak_motor,
                     tracking_sq_error_deg2=sq_track / steps, human_action_sq_n2=sq_dp / steps)
 
     # ------------------------------------------------------------------------------------

@@ -53,6 +53,49 @@ SOPDT_ODE = ca.Function("sopdt_ode", [_xb, _ub, _ps], [_A_sopdt @ _xb + _B_sopdt
                         ["x", "u", "p"], ["xdot"])
 
 
+# Per-sample elementwise forms (numpy ufuncs and arithmetic only: arrays of episodes in the numpy
+# simulator, scalars in the compiled one, rl.kernel); the ZOH state step is submodels.lti.zoh_step_2.
+def delayed_indicator(v_before, v_jump, sample, delay_remainder):
+    """Indicator in force at ``sample`` of a decision period, after the subject's reaction delay.
+
+    Parameters
+    ----------
+    v_before : float or ndarray
+        Indicator in force at the start of the period (shown one delay earlier).
+    v_jump : float or ndarray
+        Change that reaches the subject within this period.
+    sample : int
+        Servo sample within the period.
+    delay_remainder : int or ndarray
+        Sample of the period at which the change arrives (delay modulo the period).
+    """
+    return v_before + v_jump * (sample >= delay_remainder)
+
+
+def human_force_noise_step(noise_n, pole, gain, innovation):
+    """One step ``h <- a h + b w`` of the subject's coloured force variability [N] (``w`` standard normal)."""
+    return pole * noise_n + gain * innovation
+
+
+def pressure_reading_n(pressure_difference_n, noise_std_n, noise, drift_n_per_s, time_s):
+    """Measured ``front - back`` [N]: the true difference plus white noise and a linear drift.
+
+    Parameters
+    ----------
+    pressure_difference_n : float or ndarray
+        True pressure difference ``dp`` [N].
+    noise_std_n : float or ndarray
+        Standard deviation of the difference's white noise (two sensors: ``sqrt(2)`` times one) [N].
+    noise : float or ndarray
+        Standard-normal draws.
+    drift_n_per_s : float or ndarray
+        Drift rate of the difference [N/s].
+    time_s : float or ndarray
+        Time since the sensors were tared [s].
+    """
+    return pressure_difference_n + noise_std_n * noise + drift_n_per_s * time_s
+
+
 def _check_fields(obj: Any, positive: tuple[str, ...], nonneg: tuple[str, ...] = ()) -> None:
     for f in dataclasses.fields(obj):
         if f.name.startswith("_"):

@@ -36,6 +36,47 @@ import numpy as np
 from submodels.errors import ConfigError
 
 
+def saturate(value, limit):
+    """Symmetric saturation ``min(max(value, -limit), limit)``, elementwise (``limit = inf``: none)."""
+    return np.minimum(np.maximum(value, -limit), limit)
+
+
+def pid_step(error, e_prev, deriv, integ, offset, kp, ki, kd, aw, filter_pole, filter_gain, dt_s, limit,
+             offset_decay):
+    """One sample of the bank's difference equations (module doc), elementwise.
+
+    The one declaration of the sub-controller: :meth:`ControllerBank.step` calls it on arrays of
+    loops, the compiled simulator (:mod:`rl.kernel`) on scalars. numpy ufuncs and arithmetic only.
+
+    Parameters
+    ----------
+    error, e_prev : float or ndarray
+        This sample's input ``e[k]`` and the previous one ``e[k-1]``.
+    deriv, integ, offset : float or ndarray
+        State ``d[k-1]``, ``z[k]``, ``o[k]``.
+    kp, ki, kd, aw : float or ndarray
+        Gains of the active sub-controller and its anti-windup gain ``1 / (Ki Tt)`` (0 without ``Ki``).
+    filter_pole, filter_gain : float
+        ``a`` and ``c`` of the derivative filter.
+    dt_s : float
+        Sample time [s].
+    limit : float
+        Output saturation (``inf`` for none).
+    offset_decay : float
+        ``exp(-dt / Tb)`` (0 without bumpless switching).
+
+    Returns
+    -------
+    u, deriv, integ, offset
+        Saturated output ``u[k]`` and the state ``d[k]``, ``z[k+1]``, ``o[k+1]``.
+    """
+    deriv = deriv * filter_pole + filter_gain * (error - e_prev)     # d = a d + c (e - e_prev)
+    v = kp * error + ki * integ + kd * deriv + offset
+    u = saturate(v, limit)
+    integ = integ + dt_s * (error + aw * (u - v))                    # back-calculation (u = v: plain)
+    return u, deriv, integ, offset * offset_decay
+
+
 @dataclass(frozen=True)
 class PIDGains:
     """Gains of one sub-controller. A PD controller has ``ki = 0``.
@@ -172,30 +213,26 @@ class ControllerBank:
 
     def select(self, index: np.ndarray | int) -> None:
         """Switch every loop to sub-controller ``index`` (array of shape (n,) or scalar), bumplessly."""
-        index = np.broadcast_to(np.asarray(index, dtype=np.int64), (self.n,))
+        index = np.asarray(index, dtype=np.int64)
+        if index.shape != (self.n,):
+            index = np.broadcast_to(index, (self.n,))
         self._check_index(index)
-        if np.array_equal(index, self.active):
+        if (index == self.active).all():
             return
+        kp, ki, kd = self._kp[index], self._ki[index], self._kd[index]
         if self.offset_decay > 0.0:
             # output jump the switch would cause at the current state, absorbed by the offset
-            self.offset += ((self.kp - self._kp[index]) * self.e_prev + (self.ki - self._ki[index]) * self.integ
-                            + (self.kd - self._kd[index]) * self.deriv)
+            self.offset += (self.kp - kp) * self.e_prev + (self.ki - ki) * self.integ + (self.kd - kd) * self.deriv
         self.active = index.copy()
-        self._load_gains()
+        self.kp, self.ki, self.kd, self.aw = kp, ki, kd, self._aw[index]
 
     # -- one sample ---------------------------------------------------------------------
     def step(self, error: np.ndarray) -> np.ndarray:
-        """Advance one sample with input ``error`` (shape (n,)); returns the (saturated) output."""
-        self.deriv *= self.filter_pole
-        self.deriv += self.filter_gain * (error - self.e_prev)            # d = a d + c (e - e_prev)
-        v = self.kp * error + self.ki * self.integ + self.kd * self.deriv + self.offset
-        if self.output_limit is not None:
-            u = np.clip(v, -self.output_limit, self.output_limit)
-            self.integ += self.dt_s * (error + self.aw * (u - v))          # back-calculation
-        else:
-            u = v
-            self.integ += self.dt_s * error
-        self.offset *= self.offset_decay
+        """Advance one sample with input ``error`` (shape (n,)); returns the (saturated) output (:func:`pid_step`)."""
+        limit = math.inf if self.output_limit is None else self.output_limit
+        u, self.deriv, self.integ, self.offset = pid_step(
+            error, self.e_prev, self.deriv, self.integ, self.offset, self.kp, self.ki, self.kd, self.aw,
+            self.filter_pole, self.filter_gain, self.dt_s, limit, self.offset_decay)
         self.e_prev = error.copy() if isinstance(error, np.ndarray) else np.full(self.n, error)
         self.output = u
         return u

@@ -36,6 +36,29 @@ def zoh_discretize(a: np.ndarray, b: np.ndarray, dt_s: float) -> tuple[np.ndarra
     return e[:n, :n], e[:n, n:]
 
 
+def zoh_step_2(x0, x1, u, a00, a01, a10, a11, b0, b1):
+    """One step ``x <- Ad x + Bd u`` of a two-state, one-input discrete model, elementwise.
+
+    Written out (numpy ufuncs and arithmetic only) so that it runs on arrays of episodes in
+    the numpy simulator and on scalars in the compiled one (:mod:`rl.kernel`).
+
+    Parameters
+    ----------
+    x0, x1 : float or ndarray
+        The two states.
+    u : float or ndarray
+        Input held over the step.
+    a00, a01, a10, a11, b0, b1 : float or ndarray
+        Entries of ``Ad`` (2x2) and ``Bd`` (2x1), e.g. from :func:`zoh_discretize`.
+
+    Returns
+    -------
+    x0, x1
+        The states one step later.
+    """
+    return a00 * x0 + a01 * x1 + b0 * u, a10 * x0 + a11 * x1 + b1 * u
+
+
 def casadi_dm_to_numpy(value) -> np.ndarray:
     """Convert a CasADi ``DM`` to a float ndarray (keeps 2-D shape)."""
     return np.asarray(value.full() if hasattr(value, "full") else value, dtype=float)

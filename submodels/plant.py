@@ -231,9 +231,52 @@ class PedalParams:
         return x
 
 
+def pedal_stops(angle_rad, velocity_rad_s, lower_rad, upper_rad):
+    """Inelastic mechanical stops, elementwise: clamp the angle and stop any motion into the stop.
+
+    The one declaration of the stops (numpy ufuncs and arithmetic only): :func:`apply_stops`,
+    the numpy simulator and the compiled one (:mod:`rl.kernel`) call it.
+
+    Parameters
+    ----------
+    angle_rad, velocity_rad_s : float or ndarray
+        State after an integration step.
+    lower_rad, upper_rad : float or ndarray
+        Stop positions [rad].
+
+    Returns
+    -------
+    angle_rad, velocity_rad_s
+        The constrained state (new values; the inputs are not modified).
+    hit : bool or ndarray of bool
+        Where a stop was reached.
+    """
+    below = angle_rad <= lower_rad
+    above = angle_rad >= upper_rad
+    # velocity -> 0 where it points into the stop reached (exactly 0.0, else unchanged)
+    velocity_rad_s = (velocity_rad_s - below * np.minimum(velocity_rad_s, 0.0)
+                      - above * np.maximum(velocity_rad_s, 0.0))
+    return np.minimum(np.maximum(angle_rad, lower_rad), upper_rad), velocity_rad_s, below | above
+
+
+def encoder_reading_rad(angle_rad, noise_std_rad, quantum_rad, noise):
+    """Encoder reading ``round((theta + sigma n) / q) q`` [rad] with standard-normal ``noise``, elementwise.
+
+    Parameters
+    ----------
+    angle_rad : float or ndarray
+        True pedal angle [rad].
+    noise_std_rad, quantum_rad : float or ndarray
+        Encoder noise standard deviation and quantum (:class:`submodels.subject.SensorNoise`) [rad].
+    noise : float or ndarray
+        Standard-normal draws.
+    """
+    return np.rint((angle_rad + noise_std_rad * noise) / quantum_rad) * quantum_rad
+
+
 def apply_stops(angle_rad: np.ndarray, velocity_rad_s: np.ndarray, lower_rad, upper_rad
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Inelastic mechanical stops: clamp the angle and stop any motion into the stop.
+    """Inelastic mechanical stops (:func:`pedal_stops`) applied to arrays in place.
 
     Parameters
     ----------
@@ -249,11 +292,8 @@ def apply_stops(angle_rad: np.ndarray, velocity_rad_s: np.ndarray, lower_rad, up
     hit : ndarray of bool
         Where a stop was reached.
     """
-    below = angle_rad <= lower_rad
-    above = angle_rad >= upper_rad
-    hit = below | above
+    angle, velocity, hit = pedal_stops(angle_rad, velocity_rad_s, lower_rad, upper_rad)
     if hit.any():
-        np.clip(angle_rad, lower_rad, upper_rad, out=angle_rad)
-        velocity_rad_s[below & (velocity_rad_s < 0)] = 0.0
-        velocity_rad_s[above & (velocity_rad_s > 0)] = 0.0
+        angle_rad[...] = angle
+        velocity_rad_s[...] = velocity
     return angle_rad, velocity_rad_s, hit

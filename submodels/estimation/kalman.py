@@ -12,6 +12,65 @@ from submodels.estimation.model import (
 from submodels.subject import SubjectModel
 
 
+def kalman_predict(x, bu, f, x_prior) -> None:
+    """Kalman prediction ``x_prior = F x + B u``, written into ``x_prior``.
+
+    The state is indexed on its first axis: ``x[j]`` is state ``j``, an array of episodes in the
+    numpy filter (:meth:`BatchedKalmanFilter.step` passes ``x.T``) or a scalar in the compiled
+    simulator (:mod:`rl.kernel`, one episode at a time). Arithmetic only; zero entries of ``F``
+    are skipped (adding ``0 x`` changes nothing).
+
+    Parameters
+    ----------
+    x : ndarray (nx, ...)
+        Posterior state.
+    bu : ndarray (nx, ...)
+        Input term ``B u``.
+    f : ndarray (nx, nx)
+        State transition ``F``.
+    x_prior : ndarray (nx, ...)
+        Output: the predicted state.
+    """
+    for i in range(f.shape[0]):
+        acc = f[i, 0] * x[0]
+        for j in range(1, f.shape[1]):
+            if f[i, j] != 0.0:
+                acc = acc + f[i, j] * x[j]
+        x_prior[i] = acc + bu[i]
+
+
+def kalman_correct(x_prior, z, h, k, x_post, innovation) -> None:
+    """Kalman update ``y = z - H x_prior``, ``x_post = x_prior + K y``, written into ``x_post`` and ``innovation``.
+
+    Indexing as :func:`kalman_predict` (first axis: state or measurement component).
+
+    Parameters
+    ----------
+    x_prior : ndarray (nx, ...)
+    z : ndarray (nz, ...)
+        Measurement.
+    h : ndarray (nz, nx)
+        Measurement matrix (zero entries skipped).
+    k : ndarray (nx, nz) or (nx, nz, n)
+        Gain, one for all or one per episode (last axis).
+    x_post : ndarray (nx, ...)
+        Output: the posterior state.
+    innovation : ndarray (nz, ...)
+        Output: ``y``.
+    """
+    for m in range(h.shape[0]):
+        acc = h[m, 0] * x_prior[0]
+        for j in range(1, h.shape[1]):
+            if h[m, j] != 0.0:
+                acc = acc + h[m, j] * x_prior[j]
+        innovation[m] = z[m] - acc
+    for i in range(h.shape[1]):
+        acc = k[i, 0] * innovation[0]
+        for m in range(1, h.shape[0]):
+            acc = acc + k[i, m] * innovation[m]
+        x_post[i] = x_prior[i] + acc
+
+
 class GainSchedule:
     """Data-independent covariance recursion of an LTI Kalman filter, indexed by filter age.
 
@@ -126,9 +185,7 @@ class BatchedKalmanFilter:
         self._age_lo = self._age_hi = 0                  # bounds of ``age`` (fast path: one gain for all)
         self.innovation = np.zeros((self.n, self.model.dim_z))
         self._rows: np.ndarray | int = 0
-        self._Ft = np.ascontiguousarray(self.model.F.T)
         self._Bt = np.ascontiguousarray(self.model.B.T)
-        self._Ht = np.ascontiguousarray(self.model.H.T)
 
     def reset_envs(self, mask: np.ndarray, x0: np.ndarray) -> None:
         """Restart the episodes where ``mask`` is true at the rows of ``x0`` (n, nx); others untouched."""
@@ -151,7 +208,9 @@ class BatchedKalmanFilter:
             Measurement at the end of the interval.
         """
         sched = self.schedule
-        self.x_prior = self.x @ self._Ft + u @ self._Bt                 # x = F x + B u
+        n, nx = self.x.shape
+        self.x_prior = np.empty((n, nx))
+        kalman_predict(self.x.T, (u @ self._Bt).T, self.model.F, self.x_prior.T)      # x = F x + B u
         if self.constrain_prior is not None:
             self.constrain_prior(self.x_prior)
         self.age += 1
@@ -160,16 +219,16 @@ class BatchedKalmanFilter:
         if sched.steady_age is None and self._age_hi >= len(sched.K):
             sched.extend(self._age_hi)
         last = len(sched.K) - 1
-        y = z - self.x_prior @ self._Ht                                 # y = z - H x
         if min(self._age_lo, last) == min(self._age_hi, last):         # one gain for every episode
-            r = min(self._age_lo, last)
-            self.x = self.x_prior + y @ sched.K[r].T                    # x = x + K y
-            self._rows = r
+            self._rows = min(self._age_lo, last)
+            gain = sched.K[self._rows]
         else:
-            rows = np.minimum(self.age, last)
-            self.x = self.x_prior + np.einsum("nij,nj->ni", sched.K[rows], y)   # x = x + K y
-            self._rows = rows
-        self.innovation = y
+            self._rows = np.minimum(self.age, last)
+            gain = np.moveaxis(sched.K[self._rows], 0, -1)             # (nx, nz, n)
+        self.x = np.empty((n, nx))
+        self.innovation = np.empty((n, self.model.dim_z))
+        kalman_correct(self.x_prior.T, np.asarray(z, dtype=float).T, self.model.H, gain, self.x.T,
+                       self.innovation.T)                              # y = z - H x, x = x + K y
         return self.x
 
     @property
@@ -227,7 +286,6 @@ class KalmanEstimator:
 
     def update(self, angle_meas_rad, motor_torque_nm, pressure_difference_n):
         f, m = self.filter, self.model
-        n = f.n
         z = self._z
         z[:, 0] = angle_meas_rad
         if m.dim_z > 1:

@@ -29,6 +29,16 @@ from submodels.estimation.kalman import KalmanEstimator
 from submodels.subject import SubjectModel
 
 
+def finite_difference_update(angle_meas_rad, prev_angle_rad, pressure_difference_n, dt_s, lever_arm_m):
+    """The finite-difference estimate, elementwise: ``(velocity_rad_s, human_torque_nm)``.
+
+    Backward-difference velocity of the encoder angle and ``r dp`` as the human torque; the
+    angle estimate is the reading itself. Arithmetic only (arrays in :class:`FiniteDifferenceEstimator`,
+    scalars in the compiled simulator, :mod:`rl.kernel`).
+    """
+    return (angle_meas_rad - prev_angle_rad) / dt_s, lever_arm_m * pressure_difference_n
+
+
 class PedalStateEstimator(Protocol):
     def reset(self, n: int) -> None: ...
 
@@ -62,9 +72,10 @@ class FiniteDifferenceEstimator:
 
     def update(self, angle_meas_rad, motor_torque_nm, pressure_difference_n):
         angle = np.array(angle_meas_rad, dtype=float)
-        velocity = (angle - self.prev) / self.dt_s
+        velocity, human = finite_difference_update(angle, self.prev, np.asarray(pressure_difference_n, dtype=float),
+                                                   self.dt_s, self.lever_arm_m)
         self.prev = angle
-        return angle.copy(), velocity, self.lever_arm_m * np.asarray(pressure_difference_n, dtype=float)
+        return angle.copy(), velocity, human
 
 
 #: name -> factory(subject, dt_sensor_s, n) -> estimator

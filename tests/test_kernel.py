@@ -1,0 +1,133 @@
+"""The compiled decision period (rl.kernel) against the numpy reference path of BatchedRehabSim."""
+
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+import warnings
+
+import numpy as np
+import pytest
+
+import rl.kernel as kernel
+from rl.simulator import BatchedRehabSim, EnvConfig
+from submodels.biofeedback import FOPDT
+from submodels.errors import ConfigError
+from submodels.plant import PedalParams
+from submodels.subject import SubjectModel
+
+pytestmark = pytest.mark.skipif(kernel.numba is None, reason="numba is not installed")
+
+TOL = 1e-9
+NONLINEAR = SubjectModel(plant=PedalParams(coulomb_friction_nm=0.3, gravity_torque_nm=1.5))
+#: a range of motion inside the reference's +-15 deg: episodes hit a stop and restart
+STOPS = SubjectModel(plant=PedalParams(rom_plantar_rad=math.radians(14.0), rom_dorsi_rad=math.radians(13.0),
+                                       coulomb_friction_nm=0.2, gravity_torque_nm=0.5))
+
+
+def _pair(setting, estimator, subjects, n, seed, **config):
+    cfg = EnvConfig(estimator=estimator, **config)
+    ref = BatchedRehabSim(setting, n_envs=n, seed=seed, config=cfg, subjects=subjects, kernel="numpy")
+    fast = BatchedRehabSim(setting, n_envs=n, seed=seed, config=cfg, subjects=subjects, kernel="compiled")
+    assert not ref.compiled and fast.compiled
+    return ref, fast
+
+
+def _flat(outputs) -> np.ndarray:
+    """Every value a step returns (observations, reward, flags, each info entry), as one vector."""
+    *arrays, info = outputs
+    return np.concatenate([np.asarray(a, dtype=float).ravel() for a in arrays]
+                          + [np.asarray(info[k], dtype=float).ravel() for k in sorted(info)])
+
+
+def _run_lockstep(ref, fast, decisions, seed):
+    """Step both with the same random actions; every output and the true state agree to 1e-9.
+
+    Returns the number of episode ends (stops and time limits).
+    """
+    rng = np.random.default_rng(seed)
+    ends = 0
+    got_ref, got_fast = [], []
+    for k in range(decisions):
+        a_h, a_m = rng.integers(0, 5, ref.n), rng.integers(0, ref.n_machine_actions, ref.n)
+        out_ref, out_fast = ref.step(a_h, a_m), fast.step(a_h, a_m)
+        assert sorted(out_ref[5]) == sorted(out_fast[5]), f"info keys at decision {k}"
+        got_ref.append(_flat(out_ref))
+        got_fast.append(_flat(out_fast))
+        ends += int(out_ref[5]["done"].sum())
+    for k, (x, y) in enumerate(zip(got_ref, got_fast)):
+        assert x.shape == y.shape, f"outputs at decision {k}"
+        np.testing.assert_allclose(y, x, rtol=0.0, atol=TOL, err_msg=f"outputs at decision {k}")
+    state_ref, state_fast = ref.state_summary(), fast.state_summary()
+    for key, x in state_ref.items():
+        np.testing.assert_allclose(state_fast[key], x, rtol=0.0, atol=TOL, err_msg=f"state {key}")
+    return ends
+
+
+@pytest.mark.parametrize("estimator", ["kalman", "finite_difference"])
+@pytest.mark.parametrize("setting", range(1, 9))
+def test_compiled_equals_numpy_with_friction_gravity_and_stops(setting, estimator):
+    """A full episode (300 decisions) with plant terms, stops and automatic resets (linear subjects too)."""
+    ref, fast = _pair(setting, estimator, [NONLINEAR, STOPS, SubjectModel()], 3, setting, initial_angle_std_deg=2.0)
+    assert ref._table.nonlinear
+    ends = _run_lockstep(ref, fast, ref.config.max_agent_steps, seed=100 + setting)
+    assert ends >= 3                            # every episode ended at least once (stop or time limit)
+
+
+@pytest.mark.parametrize("setting, estimator", [(4, "kalman"), (7, "finite_difference")])
+def test_compiled_equals_numpy_linear_plant(setting, estimator):
+    """The linear plant (the friction / gravity term not evaluated at all), a full episode."""
+    ref, fast = _pair(setting, estimator, None, 2, 50 + setting)
+    assert not ref._table.nonlinear
+    _run_lockstep(ref, fast, ref.config.max_agent_steps, seed=setting)
+
+
+def test_numpy_path_when_forced_or_without_numba(monkeypatch):
+    monkeypatch.setenv(kernel.KERNEL_ENV, "numpy")
+    assert not BatchedRehabSim(1, n_envs=2).compiled
+    monkeypatch.setenv(kernel.KERNEL_ENV, "compiled")
+    assert BatchedRehabSim(1, n_envs=2).compiled
+    monkeypatch.setenv(kernel.KERNEL_ENV, "fast")
+    with pytest.raises(ConfigError):
+        BatchedRehabSim(1, n_envs=2)
+    monkeypatch.delenv(kernel.KERNEL_ENV)
+    monkeypatch.setattr(kernel, "numba", None)
+    monkeypatch.setattr(kernel, "_warned_no_numba", False)
+    with pytest.warns(RuntimeWarning, match="numba is not installed"):
+        sim = BatchedRehabSim(1, n_envs=2, seed=4)
+    assert not sim.compiled
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")              # warned once per process
+        assert not BatchedRehabSim(1, n_envs=2).compiled
+    with pytest.raises(ConfigError, match="needs numba"):
+        BatchedRehabSim(1, n_envs=2, kernel="compiled")
+    oh, _, r, *_ = sim.step(np.array([4, 0]), np.array([1, 0]))     # the numpy path runs
+    assert np.isfinite(oh).all() and np.isfinite(r).all()
+
+
+def test_multiple_model_estimator_runs_the_numpy_path():
+    bank = [FOPDT(gain_n=20.0, time_constant_s=0.1, delay_s=0.2), FOPDT(gain_n=10.0, time_constant_s=0.2,
+                                                                          delay_s=0.25)]
+    sim = BatchedRehabSim(2, n_envs=2, seed=0, observed_model_bank=bank, kernel="compiled")
+    assert not sim.compiled and sim.obs_dim_human == 7
+
+
+def test_no_writable_cache_directory_compiles_in_memory():
+    """Where numba finds no cache directory (no locator), importing the kernel warns and does not fail."""
+    code = ("import warnings\n"
+            "with warnings.catch_warnings(record=True) as w:\n"
+            "    warnings.simplefilter('always')\n"
+            "    import rl.kernel as k\n"
+            "assert any('compiled in memory' in str(x.message) for x in w), [str(x.message) for x in w]\n"
+            "assert type(k._dispatcher._cache).__name__ == 'NullCache'\n"
+            "print('ok')\n")
+    env = {**os.environ, "NUMBA_CACHE_LOCATOR_CLASSES": "IPythonCacheLocator"}   # none fits a plain file
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().endswith("ok")
+
+
+def test_fingerprint_names_the_cache_entry():
+    assert kernel._dispatcher.py_func.__qualname__ == f"_simulate_period_{kernel._fingerprint()}"
