@@ -161,6 +161,17 @@ def test_hostile_configure_values_are_rejected_and_the_server_keeps_serving(body
     assert [s.outcome for s in srv.sessions] == ["rejected", "link_lost"]
 
 
+def test_configure_at_exactly_the_mechanical_stops_is_accepted():
+    """Found by the 10-minute fuzz run: -30 deg came back from radians as -29.999999999999996 deg,
+    so a client asking for exactly the stop was refused."""
+    assert RobotLimits.for_plant(PedalParams()).angle_min_deg == -30.0
+    with RobotSimServer(speed=1.0, sessions=1) as srv:
+        client, reply = configured(srv, angle_min_deg=-30.0, angle_max_deg=40.0)
+        assert reply.type == proto.FrameType.READY, reply.body
+        client.close()
+        srv.join(3)
+
+
 # -- heartbeats are no commands -------------------------------------------------------------------
 def test_heartbeats_do_not_feed_the_command_watchdog():
     with RobotSimServer(speed=1.0, max_ack_lag_s=5.0) as srv:     # the robot's own setting: only the watchdog is left

@@ -109,6 +109,8 @@ def test_clean_samples_pass():
     (dict(time_s=0.04), 0.0, "stale", "did not advance past 0.0400 s"),
     (dict(time_s=0.03), 0.0, "stale", "did not advance"),
     (dict(time_s=0.15), 0.0, "stale", "sensor time jumped 0.110 s"),
+    # found by the 10-minute fuzz run: the previous time plus a rounding residue is no new sample
+    (dict(time_s=0.04 + 1e-15), 0.0, "stale", "did not advance"),
 ])
 def test_each_check_trips_with_its_cause(kwargs, velocity, check, match):
     sl = layer()

@@ -312,7 +312,7 @@ class SafetyLayer:
                              sample_seq=seq)
         if self.last_time_s is not None:
             step = frame.time_s - self.last_time_s
-            if step <= 0:
+            if step < 0.5 * self.sensor_period_s:  # not a new sample (a float-rounding advance counts as none)
                 return self.trip("stale", f"stale sample: sensor time {frame.time_s:.4f} s did not advance "
                                           f"past {self.last_time_s:.4f} s (seq {seq})", sample_seq=seq)
             if step > (lim.max_sample_gap + 0.5) * self.sensor_period_s:

@@ -147,7 +147,9 @@ class RobotLimits:
     @classmethod
     def for_plant(cls, plant: PedalParams, **overrides: Any) -> "RobotLimits":
         """The built-in limits of ``plant``: its mechanical stops and motor limit, the defaults above."""
-        lo, hi = (math.degrees(a) for a in plant.angle_limits_rad)
+        # in whole nano-degrees, so that a client asking for exactly the stop (-30 deg) is not refused
+        # for the 4e-15 deg a radian round trip loses
+        lo, hi = (round(math.degrees(a), 9) for a in plant.angle_limits_rad)
         base = {"angle_min_deg": lo, "angle_max_deg": hi, "torque_min_nm": -plant.torque_limit_nm,
                 "torque_max_nm": plant.torque_limit_nm}
         return cls(**{**base, **overrides})
