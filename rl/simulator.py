@@ -59,6 +59,7 @@ MACHINE_OBS_NAMES = ("r_p_deg", "p_m_deg", "e_deg", "omega_deg_s", "a_prev", "ta
 HUMAN_OBS_SCALE = np.array([15.0, 5.0, 1.0, 2.0, 10.0])
 MACHINE_OBS_SCALE = np.array([15.0, 15.0, 5.0, 100.0, 1.0, 10.0])
 _INDICATOR_OF_ACTION = np.array(INDICATOR_LEVELS, dtype=float)  # human action i shows INDICATOR_LEVELS[i]
+REST_ACTION = INDICATOR_LEVELS.index(0)  # the human action that shows the rest indicator
 
 
 @dataclass(frozen=True)
@@ -94,6 +95,14 @@ class EnvConfig:
         Standard deviation of a random initial pedal angle [deg] (0: start at rest on the reference).
     estimator : str
         Pedal-state estimator name (see :mod:`submodels.estimation.observers`); empty for the project default.
+    human_min_hold_s : float
+        Minimum time the virtual human keeps an indicator level before it may show another [s];
+        rounded up to whole decision periods. 0 (default) lets it change at every decision, as
+        the paper's 0.1 s decision period implies. A person follows an indicator only after a
+        visual reaction (0.12-0.3 s) and the rise of their force; the subject model gives that
+        time as ``SubjectModel.biofeedback.response_time_s()`` (dead time plus 10-90 % rise
+        time; 0.39 s for the default subject), and :meth:`with_response_hold` sets it. The
+        same hold applies at deployment (:class:`DecisionTracker` is shared with the runtime).
     trip_penalty : str
         What a range-of-motion trip costs. ``"remaining"`` (default): the trip step's reward, if
         negative, is charged once more for every decision left in the episode, as if the failed
@@ -116,6 +125,7 @@ class EnvConfig:
     initial_angle_std_deg: float = 0.0
     estimator: str = ""
     trip_penalty: str = "remaining"
+    human_min_hold_s: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("dt_plant_s", "dt_sensor_s", "dt_agent_s", "episode_s", "frequency_hz",
@@ -124,7 +134,7 @@ class EnvConfig:
             if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
                 raise ConfigError(f"must be a finite number > 0, got {v!r}", column=name)
         for name in ("amplitude_deg", "derivative_time_constant_s", "bumpless_time_constant_s",
-                     "pressure_baseline_n", "initial_angle_std_deg"):
+                     "pressure_baseline_n", "initial_angle_std_deg", "human_min_hold_s"):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
                 raise ConfigError(f"must be a finite number >= 0, got {v!r}", column=name)
@@ -150,6 +160,15 @@ class EnvConfig:
     def agent_decimation(self) -> int:
         """Servo samples per agent decision."""
         return int(round(self.dt_agent_s / self.dt_plant_s))
+
+    @property
+    def human_hold_decisions(self) -> int:
+        """Decisions an indicator level is held at least (1: free to change at every decision)."""
+        return max(1, math.ceil(self.human_min_hold_s / self.dt_agent_s - 1e-9))
+
+    def with_response_hold(self, subject: SubjectModel) -> "EnvConfig":
+        """This configuration with the hold set to ``subject``'s response time (see ``human_min_hold_s``)."""
+        return dataclasses.replace(self, human_min_hold_s=subject.biofeedback.response_time_s())
 
     @property
     def max_agent_steps(self) -> int:
@@ -201,6 +220,9 @@ class DecisionTracker:
         self.reference_deg = np.zeros((n, k))
         self.indicator = np.zeros((n, k))
         self.n = n
+        self.hold_decisions = config.human_hold_decisions
+        self.shown_action = np.full(n, REST_ACTION, dtype=np.int64)
+        self.decisions_shown = np.full(n, self.hold_decisions, dtype=np.int64)
         self._comfort: np.ndarray | None = None      # eq. (3) of the current window, computed once per push
 
     def reset_envs(self, mask: np.ndarray, position_deg: np.ndarray, reference_deg: np.ndarray) -> None:
@@ -208,6 +230,23 @@ class DecisionTracker:
         self.position_deg[mask] = position_deg[mask, None]
         self.reference_deg[mask] = reference_deg[mask, None]
         self.indicator[mask] = 0.0
+        self.shown_action[mask] = REST_ACTION
+        self.decisions_shown[mask] = self.hold_decisions
+
+    def shown_human_action(self, requested: np.ndarray) -> np.ndarray:
+        """The human action (indicator level index) that takes effect at this decision.
+
+        The requested level, unless the level on show changed fewer than
+        ``config.human_hold_decisions`` decisions ago: then it stays (the minimum hold of
+        ``EnvConfig.human_min_hold_s``). Call once per decision.
+        """
+        requested = np.asarray(requested, dtype=np.int64)
+        free = self.decisions_shown >= self.hold_decisions
+        shown = np.where(free, requested, self.shown_action)
+        changed = shown != self.shown_action
+        self.decisions_shown = np.where(changed, 1, self.decisions_shown + 1)
+        self.shown_action = shown
+        return shown
         self._comfort = None
 
     def push(self, position_deg: np.ndarray, reference_deg: np.ndarray, indicator: np.ndarray) -> None:
@@ -539,7 +578,8 @@ class BatchedRehabSim:
         info : dict of ndarray
             Per-episode signals, each of shape (n,): at the decision instant ``time_s``,
             ``reference_deg``, ``angle_deg`` (measured), ``tracking_error_deg``, ``human_action_n``
-            (measured pressure difference), ``indicator``, ``human_pd_index``, ``machine_pid_index``,
+            (measured pressure difference), ``indicator`` (shown), ``indicator_requested`` (asked for by the
+            human action; differs from ``indicator`` during a minimum hold), ``human_pd_index``, ``machine_pid_index``,
             ``subject_index``; over the period just simulated (1 kHz means) ``motor_torque_nm``,
             ``machine_torque_nm``, ``human_pd_torque_nm``, ``peak_motor_torque_nm``,
             ``tracking_sq_error_deg2``, ``human_action_sq_n2``; the reward terms ``reward_tracking``,
@@ -554,6 +594,8 @@ class BatchedRehabSim:
             raise ConfigError(f"human action must be in 0..{self.n_human_actions - 1}", column="human_action")
         if a_m.min() < 0 or a_m.max() >= self.n_machine_actions:
             raise ConfigError(f"machine action must be in 0..{self.n_machine_actions - 1}", column="machine_action")
+        requested = a_h
+        a_h = self.tracker.shown_human_action(requested)
         indicator = _INDICATOR_OF_ACTION[a_h]
         self.human_bank.select(self._pd_for_action[a_h])
         self.machine_bank.select(a_m)
@@ -584,7 +626,8 @@ class BatchedRehabSim:
         info.update(
             time_s=t.astype(float), reference_deg=ref_deg, angle_deg=angle_deg,
             tracking_error_deg=ref_deg - angle_deg, human_action_n=self.dp_meas.copy(),
-            indicator=indicator, human_pd_index=self._pd_for_action[a_h], machine_pid_index=a_m,
+            indicator=indicator, indicator_requested=_INDICATOR_OF_ACTION[requested],
+            human_pd_index=self._pd_for_action[a_h], machine_pid_index=a_m,
             reward_tracking=r_m, reward_comfort=r_c, reward_effort=r_e, trip_penalty=trip_penalty,
             subject_index=self.subject_index.copy(),
         )

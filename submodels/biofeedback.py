@@ -170,6 +170,25 @@ class _LinearDelayModel:
             x = ad @ x + bd[:, 0] * u[i]
         return out
 
+    def rise_time_s(self, dt_s: float = 1e-3, horizon_s: float = 10.0) -> float:
+        """10-90 % rise time of the step response [s] (after the dead time), from :meth:`simulate`.
+
+        FOPDT: ``tau ln 9``; SOPDT: that of its second-order response. The time a subject needs to
+        build up most of a commanded pressure once the cue has been seen.
+        """
+        n = int(round(horizon_s / dt_s))
+        y = self.simulate(np.ones(n), dt_s)[self.delay_samples(dt_s):]
+        final = y[-1]
+        if not np.isfinite(final) or final == 0.0:
+            raise ConfigError("the biofeedback model has no finite, non-zero step response", column="biofeedback")
+        y = y / final
+        return float((np.argmax(y >= 0.9) - np.argmax(y >= 0.1)) * dt_s)
+
+    def response_time_s(self) -> float:
+        """Dead time plus 10-90 % rise time [s]: how long an indicator must stay up before the
+        subject's pressure difference has mostly followed it (visual reaction, then force rise)."""
+        return float(self.delay_s + self.rise_time_s())
+
     def to_dict(self) -> dict[str, Any]:
         return {"structure": self.structure,
                 "params": {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}}

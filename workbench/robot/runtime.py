@@ -824,7 +824,9 @@ class DeployRuntime:
             velocity_deg_s=np.array([math.degrees(est_vel)]), human_torque_nm=np.array([mean_h + est_h]),
             machine_torque_nm=np.array([mean_m]), prev_indicator=np.array([float(st.indicator)]),
             prev_machine_action=np.array([float(st.machine_action)]))
-        a_h = int(self.human_actor.act(obs_h[0]))
+        # the indicator level the policy asks for takes effect only after the minimum hold of the
+        # level on show (EnvConfig.human_min_hold_s), exactly as in training
+        a_h = int(self.tracker.shown_human_action(np.array([int(self.human_actor.act(obs_h[0]))]))[0])
         a_m = int(self.machine_actor.act(obs_m[0]))
         st.human_action = a_h
         st.indicator = a_h - 2
