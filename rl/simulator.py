@@ -232,6 +232,7 @@ class DecisionTracker:
         self.indicator[mask] = 0.0
         self.shown_action[mask] = REST_ACTION
         self.decisions_shown[mask] = self.hold_decisions
+        self._comfort = None
 
     def shown_human_action(self, requested: np.ndarray) -> np.ndarray:
         """The human action (indicator level index) that takes effect at this decision.
@@ -247,7 +248,6 @@ class DecisionTracker:
         self.decisions_shown = np.where(changed, 1, self.decisions_shown + 1)
         self.shown_action = shown
         return shown
-        self._comfort = None
 
     def push(self, position_deg: np.ndarray, reference_deg: np.ndarray, indicator: np.ndarray) -> None:
         """Append one decision-rate sample (newest last) to every window."""
