@@ -19,11 +19,19 @@ entropy 0.001, value 0.5, gradient norm 0.5) and observation normalisation:
 
 Returns: ``final_train_return`` is the mean episode return of the last rollout (sampled actions);
 ``eval_return`` the mean return of the most probable actions on 16 fresh episodes, the same
-seeded episodes for every learner. ``speedup_*`` are ratios of environment steps per second
-within one seed's run. SB3's learning does not depend on which ``VecEnv`` steps the episodes,
-so over several seeds the slow ``DummyVecEnv`` runs only on the first.
+seeded episodes for every learner. ``speedup_*`` are ratios of decisions (environment steps)
+per second within one seed's run. SB3's learning does not depend on which ``VecEnv`` steps the
+episodes, so over several seeds the slow ``DummyVecEnv`` runs only on the first.
 
-Usage: ``python benchmarks/bench_ppo.py [--steps 96000] [--setting 4] [--seeds 0 1 2] [--skip-dummy]``.
+Where the time goes, per learner: ``sim_s`` inside the simulator's ``step`` (the same
+:class:`rl.simulator.BatchedRehabSim` for every learner), ``update_s`` in the PPO updates (ours:
+:meth:`DualAgentPPO.update`; SB3: ``PPO.train``), ``rollout_overhead_s`` the rest of the rollouts
+(policies, buffers, wrappers). ``learner_s = wall_s - sim_s`` is what the learner itself costs, and
+``learner_speedup_vs_*`` its ratio between learners. ``cpu_speedup_vs_*`` compares decisions per
+second of the process's CPU time, which a busy machine disturbs less than the wall clock.
+
+Usage: ``python benchmarks/bench_ppo.py [--steps 96000] [--setting 4] [--seeds 0 1 2] [--skip-dummy]
+[--out FILE.json]`` (the JSON is printed, and written to ``FILE.json`` with ``--out``).
 """
 
 from __future__ import annotations
@@ -31,6 +39,8 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from pathlib import Path
+from typing import Any, Callable
 
 from workbench.benchmarking import machine, pin_one_core
 
@@ -53,19 +63,55 @@ def config(steps: int) -> PPOConfig:
     return PPOConfig(total_steps=steps, torch_threads=1)
 
 
+class Stopwatch:
+    """Seconds spent inside the callables it has wrapped (wall clock, summed)."""
+
+    def __init__(self) -> None:
+        self.seconds = 0.0
+
+    def wrap(self, fn: Callable[..., Any]) -> Callable[..., Any]:
+        def timed(*args: Any, **kwargs: Any) -> Any:
+            t0 = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                self.seconds += time.perf_counter() - t0
+        return timed
+
+    def time_steps(self, sims: list) -> "Stopwatch":
+        """Time every ``sim.step`` of ``sims`` (an instance attribute shadows the method)."""
+        for sim in sims:
+            sim.step = self.wrap(sim.step)
+        return self
+
+
+def timings(steps: int, wall: float, cpu: float, sim_s: float, update_s: float, updates: int) -> dict[str, float]:
+    """Decisions/s and where the wall time went (see the module docstring).
+
+    ``cpu_s`` is the process's CPU time over the same span: on a shared machine
+    ``decisions_per_cpu_s`` is the steadier figure, since waiting for the core is not in it.
+    """
+    return {"env_steps": steps, "wall_s": wall, "decisions_per_s": steps / wall, "cpu_s": cpu,
+            "decisions_per_cpu_s": steps / cpu, "sim_s": sim_s, "update_s": update_s,
+            "rollout_overhead_s": wall - sim_s - update_s, "learner_s": wall - sim_s,
+            "update_s_per_iteration": update_s / max(updates, 1)}
+
+
 def bench_ours(setting: int, steps: int, seed: int) -> dict:
     cfg = config(steps)
     s = load_setting(setting)
     env = make_env(s, SubjectModel(), cfg.num_envs, rollout_seed(seed, 0))
+    sim = Stopwatch().time_steps([env.sim])
     ppo = DualAgentPPO(env.obs_dims, env.n_actions, cfg, seed=seed)
-    t0 = time.perf_counter()
-    last = None
+    t0, c0 = time.perf_counter(), time.process_time()
+    last, update_s = None, 0.0
     for u in range(cfg.num_updates):
         m = ppo.train_iteration(env, reset_seed=rollout_seed(seed, u))
+        update_s += m["time/update_s"]
         last = m["charts/episodic_return"] if m["charts/episodic_return"] is not None else last
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     ev = run_episodes(lambda obs: ppo.act(obs, greedy=True), s, episodes=EVAL_EPISODES, seed=EVAL_SEED)
-    return {"env_steps": ppo.global_step, "wall_s": wall, "env_steps_per_s": ppo.global_step / wall,
+    return {**timings(ppo.global_step, wall, cpu, sim.seconds, update_s, cfg.num_updates),
             "final_train_return": last, "eval_return": float(ev.returns.mean()),
             "eval_tracking_mse_deg2": float(ev.tracking_mse_deg2.mean())}
 
@@ -81,8 +127,10 @@ def bench_sb3(setting: int, steps: int, seed: int, batched: bool) -> dict:
     s = load_setting(setting)
     if batched:
         venv = batched_joint_vec_env(s, cfg.num_envs, seed=rollout_seed(seed, 0))
+        sim = Stopwatch().time_steps([venv.sim])
     else:
         venv = DummyVecEnv([lambda i=i: JointRehabEnv(s, seed=rollout_seed(seed, 0) + i) for i in range(cfg.num_envs)])
+        sim = Stopwatch().time_steps([e.sim for e in venv.envs])
     venv = VecNormalize(VecMonitor(venv), norm_obs=True, norm_reward=True, gamma=cfg.gamma)
     model = PPO("MlpPolicy", venv, n_steps=cfg.num_steps, batch_size=cfg.minibatch_size, n_epochs=cfg.update_epochs,
                 learning_rate=lambda progress_remaining: cfg.learning_rate * progress_remaining, gamma=cfg.gamma,
@@ -90,9 +138,11 @@ def bench_sb3(setting: int, steps: int, seed: int, batched: bool) -> dict:
                 max_grad_norm=cfg.max_grad_norm, seed=seed, device="cpu", verbose=0,
                 policy_kwargs=dict(net_arch=dict(pi=[cfg.hidden_units] * 2, vf=[cfg.hidden_units] * 2),
                                    activation_fn=nn.Tanh))
-    t0 = time.perf_counter()
+    train = Stopwatch()
+    model.train = train.wrap(model.train)
+    t0, c0 = time.perf_counter(), time.process_time()
     model.learn(total_timesteps=steps)
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     recent = [ep["r"] for ep in list(model.ep_info_buffer)[-cfg.num_envs:]]
     venv.training = False
 
@@ -102,9 +152,49 @@ def bench_sb3(setting: int, steps: int, seed: int, batched: bool) -> dict:
         return {"human": a[:, 0], "machine": a[:, 1]}
 
     ev = run_episodes(policy, s, episodes=EVAL_EPISODES, seed=EVAL_SEED)
-    return {"env_steps": int(model.num_timesteps), "wall_s": wall, "env_steps_per_s": model.num_timesteps / wall,
+    updates = -(-int(model.num_timesteps) // (cfg.num_envs * cfg.num_steps))
+    return {**timings(int(model.num_timesteps), wall, cpu, sim.seconds, train.seconds, updates),
             "final_train_return": float(np.mean(recent)) if recent else None, "eval_return": float(ev.returns.mean()),
             "eval_tracking_mse_deg2": float(ev.tracking_mse_deg2.mean())}
+
+
+LEARNERS = ("ours", "sb3_batched_vecenv", "sb3_dummy_vecenv")
+
+
+def bench_seed(setting: int, steps: int, seed: int, dummy: bool) -> dict:
+    """Every learner on one seed, with ours' speed-ups over the others in the same run."""
+    run = {"ours": bench_ours(setting, steps, seed),
+           "sb3_batched_vecenv": bench_sb3(setting, steps, seed, batched=True)}
+    if dummy:
+        run["sb3_dummy_vecenv"] = bench_sb3(setting, steps, seed, batched=False)
+    ours = run["ours"]
+    for key in LEARNERS[1:]:
+        if key in run:
+            run[f"speedup_vs_{key}"] = ours["decisions_per_s"] / run[key]["decisions_per_s"]
+            run[f"cpu_speedup_vs_{key}"] = ours["decisions_per_cpu_s"] / run[key]["decisions_per_cpu_s"]
+            run[f"learner_speedup_vs_{key}"] = run[key]["learner_s"] / ours["learner_s"]
+    return run
+
+
+def summarise(runs: dict[str, dict]) -> dict:
+    """Per learner: means over the seeds it ran on, and the per-seed decisions/s and eval returns."""
+    summary: dict[str, Any] = {}
+    for learner in LEARNERS:
+        rows = {seed: r[learner] for seed, r in runs.items() if learner in r}
+        if not rows:
+            continue
+        summary[learner] = {k: float(np.mean([r[k] for r in rows.values()])) for k in
+                            ("decisions_per_s", "decisions_per_cpu_s", "eval_return", "final_train_return",
+                             "eval_tracking_mse_deg2",
+                             "sim_s", "update_s", "rollout_overhead_s", "learner_s", "update_s_per_iteration")}
+        summary[learner]["eval_return_std"] = float(np.std([r["eval_return"] for r in rows.values()]))
+        summary[learner]["seeds"] = len(rows)
+        summary[learner]["by_seed"] = {seed: {"decisions_per_s": r["decisions_per_s"], "eval_return": r["eval_return"]}
+                                       for seed, r in rows.items()}
+    for key in ("speedup_vs_sb3_batched_vecenv", "cpu_speedup_vs_sb3_batched_vecenv",
+                "learner_speedup_vs_sb3_batched_vecenv"):
+        summary[f"mean_{key}"] = float(np.mean([r[key] for r in runs.values()]))
+    return summary
 
 
 def main() -> None:
@@ -114,30 +204,18 @@ def main() -> None:
     p.add_argument("--seeds", type=int, nargs="+", default=[0],
                    help="seeds; every learner runs on each, SB3 on DummyVecEnv only on the first (default 0)")
     p.add_argument("--skip-dummy", action="store_true", help="skip SB3 on DummyVecEnv (the slow one)")
+    p.add_argument("--out", type=Path, help="also write the JSON to this file")
     args = p.parse_args()
     torch.set_num_threads(1)
     out = {"benchmark": "ppo_vs_sb3", "setting": args.setting, "env_steps": args.steps, "seeds": args.seeds,
            "machine": machine(), "torch_threads": 1, "eval_episodes": EVAL_EPISODES, "runs": {}}
     for i, seed in enumerate(args.seeds):
-        run = {"ours": bench_ours(args.setting, args.steps, seed),
-               "sb3_batched_vecenv": bench_sb3(args.setting, args.steps, seed, batched=True)}
-        if i == 0 and not args.skip_dummy:
-            run["sb3_dummy_vecenv"] = bench_sb3(args.setting, args.steps, seed, batched=False)
-        ours = run["ours"]
-        for key in ("sb3_dummy_vecenv", "sb3_batched_vecenv"):
-            if key in run:
-                run[f"speedup_vs_{key}"] = ours["env_steps_per_s"] / run[key]["env_steps_per_s"]
-        out["runs"][str(seed)] = run
-    summary = {}
-    for learner in ("ours", "sb3_batched_vecenv", "sb3_dummy_vecenv"):
-        rows = [r[learner] for r in out["runs"].values() if learner in r]
-        if rows:
-            summary[learner] = {k: float(np.mean([r[k] for r in rows])) for k in
-                                ("env_steps_per_s", "eval_return", "final_train_return", "eval_tracking_mse_deg2")}
-            summary[learner]["eval_return_std"] = float(np.std([r["eval_return"] for r in rows]))
-            summary[learner]["seeds"] = len(rows)
-    out["summary"] = summary
-    print(json.dumps(out, indent=2))
+        out["runs"][str(seed)] = bench_seed(args.setting, args.steps, seed, dummy=i == 0 and not args.skip_dummy)
+    out["summary"] = summarise(out["runs"])
+    text = json.dumps(out, indent=2)
+    print(text)
+    if args.out is not None:
+        args.out.write_text(text + "\n")
 
 
 if __name__ == "__main__":

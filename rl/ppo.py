@@ -314,6 +314,13 @@ def mlp3(in_dim: int, hidden: int, out_dim: int, activation: str = "tanh", out_s
                          layer_init(nn.Linear(hidden, out_dim), std=out_std))
 
 
+def _mlp_forward(layers: tuple[nn.Module, ...], x: torch.Tensor) -> torch.Tensor:
+    """``nn.Sequential(*layers)(x)`` without the module-call overhead (each layer's own ``forward``)."""
+    for layer in layers:
+        x = layer.forward(x)
+    return x
+
+
 class RunningMeanStd(nn.Module):
     """Running mean and variance of observations (parallel-update formula); float64 buffers.
 
@@ -328,12 +335,15 @@ class RunningMeanStd(nn.Module):
         self.register_buffer("var", torch.ones(dim, dtype=torch.float64))
         self.register_buffer("count", torch.tensor(1e-4, dtype=torch.float64))
 
-    @torch.no_grad()
     def update(self, x: torch.Tensor | np.ndarray) -> None:
         """Merge a batch ``x`` of shape (..., dim) into the statistics (numpy, in place on the buffers)."""
         x = np.asarray(x, dtype=np.float64).reshape(-1, self.mean.shape[0])
         mean, var, count = self.mean.numpy(), self.var.numpy(), self.count.numpy()
-        b_mean, b_var, b_count = x.mean(0), x.var(0), x.shape[0]
+        # x.mean(0) and x.var(0) as numpy computes them (the same sums), without its call overhead
+        b_count = x.shape[0]
+        b_mean = x.sum(0) / b_count
+        dev = x - b_mean
+        b_var = (dev * dev).sum(0) / b_count
         delta = b_mean - mean
         tot = count + b_count
         m2 = var * count + b_var * b_count + delta ** 2 * count * b_count / tot
@@ -451,7 +461,8 @@ class AgentModel(nn.Module):
     def value_fn(self) -> Callable[[torch.Tensor], np.ndarray]:
         """:meth:`value` as numpy, with the return statistics read once (they only move in an update)."""
         mu, std = (float(self.value_norm.mu), float(self.value_norm.std)) if self.use_value_norm else (0.0, 1.0)
-        return lambda x: self.critic(x).numpy().astype(np.float64) * std + mu
+        layers = tuple(self.critic.net)
+        return lambda x: _mlp_forward(layers, x).squeeze(-1).numpy().astype(np.float64) * std + mu
 
 
 # --------------------------------------------------------------------------------------------
@@ -512,6 +523,35 @@ class Rollout:
     episode_lengths: list[int]
 
 
+@dataclass
+class _AgentBatch:
+    """One agent's flattened rollout for the update (``B`` transitions), or a minibatch of it."""
+
+    obs: torch.Tensor                       # (B, obs_dim) normalised
+    critic_obs: torch.Tensor | None         # (B, joint_dim) for the centralised critic; None: ``obs``
+    actions: torch.Tensor                   # (B,)
+    logprobs: torch.Tensor                  # (B,) at collection time
+    advantages: torch.Tensor                # (B,) float32
+    returns: torch.Tensor                   # (B,) critic targets (normalised with PopArt)
+    values: torch.Tensor                    # (B,) critic values at collection time (same units)
+    raw_returns: np.ndarray | None = None   # (T, n) GAE returns in reward units (the full batch only)
+
+    @property
+    def size(self) -> int:
+        return int(self.actions.shape[0])
+
+    def take(self, index: torch.Tensor) -> "_AgentBatch":
+        """Rows ``index`` (one gather per field, e.g. an epoch's permutation)."""
+        return _AgentBatch(*(None if x is None else x[index] for x in self._tensors()))
+
+    def rows(self, start: int, stop: int) -> "_AgentBatch":
+        """Rows ``start:stop`` as views."""
+        return _AgentBatch(*(None if x is None else x[start:stop] for x in self._tensors()))
+
+    def _tensors(self) -> tuple[torch.Tensor | None, ...]:
+        return (self.obs, self.critic_obs, self.actions, self.logprobs, self.advantages, self.returns, self.values)
+
+
 class DualAgentPPO:
     """Two PPO learners (human, machine) on one shared reward.
 
@@ -544,8 +584,10 @@ class DualAgentPPO:
         self.models = {a: AgentModel(obs_dims[a], n_actions[a], joint if config.centralised_critic else obs_dims[a],
                                      config.hidden_units, config.activation, config.value_norm,
                                      config.value_norm_beta) for a in self.agents}
-        self.optimizers = {a: torch.optim.Adam(self.models[a].parameters(), lr=config.learning_rate, eps=1e-5)
-                           for a in self.agents}
+        # foreach: torch's multi-tensor Adam, bit for bit the per-tensor default and faster (fused=True is
+        # faster still but rounds differently, so seeded runs would no longer repeat earlier ones)
+        self.optimizers = {a: torch.optim.Adam(self.models[a].parameters(), lr=config.learning_rate, eps=1e-5,
+                                               foreach=True) for a in self.agents}
         self.update_index = 0
         self.global_step = 0
         self._next_obs: dict[str, np.ndarray] | None = None
@@ -565,13 +607,13 @@ class DualAgentPPO:
             return torch.cat([obs_n[a] for a in self.agents], dim=-1)
         return obs_n[agent]
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def values(self, obs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Critics' values of raw observations, in reward units."""
         obs_n = {a: self.normalize(a, obs[a]) for a in self.agents}
         return {a: self.models[a].value(self.critic_input(obs_n, a)).double().numpy() for a in self.agents}
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def act(self, obs: Mapping[str, np.ndarray], greedy: bool = False) -> dict[str, np.ndarray]:
         """Actions for raw observations: sampled, or the most probable with ``greedy``."""
         out = {}
@@ -581,7 +623,6 @@ class DualAgentPPO:
         return out
 
     # -- rollout --------------------------------------------------------------------------
-    @torch.no_grad()
     def collect(self, env: BatchedEnv, num_steps: int | None = None, reset_seed: int | None = None) -> Rollout:
         """Run the current policies for ``num_steps`` steps on ``env``.
 
@@ -589,145 +630,193 @@ class DualAgentPPO:
         call and whenever ``reset_seed`` is given. Episodes still running at the end of a
         rollout are bootstrapped from the critic, so a reset before the next rollout acts as a
         time-limit truncation (the default rollout is one whole episode: nothing is cut).
+        The steps run under ``torch.inference_mode``; the buffers are made outside it, so the
+        update can take gradients through them.
         """
-        cfg = self.config
-        T = num_steps or cfg.num_steps
+        T = num_steps or self.config.num_steps
         n = env.num_envs
         if self._next_obs is None or reset_seed is not None:
             self._next_obs = env.reset(seed=self.seed if reset_seed is None else reset_seed)
             self._ep_return = np.zeros(n)
             self._ep_length = np.zeros(n, dtype=np.int64)
+        ro = Rollout({a: torch.zeros((T, n, self.models[a].obs_dim)) for a in self.agents},
+                     {a: torch.zeros((T, n), dtype=torch.long) for a in self.agents},
+                     {a: torch.zeros((T, n)) for a in self.agents},
+                     {a: np.zeros((T, n)) for a in self.agents}, {a: np.zeros((T, n)) for a in self.agents},
+                     np.zeros((T, n)), np.zeros((T, n), dtype=bool), np.zeros((T, n), dtype=bool), [], [])
+        with torch.inference_mode():
+            self._fill_rollout(env, ro)
+        return ro
+
+    def _normalize_all(self, obs: Mapping[str, np.ndarray], update: bool) -> dict[str, torch.Tensor]:
+        """Every agent's normalised observation, after merging ``obs`` into the statistics with ``update``."""
+        out = {}
+        for a in self.agents:
+            if update and self.config.normalize_obs:
+                self.models[a].obs_rms.update(obs[a])
+            out[a] = self.normalize(a, obs[a])
+        return out
+
+    def _fill_rollout(self, env: BatchedEnv, ro: Rollout) -> None:
+        """Step ``env`` with the current policies, writing every step into ``ro``'s buffers."""
+        agents, n = self.agents, env.num_envs
+        actor = {a: tuple(self.models[a].actor.net) for a in agents}
+        value = {a: self.models[a].value_fn() for a in agents}
         obs = self._next_obs
-        buf_obs = {a: torch.zeros((T, n, self.models[a].obs_dim)) for a in self.agents}
-        buf_act = {a: torch.zeros((T, n), dtype=torch.long) for a in self.agents}
-        buf_logp = {a: torch.zeros((T, n)) for a in self.agents}
-        buf_val = {a: np.zeros((T, n)) for a in self.agents}
-        buf_next_val = {a: np.zeros((T, n)) for a in self.agents}
-        rewards = np.zeros((T, n))
-        terminated = np.zeros((T, n), dtype=bool)
-        dones = np.zeros((T, n), dtype=bool)
-        ep_returns: list[float] = []
-        ep_lengths: list[int] = []
-
-        def norm_all(o: Mapping[str, np.ndarray], update: bool) -> dict[str, torch.Tensor]:
-            out = {}
-            for a in self.agents:
-                if update and cfg.normalize_obs:
-                    self.models[a].obs_rms.update(o[a])
-                out[a] = self.normalize(a, o[a])
-            return out
-
-        value = {a: self.models[a].value_fn() for a in self.agents}
-        obs_n = norm_all(obs, update=True)
-        v_cur = {a: value[a](self.critic_input(obs_n, a)) for a in self.agents}
-        for t in range(T):
+        obs_n = self._normalize_all(obs, update=True)
+        v_cur = {a: value[a](self.critic_input(obs_n, a)) for a in agents}
+        for t in range(ro.rewards.shape[0]):
             actions = {}
-            for a in self.agents:
-                act, logp = sample_categorical(self.models[a].actor(obs_n[a]))
-                buf_obs[a][t] = obs_n[a]
-                buf_act[a][t] = act
-                buf_logp[a][t] = logp
-                buf_val[a][t] = v_cur[a]
+            for a in agents:
+                act, logp = sample_categorical(_mlp_forward(actor[a], obs_n[a]))
+                ro.obs_n[a][t] = obs_n[a]
+                ro.actions[a][t] = act
+                ro.logprobs[a][t] = logp
+                ro.values[a][t] = v_cur[a]
                 actions[a] = act.numpy()
             step = env.step(actions)
             self.global_step += n
-            rewards[t] = step.reward
-            terminated[t] = step.terminated
+            ro.rewards[t] = step.reward
+            ro.terminated[t] = step.terminated
             done = np.logical_or(step.terminated, step.truncated)
-            dones[t] = done
+            ro.dones[t] = done
             self._ep_return += step.reward
             self._ep_length += 1
-            next_obs_n = norm_all(step.obs, update=True)
-            v_next = {a: value[a](self.critic_input(next_obs_n, a)) for a in self.agents}
-            for a in self.agents:
-                buf_next_val[a][t] = v_next[a]
+            next_obs_n = self._normalize_all(step.obs, update=True)
+            v_next = {a: value[a](self.critic_input(next_obs_n, a)) for a in agents}
+            for a in agents:
+                ro.next_values[a][t] = v_next[a]
             if done.any():
                 # V(s_{t+1}) of an ended episode is the critic's value of its *final* observation
                 # (zeroed in the GAE where it terminated; bootstrapped where it was truncated)
-                fin = {a: np.where(done[:, None], step.final_obs[a], step.obs[a]) for a in self.agents}
-                fin_n = norm_all(fin, update=False)
-                for a in self.agents:
+                fin = {a: np.where(done[:, None], step.final_obs[a], step.obs[a]) for a in agents}
+                fin_n = self._normalize_all(fin, update=False)
+                for a in agents:
                     v_fin = value[a](self.critic_input(fin_n, a))
-                    buf_next_val[a][t] = np.where(done, v_fin, v_next[a])
+                    ro.next_values[a][t] = np.where(done, v_fin, v_next[a])
                 for i in np.flatnonzero(done):
-                    ep_returns.append(float(self._ep_return[i]))
-                    ep_lengths.append(int(self._ep_length[i]))
+                    ro.episode_returns.append(float(self._ep_return[i]))
+                    ro.episode_lengths.append(int(self._ep_length[i]))
                 self._ep_return[done] = 0.0
                 self._ep_length[done] = 0
             obs, obs_n, v_cur = step.obs, next_obs_n, v_next
         self._next_obs = obs
-        return Rollout(buf_obs, buf_act, buf_logp, buf_val, buf_next_val, rewards, terminated, dones,
-                       ep_returns, ep_lengths)
 
     # -- update ---------------------------------------------------------------------------
     def update(self, ro: Rollout) -> dict[str, float]:
-        """Epochs of minibatch PPO updates of both agents on one rollout; returns metrics."""
+        """Epochs of minibatch PPO updates of both agents on one rollout; returns metrics.
+
+        The agents step in lockstep (one backward pass over both agents' losses per minibatch;
+        their parameters are disjoint, so each gradient is the one its own loss gives). Each
+        agent's minibatch permutations are drawn before the epochs, in the order an
+        agent-after-agent loop draws them, so the result does not depend on the lockstep. With
+        ``target_kl`` an agent's epochs may stop early, which changes how many permutations it
+        draws: then the agents update one after the other, each drawing as it goes.
+        """
         cfg = self.config
         if cfg.anneal_lr:
             frac = 1.0 - self.update_index / cfg.num_updates
             for opt in self.optimizers.values():
                 opt.param_groups[0]["lr"] = max(frac, 0.0) * cfg.learning_rate
         metrics: dict[str, float] = {"charts/learning_rate": self.optimizers[self.agents[0]].param_groups[0]["lr"]}
-        B = ro.rewards.size
+        batches = {a: self._agent_batch(ro, a) for a in self.agents}
+        if cfg.target_kl is None:
+            perms = {a: [torch.randperm(ro.rewards.size) for _ in range(cfg.update_epochs)] for a in self.agents}
+            metrics.update(self._epochs(batches, perms))
+        else:
+            for a in self.agents:
+                metrics.update(self._epochs({a: batches[a]}, None))
         for a in self.agents:
-            m, opt = self.models[a], self.optimizers[a]
-            adv, ret = compute_gae(ro.rewards, ro.values[a], ro.next_values[a], ro.terminated, ro.dones,
-                                   cfg.gamma, cfg.gae_lambda)
-            b_obs = ro.obs_n[a].reshape(B, -1)
-            if cfg.centralised_critic:
-                b_cobs = torch.cat([ro.obs_n[x].reshape(B, -1) for x in self.agents], dim=-1)
-            else:
-                b_cobs = b_obs
-            b_act = ro.actions[a].reshape(B)
-            b_logp = ro.logprobs[a].reshape(B)
-            b_adv = torch.as_tensor(adv.reshape(B), dtype=torch.float32)
-            b_ret = torch.as_tensor(ret.reshape(B), dtype=torch.float64)
-            b_val = torch.as_tensor(ro.values[a].reshape(B), dtype=torch.float64)
-            if cfg.value_norm:
-                # PopArt: move the return statistics, keep the critic's reward-unit outputs
-                m.value_norm.update(b_ret, m.critic_head)
-                b_ret, b_val = m.value_norm.normalize(b_ret), m.value_norm.normalize(b_val)
-            else:
-                b_ret, b_val = b_ret.float(), b_val.float()
-            clipfracs, stats = [], {}
-            for _epoch in range(cfg.update_epochs):
-                perm = torch.randperm(B)
-                for start in range(0, B, cfg.minibatch_size):
-                    mb = perm[start:start + cfg.minibatch_size]
-                    logits = m.actor(b_obs[mb])
-                    logp_all = torch.log_softmax(logits, dim=-1)
-                    new_logp = logp_all.gather(-1, b_act[mb, None]).squeeze(-1)
-                    entropy = categorical_entropy(logits)
-                    new_v = m.critic(b_cobs[mb])
-                    logratio = new_logp - b_logp[mb]
-                    with torch.no_grad():
-                        old_kl = (-logratio).mean()
-                        kl = approx_kl(logratio)
-                        clipfracs.append(((logratio.exp() - 1.0).abs() > cfg.clip_coef).float().mean().item())
-                    mb_adv = b_adv[mb]
-                    if cfg.norm_adv:
-                        mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
-                    pg_loss = clipped_surrogate_loss(new_logp, b_logp[mb], mb_adv, cfg.clip_coef)
-                    v_loss = critic_loss(new_v, b_ret[mb], b_val[mb] if cfg.clip_vloss else None,
-                                         cfg.clip_coef if cfg.clip_vloss else None)
-                    loss = ppo_loss(pg_loss, v_loss, entropy, cfg.ent_coef, cfg.vf_coef)
-                    opt.zero_grad()
-                    loss.backward()
-                    nn.utils.clip_grad_norm_(m.parameters(), cfg.max_grad_norm)
-                    opt.step()
-                    stats = {"pg_loss": pg_loss.item(), "v_loss": v_loss.item(),
-                             "entropy": entropy.mean().item(), "old_approx_kl": old_kl.item(),
-                             "approx_kl": kl.item()}
-                if cfg.target_kl is not None and stats["approx_kl"] > cfg.target_kl:
-                    break
-            for k, v in stats.items():
-                metrics[f"losses/{a}/{k}"] = v
-            metrics[f"losses/{a}/clipfrac"] = float(np.mean(clipfracs))
+            ret = batches[a].raw_returns
             metrics[f"losses/{a}/explained_variance"] = explained_variance(ro.values[a].ravel(), ret.ravel())
             metrics[f"values/{a}/mean_value"] = float(np.mean(ro.values[a]))
             metrics[f"values/{a}/mean_return_target"] = float(np.mean(ret))
         self.update_index += 1
         return metrics
+
+    def _agent_batch(self, ro: Rollout, a: str) -> _AgentBatch:
+        """One agent's flattened rollout with GAE advantages and (PopArt-normalised) return targets."""
+        cfg, m = self.config, self.models[a]
+        B = ro.rewards.size
+        adv, ret = compute_gae(ro.rewards, ro.values[a], ro.next_values[a], ro.terminated, ro.dones,
+                               cfg.gamma, cfg.gae_lambda)
+        b_ret = torch.as_tensor(ret.reshape(B), dtype=torch.float64)
+        b_val = torch.as_tensor(ro.values[a].reshape(B), dtype=torch.float64)
+        if cfg.value_norm:
+            # PopArt: move the return statistics, keep the critic's reward-unit outputs
+            m.value_norm.update(b_ret, m.critic_head)
+            b_ret, b_val = m.value_norm.normalize(b_ret), m.value_norm.normalize(b_val)
+        else:
+            b_ret, b_val = b_ret.float(), b_val.float()
+        critic_obs = (torch.cat([ro.obs_n[x].reshape(B, -1) for x in self.agents], dim=-1)
+                      if cfg.centralised_critic else None)
+        return _AgentBatch(ro.obs_n[a].reshape(B, -1), critic_obs, ro.actions[a].reshape(B), ro.logprobs[a].reshape(B),
+                           torch.as_tensor(adv.reshape(B), dtype=torch.float32), b_ret, b_val, ret)
+
+    def _epochs(self, batches: Mapping[str, _AgentBatch],
+                perms: Mapping[str, list[torch.Tensor]] | None) -> dict[str, float]:
+        """``update_epochs`` epochs of minibatch steps of the agents in ``batches``, in lockstep.
+
+        ``perms``: each agent's permutation per epoch; None: draw them epoch by epoch (one agent,
+        stopping early when its approximate KL passes ``target_kl``). Returns the loss metrics:
+        those of each agent's last minibatch, and the clip fraction over all of them.
+        """
+        cfg = self.config
+        agents = tuple(batches)
+        clipfracs: dict[str, list[torch.Tensor]] = {a: [] for a in agents}
+        stats: dict[str, dict[str, float]] = {}
+        n_mb, size = cfg.num_minibatches, cfg.minibatch_size
+        for epoch in range(cfg.update_epochs):
+            shuffled = {a: batches[a].take(perms[a][epoch] if perms is not None else torch.randperm(batches[a].size))
+                        for a in agents}
+            for k in range(n_mb):
+                last = k == n_mb - 1
+                losses = []
+                for a in agents:
+                    loss, clipfrac, st = self._minibatch_loss(a, shuffled[a].rows(k * size, (k + 1) * size), last)
+                    losses.append(loss)
+                    clipfracs[a].append(clipfrac)
+                    if st is not None:
+                        stats[a] = st
+                for a in agents:
+                    self.optimizers[a].zero_grad()
+                torch.autograd.backward(losses)
+                for a in agents:
+                    nn.utils.clip_grad_norm_(self.models[a].parameters(), cfg.max_grad_norm)
+                    self.optimizers[a].step()
+            if perms is None and cfg.target_kl is not None and stats[agents[0]]["approx_kl"] > cfg.target_kl:
+                break
+        out: dict[str, float] = {}
+        for a in agents:
+            out.update({f"losses/{a}/{k}": v for k, v in stats[a].items()})
+            out[f"losses/{a}/clipfrac"] = float(np.mean(torch.stack(clipfracs[a]).double().numpy()))
+        return out
+
+    def _minibatch_loss(self, a: str, mb: _AgentBatch,
+                        with_stats: bool) -> tuple[torch.Tensor, torch.Tensor, dict[str, float] | None]:
+        """Agent ``a``'s PPO loss on one minibatch, its clip fraction, and (``with_stats``) the loss metrics."""
+        cfg, m = self.config, self.models[a]
+        logits = m.actor(mb.obs)
+        logp_all = torch.log_softmax(logits, dim=-1)
+        new_logp = logp_all.gather(-1, mb.actions[:, None]).squeeze(-1)
+        entropy = categorical_entropy(logits)
+        new_v = m.critic(mb.obs if mb.critic_obs is None else mb.critic_obs)
+        logratio = new_logp - mb.logprobs
+        with torch.no_grad():
+            clipfrac = ((logratio.exp() - 1.0).abs() > cfg.clip_coef).float().mean()
+        mb_adv = mb.advantages
+        if cfg.norm_adv:
+            mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
+        pg_loss = clipped_surrogate_loss(new_logp, mb.logprobs, mb_adv, cfg.clip_coef)
+        v_loss = critic_loss(new_v, mb.returns, mb.values if cfg.clip_vloss else None,
+                             cfg.clip_coef if cfg.clip_vloss else None)
+        loss = ppo_loss(pg_loss, v_loss, entropy, cfg.ent_coef, cfg.vf_coef)
+        if not with_stats:
+            return loss, clipfrac, None
+        with torch.no_grad():
+            stats = {"pg_loss": pg_loss.item(), "v_loss": v_loss.item(), "entropy": entropy.mean().item(),
+                     "old_approx_kl": (-logratio).mean().item(), "approx_kl": approx_kl(logratio).item()}
+        return loss, clipfrac, stats
 
     def train_iteration(self, env: BatchedEnv, reset_seed: int | None = None) -> dict[str, float]:
         """Collect one rollout (see :meth:`collect` for ``reset_seed``), update on it; returns metrics."""
@@ -759,6 +848,7 @@ class DualAgentPPO:
         for a in self.agents:
             self.models[a].load_state_dict(state["models"][a])
             self.optimizers[a].load_state_dict(state["optimizers"][a])
+            self.optimizers[a].param_groups[0]["foreach"] = True   # not the checkpoint's own setting
         self.update_index = int(state["update_index"])
         self.global_step = int(state["global_step"])
         torch.set_rng_state(state["torch_rng"])

@@ -3,6 +3,7 @@ bootstrapping, the CleanRL details, determinism, and learning a small game with 
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -360,3 +361,64 @@ def test_learns_the_coordination_game_optimum(centralised):
         ret += step.reward
         obs = step.obs
     assert ret.mean() >= 0.95 * 8, ret.mean()
+
+
+# ------------------------------------------------------------------------------------------
+# The faster learner (issue 14): what it changed, and that learning did not
+# ------------------------------------------------------------------------------------------
+def test_lockstep_update_equals_the_agent_after_agent_loop():
+    """Both agents step in lockstep; with the permutations drawn up front the result is bit for bit that of
+    updating one agent after the other (each drawing its permutations as it goes, as with ``target_kl``)."""
+    env = CoordinationGame(num_envs=8, length=4)
+    cfg = small_config(num_envs=8, num_steps=8, num_minibatches=2, update_epochs=3)
+    a, b = (DualAgentPPO(env.obs_dims, env.n_actions, cfg, seed=4) for _ in range(2))
+    torch.manual_seed(11)
+    ro = a.collect(env)
+    state = copy.deepcopy(a.state_dict())
+    metrics = a.update(ro)
+    b.load_state_dict(state)
+    sequential = {}
+    for agent in b.agents:
+        sequential.update(b._epochs({agent: b._agent_batch(ro, agent)}, None))
+    for agent in a.agents:
+        for x, y in zip(a.models[agent].state_dict().values(), b.models[agent].state_dict().values()):
+            assert torch.equal(x, y)
+    assert {k: metrics[k] for k in sequential} == sequential
+    assert b.update_index == 0 and a.update_index == 1
+
+
+def test_adam_stays_multi_tensor_after_loading_a_checkpoint_of_the_per_tensor_one():
+    env = CoordinationGame(num_envs=4, length=4)
+    cfg = small_config(num_envs=4, num_steps=4, num_minibatches=2)
+    ppo = DualAgentPPO(env.obs_dims, env.n_actions, cfg, seed=0)
+    ppo.train_iteration(env)
+    state = ppo.state_dict()
+    for opt in state["optimizers"].values():                      # as written before issue 14
+        opt["param_groups"][0]["foreach"] = None
+    other = DualAgentPPO(env.obs_dims, env.n_actions, cfg, seed=0)
+    other.load_state_dict(state)
+    assert all(o.param_groups[0]["foreach"] is True for o in other.optimizers.values())
+    other.train_iteration(env)
+    assert other.update_index == 2
+
+
+# Reference for the learning-equivalence test: mean training return over the first 12 updates on the
+# coordination game (small_config, 16 episodes of 8 steps), measured with the learner as it was before
+# issue 14 (agent-after-agent updates, per-tensor Adam), seeds 0-15. A change that keeps the float order
+# repeats it exactly; one that does not must stay within seed noise of it.
+REFERENCE_MEAN_RETURN_12_UPDATES = 4.448
+REFERENCE_SEED_STD = 0.340
+
+
+@pytest.mark.slow
+def test_learning_curve_equals_the_reference_learners_within_seed_noise():
+    """Equal returns at equal steps (issue 14): seeds 0-5 average within 3 standard errors of the reference."""
+    def mean_return(seed):
+        env = CoordinationGame(num_envs=16, length=8)
+        ppo = DualAgentPPO(env.obs_dims, env.n_actions, small_config(total_steps=16 * 8 * 12), seed=seed)
+        return np.mean([ppo.train_iteration(env)["charts/episodic_return"] for _ in range(12)])
+
+    seeds = range(6)
+    got = np.mean([mean_return(s) for s in seeds])
+    tolerance = 3 * REFERENCE_SEED_STD / math.sqrt(len(seeds))
+    assert abs(got - REFERENCE_MEAN_RETURN_12_UPDATES) < tolerance, (got, REFERENCE_MEAN_RETURN_12_UPDATES, tolerance)
