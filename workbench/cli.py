@@ -19,6 +19,7 @@ from typing import Sequence
 
 from submodels.errors import InputError
 from workbench import __version__, commands
+from workbench.extras import missing_extra_message
 
 
 def _command_modules():
@@ -60,18 +61,24 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     command = next((a for a in argv if not a.startswith("-")), None)
     known = {name for name, _ in _command_modules()}
-    parser = build_parser(only=command if command in known else "")
-    args = parser.parse_args(argv)
-    if not hasattr(args, "_run"):
-        parser.print_help()
-        return 2
     try:
+        parser = build_parser(only=command if command in known else "")
+        args = parser.parse_args(argv)
+        if not hasattr(args, "_run"):
+            parser.print_help()
+            return 2
         return int(args._run(args) or 0)
     except InputError as exc:
-        print(f"workbench {args.command}: error: {exc}", file=sys.stderr)
+        print(f"workbench {command}: error: {exc}", file=sys.stderr)
+        return 2
+    except ModuleNotFoundError as exc:
+        hint = missing_extra_message(exc)
+        if hint is None:
+            raise
+        print(f"workbench {command}: error: {hint}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"workbench {args.command}: interrupted", file=sys.stderr)
+        print(f"workbench {command}: interrupted", file=sys.stderr)
         return 130
 
 

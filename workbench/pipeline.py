@@ -28,6 +28,7 @@ import contextlib
 import dataclasses
 import time
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
@@ -56,7 +57,9 @@ from workbench.workspace import SubjectWorkspace, package_versions, sha256_file
 #: Files a run directory holds after :func:`train_step` (the trainer's files plus ours).
 EVALUATION_JSON = "evaluation.json"
 TRACE_JSON = "trace.json"
-DEFAULT_DATA_DIR = Path(__file__).resolve().parent.parent / "data"
+#: The bundled study in a source checkout (editable install or ``PYTHONPATH=.``); a wheel ships
+#: the same files as the package data ``workbench._data`` (pyproject.toml maps ``data/`` there).
+CHECKOUT_DATA_DIR = Path(__file__).resolve().parent.parent / "data"
 
 
 def _say(progress: Callable[[str], None] | None, text: str) -> None:
@@ -386,9 +389,27 @@ def run_pipeline(root: str | Path, cfg: PipelineConfig, *, progress: Callable[[s
     return PipelineResult(ws, recs, model, bank, runs, report, timings)
 
 
+def bundled_data_dir() -> Path:
+    """The directory of the bundled study (``data/`` of the repository).
+
+    Found through :mod:`importlib.resources` as the package data ``workbench._data`` (a
+    data-only namespace package), so an installed wheel finds it from any working directory. In a
+    checkout (an editable install, whose finder does not map a namespace package below a regular
+    one, or ``PYTHONPATH=.``) the package is not importable and the checkout's ``data/`` is used.
+    """
+    try:
+        root = resources.files("workbench._data")
+    except ModuleNotFoundError:
+        return CHECKOUT_DATA_DIR
+    return Path(str(root / "README.md")).parent
+
+
 def bundled_recordings(subject: str = "subject01", data_dir: str | Path | None = None) -> list[Path]:
-    """The bundled recording(s) of ``subject`` in ``data/`` (``subject01.csv.gz`` etc.)."""
-    d = Path(data_dir) if data_dir is not None else DEFAULT_DATA_DIR
+    """The bundled recording(s) of ``subject`` (``subject01.csv.gz`` etc.).
+
+    ``data_dir`` overrides the directory (default: :func:`bundled_data_dir`).
+    """
+    d = Path(data_dir) if data_dir is not None else bundled_data_dir()
     found = sorted(p for p in d.glob(f"{subject}*.csv*") if p.name.endswith((".csv", ".csv.gz")))
     if not found:
         raise InputError(f"no bundled recording for {subject!r} (looked for {subject}*.csv[.gz])", path=d)
@@ -396,4 +417,4 @@ def bundled_recordings(subject: str = "subject01", data_dir: str | Path | None =
 
 
 __all__ = ["TrainSpec", "PipelineConfig", "PipelineResult", "evaluation_row", "import_recordings", "identify_step", "design_step", "train_step",
-           "report_step", "build_report", "run_pipeline", "bundled_recordings"]
+           "report_step", "build_report", "run_pipeline", "bundled_data_dir", "bundled_recordings"]

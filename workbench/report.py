@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
+from submodels.errors import InputError
 from submodels.io import atomic_open, jsonable, write_json_atomic, write_text_atomic
 
 REPORT_SCHEMA = "dammrl.report/1"
@@ -49,6 +50,48 @@ def _fmt(value: Any, digits: int = 4) -> str:
             return f"{value:.{digits - 1}e}"
         return f"{value:.{digits}g}" if abs(value) < 10 ** digits else f"{value:.0f}"
     return str(value)
+
+
+#: Figure file formats a ``--plot PATH`` may name, by suffix.
+FIGURE_FORMATS: tuple[str, ...] = ("png", "pdf", "svg")
+
+
+def figure_format(path: str | Path, *, option: str = "--plot") -> str:
+    """The matplotlib ``format=`` of a figure file, from its suffix (``.png``, ``.pdf``, ``.svg``).
+
+    Raises
+    ------
+    submodels.errors.InputError
+        For another suffix (the message names ``option``).
+    """
+    fmt = Path(path).suffix.lower().lstrip(".")
+    if fmt not in FIGURE_FORMATS:
+        raise InputError(f"{option} {path}: the file name must end in one of "
+                         f"{', '.join('.' + f for f in FIGURE_FORMATS)}", column=option)
+    return fmt
+
+
+def new_figure(figsize: tuple[float, float]) -> Any:
+    """A matplotlib figure on its own Agg canvas (the object API).
+
+    Library figures never go through pyplot's ``matplotlib.use``, so a notebook's backend is
+    never switched; the figure renders with ``savefig`` to any format matplotlib knows.
+
+    Parameters
+    ----------
+    figsize : (float, float)
+        Width and height [inch].
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure as MplFigure
+
+    fig = MplFigure(figsize=figsize)
+    FigureCanvasAgg(fig)
+    return fig
 
 
 @dataclass(frozen=True)

@@ -24,16 +24,7 @@ from identification.recording import find_segments, load_recording
 from rl.tables import as_setting, gains_text, relation_sentences, setting_order, table3_row
 from submodels.settings import AGENTS, RewardWeights
 from submodels.subject import SubjectModel
-from workbench.report import Figure, Section, Table
-
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
+from workbench.report import Figure, Section, Table, new_figure
 
 def _num(x: Any) -> float | None:
     return float(x) if isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) else None
@@ -153,9 +144,9 @@ def identification_section(model: Mapping[str, Any], replays: Sequence[Mapping[s
                                fit_rows, columns=["sub-model", "selected", "fit_percent", "aic"])
     figs = []
     if replays:
-        plt = _plt()
         n = len(replays)
-        fig, axes = plt.subplots(n, 1, figsize=(9, 2.3 * n), squeeze=False)
+        fig = new_figure((9, 2.3 * n))
+        axes = fig.subplots(n, 1, squeeze=False)
         for ax, r in zip(axes[:, 0], replays):
             ax.plot(r["time_s"], r["measured"], color="0.3", lw=1.0, label="measured")
             ax.plot(r["time_s"], r["simulated"], color="tab:orange", lw=1.2, label="simulated (identified model)")
@@ -221,8 +212,8 @@ def bank_section(bank: Mapping[str, Any], *, section_id: str = "bank", title: st
     pre = [p.get("metrics", {}) or {} for p in (bank.get("presets", {}) or {}).get("machine_pid", []) or []]
     pts = [(m.get("peak_torque_nm"), m.get("tracking_ise_rad2_s")) for m in mm]
     if pts and all(_num(a) is not None and _num(b) is not None for a, b in pts):
-        plt = _plt()
-        fig, ax = plt.subplots(figsize=(6, 3.8))
+        fig = new_figure((6, 3.8))
+        ax = fig.subplots()
         ax.plot([p[0] for p in pts], [p[1] for p in pts], "o-", label="designed")
         ppts = [(p.get("peak_torque_nm"), p.get("tracking_ise_rad2_s")) for p in pre]
         ppts = [p for p in ppts if _num(p[0]) is not None and _num(p[1]) is not None]
@@ -271,7 +262,6 @@ def training_section(runs: Mapping[str, Sequence[Mapping[str, Any]]], *, section
         Per training run, its metrics JSONL rows (one per PPO update; keys as logged by
         :meth:`rl.ppo.DualAgentPPO.train_iteration`, e.g. ``losses/human/pg_loss``).
     """
-    plt = _plt()
     figs = []
     rows = []
     panels = (("pg_loss", "policy loss (eqs. 9-10)"), ("v_loss", "critic loss (eq. 8)"),
@@ -281,7 +271,8 @@ def training_section(runs: Mapping[str, Sequence[Mapping[str, Any]]], *, section
         if not metrics:
             continue
         x = np.array([m.get("global_step", i) for i, m in enumerate(metrics)], dtype=float)
-        fig, axes = plt.subplots(1 + len(panels) // 2, 2, figsize=(10, 7.5))
+        fig = new_figure((10, 7.5))
+        axes = fig.subplots(1 + len(panels) // 2, 2)
         ax0 = axes[0, 0]
         ret = np.array([_num(m.get("charts/episodic_return")) if _num(m.get("charts/episodic_return")) is not None
                         else np.nan for m in metrics])

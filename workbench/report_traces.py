@@ -24,6 +24,7 @@ import numpy as np
 from rl.rollout import TRACE_SIGNALS, greedy_trace
 from submodels.errors import InputError
 from submodels.io import require_schema
+from workbench.report import new_figure
 from workbench.robot.session_log import read_session_log
 from workbench.session_spec import (
     human_action_mse_n2,
@@ -151,13 +152,8 @@ class SessionTrace:
         -------
         matplotlib.figure.Figure
         """
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        fig, ax = plt.subplots(4, 1, figsize=(9, 7.5), sharex=True,
-                               gridspec_kw={"height_ratios": [2.2, 1.6, 1, 1]})
+        fig = new_figure((9, 7.5))
+        ax = fig.subplots(4, 1, sharex=True, gridspec_kw={"height_ratios": [2.2, 1.6, 1, 1]})
         t = self.time_s
         ax[0].plot(t, self.reference_deg, "k--", lw=1.2, label="reference")
         ax[0].plot(t, self.angle_deg, color="tab:blue", lw=1.2, label="actual")

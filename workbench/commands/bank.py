@@ -17,7 +17,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--clusters", type=int, default=3, metavar="K", help="number of representatives (default 3)")
     parser.add_argument("--out", required=True, metavar="MODELBANK.json", help="bank file to write")
     parser.add_argument("--seed", type=int, default=0, help="seed of the k-means restarts (default 0)")
-    parser.add_argument("--plot", default=None, metavar="PNG", help="also write a scatter plot of the bank")
+    parser.add_argument("--plot", default=None, metavar="FIG",
+                        help="also write a scatter plot of the bank, .png, .pdf or .svg by its suffix")
+    parser.add_argument("--dpi", type=float, default=90, help="resolution of the plot [dots per inch] (default 90)")
     parser.add_argument("--quiet", action="store_true", help="no summary output")
 
 
@@ -25,7 +27,9 @@ def run(args: argparse.Namespace) -> int:
     from identification.bank import build_bank
     from submodels.io import atomic_path
     from submodels.subject import SubjectModel
+    from workbench.report import figure_format
 
+    fmt = figure_format(args.plot) if args.plot else None  # a wrong suffix stops before the clustering
     models = [SubjectModel.load(p) for p in args.models]
     labels = [m.subject for m in models]
     if len(set(labels)) < len(labels):  # several sessions of one subject: tell them apart by file
@@ -34,7 +38,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if args.plot:
         with atomic_path(args.plot) as tmp:
-            bank.figure(models, labels).savefig(tmp, format="png", dpi=90)
+            bank.figure(models, labels).savefig(tmp, format=fmt, dpi=args.dpi)
             bank.save(out)
     else:
         bank.save(out)

@@ -17,8 +17,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="recording CSV file(s) (.csv or .csv.gz); several are fitted jointly")
     parser.add_argument("--subject", default=None, help="subject identifier (default: the sidecars' 'subject')")
     parser.add_argument("--out", required=True, metavar="MODEL.json", help="model file to write")
-    parser.add_argument("--plot", default=None, metavar="PNG",
-                        help="measured-vs-simulated plot (default: MODEL.png beside the model file)")
+    parser.add_argument("--plot", default=None, metavar="FIG",
+                        help="measured-vs-simulated plot, .png, .pdf or .svg by its suffix "
+                             "(default: MODEL.png beside the model file)")
+    parser.add_argument("--dpi", type=float, default=90, help="resolution of the plot [dots per inch] (default 90)")
     parser.add_argument("--no-plot", action="store_true", help="do not write the plot")
     parser.add_argument("--structures", default="fopdt,sopdt",
                         help="biofeedback structures to try, comma separated (default fopdt,sopdt)")
@@ -36,6 +38,7 @@ def run(args: argparse.Namespace) -> int:
     from identification.identify import IdentificationOptions, identify
     from submodels.errors import InputError
     from submodels.io import atomic_path
+    from workbench.report import figure_format
 
     structures = tuple(s.strip() for s in args.structures.split(",") if s.strip())
     known = ("fopdt", "sopdt")
@@ -53,18 +56,19 @@ def run(args: argparse.Namespace) -> int:
     opts = IdentificationOptions(structures=structures, validation_fraction=args.validation_fraction,
                                  subject_torque=not args.no_subject_torque, plant_terms=terms)
     say = (lambda msg: None) if args.quiet else (lambda msg: print(f"identify: {msg}", file=sys.stderr, flush=True))
-    result = identify(args.recordings, subject=args.subject, options=opts, progress=say)
     out = Path(args.out)
+    plot = Path(args.plot) if args.plot else out.with_suffix(".png")
+    fmt = None if args.no_plot else figure_format(plot)  # a wrong suffix stops before the fit
+    result = identify(args.recordings, subject=args.subject, options=opts, progress=say)
     if args.no_plot:
         result.save(out)
     else:
-        png = Path(args.plot) if args.plot else out.with_suffix(".png")
         # Both files appear together or not at all: the plot is rendered to a temporary file,
         # the model written atomically, then the plot renamed into place.
-        with atomic_path(png) as tmp:
-            result.figure().savefig(tmp, format="png", dpi=90)
+        with atomic_path(plot) as tmp:
+            result.figure().savefig(tmp, format=fmt, dpi=args.dpi)
             result.save(out)
-        say(f"wrote {png}")
+        say(f"wrote {plot}")
     say(f"wrote {out}")
     print(out)
     return 0
