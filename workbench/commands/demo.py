@@ -18,7 +18,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--subject", default="subject01",
                         help="bundled subject whose recording is used (default subject01, the paper's subject 1)")
     parser.add_argument("--data", default=None, metavar="DIR",
-                        help="directory with the recordings (default: the project's data/)")
+                        help="directory with the recordings (default: the bundled study, data/ of the project)")
     parser.add_argument("--settings", default="1-8",
                         help="paper settings to train on the identified model, e.g. 2,4,6,8 (default 1-8)")
     parser.add_argument("--no-bank", action="store_true", help="do not train the designed bank")
