@@ -43,7 +43,11 @@ def _batch(run_one, strategy, batch_seed: int, n: int, violations: list, target:
     try:
         run()
     except Exception as exc:           # InvariantViolated, or an unexpected error: both are findings
-        violations.append({"target": target, "seed": batch_seed, "error": f"{type(exc).__name__}: {exc}"[:2000]})
+        # a case that failed once and passed when hypothesis re-ran it (timing on a loaded machine) is
+        # reported with the failure it first raised
+        first = getattr(exc, "exceptions", None)
+        cause = f"; first failure: {type(first[0]).__name__}: {first[0]}" if first else ""
+        violations.append({"target": target, "seed": batch_seed, "error": f"{type(exc).__name__}: {exc}{cause}"[:2000]})
 
 
 def main(argv: list[str] | None = None) -> None:
