@@ -588,14 +588,8 @@ class BatchedRehabSim:
             (rows of running episodes hold NaN / 0).
         """
         cfg = self.config
-        a_h = np.asarray(human_action, dtype=np.int64).reshape(self.n)
-        a_m = np.asarray(machine_action, dtype=np.int64).reshape(self.n)
-        if a_h.min() < 0 or a_h.max() >= self.n_human_actions:
-            raise ConfigError(f"human action must be in 0..{self.n_human_actions - 1}", column="human_action")
-        if a_m.min() < 0 or a_m.max() >= self.n_machine_actions:
-            raise ConfigError(f"machine action must be in 0..{self.n_machine_actions - 1}", column="machine_action")
-        requested = a_h
-        a_h = self.tracker.shown_human_action(requested)
+        requested, a_m = self._checked_actions(human_action, machine_action)
+        a_h = self.tracker.shown_human_action(requested)    # the level on show (minimum hold)
         indicator = _INDICATOR_OF_ACTION[a_h]
         self.human_bank.select(self._pd_for_action[a_h])
         self.machine_bank.select(a_m)
@@ -636,6 +630,17 @@ class BatchedRehabSim:
             obs_h, obs_m = self._restart_ended(done, obs_h, obs_m, info)
         info["done"] = done
         return obs_h, obs_m, reward, terminated, truncated, info
+
+    def _checked_actions(self, human_action: np.ndarray, machine_action: np.ndarray
+                         ) -> tuple[np.ndarray, np.ndarray]:
+        """Both agents' actions as int arrays of shape (n,), each checked against its range."""
+        a_h = np.asarray(human_action, dtype=np.int64).reshape(self.n)
+        a_m = np.asarray(machine_action, dtype=np.int64).reshape(self.n)
+        if a_h.min() < 0 or a_h.max() >= self.n_human_actions:
+            raise ConfigError(f"human action must be in 0..{self.n_human_actions - 1}", column="human_action")
+        if a_m.min() < 0 or a_m.max() >= self.n_machine_actions:
+            raise ConfigError(f"machine action must be in 0..{self.n_machine_actions - 1}", column="machine_action")
+        return a_h, a_m
 
     def _restart_ended(self, done: np.ndarray, obs_h: np.ndarray, obs_m: np.ndarray, info: dict
                        ) -> tuple[np.ndarray, np.ndarray]:
