@@ -25,6 +25,7 @@ always an error. Such a log never holds a blank line, so there a blank line is a
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import gzip
 import math
@@ -226,10 +227,15 @@ class _Rows:
         if self._pushed:
             return self._pushed.pop(0)
         start = self.line + 1
+        with self._reading():
+            row = next(self._reader, None)
+        return None if row is None else (row, start, self.last_raw)
+
+    @contextlib.contextmanager
+    def _reading(self):
+        """Turn the errors of reading on (CSV, encoding, gzip, I/O) into an :class:`InputError` at the line."""
         try:
-            row = next(self._reader)
-        except StopIteration:
-            return None
+            yield
         except csv.Error as exc:
             raise InputError(f"cannot read {self.noun} as CSV: {exc}", path=self.where, line=self.line) from None
         except UnicodeDecodeError:
@@ -237,7 +243,6 @@ class _Rows:
         except (OSError, EOFError, zlib.error) as exc:
             raise InputError(f"cannot read {self.noun}: {getattr(exc, 'strerror', None) or exc}",
                              path=self.where) from None
-        return row, start, self.last_raw
 
     def chunk(self, n: int, skip_blank: bool) -> tuple[list[list[str]], list[int], str]:
         """Up to ``n`` rows (blank ones left out with ``skip_blank``), the line each starts on, and
@@ -249,7 +254,7 @@ class _Rows:
             rows.append(row)
             starts.append(start)
         reader = self._reader
-        try:
+        with self._reading():
             while len(rows) < n:
                 start = self.line + 1
                 row = next(reader, None)
@@ -259,13 +264,6 @@ class _Rows:
                     continue
                 rows.append(row)
                 starts.append(start)
-        except csv.Error as exc:
-            raise InputError(f"cannot read {self.noun} as CSV: {exc}", path=self.where, line=self.line) from None
-        except UnicodeDecodeError:
-            raise InputError(f"not UTF-8 text (line {self.line + 1})", path=self.where, line=self.line + 1) from None
-        except (OSError, EOFError, zlib.error) as exc:
-            raise InputError(f"cannot read {self.noun}: {getattr(exc, 'strerror', None) or exc}",
-                             path=self.where) from None
         return rows, starts, self.last_raw
 
 
