@@ -23,6 +23,20 @@ reported, with every run's p99 beside it: on a shared machine the tail belongs t
 ``sustainable_rate_hz`` is ``1 / mean(step)`` (throughput bound of one core) and
 ``rate_at_p99_hz`` is ``1 / p99(step)`` (every sample within the period 99 % of the time); the
 control rate needed is 100 Hz.
+
+``lsl`` (``deploy --lsl``, the project default estimator) runs the ``step`` path four ways in
+turn, three times each, in the same run: without LSL; with the three outlets and no consumer;
+with a consumer attached (a child process on another core pulling all three streams, as
+LabRecorder would); with that consumer attached and then stopped (``SIGSTOP``: it reads
+nothing, a stalled recorder), on 10,000 samples with a pause of 0.5 ms between them (outside the
+timed region): the runtime waits on the link between samples, and a loop that never sleeps is,
+on a shared machine, preempted by other processes' time slices, which then set its p99. The
+control thread stays on its one core; liblsl's own threads (created while the outlets open) may
+run on any core, as in a deployment. Each way reports the
+run with the lowest step p99, every run's p99, the time of each push (``lsl.push``) and the
+samples pushed and received, and ``p99_minus_no_lsl_us`` is the difference to the run without
+LSL. LSL stays on this machine (``LSLAPICFG`` = ``tests/lsl_api.cfg``, set before pylsl is
+imported).
 """
 
 from __future__ import annotations
@@ -30,7 +44,10 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
+import signal
 import socket
+import subprocess
 import sys
 import tempfile
 import time
@@ -39,6 +56,8 @@ from pathlib import Path
 from workbench.benchmarking import machine, pin_one_core
 
 pin_one_core()
+# Lab Streaming Layer on loopback only, before anything imports pylsl
+os.environ["LSLAPICFG"] = str(Path(__file__).resolve().parents[1] / "tests" / "lsl_api.cfg")
 
 import numpy as np  # noqa: E402
 
@@ -56,6 +75,8 @@ from robot_helpers import coach_actors_file  # noqa: E402
 
 SETTING = 3
 N_SAMPLES = 20000
+LSL_SAMPLES = 10000        # per pass of the LSL comparison
+LSL_PACE_S = 5e-4          # its pause between samples (the runtime waits on the link between samples)
 
 
 def recorded_samples(n: int, seed: int = 0) -> list[proto.SensorFrame]:
@@ -150,8 +171,82 @@ def bench(estimator: str, frames: list[proto.SensorFrame], tmp: Path) -> dict:
         if decided:
             decision.append(dt)
 
-    # -- the runtime's whole per-sample path, over loopback --------------------------------------
-    rt2 = DeployRuntime(actors, DeployConfig("tcp://127.0.0.1:9", N_SAMPLES / 100, tmp / f"{estimator}-2.csv"))
+    total, reported, _ = step_pass(actors, frames, tmp / f"{estimator}-2.csv")
+    step = latency_stats(total)
+    return {"estimator": estimator, "compute": latency_stats(compute), "decision_samples": latency_stats(decision),
+            "step": step, "runtime_reported_step": latency_stats(reported),
+            "sustainable_rate_hz": 1e6 / step["mean_us"], "rate_at_p99_hz": 1e6 / step["p99_us"]}
+
+
+#: A consumer of the session's streams in a child process: resolves them by source id, pulls until
+#: the outlets close, then prints how many samples it received.
+CONSUMER = """
+import os, sys, pylsl
+others = sorted(os.sched_getaffinity(0) ^ set(range(os.cpu_count())))
+if others:
+    os.sched_setaffinity(0, others)           # not the benchmark's core (it would compete for it)
+inlets = []
+for sid in sys.argv[1:]:
+    found = pylsl.resolve_bypred(f"source_id='{sid}'", 1, 20.0)
+    inlets.append(pylsl.StreamInlet(found[0], max_buflen=360, recover=False))
+    inlets[-1].open_stream(20.0)
+print("ready", flush=True)
+n = 0
+while inlets:
+    for inlet in list(inlets):
+        try:
+            n += len(inlet.pull_chunk(timeout=0.005)[1])
+        except pylsl.util.LostError:
+            inlets.remove(inlet)
+print(n, flush=True)
+"""
+
+
+def _attach_consumer(rt: DeployRuntime) -> subprocess.Popen:
+    name = rt.config.log_path.name
+    ids = [f"dammrl-deploy:{name}:{kind}" for kind in ("pedal", "decisions", "markers")]
+    proc = subprocess.Popen([sys.executable, "-c", CONSUMER, *ids], stdout=subprocess.PIPE, text=True)
+    if proc.stdout.readline().strip() != "ready" or not rt.streams.wait_for_consumers(20.0):
+        proc.kill()
+        raise RuntimeError("the LSL consumer did not attach")
+    return proc
+
+
+def _timed_pushes(streams, times: list[float]) -> None:
+    """Record the duration of every push of ``streams`` into ``times`` [s] (a wrapper per method, ~0.1 us)."""
+    for name in ("push_pedal", "push_decision", "marker"):
+        push = getattr(streams, name)
+
+        def timed(*args, _push=push, **kw):
+            t0 = time.perf_counter()
+            _push(*args, **kw)
+            times.append(time.perf_counter() - t0)
+        setattr(streams, name, timed)
+
+
+def step_pass(actors, frames: list[proto.SensorFrame], log_path: Path, lsl: str | None = None, pace_s: float = 0.0
+              ) -> tuple[list[float], list[float], dict | None]:
+    """The runtime's whole per-sample path over ``frames``: step times [s], runtime-reported step [s], and with
+    ``lsl`` the LSL samples pushed, the time of each push, and what a consumer received.
+
+    ``lsl``: None (no LSL), ``"no_consumer"``, ``"consumer"`` or ``"stopped_consumer"`` (see the module doc);
+    ``pace_s``: sleep this long between samples, outside the timed region.
+    """
+    rt2 = DeployRuntime(actors, DeployConfig("tcp://127.0.0.1:9", N_SAMPLES / 100, log_path, lsl=lsl is not None))
+    # liblsl's own threads (made now, and by them for each consumer) may run on any core, as in a
+    # deployment; the control thread stays on its one core
+    core = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, range(os.cpu_count() or 1))
+    try:
+        rt2._open_streams()
+    finally:
+        os.sched_setaffinity(0, core)
+    consumer = _attach_consumer(rt2) if lsl in ("consumer", "stopped_consumer") else None
+    if lsl == "stopped_consumer":
+        consumer.send_signal(signal.SIGSTOP)
+    push_times: list[float] = []
+    if rt2.streams is not None:
+        _timed_pushes(rt2.streams, push_times)
     rt2._warm_up()
     srv = socket.socket()
     srv.bind(("127.0.0.1", 0))
@@ -160,7 +255,7 @@ def bench(estimator: str, frames: list[proto.SensorFrame], tmp: Path) -> dict:
     link = proto.Link(socket.create_connection(srv.getsockname()), auth=ctl2)
     peer, _ = srv.accept()
     srv.close()
-    log = SessionLogWriter(tmp / f"{estimator}-step.csv", SESSION_COLUMNS)
+    log = SessionLogWriter(log_path.with_name(log_path.stem + "-step.csv"), SESSION_COLUMNS)
     channel = SafeCommandChannel(link, rt2.safety)
     st2 = _SessionState()
     total = []
@@ -173,13 +268,45 @@ def bench(estimator: str, frames: list[proto.SensorFrame], tmp: Path) -> dict:
         assert trip is None, trip
         if i % 500 == 499:
             drain(peer)                                   # outside the timed region
+        if pace_s:
+            time.sleep(pace_s)
     log.close()
     link.close()
     peer.close()
-    step = latency_stats(total)
-    return {"estimator": estimator, "compute": latency_stats(compute), "decision_samples": latency_stats(decision),
-            "step": step, "runtime_reported_step": latency_stats(st2.step),
-            "sustainable_rate_hz": 1e6 / step["mean_us"], "rate_at_p99_hz": 1e6 / step["p99_us"]}
+    if rt2.streams is None:
+        return total, st2.step, None
+    if consumer is not None:
+        consumer.send_signal(signal.SIGCONT)
+    info = {"samples_pushed": sum(rt2.streams.pushed.values()), "push": latency_stats(push_times),
+            "samples_received_by_consumer": None}
+    rt2._close_streams()                              # the consumer sees the outlets go, and reports
+    if consumer is not None:
+        info["samples_received_by_consumer"] = int(consumer.communicate(timeout=60)[0].split()[-1])
+    return total, st2.step, info
+
+
+def lsl_comparison(frames: list[proto.SensorFrame], tmp: Path, repeats: int = 3, pace_s: float = LSL_PACE_S) -> dict:
+    """Step latency without LSL and with ``--lsl`` (no consumer, a consumer, a stopped one), in turn, ``repeats``x."""
+    actors_path = coach_actors_file(tmp / "actors-lsl.json", setting=SETTING)
+    actors, _ = load_actors(actors_path)
+    ways = ("no_lsl", "no_consumer", "consumer", "stopped_consumer")
+    runs: dict[str, list] = {w: [] for w in ways}
+    for i in range(repeats):
+        for w in ways:
+            total, _, info = step_pass(actors, frames, tmp / f"lsl-{w}-{i}.csv", None if w == "no_lsl" else w,
+                                       pace_s)
+            runs[w].append((latency_stats(total), info))
+    out = {}
+    for w in ways:
+        best, info = min(runs[w], key=lambda r: r[0]["p99_us"])
+        out[w] = {"step": best, "step_p99_us_all_runs": [r[0]["p99_us"] for r in runs[w]], "lsl": info}
+    for w in ways[1:]:
+        out[w]["p99_minus_no_lsl_us"] = out[w]["step"]["p99_us"] - out["no_lsl"]["step"]["p99_us"]
+        out[w]["p50_minus_no_lsl_us"] = out[w]["step"]["p50_us"] - out["no_lsl"]["step"]["p50_us"]
+    out["estimator"] = DEFAULT_ESTIMATOR
+    out["samples"] = len(frames)
+    out["pace_s"] = pace_s
+    return out
 
 
 def least_disturbed(estimator: str, frames: list[proto.SensorFrame], tmp: Path, repeats: int = 3) -> dict:
@@ -196,8 +323,9 @@ def main() -> None:
                                    and n != DEFAULT_ESTIMATOR]
     with tempfile.TemporaryDirectory() as d:
         results = [least_disturbed(name, frames, Path(d)) for name in names]
+        lsl = lsl_comparison(frames[:LSL_SAMPLES], Path(d))
     worst_p99 = max(r["compute"]["p99_us"] for r in results)
-    out = {"benchmark": "bench_deploy", "setting": SETTING, "samples": N_SAMPLES, "results": results,
+    out = {"benchmark": "bench_deploy", "setting": SETTING, "samples": N_SAMPLES, "results": results, "lsl": lsl,
            "target_compute_p99_us": 1000.0, "meets_target": worst_p99 < 1000.0, "control_rate_hz": 100.0,
            "machine": machine()}
     print(json.dumps(out, indent=2))

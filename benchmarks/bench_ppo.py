@@ -16,6 +16,11 @@ entropy 0.001, value 0.5, gradient norm 0.5) and observation normalisation:
     The same SB3 learner on :func:`rl.sb3_wrapper.batched_joint_vec_env`: one batched simulator
     behind SB3's ``VecEnv`` interface. It separates what batching the simulation buys from what
     the PPO implementation does.
+``baseline`` (with ``--baseline-ppo FILE``)
+    An earlier version of our learner, e.g. the one before issue 14 (``git show 9313fde:rl/ppo.py >
+    /tmp/ppo_before.py``), loaded from that file, on the simulator loop ``--baseline-kernel`` (``numpy``:
+    the issue's baseline of 2,491 decisions/s); ``speedup_vs_baseline`` and both learners' returns
+    show the speed-up at equal return.
 
 Returns: ``final_train_return`` is the mean episode return of the last rollout (sampled actions);
 ``eval_return`` the mean return of the most probable actions on 16 fresh episodes, the same
@@ -29,28 +34,39 @@ Where the time goes, per learner: ``sim_s`` inside the simulator's ``step`` (the
 (policies, buffers, wrappers). ``learner_s = wall_s - sim_s`` is what the learner itself costs, and
 ``learner_speedup_vs_*`` its ratio between learners. ``cpu_speedup_vs_*`` compares decisions per
 second of the process's CPU time, which a busy machine disturbs less than the wall clock.
+``best_iteration_speedup_vs_*`` compares each learner's fastest training iteration (one rollout and
+its update, the first left out as warm-up; wall clock): the learners run one after the other, so on
+a machine whose load changes over minutes the whole-run ratios measure the load as much as the
+learners, and the fastest iteration of each is the least disturbed.
 
 Usage: ``python benchmarks/bench_ppo.py [--steps 96000] [--setting 4] [--seeds 0 1 2] [--skip-dummy]
-[--out FILE.json]`` (the JSON is printed, and written to ``FILE.json`` with ``--out``).
+[--baseline-ppo FILE [--baseline-kernel numpy]] [--out FILE.json]`` (the JSON is printed, and written to
+``FILE.json`` with ``--out``).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
+import contextlib
+import importlib.util
+import os
+import sys
 import time
 from pathlib import Path
-from typing import Any, Callable
+from types import ModuleType
+from typing import Any, Callable, Iterator
 
-from workbench.benchmarking import machine, pin_one_core
+from workbench.benchmarking import emit, machine, pin_one_core
 
 pin_one_core()
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+import rl.ppo  # noqa: E402
 from rl.evaluate import run_episodes  # noqa: E402
-from rl.ppo import DualAgentPPO, PPOConfig  # noqa: E402
+from rl.kernel import KERNEL_ENV  # noqa: E402
+from rl.ppo import PPOConfig  # noqa: E402
 from rl.train import make_env, rollout_seed  # noqa: E402
 from submodels.settings import load_setting  # noqa: E402
 from submodels.subject import SubjectModel  # noqa: E402
@@ -85,35 +101,94 @@ class Stopwatch:
         return self
 
 
-def timings(steps: int, wall: float, cpu: float, sim_s: float, update_s: float, updates: int) -> dict[str, float]:
+def timings(steps: int, wall: float, cpu: float, sim_s: float, update_s: float, updates: int,
+            marks: list[tuple[float, float]]) -> dict[str, float]:
     """Decisions/s and where the wall time went (see the module docstring).
 
     ``cpu_s`` is the process's CPU time over the same span: on a shared machine
     ``decisions_per_cpu_s`` is the steadier figure, since waiting for the core is not in it.
+    ``marks``: ``(perf_counter, process_time)`` at the start of every training iteration and at the end.
     """
+    per_iteration = np.diff(np.asarray(marks), axis=0)[1:]          # the first iteration: warm-up
+    batch = steps / max(updates, 1)
     return {"env_steps": steps, "wall_s": wall, "decisions_per_s": steps / wall, "cpu_s": cpu,
             "decisions_per_cpu_s": steps / cpu, "sim_s": sim_s, "update_s": update_s,
             "rollout_overhead_s": wall - sim_s - update_s, "learner_s": wall - sim_s,
-            "update_s_per_iteration": update_s / max(updates, 1)}
+            "update_s_per_iteration": update_s / max(updates, 1),
+            "best_iteration_s": float(per_iteration[:, 0].min()),
+            "decisions_per_s_best_iteration": float(batch / per_iteration[:, 0].min()),
+            "decisions_per_cpu_s_best_iteration": float(batch / per_iteration[:, 1].min())}
 
 
-def bench_ours(setting: int, steps: int, seed: int) -> dict:
-    cfg = config(steps)
+def clock() -> tuple[float, float]:
+    return time.perf_counter(), time.process_time()
+
+
+def load_learner(path: Path) -> ModuleType:
+    """A copy of an earlier ``rl/ppo.py``, imported from ``path`` as module ``baseline_ppo``."""
+    spec = importlib.util.spec_from_file_location("baseline_ppo", path)
+    if spec is None or spec.loader is None:
+        raise SystemExit(f"--baseline-ppo: cannot import {path}")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module                 # dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+@contextlib.contextmanager
+def simulator_kernel(kernel: str | None) -> Iterator[None]:
+    """Simulators built inside run the inner loop ``kernel`` (``rl.kernel.KERNEL_ENV``; None: as configured)."""
+    before = os.environ.get(KERNEL_ENV)
+    if kernel is not None:
+        os.environ[KERNEL_ENV] = kernel
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop(KERNEL_ENV, None)
+        else:
+            os.environ[KERNEL_ENV] = before
+
+
+def bench_ours(setting: int, steps: int, seed: int, learner: ModuleType = rl.ppo, kernel: str | None = None) -> dict:
+    """Our learner (``learner``: the module holding ``DualAgentPPO`` and ``PPOConfig``) on the batched simulator."""
+    cfg = learner.PPOConfig(total_steps=steps, torch_threads=1)
     s = load_setting(setting)
-    env = make_env(s, SubjectModel(), cfg.num_envs, rollout_seed(seed, 0))
+    with simulator_kernel(kernel):
+        env = make_env(s, SubjectModel(), cfg.num_envs, rollout_seed(seed, 0))
     sim = Stopwatch().time_steps([env.sim])
-    ppo = DualAgentPPO(env.obs_dims, env.n_actions, cfg, seed=seed)
+    ppo = learner.DualAgentPPO(env.obs_dims, env.n_actions, cfg, seed=seed)
     t0, c0 = time.perf_counter(), time.process_time()
-    last, update_s = None, 0.0
+    last, update_s, marks = None, 0.0, []
     for u in range(cfg.num_updates):
+        marks.append(clock())
         m = ppo.train_iteration(env, reset_seed=rollout_seed(seed, u))
         update_s += m["time/update_s"]
         last = m["charts/episodic_return"] if m["charts/episodic_return"] is not None else last
+    marks.append(clock())
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     ev = run_episodes(lambda obs: ppo.act(obs, greedy=True), s, episodes=EVAL_EPISODES, seed=EVAL_SEED)
-    return {**timings(ppo.global_step, wall, cpu, sim.seconds, update_s, cfg.num_updates),
+    return {**timings(ppo.global_step, wall, cpu, sim.seconds, update_s, cfg.num_updates, marks),
             "final_train_return": last, "eval_return": float(ev.returns.mean()),
             "eval_tracking_mse_deg2": float(ev.tracking_mse_deg2.mean())}
+
+
+def iteration_clock():
+    """An SB3 callback that records :func:`clock` at the start of every rollout (``marks``)."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class IterationClock(BaseCallback):
+        def __init__(self) -> None:
+            super().__init__()
+            self.marks: list[tuple[float, float]] = []
+
+        def _on_rollout_start(self) -> None:
+            self.marks.append(clock())
+
+        def _on_step(self) -> bool:
+            return True
+
+    return IterationClock()
 
 
 def bench_sb3(setting: int, steps: int, seed: int, batched: bool) -> dict:
@@ -140,9 +215,11 @@ def bench_sb3(setting: int, steps: int, seed: int, batched: bool) -> dict:
                                    activation_fn=nn.Tanh))
     train = Stopwatch()
     model.train = train.wrap(model.train)
+    iterations = iteration_clock()
     t0, c0 = time.perf_counter(), time.process_time()
-    model.learn(total_timesteps=steps)
+    model.learn(total_timesteps=steps, callback=iterations)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    iterations.marks.append((t0 + wall, c0 + cpu))
     recent = [ep["r"] for ep in list(model.ep_info_buffer)[-cfg.num_envs:]]
     venv.training = False
 
@@ -153,26 +230,31 @@ def bench_sb3(setting: int, steps: int, seed: int, batched: bool) -> dict:
 
     ev = run_episodes(policy, s, episodes=EVAL_EPISODES, seed=EVAL_SEED)
     updates = -(-int(model.num_timesteps) // (cfg.num_envs * cfg.num_steps))
-    return {**timings(int(model.num_timesteps), wall, cpu, sim.seconds, train.seconds, updates),
+    return {**timings(int(model.num_timesteps), wall, cpu, sim.seconds, train.seconds, updates, iterations.marks),
             "final_train_return": float(np.mean(recent)) if recent else None, "eval_return": float(ev.returns.mean()),
             "eval_tracking_mse_deg2": float(ev.tracking_mse_deg2.mean())}
 
 
-LEARNERS = ("ours", "sb3_batched_vecenv", "sb3_dummy_vecenv")
+LEARNERS = ("ours", "sb3_batched_vecenv", "sb3_dummy_vecenv", "baseline")
 
 
-def bench_seed(setting: int, steps: int, seed: int, dummy: bool) -> dict:
+def bench_seed(setting: int, steps: int, seed: int, dummy: bool, baseline: tuple[ModuleType, str | None] | None
+               ) -> dict:
     """Every learner on one seed, with ours' speed-ups over the others in the same run."""
     run = {"ours": bench_ours(setting, steps, seed),
            "sb3_batched_vecenv": bench_sb3(setting, steps, seed, batched=True)}
     if dummy:
         run["sb3_dummy_vecenv"] = bench_sb3(setting, steps, seed, batched=False)
+    if baseline is not None:
+        run["baseline"] = bench_ours(setting, steps, seed, *baseline)
     ours = run["ours"]
     for key in LEARNERS[1:]:
         if key in run:
             run[f"speedup_vs_{key}"] = ours["decisions_per_s"] / run[key]["decisions_per_s"]
             run[f"cpu_speedup_vs_{key}"] = ours["decisions_per_cpu_s"] / run[key]["decisions_per_cpu_s"]
             run[f"learner_speedup_vs_{key}"] = run[key]["learner_s"] / ours["learner_s"]
+            run[f"best_iteration_speedup_vs_{key}"] = (ours["decisions_per_s_best_iteration"]
+                                                      / run[key]["decisions_per_s_best_iteration"])
     return run
 
 
@@ -184,7 +266,8 @@ def summarise(runs: dict[str, dict]) -> dict:
         if not rows:
             continue
         summary[learner] = {k: float(np.mean([r[k] for r in rows.values()])) for k in
-                            ("decisions_per_s", "decisions_per_cpu_s", "eval_return", "final_train_return",
+                            ("decisions_per_s", "decisions_per_cpu_s", "decisions_per_s_best_iteration",
+                             "decisions_per_cpu_s_best_iteration", "eval_return", "final_train_return",
                              "eval_tracking_mse_deg2",
                              "sim_s", "update_s", "rollout_overhead_s", "learner_s", "update_s_per_iteration")}
         summary[learner]["eval_return_std"] = float(np.std([r["eval_return"] for r in rows.values()]))
@@ -192,8 +275,10 @@ def summarise(runs: dict[str, dict]) -> dict:
         summary[learner]["by_seed"] = {seed: {"decisions_per_s": r["decisions_per_s"], "eval_return": r["eval_return"]}
                                        for seed, r in rows.items()}
     for key in ("speedup_vs_sb3_batched_vecenv", "cpu_speedup_vs_sb3_batched_vecenv",
-                "learner_speedup_vs_sb3_batched_vecenv"):
-        summary[f"mean_{key}"] = float(np.mean([r[key] for r in runs.values()]))
+                "learner_speedup_vs_sb3_batched_vecenv", "best_iteration_speedup_vs_sb3_batched_vecenv",
+                "speedup_vs_baseline", "cpu_speedup_vs_baseline", "best_iteration_speedup_vs_baseline"):
+        if all(key in r for r in runs.values()):
+            summary[f"mean_{key}"] = float(np.mean([r[key] for r in runs.values()]))
     return summary
 
 
@@ -204,18 +289,24 @@ def main() -> None:
     p.add_argument("--seeds", type=int, nargs="+", default=[0],
                    help="seeds; every learner runs on each, SB3 on DummyVecEnv only on the first (default 0)")
     p.add_argument("--skip-dummy", action="store_true", help="skip SB3 on DummyVecEnv (the slow one)")
+    p.add_argument("--baseline-ppo", type=Path, help="also run the DualAgentPPO of this copy of an earlier rl/ppo.py")
+    p.add_argument("--baseline-kernel", choices=("compiled", "numpy"),
+                   help="simulator loop of the baseline learner (default: as configured)")
     p.add_argument("--out", type=Path, help="also write the JSON to this file")
     args = p.parse_args()
     torch.set_num_threads(1)
+    baseline = None if args.baseline_ppo is None else (load_learner(args.baseline_ppo), args.baseline_kernel)
     out = {"benchmark": "ppo_vs_sb3", "setting": args.setting, "env_steps": args.steps, "seeds": args.seeds,
-           "machine": machine(), "torch_threads": 1, "eval_episodes": EVAL_EPISODES, "runs": {}}
+           "machine": machine(), "load_before": list(os.getloadavg()), "torch_threads": 1,
+           "eval_episodes": EVAL_EPISODES, "runs": {}}
+    if baseline is not None:
+        out["baseline"] = {"ppo": str(args.baseline_ppo), "kernel": args.baseline_kernel}
     for i, seed in enumerate(args.seeds):
-        out["runs"][str(seed)] = bench_seed(args.setting, args.steps, seed, dummy=i == 0 and not args.skip_dummy)
+        out["runs"][str(seed)] = bench_seed(args.setting, args.steps, seed, dummy=i == 0 and not args.skip_dummy,
+                                            baseline=baseline)
     out["summary"] = summarise(out["runs"])
-    text = json.dumps(out, indent=2)
-    print(text)
-    if args.out is not None:
-        args.out.write_text(text + "\n")
+    out["load_after"] = list(os.getloadavg())
+    emit(out, args.out)
 
 
 if __name__ == "__main__":

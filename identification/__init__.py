@@ -6,5 +6,47 @@
 * :mod:`identification.identify`: one subject end to end (``workbench identify``);
 * :mod:`identification.bank`: banks of representative sub-models (``workbench bank``);
 * :mod:`identification.synthetic`: the seeded synthetic study bundled in ``data/``;
-* :mod:`identification.baseline`: the same fits with scipy ``least_squares`` (cross-check, benchmark).
+* :mod:`identification.baseline`: the same fits with scipy ``least_squares`` (cross-check, benchmark);
+* :mod:`identification.reidentify`: the biofeedback sub-model re-identified from a session log (Step 3);
+* :mod:`identification.lsq`, :mod:`identification.codegen`, :mod:`identification.statistics`: the
+  Gauss-Newton solver over CasADi scans, their compilation to C, and the fit statistics;
+* :mod:`identification.design`: controller design (kept apart from the fitting code).
+
+The notebook API: every name of ``__all__`` is importable from ``identification`` (``from
+identification import identify, load_recording, design_bank``), imported from its module on
+first use. ``identification.identify`` is the function :func:`identification.identify.identify`;
+the module is ``importlib.import_module("identification.identify")`` (``from
+identification.identify import ...`` works as always; see :mod:`submodels.lazy`).
 """
+
+from submodels.lazy import lazy_exports
+
+_SOURCES = {
+    # recordings
+    "Recording": "identification.recording", "Segment": "identification.recording",
+    "SegmentationOptions": "identification.recording", "load_recording": "identification.recording",
+    "load_recordings": "identification.recording", "find_segments": "identification.recording",
+    "check_segment": "identification.recording", "sidecar_path": "identification.recording",
+    # one subject end to end, and the fits it runs
+    "identify": "identification.identify", "IdentificationOptions": "identification.identify",
+    "IdentificationResult": "identification.identify", "STRUCTURES": "identification.identify",
+    "BiofeedbackEstimator": "identification.biofeedback_fit", "BiofeedbackFit": "identification.biofeedback_fit",
+    "select_structure": "identification.biofeedback_fit",
+    "PlantEstimator": "identification.plant_fit", "PlantFit": "identification.plant_fit",
+    "NonlinearTerms": "identification.plant_fit",
+    "fit_percent": "identification.statistics", "aic": "identification.statistics",
+    "ljung_box": "identification.statistics",
+    # banks of sub-models, re-identification, the synthetic study
+    "ModelBank": "identification.bank", "build_bank": "identification.bank", "load_model_bank": "identification.bank",
+    "reidentify_biofeedback": "identification.reidentify",
+    "SyntheticSubject": "identification.synthetic", "SUBJECTS": "identification.synthetic",
+    "subject_by_name": "identification.synthetic", "generate_recording": "identification.synthetic",
+    "write_recording": "identification.synthetic",
+    # controller design (identification.design)
+    "design_bank": "identification.design", "DesignSpec": "identification.design",
+    "BankDesign": "identification.design", "ExerciseSpec": "identification.design",
+}
+
+__all__ = list(_SOURCES)
+
+lazy_exports(__name__, _SOURCES)

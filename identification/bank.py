@@ -18,8 +18,9 @@ Entries are ordered by gain, strongest first. File schema ``dammrl.model-bank/1`
      "entries": [{"weight": 0.4, "representative": "subject01", "members": ["subject01", ...],
                   "centroid": [...], "model": {a dammrl.submodels/1 model}}, ...]}
 
-:func:`load_model_bank` returns ``(models, weights)`` for the environment, which draws its simulated
-subject from the bank at each reset.
+:func:`submodels.model_bank.load_model_bank` (re-exported here) returns ``(models, weights)`` for the
+environment, which draws its simulated subject from the bank at each reset (``workbench train
+--model-bank``).
 """
 
 from __future__ import annotations
@@ -34,10 +35,10 @@ import scipy.cluster.vq
 
 from submodels.biofeedback import BiofeedbackModel
 from submodels.errors import InputError
-from submodels.io import read_json, require_schema, write_json_atomic
+from submodels.io import write_json_atomic
+from submodels.model_bank import BANK_SCHEMA, load_model_bank
 from submodels.subject import SubjectModel
 
-BANK_SCHEMA = "dammrl.model-bank/1"
 FEATURES = ("ln_gain_n", "delay_s", "ln_rise_time_63_s")
 
 
@@ -182,36 +183,3 @@ def build_bank(models: Sequence[SubjectModel], clusters: int, *, seed: int = 0, 
                      representatives=[labels[e[1]] for e in entries],
                      centroids=np.array([e[3] for e in entries]), mean=mean, std=std, seed=seed,
                      inertia=inertia, n_init=n_init, sources=list(sources or []))
-
-
-def load_model_bank(path: str | Path) -> tuple[tuple[SubjectModel, ...], np.ndarray]:
-    """Read ``MODELBANK.json``: the representative models and their weights (sum 1).
-
-    Raises
-    ------
-    InputError
-        Naming the file and the field: wrong schema, no entries, a bad weight or model.
-    """
-    where = str(path)
-    data = read_json(path)
-    require_schema(data, BANK_SCHEMA, "a model bank", where)
-    entries = data.get("entries")
-    if not isinstance(entries, list) or not entries:
-        raise InputError("'entries' must be a non-empty list", path=where, column="entries")
-    models, weights = [], []
-    for i, e in enumerate(entries):
-        if not isinstance(e, dict):
-            raise InputError("entry must be an object", path=where, column=f"entries[{i}]")
-        w = e.get("weight")
-        if isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w) or w <= 0:
-            raise InputError(f"weight must be a number > 0, got {w!r}", path=where, column=f"entries[{i}].weight")
-        try:
-            models.append(SubjectModel.from_dict(e.get("model"), where=where))
-        except InputError as exc:
-            raise InputError(exc.reason, path=where, column=f"entries[{i}].model.{exc.column or ''}".rstrip(".")) \
-                from None
-        weights.append(float(w))
-    weights = np.array(weights)
-    if abs(weights.sum() - 1.0) > 1e-6:
-        raise InputError(f"weights must sum to 1, they sum to {weights.sum():.6g}", path=where, column="entries")
-    return tuple(models), weights

@@ -25,6 +25,7 @@ from identification.biofeedback_fit import (
     BiofeedbackFit,
     select_structure,
 )
+from identification.lab_formats import ColumnMap, read_recordings
 from identification.plant_fit import PlantEstimator, PlantExperiment, PlantFit
 from identification.recording import (
     Recording,
@@ -32,7 +33,6 @@ from identification.recording import (
     SegmentationOptions,
     check_segment,
     find_segments,
-    load_recordings,
 )
 from submodels.errors import InputError
 from submodels.io import atomic_path, write_json_atomic
@@ -241,20 +241,26 @@ def _calibration(recs: Sequence[Recording]) -> tuple[dict[str, float], int | Non
     return cal, counts
 
 
-def identify(paths: Sequence[str | Path], *, subject: str | None = None,
+def identify(paths: Sequence[str | Path | Recording], *, subject: str | None = None,
              options: IdentificationOptions | None = None,
-             progress: Callable[[str], None] | None = None) -> IdentificationResult:
+             progress: Callable[[str], None] | None = None,
+             column_map: ColumnMap | str | Path | None = None) -> IdentificationResult:
     """Identify one subject's sub-models from one or more recordings (fitted jointly).
 
     Parameters
     ----------
-    paths : sequence of path
-        Recording CSV files (see :mod:`identification.recording`).
+    paths : sequence of path or Recording
+        Recording files: CSV (see :mod:`identification.recording`), MATLAB ``.mat`` or XDF
+        (:mod:`identification.lab_formats`); or recordings already loaded
+        (:meth:`Recording.from_arrays`, :meth:`Recording.from_dataframe`).
     subject : str, optional
         Subject identifier; defaults to the sidecars' ``subject``.
     options : IdentificationOptions, optional
     progress : callable, optional
         Called with one line of text per stage.
+    column_map : ColumnMap or path, optional
+        Column map (``MAP.toml``) for recordings with foreign column names or units, and for XDF
+        (see :mod:`identification.lab_formats`).
 
     Raises
     ------
@@ -265,7 +271,7 @@ def identify(paths: Sequence[str | Path], *, subject: str | None = None,
     say = progress or (lambda msg: None)
     timing: dict[str, float] = {}
     t0 = time.perf_counter()
-    recs = load_recordings(paths)
+    recs = read_recordings(paths, column_map)
     timing["load"] = time.perf_counter() - t0
     subject = _subject_name(recs, subject)
     for r in recs:

@@ -8,9 +8,22 @@ extra columns allowed (see ``data/README.md``)::
 ``NAME.csv`` (or gzip-compressed ``NAME.csv.gz``) may have a JSON sidecar ``NAME.json`` with metadata::
 
     {"subject": "subject01", "notes": "...",
+     "start_time_utc": "2024-02-28T10:15:30.250Z",
      "calibration": {"max_pressure_difference_n": 50.0, "lever_arm_m": 0.1,
                      "encoder_counts_per_rev": 16384},
-     "segments": {"biofeedback": [[t0_s, t1_s], ...], "plant": [[t0_s, t1_s], ...]}}
+     "segments": {"biofeedback": [[t0_s, t1_s], ...], "plant": [[t0_s, t1_s], ...]},
+     "extra": {"any": "of the lab's own metadata"}}
+
+Every key is optional. ``start_time_utc`` is the absolute time of the sample at ``time_s = 0``
+(ISO 8601 with the UTC designator ``Z`` or offset ``+00:00``), so a recording can be aligned with
+others (EMG, EEG). A lab's own metadata goes under ``extra`` (any JSON object, kept verbatim and
+carried through ``workbench convert``); any other unknown key is still an error, so that a
+misspelt ``calibration`` cannot silently leave the defaults in force.
+
+Recordings that are not files come in through :meth:`Recording.from_arrays` and
+:meth:`Recording.from_dataframe`, with the same checks as a CSV file (errors name the column and
+the sample instead of the line); other file formats (MATLAB ``.mat``, XDF, foreign CSV headers)
+through :mod:`identification.lab_formats`.
 
 The file itself is read by :func:`submodels.recording_file.read_table`, the format's one
 reader. Every problem is reported as :class:`~submodels.errors.InputError` naming the file, the
@@ -34,8 +47,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from datetime import datetime, timedelta
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -55,7 +69,8 @@ REQUIRED_COLUMNS: tuple[str, ...] = RECORDING_COLUMNS
 #: Relative tolerance on the sample interval (times printed with limited digits).
 SAMPLE_TIME_RTOL = 0.01
 
-_SIDECAR_KEYS = {"subject", "notes", "calibration", "segments", "session", "generator", "units"}
+_SIDECAR_KEYS = {"subject", "notes", "calibration", "segments", "session", "generator", "units", "extra",
+                 "start_time_utc"}
 _CALIBRATION_KEYS = {"max_pressure_difference_n", "lever_arm_m", "encoder_counts_per_rev"}
 
 
@@ -126,6 +141,82 @@ class Recording:
     def calibration(self) -> Mapping[str, float]:
         return self.metadata.get("calibration", {}) or {}
 
+    @property
+    def start_time_utc(self) -> datetime | None:
+        """Absolute (UTC) time of the sample at ``time_s = 0`` (sidecar ``start_time_utc``), or None."""
+        text = self.metadata.get("start_time_utc")
+        return None if text is None else parse_utc(text)
+
+    @classmethod
+    def from_arrays(cls, data: Mapping[str, Any] | None = None, /, *, name: str = "arrays",
+                    metadata: Mapping[str, Any] | None = None, required: Sequence[str] = REQUIRED_COLUMNS,
+                    **arrays: Any) -> "Recording":
+        """A recording from arrays, one per column, checked exactly like a CSV file.
+
+        Parameters
+        ----------
+        data : mapping of str to array-like, optional
+            Columns by name (recording names and units, see the module docstring); keyword
+            arrays are added to them.
+        name : str, default "arrays"
+            What the recording is called in errors and in the model file's ``recordings``.
+        metadata : mapping, optional
+            Sidecar content (subject, calibration, segments, ...), validated like ``NAME.json``.
+        required : sequence of str
+            Columns that must be given (default :data:`REQUIRED_COLUMNS`).
+        **arrays : array-like
+            ``time_s=..., pedal_angle_deg=..., ...``. Columns beyond ``required`` are kept as
+            :attr:`extra` (as text, like a CSV file's; :meth:`numeric` converts them back).
+
+        Raises
+        ------
+        InputError
+            Naming the column (and the sample): missing column, not one-dimensional, lengths
+            that differ, a value that is not a finite number, time not strictly increasing or
+            irregular, indicator not an integer in -2..2, fewer than two samples, bad metadata.
+
+        Examples
+        --------
+        >>> rec = Recording.from_arrays(time_s=t, ref_angle_deg=ref, pedal_angle_deg=ang,
+        ...                             motor_torque_nm=tau, front_pressure_n=f, back_pressure_n=b,
+        ...                             vr_indicator=v, metadata={"subject": "s01"})  # doctest: +SKIP
+        """
+        return recording_from_arrays({**dict(data or {}), **arrays}, path=name, metadata=metadata, required=required)
+
+    @classmethod
+    def from_dataframe(cls, df: Any, *, name: str = "dataframe", metadata: Mapping[str, Any] | None = None,
+                       required: Sequence[str] = REQUIRED_COLUMNS) -> "Recording":
+        """A recording from a data frame (pandas, polars, ...), checked like :meth:`from_arrays`.
+
+        Duck-typed, so pandas is not needed to import this module: ``df.columns`` lists the
+        column names and ``df[name]`` gives a column that ``numpy.asarray`` converts. A pandas
+        frame whose index is named ``time_s`` (and has no such column) gives the time.
+
+        Parameters
+        ----------
+        df : data frame
+        name, metadata, required
+            As for :meth:`from_arrays`.
+
+        Raises
+        ------
+        InputError
+            ``df`` has no ``columns``, duplicate column names, and everything :meth:`from_arrays` checks.
+        """
+        names = getattr(df, "columns", None)
+        if names is None:
+            raise InputError(f"not a data frame (no 'columns'): {type(df).__name__}", path=name)
+        arrays: dict[str, Any] = {}
+        for col in names:
+            key = str(col).strip()
+            if key in arrays:
+                raise InputError("duplicate column name", path=name, column=key)
+            arrays[key] = df[col]
+        index = getattr(df, "index", None)
+        if "time_s" not in arrays and getattr(index, "name", None) == "time_s":
+            arrays["time_s"] = index
+        return recording_from_arrays(arrays, path=name, metadata=metadata, required=required)
+
     def line_of(self, index: int) -> int:
         """File line of sample ``index`` (header = line 1)."""
         return int(index) + 2
@@ -189,20 +280,29 @@ def sidecar_path(path: str | Path) -> Path:
     return path.with_name(base_name(path) + ".json")
 
 
-def _load_sidecar(path: Path) -> dict[str, Any]:
-    side = sidecar_path(path)
-    if not side.exists():
-        return {}
-    data = read_json(side)
-    if not isinstance(data, dict):
-        raise InputError("sidecar must be a JSON object", path=side)
-    unknown = set(data) - _SIDECAR_KEYS
-    if unknown:
-        raise InputError(f"unknown sidecar key(s) {sorted(unknown)} (expected some of {sorted(_SIDECAR_KEYS)})",
-                         path=side, column=sorted(unknown)[0])
-    if "subject" in data and (not isinstance(data["subject"], str) or not data["subject"]):
-        raise InputError("'subject' must be a non-empty string", path=side, column="subject")
-    cal = data.get("calibration", {})
+def parse_utc(text: Any, *, where: str | Path | None = None, column: str = "start_time_utc") -> datetime:
+    """Parse an ISO 8601 UTC time (``2024-02-28T10:15:30.250Z`` or ``...+00:00``).
+
+    Raises
+    ------
+    InputError
+        Naming ``where`` and ``column``: not a string, not ISO 8601, no time zone, or not UTC.
+    """
+    example = "e.g. \"2024-02-28T10:15:30.250Z\""
+    if not isinstance(text, str):
+        raise InputError(f"must be an ISO 8601 UTC time as a string ({example}), got {text!r}",
+                         path=where, column=column)
+    try:
+        when = datetime.fromisoformat(text)
+    except ValueError:
+        raise InputError(f"not an ISO 8601 time: {text!r} ({example})", path=where, column=column) from None
+    if when.tzinfo is None or when.utcoffset() != timedelta(0):
+        raise InputError(f"must be in UTC, with 'Z' or '+00:00' ({example}), got {text!r}", path=where,
+                         column=column)
+    return when
+
+
+def _check_calibration(cal: Any, side: str | Path | None) -> None:
     if not isinstance(cal, dict):
         raise InputError("'calibration' must be an object", path=side, column="calibration")
     for key, value in cal.items():
@@ -211,19 +311,63 @@ def _load_sidecar(path: Path) -> dict[str, Any]:
                              path=side, column=f"calibration.{key}")
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
             raise InputError(f"must be a finite number > 0, got {value!r}", path=side, column=f"calibration.{key}")
-    segs = data.get("segments")
-    if segs is not None:
-        if not isinstance(segs, dict) or set(segs) - {"biofeedback", "plant"}:
-            raise InputError("'segments' must be an object with keys 'biofeedback' and/or 'plant'",
-                             path=side, column="segments")
-        for kind, spans in segs.items():
-            ok = isinstance(spans, list) and all(
-                isinstance(s, list) and len(s) == 2 and all(isinstance(x, (int, float)) and not isinstance(x, bool)
-                                                            for x in s) and s[0] < s[1] for s in spans)
-            if not ok:
-                raise InputError("must be a list of [start_s, end_s] pairs with start < end",
-                                 path=side, column=f"segments.{kind}")
+
+
+def _check_segments(segs: Any, side: str | Path | None) -> None:
+    if not isinstance(segs, dict) or set(segs) - {"biofeedback", "plant"}:
+        raise InputError("'segments' must be an object with keys 'biofeedback' and/or 'plant'",
+                         path=side, column="segments")
+    for kind, spans in segs.items():
+        ok = isinstance(spans, list) and all(
+            isinstance(s, list) and len(s) == 2 and all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                                        for x in s) and s[0] < s[1] for s in spans)
+        if not ok:
+            raise InputError("must be a list of [start_s, end_s] pairs with start < end",
+                             path=side, column=f"segments.{kind}")
+
+
+def check_metadata(data: Any, where: str | Path | None) -> dict[str, Any]:
+    """Validate sidecar content (see the module docstring) and return it as a dict.
+
+    Parameters
+    ----------
+    data : any
+        The parsed ``NAME.json`` (or the ``metadata`` of :meth:`Recording.from_arrays`).
+    where : str or Path, optional
+        Named in the errors (the sidecar file).
+
+    Raises
+    ------
+    InputError
+        Naming ``where`` and the key: not an object, an unknown key (a lab's own keys belong
+        under ``extra``), a bad subject, calibration, segments, ``start_time_utc`` or ``extra``.
+    """
+    if not isinstance(data, Mapping):
+        raise InputError("sidecar must be a JSON object", path=where)
+    data = dict(data)
+    unknown = set(data) - _SIDECAR_KEYS
+    if unknown:
+        raise InputError(f"unknown sidecar key(s) {sorted(unknown)} (expected some of {sorted(_SIDECAR_KEYS)}; "
+                         "put a lab's own metadata under \"extra\")", path=where, column=sorted(unknown)[0])
+    if "subject" in data and (not isinstance(data["subject"], str) or not data["subject"]):
+        raise InputError("'subject' must be a non-empty string", path=where, column="subject")
+    _check_calibration(data.get("calibration", {}), where)
+    if data.get("segments") is not None:
+        _check_segments(data["segments"], where)
+    if "start_time_utc" in data:
+        parse_utc(data["start_time_utc"], where=where)
+    if "extra" in data and not isinstance(data["extra"], Mapping):
+        raise InputError(f"'extra' must be an object (the lab's own keys and values), got "
+                         f"{type(data['extra']).__name__}", path=where, column="extra")
     return data
+
+
+def load_sidecar(path: str | Path) -> dict[str, Any]:
+    """The validated sidecar ``NAME.json`` of the recording ``path`` (``{}`` when there is none)."""
+    side = sidecar_path(path)
+    if not side.exists():
+        return {}
+    return check_metadata(read_json(side), side)
 
 
 def load_recording(path: str | Path, *, required: Sequence[str] = REQUIRED_COLUMNS,
@@ -254,46 +398,139 @@ def load_recording(path: str | Path, *, required: Sequence[str] = REQUIRED_COLUM
         samples.
     """
     path = Path(path)
-    required = tuple(dict.fromkeys(("time_s",) + tuple(required)))
+    required = _with_time(required)
     table = read_table(path, required=required, numeric=required)  # streamed: stops at the first bad row
+    return recording_from_table(table, metadata=load_sidecar(path) if sidecar else {})
+
+
+def _with_time(required: Sequence[str]) -> tuple[str, ...]:
+    return tuple(dict.fromkeys(("time_s",) + tuple(required)))
+
+
+def recording_from_table(table: Table, *, metadata: Mapping[str, Any],
+                         labels: Mapping[str, str] | None = None) -> Recording:
+    """A :class:`Recording` of a table read by :func:`~submodels.recording_file.read_table`.
+
+    Its numeric columns (``table.values``, named as recording columns) are the required ones,
+    the other columns are kept as text. ``labels`` names a column in errors when the file
+    calls it otherwise (a foreign header renamed by a column map).
+    """
+    labels = labels or {}
     if table.n_rows < 2:
         raise InputError(f"needs at least two data rows, found {table.n_rows}", path=table.path,
                          line=int(table.lines[0]) if table.n_rows else 2)
     columns = dict(table.values)
-    _check_samples(table, columns)
+    check_samples(columns, lambda i, reason, name: table.error(i, reason, labels.get(name, name)),
+                  lambda name, i: table.text(name)[i])
     extra = {name: table.text(name) for name in table.header if name not in columns}
-    metadata = _load_sidecar(path) if sidecar else {}
     return Recording(path=table.path, time_s=columns["time_s"], columns=columns, extra=extra, metadata=metadata)
 
 
-def _check_samples(table: Table, columns: Mapping[str, np.ndarray]) -> None:
-    """Sample times strictly increasing and regular; indicator values in -2..2."""
+def check_samples(columns: Mapping[str, np.ndarray], error: Callable[[int, str, str], InputError],
+                  shown: Callable[[str, int], str]) -> None:
+    """Sample times strictly increasing and regular; indicator values in -2..2.
+
+    Parameters
+    ----------
+    columns : mapping of str to ndarray
+        Finite float columns, ``time_s`` among them.
+    error : callable
+        ``error(i, reason, column)``: the :class:`InputError` for sample ``i`` (naming its line,
+        or the sample for arrays).
+    shown : callable
+        ``shown(column, i)``: sample ``i`` of a column as the source wrote it.
+    """
     t = columns["time_s"]
     dt = np.diff(t)
     nonpos = np.flatnonzero(dt <= 0)
     if nonpos.size:
         i = int(nonpos[0]) + 1
-        raise table.error(i, f"time not strictly increasing ({float(t[i - 1])!r} then {float(t[i])!r})", "time_s")
+        raise error(i, f"time not strictly increasing ({float(t[i - 1])!r} then {float(t[i])!r})", "time_s")
     dt0 = float(np.median(dt))
     irregular = np.flatnonzero(np.abs(dt - dt0) > SAMPLE_TIME_RTOL * dt0 + 1e-12)
     if irregular.size:
         i = int(irregular[0]) + 1
         hint = " (missing samples?)" if dt[i - 1] > dt0 else ""
-        raise table.error(i, f"irregular sample time: step {dt[i - 1]:.6g} s, the recording's sample time is "
-                             f"{dt0:.6g} s{hint}", "time_s")
+        raise error(i, f"irregular sample time: step {dt[i - 1]:.6g} s, the recording's sample time is "
+                       f"{dt0:.6g} s{hint}", "time_s")
     if "vr_indicator" in columns:
         bad = np.flatnonzero(~is_indicator(columns["vr_indicator"]))
         if bad.size:
             i = int(bad[0])
-            raise table.error(i, f"indicator must be an integer in -2..2, got {table.text('vr_indicator')[i]!r}",
-                              "vr_indicator")
+            raise error(i, f"indicator must be an integer in -2..2, got {shown('vr_indicator', i)!r}", "vr_indicator")
 
 
-def load_recordings(paths: Sequence[str | Path], **kwargs: Any) -> list[Recording]:
-    """Load several recordings (one subject, several sessions); see :func:`load_recording`."""
+def _float_column(values: Any, *, path: str, column: str) -> np.ndarray:
+    """One column of finite floats, one value per sample; errors name ``column`` and the sample."""
+    try:
+        arr = np.asarray(values, dtype=float)
+    except (TypeError, ValueError):
+        cells = np.asarray(values, dtype=object).ravel()
+        i = next((k for k, x in enumerate(cells) if not _is_float(x)), 0)
+        raise InputError(f"sample {i}: not a number: {cells[i]!r}", path=path, column=column) from None
+    if arr.ndim != 1:
+        raise InputError(f"must be one-dimensional (one value per sample), got shape {arr.shape}", path=path,
+                         column=column)
+    bad = np.flatnonzero(~np.isfinite(arr))
+    if bad.size:
+        i = int(bad[0])
+        raise InputError(f"sample {i}: non-finite value {float(arr[i])!r} (NaN and inf are not allowed)",
+                         path=path, column=column)
+    return arr
+
+
+def _is_float(x: Any) -> bool:
+    try:
+        float(x)
+    except (TypeError, ValueError):
+        return False
+    return True
+
+
+def _text_column(values: Any, *, path: str, column: str) -> list[str]:
+    """An extra column as text cells, as a CSV file would hold it (numbers written to round-trip)."""
+    arr = np.asarray(values)
+    if arr.ndim != 1:
+        raise InputError(f"must be one-dimensional (one value per sample), got shape {arr.shape}", path=path,
+                         column=column)
+    if arr.dtype.kind == "b":
+        arr = arr.astype(int)
+    return [repr(x) if isinstance(x, float) else str(x) for x in arr.tolist()]
+
+
+def recording_from_arrays(arrays: Mapping[str, Any], *, path: str | Path, metadata: Mapping[str, Any] | None = None,
+                          required: Sequence[str] = REQUIRED_COLUMNS,
+                          labels: Mapping[str, str] | None = None) -> Recording:
+    """The checks of :meth:`Recording.from_arrays` (``labels``: how errors name a column, e.g. a stream's channel)."""
+    path, labels = str(path), labels or {}
+    required = _with_time(required)
+    for name in required:
+        if name not in arrays:
+            raise InputError(f"missing column (given {sorted(arrays)})", path=path, column=labels.get(name, name))
+    columns = {name: _float_column(arrays[name], path=path, column=labels.get(name, name)) for name in required}
+    extra = {name: _text_column(v, path=path, column=labels.get(name, name))
+             for name, v in arrays.items() if name not in columns}
+    n = columns["time_s"].size
+    for name, col in [*columns.items(), *extra.items()]:
+        if len(col) != n:
+            raise InputError(f"has {len(col)} samples, time_s has {n}", path=path, column=labels.get(name, name))
+    if n < 2:
+        raise InputError(f"needs at least two samples, found {n}", path=path, column=labels.get("time_s", "time_s"))
+    check_samples(columns, lambda i, reason, name: InputError(f"sample {i}: {reason}", path=path,
+                                                              column=labels.get(name, name)),
+                  lambda name, i: f"{columns[name][i]:g}")
+    meta = check_metadata(metadata or {}, path)
+    return Recording(path=path, time_s=columns["time_s"], columns=columns, extra=extra, metadata=meta)
+
+
+def load_recordings(paths: Sequence[str | Path | Recording], **kwargs: Any) -> list[Recording]:
+    """Load several recordings (one subject, several sessions); see :func:`load_recording`.
+
+    An item that is a :class:`Recording` already (e.g. :meth:`Recording.from_arrays`) is taken as it is.
+    """
     if not paths:
         raise InputError("no recording given")
-    recs = [load_recording(p, **kwargs) for p in paths]
+    recs = [p if isinstance(p, Recording) else load_recording(p, **kwargs) for p in paths]
     dts = [r.dt_s for r in recs]
     for r, dt in zip(recs, dts):
         if abs(dt - dts[0]) > SAMPLE_TIME_RTOL * dts[0]:

@@ -10,6 +10,11 @@ Agents
 
 Both receive the same reward (eq. 5). Reaching ``episode_s`` is a truncation; hitting a
 range-of-motion stop a termination.
+
+Factories, as PettingZoo's own environments have them: :func:`parallel_env` (this environment)
+and :func:`env` (its AEC form through ``pettingzoo.utils.parallel_to_aec``); both take the
+arguments of :class:`RehabParallelEnv`. For a single-agent learner on many episodes at once see
+:class:`rl.vector_env.RehabVectorEnv` (gymnasium ``VectorEnv``).
 """
 
 from __future__ import annotations
@@ -20,16 +25,13 @@ from typing import Any, Sequence
 import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
+from pettingzoo.utils.conversions import parallel_to_aec
 
 from rl.simulator import BatchedRehabSim, EnvConfig
+from rl.vector_env import INFO_KEYS
 from submodels.biofeedback import BiofeedbackModel
 from submodels.settings import AGENTS, Setting
 from submodels.subject import SubjectModel
-
-_INFO_KEYS = ("trip_penalty", "time_s", "reference_deg", "angle_deg", "tracking_error_deg", "human_action_n", "indicator",
-              "motor_torque_nm", "machine_torque_nm", "human_pd_torque_nm", "peak_motor_torque_nm",
-              "tracking_sq_error_deg2", "human_action_sq_n2", "reward_tracking", "reward_comfort", "reward_effort")
-
 
 class RehabParallelEnv(ParallelEnv):
     """The DAMMRL co-adaptation game as a PettingZoo parallel environment.
@@ -96,7 +98,7 @@ class RehabParallelEnv(ParallelEnv):
         obs = dict(zip(AGENTS, (obs_h[0].copy(), obs_m[0].copy())))
         r = float(reward[0])
         term, trunc = bool(terminated[0]), bool(truncated[0])
-        common = {k: float(info[k][0]) for k in _INFO_KEYS}
+        common = {k: float(info[k][0]) for k in INFO_KEYS}
         common["human_pd_index"] = int(info["human_pd_index"][0])   # the sub-controllers applied
         common["machine_pid_index"] = int(info["machine_pid_index"][0])
         infos = {a: dict(common) for a in self.agents}
@@ -112,3 +114,16 @@ class RehabParallelEnv(ParallelEnv):
 
     def close(self) -> None:
         pass
+
+
+def parallel_env(**kwargs: Any) -> RehabParallelEnv:
+    """The PettingZoo parallel environment (PettingZoo's factory name); arguments of :class:`RehabParallelEnv`."""
+    return RehabParallelEnv(**kwargs)
+
+
+def env(**kwargs: Any):
+    """The AEC (agent-by-agent) form of :func:`parallel_env` (``pettingzoo.utils.parallel_to_aec``)."""
+    return parallel_to_aec(parallel_env(**kwargs))
+
+
+__all__ = ["RehabParallelEnv", "parallel_env", "env"]

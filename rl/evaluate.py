@@ -19,27 +19,32 @@ import csv
 import io
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
 import numpy as np
 
-from rl.ppo import DualAgentPPO
 from rl.runs import load_trainer
-from rl.rollout import Policy, Rollout
+from rl.rollout import BEHAVIOUR_COLUMNS, Behaviour, Policy, Rollout
 from rl.simulator import EnvConfig
 from submodels.errors import ConfigError
 from submodels.io import atomic_open, write_json_atomic
 from submodels.settings import Setting
 from submodels.subject import SubjectModel
 
+if TYPE_CHECKING:  # torch only where a trainer is evaluated
+    from rl.ppo import DualAgentPPO
+
 DEFAULT_EVAL_SEED = 20_240_228
 EPISODE_COLUMNS = ("episode", "return", "discounted_return", "critic_v0_human", "critic_v0_machine",
-                   "human_action_mse_n2", "tracking_mse_deg2", "length_decisions", "terminated")
+                   "human_action_mse_n2", "tracking_mse_deg2", "length_decisions", "terminated") + BEHAVIOUR_COLUMNS
 
 
 @dataclass
 class EpisodeStats:
-    """Per-episode arrays from :func:`run_episodes` (each of shape (episodes,))."""
+    """Per-episode arrays from :func:`run_episodes` (each of shape (episodes,)).
+
+    ``behaviour`` holds the :data:`BEHAVIOUR_COLUMNS` (see :class:`Behaviour`).
+    """
 
     returns: np.ndarray
     discounted_returns: np.ndarray
@@ -48,11 +53,13 @@ class EpisodeStats:
     lengths: np.ndarray
     terminated: np.ndarray
     first_obs: dict[str, np.ndarray]
+    behaviour: dict[str, np.ndarray] = field(default_factory=dict)
 
 
-def run_episodes(policy: Policy, setting: Setting, *, subject: SubjectModel | None = None,
+def run_episodes(policy: Policy, setting: Setting, *, subject: SubjectModel | Sequence[SubjectModel] | None = None,
                  env_config: EnvConfig | None = None, episodes: int = 16, seed: int = DEFAULT_EVAL_SEED,
-                 gamma: float = 0.99, batch: int = 64) -> EpisodeStats:
+                 gamma: float = 0.99, batch: int = 64, subject_weights: Sequence[float] | None = None
+                 ) -> EpisodeStats:
     """Run ``episodes`` complete episodes of ``policy`` (batched) and measure each.
 
     Parameters
@@ -60,7 +67,8 @@ def run_episodes(policy: Policy, setting: Setting, *, subject: SubjectModel | No
     policy : callable
         ``policy({"human": (n, 5), "machine": (n, 6)}) -> {"human": (n,), "machine": (n,)}``.
     setting : Setting
-    subject : SubjectModel, optional
+    subject : SubjectModel or sequence of SubjectModel, optional
+        The simulated subject, or a bank drawn from per episode with ``subject_weights``.
     env_config : EnvConfig, optional
     episodes : int
     seed : int
@@ -72,25 +80,30 @@ def run_episodes(policy: Policy, setting: Setting, *, subject: SubjectModel | No
     """
     if episodes < 1:
         raise ConfigError(f"must be >= 1, got {episodes}", column="episodes")
-    cols: dict[str, list[np.ndarray]] = {k: [] for k in ("ret", "disc", "ha", "tr", "len", "term", "oh", "om")}
+    cols: dict[str, list[np.ndarray]] = {k: [] for k in ("ret", "disc", "ha", "tr", "len", "term", "oh", "om")
+                                         + BEHAVIOUR_COLUMNS}
     for b, start in enumerate(range(0, episodes, batch)):
         n = min(batch, episodes - start)
-        ro = Rollout(policy, setting, subjects=subject, env_config=env_config, episodes=n, seed=seed + b)
+        ro = Rollout(policy, setting, subjects=subject, env_config=env_config, episodes=n, seed=seed + b,
+                     subject_weights=subject_weights)
         cols["oh"].append(ro.first_obs["human"])
         cols["om"].append(ro.first_obs["machine"])
         ret, disc, ha, tr = (np.zeros(n) for _ in range(4))
+        response_s = np.array([s.biofeedback.response_time_s() for s in ro.sim.subjects])
+        behaviour = Behaviour(n, response_s[ro.sim.subject_index], ro.sim.config.dt_agent_s)
         for step in ro:
             w = step.alive.astype(float)
             ret += w * step.reward
             disc += w * gamma ** step.index * step.reward
             ha += w * step.info["human_action_sq_n2"]
             tr += w * step.info["tracking_sq_error_deg2"]
+            behaviour.add(step.index, step.info, step.alive)
         for k, v in (("ret", ret), ("disc", disc), ("ha", ha / ro.lengths), ("tr", tr / ro.lengths),
-                     ("len", ro.lengths), ("term", ro.terminated)):
+                     ("len", ro.lengths), ("term", ro.terminated), *behaviour.columns(ro.lengths).items()):
             cols[k].append(v)
     cat = {k: np.concatenate(v) for k, v in cols.items()}
     return EpisodeStats(cat["ret"], cat["disc"], cat["ha"], cat["tr"], cat["len"], cat["term"],
-                        {"human": cat["oh"], "machine": cat["om"]})
+                        {"human": cat["oh"], "machine": cat["om"]}, {k: cat[k] for k in BEHAVIOUR_COLUMNS})
 
 
 def ppo_policy(ppo: DualAgentPPO, greedy: bool = True) -> Policy:
@@ -182,6 +195,9 @@ class Evaluation:
         Mean over episodes of ``mean(dp^2)`` [N^2].
     tracking_mse_deg2 : float
         Mean over episodes of ``mean((theta_ref - theta)^2)`` [deg^2].
+    behaviour : dict
+        Mean over episodes of each of :data:`BEHAVIOUR_COLUMNS` (:class:`Behaviour`; the followed
+        fraction over the episodes with indicator changes, None if none had any).
     rows : list of dict
         One per episode (columns :data:`EPISODE_COLUMNS`).
     run_dir : str or None
@@ -199,6 +215,7 @@ class Evaluation:
     tracking_mse_deg2: float
     value_sampled: float | None = None
     discounted_return_sampled: float | None = None
+    behaviour: dict[str, float | None] = field(default_factory=dict)
     rows: list[dict[str, Any]] = field(default_factory=list)
     run_dir: str | None = None
 
@@ -209,9 +226,11 @@ class Evaluation:
                 "critic_value_s0": self.critic_value_s0, "value_sampled": self.value_sampled,
                 "discounted_return_sampled": self.discounted_return_sampled,
                 "human_action_mse_n2": self.human_action_mse_n2,
-                "tracking_mse_deg2": self.tracking_mse_deg2,
+                "tracking_mse_deg2": self.tracking_mse_deg2, "behaviour": self.behaviour,
                 "units": {"value": "reward units (eq. 5, -mu r_m - kappa r_c + rho r_e summed over the episode)",
-                          "human_action_mse_n2": "N^2", "tracking_mse_deg2": "deg^2"},
+                          "human_action_mse_n2": "N^2", "tracking_mse_deg2": "deg^2",
+                          "behaviour": "reward term sums per episode (eqs. 2-4, unweighted), indicator changes "
+                                       "per second, fractions of changes followed / of decisions at rest"},
                 "episodes_table": self.rows}
 
     def to_csv(self) -> str:
@@ -244,9 +263,10 @@ class Evaluation:
         return ax
 
 
-def evaluate_trainer(ppo: DualAgentPPO, setting: Setting, *, subject: SubjectModel | None = None,
+def evaluate_trainer(ppo: DualAgentPPO, setting: Setting, *, subject: SubjectModel | Sequence[SubjectModel] | None = None,
                      env_config: EnvConfig | None = None, episodes: int = 16, seed: int = DEFAULT_EVAL_SEED,
-                     greedy: bool = True, run_dir: str | None = None) -> Evaluation:
+                     greedy: bool = True, run_dir: str | None = None,
+                     subject_weights: Sequence[float] | None = None) -> Evaluation:
     """Evaluate trained agents (policy and critics) on ``episodes`` fresh episodes.
 
     The table quantities come from the ``greedy`` (or sampled) policy; the same episodes are
@@ -255,19 +275,21 @@ def evaluate_trainer(ppo: DualAgentPPO, setting: Setting, *, subject: SubjectMod
     import torch
 
     stats = run_episodes(ppo_policy(ppo, greedy), setting, subject=subject, env_config=env_config,
-                         episodes=episodes, seed=seed, gamma=ppo.config.gamma)
+                         episodes=episodes, seed=seed, gamma=ppo.config.gamma, subject_weights=subject_weights)
     rng_state = torch.get_rng_state()
     torch.manual_seed(seed)
     sampled = stats if not greedy else run_episodes(ppo_policy(ppo, False), setting, subject=subject,
                                                     env_config=env_config, episodes=episodes, seed=seed,
-                                                    gamma=ppo.config.gamma)
+                                                    gamma=ppo.config.gamma, subject_weights=subject_weights)
     torch.set_rng_state(rng_state)
     v0 = ppo.values(stats.first_obs)
     rows = [{"episode": i, "return": float(stats.returns[i]), "discounted_return": float(stats.discounted_returns[i]),
              "critic_v0_human": float(v0["human"][i]), "critic_v0_machine": float(v0["machine"][i]),
              "human_action_mse_n2": float(stats.human_action_mse_n2[i]),
              "tracking_mse_deg2": float(stats.tracking_mse_deg2[i]), "length_decisions": int(stats.lengths[i]),
-             "terminated": bool(stats.terminated[i])} for i in range(episodes)]
+             "terminated": bool(stats.terminated[i]),
+             **{k: float(v[i]) if np.isfinite(v[i]) else None for k, v in stats.behaviour.items()}}
+            for i in range(episodes)]
     return Evaluation(setting=setting.number, episodes=episodes, seed=seed, policy="greedy" if greedy else "sample",
                       value=float(stats.returns.mean()), value_std=float(stats.returns.std()),
                       discounted_return=float(stats.discounted_returns.mean()),
@@ -275,7 +297,17 @@ def evaluate_trainer(ppo: DualAgentPPO, setting: Setting, *, subject: SubjectMod
                       human_action_mse_n2=float(stats.human_action_mse_n2.mean()),
                       tracking_mse_deg2=float(stats.tracking_mse_deg2.mean()),
                       value_sampled=float(sampled.returns.mean()),
-                      discounted_return_sampled=float(sampled.discounted_returns.mean()), rows=rows, run_dir=run_dir)
+                      discounted_return_sampled=float(sampled.discounted_returns.mean()),
+                      behaviour=behaviour_means(stats.behaviour), rows=rows, run_dir=run_dir)
+
+
+def behaviour_means(behaviour: Mapping[str, np.ndarray]) -> dict[str, float | None]:
+    """Means over episodes of :class:`Behaviour` columns (NaN entries left out; None where all are NaN)."""
+    out: dict[str, float | None] = {}
+    for k, v in behaviour.items():
+        v = np.asarray(v, dtype=float)
+        out[k] = float(np.mean(v[np.isfinite(v)])) if np.isfinite(v).any() else None
+    return out
 
 
 def evaluate_run(run_dir: str | Path, *, episodes: int = 16, seed: int = DEFAULT_EVAL_SEED, greedy: bool = True,
@@ -295,11 +327,12 @@ def evaluate_run(run_dir: str | Path, *, episodes: int = 16, seed: int = DEFAULT
     """
 
     run, ppo = load_trainer(run_dir)
-    ev = evaluate_trainer(ppo, run.setting_obj(), subject=run.subject_obj(), env_config=run.env_config_obj(),
-                          episodes=episodes, seed=seed, greedy=greedy, run_dir=str(run_dir))
+    models, weights = run.population_obj()      # the run's subject, or the bank it was trained over
+    ev = evaluate_trainer(ppo, run.setting_obj(), subject=models, env_config=run.env_config_obj(),
+                          episodes=episodes, seed=seed, greedy=greedy, run_dir=str(run_dir), subject_weights=weights)
     ev.save(Path(out) if out is not None else Path(run_dir))
     return ev
 
 
-__all__ = ["EpisodeStats", "Evaluation", "run_episodes", "compare_policies", "baseline_policies", "ppo_policy", "fixed_policy", "random_policy",
+__all__ = ["behaviour_means", "EpisodeStats", "Evaluation", "run_episodes", "compare_policies", "baseline_policies", "ppo_policy", "fixed_policy", "random_policy",
            "evaluate_trainer", "evaluate_run", "DEFAULT_EVAL_SEED", "EPISODE_COLUMNS"]

@@ -34,11 +34,10 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence, TypeVar
 
 from rl.evaluate import DEFAULT_EVAL_SEED, baseline_policies, compare_policies, evaluate_run, evaluate_trainer
-from rl.ppo import PPOConfig
+from rl.ppo_config import PPOConfig
 from rl.rollout import greedy_trace
 from rl.runs import ACTORS, CHECKPOINT, RUN_JSON, TrainingRun, load_trainer
 from rl.simulator import EnvConfig
-from rl.train import train
 from submodels.errors import InputError
 from submodels.settings import load_setting
 from submodels.subject import SubjectModel
@@ -77,6 +76,10 @@ class TrainPart:
         Continue the run already in the run directory when it holds a checkpoint.
     progress : bool
         Show the trainer's progress bar.
+    model_bank : str, mapping or None
+        Train over a model bank instead of ``model``: a ``MODELBANK.json`` path or ``{"models":
+        [model mappings], "weights": [...]}`` (:func:`rl.train.train`'s ``model_bank``); the agents
+        observe the MMAE posterior over it.
     """
 
     setting: Any = None
@@ -90,6 +93,7 @@ class TrainPart:
     init_from: str | None = None
     resume: bool = False
     progress: bool = False
+    model_bank: Any = None
 
 
 @dataclass(frozen=True)
@@ -136,6 +140,8 @@ def _subject(model: Any) -> SubjectModel | None:
 
 
 def _train(part: TrainPart, run_dir: Path) -> None:
+    from rl.train import train   # torch: only a worker that trains imports it
+
     setting = part.setting
     if isinstance(setting, int) and part.settings_path is not None:
         setting = load_setting(setting, part.settings_path)
@@ -146,7 +152,11 @@ def _train(part: TrainPart, run_dir: Path) -> None:
     else:
         steps = {} if part.steps is None else {"total_steps": int(part.steps)}
         config, seed = PPOConfig.from_dict({**dict(part.ppo), **steps}), part.seed
+    bank_models = part.model_bank
+    if isinstance(bank_models, Mapping):
+        bank_models = ([_subject(m) for m in bank_models["models"]], bank_models["weights"])
     train(setting, run_dir, model=_subject(part.model), bank=part.bank, config=None if resume else config,
+          model_bank=None if resume else bank_models,
           seed=seed, env_config=EnvConfig.from_dict(dict(part.env)), resume=resume, init_from=part.init_from,
           progress=part.progress, log=lambda _s: None)
 

@@ -40,15 +40,21 @@ this task span four orders of magnitude between a random and a trained pair (ret
 Every piece (:func:`compute_gae`, :func:`clipped_surrogate_loss`, :func:`critic_loss`,
 :func:`categorical_entropy`, the networks) is importable and unit-tested; the loop
 (:class:`DualAgentPPO`) only strings them together. Seeded and deterministic on CPU.
+
+Speed (issue 14): the update does not go through autograd. The gradient of ``ppo_loss`` with
+respect to the logits and values is written out (:func:`ppo_loss_gradients`) and back-propagated
+through the two hidden layers by hand (:func:`mlp_forward_t`, :func:`mlp_backward_t`); a test
+checks it against autograd of the functions above to 1e-9 in float64. Gradients are clipped as
+one flat buffer per agent and stepped with torch's fused Adam. Rollouts evaluate every agent's
+normaliser, actor and critic as one network (:class:`RolloutPolicies`). These round differently
+from the module path (float32, 1e-7); learning is the same within seed noise (``tests/test_ppo.py``,
+``benchmarks/bench_ppo.py``). The ``nn.Module`` networks remain what is saved, evaluated and exported.
 """
 
 from __future__ import annotations
 
-import ast
 import dataclasses
-import inspect
 import math
-import textwrap
 import time
 from dataclasses import dataclass
 from typing import Any, Callable, Mapping, Protocol
@@ -57,125 +63,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from submodels.errors import ConfigError
-
-
-# --------------------------------------------------------------------------------------------
-# Hyper-parameters
-# --------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class PPOConfig:
-    """Hyper-parameters of dual-agent PPO; each field's docstring is its ``--help`` text."""
-
-    total_steps: int = 300_000
-    """Total environment steps to train for, summed over the parallel episodes [decisions]."""
-    num_envs: int = 32
-    """Episodes simulated in parallel by the batched environment."""
-    num_steps: int = 300
-    """Rollout length per parallel episode and update [decisions] (300 = one 30 s episode at 10 Hz)."""
-    learning_rate: float = 2e-3
-    """Adam learning rate of every actor and critic (start value when annealed)."""
-    anneal_lr: bool = True
-    """Anneal the learning rate linearly to 0 over the updates."""
-    gamma: float = 0.99
-    """Discount factor gamma of eq. (6) [per decision]."""
-    gae_lambda: float = 0.95
-    """GAE lambda; 1 is the paper's eq. (6). Default 0.95: lower final return variance here (docs/rl.md)."""
-    num_minibatches: int = 8
-    """Minibatches per epoch."""
-    update_epochs: int = 10
-    """Epochs over each rollout."""
-    norm_adv: bool = True
-    """Normalise advantages per minibatch (zero mean, unit std)."""
-    clip_coef: float = 0.2
-    """Clip factor epsilon of eq. (10)."""
-    clip_vloss: bool = False
-    """Clip the value update like the policy (CleanRL option); off is the paper's eq. (8)."""
-    ent_coef: float = 0.001
-    """Entropy bonus weight alpha (eq. 9, applied as a bonus: loss - alpha K)."""
-    vf_coef: float = 0.5
-    """Weight of the critic loss eq. (8) in each agent's total loss."""
-    max_grad_norm: float = 0.5
-    """Global gradient-norm clip per agent (actor and critic together)."""
-    target_kl: float | None = None
-    """Stop an update's epochs early when the approximate KL exceeds this; None: never."""
-    hidden_units: int = 64
-    """Hidden units in each of the two hidden layers of every actor and critic."""
-    activation: str = "tanh"
-    """Hidden-layer activation: 'tanh' or 'relu'."""
-    centralised_critic: bool = False
-    """Critics see both agents' observations (MAPPO); False: independent learners (paper)."""
-    normalize_obs: bool = True
-    """Running mean/std normalisation of each agent's observations."""
-    value_norm: bool = True
-    """Critics regress normalised returns (PopArt: output-preserving running mean/std of the targets)."""
-    value_norm_beta: float = 0.9
-    """Per-update decay of the return statistics' exponential average (0: this rollout's alone)."""
-    torch_threads: int = 1
-    """torch intra-op threads (1 or 2 on this project's machines)."""
-
-    def __post_init__(self) -> None:
-        def need(cond: bool, name: str, what: str) -> None:
-            if not cond:
-                raise ConfigError(f"{what}, got {getattr(self, name)!r}", column=f"ppo.{name}")
-
-        for name in ("total_steps", "num_envs", "num_steps", "num_minibatches", "update_epochs",
-                     "hidden_units", "torch_threads"):
-            v = getattr(self, name)
-            need(isinstance(v, int) and not isinstance(v, bool) and v >= 1, name, "must be an integer >= 1")
-        need(0 < self.learning_rate < 1, "learning_rate", "must be in (0, 1)")
-        need(0 <= self.gamma <= 1, "gamma", "must be in [0, 1]")
-        need(0 <= self.gae_lambda <= 1, "gae_lambda", "must be in [0, 1]")
-        need(0 < self.clip_coef < 1, "clip_coef", "must be in (0, 1)")
-        need(self.ent_coef >= 0, "ent_coef", "must be >= 0")
-        need(self.vf_coef > 0, "vf_coef", "must be > 0")
-        need(self.max_grad_norm > 0, "max_grad_norm", "must be > 0")
-        need(self.activation in _ACTIVATIONS, "activation", f"must be one of {sorted(_ACTIVATIONS)}")
-        need(self.batch_size % self.num_minibatches == 0, "num_minibatches",
-             f"must divide num_envs * num_steps = {self.batch_size}")
-        need(self.target_kl is None or self.target_kl > 0, "target_kl", "must be > 0 or None")
-        need(0 <= self.value_norm_beta < 1, "value_norm_beta", "must be in [0, 1)")
-
-    @property
-    def batch_size(self) -> int:
-        """Transitions per update and agent: ``num_envs * num_steps``."""
-        return self.num_envs * self.num_steps
-
-    @property
-    def minibatch_size(self) -> int:
-        return self.batch_size // self.num_minibatches
-
-    @property
-    def num_updates(self) -> int:
-        """Updates needed to reach ``total_steps`` (rounded up)."""
-        return max(1, -(-self.total_steps // self.batch_size))
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any], *, where: str | None = None) -> "PPOConfig":
-        known = {f.name for f in dataclasses.fields(cls)}
-        for key in data:
-            if key not in known:
-                raise ConfigError(f"unknown PPO hyper-parameter (expected one of {sorted(known)})",
-                                  path=where, column=f"ppo.{key}")
-        try:
-            return cls(**dict(data))
-        except ConfigError as exc:
-            raise ConfigError(exc.reason, path=where, column=exc.column) from None
-
-    @classmethod
-    def field_help(cls) -> dict[str, str]:
-        """Each field's docstring (the string literal after it), for ``--help``."""
-        tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
-        body = tree.body[0].body
-        out: dict[str, str] = {}
-        for node, nxt in zip(body, body[1:]):
-            if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)
-                    and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)):
-                out[node.target.id] = " ".join(str(nxt.value.value).split())
-        return out
+# the hyper-parameters live apart, without torch (reading a run back needs no torch)
+from rl.ppo_config import ACTIVATIONS, PPOConfig
 
 
 # --------------------------------------------------------------------------------------------
@@ -293,10 +182,72 @@ def approx_kl(logratio: torch.Tensor) -> torch.Tensor:
     return ((logratio.exp() - 1) - logratio).mean()
 
 
+def ppo_loss_gradients(logits_t: torch.Tensor, values: torch.Tensor, batch: Any, config: PPOConfig,
+                       with_stats: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, dict | None]:
+    """Gradient of one agent's :func:`ppo_loss` on a minibatch w.r.t. its logits and values, by hand.
+
+    ``ppo_loss(clipped_surrogate_loss, critic_loss, categorical_entropy)`` as the learner minimises
+    it (advantages normalised per minibatch with ``config.norm_adv``), differentiated in closed form
+    (``tests/test_ppo.py`` checks it against autograd on those functions, in float64)::
+
+        dL/dz_j = [g (1[j = a] - T_j) + alpha T_j (ln T_j + K)] / B     g = -A rho where the unclipped
+        dL/dV   = c_v (V - R) / B                                        term is the larger, else 0
+
+    Parameters
+    ----------
+    logits_t : Tensor, (n_actions, B)
+        The actor's logits, transposed (:func:`mlp_forward_t`).
+    values : Tensor, (B,)
+        The critic's (normalised) values.
+    batch : _AgentBatch
+        The minibatch: ``actions``, ``logprobs``, ``advantages``, ``returns``, ``values``.
+    config : PPOConfig
+    with_stats : bool
+        Also return the loss metrics (computed with the reference functions above).
+
+    Returns
+    -------
+    grad_logits_t : Tensor, (n_actions, B)
+    grad_values : Tensor, (B,)
+    clipfrac : Tensor, ()
+    stats : dict or None
+    """
+    n, clip = values.shape[0], config.clip_coef
+    logp_all = torch.log_softmax(logits_t, dim=0)
+    probs = logp_all.exp()
+    new_logp = logp_all.gather(0, batch.actions[None]).squeeze(0)
+    entropy = (probs * logp_all).sum(0).neg_()
+    logratio = new_logp - batch.logprobs
+    ratio = logratio.exp()
+    adv = batch.advantages
+    if config.norm_adv:
+        std, mean = torch.std_mean(adv)
+        adv = (adv - mean) / (std + 1e-8)
+    unclipped = torch.where(adv >= 0.0, ratio <= 1.0 + clip, ratio >= 1.0 - clip)
+    g = (adv * ratio).neg_().mul_(unclipped)
+    grad_logits = probs * (logp_all + entropy).mul_(config.ent_coef).sub_(g)
+    grad_logits.scatter_add_(0, batch.actions[None], g[None]).div_(n)
+    diff = values - batch.returns
+    grad_values = diff
+    if config.clip_vloss:       # where the clipped term is the larger, V is outside the clip: no gradient
+        clipped_diff = batch.values + (values - batch.values).clamp(-clip, clip) - batch.returns
+        grad_values = diff.masked_fill(clipped_diff * clipped_diff > diff * diff, 0.0)
+    grad_values = grad_values * (config.vf_coef / n)
+    clipfrac = ((ratio - 1.0).abs() > clip).float().mean()
+    if not with_stats:
+        return grad_logits, grad_values, clipfrac, None
+    v_loss = critic_loss(values, batch.returns, batch.values if config.clip_vloss else None,
+                         clip if config.clip_vloss else None)
+    stats = {"pg_loss": clipped_surrogate_loss(new_logp, batch.logprobs, adv, clip).item(), "v_loss": v_loss.item(),
+             "entropy": entropy.mean().item(), "old_approx_kl": (-logratio).mean().item(),
+             "approx_kl": approx_kl(logratio).item()}
+    return grad_logits, grad_values, clipfrac, stats
+
+
 # --------------------------------------------------------------------------------------------
 # Networks
 # --------------------------------------------------------------------------------------------
-_ACTIVATIONS: dict[str, type[nn.Module]] = {"tanh": nn.Tanh, "relu": nn.ReLU}
+_ACTIVATIONS: dict[str, type[nn.Module]] = dict(zip(ACTIVATIONS, (nn.Tanh, nn.ReLU), strict=True))
 
 
 def layer_init(layer: nn.Linear, std: float = math.sqrt(2), bias_const: float = 0.0) -> nn.Linear:
@@ -314,11 +265,91 @@ def mlp3(in_dim: int, hidden: int, out_dim: int, activation: str = "tanh", out_s
                          layer_init(nn.Linear(hidden, out_dim), std=out_std))
 
 
-def _mlp_forward(layers: tuple[nn.Module, ...], x: torch.Tensor) -> torch.Tensor:
-    """``nn.Sequential(*layers)(x)`` without the module-call overhead (each layer's own ``forward``)."""
-    for layer in layers:
-        x = layer.forward(x)
-    return x
+# The learner's own forward and backward of an :func:`mlp3` (its update and rollouts; the modules
+# serve evaluation, export and checkpoints). One agent's minibatch step costs 2.0 ms this way
+# against 4.1 ms through the modules and autograd (docs/rl.md): torch's ``tanh`` is not vectorised
+# on this project's CPUs and its sigmoid is, ``log_softmax`` over 5 logits is 16x faster along the
+# first axis of a (5, 1200) array than along the last of (1200, 5), and MKL's product for the first
+# layer's weight gradient is 5x faster as ``(x^T g)^T`` than as ``g^T x``.
+MLPLayers = tuple[tuple[torch.Tensor, torch.Tensor], ...]
+
+
+def mlp_layers(net: nn.Sequential) -> MLPLayers:
+    """``(weight, bias)`` of each linear layer of an :func:`mlp3` (detached views of its parameters)."""
+    return tuple((m.weight.detach(), m.bias.detach()) for m in net if isinstance(m, nn.Linear))
+
+
+#: Factor the hidden layers' products are computed with, for :func:`activate_` (exact in binary)
+PRODUCT_SCALE = {"tanh": 2.0, "relu": 1.0}
+
+
+def activate_(z: torch.Tensor, activation: str) -> torch.Tensor:
+    """The hidden activation, in place, of ``z = PRODUCT_SCALE[activation]`` times the pre-activation.
+
+    ``tanh(y) = 2 sigmoid(2 y) - 1``: the same function to 2e-7, and at 1,200 x 64 2.1x faster than
+    torch's ``tanh`` here.
+    """
+    if activation == "tanh":
+        return z.sigmoid_().mul_(2.0).sub_(1.0)
+    return z.clamp_min_(0.0)
+
+
+def dense_activation(x: torch.Tensor, weight_t: torch.Tensor, bias: torch.Tensor, activation: str) -> torch.Tensor:
+    """``activation(x weight_t + bias)`` for a hidden layer (``weight_t``: its weight transposed, (in, out))."""
+    scale = PRODUCT_SCALE[activation]
+    return activate_(torch.addmm(bias, x, weight_t, beta=scale, alpha=scale), activation)
+
+
+def activation_backward(grad_out: torch.Tensor, out: torch.Tensor, activation: str) -> torch.Tensor:
+    """Gradient at a hidden layer's pre-activation from the one at its output ``out`` (may overwrite ``grad_out``)."""
+    if activation == "tanh":
+        return torch.addcmul(grad_out, grad_out * out, out, value=-1.0)      # g (1 - tanh^2)
+    return grad_out.masked_fill_(out <= 0.0, 0.0)
+
+
+def mlp_forward_t(layers: MLPLayers, x: torch.Tensor, activation: str
+                  ) -> tuple[torch.Tensor, tuple[torch.Tensor, ...]]:
+    """An :func:`mlp3` on ``x`` (B, in): its output *transposed*, (out, B), and what :func:`mlp_backward_t` needs."""
+    (w1, b1), (w2, b2), (w3, b3) = layers
+    h1 = dense_activation(x, w1.t(), b1, activation)
+    h2 = dense_activation(h1, w2.t(), b2, activation)
+    return torch.addmm(b3[:, None], w3, h2.t()), (x, h1, h2)
+
+
+def mlp_backward_t(layers: MLPLayers, saved: tuple[torch.Tensor, ...], grad_out_t: torch.Tensor,
+                   activation: str, out: list[torch.Tensor] | None = None) -> list[torch.Tensor]:
+    """Gradients of an :func:`mlp3`'s parameters (``parameters()`` order) from its output's, ``grad_out_t`` (out, B).
+
+    ``out``: tensors of the parameters' shapes to write them into (returned); default new ones.
+    """
+    w2, w3 = layers[1][0], layers[2][0]
+    x, h1, h2 = saved
+    if out is None:
+        out = [torch.empty_like(w) for layer in layers for w in layer]
+    g2 = activation_backward(torch.mm(grad_out_t.t(), w3), h2, activation)
+    g1 = activation_backward(torch.mm(g2, w2), h1, activation)
+    out[0].copy_(torch.mm(x.t(), g1).t())          # (an ``out=`` of the transpose would take the slow layout)
+    torch.sum(g1, 0, out=out[1])
+    torch.mm(g2.t(), h1, out=out[2])
+    torch.sum(g2, 0, out=out[3])
+    torch.mm(grad_out_t, h2, out=out[4])
+    torch.sum(grad_out_t, 1, out=out[5])
+    return out
+
+
+def merge_moments(mean: np.ndarray, var: np.ndarray, count: np.ndarray, x: np.ndarray) -> None:
+    """Merge the rows of ``x`` (b, dim) into running ``mean``, ``var`` and ``count`` (in place; parallel formula)."""
+    # x.mean(0) and x.var(0) as numpy computes them (the same sums), without its call overhead
+    b_count = x.shape[0]
+    b_mean = x.sum(0) / b_count
+    dev = x - b_mean
+    b_var = (dev * dev).sum(0) / b_count
+    delta = b_mean - mean
+    tot = count + b_count
+    m2 = var * count + b_var * b_count + delta ** 2 * count * b_count / tot
+    mean += delta * b_count / tot
+    var[...] = m2 / tot
+    count[...] = tot
 
 
 class RunningMeanStd(nn.Module):
@@ -337,19 +368,8 @@ class RunningMeanStd(nn.Module):
 
     def update(self, x: torch.Tensor | np.ndarray) -> None:
         """Merge a batch ``x`` of shape (..., dim) into the statistics (numpy, in place on the buffers)."""
-        x = np.asarray(x, dtype=np.float64).reshape(-1, self.mean.shape[0])
-        mean, var, count = self.mean.numpy(), self.var.numpy(), self.count.numpy()
-        # x.mean(0) and x.var(0) as numpy computes them (the same sums), without its call overhead
-        b_count = x.shape[0]
-        b_mean = x.sum(0) / b_count
-        dev = x - b_mean
-        b_var = (dev * dev).sum(0) / b_count
-        delta = b_mean - mean
-        tot = count + b_count
-        m2 = var * count + b_var * b_count + delta ** 2 * count * b_count / tot
-        mean += delta * b_count / tot
-        var[...] = m2 / tot
-        count[...] = tot
+        merge_moments(self.mean.numpy(), self.var.numpy(), self.count.numpy(),
+                      np.asarray(x, dtype=np.float64).reshape(-1, self.mean.shape[0]))
 
     @property
     def std(self) -> torch.Tensor:
@@ -458,11 +478,83 @@ class AgentModel(nn.Module):
         v = self.critic(critic_obs_n)
         return self.value_norm.denormalize(v) if self.use_value_norm else v
 
-    def value_fn(self) -> Callable[[torch.Tensor], np.ndarray]:
-        """:meth:`value` as numpy, with the return statistics read once (they only move in an update)."""
-        mu, std = (float(self.value_norm.mu), float(self.value_norm.std)) if self.use_value_norm else (0.0, 1.0)
-        layers = tuple(self.critic.net)
-        return lambda x: _mlp_forward(layers, x).squeeze(-1).numpy().astype(np.float64) * std + mu
+    def value_scale(self) -> tuple[float, float]:
+        """``(mu, sigma)`` that take the critic's output to reward units (``(0, 1)`` without value normalisation)."""
+        return (float(self.value_norm.mu), float(self.value_norm.std)) if self.use_value_norm else (0.0, 1.0)
+
+
+class RolloutPolicies:
+    """Every agent's observation normaliser, actor and critic as one network, for the rollouts.
+
+    A rollout step evaluates all of them on a few dozen rows, where torch's per-call cost, not the
+    arithmetic, is the price; so the agents' observations are normalised as one joint row (the same
+    per-entry arithmetic as :class:`RunningMeanStd`, written back to the agents' statistics by
+    :meth:`store`) and the actors and critics run as one network: a first layer on the joint
+    observation with each network's weights in its own block, then batched products
+    (``baddbmm``) over the networks. Actors' logits are padded to a common width with ``-inf``.
+    Built from the current parameters at the start of a rollout (they move only in updates).
+
+    Parameters
+    ----------
+    models : mapping agent -> AgentModel
+    config : PPOConfig
+    """
+
+    def __init__(self, models: Mapping[str, AgentModel], config: PPOConfig):
+        self.agents = tuple(models)
+        self.models = [models[a] for a in self.agents]
+        self.activation, self.normalize_obs = config.activation, config.normalize_obs
+        dims = [m.obs_dim for m in self.models]
+        edges = np.cumsum([0] + dims)
+        self.columns = [slice(int(lo), int(hi)) for lo, hi in zip(edges[:-1], edges[1:])]
+        inputs = self.columns + [slice(0, int(edges[-1])) if config.centralised_critic else c for c in self.columns]
+        nets = [mlp_layers(m.actor.net) for m in self.models] + [mlp_layers(m.critic.net) for m in self.models]
+        k, hidden, width = len(nets), config.hidden_units, max(m.n_actions for m in self.models)
+        self.w1, self.b1 = torch.zeros((int(edges[-1]), k * hidden)), torch.zeros(k * hidden)
+        self.w2, self.b2 = torch.zeros((k, hidden, hidden)), torch.zeros((k, 1, hidden))
+        self.w3, self.b3 = torch.zeros((k, hidden, width)), torch.zeros((k, 1, width))
+        self.b3[:len(self.models)] = -torch.inf
+        for j, (((w1, b1), (w2, b2), (w3, b3)), rows) in enumerate(zip(nets, inputs)):
+            block = slice(j * hidden, (j + 1) * hidden)
+            self.w1[rows, block], self.b1[block] = w1.t(), b1
+            self.w2[j], self.b2[j, 0] = w2.t(), b2
+            self.w3[j, :, :w3.shape[0]], self.b3[j, 0, :w3.shape[0]] = w3.t(), b3
+        scale = np.array([m.value_scale() for m in self.models])
+        self.value_mu, self.value_sigma = scale[:, :1], scale[:, 1:]
+        self.mean = np.concatenate([m.obs_rms.mean.numpy() for m in self.models])
+        self.var = np.concatenate([m.obs_rms.var.numpy() for m in self.models])
+        self.count = np.concatenate([np.full(d, float(m.obs_rms.count)) for d, m in zip(dims, self.models)])
+
+    def joint(self, obs: Mapping[str, np.ndarray]) -> np.ndarray:
+        """The agents' observations side by side, (n, sum of obs_dim)."""
+        return np.concatenate([np.asarray(obs[a], dtype=np.float64) for a in self.agents], axis=1)
+
+    def normalize(self, x: np.ndarray, update: bool) -> np.ndarray:
+        """Joint raw observations -> normalised, float32; first merged into the statistics with ``update``."""
+        if not self.normalize_obs:
+            return x.astype(np.float32)
+        if update:
+            merge_moments(self.mean, self.var, self.count, x)
+        return ((x - self.mean) / np.sqrt(self.var + RunningMeanStd.eps)).astype(np.float32)
+
+    def __call__(self, x_n: np.ndarray) -> tuple[torch.Tensor, np.ndarray]:
+        """Actors' logits (n_agents, n, width) and critics' values in reward units (n_agents, n) of ``x_n``
+        (normalised joint observations, :meth:`normalize`)."""
+        x = torch.from_numpy(x_n)
+        n, k, hidden = x.shape[0], self.w2.shape[0], self.w2.shape[1]
+        scale = PRODUCT_SCALE[self.activation]
+        h = dense_activation(x, self.w1, self.b1, self.activation).view(n, k, hidden).transpose(0, 1)
+        h = activate_(torch.baddbmm(self.b2, h, self.w2, beta=scale, alpha=scale), self.activation)
+        out = torch.baddbmm(self.b3, h, self.w3)
+        a = len(self.models)
+        return out[:a], out[a:, :, 0].numpy().astype(np.float64) * self.value_sigma + self.value_mu
+
+    def store(self) -> None:
+        """Write the observation statistics back to each agent's :class:`RunningMeanStd`."""
+        for m, cols in zip(self.models, self.columns):
+            m.obs_rms.mean.copy_(torch.from_numpy(self.mean[cols]))
+            m.obs_rms.var.copy_(torch.from_numpy(self.var[cols]))
+            m.obs_rms.count.fill_(float(self.count[cols.start]))
 
 
 # --------------------------------------------------------------------------------------------
@@ -584,10 +676,16 @@ class DualAgentPPO:
         self.models = {a: AgentModel(obs_dims[a], n_actions[a], joint if config.centralised_critic else obs_dims[a],
                                      config.hidden_units, config.activation, config.value_norm,
                                      config.value_norm_beta) for a in self.agents}
-        # foreach: torch's multi-tensor Adam, bit for bit the per-tensor default and faster (fused=True is
-        # faster still but rounds differently, so seeded runs would no longer repeat earlier ones)
-        self.optimizers = {a: torch.optim.Adam(self.models[a].parameters(), lr=config.learning_rate, eps=1e-5,
-                                               foreach=True) for a in self.agents}
+        # each agent's actor then critic parameters: the order of AgentModel.parameters() and of mlp_backward_t;
+        # their gradients are views of one flat buffer per agent (one norm and one product clip them)
+        self._parameters = {a: list(self.models[a].actor.parameters()) + list(self.models[a].critic.parameters())
+                            for a in self.agents}
+        self._grad_flat = {a: torch.zeros(sum(p.numel() for p in ps)) for a, ps in self._parameters.items()}
+        self._grads = {a: [g.view(p.shape) for g, p in zip(self._grad_flat[a].split([p.numel() for p in ps]), ps)]
+                       for a, ps in self._parameters.items()}
+        # fused: torch's one-kernel Adam (the same update as the per-tensor default, rounded differently)
+        self.optimizers = {a: torch.optim.Adam(self._parameters[a], lr=config.learning_rate, eps=1e-5, fused=True)
+                           for a in self.agents}
         self.update_index = 0
         self.global_step = 0
         self._next_obs: dict[str, np.ndarray] | None = None
@@ -639,42 +737,36 @@ class DualAgentPPO:
             self._next_obs = env.reset(seed=self.seed if reset_seed is None else reset_seed)
             self._ep_return = np.zeros(n)
             self._ep_length = np.zeros(n, dtype=np.int64)
-        ro = Rollout({a: torch.zeros((T, n, self.models[a].obs_dim)) for a in self.agents},
-                     {a: torch.zeros((T, n), dtype=torch.long) for a in self.agents},
-                     {a: torch.zeros((T, n)) for a in self.agents},
-                     {a: np.zeros((T, n)) for a in self.agents}, {a: np.zeros((T, n)) for a in self.agents},
-                     np.zeros((T, n)), np.zeros((T, n), dtype=bool), np.zeros((T, n), dtype=bool), [], [])
+        policies = RolloutPolicies(self.models, self.config)
+        # each buffer is one numpy array over the agents (one write per step); the rollout's fields are views of it
+        k, dim = len(self.agents), sum(self.models[a].obs_dim for a in self.agents)
+        obs_n, actions, logprobs = (np.zeros((T, n, dim), np.float32), np.zeros((k, T, n), np.int64),
+                                    np.zeros((k, T, n), np.float32))
+        values, next_values = np.zeros((k, T, n)), np.zeros((k, T, n))
+        ro = Rollout({a: torch.from_numpy(obs_n[:, :, c]) for a, c in zip(self.agents, policies.columns)},
+                     dict(zip(self.agents, torch.from_numpy(actions))),
+                     dict(zip(self.agents, torch.from_numpy(logprobs))), dict(zip(self.agents, values)),
+                     dict(zip(self.agents, next_values)), np.zeros((T, n)), np.zeros((T, n), dtype=bool),
+                     np.zeros((T, n), dtype=bool), [], [])
         with torch.inference_mode():
-            self._fill_rollout(env, ro)
+            try:
+                self._fill_rollout(env, ro, policies, (obs_n, actions, logprobs, values, next_values))
+            finally:
+                policies.store()
         return ro
 
-    def _normalize_all(self, obs: Mapping[str, np.ndarray], update: bool) -> dict[str, torch.Tensor]:
-        """Every agent's normalised observation, after merging ``obs`` into the statistics with ``update``."""
-        out = {}
-        for a in self.agents:
-            if update and self.config.normalize_obs:
-                self.models[a].obs_rms.update(obs[a])
-            out[a] = self.normalize(a, obs[a])
-        return out
-
-    def _fill_rollout(self, env: BatchedEnv, ro: Rollout) -> None:
-        """Step ``env`` with the current policies, writing every step into ``ro``'s buffers."""
-        agents, n = self.agents, env.num_envs
-        actor = {a: tuple(self.models[a].actor.net) for a in agents}
-        value = {a: self.models[a].value_fn() for a in agents}
+    def _fill_rollout(self, env: BatchedEnv, ro: Rollout, policies: RolloutPolicies, buffers: tuple) -> None:
+        """Step ``env`` with the current policies, writing every step into ``buffers`` (``ro``'s fields' bases)."""
+        obs_buf, act_buf, logp_buf, value_buf, next_value_buf = buffers
+        n = env.num_envs
         obs = self._next_obs
-        obs_n = self._normalize_all(obs, update=True)
-        v_cur = {a: value[a](self.critic_input(obs_n, a)) for a in agents}
+        x = policies.normalize(policies.joint(obs), update=True)
+        logits, v_cur = policies(x)
         for t in range(ro.rewards.shape[0]):
-            actions = {}
-            for a in agents:
-                act, logp = sample_categorical(_mlp_forward(actor[a], obs_n[a]))
-                ro.obs_n[a][t] = obs_n[a]
-                ro.actions[a][t] = act
-                ro.logprobs[a][t] = logp
-                ro.values[a][t] = v_cur[a]
-                actions[a] = act.numpy()
-            step = env.step(actions)
+            act, logp = sample_categorical(logits)
+            act_np = act.numpy()
+            obs_buf[t], act_buf[:, t], logp_buf[:, t], value_buf[:, t] = x, act_np, logp.numpy(), v_cur
+            step = env.step({a: act_np[i] for i, a in enumerate(self.agents)})
             self.global_step += n
             ro.rewards[t] = step.reward
             ro.terminated[t] = step.terminated
@@ -682,24 +774,21 @@ class DualAgentPPO:
             ro.dones[t] = done
             self._ep_return += step.reward
             self._ep_length += 1
-            next_obs_n = self._normalize_all(step.obs, update=True)
-            v_next = {a: value[a](self.critic_input(next_obs_n, a)) for a in agents}
-            for a in agents:
-                ro.next_values[a][t] = v_next[a]
+            joint = policies.joint(step.obs)
+            x = policies.normalize(joint, update=True)
+            logits, v_next = policies(x)
+            next_value_buf[:, t] = v_next
             if done.any():
                 # V(s_{t+1}) of an ended episode is the critic's value of its *final* observation
                 # (zeroed in the GAE where it terminated; bootstrapped where it was truncated)
-                fin = {a: np.where(done[:, None], step.final_obs[a], step.obs[a]) for a in agents}
-                fin_n = self._normalize_all(fin, update=False)
-                for a in agents:
-                    v_fin = value[a](self.critic_input(fin_n, a))
-                    ro.next_values[a][t] = np.where(done, v_fin, v_next[a])
+                final = np.where(done[:, None], policies.joint(step.final_obs), joint)
+                next_value_buf[:, t] = np.where(done, policies(policies.normalize(final, update=False))[1], v_next)
                 for i in np.flatnonzero(done):
                     ro.episode_returns.append(float(self._ep_return[i]))
                     ro.episode_lengths.append(int(self._ep_length[i]))
                 self._ep_return[done] = 0.0
                 self._ep_length[done] = 0
-            obs, obs_n, v_cur = step.obs, next_obs_n, v_next
+            obs, v_cur = step.obs, v_next
         self._next_obs = obs
 
     # -- update ---------------------------------------------------------------------------
@@ -766,24 +855,18 @@ class DualAgentPPO:
         clipfracs: dict[str, list[torch.Tensor]] = {a: [] for a in agents}
         stats: dict[str, dict[str, float]] = {}
         n_mb, size = cfg.num_minibatches, cfg.minibatch_size
+        # the networks' weights as tensors (views: the optimiser updates them in place)
+        layers = {a: (mlp_layers(self.models[a].actor.net), mlp_layers(self.models[a].critic.net)) for a in agents}
         for epoch in range(cfg.update_epochs):
             shuffled = {a: batches[a].take(perms[a][epoch] if perms is not None else torch.randperm(batches[a].size))
                         for a in agents}
             for k in range(n_mb):
-                last = k == n_mb - 1
-                losses = []
                 for a in agents:
-                    loss, clipfrac, st = self._minibatch_loss(a, shuffled[a].rows(k * size, (k + 1) * size), last)
-                    losses.append(loss)
+                    clipfrac, st = self._minibatch_step(a, layers[a], shuffled[a].rows(k * size, (k + 1) * size),
+                                                        k == n_mb - 1)
                     clipfracs[a].append(clipfrac)
                     if st is not None:
                         stats[a] = st
-                for a in agents:
-                    self.optimizers[a].zero_grad()
-                torch.autograd.backward(losses)
-                for a in agents:
-                    nn.utils.clip_grad_norm_(self.models[a].parameters(), cfg.max_grad_norm)
-                    self.optimizers[a].step()
             if perms is None and cfg.target_kl is not None and stats[agents[0]]["approx_kl"] > cfg.target_kl:
                 break
         out: dict[str, float] = {}
@@ -792,31 +875,47 @@ class DualAgentPPO:
             out[f"losses/{a}/clipfrac"] = float(np.mean(torch.stack(clipfracs[a]).double().numpy()))
         return out
 
-    def _minibatch_loss(self, a: str, mb: _AgentBatch,
-                        with_stats: bool) -> tuple[torch.Tensor, torch.Tensor, dict[str, float] | None]:
-        """Agent ``a``'s PPO loss on one minibatch, its clip fraction, and (``with_stats``) the loss metrics."""
-        cfg, m = self.config, self.models[a]
-        logits = m.actor(mb.obs)
-        logp_all = torch.log_softmax(logits, dim=-1)
-        new_logp = logp_all.gather(-1, mb.actions[:, None]).squeeze(-1)
-        entropy = categorical_entropy(logits)
-        new_v = m.critic(mb.obs if mb.critic_obs is None else mb.critic_obs)
-        logratio = new_logp - mb.logprobs
-        with torch.no_grad():
-            clipfrac = ((logratio.exp() - 1.0).abs() > cfg.clip_coef).float().mean()
-        mb_adv = mb.advantages
-        if cfg.norm_adv:
-            mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
-        pg_loss = clipped_surrogate_loss(new_logp, mb.logprobs, mb_adv, cfg.clip_coef)
-        v_loss = critic_loss(new_v, mb.returns, mb.values if cfg.clip_vloss else None,
-                             cfg.clip_coef if cfg.clip_vloss else None)
-        loss = ppo_loss(pg_loss, v_loss, entropy, cfg.ent_coef, cfg.vf_coef)
-        if not with_stats:
-            return loss, clipfrac, None
-        with torch.no_grad():
-            stats = {"pg_loss": pg_loss.item(), "v_loss": v_loss.item(), "entropy": entropy.mean().item(),
-                     "old_approx_kl": (-logratio).mean().item(), "approx_kl": approx_kl(logratio).item()}
-        return loss, clipfrac, stats
+    @torch.no_grad()
+    def _minibatch_step(self, a: str, layers: tuple[MLPLayers, MLPLayers], mb: _AgentBatch, with_stats: bool
+                        ) -> tuple[torch.Tensor, dict[str, float] | None]:
+        """One gradient step of agent ``a`` (``layers``: its actor's and critic's :func:`mlp_layers`) on a
+        minibatch; its clip fraction and (``with_stats``) the loss metrics.
+
+        The loss of :func:`ppo_loss_gradients` through :func:`mlp_forward_t` / :func:`mlp_backward_t`
+        (autograd's gradient, computed directly), the global norm clip over the agent's actor and
+        critic, then its Adam step.
+        """
+        cfg, act = self.config, self.config.activation
+        actor, critic = layers
+        logits_t, saved_actor = mlp_forward_t(actor, mb.obs, act)
+        values_t, saved_critic = mlp_forward_t(critic, mb.obs if mb.critic_obs is None else mb.critic_obs, act)
+        grad_logits, grad_values, clipfrac, stats = ppo_loss_gradients(logits_t, values_t[0], mb, cfg, with_stats)
+        grads = self._grads[a]
+        mlp_backward_t(actor, saved_actor, grad_logits, act, out=grads[:6])
+        mlp_backward_t(critic, saved_critic, grad_values[None], act, out=grads[6:])
+        flat = self._grad_flat[a]                   # nn.utils.clip_grad_norm_ on the agent's parameters:
+        flat.mul_(torch.clamp(cfg.max_grad_norm / (torch.linalg.vector_norm(flat) + 1e-6), max=1.0))
+        for p, g in zip(self._parameters[a], grads):
+            p.grad = g
+        self._adam_step(a)
+        return clipfrac, stats
+
+    def _adam_step(self, a: str) -> None:
+        """``self.optimizers[a].step()``: the two operations torch's fused Adam runs on CPU, on the optimizer's own
+        state (bit for bit its step; ``tests/test_ppo.py``), without ``Optimizer.step``'s per-call bookkeeping
+        (160 us against the update's 15 us here). The first step, which creates the state, runs ``step()``."""
+        opt = self.optimizers[a]
+        group, params = opt.param_groups[0], self._parameters[a]
+        states = [opt.state.get(p) for p in params]
+        if not all(states) or group["amsgrad"] or group["maximize"] or not group["fused"] or group["capturable"]:
+            opt.step()
+            return
+        steps = [s["step"] for s in states]
+        torch._foreach_add_(steps, 1)
+        torch._fused_adam_(params, [p.grad for p in params], [s["exp_avg"] for s in states],
+                           [s["exp_avg_sq"] for s in states], [], steps, amsgrad=False, lr=group["lr"],
+                           beta1=group["betas"][0], beta2=group["betas"][1], weight_decay=group["weight_decay"],
+                           eps=group["eps"], maximize=False)
 
     def train_iteration(self, env: BatchedEnv, reset_seed: int | None = None) -> dict[str, float]:
         """Collect one rollout (see :meth:`collect` for ``reset_seed``), update on it; returns metrics."""
@@ -848,7 +947,8 @@ class DualAgentPPO:
         for a in self.agents:
             self.models[a].load_state_dict(state["models"][a])
             self.optimizers[a].load_state_dict(state["optimizers"][a])
-            self.optimizers[a].param_groups[0]["foreach"] = True   # not the checkpoint's own setting
+            group = self.optimizers[a].param_groups[0]     # the fused implementation, whatever the checkpoint used
+            group["fused"], group["foreach"] = True, None
         self.update_index = int(state["update_index"])
         self.global_step = int(state["global_step"])
         torch.set_rng_state(state["torch_rng"])
@@ -867,5 +967,7 @@ def run_ppo(env: BatchedEnv, config: PPOConfig, seed: int = 0,
 
 
 __all__ = ["PPOConfig", "compute_gae", "clipped_surrogate_loss", "critic_loss", "categorical_entropy",
-           "ppo_loss", "sample_categorical", "explained_variance", "approx_kl", "layer_init", "mlp3", "RunningMeanStd", "Actor", "Critic",
-           "AgentModel", "PopArtNormalizer", "BatchedStep", "BatchedEnv", "Rollout", "DualAgentPPO", "run_ppo"]
+           "ppo_loss", "ppo_loss_gradients", "sample_categorical", "explained_variance", "approx_kl", "layer_init",
+           "mlp3", "mlp_layers", "dense_activation", "activate_", "activation_backward", "mlp_forward_t",
+           "mlp_backward_t", "merge_moments", "RunningMeanStd", "Actor", "Critic", "AgentModel", "RolloutPolicies",
+           "PopArtNormalizer", "BatchedStep", "BatchedEnv", "Rollout", "DualAgentPPO", "run_ppo"]

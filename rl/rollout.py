@@ -38,6 +38,11 @@ from submodels.subject import SubjectModel
 Policy = Callable[[Mapping[str, np.ndarray]], Mapping[str, np.ndarray]]
 #: The signals of a greedy trace (:func:`greedy_trace`), one value per decision.
 TRACE_SIGNALS = ("time_s", "reference_deg", "angle_deg", "human_action_n", "indicator", "machine_pid_index")
+#: What each policy does, per episode (:class:`Behaviour`): the episode sums of the three reward
+#: terms of eqs. (2)-(4) as they enter eq. (5) (unweighted), how often the indicator changes, the
+#: share of its changes the human had time to follow, and the share of the session kept at rest.
+BEHAVIOUR_COLUMNS = ("reward_tracking_sum", "reward_comfort_sum", "reward_effort_sum", "indicator_changes_per_s",
+                     "followed_fraction", "rest_fraction")
 
 
 @dataclass(frozen=True)
@@ -78,6 +83,8 @@ class Rollout:
     setting : Setting
     subjects : SubjectModel or sequence of SubjectModel, optional
         The simulated subject (default ``SubjectModel()``), or a bank drawn from per episode.
+    subject_weights : sequence of float, optional
+        Draw weights of a bank (default uniform).
     env_config : EnvConfig, optional
     episodes : int
         Parallel episodes.
@@ -97,9 +104,11 @@ class Rollout:
 
     def __init__(self, policy: Policy, setting: Setting, *,
                  subjects: SubjectModel | Sequence[SubjectModel] | None = None,
-                 env_config: EnvConfig | None = None, episodes: int = 1, seed: int = 0):
+                 env_config: EnvConfig | None = None, episodes: int = 1, seed: int = 0,
+                 subject_weights: Sequence[float] | None = None):
         self.policy = policy
-        self.sim = BatchedRehabSim(setting, n_envs=episodes, seed=seed, config=env_config, subjects=subjects)
+        self.sim = BatchedRehabSim(setting, n_envs=episodes, seed=seed, config=env_config, subjects=subjects,
+                                   subject_weights=subject_weights)
         obs_h, obs_m = self.sim.reset(seed=seed)
         self.first_obs = {"human": obs_h.copy(), "machine": obs_m.copy()}
         self._obs = {"human": obs_h, "machine": obs_m}
@@ -134,6 +143,68 @@ class Rollout:
             for k in keys:
                 cols[k].append(np.asarray(step.info[k]))
         return {k: np.stack(v) if v else np.zeros((0, self.sim.n)) for k, v in cols.items()}
+
+
+class Behaviour:
+    """Why a policy scores what it scores: per-episode behaviour of the indicator and the reward terms.
+
+    Fed one decision at a time (:meth:`add`, the rows still in their first episode), it keeps per
+    episode: the sums of ``r_m``, ``r_c`` and ``r_e`` (eqs. 2-4, in the reward's position unit,
+    unweighted); the indicator changes per second; the **followed fraction**, the share of indicator
+    changes after which the new level stayed on show at least the subject's response time
+    (``BiofeedbackModel.response_time_s()``: visual delay plus force rise), i.e. that a person
+    could have followed (NaN for an episode without changes); and the **rest fraction**, the
+    share of decisions that showed the rest indicator (0).
+
+    Parameters
+    ----------
+    n : int
+        Episodes.
+    response_time_s : ndarray, (n,)
+        Each episode's subject response time [s].
+    dt_agent_s : float
+        Decision period [s].
+    """
+
+    def __init__(self, n: int, response_time_s: np.ndarray, dt_agent_s: float):
+        self.response_decisions = np.asarray(response_time_s, dtype=float) / dt_agent_s
+        self.dt_agent_s = dt_agent_s
+        self.sums = np.zeros((3, n))
+        self.shown = np.zeros(n)                    # level on show before the first decision: rest
+        self.last_change = np.full(n, -1, dtype=np.int64)
+        self.changes = np.zeros(n)
+        self.followed = np.zeros(n)
+        self.rest = np.zeros(n)
+
+    def add(self, index: int, info: Mapping[str, np.ndarray], alive: np.ndarray) -> None:
+        """Account decision ``index`` (``info`` of :meth:`rl.simulator.BatchedRehabSim.step`) for ``alive`` rows."""
+        w = alive.astype(float)
+        for i, key in enumerate(("reward_tracking", "reward_comfort", "reward_effort")):
+            self.sums[i] += w * info[key]
+        v = np.asarray(info["indicator"], dtype=float)
+        changed = alive & (v != self.shown)
+        self._close(changed, index)
+        self.last_change = np.where(changed, index, self.last_change)
+        self.changes += changed
+        self.shown = np.where(alive, v, self.shown)
+        self.rest += w * (v == 0)
+
+    def _close(self, mask: np.ndarray, index: np.ndarray | int) -> None:
+        """The changes still open in ``mask`` ended at decision ``index``: were they held long enough?"""
+        open_ = mask & (self.last_change >= 0)
+        held = np.asarray(index) - self.last_change
+        self.followed += open_ & (held >= self.response_decisions - 1e-9)
+
+    def columns(self, lengths: np.ndarray) -> dict[str, np.ndarray]:
+        """The :data:`BEHAVIOUR_COLUMNS` per episode, given each episode's length in decisions."""
+        self._close(np.ones_like(self.changes, dtype=bool), lengths)
+        self.last_change[:] = -1
+        with np.errstate(invalid="ignore", divide="ignore"):
+            followed = np.where(self.changes > 0, self.followed / self.changes, np.nan)
+        length = np.maximum(lengths, 1)
+        return {"reward_tracking_sum": self.sums[0], "reward_comfort_sum": self.sums[1],
+                "reward_effort_sum": self.sums[2], "indicator_changes_per_s": self.changes / (length * self.dt_agent_s),
+                "followed_fraction": followed, "rest_fraction": self.rest / length}
 
 
 def actors_policy(actors: Mapping[str, NumpyActor]) -> Policy:
@@ -192,4 +263,4 @@ def greedy_trace(actors_path: str | Path, *, model: Any = None, seed: int = 0,
             "n_machine_pid": len(ro.sim.setting.machine_pid), "seed": seed, "actors": str(actors_path)}
 
 
-__all__ = ["Policy", "DecisionStep", "Rollout", "TRACE_SIGNALS", "actors_policy", "actors_rollout", "greedy_trace"]
+__all__ = ["Policy", "DecisionStep", "Rollout", "Behaviour", "BEHAVIOUR_COLUMNS", "TRACE_SIGNALS", "actors_policy", "actors_rollout", "greedy_trace"]

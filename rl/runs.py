@@ -5,12 +5,17 @@ A run directory ``RUN/`` holds::
     run.json          the TrainingRun (setting, subject, PPO and environment configuration, seed,
                       versions, progress, status), rewritten atomically after every checkpoint
     metrics.jsonl     one JSON object per PPO update (return, losses, entropy, approx KL,
-                      explained variance, per agent), appended and flushed after each update
+                      explained variance, per agent), appended and flushed after each update;
+                      its keys are CleanRL's TensorBoard tags (``charts/episodic_return``,
+                      ``losses/human/v_loss``, ...), and :class:`MetricsLog` can write the same
+                      scalars to a TensorBoard log directory beside it (``train --tensorboard DIR``)
     checkpoint.pt     torch state dicts (networks, optimisers, counters, RNG); load with
                       ``torch.load(path, weights_only=True)`` (no pickled objects)
     actors.json       the exported actors (``dammrl.actors/1``, see :mod:`rl.numpy_policy`)
 
-:mod:`rl.train` writes it; :mod:`rl.evaluate`, :mod:`rl.export` and the workbench read it.
+:mod:`rl.train` writes it; :mod:`rl.evaluate`, :mod:`rl.export` and the workbench read it. Reading a
+run (``run.json``, the metrics) needs no torch; torch is imported only to save or load a checkpoint
+and to build the trainer (:func:`load_trainer`), so a core install (no ``[train]``) reports runs.
 """
 
 from __future__ import annotations
@@ -20,12 +25,11 @@ import json
 import platform
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import TYPE_CHECKING, Any, Mapping
 
 import numpy as np
-import torch
 
-from rl.ppo import DualAgentPPO, PPOConfig
+from rl.ppo_config import PPOConfig
 from rl.simulator import (
     HUMAN_OBS_NAMES,
     MACHINE_OBS_NAMES,
@@ -37,6 +41,9 @@ from submodels.io import atomic_path, read_json, require_schema, write_json_atom
 from submodels.settings import Setting
 from submodels.subject import SubjectModel
 
+if TYPE_CHECKING:
+    from rl.ppo import DualAgentPPO
+
 RUN_SCHEMA = "dammrl.run/1"
 CHECKPOINT = "checkpoint.pt"
 METRICS = "metrics.jsonl"
@@ -44,14 +51,17 @@ RUN_JSON = "run.json"
 ACTORS = "actors.json"
 
 
-def versions() -> dict[str, str]:
-    """Versions of the interpreter and the libraries a run depends on."""
+def _distribution_version(name: str) -> str:
     try:
-        package = importlib.metadata.version("dammrl-workbench")
-    except importlib.metadata.PackageNotFoundError:  # a source tree that was never installed
-        package = "unknown"
-    return {"python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__,
-            "workbench": package, "platform": platform.platform()}
+        return importlib.metadata.version(name)
+    except importlib.metadata.PackageNotFoundError:  # a source tree that was never installed, or no [train]
+        return "unknown"
+
+
+def versions() -> dict[str, str]:
+    """Versions of the interpreter and the libraries a run depends on (read from the installed metadata)."""
+    return {"python": platform.python_version(), "torch": _distribution_version("torch"), "numpy": np.__version__,
+            "workbench": _distribution_version("dammrl-workbench"), "platform": platform.platform()}
 
 
 # --------------------------------------------------------------------------------------------
@@ -87,6 +97,10 @@ class TrainingRun:
     status : str
         ``"running"`` or ``"complete"``.
     versions : dict
+    population : dict or None
+        Training over a model bank: ``{"models": [SubjectModel.to_dict(), ...], "weights": [...],
+        "source": "MODELBANK.json"}``, the subjects the episodes were drawn from (``subject`` is the
+        first, the nominal one); None for one subject.
     """
 
     run_dir: Path
@@ -103,6 +117,7 @@ class TrainingRun:
     final_return: float | None = None
     status: str = "running"
     versions: dict[str, str] = field(default_factory=versions)
+    population: dict[str, Any] | None = None
 
     @property
     def steps_per_second(self) -> float:
@@ -116,6 +131,7 @@ class TrainingRun:
                 "updates": self.updates, "total_updates": self.config.num_updates, "global_step": self.global_step,
                 "wall_time_s": self.wall_time_s, "steps_per_second": self.steps_per_second,
                 "final_return": self.final_return, "status": self.status, "versions": self.versions,
+                "population": self.population,
                 "files": {"metrics": METRICS, "checkpoint": CHECKPOINT, "actors": ACTORS}}
 
     def save(self) -> Path:
@@ -133,7 +149,8 @@ class TrainingRun:
                        config=PPOConfig.from_dict(data["config"], where=str(path)), env_config=data["env_config"],
                        seed=int(data["seed"]), updates=int(data["updates"]), global_step=int(data["global_step"]),
                        wall_time_s=float(data["wall_time_s"]), final_return=data.get("final_return"),
-                       status=str(data["status"]), versions=dict(data.get("versions", {})))
+                       status=str(data["status"]), versions=dict(data.get("versions", {})),
+                       population=data.get("population"))
         except KeyError as exc:
             raise InputError("missing field", path=path, column=str(exc.args[0])) from None
 
@@ -147,6 +164,19 @@ class TrainingRun:
 
     def subject_obj(self) -> SubjectModel:
         return SubjectModel.from_dict(self.subject, where=str(Path(self.run_dir) / RUN_JSON))
+
+    def population_obj(self) -> tuple[tuple[SubjectModel, ...], np.ndarray]:
+        """The simulated subjects and their draw weights (one subject, weight 1, without a model bank)."""
+        if not self.population:
+            return (self.subject_obj(),), np.ones(1)
+        where = f"{Path(self.run_dir) / RUN_JSON}: population"
+        try:
+            models = tuple(SubjectModel.from_dict(m, where=where) for m in self.population["models"])
+            weights = np.asarray(self.population["weights"], dtype=float)
+        except (KeyError, TypeError) as exc:
+            raise InputError(f"needs models and weights ({exc})", path=Path(self.run_dir) / RUN_JSON,
+                             column="population") from None
+        return models, weights
 
     def env_config_obj(self) -> EnvConfig:
         return EnvConfig.from_dict(dict(self.env_config))
@@ -194,14 +224,68 @@ def clean_metrics(metrics: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
+class MetricsLog:
+    """The one writer of a run's per-update metrics: ``metrics.jsonl`` and, optionally, TensorBoard.
+
+    Each :meth:`write` appends one JSON line (NaN and inf as null, :func:`clean_metrics`) and
+    flushes it; with ``tensorboard`` every numeric metric whose key is a tag (``group/name``) is
+    also a TensorBoard scalar at step ``global_step`` (``torch.utils.tensorboard.SummaryWriter``,
+    the ``[tensorboard]`` extra). A context manager: the files are closed on exit.
+
+    Parameters
+    ----------
+    path : path
+        The ``metrics.jsonl`` to append to.
+    tensorboard : path, optional
+        TensorBoard log directory (created); None: JSON lines only.
+    """
+
+    def __init__(self, path: str | Path, *, tensorboard: str | Path | None = None):
+        self.path = Path(path)
+        self.tensorboard = None if tensorboard is None else Path(tensorboard)
+        self._fh = None
+        self._writer = None
+
+    def __enter__(self) -> "MetricsLog":
+        if self.tensorboard is not None:
+            from torch.utils.tensorboard import SummaryWriter   # needs the tensorboard package
+
+            self._writer = SummaryWriter(log_dir=str(self.tensorboard))
+        self._fh = open(self.path, "a", encoding="utf-8")
+        return self
+
+    def write(self, metrics: Mapping[str, Any]) -> dict[str, Any]:
+        """Log one update's metrics; returns the row as written to ``metrics.jsonl``."""
+        row = clean_metrics(metrics)
+        self._fh.write(json.dumps(row, allow_nan=False) + "\n")
+        self._fh.flush()
+        if self._writer is not None:
+            step = int(row["global_step"])
+            for key, value in row.items():
+                if "/" in key and isinstance(value, (int, float)) and not isinstance(value, bool):
+                    self._writer.add_scalar(key, value, global_step=step)
+            self._writer.flush()
+        return row
+
+    def __exit__(self, *exc: Any) -> None:
+        if self._fh is not None:
+            self._fh.close()
+        if self._writer is not None:
+            self._writer.close()
+
+
 def save_checkpoint(ppo: DualAgentPPO, path: str | Path) -> None:
     """Write the trainer's state dict atomically (``torch.save`` of tensors and plain values)."""
+    import torch
+
     with atomic_path(path) as tmp:
         torch.save(ppo.state_dict(), tmp)
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
     """Load a checkpoint with ``weights_only=True`` (no arbitrary unpickling)."""
+    import torch
+
     path = Path(path)
     if not path.exists():
         raise InputError("checkpoint not found", path=path)
@@ -212,9 +296,12 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
 
 
 def load_trainer(run_dir: str | Path) -> tuple[TrainingRun, DualAgentPPO]:
-    """The run and its trained agents from ``RUN/run.json`` and ``RUN/checkpoint.pt``."""
+    """The run and its trained agents from ``RUN/run.json`` and ``RUN/checkpoint.pt`` (needs torch)."""
+    from rl.ppo import DualAgentPPO
+
     run = TrainingRun.load(run_dir)
-    obs_dims = {"human": len(HUMAN_OBS_NAMES), "machine": len(MACHINE_OBS_NAMES)}
+    k = len(run.env_config_obj().observed_models)      # the MMAE posterior over a model bank, if observed
+    obs_dims = {"human": len(HUMAN_OBS_NAMES) + k, "machine": len(MACHINE_OBS_NAMES) + k}
     setting = run.setting_obj()
     n_actions = {"human": N_INDICATOR_LEVELS, "machine": len(setting.machine_pid)}
     ppo = DualAgentPPO(obs_dims, n_actions, run.config, seed=run.seed)
@@ -228,4 +315,4 @@ def load_trainer(run_dir: str | Path) -> tuple[TrainingRun, DualAgentPPO]:
 
 
 __all__ = ["RUN_SCHEMA", "CHECKPOINT", "METRICS", "RUN_JSON", "ACTORS", "TrainingRun", "load_trainer",
-           "read_metrics", "clean_metrics", "save_checkpoint", "load_checkpoint", "versions"]
+           "read_metrics", "clean_metrics", "MetricsLog", "save_checkpoint", "load_checkpoint", "versions"]

@@ -5,7 +5,9 @@ Used by ``benchmarks/bench_ppo.py`` to run SB3's PPO on the same simulation as o
 * :class:`JointRehabEnv`: a gymnasium ``Env`` over one episode of :class:`rl.simulator.BatchedRehabSim`
   (the standard way to give SB3 an environment; SB3 wraps many in a ``DummyVecEnv``);
 * :class:`BatchedJointVecEnv`: an SB3 ``VecEnv`` over one batched simulator with ``n`` episodes,
-  so SB3 steps all its episodes in one numpy call, as our trainer does.
+  so SB3 steps all its episodes in one numpy call, as our trainer does (it is
+  :class:`rl.vector_env.RehabVectorEnv`, gymnasium's ``VectorEnv`` of the same joint agent,
+  with SB3's conventions for infos).
 
 Observation: ``concat(obs_human (5), obs_machine (6))``; action ``[indicator index 0..4, PID index]``.
 A joint controller sees more than either of our decentralised agents, so at equal training
@@ -19,24 +21,13 @@ from typing import Any, Sequence
 
 import gymnasium as gym
 import numpy as np
-from gymnasium import spaces
 
-from rl.simulator import (
-    HUMAN_OBS_NAMES,
-    MACHINE_OBS_NAMES,
-    N_INDICATOR_LEVELS,
-    BatchedRehabSim,
-    EnvConfig,
-)
+from rl.simulator import HUMAN_OBS_NAMES, MACHINE_OBS_NAMES, BatchedRehabSim, EnvConfig
+from rl.vector_env import RehabVectorEnv, joint_observation, single_spaces
 from submodels.settings import Setting
 from submodels.subject import SubjectModel
 
 OBS_DIM = len(HUMAN_OBS_NAMES) + len(MACHINE_OBS_NAMES)
-
-
-def _spaces(n_machine: int) -> tuple[spaces.Box, spaces.MultiDiscrete]:
-    return (spaces.Box(-np.inf, np.inf, shape=(OBS_DIM,), dtype=np.float32),
-            spaces.MultiDiscrete([N_INDICATOR_LEVELS, n_machine]))
 
 
 class JointRehabEnv(gym.Env):
@@ -57,20 +48,19 @@ class JointRehabEnv(gym.Env):
                  subjects: SubjectModel | Sequence[SubjectModel] | None = None):
         super().__init__()
         self.sim = BatchedRehabSim(setting, n_envs=1, seed=seed, config=config, subjects=subjects)
-        self.observation_space, self.action_space = _spaces(self.sim.n_machine_actions)
+        self.observation_space, self.action_space = single_spaces(self.sim, "joint")
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
         obs_h, obs_m = self.sim.reset(seed=seed)
-        return np.concatenate([obs_h[0], obs_m[0]]).astype(np.float32), {}
+        return joint_observation(obs_h[0], obs_m[0]), {}
 
     def step(self, action):
         a = np.asarray(action).reshape(2)
         obs_h, obs_m, r, term, trunc, info = self.sim.step(a[:1], a[1:])
         if info["done"][0]:                       # the simulator auto-resets; gymnasium wants the last observation
             obs_h, obs_m = info["final_obs_human"], info["final_obs_machine"]
-        obs = np.concatenate([obs_h[0], obs_m[0]]).astype(np.float32)
-        return obs, float(r[0]), bool(term[0]), bool(trunc[0]), {}
+        return joint_observation(obs_h[0], obs_m[0]), float(r[0]), bool(term[0]), bool(trunc[0]), {}
 
 
 def batched_joint_vec_env(setting: int | Setting, n_envs: int, seed: int = 0, config: EnvConfig | None = None,
@@ -84,30 +74,26 @@ def batched_joint_vec_env(setting: int | Setting, n_envs: int, seed: int = 0, co
         render_mode = None
 
         def __init__(self):
-            self.sim = BatchedRehabSim(setting, n_envs=n_envs, seed=seed, config=config, subjects=subjects)
-            obs_space, act_space = _spaces(self.sim.n_machine_actions)
-            super().__init__(n_envs, obs_space, act_space)
+            self.venv = RehabVectorEnv(setting, num_envs=n_envs, seed=seed, config=config, subjects=subjects)
+            self.sim = self.venv.sim
+            super().__init__(n_envs, self.venv.single_observation_space, self.venv.single_action_space)
             self._actions = None
 
         def reset(self):
-            obs_h, obs_m = self.sim.reset(seed=self._seeds[0] if getattr(self, "_seeds", None) else None)
+            obs, _ = self.venv.reset(seed=self._seeds[0] if getattr(self, "_seeds", None) else None)
             self._seeds = None
-            return np.concatenate([obs_h, obs_m], axis=1).astype(np.float32)
+            return obs
 
         def step_async(self, actions):
-            self._actions = np.asarray(actions).reshape(self.num_envs, 2)
+            self._actions = actions
 
         def step_wait(self):
-            a = self._actions
-            obs_h, obs_m, r, term, trunc, info = self.sim.step(a[:, 0], a[:, 1])
-            obs = np.concatenate([obs_h, obs_m], axis=1).astype(np.float32)
+            obs, r, term, trunc, info = self.venv.step(self._actions)
             done = term | trunc
             infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
-            if done.any():
-                final = np.concatenate([info["final_obs_human"], info["final_obs_machine"]], axis=1)
-                for i in np.flatnonzero(done):
-                    infos[i]["terminal_observation"] = final[i].astype(np.float32)
-                    infos[i]["TimeLimit.truncated"] = bool(trunc[i] and not term[i])
+            for i in np.flatnonzero(done):
+                infos[i]["terminal_observation"] = info["final_obs"][i]
+                infos[i]["TimeLimit.truncated"] = bool(trunc[i] and not term[i])
             return obs, r.astype(np.float32), done, infos
 
         def seed(self, seed=None):

@@ -38,13 +38,14 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
 from rl import kernel as _kernel
 from rl import rewards
-from submodels.biofeedback import BiofeedbackModel, delayed_indicator, human_force_noise_step, pressure_reading_n
+from submodels.biofeedback import (BiofeedbackModel, biofeedback_from_dict, delayed_indicator, human_force_noise_step,
+                                   pressure_reading_n)
 from submodels.controllers import ControllerBank, PIDGains, saturate
 from submodels.errors import ConfigError
 from submodels.estimation import BatchedMMAE
@@ -60,6 +61,8 @@ HUMAN_OBS_SCALE = np.array([15.0, 5.0, 1.0, 2.0, 10.0])
 MACHINE_OBS_SCALE = np.array([15.0, 15.0, 5.0, 100.0, 1.0, 10.0])
 _INDICATOR_OF_ACTION = np.array(INDICATOR_LEVELS, dtype=float)  # human action i shows INDICATOR_LEVELS[i]
 REST_ACTION = INDICATOR_LEVELS.index(0)  # the human action that shows the rest indicator
+#: Units the rewards may measure pedal positions in (``EnvConfig.reward_position_unit``).
+REWARD_POSITION_UNITS = frozenset({"deg", "rad", "amplitude"})
 
 
 @dataclass(frozen=True)
@@ -95,14 +98,28 @@ class EnvConfig:
         Standard deviation of a random initial pedal angle [deg] (0: start at rest on the reference).
     estimator : str
         Pedal-state estimator name (see :mod:`submodels.estimation.observers`); empty for the project default.
-    human_min_hold_s : float
+    human_min_hold_s : float or None
         Minimum time the virtual human keeps an indicator level before it may show another [s];
-        rounded up to whole decision periods. 0 (default) lets it change at every decision, as
-        the paper's 0.1 s decision period implies. A person follows an indicator only after a
-        visual reaction (0.12-0.3 s) and the rise of their force; the subject model gives that
-        time as ``SubjectModel.biofeedback.response_time_s()`` (dead time plus 10-90 % rise
-        time; 0.39 s for the default subject), and :meth:`with_response_hold` sets it. The
-        same hold applies at deployment (:class:`DecisionTracker` is shared with the runtime).
+        rounded up to whole decision periods. A person follows an indicator only after a visual
+        reaction (0.12-0.3 s) and the rise of their force; the subject model gives that time as
+        ``SubjectModel.biofeedback.response_time_s()`` (dead time plus 10-90 % rise time; 0.39 s,
+        i.e. 4 decisions, for the default subject). ``None`` (default) takes it from the simulated
+        (nominal) subject: :meth:`resolved` fills it in, and a training run stores the resolved
+        number, so the runtime holds each level exactly as long at deployment
+        (:class:`DecisionTracker` is shared with the runtime). 0 lets the indicator change at
+        every decision, as the paper's 0.1 s decision period implies.
+    reward_position_unit : str
+        Unit of the pedal positions in the rewards (eqs. 2-3): ``"deg"`` (default: the paper's
+        Table 3 reports tracking MSEs of 1.46-308.8, which are plausible in deg^2 only), ``"rad"``,
+        or ``"amplitude"`` (divided by ``amplitude_deg``). ``r_m`` scales with the unit squared,
+        ``r_c`` with the unit; the paper does not state it, and it sets the trade-off between the
+        three terms (docs/rl.md, the study of the open decisions).
+    observed_models : tuple of mapping
+        Biofeedback sub-models (``BiofeedbackModel.to_dict()``) whose multiple-model posterior
+        (:class:`submodels.estimation.mmae.BatchedMMAE`) the agents observe, appended to both
+        observation vectors; empty (default): none. Training over a model bank sets it to the
+        bank's members; being part of the configuration, it travels with a run into evaluation,
+        the actors file and the deployment runtime, which computes the same posterior online.
     trip_penalty : str
         What a range-of-motion trip costs. ``"remaining"`` (default): the trip step's reward, if
         negative, is charged once more for every decision left in the episode, as if the failed
@@ -125,7 +142,9 @@ class EnvConfig:
     initial_angle_std_deg: float = 0.0
     estimator: str = ""
     trip_penalty: str = "remaining"
-    human_min_hold_s: float = 0.0
+    human_min_hold_s: float | None = None
+    reward_position_unit: str = "deg"
+    observed_models: tuple[Mapping[str, Any], ...] = ()
 
     def __post_init__(self) -> None:
         for name in ("dt_plant_s", "dt_sensor_s", "dt_agent_s", "episode_s", "frequency_hz",
@@ -136,6 +155,8 @@ class EnvConfig:
         for name in ("amplitude_deg", "derivative_time_constant_s", "bumpless_time_constant_s",
                      "pressure_baseline_n", "initial_angle_std_deg", "human_min_hold_s"):
             v = getattr(self, name)
+            if v is None and name == "human_min_hold_s":
+                continue
             if not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
                 raise ConfigError(f"must be a finite number >= 0, got {v!r}", column=name)
         for ratio_name, num, den in (("dt_sensor_s", self.dt_sensor_s, self.dt_plant_s),
@@ -148,6 +169,9 @@ class EnvConfig:
             raise ConfigError("must be an integer >= 3 (eq. 3 and eq. 4 need k >= 3)", column="reward_window")
         if self.trip_penalty not in ("remaining", "none"):
             raise ConfigError(f"must be 'remaining' or 'none', got {self.trip_penalty!r}", column="trip_penalty")
+        if self.reward_position_unit not in REWARD_POSITION_UNITS:
+            raise ConfigError(f"must be one of {sorted(REWARD_POSITION_UNITS)}, got {self.reward_position_unit!r}",
+                              column="reward_position_unit")
         if len(self.indicator_pd_index) != N_INDICATOR_LEVELS:
             raise ConfigError("needs one entry per indicator value -2..2", column="indicator_pd_index")
 
@@ -164,11 +188,24 @@ class EnvConfig:
     @property
     def human_hold_decisions(self) -> int:
         """Decisions an indicator level is held at least (1: free to change at every decision)."""
+        if self.human_min_hold_s is None:
+            raise ConfigError("the hold is the subject's response time: call resolved(subject) first",
+                              column="human_min_hold_s")
         return max(1, math.ceil(self.human_min_hold_s / self.dt_agent_s - 1e-9))
 
     def with_response_hold(self, subject: SubjectModel) -> "EnvConfig":
         """This configuration with the hold set to ``subject``'s response time (see ``human_min_hold_s``)."""
         return dataclasses.replace(self, human_min_hold_s=subject.biofeedback.response_time_s())
+
+    def resolved(self, subject: SubjectModel) -> "EnvConfig":
+        """This configuration with every subject-derived default filled in from ``subject``."""
+        return self.with_response_hold(subject) if self.human_min_hold_s is None else self
+
+    @property
+    def reward_position_scale(self) -> float:
+        """Factor from degrees to ``reward_position_unit``."""
+        return {"deg": 1.0, "rad": math.pi / 180.0, "amplitude": 1.0 / max(self.amplitude_deg, 1e-12)}[
+            self.reward_position_unit]
 
     @property
     def max_agent_steps(self) -> int:
@@ -178,6 +215,7 @@ class EnvConfig:
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["indicator_pd_index"] = list(self.indicator_pd_index)
+        d["observed_models"] = [dict(m) for m in self.observed_models]
         return d
 
     @classmethod
@@ -189,7 +227,14 @@ class EnvConfig:
         data = dict(data)
         if "indicator_pd_index" in data:
             data["indicator_pd_index"] = tuple(int(i) for i in data["indicator_pd_index"])
+        if "observed_models" in data:
+            data["observed_models"] = tuple(dict(m) for m in data["observed_models"] or ())
         return cls(**data)
+
+    def observed_biofeedback(self) -> tuple[BiofeedbackModel, ...]:
+        """The :attr:`observed_models` as biofeedback sub-models (checked)."""
+        return tuple(biofeedback_from_dict(m, where=f"observed_models[{i}]")
+                     for i, m in enumerate(self.observed_models))
 
 
 def reference_angle_deg(time_s: np.ndarray | float, config: EnvConfig) -> np.ndarray:
@@ -221,6 +266,7 @@ class DecisionTracker:
         self.indicator = np.zeros((n, k))
         self.n = n
         self.hold_decisions = config.human_hold_decisions
+        self.position_scale = config.reward_position_scale
         self.shown_action = np.full(n, REST_ACTION, dtype=np.int64)
         self.decisions_shown = np.full(n, self.hold_decisions, dtype=np.int64)
         self._comfort: np.ndarray | None = None      # eq. (3) of the current window, computed once per push
@@ -264,9 +310,13 @@ class DecisionTracker:
         return self._comfort
 
     def reward_terms(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(r_m, r_c, r_e)`` of eqs. (2)-(4) on the current windows."""
-        return (rewards.tracking_penalty(self.position_deg, self.reference_deg), self.comfort(),
-                rewards.effort_reward(self.indicator))
+        """``(r_m, r_c, r_e)`` of eqs. (2)-(4) on the current windows, positions in ``reward_position_unit``."""
+        u = self.position_scale
+        r_m = rewards.tracking_penalty(self.position_deg, self.reference_deg)
+        r_c = self.comfort()
+        if u != 1.0:   # r_m is a sum of squared positions, r_c a sum of absolute ones
+            r_m, r_c = r_m * (u * u), r_c * u
+        return r_m, r_c, rewards.effort_reward(self.indicator)
 
     def reward(self, speed_deg_s: np.ndarray | float = 0.0) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
         """Eq. (5) (with the SPEC's signs) and its terms."""
@@ -360,10 +410,10 @@ class BatchedRehabSim:
                  subject_weights: Sequence[float] | None = None,
                  observed_model_bank: Sequence[BiofeedbackModel] | None = None, kernel: str | None = None):
         self.setting = load_setting(setting) if isinstance(setting, int) else setting
-        self.config = config or EnvConfig()
         if isinstance(subjects, SubjectModel):
             subjects = [subjects]
         self.subjects = tuple(subjects) if subjects else (SubjectModel(),)
+        self.config = (config or EnvConfig()).resolved(self.subjects[0])
         if subject_weights is None:
             w = np.full(len(self.subjects), 1.0 / len(self.subjects))
         else:
@@ -401,6 +451,8 @@ class BatchedRehabSim:
         # the estimator uses the nominal (first) subject's pedal model for every episode
         self.estimator = make_estimator(self.estimator_name, nominal, cfg.dt_sensor_s, self.n)
         self.tracker = DecisionTracker(self.n, cfg, self.setting)
+        if observed_model_bank is None and cfg.observed_models:
+            observed_model_bank = cfg.observed_biofeedback()
         self.mmae = None
         if observed_model_bank:
 
@@ -605,7 +657,7 @@ class BatchedRehabSim:
         angle_deg = np.rad2deg(self.theta_meas)
         self.tracker.push(angle_deg, ref_deg, indicator)
         reward, (r_m, r_c, r_e) = self.tracker.reward(np.rad2deg(self.est_velocity))
-        self.prev_indicator = indicator
+        self.prev_indicator = indicator.copy()     # reset in place when an episode ends; info keeps the shown level
         self.prev_machine_action = a_m.astype(float)
         terminated = stats.pop("hit_stop")
         truncated = (self.step_count >= cfg.max_agent_steps * cfg.agent_decimation) & ~terminated

@@ -143,19 +143,146 @@ def paper_table3(settings: Mapping[Hashable, Setting]) -> dict[Any, Table3Row]:
 
 
 # --------------------------------------------------------------------------------------------
+# Statistics over seeds (pure: unit-tested on hand-made seed tables)
+# --------------------------------------------------------------------------------------------
+#: How a relation is decided from its per-seed differences ``d_s`` (claimed direction: ``d > 0``).
+#: One seed: its sign. ``"seeds"`` (the default): it holds when every seed has ``d_s > 0`` and is
+#: reversed when every seed has ``d_s < 0``, else "mixed". ``"interval"``: it holds when the 95 %
+#: Student-t interval of the mean ``d`` lies above 0, is reversed when it lies below, else
+#: "undecided". Seeds are paired by their index (seed ``s`` of every setting saw the same
+#: evaluation episodes), so ``d_s`` is computed within a seed.
+RULES: dict[str, str] = {
+    "seeds": "holds when the difference has the claimed sign in every seed (reversed: the other sign in every "
+             "seed; otherwise mixed)",
+    "interval": "holds when the 95 % Student-t interval of the mean seed-paired difference excludes 0 on the "
+                "claimed side (reversed: on the other side; otherwise undecided)",
+}
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """A quantity over seeds: its mean, 95 % Student-t interval (None with one seed) and the values."""
+
+    mean: float
+    low: float | None
+    high: float | None
+    values: tuple[float, ...]
+
+    @classmethod
+    def of(cls, values: Sequence[float]) -> "Estimate":
+        """The mean and 95 % interval ``mean +- t(0.975, n-1) sd / sqrt(n)`` of ``values`` (n >= 1, finite)."""
+        v = tuple(float(x) for x in values)
+        if not v or not all(math.isfinite(x) for x in v):
+            raise ValueError(f"an estimate needs finite values, got {v}")
+        m = sum(v) / len(v)
+        if len(v) < 2:
+            return cls(m, None, None, v)
+        from scipy.stats import t as student_t
+
+        sd = math.sqrt(sum((x - m) ** 2 for x in v) / (len(v) - 1))
+        half = float(student_t.ppf(0.975, len(v) - 1)) * sd / math.sqrt(len(v))
+        return cls(m, m - half, m + half, v)
+
+    def text(self, fmt: str = ".4g") -> str:
+        """``12.3 [10.1, 14.5]`` (or the mean alone for one seed)."""
+        if self.low is None:
+            return format(self.mean, fmt)
+        return f"{self.mean:{fmt}} [{self.low:{fmt}}, {self.high:{fmt}}]"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"mean": self.mean, "ci95": None if self.low is None else [self.low, self.high],
+                "values": list(self.values)}
+
+
+def decide(diffs: Sequence[float], rule: str = "seeds") -> str:
+    """The verdict of a relation from its per-seed differences (see :data:`RULES`).
+
+    Returns ``"holds"``, ``"reversed"``, or ``"mixed"`` (rule ``seeds``) / ``"undecided"`` (rule
+    ``interval``); a difference of exactly 0 in a seed supports neither direction.
+    """
+    if rule not in RULES:
+        raise ValueError(f"unknown rule {rule!r} (known: {sorted(RULES)})")
+    d = [float(x) for x in diffs]
+    if len(d) == 1 or rule == "seeds":
+        if all(x > 0 for x in d):
+            return "holds"
+        if all(x < 0 for x in d):
+            return "reversed"
+        return "mixed"
+    est = Estimate.of(d)
+    if est.low > 0:
+        return "holds"
+    if est.high < 0:
+        return "reversed"
+    return "undecided"
+
+
+def seed_tables(results: Mapping[Any, Any]) -> list[dict[Any, Mapping[str, Any]]]:
+    """Per-setting results as one table per seed: ``[{setting: result of seed i}, ...]``.
+
+    ``results[k]`` is one result mapping (a single seed) or a sequence of them, one per seed in the
+    same seed order for every setting.
+    """
+    per = {k: ([r] if isinstance(r, Mapping) else list(r)) for k, r in results.items()}
+    counts = {len(v) for v in per.values()}
+    if len(counts) > 1:
+        raise ValueError(f"every setting needs the same number of seeds, got {sorted(counts)}")
+    n = counts.pop() if counts else 0
+    return [{k: v[i] for k, v in per.items()} for i in range(n)]
+
+
+def summarise(results: Mapping[Any, Any], quantities: Sequence[str]) -> dict[Any, dict[str, Estimate]]:
+    """Per setting, an :class:`Estimate` over seeds of each of ``quantities`` present and not None in every seed."""
+    tables = seed_tables(results)
+    out: dict[Any, dict[str, Estimate]] = {}
+    for k in results:
+        est = {}
+        for q in quantities:
+            vals = [t[k].get(q) for t in tables]
+            if vals and all(isinstance(v, (int, float)) and math.isfinite(v) for v in vals):
+                est[q] = Estimate.of(vals)
+        out[k] = est
+    return out
+
+
+# --------------------------------------------------------------------------------------------
 # Relations and rankings (pure: unit-tested on hand-made numbers)
 # --------------------------------------------------------------------------------------------
 @dataclass
 class Relation:
-    """One relation the paper draws, checked on the paper's numbers and on ours."""
+    """One relation the paper draws, checked on the paper's numbers and on ours (over seeds).
+
+    ``verdict`` is the decision by ``rule`` (:data:`RULES`); ``here`` is ``verdict == "holds"``.
+    ``effect`` is the claimed difference ``d`` (positive when the relation holds) over seeds, in
+    ``unit``; ``seeds_agree`` counts the seeds with ``d > 0``.
+    """
 
     claim: str
     paper: bool | None
     here: bool
     detail: str
+    verdict: str = ""
+    effect: Estimate | None = None
+    seeds_agree: int = 0
+    n_seeds: int = 1
+    unit: str = ""
+    rule: str = "seeds"
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        d = dataclasses.asdict(self)
+        d["effect"] = None if self.effect is None else self.effect.to_dict()
+        return d
+
+
+class _Claim(NamedTuple):
+    """A relation to decide: ``difference(table) > 0`` where it holds, on a table of one seed (or the paper's)."""
+
+    claim: str
+    difference: Any          # Callable[[Mapping[key, Mapping[str, float]]], float]
+    keys: tuple[Any, ...]    # the settings it compares (for the detail)
+    quantity: str
+    unit: str
+    on_paper: bool           # the paper's own numbers can decide it
 
 
 def kendall_tau(a: Sequence[float], b: Sequence[float]) -> float:
@@ -181,53 +308,81 @@ def _mean(results: Mapping[Any, Mapping[str, Any]], keys: Sequence[Any], quantit
     return sum(vals) / len(vals) if vals else None
 
 
-def _group_relations(results: Mapping[Any, Mapping[str, float]], groups: tuple[list[Any], list[Any]],
-                     pairs: list[tuple[Any, Any]], paper: Mapping[Any, Table3Row]) -> list[Relation]:
+def _group_claims(groups: tuple[list[Any], list[Any]], pairs: list[tuple[Any, Any]]) -> list[_Claim]:
     """Per quantity: the tested settings of the effort-weighted reward above those of the comfort-weighted one,
     and the effort-weighted group's mean above the comfort-weighted group's."""
     effort, comfort = groups
     (e_lo, e_hi), (c_lo, c_hi) = pairs
-    tested = (e_lo, e_hi, c_lo, c_hi)
     out = []
     for name, q, unit in _QUANTITIES:
-        p = {k: getattr(row, q) for k, row in paper.items()}
-        d = {k: r[q] for k, r in results.items()}
-        out.append(Relation(
+        out.append(_Claim(
             f"{name}: settings {e_lo} and {e_hi} (effort-weighted) above {c_lo} and {c_hi} (comfort-weighted)",
-            min(p[e_lo], p[e_hi]) > max(p[c_lo], p[c_hi]), min(d[e_lo], d[e_hi]) > max(d[c_lo], d[c_hi]),
-            f"here {', '.join(f'{k}: {d[k]:.4g}' for k in tested)} [{unit}]"))
-        m_e, m_c = _mean(results, effort, q), _mean(results, comfort, q)
-        out.append(Relation(
-            f"{name}: mean over settings {_span(effort)} above mean over {_span(comfort)}", None, m_e > m_c,
-            f"here {m_e:.4g} vs {m_c:.4g} [{unit}] (paper: only {', '.join(map(str, paper))} reported)"))
+            lambda t, q=q: min(t[e_lo][q], t[e_hi][q]) - max(t[c_lo][q], t[c_hi][q]),
+            (e_lo, e_hi, c_lo, c_hi), q, unit, True))
+        out.append(_Claim(
+            f"{name}: mean over settings {_span(effort)} above mean over {_span(comfort)}",
+            lambda t, q=q: _mean(t, effort, q) - _mean(t, comfort, q), tuple(effort) + tuple(comfort), q, unit,
+            False))
     return out
 
 
-def relations(results: Mapping[Any, Mapping[str, float]], settings: Mapping[Hashable, Setting]) -> list[Relation]:
-    """The paper's relations (SPEC section 6), each on the paper's numbers and on ``results``.
-
-    ``results[k]`` has ``value``, ``human_action_mse``, ``tracking_mse_deg2`` for every key of
-    ``settings``. The relations between the rewards need both rewards' Table 3 settings; the
-    within-reward ones are drawn for each reward function present.
-    """
-    groups, pairs, paper = effort_and_comfort(settings), paper_tested_pairs(settings), paper_table3(settings)
-    t = {k: r["tracking_mse_deg2"] for k, r in results.items()}
-    v = {k: r["value"] for k, r in results.items()}
-    out = _group_relations(results, groups, pairs, paper) if groups and len(pairs) == 2 else []
+def _claims(settings: Mapping[Hashable, Setting], mean_value: Mapping[Any, float]) -> list[_Claim]:
+    """Every relation the paper draws that ``settings`` can test (SPEC section 6), plus the within-reward
+    check of our own ranking; ``mean_value`` (mean over seeds) picks each reward's best and worst here."""
+    groups, pairs = effort_and_comfort(settings), paper_tested_pairs(settings)
+    out = _group_claims(groups, pairs) if groups and len(pairs) == 2 else []
     for lo, hi in pairs:
-        out.append(Relation(
-            f"setting {hi} (higher paper value) tracks better than setting {lo}",
-            paper[hi].tracking_mse_deg2 < paper[lo].tracking_mse_deg2, t[hi] < t[lo],
-            f"here tracking {t[hi]:.4g} vs {t[lo]:.4g} [deg^2]"))
-        out.append(Relation(
-            f"setting {hi} has a higher value than setting {lo}",
-            paper[hi].value > paper[lo].value, v[hi] > v[lo], f"here value {v[hi]:.6g} vs {v[lo]:.6g}"))
+        out.append(_Claim(f"setting {hi} (higher paper value) tracks better than setting {lo}",
+                          lambda t, lo=lo, hi=hi: t[lo]["tracking_mse_deg2"] - t[hi]["tracking_mse_deg2"],
+                          (hi, lo), "tracking_mse_deg2", "deg^2", True))
+        out.append(_Claim(f"setting {hi} has a higher value than setting {lo}",
+                          lambda t, lo=lo, hi=hi: t[hi]["value"] - t[lo]["value"], (hi, lo), "value", "", True))
     for lab, keys in reward_groups(settings).items():
-        best, worst = max(keys, key=v.get), min(keys, key=v.get)
-        out.append(Relation(
+        best, worst = max(keys, key=mean_value.get), min(keys, key=mean_value.get)
+        out.append(_Claim(
             f"within {lab}: the highest-valued setting here ({best}) tracks better than the lowest-valued ({worst})",
-            None, t[best] < t[worst], f"here tracking {t[best]:.4g} vs {t[worst]:.4g} [deg^2]"))
+            lambda t, b=best, w=worst: t[w]["tracking_mse_deg2"] - t[b]["tracking_mse_deg2"], (best, worst),
+            "tracking_mse_deg2", "deg^2", False))
     return out
+
+
+def _decided(c: _Claim, tables: list[dict[Any, Mapping[str, Any]]], summary: Mapping[Any, Mapping[str, Estimate]],
+             paper: Mapping[Any, Mapping[str, float]], rule: str) -> Relation:
+    diffs = [float(c.difference(t)) for t in tables]
+    verdict, effect = decide(diffs, rule), Estimate.of(diffs)
+    on_paper = c.on_paper and all(k in paper for k in c.keys)
+    unit = f" [{c.unit}]" if c.unit else ""
+    fmt = ".6g" if c.quantity == "value" else ".4g"
+    here = ", ".join(f"{k}: {summary[k][c.quantity].text(fmt)}" for k in c.keys)
+    agree = sum(d > 0 for d in diffs)
+    detail = (f"here {here}{unit}; difference {effect.text(fmt)}{unit}, {agree} of {len(diffs)} seed"
+              f"{'s' * (len(diffs) > 1)} in the claimed direction")
+    if not c.on_paper:
+        detail += f" (paper: only {', '.join(map(str, paper))} reported)"
+    return Relation(c.claim, (c.difference(paper) > 0) if on_paper else None, verdict == "holds", detail,
+                    verdict=verdict, effect=effect, seeds_agree=agree, n_seeds=len(diffs), unit=c.unit, rule=rule)
+
+
+def relations(results: Mapping[Any, Any], settings: Mapping[Hashable, Setting], *,
+              rule: str = "seeds") -> list[Relation]:
+    """The paper's relations (SPEC section 6), each on the paper's numbers and on ``results``, decided over seeds.
+
+    Parameters
+    ----------
+    results : mapping setting key -> result or sequence of results (one per seed)
+        Each result has ``value``, ``human_action_mse``, ``tracking_mse_deg2``, for every key of
+        ``settings``. The relations between the rewards need both rewards' Table 3 settings; the
+        within-reward ones are drawn for each reward function present.
+    settings : mapping setting key -> Setting
+    rule : str
+        How seeds decide a relation (:data:`RULES`).
+    """
+    tables = seed_tables(results)
+    summary = summarise(results, [q for _, q, _ in _QUANTITIES] + ["value"])
+    paper = {k: {"human_action_mse": r.human_action_mse, "tracking_mse_deg2": r.tracking_mse_deg2, "value": r.value}
+             for k, r in paper_table3(settings).items()}
+    mean_value = {k: e["value"].mean for k, e in summary.items()}
+    return [_decided(c, tables, summary, paper, rule) for c in _claims(settings, mean_value)]
 
 
 def relation_sentences(stats: Mapping[Any, Mapping[str, float | None]],
@@ -274,18 +429,28 @@ def relation_sentences(stats: Mapping[Any, Mapping[str, float | None]],
     return out
 
 
-def rankings(results: Mapping[Any, Mapping[str, float]], settings: Mapping[Hashable, Setting]
-             ) -> dict[str, dict[str, Any]]:
-    """Settings ranked by value (highest first) within each reward function, ours and the paper's."""
+def rankings(results: Mapping[Any, Any], settings: Mapping[Hashable, Setting]) -> dict[str, dict[str, Any]]:
+    """Settings ranked by mean value over seeds (highest first) within each reward function, ours and the paper's.
+
+    With several seeds each neighbouring pair of the ranking says whether every seed orders it
+    the same way (``resolved``), the ranking is written ``4 > 3 ~ 1 > 2`` (``~``: the seeds
+    disagree), and Kendall's tau against the paper's order is given per seed beside the one of
+    the means.
+    """
+    tables = seed_tables(results)
+    mean = {k: e["value"].mean for k, e in summarise(results, ["value"]).items()}
     out = {}
     for lab, ns in reward_groups(settings).items():
-        here = sorted(ns, key=lambda n: results[n]["value"], reverse=True)
+        here = sorted(ns, key=lambda n: mean[n], reverse=True)
+        resolved = [all(t[a]["value"] > t[b]["value"] for t in tables) for a, b in zip(here, here[1:])]
+        text = str(here[0]) + "".join(f" {'>' if ok else '~'} {b}" for ok, b in zip(resolved, here[1:]))
         paper_vals = [settings[n].paper_value for n in ns]
         paper = sorted(ns, key=lambda n: settings[n].paper_value, reverse=True) if None not in paper_vals else None
-        out[lab] = {"settings": ns, "here": here, "paper": paper,
+        out[lab] = {"settings": ns, "here": here, "here_text": text, "resolved": resolved, "paper": paper,
                     "highest_here": here[0], "lowest_here": here[-1],
                     "highest_paper": paper[0] if paper else None, "lowest_paper": paper[-1] if paper else None,
-                    "kendall_tau": kendall_tau([results[n]["value"] for n in ns], paper_vals)
+                    "kendall_tau": kendall_tau([mean[n] for n in ns], paper_vals) if paper else None,
+                    "kendall_tau_seeds": [kendall_tau([t[n]["value"] for n in ns], paper_vals) for t in tables]
                     if paper else None}
     return out
 
@@ -302,39 +467,82 @@ def _number_text(x: float | None, fmt: str = ".4g") -> str:
     return "-" if x is None else format(x, fmt)
 
 
+#: Per-setting quantities summarised over seeds (mean and 95 % interval) in ``tables.json``.
+SUMMARISED = ("value", "value_std", "human_action_mse", "tracking_mse_deg2", "discounted_return",
+              "critic_v0_human", "critic_v0_machine", "value_sampled", "discounted_return_sampled", "random_value",
+              "best_fixed_value", "reward_tracking_sum", "reward_comfort_sum", "reward_effort_sum",
+              "indicator_changes_per_s", "followed_fraction", "rest_fraction", "train_wall_time_s")
+
+
 @dataclass
 class TablesResult:
-    """The reproduction: per-setting results, relations, rankings and how they were obtained."""
+    """The reproduction: per-setting results of every seed, relations, rankings and how they were obtained.
 
-    results: dict[int, dict[str, Any]]
+    Attributes
+    ----------
+    results : dict
+        Setting number -> one result per seed (in the order of ``seeds``; a single mapping is one
+        seed). A result has at least ``value``, ``human_action_mse``, ``tracking_mse_deg2``.
+    seeds : list of int
+        The training seeds.
+    rule : str
+        How seeds decide a relation (:data:`RULES`).
+    """
+
+    results: dict[int, Any]
     settings: dict[int, Setting]
     subject_source: str
     config: PPOConfig
     quick: bool
-    seed: int
+    seeds: list[int]
     episodes: int
     wall_time_s: float
     processes: int
     notes: list[str] = field(default_factory=list)
+    rule: str = "seeds"
+    env_config: dict[str, Any] = field(default_factory=dict)
+    figures: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def per_seed(self) -> dict[int, list[dict[str, Any]]]:
+        return {n: ([r] if isinstance(r, Mapping) else list(r)) for n, r in self.results.items()}
+
+    @functools.cached_property
+    def summary(self) -> dict[int, dict[str, Estimate]]:
+        return summarise(self.results, SUMMARISED)
 
     @property
     def relations(self) -> list[Relation]:
-        return relations(self.results, self.settings)
+        return relations(self.results, self.settings, rule=self.rule)
 
     @property
     def rankings(self) -> dict[str, dict[str, Any]]:
         return rankings(self.results, self.settings)
 
+    def setting_dict(self, n: int) -> dict[str, Any]:
+        """``tables.json``'s entry of setting ``n``: the means, their 95 % intervals and every seed's result."""
+        est, s = self.summary[n], self.settings[n]
+        out: dict[str, Any] = {"setting": n, "reward": s.reward.label(), "paper_value": s.paper_value}
+        out.update({q: e.mean for q, e in est.items()})
+        out["ci95"] = {q: [e.low, e.high] for q, e in est.items() if e.low is not None}
+        out["per_seed"] = {str(seed): r for seed, r in zip(self.seeds, self.per_seed[n])}
+        return out
+
     def to_dict(self) -> dict[str, Any]:
         return {"schema": "dammrl.tables/1", "quick": self.quick, "subject_source": self.subject_source,
-                "seed": self.seed, "episodes": self.episodes, "steps_per_setting": self.config.num_updates *
-                self.config.batch_size, "config": self.config.to_dict(), "processes": self.processes,
+                "seeds": list(self.seeds), "rule": self.rule, "rule_text": RULES[self.rule],
+                "episodes": self.episodes, "steps_per_setting": self.config.num_updates * self.config.batch_size,
+                "config": self.config.to_dict(), "env_config": self.env_config, "processes": self.processes,
                 "wall_time_s": self.wall_time_s,
-                "settings": {str(n): r for n, r in sorted(self.results.items())},
+                "settings": {str(n): self.setting_dict(n) for n in sorted(self.results)},
                 "paper_table3": {str(n): {"human_action_mse": a, "tracking_mse_deg2": b, "value": c}
                                  for n, (a, b, c) in paper_table3(self.settings).items()},
                 "relations": [r.to_dict() for r in self.relations],
-                "rankings": self.rankings, "notes": self.notes}
+                "rankings": self.rankings, "figures": self.figures, "notes": self.notes}
+
+    def _text(self, n: int, q: str, fmt: str = ".4g") -> str:
+        e = self.summary[n].get(q)
+        return "-" if e is None else e.text(fmt)
 
     def _table2_lines(self) -> list[str]:
         g = _number_text
@@ -351,19 +559,24 @@ class TablesResult:
                  "sampled actions |",
                  "|---|---|---|---|---|---|---|---|---|---|---|"]
         for n in sorted(self.results):
-            s, r = self.settings[n], self.results[n]
+            s = self.settings[n]
             hp, mp = s.human_pd, s.machine_pid
-            v0 = r.get("critic_value_s0", {})
             lines.append(f"| {n} | {s.reward.label()} | {pd(hp[0])} | {pd(hp[1]) if len(hp) > 1 else '-'} | "
                          f"{pid(mp[0])} | {pid(mp[1]) if len(mp) > 1 else '-'} | {g(s.paper_value, '.2f')} | "
-                         f"{g(r['value'], '.5g')} | {g(r.get('best_fixed_value'), '.5g')} | "
-                         f"{g(v0.get('human'), '.4g')} / {g(v0.get('machine'), '.4g')} | "
-                         f"{g(r.get('discounted_return_sampled'), '.4g')} |")
+                         f"{self._text(n, 'value', '.5g')} | {self._text(n, 'best_fixed_value', '.5g')} | "
+                         f"{self._text(n, 'critic_v0_human')} / {self._text(n, 'critic_v0_machine')} | "
+                         f"{self._text(n, 'discounted_return_sampled')} |")
         lines += ["", "Value: mean episode return of the trained pair's most probable actions (as deployed). Best "
                   "fixed pair: the best of the 10 constant (indicator, PID) pairs on the same kind of episodes. "
                   f"V(s0) is each critic's estimate of the discounted return (gamma {self.config.gamma:g}) of the "
-                  "sampling policy it was trained with; the last column is that return measured.", ""]
+                  "sampling policy it was trained with; the last column is that return measured. "
+                  f"{self._over_seeds()}", ""]
         return lines
+
+    def _over_seeds(self) -> str:
+        n = len(self.seeds)
+        return ("One seed." if n == 1 else
+                f"Each entry: mean over {n} seeds [95 % Student-t interval]; the seeds' values are in tables.json.")
 
     def _table3_lines(self) -> list[str]:
         g = _number_text
@@ -373,39 +586,76 @@ class TablesResult:
                  "| setting | human action MSE [N^2] paper | here | tracking error MSE [deg^2] paper | here "
                  "| value paper | here |", "|---|---|---|---|---|---|---|"]
         for n in sorted(self.results):
-            r, pp = self.results[n], paper.get(n)
-            lines.append(f"| {n} | {g(pp[0] if pp else None, '.2f')} | {g(r['human_action_mse'])} | "
-                         f"{g(pp[1] if pp else None, '.2f')} | {g(r['tracking_mse_deg2'])} | "
-                         f"{g(pp[2] if pp else None, '.2f')} | {g(r['value'], '.5g')} |")
+            pp = paper.get(n)
+            lines.append(f"| {n} | {g(pp[0] if pp else None, '.2f')} | {self._text(n, 'human_action_mse')} | "
+                         f"{g(pp[1] if pp else None, '.2f')} | {self._text(n, 'tracking_mse_deg2')} | "
+                         f"{g(pp[2] if pp else None, '.2f')} | {self._text(n, 'value', '.5g')} |")
+        return lines
+
+    def _why_lines(self) -> list[str]:
+        paper = paper_table3(self.settings)
+        lines = ["", "## Why each policy does what it does", "",
+                 "Per setting, means over seeds of the evaluation episodes: the three reward terms of eq. (5) summed "
+                 "over the episode, weighted as in the reward (they add up to the value, less any trip penalty); "
+                 "how often the indicator changes; the share of its changes after which the new level stayed on "
+                 "show at least the subject's response time (a person could follow it); the share of the "
+                 "session shown the rest indicator (0: no participation asked); and the two MSEs, paper beside "
+                 "ours.", "",
+                 "| setting | reward | -mu sum r_m | -kappa sum r_c | +rho sum r_e | indicator changes [1/s] "
+                 "| followed [%] | at rest [%] | human action MSE [N^2] here (paper) "
+                 "| tracking MSE [deg^2] here (paper) |", "|---|---|---|---|---|---|---|---|---|---|"]
+        for n in sorted(self.results):
+            w, est, pp = self.settings[n].reward, self.summary[n], paper.get(n)
+
+            def scaled(q, factor, fmt=".4g"):
+                e = est.get(q)
+                return "-" if e is None else format(factor * e.mean, fmt)
+            lines.append(
+                f"| {n} | {w.label()} | {scaled('reward_tracking_sum', -w.tracking)} | "
+                f"{scaled('reward_comfort_sum', -w.comfort)} | {scaled('reward_effort_sum', w.effort)} | "
+                f"{scaled('indicator_changes_per_s', 1, '.3g')} | {scaled('followed_fraction', 100, '.0f')} | "
+                f"{scaled('rest_fraction', 100, '.0f')} | {self._text(n, 'human_action_mse')} "
+                f"({_number_text(pp[0] if pp else None, '.2f')}) | {self._text(n, 'tracking_mse_deg2')} "
+                f"({_number_text(pp[1] if pp else None, '.2f')}) |")
+        lines += [""] + [f"![{lab}]({path})" for lab, path in self.figures.items()]
         return lines
 
     def _relation_lines(self) -> list[str]:
-        lines = ["", "## The paper's relations: do they hold here?", ""]
+        lines = ["", "## The paper's relations: do they hold here?", "",
+                 f"Rule ({len(self.seeds)} seed{'s' * (len(self.seeds) > 1)}): a relation {RULES[self.rule]}.", ""]
         for rel in self.relations:
             paper = "n/a" if rel.paper is None else ("holds" if rel.paper else "does not hold")
-            lines.append(f"- **{'holds' if rel.here else 'does not hold'} here** (paper: {paper}): {rel.claim}; "
-                         f"{rel.detail}")
-        lines += ["", "## Ranking by value within each reward function", ""]
+            lines.append(f"- **{rel.verdict} here** (paper: {paper}): {rel.claim}; {rel.detail}")
+        lines += ["", "## Ranking by value within each reward function", "",
+                  "`~` joins neighbours whose order the seeds do not agree on.", ""]
         for lab, rk in self.rankings.items():
-            lines.append(f"- {lab}: here {' > '.join(map(str, rk['here']))}"
-                         + (f"; paper {' > '.join(map(str, rk['paper']))} (Kendall tau {rk['kendall_tau']:+.2f})"
-                            if rk["paper"] else "")
+            taus = rk.get("kendall_tau_seeds") or []
+            seeds_tau = (f", per seed {', '.join(f'{t:+.2f}' for t in taus)}" if len(taus) > 1 else "")
+            lines.append(f"- {lab}: here {rk['here_text']}"
+                         + (f"; paper {' > '.join(map(str, rk['paper']))} (Kendall tau {rk['kendall_tau']:+.2f}"
+                            f"{seeds_tau})" if rk["paper"] else "")
                          + f"; lowest/highest here {rk['lowest_here']}/{rk['highest_here']}"
                          + (f", paper {rk['lowest_paper']}/{rk['highest_paper']}" if rk["paper"] else ""))
         return lines
 
     def to_markdown(self) -> str:
         lines = ["# The paper's Tables 2 and 3, reproduced in simulation", ""]
+        seeds = ", ".join(map(str, self.seeds))
         lines += [f"Subject model: {self.subject_source}. Training: {self.config.num_updates} PPO updates x "
                   f"{self.config.batch_size} decisions = {self.config.num_updates * self.config.batch_size} "
-                  f"environment steps per setting, seed {self.seed}"
+                  f"environment steps per setting and seed, seed{'s' * (len(self.seeds) > 1)} {seeds}"
                   f"{' (--quick)' if self.quick else ''}; evaluation: {self.episodes} episodes per setting, greedy "
                   f"policies. Wall-clock time: {self.wall_time_s:.0f} s ({self.processes} process"
                   f"{'es' if self.processes > 1 else ''}).", ""]
+        if self.env_config:
+            hold = self.env_config.get("human_min_hold_s")
+            lines += [f"Virtual human: minimum indicator hold {_number_text(hold, '.3g')} s; positions in the "
+                      f"rewards in {self.env_config.get('reward_position_unit', 'deg')}; reward window k = "
+                      f"{self.env_config.get('reward_window')}.", ""]
         lines += ["Values here are mean episode returns of eq. (5) with the SPEC's signs "
                   "(-mu r_m - kappa r_c + rho r_e, summed over the 30 s episode), so they are negative; the "
                   "paper's are positive with offsets and units it does not give. Compare orderings, not digits.", ""]
-        lines += self._table2_lines() + self._table3_lines() + self._relation_lines()
+        lines += self._table2_lines() + self._table3_lines() + self._why_lines() + self._relation_lines()
         lines += ["", "The paper tested settings 2 and 4 (effort-weighted) and 6 and 8 (comfort-weighted) as the "
                   "lowest- and highest-valued of each reward; by its own Table 2 the lowest comfort-weighted "
                   "setting is 7 (460.14), not 6 (908.92). Setting 7's machine gains in Table 2 equal setting 4's "
@@ -420,6 +670,7 @@ class TablesResult:
                 "md": write_text_atomic(out_dir / "tables.md", self.to_markdown())}
 
 
-__all__ = ["PAPER_TABLE3_MSE", "Table3Row", "Relation", "TablesResult", "paper_setting", "table3_row", "as_setting",
+__all__ = ["PAPER_TABLE3_MSE", "Table3Row", "RULES", "SUMMARISED", "Estimate", "decide", "seed_tables", "summarise",
+           "Relation", "TablesResult", "paper_setting", "table3_row", "as_setting",
            "setting_order", "reward_groups", "effort_and_comfort", "paper_tested_pairs", "paper_table3", "kendall_tau",
            "relations", "relation_sentences", "rankings", "gains_text"]

@@ -20,7 +20,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -31,8 +31,8 @@ from rl.runs import (
     CHECKPOINT,
     METRICS,
     RUN_JSON,
+    MetricsLog,
     TrainingRun,
-    clean_metrics,
     load_checkpoint,
     read_metrics,
     save_checkpoint,
@@ -40,6 +40,7 @@ from rl.runs import (
 from rl.simulator import BatchedRehabSim, EnvConfig
 from submodels.errors import ConfigError, InputError
 from submodels.io import atomic_path
+from submodels.model_bank import load_model_bank
 from submodels.settings import Setting, load_controller_bank, load_setting
 from submodels.subject import SubjectModel
 
@@ -105,10 +106,30 @@ def load_subject(model: str | Path | SubjectModel | None) -> SubjectModel:
     return SubjectModel.load(model)
 
 
-def make_env(setting: Setting, subject: SubjectModel, num_envs: int, seed: int,
-             env_config: EnvConfig | None = None) -> SimEnv:
-    """The batched training environment for ``setting`` and ``subject``."""
-    return SimEnv(BatchedRehabSim(setting, n_envs=num_envs, seed=seed, config=env_config, subjects=subject))
+def make_env(setting: Setting, subject: SubjectModel | Sequence[SubjectModel], num_envs: int, seed: int,
+             env_config: EnvConfig | None = None, subject_weights: Sequence[float] | None = None) -> SimEnv:
+    """The batched training environment for ``setting`` and ``subject`` (or a bank drawn from per episode)."""
+    return SimEnv(BatchedRehabSim(setting, n_envs=num_envs, seed=seed, config=env_config, subjects=subject,
+                                  subject_weights=subject_weights))
+
+
+def load_population(model_bank: str | Path | tuple[Sequence[SubjectModel], Sequence[float]]
+                    ) -> tuple[tuple[SubjectModel, ...], np.ndarray, str]:
+    """The subjects of a model bank (``MODELBANK.json`` or ``(models, weights)``), their weights and source."""
+    if isinstance(model_bank, (str, Path)):
+        models, weights = load_model_bank(model_bank)
+        return tuple(models), np.asarray(weights, dtype=float), str(model_bank)
+    models, weights = model_bank
+    models, weights = tuple(models), np.asarray(weights, dtype=float)
+    if not models or weights.shape != (len(models),) or np.any(weights <= 0) or not np.isfinite(weights).all():
+        raise ConfigError("a model bank needs one weight > 0 per model", column="model_bank")
+    return models, weights / weights.sum(), f"{len(models)} models"
+
+
+def with_population(env_cfg: EnvConfig, models: Sequence[SubjectModel], observe: bool) -> EnvConfig:
+    """``env_cfg`` for training over ``models``: with ``observe``, the agents see the MMAE posterior over them."""
+    return dataclasses.replace(env_cfg, observed_models=tuple(m.biofeedback.to_dict() for m in models)) \
+        if observe else env_cfg
 
 
 def rollout_seed(seed: int, update: int) -> int:
@@ -134,24 +155,43 @@ class _Start:
     env_config: EnvConfig
     state: dict[str, Any] | None = None
 
+    @property
+    def population(self) -> tuple[tuple[SubjectModel, ...], np.ndarray]:
+        return self.run.population_obj()
+
 
 def _new_run(out: Path, set_obj: Setting, subject: SubjectModel, source: str, bank: str | Path | None,
-             config: PPOConfig, env_cfg: EnvConfig, seed: int) -> TrainingRun:
+             config: PPOConfig, env_cfg: EnvConfig, seed: int, population: dict[str, Any] | None = None
+             ) -> TrainingRun:
     if (out / CHECKPOINT).exists():
         raise InputError("already holds a checkpoint; use --resume to continue or choose a new --out", path=out)
     return TrainingRun(run_dir=out, setting=set_obj.to_dict(), subject=subject.to_dict(), subject_source=source,
                        bank_source=None if bank is None else str(bank), config=config,
-                       env_config=env_cfg.to_dict(), seed=int(seed))
+                       env_config=env_cfg.to_dict(), seed=int(seed), population=population)
 
 
 def _fresh_start(out: Path, setting: int | Setting | None, model: str | Path | SubjectModel | None,
-                 bank: str | Path | None, config: PPOConfig | None, seed: int, env_config: EnvConfig | None) -> _Start:
+                 bank: str | Path | None, config: PPOConfig | None, seed: int, env_config: EnvConfig | None,
+                 model_bank: Any = None, observe_bank: bool = True) -> _Start:
     set_obj = resolve_setting(setting, bank)
-    subject = load_subject(model)
-    env_cfg = env_config or EnvConfig()
-    source = (str(model) if isinstance(model, (str, Path)) else
-              (f"SubjectModel '{subject.subject}'" if model is not None else "default SubjectModel()"))
-    run = _new_run(out, set_obj, subject, source, bank, config or PPOConfig(), env_cfg, seed)
+    population = None
+    if model_bank is not None:
+        if model is not None:
+            raise ConfigError("give a subject model or a model bank, not both", column="model_bank")
+        models, weights, source = load_population(model_bank)
+        subject = models[0]
+        population = {"models": [m.to_dict() for m in models], "weights": weights.tolist(), "source": source}
+        source = f"model bank {source}"
+    else:
+        subject = load_subject(model)
+        models = (subject,)
+        source = (str(model) if isinstance(model, (str, Path)) else
+                  (f"SubjectModel '{subject.subject}'" if model is not None else "default SubjectModel()"))
+    # the run stores the timing it trains with (the nominal subject's) and the models it observes
+    env_cfg = (env_config or EnvConfig()).resolved(subject)
+    if population is not None:
+        env_cfg = with_population(env_cfg, models, observe_bank)
+    run = _new_run(out, set_obj, subject, source, bank, config or PPOConfig(), env_cfg, seed, population)
     return _Start(run, set_obj, subject, env_cfg)
 
 
@@ -186,11 +226,11 @@ def _warm_start(out: Path, init_from: str | Path, setting: int | Setting | None,
         raise ConfigError(f"the new machine bank has {len(set_obj.machine_pid)} PIDs, the previous policy "
                           f"{n_prev} actions; retrain from scratch instead", column="machine_pid")
     subject = load_subject(model) if model is not None else prev.subject_obj()
-    env_cfg = env_config if env_config is not None else prev.env_config_obj()
+    env_cfg = (env_config if env_config is not None else prev.env_config_obj()).resolved(subject)
     cfg = config or prev.config
     cfg = dataclasses.replace(cfg, total_steps=prev.global_step + cfg.total_steps)
     run = _new_run(out, set_obj, subject, f"SubjectModel '{subject.subject}' (warm start from {init_from})", bank,
-                   cfg, env_cfg, seed)
+                   cfg, env_cfg, seed, prev.population if model is None else None)
     run.final_return = prev.final_return
     return _Start(run, set_obj, subject, env_cfg, load_checkpoint(src))
 
@@ -214,18 +254,18 @@ def _restore(ppo: DualAgentPPO, start: _Start, out: Path, resume: bool, note: Ca
 
 
 def _run_updates(ppo: DualAgentPPO, env: SimEnv, run: TrainingRun, out: Path, *, stop_at: int,
-                 checkpoint_every: int, progress: bool, wall_time: Callable[[], float]) -> None:
+                 checkpoint_every: int, progress: bool, wall_time: Callable[[], float],
+                 tensorboard: str | Path | None = None) -> None:
     """PPO updates up to ``stop_at``: one metrics line each, a checkpoint and ``run.json`` every few."""
     from tqdm import tqdm
 
     bar = tqdm(total=run.config.num_updates, initial=ppo.update_index, disable=not progress, unit="update",
                desc=f"setting {run.setting['number']}", file=sys.stderr, dynamic_ncols=True)
     try:
-        with open(out / METRICS, "a", encoding="utf-8") as fh:
+        with MetricsLog(out / METRICS, tensorboard=tensorboard) as metrics_log:
             while ppo.update_index < stop_at:
                 m = ppo.train_iteration(env, reset_seed=rollout_seed(run.seed, ppo.update_index))
-                fh.write(json.dumps(clean_metrics(m), allow_nan=False) + "\n")
-                fh.flush()
+                metrics_log.write(m)
                 run.updates, run.global_step = ppo.update_index, ppo.global_step
                 if m["charts/episodic_return"] is not None:
                     run.final_return = m["charts/episodic_return"]
@@ -244,7 +284,8 @@ def train(setting: int | Setting | None = None, out: str | Path = "run", *, mode
           bank: str | Path | None = None, config: PPOConfig | None = None, seed: int = 0,
           env_config: EnvConfig | None = None, resume: bool = False, init_from: str | Path | None = None,
           checkpoint_every: int = 5, max_updates: int | None = None, progress: bool = True,
-          log=None) -> TrainingRun:
+          log=None, tensorboard: str | Path | None = None, model_bank: Any = None,
+          observe_bank: bool = True) -> TrainingRun:
     """Train both agents on one setting and write the run directory ``out``.
 
     Parameters
@@ -279,6 +320,14 @@ def train(setting: int | Setting | None = None, out: str | Path = "run", *, mode
         Show a tqdm progress bar on stderr.
     log : callable, optional
         ``log(str)`` for one-line notes (default: print to stderr).
+    tensorboard : path, optional
+        Also write the per-update metrics to this TensorBoard log directory (:class:`rl.runs.MetricsLog`;
+        the ``[tensorboard]`` extra).
+    model_bank : path or (models, weights), optional
+        Train over a bank (``MODELBANK.json``) instead of ``model``: each episode draws its subject
+        with the cluster weights, so one policy pair serves every level of incapacity.
+    observe_bank : bool
+        With ``model_bank``, the agents observe the MMAE posterior over it (``EnvConfig.observed_models``).
 
     Returns
     -------
@@ -293,13 +342,13 @@ def train(setting: int | Setting | None = None, out: str | Path = "run", *, mode
         if start.state is None:
             note(f"{out}: run already complete ({start.run.updates} updates)")
             return start.run
-    elif init_from is not None:
-        start = _warm_start(out, init_from, setting, model, bank, config, seed, env_config)
     else:
-        start = _fresh_start(out, setting, model, bank, config, seed, env_config)
+        start = (_warm_start(out, init_from, setting, model, bank, config, seed, env_config) if init_from is not None
+                 else _fresh_start(out, setting, model, bank, config, seed, env_config, model_bank, observe_bank))
     run, cfg = start.run, start.run.config
     out.mkdir(parents=True, exist_ok=True)
-    env = make_env(start.setting, start.subject, cfg.num_envs, rollout_seed(run.seed, 0), start.env_config)
+    models, weights = start.population
+    env = make_env(start.setting, models, cfg.num_envs, rollout_seed(run.seed, 0), start.env_config, weights)
     ppo = build_trainer(run, env)
     _restore(ppo, start, out, resume, note)
     run.status = "running"
@@ -307,15 +356,20 @@ def train(setting: int | Setting | None = None, out: str | Path = "run", *, mode
     t_start, wall0 = time.perf_counter(), run.wall_time_s
     stop_at = cfg.num_updates if max_updates is None else min(cfg.num_updates, ppo.update_index + int(max_updates))
     _run_updates(ppo, env, run, out, stop_at=stop_at, checkpoint_every=checkpoint_every, progress=progress,
-                 wall_time=lambda: wall0 + time.perf_counter() - t_start)
-    if ppo.update_index < cfg.num_updates:
-        return run
-    export_actors(ppo, out / ACTORS, setting=start.setting, env_config=start.env_config)
-    start.subject.save(out / "subject.json")     # deploy's default subject model for this run
-    run.status = "complete"
-    run.wall_time_s = wall0 + time.perf_counter() - t_start
-    run.save()
+                 wall_time=lambda: wall0 + time.perf_counter() - t_start, tensorboard=tensorboard)
+    if ppo.update_index >= cfg.num_updates:
+        _complete(ppo, start, out, wall0 + time.perf_counter() - t_start)
     return run
 
 
-__all__ = ["SimEnv", "train", "make_env", "resolve_setting", "load_subject", "rollout_seed", "build_trainer"]
+def _complete(ppo: DualAgentPPO, start: _Start, out: Path, wall_time_s: float) -> None:
+    """The trained run's deployable files (``actors.json``, ``subject.json``) and its final ``run.json``."""
+    export_actors(ppo, out / ACTORS, setting=start.setting, env_config=start.env_config)
+    start.subject.save(out / "subject.json")     # deploy's default subject model for this run
+    start.run.status = "complete"
+    start.run.wall_time_s = wall_time_s
+    start.run.save()
+
+
+__all__ = ["SimEnv", "train", "make_env", "load_population", "with_population", "resolve_setting", "load_subject",
+           "rollout_seed", "build_trainer"]

@@ -10,7 +10,9 @@ import contextlib
 import json
 import math
 import os
+import re
 import tempfile
+import tomllib
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Iterator
@@ -135,6 +137,29 @@ def read_json(path: str | Path) -> Any:
         raise InputError(f"invalid JSON: {exc.msg} (column {exc.colno})", path=path, line=exc.lineno) from None
     except ValueError as exc:
         raise InputError(str(exc), path=path) from None
+
+
+def read_toml(path: str | Path, *, noun: str = "file") -> dict[str, Any]:
+    """Read a TOML file, raising :class:`~submodels.errors.InputError` naming the file (and the line) on failure.
+
+    Parameters
+    ----------
+    path : str or Path
+    noun : str, default "file"
+        What the file is called in the messages (``"column map"``).
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError(f"{noun} not found", path=path) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"cannot read {noun}: {getattr(exc, 'strerror', None) or exc}", path=path) from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:  # Python 3.11 has the line only in the message
+        at = re.search(r"\(at line (\d+), column \d+\)", str(exc))
+        raise InputError(f"not a TOML file: {exc}", path=path, line=int(at.group(1)) if at else None) from None
 
 
 def require_schema(data: Any, schema: str, kind: str, where: str | Path | None) -> None:

@@ -6,6 +6,17 @@ import os
 
 import pytest
 
+from lsl_fixtures import LSL_API_CFG, use_loopback_lsl  # tests dir on sys.path
+
+use_loopback_lsl()      # Lab Streaming Layer on loopback only, before any test module can import pylsl
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _loopback_lsl():
+    """Every test (and the processes it starts) sees LSLAPICFG = tests/lsl_api.cfg (loopback only)."""
+    use_loopback_lsl()
+    yield LSL_API_CFG
+
 
 @pytest.fixture(autouse=True, scope="session")
 def _compiled_function_cache(tmp_path_factory):

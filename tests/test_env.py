@@ -69,7 +69,7 @@ def test_time_limit_is_truncation_and_reward_follows_eq5():
         steps += 1
         pos = pos[1:] + [info["angle_deg"][0]]
         ref = ref[1:] + [info["reference_deg"][0]]
-        ind = ind[1:] + [a_h - 2.0]
+        ind = ind[1:] + [info["indicator"][0]]     # the level shown (the virtual human's minimum hold)
         expected = (-1 * rewards.tracking_penalty(pos, ref) - 1 * rewards.comfort_penalty(pos)
                     + 5 * rewards.effort_reward(np.array(ind)))
         assert r[0] == pytest.approx(expected, rel=1e-12, abs=1e-9)

@@ -57,7 +57,7 @@ def test_short_holds_give_less_pressure_variance_than_holds_past_the_response_ti
 
 
 def test_hold_in_decisions_rounds_up_and_zero_is_free():
-    assert EnvConfig().human_hold_decisions == 1
+    assert EnvConfig(human_min_hold_s=0.0).human_hold_decisions == 1
     assert EnvConfig(human_min_hold_s=0.388).human_hold_decisions == 4
     assert EnvConfig(human_min_hold_s=0.4).human_hold_decisions == 4
     assert EnvConfig().with_response_hold(SubjectModel()).human_hold_decisions == 4
@@ -90,8 +90,35 @@ def test_simulator_applies_the_hold_and_reports_both_indicators():
     assert set(asked) == {-2.0, 2.0}
 
 
+def test_the_default_hold_is_the_simulated_subjects_response_time():
+    with pytest.raises(ConfigError, match="resolved"):
+        EnvConfig().human_hold_decisions
+    slow = SubjectModel(biofeedback=FOPDT(gain_n=20.0, time_constant_s=0.2, delay_s=0.25))
+    assert EnvConfig().resolved(SubjectModel()).human_hold_decisions == 4
+    assert BatchedRehabSim(4, config=EnvConfig(), subjects=slow).config.human_hold_decisions == 7  # 0.25 + 0.44 s
+    assert EnvConfig(human_min_hold_s=0.0).resolved(slow).human_min_hold_s == 0.0
+
+
+def test_positions_in_the_rewards_scale_r_m_by_the_unit_squared_and_r_c_by_the_unit():
+    s = load_setting(6)
+    trackers = {u: DecisionTracker(1, EnvConfig(human_min_hold_s=0.0, reward_position_unit=u), s)
+                for u in ("deg", "rad", "amplitude")}
+    rng = np.random.default_rng(3)
+    for _ in range(12):
+        p, r, a = rng.normal(0, 10, 1), rng.normal(0, 10, 1), rng.integers(-2, 3, 1).astype(float)
+        for t in trackers.values():
+            t.push(p, r, a)
+    (m_d, c_d, e_d), (m_r, c_r, e_r), (m_a, c_a, e_a) = (t.reward_terms() for t in trackers.values())
+    np.testing.assert_allclose(m_r, m_d * (math.pi / 180) ** 2, rtol=1e-12)
+    np.testing.assert_allclose(c_r, c_d * math.pi / 180, rtol=1e-12)
+    np.testing.assert_allclose((m_a, c_a), (m_d / 15.0 ** 2, c_d / 15.0), rtol=1e-12)
+    assert e_d == e_r == e_a
+    with pytest.raises(ConfigError, match="reward_position_unit"):
+        EnvConfig(reward_position_unit="mm")
+
+
 def test_no_hold_is_the_paper_behaviour_to_the_bit():
-    a = BatchedRehabSim(3, n_envs=4, seed=5, config=EnvConfig(episode_s=3.0))
+    a = BatchedRehabSim(3, n_envs=4, seed=5, config=EnvConfig(episode_s=3.0, human_min_hold_s=0.0))
     b = BatchedRehabSim(3, n_envs=4, seed=5, config=EnvConfig(episode_s=3.0, human_min_hold_s=0.1))
     rng = np.random.default_rng(0)
     for _ in range(30):

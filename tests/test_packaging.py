@@ -1,19 +1,23 @@
-"""Packaging: the bundled study as package data, the core install without torch, figure formats.
+"""Packaging: the bundled study as package data, dependency bounds, figure formats, the built wheel.
 
-The full check (build the wheel, install it into a fresh venv, ``workbench demo`` from another
-directory) is too slow for CI; these are the in-process parts of it.
+The core commands without torch are checked in ``tests/test_core_install.py``; the built wheel in
+fresh environments (core, ``[train]`` with ``workbench demo`` from another directory, the minimum
+versions of ``constraints-min.txt``) by ``scripts/ci_packaging.sh``, which the slow test
+:func:`test_wheel_installs` runs, so CI (``./run test``) runs it.
 """
 
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
-import textwrap
 import tomllib
 from pathlib import Path
 
 import pytest
+from packaging.requirements import Requirement
+from packaging.version import Version
 
 from identification.synthetic import SUBJECTS
 from submodels.subject import SubjectModel
@@ -69,40 +73,6 @@ def test_core_metadata_has_no_torch_and_no_exact_pins():
     assert "torch==2.13.0" in (ROOT / "constraints.txt").read_text().split()
 
 
-_WITHOUT_TORCH = textwrap.dedent("""
-    import sys
-
-    class _NoTorch:  # as if torch were not installed (sys.modules['torch'] = None upsets scipy)
-        def find_spec(self, name, path=None, target=None):
-            if name.split(".")[0] == "torch":
-                raise ModuleNotFoundError(f"No module named {name!r}", name=name)
-
-    sys.meta_path.insert(0, _NoTorch())
-    from workbench.cli import main
-    sys.exit(main(sys.argv[1:]))
-""")
-
-
-def _workbench_without_torch(*args: str, cwd: Path) -> subprocess.CompletedProcess:
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
-    return subprocess.run([sys.executable, "-c", _WITHOUT_TORCH, *args], cwd=cwd, env=env, capture_output=True,
-                          text=True, timeout=300)
-
-
-def test_core_commands_run_without_torch_and_train_names_the_extra(tmp_path):
-    r = _workbench_without_torch("identify", str(DATA / "subject01.csv.gz"), "--out", "m.json", "--no-plot",
-                                 "--quiet", cwd=tmp_path)
-    assert r.returncode == 0, r.stderr
-    r = _workbench_without_torch("design", "--model", "m.json", "--out", "c.json", cwd=tmp_path)
-    assert r.returncode == 0, r.stderr
-    r = _workbench_without_torch("filter", str(DATA / "subject01.csv.gz"), "--model", "m.json", "--out", "e.csv",
-                                 cwd=tmp_path)
-    assert r.returncode == 0, r.stderr
-    r = _workbench_without_torch("train", "--setting", "2", "--out", "run", cwd=tmp_path)
-    assert r.returncode == 2
-    assert "pip install 'dammrl-workbench[train]'" in r.stderr and "Traceback" not in r.stderr
-
-
 def test_missing_extra_message_only_for_optional_modules():
     assert "[onnx]" in missing_extra_message(ModuleNotFoundError("x", name="onnxruntime.capi"))
     assert "[ray]" in missing_extra_message(ModuleNotFoundError("x", name="ray"))
@@ -136,3 +106,40 @@ def test_bank_plot_pdf(tmp_path):
 def test_no_backend_switch_in_library_code(top):
     for f in (ROOT / top).rglob("*.py"):
         assert "matplotlib.use(" not in f.read_text(), f"{f}: figures go through the object API"
+
+
+def _lower_bounds() -> dict[str, Version]:
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    reqs = [*project["dependencies"], *(d for ds in project["optional-dependencies"].values() for d in ds)]
+    out = {}
+    for r in map(Requirement, reqs):
+        if r.name == "dammrl-workbench":
+            continue
+        lows = [Version(s.version) for s in r.specifier if s.operator == ">="]
+        assert len(lows) == 1, f"{r}: every dependency has one lower bound"
+        out[r.name.lower()] = lows[0]
+    return out
+
+
+def test_constraints_min_pins_every_lower_bound():
+    pins = {}
+    for line in (ROOT / "constraints-min.txt").read_text().splitlines():
+        line = line.split("#")[0].strip()
+        if line:
+            name, version = re.fullmatch(r"([A-Za-z0-9_.-]+)==([0-9.]+)", line).groups()
+            pins[name.lower()] = Version(version)
+    bounds = _lower_bounds()
+    # torch: only the CPU build 2.13.0 is on this machine's disk (constraints.txt), not the bound's 2.3
+    assert bounds.pop("torch") == Version("2.3") and "torch" not in pins
+    assert pins == bounds
+
+
+@pytest.mark.slow
+def test_wheel_installs(tmp_path):
+    """The built wheel in fresh venvs: [train] and the demo, the core without torch, the minimum versions."""
+    r = subprocess.run(["bash", str(ROOT / "scripts" / "ci_packaging.sh"), str(tmp_path)], cwd=tmp_path,
+                       env=dict(os.environ, PYTHON=sys.executable), capture_output=True, text=True, timeout=1800)
+    steps = re.findall(r"^ci-packaging: (.*) ok in (\d+) s$", r.stderr, flags=re.M)
+    print("\n".join(f"{name}: {sec} s" for name, sec in steps))
+    assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-8000:]
+    assert len(steps) == 6 and steps[-1][0] == "all"

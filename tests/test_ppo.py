@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 import torch
 
-from rl.ppo import (BatchedStep, DualAgentPPO, PopArtNormalizer, PPOConfig, RunningMeanStd, approx_kl,
-                    categorical_entropy, clipped_surrogate_loss, compute_gae, critic_loss, explained_variance,
-                    mlp3, ppo_loss, run_ppo)
+from rl.ppo import (AgentModel, BatchedStep, DualAgentPPO, PopArtNormalizer, PPOConfig, RolloutPolicies,
+                    RunningMeanStd, _AgentBatch, approx_kl, categorical_entropy, clipped_surrogate_loss, compute_gae,
+                    critic_loss, explained_variance, mlp3, mlp_backward_t, mlp_forward_t, mlp_layers, ppo_loss,
+                    ppo_loss_gradients, run_ppo)
 from submodels.errors import ConfigError
 
 
@@ -281,10 +282,10 @@ def test_collect_bootstraps_truncation_from_the_final_observation():
     assert ro.dones[2].all() and not ro.terminated.any()
     v_final = ppo.values({a: np.full((2, 1), 2.0) for a in env.obs_dims})
     v_reset = ppo.values({a: np.zeros((2, 1)) for a in env.obs_dims})
-    for a in env.obs_dims:
-        np.testing.assert_allclose(ro.next_values[a][2], v_final[a], rtol=1e-6)    # V(final), not V(reset)
-        assert not np.allclose(v_final[a], v_reset[a])
-        np.testing.assert_allclose(ro.next_values[a][0], v_reset[a], rtol=1e-6)
+    for a in env.obs_dims:      # (the rollout's joint network and the modules round differently in float32)
+        np.testing.assert_allclose(ro.next_values[a][2], v_final[a], rtol=1e-6, atol=1e-6)    # V(final), not V(reset)
+        assert not np.allclose(v_final[a], v_reset[a], rtol=1e-6, atol=1e-4)
+        np.testing.assert_allclose(ro.next_values[a][0], v_reset[a], rtol=1e-6, atol=1e-6)
 
 
 @pytest.mark.parametrize("terminal", [False, True], ids=["truncated", "terminated"])
@@ -366,6 +367,81 @@ def test_learns_the_coordination_game_optimum(centralised):
 # ------------------------------------------------------------------------------------------
 # The faster learner (issue 14): what it changed, and that learning did not
 # ------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("activation, norm_adv, clip_vloss", [("tanh", True, False), ("relu", False, True),
+                                                              ("tanh", True, True)])
+def test_hand_written_gradients_equal_autograd_of_the_loss_functions(activation, norm_adv, clip_vloss):
+    """The learner's step (mlp_forward_t, ppo_loss_gradients, mlp_backward_t) gives autograd's gradient of
+    ppo_loss(clipped_surrogate_loss, critic_loss, categorical_entropy) through the nn.Module networks (float64)."""
+    torch.manual_seed(0)
+    cfg = PPOConfig(activation=activation, norm_adv=norm_adv, clip_vloss=clip_vloss, ent_coef=0.05, vf_coef=0.7)
+    model = AgentModel(4, 5, 4, hidden=16, activation=activation).double()
+    n = 256
+    obs = torch.randn(n, 4, dtype=torch.float64)
+    actions = torch.randint(0, 5, (n,))
+    with torch.no_grad():
+        logp_now = torch.log_softmax(model.actor(obs), -1).gather(-1, actions[:, None]).squeeze(-1)
+        old_values = model.critic(obs) + 0.5 * torch.randn(n, dtype=torch.float64)
+    old_logp = logp_now + 0.4 * torch.randn(n, dtype=torch.float64)     # ratios on both sides of the clip
+    adv = 2.0 * torch.randn(n, dtype=torch.float64) + 0.3
+    returns = torch.randn(n, dtype=torch.float64)
+    batch = _AgentBatch(obs, None, actions, old_logp, adv, returns, old_values)
+    params = list(model.actor.parameters()) + list(model.critic.parameters())
+
+    logits, values = model.actor(obs), model.critic(obs)
+    a = (adv - adv.mean()) / (adv.std() + 1e-8) if norm_adv else adv
+    new_logp = torch.log_softmax(logits, -1).gather(-1, actions[:, None]).squeeze(-1)
+    pg = clipped_surrogate_loss(new_logp, old_logp, a, cfg.clip_coef)
+    v_loss = critic_loss(values, returns, old_values if clip_vloss else None, cfg.clip_coef if clip_vloss else None)
+    want = torch.autograd.grad(ppo_loss(pg, v_loss, categorical_entropy(logits), cfg.ent_coef, cfg.vf_coef), params)
+
+    actor, critic = mlp_layers(model.actor.net), mlp_layers(model.critic.net)
+    logits_t, saved_actor = mlp_forward_t(actor, obs, activation)
+    values_t, saved_critic = mlp_forward_t(critic, obs, activation)
+    g_logits, g_values, clipfrac, stats = ppo_loss_gradients(logits_t, values_t[0], batch, cfg, with_stats=True)
+    got = mlp_backward_t(actor, saved_actor, g_logits, activation) + mlp_backward_t(critic, saved_critic,
+                                                                                   g_values[None], activation)
+    assert 0.1 < float(clipfrac) < 0.9                                  # both branches of the clip are exercised
+    for p, w, g in zip(params, want, got):
+        assert g.shape == p.shape
+        torch.testing.assert_close(g, w, rtol=1e-9, atol=1e-12)
+    assert stats["pg_loss"] == pytest.approx(pg.item(), rel=1e-12) and stats["v_loss"] == pytest.approx(v_loss.item())
+    assert stats["entropy"] == pytest.approx(categorical_entropy(logits).mean().item())
+
+
+@pytest.mark.parametrize("centralised, activation", [(False, "tanh"), (True, "relu")])
+def test_rollout_policies_equal_each_agents_modules(centralised, activation):
+    """The rollouts' joint network gives each agent's normalisation, actor logits and critic value."""
+    env = CoordinationGame(num_envs=16)
+    cfg = small_config(centralised_critic=centralised, activation=activation)
+    ppo = DualAgentPPO(env.obs_dims, env.n_actions, cfg, seed=3)
+    rng = np.random.default_rng(0)
+    for m in ppo.models.values():                                         # statistics and value scale away from 0, 1
+        m.obs_rms.update(rng.normal(1.0, 3.0, size=(50, m.obs_dim)))
+        m.value_norm.update(torch.as_tensor(rng.normal(-40.0, 9.0, size=200)), m.critic_head)
+    obs = {a: rng.normal(size=(16, d)) for a, d in env.obs_dims.items()}
+    policies = RolloutPolicies(ppo.models, cfg)
+    x = policies.normalize(policies.joint(obs), update=False)
+    logits, values = policies(x)
+    want_values = ppo.values(obs)
+    with torch.no_grad():
+        for i, a in enumerate(ppo.agents):
+            np.testing.assert_allclose(x[:, policies.columns[i]], ppo.normalize(a, obs[a]).numpy(), atol=1e-6)
+            want = ppo.models[a].actor(ppo.normalize(a, obs[a])).numpy()
+            np.testing.assert_allclose(logits[i, :, :env.n_actions[a]].numpy(), want, rtol=0, atol=1e-5)
+            assert torch.isneginf(logits[i, :, env.n_actions[a]:]).all()                # padding: never sampled
+            # float32 outputs times sigma ~ 9, plus mu ~ -40: rounding ~ 1e-5 in reward units
+            np.testing.assert_allclose(values[i], want_values[a], rtol=0, atol=1e-4)
+    batch = {a: rng.normal(size=(16, d)) for a, d in env.obs_dims.items()}
+    want_rms = {a: copy.deepcopy(ppo.models[a].obs_rms) for a in ppo.agents}
+    policies.normalize(policies.joint(batch), update=True)
+    policies.store()
+    for a in ppo.agents:                                     # the joint update is RunningMeanStd.update, bit for bit
+        want_rms[a].update(batch[a])
+        for key in ("mean", "var", "count"):
+            np.testing.assert_array_equal(getattr(ppo.models[a].obs_rms, key).numpy(),
+                                          getattr(want_rms[a], key).numpy())
+
+
 def test_lockstep_update_equals_the_agent_after_agent_loop():
     """Both agents step in lockstep; with the permutations drawn up front the result is bit for bit that of
     updating one agent after the other (each drawing its permutations as it goes, as with ``target_kl``)."""
@@ -387,19 +463,38 @@ def test_lockstep_update_equals_the_agent_after_agent_loop():
     assert b.update_index == 0 and a.update_index == 1
 
 
-def test_adam_stays_multi_tensor_after_loading_a_checkpoint_of_the_per_tensor_one():
+@pytest.mark.parametrize("written_with", [{"foreach": None}, {"foreach": True}], ids=["per-tensor", "multi-tensor"])
+def test_adam_stays_fused_after_loading_a_checkpoint_of_another_implementation(written_with):
     env = CoordinationGame(num_envs=4, length=4)
     cfg = small_config(num_envs=4, num_steps=4, num_minibatches=2)
     ppo = DualAgentPPO(env.obs_dims, env.n_actions, cfg, seed=0)
     ppo.train_iteration(env)
     state = ppo.state_dict()
-    for opt in state["optimizers"].values():                      # as written before issue 14
-        opt["param_groups"][0]["foreach"] = None
+    for opt in state["optimizers"].values():                      # as written before issue 14, or after its first part
+        opt["param_groups"][0].update(fused=None, **written_with)
     other = DualAgentPPO(env.obs_dims, env.n_actions, cfg, seed=0)
     other.load_state_dict(state)
-    assert all(o.param_groups[0]["foreach"] is True for o in other.optimizers.values())
+    assert all(o.param_groups[0]["fused"] is True and not o.param_groups[0]["foreach"]
+               for o in other.optimizers.values())
     other.train_iteration(env)
     assert other.update_index == 2
+
+
+def test_the_learners_adam_step_is_torchs_fused_adam_bit_for_bit():
+    env = CoordinationGame(num_envs=8, length=4)
+    cfg = small_config(num_envs=8, num_steps=8, num_minibatches=2, update_epochs=3)
+    a, b = (DualAgentPPO(env.obs_dims, env.n_actions, cfg, seed=2) for _ in range(2))
+    ro = a.collect(env)
+    state = copy.deepcopy(a.state_dict())
+    a.update(ro)
+    b.load_state_dict(state)                                         # (the torch RNG too: the same minibatches)
+    b._adam_step = lambda agent: b.optimizers[agent].step()          # torch's own Optimizer.step
+    b.update(ro)
+    for agent in a.agents:
+        assert a.optimizers[agent].state and all(torch.equal(x, y) for x, y in zip(
+            a.models[agent].state_dict().values(), b.models[agent].state_dict().values()))
+        for sa, sb in zip(a.optimizers[agent].state.values(), b.optimizers[agent].state.values()):
+            assert all(torch.equal(sa[k], sb[k]) for k in ("step", "exp_avg", "exp_avg_sq"))
 
 
 # Reference for the learning-equivalence test: mean training return over the first 12 updates on the

@@ -37,7 +37,7 @@ def test_scalar_bank_equals_controller_bank_with_switching_and_saturation():
 def test_servo_loop_reproduces_training_simulator(setting):
     """Noise off, same decisions: the robot's pedal follows BatchedRehabSim's trajectory."""
     subject = SubjectModel(noise=QUIET)
-    env = EnvConfig()
+    env = EnvConfig(human_min_hold_s=0.0)   # the robot shows what it is told; the hold is the runtime's decision layer
     s = load_setting(setting)
     sim = BatchedRehabSim(s, n_envs=1, seed=0, config=env, subjects=subject)
     sim.reset()

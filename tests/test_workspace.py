@@ -3,11 +3,23 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
 from submodels.errors import InputError
-from workbench.workspace import KINDS, MANIFEST_SCHEMA, SubjectWorkspace, sha256_file, sha256_path
+from workbench.report import new_figure
+from workbench.workspace import (
+    KINDS,
+    MANIFEST_SCHEMA,
+    SubjectWorkspace,
+    check_subject_id,
+    commit_model,
+    commit_with_plot,
+    import_recordings,
+    sha256_file,
+    sha256_path,
+)
 
 
 @pytest.fixture
@@ -92,3 +104,50 @@ def test_bad_inputs_are_named(ws, tmp_path):
     ws.manifest_path.write_text('{"schema": "dammrl.workspace/1", "subject": "subject01", "artifacts": [{}]}')
     with pytest.raises(InputError, match=r"manifest.json, column 'artifacts\[0\].path'"):
         SubjectWorkspace(ws.root, "subject01")
+
+
+def test_missing_workspace_says_how_to_create_one(tmp_path):
+    with pytest.raises(InputError) as err:
+        SubjectWorkspace(tmp_path / "ws", "subject13", create=False)
+    text = str(err.value)
+    assert text.startswith(str(tmp_path / "ws" / "subjects" / "subject13" / "manifest.json"))
+    assert f"workbench identify REC.csv --workspace {tmp_path / 'ws'} --subject subject13" in text
+    assert not (tmp_path / "ws").exists()                                  # asking creates nothing
+    with pytest.raises(InputError, match="column '--subject': invalid subject id"):
+        check_subject_id("a/b", column="--subject")
+
+
+def test_artefact_and_its_plot_commit_together_or_not_at_all(ws, tmp_path):
+    class Result:
+        def save(self, path):
+            Path(path).write_text('{"ok": 1}')
+
+        def figure(self):
+            fig = new_figure((2, 1))
+            fig.subplots().plot([0, 1], [1, 0])
+            return fig
+
+    rec = tmp_path / "rec.csv"
+    rec.write_text("time_s\n0\n")
+    model = commit_model(ws, Result(), [rec], parameters={"structures": ["fopdt"]}, plot_format="svg")
+    assert model.name == "model-v001.json" and "<svg" in model.with_suffix(".svg").read_text()[:1000]
+    assert [a.path for a in ws.artifacts("models")] == ["models/model-v001.json", "models/model-v001.svg"]
+
+    def broken_figure():
+        raise RuntimeError("plotting failed")
+
+    with pytest.raises(RuntimeError, match="plotting failed"):
+        commit_with_plot(ws, "models", "model", Result().save, broken_figure, inputs=[rec])
+    assert len(ws.artifacts("models")) == 2 and list((ws.dir / ".staging").iterdir()) == []
+    assert not (ws.dir / "models" / "model-v002.json").exists()
+
+
+def test_recordings_are_imported_once(ws, tmp_path):
+    rec = tmp_path / "s.csv"
+    rec.write_text("time_s\n0\n")
+    (tmp_path / "s.json").write_text('{"subject": "s"}')
+    first = import_recordings(ws, [rec])
+    assert import_recordings(ws, [rec]) == first                            # identical bytes: reused
+    assert first[0].with_suffix(".json").read_text() == '{"subject": "s"}'
+    rec.write_text("time_s\n1\n")
+    assert import_recordings(ws, [rec])[0].name == "rec-v002.csv"

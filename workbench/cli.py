@@ -7,6 +7,11 @@ Each command lives in its own module under :mod:`workbench.commands` and exposes
 * ``run(args) -> int``: does the work and returns the exit code.
 
 Modules are discovered, so ``workbench --help`` lists exactly the commands that exist.
+
+The options every command shares (``-q/--quiet``, ``-v/--verbose``, ``--progress``,
+``--workers``, ``--workspace``/``--subject``) are defined once in
+:mod:`workbench.commands._options`; ``-q`` and ``-v`` are global and may stand before or after
+the command name, and :func:`main` sets the messages up from them once, before the command runs.
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ from typing import Sequence
 
 from submodels.errors import InputError
 from workbench import __version__, commands
+from workbench.commands import _options
 from workbench.extras import missing_extra_message
 
 
@@ -47,11 +53,13 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
         "train the dual-agent policy, deploy to the robot and report.",
     )
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    _options.add_global_options(parser)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, module in _command_modules():
         p = sub.add_parser(name, help=module.HELP, description=module.HELP)
         if only is None or only == name:
             module.add_arguments(p)
+            _options.add_global_options(p, in_command=True)
         p.set_defaults(_run=module.run)
     return parser
 
@@ -67,6 +75,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not hasattr(args, "_run"):
             parser.print_help()
             return 2
+        if args.quiet and args.verbose:
+            parser.error("give -q/--quiet or -v/--verbose, not both")
+        _options.configure_output(_options.verbosity(args))
         return int(args._run(args) or 0)
     except InputError as exc:
         print(f"workbench {command}: error: {exc}", file=sys.stderr)

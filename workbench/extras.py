@@ -16,6 +16,9 @@ EXTRA_OF_MODULE: dict[str, str] = {
     "onnxscript": "onnx",
     "onnxruntime": "onnx",
     "ray": "ray",
+    "pylsl": "lsl",
+    "pyxdf": "lsl",
+    "tensorboard": "tensorboard",
     "stable_baselines3": "test",
     "selenium": "test",
 }

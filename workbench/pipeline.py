@@ -34,8 +34,8 @@ from typing import Any, Callable, Mapping, Sequence
 
 from identification.design import DesignSpec, design_bank
 from identification.identify import identify
-from identification.recording import sidecar_path
 from rl.jobs import EvaluatePart, Job, TracePart, TrainPart, run_jobs
+from rl.rollout import BEHAVIOUR_COLUMNS
 from rl.runs import TrainingRun, read_metrics
 from submodels.errors import ConfigError, InputError
 from submodels.io import read_json, write_json_atomic
@@ -52,7 +52,7 @@ from workbench.report_sections import (
     training_section,
 )
 from workbench.report_traces import SessionTrace, trace_from_record
-from workbench.workspace import SubjectWorkspace, package_versions, sha256_file
+from workbench.workspace import SubjectWorkspace, commit_model, import_recordings, package_versions
 
 #: Files a run directory holds after :func:`train_step` (the trainer's files plus ours).
 EVALUATION_JSON = "evaluation.json"
@@ -99,7 +99,8 @@ def evaluation_row(ev: Mapping[str, Any]) -> dict[str, Any]:
     eps = ev.get("episodes_table") or []
     completion = (sum(1 for r in eps if not r.get("terminated")) / len(eps)) if eps else None
     return {"value": ev["value"], "value_std": ev.get("value_std"), "human_action_mse_n2": ev["human_action_mse_n2"],
-            "tracking_mse_deg2": ev["tracking_mse_deg2"], "completion": completion, "episodes": ev.get("episodes")}
+            "tracking_mse_deg2": ev["tracking_mse_deg2"], "completion": completion, "episodes": ev.get("episodes"),
+            **{k: v for k, v in (ev.get("behaviour") or {}).items() if k in BEHAVIOUR_COLUMNS}}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -175,44 +176,13 @@ class PipelineResult:
                 "report": str(self.report), "timings_s": self.timings_s}
 
 
-def import_recordings(ws: SubjectWorkspace, paths: Sequence[str | Path], *, command: str = "import") -> list[Path]:
-    """Copy recordings into ``recordings/`` (with their sidecars); an identical file already there is reused."""
-
-    out = []
-    known = {a.sha256: ws.dir / a.path for a in ws.artifacts("recordings")}
-    for p in paths:
-        p = Path(p)
-        if not p.is_file():
-            raise InputError("recording not found", path=p)
-        digest = sha256_file(p)
-        if digest in known:
-            out.append(known[digest])
-            continue
-        side = sidecar_path(p)
-        stem = "rec"
-        out.append(ws.add_file(p, "recordings", stem, command=command, parameters={"source": str(p)},
-                               sidecars={".json": side} if side.is_file() else None))
-    return out
-
-
 def identify_step(ws: SubjectWorkspace, recordings: Sequence[Path], *, command: str = "identify",
                   progress: Callable[[str], None] | None = None) -> Path:
     """Identify the subject's sub-models; commits ``models/model-vNNN.json`` and its fit plot ``.png``."""
 
     result = identify([str(p) for p in recordings], subject=ws.subject,
                       progress=(lambda s: _say(progress, "    " + s)) if progress else None)
-    with ws.new_artifact("models", "model", ".json", inputs=list(recordings), command=command,
-                         parameters={"structures": ["fopdt", "sopdt"]}) as st:
-        result.save(st.path)
-        png = st.path.with_suffix(".png")
-        try:
-            result.plot(png)
-            st.companions[".png"] = png
-        except BaseException:
-            png.unlink(missing_ok=True)
-            raise
-    png.unlink(missing_ok=True)
-    return st.final_path
+    return commit_model(ws, result, recordings, parameters={"structures": ["fopdt", "sopdt"]}, command=command)
 
 
 def design_step(ws: SubjectWorkspace, model_path: Path, *, reward_setting: int | None = None,
@@ -247,12 +217,13 @@ def design_step(ws: SubjectWorkspace, model_path: Path, *, reward_setting: int |
 def train_step(ws: SubjectWorkspace, specs: Sequence[TrainSpec], model_path: Path, *, steps: int, seed: int,
                eval_episodes: int, workers: int = 2, env: Mapping[str, Any] | None = None,
                ppo: Mapping[str, Any] | None = None, init_from: Mapping[str, Path] | None = None,
-               command: str = "train", progress: Callable[[str], None] | None = None) -> dict[str, Path]:
+               command: str = "train", progress: Callable[[str], None] | None = None,
+               progress_bars: bool = False) -> dict[str, Path]:
     """Train, evaluate and trace every spec in parallel; commits ``runs/run-<label>-vNNN/`` each.
 
     ``init_from`` maps a spec's label to a previous run directory its training starts from (a
     warm start, :func:`rl.train.train` ``init_from``; that run's PPO hyper-parameters and seed
-    carry on, ``steps`` further steps).
+    carry on, ``steps`` further steps). ``progress_bars``: the trainers' bars from the workers.
     """
 
     model = SubjectModel.load(model_path).to_dict()
@@ -273,7 +244,7 @@ def train_step(ws: SubjectWorkspace, specs: Sequence[TrainSpec], model_path: Pat
             staged[sp.label] = st
             jobs.append(Job(sp.label, str(st.path), train=TrainPart(
                 setting=sp.setting, bank=sp.bank, model=model, steps=steps, seed=seed, env=dict(env or {}),
-                ppo=dict(ppo or {}), init_from=None if prev is None else str(prev)),
+                ppo=dict(ppo or {}), init_from=None if prev is None else str(prev), progress=progress_bars),
                 evaluate=EvaluatePart(episodes=eval_episodes), trace=TracePart(seed=seed, model=model)))
         _say(progress, f"  {len(jobs)} run(s) of {steps} steps each, {min(workers, 2)} worker(s)")
         results = run_jobs(jobs, workers=max(1, min(int(workers), 2)),
@@ -311,10 +282,11 @@ def build_report(ws: SubjectWorkspace, *, model: Path | None, bank: Path | None,
             sec = dataclasses.replace(sec, figures=(Figure("identification-fits", "Measured vs simulated",
                                                            png.read_bytes(), "the identification result's own "
                                                            "plot: every experiment, validation part shaded"),))
-        else:
-
-            recs = [ws.dir / i["path"] for i in ws.artifact(model).inputs]
-            sec = identification_section(mdata, fit_replays(mdata, recs), model_label=ws.relative(model))
+        else:  # replay on the recordings it was identified from (a re-identified model has a session instead)
+            recs = [ws.dir / i["path"] for i in ws.artifact(model).inputs if i["path"].startswith("recordings/")
+                    and not i["path"].endswith(".json")]
+            sec = identification_section(mdata, fit_replays(mdata, recs) if recs else (),
+                                         model_label=ws.relative(model))
         sections.append(sec)
     if bank is not None:
         sections.append(bank_section(read_json(bank)))
@@ -352,8 +324,8 @@ def build_report(ws: SubjectWorkspace, *, model: Path | None, bank: Path | None,
 
 
 def run_pipeline(root: str | Path, cfg: PipelineConfig, *, progress: Callable[[str], None] | None = None,
-                 command: str = "pipeline") -> PipelineResult:
-    """Run every step for one subject and return what was committed."""
+                 command: str = "pipeline", progress_bars: bool = False) -> PipelineResult:
+    """Run every step for one subject and return what was committed (``progress_bars``: the trainers')."""
     ws = SubjectWorkspace(root, cfg.subject)
     timings: dict[str, float] = {}
     n_steps = 6
@@ -378,7 +350,8 @@ def run_pipeline(root: str | Path, cfg: PipelineConfig, *, progress: Callable[[s
         specs.insert(0, TrainSpec("bank", setting=cfg.bank_reward_setting, bank=str(bank)))
     t = step(4, f"train and evaluate {len(specs)} run(s): {', '.join(s.label for s in specs)}")
     runs = train_step(ws, specs, model, steps=cfg.steps, seed=cfg.seed, eval_episodes=cfg.eval_episodes,
-                      workers=cfg.workers, env=cfg.env, ppo=cfg.ppo, command=command, progress=progress)
+                      workers=cfg.workers, env=cfg.env, ppo=cfg.ppo, command=command, progress=progress,
+                      progress_bars=progress_bars)
     timings["train_evaluate"] = time.perf_counter() - t
     step(5, "evaluation done inside each run (evaluation.json, trace.json)")
     t = step(6, "render the report")
@@ -416,5 +389,5 @@ def bundled_recordings(subject: str = "subject01", data_dir: str | Path | None =
     return found
 
 
-__all__ = ["TrainSpec", "PipelineConfig", "PipelineResult", "evaluation_row", "import_recordings", "identify_step", "design_step", "train_step",
+__all__ = ["TrainSpec", "PipelineConfig", "PipelineResult", "evaluation_row", "import_recordings", "identify_step", "commit_model", "design_step", "train_step",
            "report_step", "build_report", "run_pipeline", "bundled_data_dir", "bundled_recordings"]

@@ -186,7 +186,8 @@ def redesign(session_csv: str | Path, *, root: str | Path, subject: str, spec: S
              run: str | Path | None = None, steps: int = 48_000, seed: int = 0, eval_episodes: int = 4,
              design_options: Mapping[str, Any] | None = None, ppo: Mapping[str, Any] | None = None,
              keep_machine_bank: bool = True, progress: Callable[[str], None] | None = None,
-             command: str = "workbench redesign") -> RedesignResult:
+             command: str = "workbench redesign", markers: Callable[..., None] | None = None,
+             model: str | Path | None = None) -> RedesignResult:
     """Procedure Step 3 on one session (see the module docstring).
 
     Parameters
@@ -199,8 +200,9 @@ def redesign(session_csv: str | Path, *, root: str | Path, subject: str, spec: S
     subject : str
     spec : SessionSpec, optional
         Default: the packaged ``default.toml``.
-    run : path, optional
-        The training run whose policies ran the session (default: the subject's newest run).
+    run, model : path, optional
+        The training run whose policies ran the session (default: the subject's newest run), and the subject's
+        model whose plant and calibration are kept (default: the model that run was trained on).
     steps : int
         Retraining budget [decisions summed over parallel episodes].
     seed : int
@@ -215,17 +217,17 @@ def redesign(session_csv: str | Path, *, root: str | Path, subject: str, spec: S
         Retrain with the redesigned human PD bank and the previous machine PID bank (default:
         the session changes what is known about the subject's biofeedback, not about the pedal,
         and the machine design depends on the pedal only); False uses both redesigned banks.
+    markers : callable, optional
+        ``markers(event, **fields)`` (e.g. an LSL marker stream): each verdict, :func:`spec_verdict_marker`.
 
     Returns
     -------
     RedesignResult
     """
-
-    say = progress or (lambda _s: None)
-    spec = spec or SessionSpec.load()
+    say, spec = progress or (lambda _s: None), spec or SessionSpec.load()
     ws = SubjectWorkspace(root, subject, create=False)
-    prev = _previous_policy(ws, run)
-    sess, before = _import_session(ws, Path(session_csv), spec, prev, command)
+    prev = _previous_policy(ws, run, model)
+    sess, before = _import_session(ws, Path(session_csv), spec, prev, command, markers)
     say(f"session {sess.name}: " + ("meets the specification" if before.passed else
                                     "FAILS the specification: " + "; ".join(before.failures)))
     before_trace = SessionTrace.from_session_log(sess, subject=subject, setting=str(prev.setting.number),
@@ -247,8 +249,7 @@ def redesign(session_csv: str | Path, *, root: str | Path, subject: str, spec: S
     new_run = runs["redesign"]
     say("simulating the new design on the re-identified model")
     sim_sess = _simulate_step(ws, new_run, new_model, model_path, seed, command)
-    after = check_spec(dataclasses.replace(evaluate_session(sim_sess, spec, max_pressure_difference_n=new_model
-                                                            .max_pressure_difference_n), source="simulation"), spec)
+    after = _check_simulated(sim_sess, spec, new_model, markers, Path(session_csv).name)
     say("new design in simulation: " + ("meets the specification" if after.passed else
                                         "still FAILS: " + "; ".join(after.failures)))
     after_trace = SessionTrace.from_session_log(sim_sess, subject=subject, setting="redesigned",
@@ -261,6 +262,26 @@ def redesign(session_csv: str | Path, *, root: str | Path, subject: str, spec: S
                               extra=_bank_sections(ws, prev, bank_path, keep_machine_bank), run=new_run)
     return RedesignResult(before=before, after=after, session=sess, report=report, model=model_path,
                           bank=bank_path, run=new_run, simulated_session=sim_sess, previous=prev.record(ws))
+
+
+def _check_simulated(sim_sess: Path, spec: SessionSpec, model: SubjectModel, markers: Callable[..., None] | None,
+                     session: str) -> SpecCheck:
+    """Step 4's verdict: the simulated session of the new design against ``spec`` (and its marker)."""
+    after = check_spec(dataclasses.replace(evaluate_session(sim_sess, spec, max_pressure_difference_n=model
+                                                            .max_pressure_difference_n), source="simulation"), spec)
+    spec_verdict_marker(markers, after, stage="redesign_simulation", session=session)
+    return after
+
+
+def spec_verdict_marker(markers: Callable[..., None] | None, check: SpecCheck, *, stage: str, session: str) -> None:
+    """``markers("spec_verdict", ...)`` with the verdict and every item of ``check`` (nothing when ``markers`` is None).
+
+    ``stage`` is ``"session"`` (the session replayed against the specification) or
+    ``"redesign_simulation"`` (the new design simulated on the re-identified model).
+    """
+    if markers is not None:
+        markers("spec_verdict", stage=stage, session=session, passed=check.passed,
+                items=[i.to_dict() for i in check.items])
 
 
 @dataclass(frozen=True)
@@ -280,8 +301,11 @@ class _PreviousPolicy:
                 "bank": None if self.bank_path is None else ws.relative(self.bank_path)}
 
 
-def _previous_policy(ws: SubjectWorkspace, run: str | Path | None) -> _PreviousPolicy:
-    """The run (default: the subject's newest), and its model and bank files from its manifest inputs."""
+def _previous_policy(ws: SubjectWorkspace, run: str | Path | None, model: str | Path | None = None) -> _PreviousPolicy:
+    """The run (default: the subject's newest), and its model and bank files from its manifest inputs.
+
+    ``model``: the subject's own model instead of the run's (a policy trained on another subject's model).
+    """
     run_dir = Path(run) if run is not None else ws.latest("runs", suffix="")
     if run_dir is None:
         raise InputError("the subject has no training run to redesign from (run workbench demo or train first)",
@@ -297,12 +321,14 @@ def _previous_policy(ws: SubjectWorkspace, run: str | Path | None) -> _PreviousP
                 bank_path = path
     except InputError:  # a run that is not a workspace artifact: its own record is all there is
         pass
+    if model is not None:
+        return _PreviousPolicy(run_dir, prev, prev.setting_obj(), SubjectModel.load(model), Path(model), bank_path)
     return _PreviousPolicy(run_dir, prev, prev.setting_obj(), prev.subject_obj(), model_path, bank_path)
 
 
 def _import_session(ws: SubjectWorkspace, session_csv: Path, spec: SessionSpec, prev: _PreviousPolicy,
-                    command: str) -> tuple[Path, SpecCheck]:
-    """Copy the session (and its sidecars) into ``sessions/`` and check it against ``spec``."""
+                    command: str, markers: Callable[..., None] | None = None) -> tuple[Path, SpecCheck]:
+    """Copy the session (and its sidecars) into ``sessions/`` and check it against ``spec`` (the verdict's marker)."""
     dp_max = prev.model.max_pressure_difference_n
     # an unreadable session fails here, before anything is copied into the workspace
     evaluate_session(session_csv, spec, max_pressure_difference_n=dp_max)
@@ -310,7 +336,9 @@ def _import_session(ws: SubjectWorkspace, session_csv: Path, spec: SessionSpec, 
     sides = {sfx: p for sfx, p in ((".events.jsonl", side[0]), (".summary.json", side[1]), (".json", side[2]))
              if p.is_file()}
     sess = ws.add_file(session_csv, "sessions", "session", command=command, sidecars=sides)
-    return sess, check_spec(evaluate_session(sess, spec, max_pressure_difference_n=dp_max), spec)
+    before = check_spec(evaluate_session(sess, spec, max_pressure_difference_n=dp_max), spec)
+    spec_verdict_marker(markers, before, stage="session", session=session_csv.name)
+    return sess, before
 
 
 def _reidentify_step(ws: SubjectWorkspace, sess: Path, prev: _PreviousPolicy, command: str,

@@ -14,6 +14,7 @@ import re
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
+from rl.rollout import BEHAVIOUR_COLUMNS
 from rl.runs import TrainingRun, read_metrics
 from submodels.errors import InputError
 from submodels.io import read_json, require_schema
@@ -38,17 +39,21 @@ def tables_rows(tables: Mapping[str, Any], *, where: str = "tables.json") -> tup
     require_schema(tables, "dammrl.tables/1", "a tables file", where)
     rows = []
     for n, r in (tables.get("settings") or {}).items():
-        try:
-            rows.append({"setting": int(n), "value": r["value"], "human_action_mse_n2": r["human_action_mse"],
-                         "tracking_mse_deg2": r["tracking_mse_deg2"]})
-        except (KeyError, TypeError, ValueError):
-            raise InputError("each setting needs value, human_action_mse and tracking_mse_deg2", path=where,
-                             column=f"settings.{n}") from None
+        per_seed = r.get("per_seed") if isinstance(r, Mapping) else None
+        for seed, sr in (per_seed.items() if isinstance(per_seed, Mapping) and per_seed else [(None, r)]):
+            try:
+                rows.append({"setting": int(n), "seed": seed, "value": sr["value"],
+                             "human_action_mse_n2": sr["human_action_mse"], "tracking_mse_deg2": sr["tracking_mse_deg2"],
+                             **{k: sr.get(k) for k in BEHAVIOUR_COLUMNS}})
+            except (KeyError, TypeError, ValueError):
+                raise InputError("each setting (and seed) needs value, human_action_mse and tracking_mse_deg2",
+                                 path=where, column=f"settings.{n}" + ("" if seed is None else f".per_seed.{seed}")
+                                 ) from None
     rel = []
     for r in tables.get("relations") or []:
         if isinstance(r, Mapping):
-            rel.append(f"{'Holds' if r.get('here') else 'Does not hold'} here: {r.get('claim', '')} "
-                       f"{r.get('detail', '')}".strip())
+            verdict = r.get("verdict") or ("holds" if r.get("here") else "does not hold")
+            rel.append(f"{verdict.capitalize()} here: {r.get('claim', '')} {r.get('detail', '')}".strip())
     return rows, rel
 
 

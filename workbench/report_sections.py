@@ -188,7 +188,9 @@ def bank_section(bank: Mapping[str, Any], *, section_id: str = "bank", title: st
         rows.append(row)
     for p in (bank.get("presets", {}) or {}).get("machine_pid", []) or []:
         g, met = p.get("gains", {}), p.get("metrics", {}) or {}
-        row = {"controller": f"paper preset (settings {p.get('settings')})", "kp": g.get("kp"), "ki": g.get("ki"),
+        used = p.get("settings")
+        used = ", ".join(str(n) for n in used) if isinstance(used, (list, tuple)) else used
+        row = {"controller": f"paper preset (settings {used})", "kp": g.get("kp"), "ki": g.get("ki"),
                "kd": g.get("kd"), "torque_budget_nm": None}
         row.update({c: met.get(c) for c in _MACHINE_COLS})
         row["constraints_met"] = None
@@ -381,8 +383,45 @@ def tables_section(rows: Sequence[Mapping[str, Any]], settings: Mapping[Any, Map
                             note="human action: mean squared pressure difference front - back [N^2]; tracking: "
                                  "mean squared reference - angle [deg^2]; paper columns from its Table 3 "
                                  "(subject 1; units not stated there).")
-    return Section("tables", "Tables 2 and 3: ours beside the paper's", tables=(t2, t3),
+    why = _why_table(groups, parsed, mean)
+    return Section("tables", "Tables 2 and 3: ours beside the paper's", tables=(t2, t3) + why,
                    paragraphs=tuple(relation_sentences(stats, parsed)))
+
+
+def _why_table(groups: Mapping[Any, Sequence[Mapping[str, Any]]], parsed: Mapping[Any, Any], mean) -> tuple:
+    """Why each policy does what it does (the evaluation's :class:`rl.rollout.Behaviour`), where the rows have it."""
+    rows = []
+    for s in sorted(groups, key=setting_order):
+        rs, setting = groups[s], parsed.get(s)
+        if mean(rs, "rest_fraction") is None:
+            continue
+        w = setting.reward if setting is not None else None
+
+        def weighted(key, weight):
+            m = mean(rs, key)
+            return None if m is None or w is None else weight * m
+        rows.append({"setting": s, "tracking_term": weighted("reward_tracking_sum", -w.tracking if w else 0),
+                     "comfort_term": weighted("reward_comfort_sum", -w.comfort if w else 0),
+                     "effort_term": weighted("reward_effort_sum", w.effort if w else 0),
+                     "indicator_changes_per_s": mean(rs, "indicator_changes_per_s"),
+                     "followed_percent": _percent(mean(rs, "followed_fraction")),
+                     "rest_percent": _percent(mean(rs, "rest_fraction")),
+                     "human_action_mse_n2": mean(rs, "human_action_mse_n2"),
+                     "tracking_mse_deg2": mean(rs, "tracking_mse_deg2")})
+    if not rows:
+        return ()
+    return (Table.from_records(
+        "why", "Why each policy does what it does", rows,
+        columns=["setting", "tracking_term", "comfort_term", "effort_term", "indicator_changes_per_s",
+                 "followed_percent", "rest_percent", "human_action_mse_n2", "tracking_mse_deg2"],
+        note="the three terms of eq. (5) summed over the episode and weighted as in the reward (-mu r_m, "
+             "-kappa r_c, +rho r_e; with the trip penalty they add up to the value); indicator changes per second; "
+             "followed: the share of changes after which the new level stayed on show at least the subject's "
+             "response time; rest: the share of the session shown indicator 0, i.e. no participation asked."),)
+
+
+def _percent(x: float | None) -> float | None:
+    return None if x is None else 100.0 * x
 
 
 # ---------------------------------------------------------------------------------------------

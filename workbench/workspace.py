@@ -10,6 +10,12 @@ Layout (``ROOT`` is the workspace root, e.g. ``./demo-out``)::
         runs/                    training runs               (run-v001/, ...)
         sessions/                robot session logs          (session-v001.csv, ...)
         reports/                 generated reports           (report-v001/, ...)
+        estimates/               Kalman estimates of a recording (estimates-v001.csv, ``workbench filter``)
+        evaluations/             evaluations of a run        (evaluation-v001/, ``workbench evaluate``)
+        exports/                 exported actors             (actors-v001/, ``workbench export``)
+
+The subject's workspace is created by the first command that writes into it (``--workspace
+ROOT --subject ID`` on ``identify``, ``design``, ``train``, ... or ``demo``).
 
 Nothing is ever overwritten: every new artifact gets the next free version number and sits
 beside the old ones. An artifact is first written into ``ID/.staging/`` (by whatever writes
@@ -39,14 +45,16 @@ import uuid
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
-from typing import Any, Iterator, Mapping, Sequence
+from typing import Any, Callable, Iterator, Mapping, Sequence
 
+from identification.recording import sidecar_path
 from submodels.errors import InputError
 from submodels.io import jsonable, read_json, require_schema, write_json_atomic
 
 MANIFEST_SCHEMA = "dammrl.workspace/1"
 #: The artifact kinds, one sub-directory each.
-KINDS: tuple[str, ...] = ("recordings", "models", "banks", "runs", "sessions", "reports")
+KINDS: tuple[str, ...] = ("recordings", "models", "banks", "runs", "sessions", "reports", "estimates", "evaluations",
+                          "exports")
 #: Distributions whose versions every manifest entry records (absent ones are skipped).
 TRACKED_PACKAGES: tuple[str, ...] = ("dammrl-workbench", "numpy", "scipy", "casadi", "control", "filterpy",
                                      "torch", "matplotlib", "pettingzoo", "gymnasium", "ray")
@@ -98,6 +106,14 @@ def package_versions(names: Sequence[str] = TRACKED_PACKAGES) -> dict[str, str]:
 def utc_now() -> str:
     """Current UTC time, ISO 8601 with seconds (``2025-01-31T12:00:00Z``)."""
     return _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat().replace("+00:00", "Z")
+
+
+def check_subject_id(subject: Any, *, column: str = "subject") -> str:
+    """``subject`` if it is a valid subject id (letters, digits, ``_``, ``-``, ``.``; at most 64), else InputError."""
+    if not isinstance(subject, str) or not _ID_RE.match(subject):
+        raise InputError(f"invalid subject id {subject!r}: use letters, digits, '_', '-', '.' "
+                         "(at most 64 characters)", column=column)
+    return subject
 
 
 # ---------------------------------------------------------------------------------------------
@@ -233,16 +249,17 @@ class SubjectWorkspace:
     """
 
     def __init__(self, root: str | Path, subject: str, *, create: bool = True):
-        if not isinstance(subject, str) or not _ID_RE.match(subject):
-            raise InputError(f"invalid subject id {subject!r}: use letters, digits, '_', '-', '.' "
-                             "(at most 64 characters)", column="subject")
+        check_subject_id(subject)
         self.root = Path(root)
         self.subject = subject
         self.dir = self.root / "subjects" / subject
         self.manifest_path = self.dir / "manifest.json"
         if not self.manifest_path.exists():
             if not create:
-                raise InputError("no subject workspace here (manifest.json missing)", path=self.manifest_path)
+                raise InputError(
+                    "no subject workspace here (manifest.json missing); the first command that writes a subject "
+                    f"artefact into it creates it, e.g. 'workbench identify REC.csv --workspace {self.root} "
+                    f"--subject {subject}' (see docs/workbench.md)", path=self.manifest_path)
             for kind in KINDS:
                 (self.dir / kind).mkdir(parents=True, exist_ok=True)
             with self._locked():
@@ -461,6 +478,77 @@ class SubjectWorkspace:
         return st.final_path
 
 
+# ---------------------------------------------------------------------------------------------
+# Artefacts the commands and the pipeline commit (torch-free: the core install uses them)
+# ---------------------------------------------------------------------------------------------
+def import_recordings(ws: SubjectWorkspace, paths: Sequence[str | Path], *, command: str = "import") -> list[Path]:
+    """Copy recordings into ``recordings/`` (with their sidecars); an identical file already there is reused."""
+
+    out = []
+    known = {a.sha256: ws.dir / a.path for a in ws.artifacts("recordings")}
+    for p in paths:
+        p = Path(p)
+        if not p.is_file():
+            raise InputError("recording not found", path=p)
+        digest = sha256_file(p)
+        if digest in known:
+            out.append(known[digest])
+            continue
+        side = sidecar_path(p)
+        stem = "rec"
+        out.append(ws.add_file(p, "recordings", stem, command=command, parameters={"source": str(p)},
+                               sidecars={".json": side} if side.is_file() else None))
+    return out
+
+
+def commit_model(ws: SubjectWorkspace, result: Any, inputs: Sequence[str | Path], *,
+                 parameters: Mapping[str, Any] | None = None, command: str = "identify",
+                 plot_format: str | None = "png", dpi: float = 90) -> Path:
+    """Commit an identification result as ``models/model-vNNN.json`` with its fit plot beside it.
+
+    Parameters
+    ----------
+    result : identification.identify.IdentificationResult
+        What :func:`identification.identify.identify` returned (``save`` and ``figure``).
+    inputs : sequence of path
+        The recordings it was identified from (recorded in the manifest).
+    plot_format : str or None
+        ``png``, ``pdf`` or ``svg``: the plot ``model-vNNN.<format>`` (the reports embed a
+        ``.png``); None for no plot.
+    dpi : float
+        Resolution of the plot [dots per inch].
+    """
+    return commit_with_plot(ws, "models", "model", result.save, result.figure, inputs=inputs, parameters=parameters,
+                            command=command, plot_format=plot_format, dpi=dpi)
+
+
+def commit_with_plot(ws: SubjectWorkspace, kind: str, stem: str, save: Callable[[Path], Any],
+                     figure: Callable[[], Any] | None, *, inputs: Sequence[str | Path] = (),
+                     parameters: Mapping[str, Any] | None = None, seed: int | None = None, command: str = "",
+                     plot_format: str | None = "png", dpi: float = 90) -> Path:
+    """Commit a JSON artefact ``kind/<stem>-vNNN.json`` written by ``save(path)``, its plot beside it.
+
+    ``figure()`` returns the matplotlib figure, saved as ``<stem>-vNNN.<plot_format>`` (no plot
+    when ``figure`` or ``plot_format`` is None). Both files are committed together or not at all.
+    """
+    fig_path = None
+    with ws.new_artifact(kind, stem, ".json", inputs=list(inputs), command=command, seed=seed,
+                         parameters=dict(parameters or {})) as st:
+        save(st.path)
+        if figure is not None and plot_format is not None:
+            fig_path = st.path.with_suffix("." + plot_format)
+            try:
+                figure().savefig(fig_path, format=plot_format, dpi=dpi)
+                st.companions["." + plot_format] = fig_path
+            except BaseException:
+                fig_path.unlink(missing_ok=True)
+                raise
+    if fig_path is not None:
+        fig_path.unlink(missing_ok=True)
+    assert st.final_path is not None
+    return st.final_path
+
+
 def _clean_stem(name: str) -> str:
     s = re.sub(r"[^A-Za-z0-9_.]+", "_", name).strip("._") or "file"
     return s[:60]
@@ -487,5 +575,5 @@ def _check_kind(kind: str) -> None:
         raise InputError(f"unknown artifact kind {kind!r} (expected one of {list(KINDS)})", column="kind")
 
 
-__all__ = ["MANIFEST_SCHEMA", "KINDS", "Artifact", "StagedArtifact", "SubjectWorkspace", "sha256_file",
-           "sha256_path", "package_versions", "utc_now"]
+__all__ = ["MANIFEST_SCHEMA", "KINDS", "Artifact", "StagedArtifact", "SubjectWorkspace", "check_subject_id",
+           "import_recordings", "commit_model", "commit_with_plot", "sha256_file", "sha256_path", "package_versions", "utc_now"]

@@ -1,22 +1,26 @@
 """``workbench demo``: the whole procedure on the bundled data of one subject, ending with a report.
 
 identify -> design -> train (a short budget) -> evaluate -> report, in a subject workspace under
-``--out`` (default ``./demo-out``). Prints progress on stderr and the report's path on stdout.
+``--workspace`` (default ``./demo-out``; ``--out`` is the old name). Prints progress on stderr and the
+report's path on stdout.
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
 import time
+
+from workbench.commands import _options
 
 HELP = "run the whole procedure (identify, design, train, evaluate, report) on bundled data; prints the report path"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", default="demo-out", help="workspace root (default ./demo-out)")
-    parser.add_argument("--subject", default="subject01",
-                        help="bundled subject whose recording is used (default subject01, the paper's subject 1)")
+    _options.add_workspace(parser, workspace_default="demo-out", subject_default="subject01",
+                           workspace_help="workspace root the subject's artefacts and report are committed to",
+                           subject_help="the subject's id: its recordings are DATA/ID*.csv[.gz] (default subject01, "
+                           "the paper's subject 1)")
+    _options.add_deprecated_alias(parser, "--out", "--workspace", "workspace", metavar="DIR")
     parser.add_argument("--data", default=None, metavar="DIR",
                         help="directory with the recordings (default: the bundled study, data/ of the project)")
     parser.add_argument("--settings", default="1-8",
@@ -31,7 +35,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--num-envs", type=int, default=None, help="parallel episodes per PPO update (default 16)")
     parser.add_argument("--num-steps", type=int, default=None, help="rollout length per update [decisions]")
     parser.add_argument("--seed", type=int, default=0, help="seed of training and evaluation (default 0)")
-    parser.add_argument("--workers", type=int, default=2, help="parallel training processes, 1-2 (default 2)")
+    _options.add_workers(parser, what="runs trained in parallel, 1-2")
+    _options.add_progress(parser, "progress bars of the training workers")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -50,11 +55,12 @@ def run(args: argparse.Namespace) -> int:
     cfg = PipelineConfig(subject=args.subject, recordings=tuple(str(p) for p in bundled_recordings(args.subject,
                                                                                                   args.data)),
                          settings=settings, train_bank=not args.no_bank, bank_reward_setting=args.bank_reward,
-                         steps=args.steps, seed=args.seed, eval_episodes=args.episodes, workers=args.workers,
-                         env=env, ppo=ppo)
+                         steps=args.steps, seed=args.seed, eval_episodes=args.episodes,
+                         workers=_options.workers(args), env=env, ppo=ppo)
     t0 = time.perf_counter()
-    result = run_pipeline(args.out, cfg, progress=lambda s: print(s, file=sys.stderr, flush=True),
-                          command="workbench demo")
-    print(f"demo finished in {time.perf_counter() - t0:.0f} s; report:", file=sys.stderr)
+    say = _options.say(args)
+    result = run_pipeline(args.workspace, cfg, progress=say, command="workbench demo",
+                          progress_bars=_options.progress_enabled(args))
+    say(f"demo finished in {time.perf_counter() - t0:.0f} s; report:")
     print(result.report_html)
     return 0

@@ -11,12 +11,16 @@ from __future__ import annotations
 import argparse
 import sys
 
+from workbench.commands import _options
+
 HELP = "design the PID/PD sub-controller banks for a subject model; writes CONTROLLERS.json with metrics"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--model", required=True, metavar="MODEL.json", help="subject model file (dammrl.submodels/1)")
-    parser.add_argument("--out", required=True, metavar="CONTROLLERS.json", help="output bank file (written atomically)")
+    parser.add_argument("--model", default=None, metavar="MODEL.json",
+                        help="subject model file (dammrl.submodels/1); with --workspace default the subject's newest")
+    parser.add_argument("--out", default=None, metavar="CONTROLLERS.json",
+                        help="output bank file (written atomically), or --workspace DIR --subject ID")
     parser.add_argument("--bank-size", type=int, default=3, metavar="N",
                         help="machine PID sub-controllers, gentle to stiff (default 3)")
     parser.add_argument("--match-presets", action="store_true",
@@ -33,6 +37,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(default 0.5 and 1.5 times the exercise torque)")
     parser.add_argument("--keep-failed", action="store_true",
                         help="write the bank even when a member misses its constraints (exit code 1 either way)")
+    _options.add_workspace(parser, workspace_help="read the subject's newest model and write the bank into its "
+                           "workspace as banks/bank-vNNN.json")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -41,7 +47,9 @@ def run(args: argparse.Namespace) -> int:
     from submodels.settings import load_setting
     from submodels.subject import SubjectModel
 
-    subject = SubjectModel.load(args.model)
+    to_workspace = _options.writes_to_workspace(args)
+    model_path = _options.input_path(args, "model", "models", "model", ".json", flag="--model", what="subject model")
+    subject = SubjectModel.load(model_path)
     opts = dict(bank_size=args.bank_size, phase_margin_min_deg=args.phase_margin,
                 overshoot_max_percent=args.overshoot, gentle_torque_fraction=args.gentle_fraction)
     if args.human_torque_range is not None:
@@ -56,21 +64,28 @@ def run(args: argparse.Namespace) -> int:
                 }.get(exc.column or "", "--human-torque-range")
         raise InputError(exc.reason, column=flag) from None
     reward = None if args.reward_setting is None else load_setting(args.reward_setting).reward
-    bank = design_bank(subject, design=spec, reward=reward, source=str(args.model))
+    bank = design_bank(subject, design=spec, reward=reward, source=str(model_path))
+    say = _options.say(args)
     for i, m in enumerate(bank.machine):
         mt = m.metrics
-        print(f"machine {i + 1}: Kp={m.gains.kp:.4g} Ki={m.gains.ki:.4g} Kd={m.gains.kd:.4g}  "
-              f"budget {m.torque_budget_nm:.3g} N m  peak {mt.peak_torque_nm:.3g} N m  ISE {mt.tracking_ise_rad2_s:.3g} "
-              f"rad^2 s  PM {mt.min_phase_margin_deg:.1f} deg  OS {mt.overshoot_percent:.1f} %  "
-              f"{'ok' if m.meets_constraints else 'FAILS ' + str([k for k, v in m.constraints.items() if not v])}",
-              file=sys.stderr)
+        say(f"machine {i + 1}: Kp={m.gains.kp:.4g} Ki={m.gains.ki:.4g} Kd={m.gains.kd:.4g}  "
+            f"budget {m.torque_budget_nm:.3g} N m  peak {mt.peak_torque_nm:.3g} N m  ISE {mt.tracking_ise_rad2_s:.3g} "
+            f"rad^2 s  PM {mt.min_phase_margin_deg:.1f} deg  OS {mt.overshoot_percent:.1f} %  "
+            f"{'ok' if m.meets_constraints else 'FAILS ' + str([k for k, v in m.constraints.items() if not v])}")
     for j, h in enumerate(bank.human):
-        print(f"human {j + 1} (|v| = {h.indicator_level}): Kp={h.gains.kp:.4g} Kd={h.gains.kd:.4g}  "
-              f"drive {h.metrics.drive_torque_nm:.3g} N m", file=sys.stderr)
+        say(f"human {j + 1} (|v| = {h.indicator_level}): Kp={h.gains.kp:.4g} Kd={h.gains.kd:.4g}  "
+            f"drive {h.metrics.drive_torque_nm:.3g} N m")
     if not bank.all_constraints_met and not args.keep_failed:
         print("workbench design: error: a member misses its constraints; nothing written (--keep-failed writes it)",
               file=sys.stderr)
         return 1
-    bank.save(args.out)
-    print(args.out)
+    if to_workspace:
+        ws = _options.workspace(args, create=True)
+        with ws.new_artifact("banks", "bank", ".json", inputs=[model_path], command="workbench design",
+                             parameters={"design": spec.to_dict(), "reward_setting": args.reward_setting}) as st:
+            bank.save(st.path)
+        out = st.final_path
+    else:
+        out = bank.save(args.out)
+    print(out)
     return 0 if bank.all_constraints_met else 1

@@ -9,7 +9,8 @@ file, runs :func:`submodels.estimation.filter_log` at the recording's sample rat
 from __future__ import annotations
 
 import argparse
-import sys
+
+from workbench.commands import _options
 
 HELP = "estimate pedal angle, velocity and human torque of a recording (Kalman filter; --smooth: RTS)"
 
@@ -19,9 +20,11 @@ COLUMNS = ("time_s", "angle_deg", "velocity_deg_s", "human_torque_nm",
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("recording", metavar="REC.csv", help="recording (CSV, 100 Hz, the project's columns)")
-    parser.add_argument("--model", required=True, metavar="MODEL.json",
-                        help="subject model file (dammrl.submodels/1): plant, calibration, noise levels")
-    parser.add_argument("--out", required=True, metavar="EST.csv", help="output CSV (written atomically)")
+    parser.add_argument("--model", default=None, metavar="MODEL.json",
+                        help="subject model file (dammrl.submodels/1): plant, calibration, noise levels; with "
+                             "--workspace default the subject's newest")
+    parser.add_argument("--out", default=None, metavar="EST.csv",
+                        help="output CSV (written atomically), or --workspace DIR --subject ID")
     parser.add_argument("--smooth", action="store_true",
                         help="write the Rauch-Tung-Striebel smoothed estimates (offline) instead of the filtered")
     parser.add_argument("--intensity", type=float, default=None, metavar="Q",
@@ -35,6 +38,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pressure-offset-std", type=float, default=None, metavar="N",
                         help="prior spread of an untared pressure-difference offset [N] (implies --pressure-bias; "
                              "e.g. 2 for the bundled recordings)")
+    _options.add_workspace(parser, workspace_help="read the subject's newest model and write the estimates into "
+                           "its workspace as estimates/estimates-vNNN.csv")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -50,14 +55,16 @@ def run(args: argparse.Namespace) -> int:
         filter_log,
         fit_human_torque_intensity,
     )
-    from submodels.io import atomic_open
+    from submodels.io import atomic_path
     from submodels.subject import SubjectModel
 
     if args.intensity is not None and args.fit_intensity:
         raise InputError("give --intensity or --fit-intensity, not both", column="--intensity")
     if args.intensity is not None and not (args.intensity > 0 and np.isfinite(args.intensity)):
         raise InputError(f"must be a finite number > 0, got {args.intensity!r}", column="--intensity")
-    subject = SubjectModel.load(args.model)
+    to_workspace = _options.writes_to_workspace(args)
+    model_path = _options.input_path(args, "model", "models", "model", ".json", flag="--model", what="subject model")
+    subject = SubjectModel.load(model_path)
     rec = load_recording(args.recording,
                          required=("time_s", "pedal_angle_deg", "motor_torque_nm", "front_pressure_n",
                                    "back_pressure_n"))
@@ -78,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
     if args.fit_intensity:
         q = fit_human_torque_intensity(subject, dt, angle, torque_in, dp, cfg)
         cfg = dataclasses.replace(cfg, human_torque_intensity_nm2_per_s=q)
-        print(f"workbench filter: fitted human-torque intensity {q:.4g} N^2 m^2/s", file=sys.stderr)
+        _options.say(args)(f"workbench filter: fitted human-torque intensity {q:.4g} N^2 m^2/s")
     model = PedalFilterModel.from_subject(subject, dt, cfg)
     trace = filter_log(model, angle, torque_in, dp, time_s=rec.time_s)
     if args.smooth:
@@ -88,9 +95,23 @@ def run(args: argparse.Namespace) -> int:
         x, sd = trace.x_post, trace.std()
     table = np.column_stack([rec.time_s, np.degrees(x[:, 0]), np.degrees(x[:, 1]), x[:, 2],
                              np.degrees(sd[:, 0]), np.degrees(sd[:, 1]), sd[:, 2]])
-    with atomic_open(args.out, "w", encoding="utf-8", newline="") as fh:
+    if to_workspace:
+        ws = _options.workspace(args, create=True)
+        params = {"smooth": args.smooth, "filter": dataclasses.asdict(cfg)}
+        with ws.new_artifact("estimates", "estimates", ".csv", inputs=[args.recording, model_path],
+                             parameters=params, command="workbench filter") as st:
+            _write_table(st.path, table)
+        out = st.final_path
+    else:
+        with atomic_path(args.out) as tmp:
+            _write_table(tmp, table)
+        out = args.out
+    print(out)
+    return 0
+
+
+def _write_table(path, table) -> None:
+    with open(path, "w", encoding="utf-8", newline="") as fh:
         fh.write(",".join(COLUMNS) + "\n")
         for row in table:
             fh.write(",".join(f"{v:.9g}" for v in row) + "\n")
-    print(args.out)
-    return 0

@@ -3,15 +3,18 @@
 from __future__ import annotations
 
 import argparse
-import sys
+
+from workbench.commands import _options
 
 HELP = "check a session log against the design specification; re-identify, redesign and retrain when it fails"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("session", metavar="SESSION.csv", help="session log (recording format + the agents' actions)")
-    parser.add_argument("--subject", required=True, help="subject id in the workspace")
-    parser.add_argument("--workspace", default="demo-out", metavar="ROOT", help="workspace root (default ./demo-out)")
+    _options.add_workspace(parser, subject_required=True, workspace_default="demo-out",
+                           workspace_help="workspace root holding the subject's model and training run; the session, "
+                           "the new model, banks, run and report are committed there",
+                           subject_help="the subject's id in the workspace")
     parser.add_argument("--spec", metavar="SPEC.toml", default=None,
                         help="design specification (default: the packaged workbench/specs/default.toml)")
     parser.add_argument("--run", metavar="RUN", default=None,
@@ -20,25 +23,42 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--episodes", type=int, default=4, help="evaluation episodes of the retrained run")
     parser.add_argument("--seed", type=int, default=0, help="seed of the retraining and the simulated session")
     parser.add_argument("--check-only", action="store_true", help="only check the session; no redesign")
+    parser.add_argument("--lsl", action="store_true", help="publish each verdict of the specification as a "
+                        "spec_verdict marker on the LSL stream dammrl-markers (docs/lab.md); needs the extra [lsl]")
+    parser.add_argument("--lsl-wait", type=float, default=0.0, metavar="S",
+                        help="with --lsl: wait up to S seconds for a consumer of the markers first (default 0)")
 
 
 def run(args: argparse.Namespace) -> int:
-    from workbench.redesign import redesign
+    from pathlib import Path
+
+    from workbench.redesign import redesign, spec_verdict_marker
+    from workbench.robot.lsl import MarkerStream
     from workbench.session_spec import SessionSpec, check_spec, evaluate_session
 
+    stream = MarkerStream(program="workbench redesign", session_file=Path(args.session).name,
+                          subject=args.subject) if args.lsl else None      # stops here without the extra [lsl]
+    if stream is not None and args.lsl_wait > 0:
+        stream.wait_for_consumers(args.lsl_wait)
+    markers = None if stream is None else stream.marker
     spec = SessionSpec.load(args.spec)
     if args.check_only:
         chk = check_spec(evaluate_session(args.session, spec), spec)
+        spec_verdict_marker(markers, chk, stage="session", session=Path(args.session).name)
+        if stream is not None:
+            stream.close()
         for item in chk.items:
             print(f"{'ok  ' if item.passed else 'FAIL'} {item.name} = {item.value:.4g} (needs {item.limit})")
         return 0 if chk.passed else 1
     res = redesign(args.session, root=args.workspace, subject=args.subject, spec=spec, run=args.run,
                    steps=args.steps, seed=args.seed, eval_episodes=args.episodes,
-                   progress=lambda s: print(s, file=sys.stderr, flush=True))
+                   progress=_options.say(args), markers=markers)
+    if stream is not None:
+        stream.close()
     if res.after is None:
-        print("session meets the specification; no redesign", file=sys.stderr)
+        _options.say(args)("session meets the specification; no redesign")
     else:
-        print("redesign " + ("meets" if res.after.passed else "does NOT meet") + " the specification in simulation",
-              file=sys.stderr)
+        _options.say(args)("redesign " + ("meets" if res.after.passed else "does NOT meet") +
+                           " the specification in simulation")
     print(res.report / "report.html")
     return 0 if (res.after is None or res.after.passed) else 1

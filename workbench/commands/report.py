@@ -14,12 +14,14 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from workbench.commands import _options
+
 HELP = "render a report (one self-contained HTML file, Markdown and CSV) from workspace or result files"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--workspace", metavar="ROOT", help="workspace root (with --subject)")
-    parser.add_argument("--subject", help="subject id in the workspace")
+    _options.add_workspace(parser, workspace_help="report the subject's newest artefacts and commit the report to "
+                           "its workspace as reports/report-vNNN/")
     parser.add_argument("--model", metavar="MODEL.json", help="subject model (default: the workspace's newest)")
     parser.add_argument("--bank", metavar="CONTROLLERS.json", help="controller bank (default: the workspace's newest)")
     parser.add_argument("--run", action="append", default=[], metavar="RUN",
@@ -36,7 +38,7 @@ def run(args: argparse.Namespace) -> int:
 
     if args.workspace or args.subject:
         if not (args.workspace and args.subject):
-            raise InputError("--workspace and --subject go together", column="--workspace")
+            raise InputError("--workspace DIR and --subject ID go together", column="--workspace")
         path = workspace_report(args.workspace, args.subject, model=args.model, bank=args.bank,
                                 runs=args.run, tables=args.tables, sweep=args.sweep, title=args.title)
         print(path / "report.html")

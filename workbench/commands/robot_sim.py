@@ -10,6 +10,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from workbench.commands import _options
+
 HELP = "serve a simulated robot (pedal, 1 kHz servo, synthetic subject) on 127.0.0.1 over the robot protocol"
 
 
@@ -23,7 +25,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--key-file", metavar="KEY", help="shared session key file (mode 600); default: the "
                         "DAMMRL_ROBOT_KEY environment variable, else none (loopback only)")
     parser.add_argument("--model", metavar="MODEL.json", help="subject model file (dammrl.submodels/1); default: "
-                        "the default subject")
+                        "with --workspace the subject's newest, else the default subject")
     parser.add_argument("--speed", type=float, default=1.0, help="robot time per wall time (default 1 = real time)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the subject and sensor noise (default 0)")
     parser.add_argument("--sessions", type=int, default=None,
@@ -38,6 +40,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="inject a fault at robot time T [s] (repeatable): stall@T:SECONDS, malformed@T:COUNT, "
                              "garbage@T, oversized@T, nan@T[:FIELD], out_of_order@T:COUNT, freeze@T, deadman@T, "
                              "disconnect@T")
+    _options.add_workspace(parser, workspace_help="simulate the subject's newest model from its workspace (unless "
+                           "--model)")
+    parser.add_argument("--lsl", action="store_true", help="publish the simulated robot's true state over Lab "
+                        "Streaming Layer as dammrl-sim-truth (docs/lab.md); needs the extra [lsl]")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -49,7 +55,12 @@ def run(args: argparse.Namespace) -> int:
     from workbench.robot.protocol import load_session_key
     from workbench.robot.server import Fault, RobotLimits, RobotSimServer
 
-    subject = SubjectModel.load(args.model) if args.model else SubjectModel()
+    if args.lsl:
+        from workbench.robot.lsl import SimTruthStream, import_pylsl
+        import_pylsl()                  # without the extra [lsl], stop here, before anything else
+    model = _options.input_path(args, "model", "models", "model", ".json", flag="--model", what="subject model",
+                                required=False)
+    subject = SubjectModel.load(model) if model else SubjectModel()
     if args.sessions is not None and args.sessions < 1:
         raise InputError("must be >= 1", column="sessions")
     faults = [Fault.parse(spec) for spec in args.fault]
@@ -63,6 +74,9 @@ def run(args: argparse.Namespace) -> int:
                             sessions=args.sessions, link_timeout_s=args.link_timeout, limits=limits, key=key,
                             host=args.host, elastic=not args.strict_timing, log=log)
     server.bind()
+    truth = SimTruthStream(subject=subject.subject, sensor_rate_hz=1.0 / server.sensor_period_s, speed=args.speed,
+                           port=server.port) if args.lsl else None
+    server.truth = None if truth is None else truth.push
     main = threading.current_thread() is threading.main_thread()
     old = signal.signal(signal.SIGUSR1, lambda *_: server.operator_reset()) if main else None   # the reset button
     print(f"robot-sim: listening on {server.url} (speed {args.speed:g}x, subject {subject.subject!r}, "
@@ -71,5 +85,7 @@ def run(args: argparse.Namespace) -> int:
         return server.serve()
     finally:
         server.stop()
+        if truth is not None:
+            truth.close()
         if main:
             signal.signal(signal.SIGUSR1, old)

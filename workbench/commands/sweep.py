@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
+
+from workbench.commands import _options
 
 HELP = "train and evaluate settings x subjects x seeds on local processes or a Ray cluster"
 
@@ -16,8 +17,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--subjects", default="default",
                         help="comma-separated subjects: 'default' (the default subject model), a model file "
                              "MODEL.json, or a subject id with --workspace (its newest model) (default: default)")
-    parser.add_argument("--workspace", metavar="ROOT", default=None,
-                        help="workspace root holding subjects/ID/models/ (for subject ids)")
+    parser.add_argument("--workspace", metavar="DIR", default=None,
+                        help="workspace root holding subjects/ID/models/ (for subject ids in --subjects)")
     parser.add_argument("--seeds", type=int, default=1, metavar="K", help="seeds 0..K-1 per task (default 1)")
     parser.add_argument("--seed-base", type=int, default=0, help="first seed (default 0)")
     parser.add_argument("--steps", type=int, default=20_000,
@@ -29,7 +30,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(human rest, machine PID 1) as a baseline")
     parser.add_argument("--backend", choices=("local", "ray"), default="local",
                         help="local processes (default, at most 2) or Ray")
-    parser.add_argument("--workers", type=int, default=2, help="local worker processes, 1-2 (default 2)")
+    _options.add_workers(parser, what="local backend, 1-2")
     parser.add_argument("--address", default=None,
                         help="Ray cluster address (e.g. ray://head:10001 or auto); default: start a local Ray")
     parser.add_argument("--num-cpus", type=int, default=None, help="CPUs of a local Ray instance")
@@ -49,11 +50,11 @@ def run(args: argparse.Namespace) -> int:
                              train_steps=args.steps, eval_episodes=args.episodes, env=env,
                              settings_path=args.settings_file)
     fn = sweep.DEFAULT_TASK_FUNCTION if args.task == "train" else "workbench.sweep:fixed_policy_evaluation"
-    print(f"sweep: {len(tasks)} tasks on the {args.backend} backend", file=sys.stderr)
-    result = sweep.run_sweep(tasks, backend=args.backend, task_function=fn, max_workers=args.workers,
-                             address=args.address, num_cpus=args.num_cpus,
-                             progress=lambda line: print("  " + line, file=sys.stderr))
+    say = _options.say(args)
+    say(f"sweep: {len(tasks)} tasks on the {args.backend} backend")
+    result = sweep.run_sweep(tasks, backend=args.backend, task_function=fn, max_workers=_options.workers(args),
+                             address=args.address, num_cpus=args.num_cpus, progress=_options.say(args, prefix="  "))
     paths = result.save(Path(args.out))
-    print(f"sweep: {len(result.rows)} rows in {result.timings['wall_s']:.1f} s", file=sys.stderr)
+    say(f"sweep: {len(result.rows)} rows in {result.timings['wall_s']:.1f} s")
     print(paths["json"])
     return 0

@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
+import types
 import typing
 
 from submodels.errors import ConfigError, InputError
+from workbench.commands import _options
 
 HELP = "train the human and machine agents (dual-agent PPO) on one setting; writes RUN/"
 
@@ -16,7 +19,7 @@ _RENAMED = {"total_steps": "steps"}
 
 
 def _ppo_fields():
-    from rl.ppo import PPOConfig
+    from rl.ppo_config import PPOConfig
 
     hints = typing.get_type_hints(PPOConfig)
     help_ = PPOConfig.field_help()
@@ -42,7 +45,7 @@ def add_ppo_arguments(parser: argparse.ArgumentParser) -> None:
 
 def ppo_config_from_args(args: argparse.Namespace, base=None):
     """A :class:`PPOConfig` from ``base`` (default: the defaults) with the options given on the command line."""
-    from rl.ppo import PPOConfig
+    from rl.ppo_config import PPOConfig
 
     base = base or PPOConfig()
     changes = {f.name: getattr(args, f"ppo_{f.name}") for f, _, _ in _ppo_fields()
@@ -82,18 +85,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--setting", type=int, default=None,
                         help="paper setting 1-8 (Table 2); with --controllers, whose reward weights to use")
     parser.add_argument("--model", default=None, metavar="MODEL.json",
-                        help="subject model (dammrl.submodels/1); default: the default SubjectModel()")
+                        help="subject model (dammrl.submodels/1); default: with --workspace the subject's newest, "
+                             "else the default SubjectModel()")
+    parser.add_argument("--model-bank", default=None, metavar="MODELBANK.json",
+                        help="train one policy pair over a bank of sub-models (dammrl.model-bank/1, from workbench "
+                             "bank): each episode draws its subject with the cluster weights, and the agents observe "
+                             "the multiple-model (MMAE) posterior over the bank (--no-observe-bank: not)")
+    parser.add_argument("--observe-bank", action=argparse.BooleanOptionalAction, default=True,
+                        help="with --model-bank, the MMAE posterior in the observations (default on)")
     parser.add_argument("--controllers", "--bank", dest="bank", default=None, metavar="CONTROLLERS.json",
                         help="designed sub-controller banks (dammrl.controller-bank/1, from workbench design) instead "
                              "of the paper's; --bank is the old name of this option, still accepted")
     parser.add_argument("--seed", type=int, default=0, help="seed of torch and of every rollout (default 0)")
-    parser.add_argument("--out", required=True, metavar="RUN", help="run directory to write")
+    parser.add_argument("--out", default=None, metavar="RUN",
+                        help="run directory to write, or --workspace DIR --subject ID")
     parser.add_argument("--resume", action="store_true", help="continue the run in RUN/ from its checkpoint")
     parser.add_argument("--checkpoint-every", type=int, default=5, metavar="U",
                         help="write checkpoint.pt every U updates (default 5, and at the end)")
     parser.add_argument("--env", action="append", metavar="KEY=VALUE",
                         help="environment option (rl.simulator.EnvConfig field), e.g. --env episode_s=10; repeatable")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--tensorboard", metavar="DIR", default=None,
+                        help="also log the per-update metrics (CleanRL's tags) to this TensorBoard directory "
+                             "(the [tensorboard] extra)")
+    _options.add_progress(parser, "a progress bar")
+    _options.add_workspace(parser, workspace_help="train on the subject's newest model (unless --model) and commit "
+                           "the run to its workspace as runs/run-sN-vNNN/ (run-bank-vNNN/ with --controllers)")
     add_ppo_arguments(parser)
 
 
@@ -102,12 +118,43 @@ def run(args: argparse.Namespace) -> int:
 
     if args.setting is None and args.bank is None and not args.resume:
         raise InputError("give --setting N (paper setting 1-8) or --controllers CONTROLLERS.json", column="--setting")
+    to_workspace = _options.writes_to_workspace(args)
+    if to_workspace and args.resume:
+        raise InputError("a committed run is never written again: resume a run outside a workspace (--out RUN)",
+                         column="--resume")
+    model = None if args.model_bank else _options.input_path(args, "model", "models", "model", ".json",
+                                                             flag="--model", what="subject model", required=False)
+    if args.model_bank and args.model:
+        raise InputError("give --model or --model-bank, not both", column="--model-bank")
     # on --resume the run's own configuration is used unless options are given (then they must agree)
     config = None if args.resume and not ppo_overrides_given(args) else ppo_config_from_args(args)
-    result = train(args.setting, args.out, model=args.model, bank=args.bank, config=config, seed=args.seed,
-                   env_config=env_config_from_args(args.env), resume=args.resume,
-                   checkpoint_every=args.checkpoint_every, progress=not args.no_progress)
+    env_config = env_config_from_args(args.env)
+    with _run_directory(args, model, to_workspace) as st:
+        result = train(args.setting, st.path, model=model, bank=args.bank, config=config, seed=args.seed,
+                       env_config=env_config, resume=args.resume, checkpoint_every=args.checkpoint_every,
+                       progress=_options.progress_enabled(args), log=_options.say(args),
+                       tensorboard=args.tensorboard, model_bank=args.model_bank,
+                       observe_bank=args.observe_bank)
+    out = st.final_path
     ret = "-" if result.final_return is None else f"{result.final_return:.6g}"
-    print(f"{args.out}: {result.status}, {result.updates} updates, {result.global_step} steps in "
+    print(f"{out}: {result.status}, {result.updates} updates, {result.global_step} steps in "
           f"{result.wall_time_s:.1f} s ({result.steps_per_second:.0f} steps/s); last mean episode return {ret}")
     return 0
+
+
+@contextlib.contextmanager
+def _run_directory(args: argparse.Namespace, model: str | None, to_workspace: bool):
+    """Where the run is written: ``--out RUN``, or a staged run committed to the subject's workspace."""
+    if not to_workspace:
+        yield types.SimpleNamespace(path=args.out, final_path=args.out)
+        return
+    ws = _options.workspace(args, create=True)
+    label = "bank" if args.bank else f"s{args.setting}"
+    inputs = [p for p in (model, args.bank, args.model_bank) if p is not None]
+    params = {"setting": args.setting, "bank": args.bank, "model": model, "model_bank": args.model_bank,
+              "observe_bank": args.observe_bank, "env": args.env or [],
+              "ppo": {f.name: getattr(args, f"ppo_{f.name}") for f, _, _ in _ppo_fields()
+                      if getattr(args, f"ppo_{f.name}", None) is not None}}
+    with ws.new_artifact("runs", f"run-{label}", directory=True, inputs=inputs, parameters=params, seed=args.seed,
+                         command="workbench train") as st:
+        yield st

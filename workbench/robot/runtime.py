@@ -12,7 +12,9 @@ Per sensor sample (100 Hz), in one thread, driven by the robot's stream:
    the machine action to the machine PID exactly as :class:`rl.simulator.BatchedRehabSim` does;
 5. send one command, built by the safety layer from the agents' proposal
    (:class:`workbench.robot.safety.SafeCommandChannel`);
-6. append the sample to the session log (flushed per block).
+6. append the sample to the session log (flushed per block), stamped with its receive time
+   ``lsl_time_s``; with ``--lsl`` also push it, the decision and the markers to the Lab
+   Streaming Layer outlets (:mod:`workbench.robot.lsl`) with the same time stamp.
 
 Between samples the link watchdog runs; after each sample the backlog check and the check of
 the robot's echo of the commands. Every way out of a session goes through one protective-stop
@@ -33,6 +35,7 @@ import time
 import traceback
 from collections import deque
 from dataclasses import dataclass, field
+from datetime import datetime, timedelta, timezone
 from pathlib import Path
 from typing import Any, Callable
 
@@ -46,6 +49,7 @@ from rl.simulator import (
     reference_angle_deg,
 )
 from submodels.errors import ConfigError, InputError
+from submodels.estimation import BatchedMMAE
 from submodels.estimation.observers import DEFAULT_ESTIMATOR, make_estimator
 from submodels.io import jsonable, write_json_atomic
 from submodels.settings import Setting
@@ -53,6 +57,7 @@ from submodels.subject import SubjectModel
 from workbench import __version__
 from workbench.hmi import HmiServer
 from workbench.robot import protocol as proto
+from workbench.robot.lsl import SessionStreams
 from workbench.robot.safety import (
     CommandProposal,
     SafeCommandChannel,
@@ -108,6 +113,12 @@ class DeployConfig:
     session_key : bytes or None
         The shared session key (:func:`workbench.robot.protocol.load_session_key`): every frame
         authenticated. Without it only a loopback robot is allowed.
+    lsl : bool, default False
+        Publish the session over Lab Streaming Layer (:class:`workbench.robot.lsl.SessionStreams`;
+        pylsl, the extra ``[lsl]``).
+    lsl_wait_s : float, default 0
+        With ``lsl``: before connecting to the robot, wait up to this long [s wall] for a consumer
+        (e.g. LabRecorder recording) of every stream.
     """
 
     robot_url: str
@@ -126,6 +137,8 @@ class DeployConfig:
     hmi_rate_hz: float = 20.0
     stop_confirm_s: float = 0.3
     session_key: bytes | None = field(default=None, repr=False)
+    lsl: bool = False
+    lsl_wait_s: float = 0.0
 
     def __post_init__(self) -> None:
         if not (isinstance(self.duration_s, (int, float)) and math.isfinite(self.duration_s) and self.duration_s > 0):
@@ -136,6 +149,8 @@ class DeployConfig:
             raise ConfigError(str(exc), column="robot") from None
         if self.hmi_port is not None and not 0 <= self.hmi_port <= 65535:
             raise ConfigError(f"must be in 0..65535, got {self.hmi_port!r}", column="hmi_port")
+        if not (isinstance(self.lsl_wait_s, (int, float)) and math.isfinite(self.lsl_wait_s) and self.lsl_wait_s >= 0):
+            raise ConfigError(f"must be a finite number of seconds >= 0, got {self.lsl_wait_s!r}", column="lsl_wait")
 
 
 def latency_stats(values_s: Any) -> dict[str, float]:
@@ -221,6 +236,11 @@ def load_actors(path: str | Path) -> tuple[ActorsFile, Path]:
         if not p.exists():
             raise InputError("run directory has no actors.json (export the trained actors first)", path=p)
     return ActorsFile.load(p), p
+
+
+def _iso_utc(when: datetime) -> str:
+    """ISO 8601 in UTC to the microsecond, with the designator ``Z`` (``2026-12-17T06:55:24.318271Z``)."""
+    return when.astimezone(timezone.utc).isoformat(timespec="microseconds").replace("+00:00", "Z")
 
 
 class _Stop(Exception):
@@ -311,7 +331,13 @@ class DeployRuntime:
             self.env = EnvConfig.from_dict(dict(actors.env_config or {}))
         except ConfigError as exc:
             raise InputError(exc.reason, path=where, column=exc.column) from None
-        for name, dim, n_act in (("human", 5, N_INDICATOR_LEVELS), ("machine", 6, len(self.setting.machine_pid))):
+        try:
+            self.observed_models = self.env.observed_biofeedback()   # the MMAE bank the policy observes, if any
+        except InputError as exc:
+            raise InputError(exc.reason, path=where, column=f"env_config.{exc.column}") from None
+        n_obs = len(self.observed_models)
+        for name, dim, n_act in (("human", 5 + n_obs, N_INDICATOR_LEVELS),
+                                 ("machine", 6 + n_obs, len(self.setting.machine_pid))):
             if name not in actors.actors:
                 raise InputError(f"missing the {name} agent's actor", path=where, column=f"agents.{name}")
             a = actors.actors[name]
@@ -322,7 +348,8 @@ class DeployRuntime:
         self.machine_actor = actors.actors["machine"]
         self.subject = subject or SubjectModel()
         config.limits.check_against(self.subject.plant)
-        env = self.env
+        # a trained run stores its resolved timing; a hand-written file takes the subject's response time
+        self.env = env = self.env.resolved(self.subject)
         self.dt_sensor_s = env.dt_sensor_s
         self.decision_every = int(round(env.dt_agent_s / env.dt_sensor_s))
         self.n_samples = int(round(config.duration_s / env.dt_sensor_s))
@@ -332,6 +359,9 @@ class DeployRuntime:
         self.estimator = estimator if estimator is not None else make_estimator(
             self.estimator_name, self.subject, env.dt_sensor_s, 1)
         self.tracker = DecisionTracker(1, env, self.setting)
+        # the multiple-model posterior over the trained-on bank, updated online exactly as the simulator does
+        self.mmae = (BatchedMMAE(self.observed_models, self.subject.noise, env.dt_sensor_s)
+                     if self.observed_models else None)
         self.safety = SafetyLayer(config.limits, sensor_period_s=env.dt_sensor_s,
                                   machine_gains=self.setting.machine_pid, human_gains=self.setting.human_pd,
                                   clock=clock)
@@ -342,6 +372,15 @@ class DeployRuntime:
         self.notes: list[str] = []
         self._leftover: list = []
         self._signals = _StopSignals()
+        self.actors_path = str(actors_path)
+        #: The session's LSL outlets while it runs (``config.lsl``), else None.
+        self.streams: SessionStreams | None = None
+        #: The clock of the ``lsl_time_s`` column: LSL's with ``config.lsl``, else :func:`time.monotonic`
+        #: (on Linux the same clock, ``CLOCK_MONOTONIC``).
+        self.lsl_clock: Callable[[], float] = time.monotonic
+        self.start_utc: str | None = None
+        self.start_lsl_time_s: float | None = None
+        self._metadata: dict[str, Any] = {}
 
     # ---------------------------------------------------------------------------------------
     def _check_outputs_free(self) -> None:
@@ -479,10 +518,43 @@ class DeployRuntime:
             the handshake, the rates or limits do not match, a non-loopback robot without a key.
         """
         with self._signals:
-            return self._run()
+            self._check_outputs_free()
+            try:
+                self._open_streams()
+                return self._run()
+            finally:
+                self._close_streams()
+
+    def _open_streams(self) -> None:
+        """With ``config.lsl``: the session's LSL outlets, before connecting; waits for their consumers."""
+        cfg = self.config
+        if not cfg.lsl:
+            return
+        self.streams = SessionStreams(subject=self.subject.subject, setting=self.setting.number, run=self.actors_path,
+                                      session_file=Path(cfg.log_path).name, sensor_rate_hz=1.0 / self.dt_sensor_s,
+                                      decision_rate_hz=1.0 / self.env.dt_agent_s,
+                                      position_unit=getattr(self.env, "reward_position_unit", "deg"))
+        self.lsl_clock = self.streams.clock
+        if cfg.lsl_wait_s > 0 and not self.streams.wait_for_consumers(cfg.lsl_wait_s):
+            self.notes.append(f"LSL: not every stream had a consumer after {cfg.lsl_wait_s:g} s; streamed anyway")
+
+    def _close_streams(self) -> None:
+        if self.streams is not None:
+            self.notes.append("LSL: published " + ", ".join(f"{n} samples on {name}"
+                                                           for name, n in self.streams.pushed.items()))
+            self.streams.close()
+            self.streams = None
+
+    def _marker(self, event: str, time_s: float | None = None, **fields: Any) -> None:
+        """A ``dammrl-markers`` marker (with ``config.lsl``): a failure is noted, never raised (stop path)."""
+        if self.streams is None:
+            return
+        try:
+            self.streams.marker(event, time_s, **fields)
+        except Exception as exc:          # the stop path goes on whatever the outlet does
+            self.notes.append(f"LSL marker {event!r} not sent: {type(exc).__name__}: {exc}")
 
     def _run(self) -> DeploymentResult:
-        self._check_outputs_free()
         hmi = self._start_hmi()
         wall_start = self.clock()
         cfg = self.config
@@ -505,7 +577,8 @@ class DeployRuntime:
                     events.write("session_start", sync=True, robot=cfg.robot_url, welcome=welcome,
                                  duration_s=cfg.duration_s, samples=self.n_samples, setting=self.setting.number,
                                  estimator=self.estimator_name, limits=cfg.limits.to_dict(),
-                                 subject=self.subject.subject)
+                                 subject=self.subject.subject, start_utc=self.start_utc,
+                                 start_lsl_time_s=self.start_lsl_time_s)
                     self._configure(link, welcome)
                 except BaseException:
                     # no session took place: remove the empty files rather than leave a header-only log
@@ -522,9 +595,16 @@ class DeployRuntime:
                 hmi.stop()
 
     def _write_metadata(self, welcome: dict[str, Any]) -> None:
-        """The recording sidecar ``SESSION.json`` (keys the identification loader accepts)."""
+        """The recording sidecar ``SESSION.json`` (keys the identification loader accepts).
+
+        ``session.start_utc`` (ISO 8601, UTC) and ``session.start_lsl_time_s`` (the ``lsl_time_s``
+        clock, read at the same moment) map every row's ``lsl_time_s`` to absolute time; at the
+        end :meth:`_finish_metadata` adds the recording's ``start_time_utc``.
+        """
         subj = self.subject
-        write_json_atomic(self.metadata_path, {
+        self.start_utc = _iso_utc(datetime.now(timezone.utc))
+        self.start_lsl_time_s = round(self.lsl_clock(), 6)
+        self._metadata = {
             "subject": subj.subject,
             "calibration": {"max_pressure_difference_n": subj.max_pressure_difference_n,
                             "lever_arm_m": subj.lever_arm_m,
@@ -533,8 +613,24 @@ class DeployRuntime:
             "session": {"robot": self.config.robot_url, "robot_name": welcome.get("robot"),
                         "setting": self.setting.number, "duration_s": self.config.duration_s,
                         "estimator": self.estimator_name, "events": self.events_path.name,
-                        "summary": self.summary_path.name},
-        })
+                        "summary": self.summary_path.name, "start_utc": self.start_utc,
+                        "start_lsl_time_s": self.start_lsl_time_s, "lsl": self.config.lsl},
+        }
+        write_json_atomic(self.metadata_path, self._metadata)
+
+    def _finish_metadata(self, st: "_SessionState") -> None:
+        """At the end: ``start_time_utc``, the absolute time of the ``time_s = 0`` sample (the recording format's key).
+
+        That sample's ``lsl_time_s`` mapped through the start pair; nothing when the log does not
+        begin with it. A failing disk is noted (the stop path).
+        """
+        if st.first_time_s != 0.0 or st.first_lsl_time_s is None:
+            return
+        when = datetime.fromisoformat(self.start_utc) + timedelta(seconds=st.first_lsl_time_s - self.start_lsl_time_s)
+        try:
+            write_json_atomic(self.metadata_path, {**self._metadata, "start_time_utc": _iso_utc(when)})
+        except OSError as exc:
+            self.notes.append(f"start_time_utc not written to {self.metadata_path.name}: {exc}")
 
     def _session(self, link: proto.Link, welcome: dict[str, Any], hmi, wall_start: float,
                  log: SessionLogWriter, events: EventLog) -> DeploymentResult:
@@ -551,9 +647,12 @@ class DeployRuntime:
         st = _SessionState()
         st.queued_samples = sum(1 for it in io.queue if isinstance(it, proto.SensorFrame))
         self._signals.mode = "flag"
+        self._marker("session_start", session_file=Path(cfg.log_path).name, subject=self.subject.subject,
+                     setting=self.setting.number, robot=cfg.robot_url, duration_s=cfg.duration_s,
+                     start_utc=self.start_utc)
         trip = self._stream(io, st)
         self._signals.mode = "ignore"          # nothing interrupts the stop path
-        wall_end = self.clock()
+        wall_end, lsl_end = self.clock(), self.lsl_clock()
         try:
             confirmed = self._end_session(io, st, trip)
         except Exception as exc:               # the stop frames went out first; record what failed after
@@ -561,8 +660,15 @@ class DeployRuntime:
             self.notes.append(f"ending the session failed: {type(exc).__name__}: {exc}")
         if st.fault_traceback:
             self._stop_path_event(events, "controller_fault", traceback=st.fault_traceback)
+        self._finish_metadata(st)
         self._publish_end(io, st, trip)
+        if trip is not None:
+            self._marker("trip", lsl_end, check=trip.check, cause=trip.cause, robot_time_s=trip.robot_time_s,
+                         drive_disabled_confirmed=confirmed)
+            for later in self.safety.later_trips:
+                self._marker("later_trip", check=later.check, cause=later.cause)
         result = self._result(io, st, trip, confirmed, wall_end - wall_start)
+        self._marker("session_end", outcome=result.outcome, rows=result.rows, exit_code=result.exit_code)
         self._stop_path_event(events, "session_end", outcome=result.outcome, rows=result.rows,
                               exit_code=result.exit_code)
         try:
@@ -765,6 +871,9 @@ class DeployRuntime:
     def _on_sample(self, frame: proto.SensorFrame, st: "_SessionState", channel: SafeCommandChannel,
                    log: SessionLogWriter, link: proto.Link) -> Trip | None:
         t0 = time.perf_counter()
+        st.lsl_time_s = round(self.lsl_clock(), 6)      # the stamp of its row and its LSL samples
+        if st.first_lsl_time_s is None:
+            st.first_lsl_time_s, st.first_time_s = st.lsl_time_s, frame.time_s
         st.arrivals.append(self.clock())
         theta = frame.angle_rad
         dp = frame.front_pressure_n - frame.back_pressure_n
@@ -790,12 +899,17 @@ class DeployRuntime:
             st.n_sum += 1
         else:
             self.tracker.reset_envs(np.ones(1, dtype=bool), np.array([math.degrees(theta)]), np.array([ref_deg]))
+        if self.mmae is not None:
+            self._update_posterior(st, dp)
         decided = False
         decision_index = k // self.decision_every
         if decision_index > st.decision_index:
             st.decision_index = decision_index
+            shown = st.indicator
             self._decide(st, math.degrees(theta), ref_deg, est_angle, est_vel, est_h)
             decided = True
+            if self.streams is not None:
+                self._publish_decision(st, shown, est_vel, t)
         st.last_k, st.last_seq, st.last_time_s = k, frame.seq, t
         st.last_angle_deg = math.degrees(theta)
         proposal = CommandProposal(sensor_seq_ack=frame.seq, indicator=st.indicator, machine_index=st.machine_action,
@@ -812,6 +926,15 @@ class DeployRuntime:
         unread = st.queued_samples + link.unread_bytes() / (proto.SENSOR_FRAME_BYTES + link.tag_bytes)
         return self.safety.check_backlog(unread)
 
+    def _update_posterior(self, st: "_SessionState", dp_n: float) -> None:
+        """The MMAE posterior after this sample: the first sample starts at the prior; each later one
+        updates with the indicator shown over the sensor interval just ended and the measured ``dp``."""
+        if st.probabilities is None:
+            self.mmae.reset(1)
+            st.probabilities = self.mmae.probabilities[0].copy()
+        else:
+            st.probabilities = self.mmae.update(np.array([float(st.indicator)]), np.array([dp_n]))[0].copy()
+
     def _decide(self, st: "_SessionState", theta_meas_deg: float, ref_deg: float, est_angle: float,
                 est_vel: float, est_h: float) -> None:
         """One decision of both agents, observing exactly as :class:`rl.simulator.BatchedRehabSim` does."""
@@ -824,6 +947,9 @@ class DeployRuntime:
             velocity_deg_s=np.array([math.degrees(est_vel)]), human_torque_nm=np.array([mean_h + est_h]),
             machine_torque_nm=np.array([mean_m]), prev_indicator=np.array([float(st.indicator)]),
             prev_machine_action=np.array([float(st.machine_action)]))
+        if self.mmae is not None:
+            obs_h = np.concatenate([obs_h, st.probabilities[None, :]], axis=1)
+            obs_m = np.concatenate([obs_m, st.probabilities[None, :]], axis=1)
         # the indicator level the policy asks for takes effect only after the minimum hold of the
         # level on show (EnvConfig.human_min_hold_s), exactly as in training
         a_h = int(self.tracker.shown_human_action(np.array([int(self.human_actor.act(obs_h[0]))]))[0])
@@ -838,10 +964,30 @@ class DeployRuntime:
 
     def _log_row(self, log: SessionLogWriter, st: "_SessionState", frame: proto.SensorFrame, est_angle: float,
                  est_vel: float, est_h: float, *, drive: int, latency_s: float, ref_deg: float) -> None:
-        log.append((frame.time_s, ref_deg, math.degrees(frame.angle_rad), frame.motor_torque_nm,
+        """The sample's row of the session log and (with ``config.lsl``) its ``dammrl-pedal`` sample, stamped alike."""
+        angle_deg, vel_deg = math.degrees(frame.angle_rad), math.degrees(est_vel)
+        log.append((frame.time_s, ref_deg, angle_deg, frame.motor_torque_nm,
                     frame.front_pressure_n, frame.back_pressure_n, frame.indicator, st.human_action,
                     st.machine_action, frame.machine_torque_nm, frame.human_pd_torque_nm, math.degrees(est_angle),
-                    math.degrees(est_vel), est_h, frame.seq, frame.status, drive, latency_s * 1e6))
+                    vel_deg, est_h, frame.seq, frame.status, drive, latency_s * 1e6, st.lsl_time_s))
+        if self.streams is not None:
+            self.streams.push_pedal((frame.time_s, ref_deg, angle_deg, vel_deg, frame.motor_torque_nm,
+                                     frame.front_pressure_n, frame.back_pressure_n,
+                                     frame.front_pressure_n - frame.back_pressure_n, est_h), st.lsl_time_s)
+
+    def _publish_decision(self, st: "_SessionState", shown_before: int, est_vel: float, time_s: float) -> None:
+        """The decision on ``dammrl-decisions``, and an ``indicator`` marker when the level shown changed.
+
+        The reward is the one of the decision period that ended at this sample (the windows after
+        this decision's push, as :meth:`rl.simulator.BatchedRehabSim.step` rewards a step); at the
+        first decision, that of the windows as reset (filled with the first sample).
+        """
+        reward, (r_m, r_c, r_e) = self.tracker.reward(np.array([math.degrees(est_vel)]))
+        self.streams.push_decision((float(st.indicator), float(st.machine_action), float(r_m[0]), float(r_c[0]),
+                                    float(r_e[0]), float(reward[0])), st.lsl_time_s)
+        if st.indicator != shown_before:
+            self.streams.marker("indicator", st.lsl_time_s, indicator=st.indicator, previous=shown_before,
+                                robot_time_s=time_s)
 
 
 @dataclass
@@ -868,6 +1014,10 @@ class _SessionState:
     arrivals: list = field(default_factory=list)
     rtt: list = field(default_factory=list)
     fault_traceback: str | None = None
+    lsl_time_s: float = 0.0                    # receive time of the sample in hand (the lsl_time_s column) [s]
+    first_lsl_time_s: float | None = None      # ... of the session's first sample, and its robot time [s]
+    first_time_s: float | None = None
+    probabilities: np.ndarray | None = None    # MMAE posterior over the observed bank (None: not started)
 
 
 @dataclass

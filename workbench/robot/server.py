@@ -317,6 +317,11 @@ class RobotSimServer:
         Largest lead of robot time over the newest acknowledged sample in elastic mode [s robot].
     log : callable, optional
         ``log(str)`` for one-line messages (the command prints them to stderr).
+    truth : callable, optional
+        ``truth(values)`` with the true state at every sensor frame sent, in
+        :data:`workbench.robot.lsl.SIM_TRUTH_CHANNELS` order (``robot-sim --lsl`` publishes it as
+        ``dammrl-sim-truth``, :class:`workbench.robot.lsl.SimTruthStream`); it may also be set
+        after construction, before :meth:`serve`.
     """
 
     def __init__(self, subject: SubjectModel | None = None, *, port: int = 0, speed: float = 1.0, seed: int = 0,
@@ -324,7 +329,7 @@ class RobotSimServer:
                  servo_dt_s: float = 1e-3, link_timeout_s: float | None = None, max_ack_lag_s: float | None = None,
                  limits: RobotLimits | None = None, key: bytes | None = None, host: str = "127.0.0.1",
                  stop_linger_s: float = 0.5, elastic: bool = True, max_lead_s: float = 0.01,
-                 log: Callable[[str], None] | None = None):
+                 log: Callable[[str], None] | None = None, truth: Callable[[tuple], None] | None = None):
         if not (isinstance(speed, (int, float)) and math.isfinite(speed) and 0 < speed <= 1000):
             raise ConfigError(f"speed must be in (0, 1000], got {speed!r}", column="speed")
         ratio = sensor_period_s / servo_dt_s
@@ -355,6 +360,7 @@ class RobotSimServer:
         self.elastic = bool(elastic)
         self.max_lead_samples = max(0, int(round(max_lead_s / self.sensor_period_s)))
         self._log = log or (lambda msg: None)
+        self.truth = truth
         self.sessions: list[RobotSession] = []
         self._listener: socket.socket | None = None
         self._stopping = threading.Event()
@@ -921,8 +927,13 @@ class _ServoLoop:
                 "motor_torque_nm": sums[0] / dec if k else 0.0,
                 "machine_torque_nm": sums[1] / dec if k else 0.0,
                 "human_pd_torque_nm": sums[2] / dec if k else 0.0}
-        self.faults.corrupt_values(vals)
         cmd = st.cmd
+        if self.server.truth is not None:            # what really happened, before any injected fault
+            self.server.truth((vals["time_s"], math.degrees(physics.theta), math.degrees(physics.omega),
+                               vals["motor_torque_nm"], physics.dp_true, physics.lever * physics.dp_true,
+                               float(cmd.indicator if cmd.enable else 0),
+                               float(bool(st.status_bits & proto.Status.DRIVE_ENABLED))))
+        self.faults.corrupt_values(vals)
         frame = proto.SensorFrame(0, vals["time_s"], vals["angle_rad"], vals["front_pressure_n"],
                                   vals["back_pressure_n"], vals["motor_torque_nm"], vals["machine_torque_nm"],
                                   vals["human_pd_torque_nm"], st.status_bits, cmd.indicator if cmd.enable else 0,

@@ -19,7 +19,12 @@ its suffix):
     frame with its reason, sequence gaps, every safety trip with its cause, the end.
 ``SESSION.json``
     The recording sidecar (subject, calibration, session facts), written atomically at the
-    start, so ``identification.recording.load_recording`` reads the CSV as a recording.
+    start, so ``identification.recording.load_recording`` reads the CSV as a recording. Its
+    ``session.start_utc`` is the absolute start time (ISO 8601, UTC) and
+    ``session.start_lsl_time_s`` the :data:`LSL_TIME_COLUMN` clock read at the same moment, so
+    every row's UTC time is ``start_utc + (lsl_time_s - start_lsl_time_s)`` (aligning the session
+    with EMG/EEG recordings of the same lab); at the end the recording format's ``start_time_utc``
+    (the ``time_s = 0`` sample's) is added.
 ``SESSION.summary.json``
     Written atomically at the end (:func:`submodels.io.write_json_atomic`): outcome, exit
     code, latency statistics, counts.
@@ -63,10 +68,19 @@ SESSION_EXTRA_COLUMNS = (
     "robot_status",          # robot status bits (workbench.robot.protocol.Status)
     "drive_enabled",         # 1 if the command sent for this sample enabled the drive
     "step_latency_us",       # controller compute time for this sample [us]
+    "lsl_time_s",            # when the sample was received, LSL's clock [s] (see LSL_TIME_COLUMN)
 )
+#: The receive-time column: :func:`pylsl.local_clock` when the sample was taken up, the timestamp
+#: the sample has on the ``dammrl-pedal`` stream (``deploy --lsl``, :mod:`workbench.robot.lsl`). Without
+#: ``--lsl`` it is :func:`time.monotonic`, which on Linux is the same clock (``CLOCK_MONOTONIC``,
+#: what liblsl's ``local_clock`` reads). Printed to the microsecond; the streams' timestamps are
+#: rounded likewise, so the two are equal. ``session.start_utc`` and ``session.start_lsl_time_s``
+#: in ``SESSION.json`` map it to absolute UTC time.
+LSL_TIME_COLUMN = "lsl_time_s"
 SESSION_COLUMNS = RECORDING_COLUMNS + SESSION_EXTRA_COLUMNS
 _INT_COLUMNS = frozenset({"vr_indicator", "human_action", "machine_action", "sample_seq", "robot_status",
                           "drive_enabled"})
+_COLUMN_FORMATS = {LSL_TIME_COLUMN: "%.6f"}     # a clock of days of uptime, to the microsecond
 
 
 class SessionPaths(NamedTuple):
@@ -119,7 +133,8 @@ class SessionLogWriter:
         self.columns = tuple(columns)
         self.block_rows = int(block_rows)
         self.fsync_every_blocks = int(fsync_every_blocks)
-        self._fmt = ",".join("%d" if c in _INT_COLUMNS else "%.10g" for c in self.columns) + "\n"
+        self._fmt = ",".join(_COLUMN_FORMATS.get(c, "%d" if c in _INT_COLUMNS else "%.10g")
+                             for c in self.columns) + "\n"
         self._pending: list[str] = []
         self.rows_written = 0
         self.blocks_written = 0
@@ -357,5 +372,6 @@ def read_events(path: str | Path, *, recover: bool = True) -> list[dict[str, Any
     return out
 
 
-__all__ = ["RECORDING_COLUMNS", "SESSION_EXTRA_COLUMNS", "SESSION_COLUMNS", "SessionPaths", "sidecar_paths", "SessionLogWriter",
+__all__ = ["RECORDING_COLUMNS", "SESSION_EXTRA_COLUMNS", "SESSION_COLUMNS", "LSL_TIME_COLUMN", "SessionPaths",
+           "sidecar_paths", "SessionLogWriter",
            "EventLog", "DroppedLine", "SessionLog", "read_session_log", "read_events"]

@@ -1,0 +1,236 @@
+"""``workbench study`` (issue 15): folds that never test a subject on a bank containing it, the statistics over
+subjects on hand-made tables, and a two-subject study end to end with tiny budgets."""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+
+import pytest
+
+from identification.synthetic import SUBJECTS
+from rl.runs import TrainingRun
+from submodels.errors import InputError
+from submodels.io import read_json
+from submodels.subject import SubjectModel
+from workbench import pipeline, study, study_report
+from workbench.session_spec import SessionSpec, check_spec, evaluate_session
+from workbench.study import MULTIPLE, SINGLE
+
+NAMES = [s.subject for s in SUBJECTS]
+
+
+def truth_models() -> dict[str, SubjectModel]:
+    """The 13 bundled subjects' generating models (test use only: the study itself identifies them)."""
+    return {s.subject: SubjectModel(subject=s.subject, biofeedback=s.biofeedback, plant=s.plant, noise=s.noise,
+                                 max_pressure_difference_n=s.max_pressure_difference_n, lever_arm_m=s.lever_arm_m)
+            for s in SUBJECTS}
+
+
+# ---------------------------------------------------------------------------------------------
+# Folds and banks
+# ---------------------------------------------------------------------------------------------
+def test_folds_are_leave_one_out_by_default_and_round_robin_otherwise():
+    assert len(NAMES) == 13
+    assert study.make_folds(NAMES) == [(n,) for n in sorted(NAMES)]
+    three = study.make_folds(list(reversed(NAMES)), 3)
+    names = sorted(NAMES)
+    assert three == [tuple(names[0::3]), tuple(names[1::3]), tuple(names[2::3])]
+    assert three[0] == ("subject01", "subject04", "subject07", "subject10", "subject13")
+    assert sorted(n for f in three for n in f) == names            # every subject in exactly one fold
+    for bad in (1, 14):
+        with pytest.raises(InputError, match="--folds"):
+            study.make_folds(NAMES, bad)
+    with pytest.raises(InputError, match="repeated subject"):
+        study.make_folds(["a", "a", "b"])
+
+
+@pytest.mark.parametrize("folds", [None, 3, 5, 2])
+def test_no_fold_is_tested_on_a_bank_that_contains_it(folds):
+    models = truth_models()
+    for tested in study.make_folds(NAMES, folds):
+        bank = study.fold_bank(models, tested, clusters=3)
+        members = {m for cluster in bank.members for m in cluster}
+        assert members.isdisjoint(tested)
+        assert members | set(tested) == set(NAMES)                  # the bank is every other subject
+        assert set(bank.representatives) <= members
+        tested_models = [models[t].to_dict() for t in tested]
+        for rep, model in zip(bank.representatives, bank.models):
+            assert model is models[rep] and model.to_dict() not in tested_models
+        assert len(bank.models) == min(3, len(NAMES) - len(tested))
+        assert sum(bank.weights) == pytest.approx(1.0)
+
+
+def test_plan_checks_its_arguments():
+    recs = {n: (f"{n}.csv",) for n in NAMES}
+    plan = study.plan_study("out", recs, budget=study.StudyBudget.quick())
+    assert plan.reference == "subject01" and len(plan.folds) == 3 and plan.settings == (2, 4, 6, 8)
+    assert plan.fold_of("subject13") == 0 and plan.fold_of("subject02") == 1
+    assert len(study.plan_study("out", recs, budget=study.StudyBudget.full()).folds) == 13
+    with pytest.raises(InputError, match="reference subject 'nobody'"):
+        study.plan_study("out", recs, budget=study.StudyBudget.quick(), reference="nobody")
+    with pytest.raises(InputError, match=r"unknown setting\(s\) \[9\]"):
+        study.plan_study("out", recs, budget=study.StudyBudget.quick(), settings=(2, 9))
+
+
+def test_bundled_subjects_are_grouped_by_their_sidecars():
+    found = study.discover_subjects(pipeline.bundled_data_dir())
+    assert sorted(found) == sorted(NAMES)
+    assert [os.path.basename(p) for p in found["subject08"]] == ["subject08.csv.gz", "subject08_session2.csv.gz"]
+
+
+# ---------------------------------------------------------------------------------------------
+# Statistics over subjects (hand-made tables)
+# ---------------------------------------------------------------------------------------------
+def _row(subject, setting, seed, ha, tr=10.0, policy=SINGLE, passed=True, gain=20.0, episodes=None):
+    return {"subject": subject, "setting": setting, "seed": seed, "policy": policy, "human_action_mse_n2": ha,
+            "tracking_mse_deg2": tr, "spec_passed": passed, "failing_checks": [] if passed else ["completion = 0.5"],
+            "gain_n": gain, "session_tracking_mse_deg2": tr, "session_human_action_rms_fraction": 0.3,
+            "episode_values": episodes or {"human_action_mse_n2": [ha, ha], "tracking_mse_deg2": [tr, tr]}}
+
+
+def test_coefficient_of_variation_by_hand():
+    # mean 5; squared deviations 9+1+1+1+0+0+4+16 = 32; sample variance 32/7; CV = sqrt(32/7)/5
+    assert study.coefficient_of_variation([2, 4, 4, 4, 5, 5, 7, 9]) == pytest.approx(math.sqrt(32 / 7) / 5, rel=1e-12)
+    assert study.coefficient_of_variation([3.0]) is None
+    assert study.coefficient_of_variation([1.0, -1.0]) is None       # zero mean: no CV
+
+
+def test_across_subjects_and_the_spread_observation_on_a_hand_made_table():
+    effort = {0: [10, 20, 30], 1: [20, 40, 60]}                       # CV 10/20 = 0.5 in both seeds
+    comfort = {0: [19, 20, 21], 1: [38, 40, 42]}                      # CV 1/20 = 0.05
+    rows = [_row(s, 2, seed, v) for seed, vals in effort.items() for s, v in zip("ABC", vals)]
+    rows += [_row(s, 6, seed, v) for seed, vals in comfort.items() for s, v in zip("ABC", vals)]
+    stats = study.across_subjects(rows, "human_action_mse_n2")
+    assert stats[(SINGLE, 2)]["mean"].values == (20.0, 40.0)
+    assert stats[(SINGLE, 2)]["cv"].values == pytest.approx((0.5, 0.5), rel=1e-12)
+    assert stats[(SINGLE, 6)]["cv"].values == pytest.approx((0.05, 0.05), rel=1e-12)
+    assert stats[(SINGLE, 6)]["subjects"] == [3, 3]
+    obs = study.spread_observation(rows, "human_action_mse_n2", ([2], [6]))
+    assert obs.verdict == "holds" and obs.values["difference"] == pytest.approx([0.45, 0.45], rel=1e-12)
+    assert study.spread_observation(rows, "human_action_mse_n2", ([6], [2])).verdict == "reversed"
+    mixed = [r if not (r["setting"] == 6 and r["seed"] == 1) else {**r, "human_action_mse_n2": [1, 40, 90][
+        "ABC".index(r["subject"])]} for r in rows]                    # seed 1 of setting 6 now spreads more
+    assert study.spread_observation(mixed, "human_action_mse_n2", ([2], [6])).verdict == "mixed"
+    one = [r for r in rows if r["subject"] == "A"]
+    assert study.spread_observation(one, "human_action_mse_n2", ([2], [6])).verdict == "not tested"
+
+
+def test_subject_effect_is_the_one_way_anova_by_hand():
+    # groups [1, 2, 3] and [4, 5, 6]: SSB = 3 (2 - 3.5)^2 + 3 (5 - 3.5)^2 = 13.5 on 1 df, SSW = 2 + 2 = 4 on 4 df
+    differ = [_row("A", 2, 0, 2.0, episodes={"human_action_mse_n2": [1, 2, 3]}),
+              _row("B", 2, 0, 5.0, episodes={"human_action_mse_n2": [4, 5, 6]})]
+    same = [_row("A", 6, 0, 2.0, episodes={"human_action_mse_n2": [1, 2, 3]}),
+            _row("B", 6, 0, 2.0, episodes={"human_action_mse_n2": [3, 2, 1]})]
+    tests = study.subject_effect(differ + same, "human_action_mse_n2", [2, 6])
+    f, p = tests[2][0]
+    assert f == pytest.approx(13.5, rel=1e-12) and p < 0.05
+    assert tests[6][0][0] == pytest.approx(0.0, abs=1e-12) and tests[6][0][1] == pytest.approx(1.0)
+    assert study.variation_observation(differ + same, "human_action_mse_n2", ([2], [6])).verdict == "holds"
+    assert study.variation_observation(differ + same, "human_action_mse_n2", ([6], [2])).verdict == "reversed"
+
+
+def test_strongest_subject_redesign_candidates_and_policy_comparison():
+    rows = [_row("A", 2, 0, 5, tr=30.0, gain=20.0), _row("C", 2, 0, 5, tr=12.0, gain=48.0, passed=False),
+            _row("B", 2, 0, 5, tr=8.0, gain=25.0, passed=False),
+            _row("A", 2, 0, 5, tr=11.0, policy=MULTIPLE, gain=20.0), _row("C", 2, 0, 5, tr=12.0, policy=MULTIPLE,
+                                                                          gain=48.0, passed=False)]
+    obs = study.strongest_subject_observation(rows, 2, reference="A")
+    assert obs.verdict == "holds" and obs.values["subject"] == "C" and "FAILS completion = 0.5" in obs.evidence
+    passing = [{**r, "spec_passed": True, "failing_checks": []} for r in rows]
+    assert study.strongest_subject_observation(passing, 2, reference="A").verdict == "reversed"
+    chosen, skipped = study.redesign_candidates(rows, 1)
+    assert [r["subject"] for r in chosen] == ["C"] and [r["subject"] for r in skipped] == ["B"]
+    assert [r["subject"] for r in study.redesign_candidates(rows, None)[0]] == ["C", "B"]
+    comp = study.compare_policies(rows)
+    assert comp["failures"][SINGLE] == [2] and comp["failures"][MULTIPLE] == [1]
+    assert comp["failures"]["verdict"] == "holds"
+    worst = comp["worst_tracking"][2]
+    assert worst[SINGLE] == [30.0] and worst[MULTIPLE] == [12.0] and worst["verdict"] == "holds"
+    worse = study.compare_policies(rows + [_row("B", 2, 0, 5, tr=50.0, policy=MULTIPLE, passed=False),
+                                           _row("D", 2, 0, 5, policy=MULTIPLE, passed=False)])
+    assert worse["failures"]["verdict"] == "reversed" and worse["worst_tracking"][2]["verdict"] == "reversed"
+
+
+# ---------------------------------------------------------------------------------------------
+# Two subjects end to end
+# ---------------------------------------------------------------------------------------------
+TINY_PPO = {"num_envs": 4, "num_steps": 50, "num_minibatches": 2, "update_epochs": 1, "hidden_units": 8}
+
+
+def test_two_subject_study_end_to_end_and_resumed(tmp_path):
+    recs = {s: tuple(str(p) for p in pipeline.bundled_recordings(s)) for s in ("subject01", "subject13")}
+    budget = study.StudyBudget(steps=400, seeds=1, folds=None, episodes=2, redesign_steps=200, max_redesigns=1)
+    plan = study.plan_study(tmp_path / "out", recs, budget=budget, settings=(2, 6), env={"episode_s": 5.0},
+                            ppo=TINY_PPO, workers=1)
+    seen = []
+
+    class Count(study.StudyProgress):
+        def planned(self, n, stage):
+            seen.append((stage, n))
+
+        def finished(self, label):
+            seen.append(label)
+    record = study.run_study(plan, progress=Count())
+    paths = study_report.write_study_report(plan.out, record)
+    out = plan.out
+    rows = record["rows"]
+    assert len(rows) == 2 * 2 * 2                                    # subjects x settings x policies
+    assert [s for s in seen if isinstance(s, tuple)][:3] == [("identify", 2), ("train", 6), ("test", 8)]
+    assert sum(isinstance(s, str) for s in seen) == sum(n for s in seen if isinstance(s, tuple) for n in [s[1]])
+    spec = SessionSpec.load()
+    for r in rows:
+        model = SubjectModel.load(out / "models" / f"{r['subject']}.json")
+        again = check_spec(evaluate_session(r["session"], spec, max_pressure_difference_n=model
+                                            .max_pressure_difference_n), spec)
+        assert again.passed == r["spec_passed"] and again.failures == r["failing_checks"]
+        assert again.evaluation.tracking_mse_deg2 == pytest.approx(r["session_tracking_mse_deg2"], rel=1e-12)
+        assert again.evaluation.planned_duration_s == pytest.approx(5.0)
+        run = TrainingRun.load(r["run_dir"])
+        assert run.env_config["episode_s"] == 5.0
+        if r["policy"] == SINGLE:
+            assert run.subject["subject"] == "subject01" and not run.env_config["observed_models"]
+        else:
+            bank = read_json(out / "banks" / f"fold{r['fold']}.json")
+            assert all(r["subject"] not in e["members"] for e in bank["entries"])
+            assert {m["subject"] for m in run.population["models"]} == {"subject01", "subject13"} - {r["subject"]}
+            assert len(run.env_config["observed_models"]) == len(bank["entries"])
+    failing = [r for r in rows if r["policy"] == SINGLE and not r["spec_passed"]]
+    failing.sort(key=lambda r: (-r["gain_n"], r["setting"]))
+    red = record["redesigns"]
+    assert [(d["subject"], d["setting"]) for d in red] == [(r["subject"], r["setting"]) for r in failing]
+    if red:
+        first = red[0]
+        assert first["outcome"] in ("passes after redesign", "still fails", "not redesigned")
+        assert first["outcome"] != "not redesigned" or "session" in first["reason"]
+        assert all(d["reason"] == "over the limit of 1 redesigns" for d in red[1:])
+    for key in ("md", "html", "csv", "json"):
+        assert paths[key].is_file()
+    assert b"<svg" in (out / "images" / "study-outcomes.svg").read_bytes()[:2000]
+    assert "data:image/svg+xml;base64," in paths["html"].read_text()
+    with open(paths["csv"], newline="") as fh:
+        table = list(csv.DictReader(fh))
+    assert len(table) == 8 and {t["policy"] for t in table} == {SINGLE, MULTIPLE}
+    saved = read_json(paths["json"])
+    assert [o["id"] for o in saved["observations"]] == ["a", "a", "b", "b", "c"]
+    assert saved["observations"][-1]["values"]["subject"] == "subject13"   # the largest identified gain
+    # resumed: nothing is trained, tested or redesigned again
+    stamps = {r["run_dir"]: os.path.getmtime(os.path.join(r["run_dir"], "checkpoint.pt")) for r in rows}
+    again = study.run_study(plan)
+    assert again["rows"] == rows and again["redesigns"] == red
+    assert {d: os.path.getmtime(os.path.join(d, "checkpoint.pt")) for d in stamps} == stamps
+
+
+def test_the_command_refuses_bad_options_before_any_work(tmp_path, capsys):
+    from workbench.cli import main
+
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert main(["study", "--out", str(tmp_path / "o"), "--data", str(empty)]) == 2
+    assert "a study needs recordings of at least two subjects" in capsys.readouterr().err
+    assert main(["study", "--out", str(tmp_path / "o"), "--folds", "1"]) == 2
+    assert "column '--folds': needs 2 to 13 folds for 13 subjects, got 1" in capsys.readouterr().err
+    assert main(["study", "--out", str(tmp_path / "o"), "--settings", "2,9"]) == 2
+    assert "unknown setting(s) [9]" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()

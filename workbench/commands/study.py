@@ -1,0 +1,112 @@
+"""``workbench study``: the paper's protocol over subjects (Step 0 to Step 3) and its report.
+
+Parses and dispatches only; the protocol is :mod:`workbench.study`, the report
+:mod:`workbench.study_report`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+from workbench.commands import _options
+
+HELP = ("identify every subject, train settings on subject 1 and over leave-one-out model banks, test every "
+        "policy on every subject against the design spec, redesign the failures (writes DIR/study.{md,html,csv,json})")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", required=True, metavar="DIR",
+                        help="output directory (models/, banks/, runs/, sessions/, tests/, redesign/, the report); "
+                             "running again with the same arguments resumes")
+    parser.add_argument("--data", default=None, metavar="DIR",
+                        help="directory of recordings, grouped by subject (default: the bundled 13-subject study)")
+    parser.add_argument("--settings", default="2,4,6,8", metavar="LIST",
+                        help="settings to train and test, e.g. 2,4,6,8 (default) or 1-8")
+    parser.add_argument("--quick", action="store_true",
+                        help="small budget: 48,000 steps per policy, 1 seed, 3 folds, 4 episodes, at most 4 "
+                             "redesigns of 19,200 steps (docs/study.md has its measured time)")
+    parser.add_argument("--seeds", type=int, default=None, metavar="N",
+                        help="training seeds 0..N-1 per policy (default 3; 1 with --quick)")
+    parser.add_argument("--folds", type=int, default=None, metavar="K",
+                        help="deal the subjects round-robin into K folds; each fold is tested on a bank of the "
+                             "others (default: leave-one-out, K = number of subjects; 3 with --quick)")
+    parser.add_argument("--clusters", type=int, default=None, metavar="K",
+                        help="representatives per fold's model bank (default 3)")
+    parser.add_argument("--steps", type=int, default=None, metavar="N",
+                        help="training decisions per policy, the same for both kinds (default 998400; 48000 with "
+                             "--quick)")
+    parser.add_argument("--episodes", type=int, default=None, metavar="N",
+                        help="greedy evaluation episodes per test (default 16; 4 with --quick)")
+    parser.add_argument("--max-redesigns", type=int, default=None, metavar="N",
+                        help="redesign at most N failing sessions, strongest subject first (default all; 4 with "
+                             "--quick)")
+    parser.add_argument("--redesign-steps", type=int, default=None, metavar="N",
+                        help="retraining decisions per redesign (default 48000; 19200 with --quick)")
+    parser.add_argument("--reference", default=None, metavar="ID",
+                        help="subject whose model trains the single-model policy (default subject01, else the first)")
+    parser.add_argument("--spec", default=None, metavar="SPEC.toml",
+                        help="design specification (default workbench/specs/default.toml)")
+    parser.add_argument("--episode-s", type=float, default=None, metavar="S", help="episode length [s] (default 30)")
+    parser.add_argument("--backend", choices=("local", "ray"), default="local",
+                        help="local worker processes (default) or Ray")
+    _options.add_workers(parser, what="jobs run in parallel")
+    _options.add_progress(parser, "a progress bar over all jobs")
+
+
+def _budget(args: argparse.Namespace):
+    from workbench.study import StudyBudget
+
+    budget = StudyBudget.quick() if args.quick else StudyBudget.full()
+    given = {"seeds": args.seeds, "folds": args.folds, "clusters": args.clusters, "steps": args.steps,
+             "episodes": args.episodes, "max_redesigns": args.max_redesigns, "redesign_steps": args.redesign_steps}
+    return dataclasses.replace(budget, **{k: v for k, v in given.items() if v is not None})
+
+
+class _Bar:
+    """A tqdm bar over every job of the study (its total grows as the stages are planned)."""
+
+    def __init__(self, enabled: bool, say):
+        from tqdm import tqdm
+
+        self.bar = tqdm(total=0, unit="job", disable=not enabled, dynamic_ncols=True)
+        self.say = say
+
+    def planned(self, n: int, stage: str) -> None:
+        self.bar.total += n
+        self.bar.set_description(stage)
+        self.bar.refresh()
+
+    def finished(self, label: str) -> None:
+        self.bar.update(1)
+        self.bar.set_postfix_str(label, refresh=False)
+        self.say(label)
+
+
+def run(args: argparse.Namespace) -> int:
+    from workbench import pipeline, study, study_report
+    from workbench.session_spec import SessionSpec
+    from workbench.sweep import parse_int_list
+
+    settings = parse_int_list(args.settings, name="--settings", low=1)
+    recordings = study.discover_subjects(args.data if args.data is not None else pipeline.bundled_data_dir())
+    env = {} if args.episode_s is None else {"episode_s": float(args.episode_s)}
+    plan = study.plan_study(args.out, recordings, budget=_budget(args), settings=settings, reference=args.reference,
+                            spec=SessionSpec.load(args.spec), env=env, workers=_options.workers(args),
+                            backend=args.backend)
+    say = _options.say(args, prefix="study: ")
+    bar = _Bar(_options.progress_enabled(args), _options.detail(args))
+    try:
+        record = study.run_study(plan, progress=bar, log=say)
+    finally:
+        bar.bar.close()
+    stats = study_report.study_statistics(record)
+    paths = study_report.write_study_report(plan.out, record, stats)
+    for o in stats["observations"]:
+        print(f"({o['id']}) [{o['verdict']}] {o['claim']}")
+    comp = stats["comparison"]["failures"]
+    print(f"spec failures per seed: single-model {comp[study.SINGLE]}, multiple-model {comp[study.MULTIPLE]}")
+    for d in record["redesigns"]:
+        print(f"redesign {d['subject']} setting {d['setting']}: {d['outcome']}")
+    print(f"{paths['html']} ({record['wall_time_s']:.0f} s)")
+    return 0
