@@ -374,7 +374,14 @@ def _stream_robot(client: RawClient, case: RobotCase, observe_s: float) -> tuple
                 if kind != "none":
                     _inject_robot_fault(client, sample, case, sent)
                     continue
-            sent.append(client.command(sample, case.torque_nm))
+            try:
+                sent.append(client.command(sample, case.torque_nm))
+            except proto.LinkClosed:
+                if t_fault is None:
+                    raise
+                # after a silence the robot may stop and close the link before the first command after it
+                # (a slow machine stretches the silence past the robot's watchdog): the invariants are checked next
+                return t_fault, t_stop
             del sent[:-8]
             answered += 1
     return t_fault, t_stop
