@@ -10,7 +10,10 @@
 * :mod:`identification.reidentify`: the biofeedback sub-model re-identified from a session log (Step 3);
 * :mod:`identification.lsq`, :mod:`identification.codegen`, :mod:`identification.statistics`: the
   Gauss-Newton solver over CasADi scans, their compilation to C, and the fit statistics;
-* :mod:`identification.design`: controller design (kept apart from the fitting code).
+* :mod:`identification.design`: controller design (kept apart from the fitting code);
+* :mod:`identification.lab_formats`: a lab's own files in: mapped CSV headers and units, MATLAB
+  ``.mat``, XDF (LSL); recordings out as ``.mat``;
+* :mod:`identification.model_export`: models and banks out for MATLAB/Simulink (``.mat``, JSON).
 
 The notebook API: every name of ``__all__`` is importable from ``identification`` (``from
 identification import identify, load_recording, design_bank``), imported from its module on
@@ -42,6 +45,10 @@ _SOURCES = {
     "SyntheticSubject": "identification.synthetic", "SUBJECTS": "identification.synthetic",
     "subject_by_name": "identification.synthetic", "generate_recording": "identification.synthetic",
     "write_recording": "identification.synthetic",
+    # a lab's own formats in and out
+    "read_recording": "identification.lab_formats", "read_recordings": "identification.lab_formats",
+    "ColumnMap": "identification.lab_formats", "load_column_map": "identification.lab_formats",
+    "save_recording": "identification.lab_formats", "export_model": "identification.model_export",
     # controller design (identification.design)
     "design_bank": "identification.design", "DesignSpec": "identification.design",
     "BankDesign": "identification.design", "ExerciseSpec": "identification.design",

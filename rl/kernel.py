@@ -10,15 +10,18 @@ once with numpy ufuncs and arithmetic so that it runs on arrays and compiles for
   :func:`submodels.plant.pedal_stops`, :func:`submodels.plant.encoder_reading_rad`;
 * biofeedback and subject: :func:`submodels.biofeedback.delayed_indicator`,
   :func:`submodels.biofeedback.human_force_noise_step`, :func:`submodels.biofeedback.pressure_reading_n`;
-* sub-controllers: :func:`submodels.controllers.pid_step`, :func:`submodels.controllers.saturate`;
+* sub-controllers: :func:`submodels.controllers.pid_step`, :func:`submodels.controllers.saturate`,
+  :func:`submodels.controllers.bumpless_offset` (the banks' switch at the start of the period);
 * estimators: :func:`submodels.estimation.kalman.kalman_predict` / :func:`~submodels.estimation.kalman.kalman_correct`
   (with the filter's precomputed :class:`~submodels.estimation.kalman.GainSchedule`) and
-  :func:`submodels.estimation.observers.finite_difference_update`.
+  :func:`submodels.estimation.observers.finite_difference_update`;
+* the multiple-model estimator (the simulator's ``observed_model_bank``, at the sensor rate): its
+  sub-models' Kalman filters through the same two functions, then
+  :func:`submodels.estimation.mmae.mmae_step`.
 
 The noise is drawn by the simulator in numpy, per decision, and passed in, so both paths see
 the same draws; they agree to rounding (``tests/test_kernel.py``: 1e-9 over whole episodes).
-With a multiple-model estimator (the simulator's ``observed_model_bank``, numpy, updated at the
-sensor rate) or an estimator not listed above, the simulator runs its numpy path.
+With an estimator not listed above, the simulator runs its numpy path.
 
 Which path runs: the environment variable :data:`KERNEL_ENV` (or the simulator's ``kernel``
 argument), ``auto`` (default: compiled when numba imports, else numpy with one warning),
@@ -40,10 +43,12 @@ from typing import Any
 
 import numpy as np
 
+from rl.rewards import comfort_penalty, effort_reward, tracking_penalty
 from submodels.biofeedback import delayed_indicator, human_force_noise_step, pressure_reading_n
-from submodels.controllers import ControllerBank, pid_step, saturate
+from submodels.controllers import ControllerBank, bumpless_offset, pid_step, saturate
 from submodels.errors import ConfigError
 from submodels.estimation.kalman import KalmanEstimator, kalman_correct, kalman_predict
+from submodels.estimation.mmae import mmae_step
 from submodels.estimation.observers import FiniteDifferenceEstimator, finite_difference_update
 from submodels.lti import zoh_step_2
 from submodels.plant import encoder_reading_rad, friction_gravity_torque_nm, pedal_stops
@@ -70,8 +75,9 @@ STAT_FIELDS = ("sum_machine", "sum_human", "sum_motor", "peak_motor", "sq_track"
 ESTIMATOR_FINITE_DIFFERENCE, ESTIMATOR_KALMAN = 0, 1
 
 _DECLARATIONS = (zoh_step_2, friction_gravity_torque_nm, pedal_stops, encoder_reading_rad, delayed_indicator,
-                 human_force_noise_step, pressure_reading_n, pid_step, saturate, kalman_predict, kalman_correct,
-                 finite_difference_update)
+                 human_force_noise_step, pressure_reading_n, pid_step, saturate, bumpless_offset, kalman_predict,
+                 kalman_correct, finite_difference_update, mmae_step, tracking_penalty, comfort_penalty,
+                 effort_reward)
 _warned_no_numba = False
 
 
@@ -100,9 +106,9 @@ def use_compiled(choice: str | None = None) -> bool:
     return True
 
 
-def supports(estimator: Any, has_mmae: bool) -> bool:
-    """True when the kernel covers this configuration (its estimator; no multiple-model estimator)."""
-    return not has_mmae and isinstance(estimator, (KalmanEstimator, FiniteDifferenceEstimator))
+def supports(estimator: Any) -> bool:
+    """True when the kernel covers this pedal-state estimator (the multiple-model one it always covers)."""
+    return isinstance(estimator, (KalmanEstimator, FiniteDifferenceEstimator))
 
 
 # ---------------------------------------------------------------------------------------
@@ -124,13 +130,15 @@ class ArrayBlock:
     Parameters
     ----------
     slots : sequence of (object, str)
-        The owner and attribute name of each row; each attribute an array of shape (n,).
+        The owner and attribute name of each row; each attribute an array of shape ``(n,) + trailing``.
     n : int
+    trailing : tuple of int
+    dtype : numpy dtype
     """
 
-    def __init__(self, slots, n: int):
+    def __init__(self, slots, n: int, trailing: tuple[int, ...] = (), dtype: Any = float):
         self.slots = tuple(slots)
-        self.block = np.zeros((len(self.slots), n))
+        self.block = np.zeros((len(self.slots), n) + tuple(trailing), dtype=dtype)
         self._views = tuple(self.block[i] for i in range(len(self.slots)))
 
     def gather(self) -> np.ndarray:
@@ -146,6 +154,11 @@ def bank_constants(bank: ControllerBank) -> np.ndarray:
     """``[a, c, dt, limit, offset decay]`` of a bank (``limit = inf`` without saturation)."""
     limit = np.inf if bank.output_limit is None else bank.output_limit
     return np.array([bank.filter_pole, bank.filter_gain, bank.dt_s, limit, bank.offset_decay])
+
+
+def bank_gains(bank: ControllerBank) -> np.ndarray:
+    """The gains of every sub-controller of a bank, ``(4, N)``: rows ``kp, ki, kd, aw``."""
+    return np.ascontiguousarray(np.stack([bank._kp, bank._ki, bank._kd, bank._aw]))
 
 
 class EstimatorBinding:
@@ -204,10 +217,105 @@ class EstimatorBinding:
             f._rows = lo if lo == hi else np.minimum(f.age, last)
 
 
+class MMAEBinding:
+    """The multiple-model estimator's arrays (:class:`submodels.estimation.BatchedMMAE`) as one kernel argument.
+
+    Its filters' states, prior states, innovations and ages are blocks over the bank (views, as
+    :class:`ArrayBlock`); their gain schedules are padded to one length with each one's last row
+    (the row the numpy filter uses from that age on). Without an estimator (``mmae`` None) the
+    argument is a placeholder of the same types that the kernel does not touch.
+
+    Parameters
+    ----------
+    mmae : BatchedMMAE or None
+    n : int
+        Number of episodes.
+    """
+
+    def __init__(self, mmae: Any, n: int):
+        self.mmae = mmae
+        if mmae is None:
+            self._blocks = ()
+            self._fixed = (np.zeros((n, 1)), np.zeros((1, 1, 1)), np.zeros((1, 1, 2), dtype=np.int64),
+                           np.zeros((1, 1)), np.zeros((1, 1, 1)))
+            self._schedule = (np.zeros((1, 1, 1, 1)), np.zeros((1, 1)), np.zeros((1, 1)))
+            self._state = (np.zeros((1, n, 1)), np.zeros((1, n, 1)), np.zeros((1, n, 1)),
+                           np.zeros((1, n), dtype=np.int64))
+            self._work = np.zeros((5, 1))
+            return
+        filters = mmae.filters
+        nx = filters[0].model.dim_x
+        self._blocks = tuple(ArrayBlock([(f, name) for f in filters], n, shape, dtype) for name, shape, dtype in
+                             (("x", (nx,), float), ("x_prior", (nx,), float), ("innovation", (1,), float),
+                              ("age", (), np.int64)))
+        stacked = {k: np.ascontiguousarray(np.stack([getattr(f.model, k) for f in filters]), float) for k in "FBH"}
+        # B u over the indicator window: B's nonzero entries (each sub-model's delayed ZOH columns), row by row
+        nonzero = [np.argwhere(b != 0.0) for b in stacked["B"]]
+        width = max(1, max(len(ij) for ij in nonzero))
+        b_index, b_value = np.zeros((len(filters), width, 2), dtype=np.int64), np.zeros((len(filters), width))
+        for i, ij in enumerate(nonzero):          # padding: 0 x v[0] added to row 0, which changes nothing
+            b_index[i, :len(ij)], b_value[i, :len(ij)] = ij, stacked["B"][i][tuple(ij.T)]
+        self._fixed = (None, stacked["F"], b_index, b_value, stacked["H"])
+        self._lengths: tuple[int, ...] = ()
+        self._work = np.zeros((5, max(nx, len(filters))))
+
+    def _schedules(self, n_updates: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Gains (M, L, nx, 1), ``1/S`` (M, L) and ``log(2 pi S)`` (M, L), covering the next ``n_updates`` ages."""
+        scheds = [f.schedule for f in self.mmae.filters]
+        for f, sched in zip(self.mmae.filters, scheds):
+            if sched.steady_age is None and f._age_hi + n_updates >= len(sched.K):
+                sched.extend(f._age_hi + n_updates)
+        lengths = tuple(len(sc.K) for sc in scheds)
+        if lengths != self._lengths:
+            rows = np.arange(max(lengths))
+
+            def padded(table_of):
+                return np.ascontiguousarray(np.stack([table_of(sc)[np.minimum(rows, len(sc.K) - 1)] for sc in scheds]))
+
+            self._schedule = (padded(lambda sc: sc.K), padded(lambda sc: sc.S_inv[:, 0, 0]),
+                              padded(lambda sc: sc.log_det_2pi_S))
+            self._lengths = lengths
+        return self._schedule
+
+    def args(self, indicator: np.ndarray, n_updates: int) -> tuple:
+        """``(enabled, indicator, v_window, F, B_index, B_value, H, gains, s_inv, log_det, x, x_prior, innovation,
+        age, probabilities, work, floor)`` for a period of ``n_updates`` sensor samples showing ``indicator``."""
+        if self.mmae is None:
+            return (False, indicator, *self._fixed, *self._schedule, *self._state, self._fixed[0], self._work, 0.0)
+        m = self.mmae
+        if not (m.probabilities.flags.c_contiguous and m.probabilities.dtype == np.float64):
+            m.probabilities = np.ascontiguousarray(m.probabilities, dtype=float)
+        return (True, indicator, m.v_window, *self._fixed[1:], *self._schedules(n_updates),
+                *(b.gather() for b in self._blocks), m.probabilities, self._work, m.floor)
+
+    def done(self, n_updates: int) -> np.ndarray | None:
+        """The numpy filters' bookkeeping after the kernel advanced them; the posterior probabilities (a copy)."""
+        if self.mmae is None:
+            return None
+        for f in self.mmae.filters:
+            f._age_lo += n_updates
+            f._age_hi += n_updates
+            last = len(f.schedule.K) - 1
+            lo, hi = min(f._age_lo, last), min(f._age_hi, last)
+            f._rows = lo if lo == hi else np.minimum(f.age, last)
+        return self.mmae.probabilities.copy()
+
+
 # ---------------------------------------------------------------------------------------
 # The kernel
 # ---------------------------------------------------------------------------------------
 _JITTED: dict[Any, Any] = {}
+
+
+def _bound(func):
+    """``func`` with the declarations it calls bound to their compiled versions (e.g. ``pid_step`` calls ``saturate``:
+    the compiled ``pid_step`` calls the compiled ``saturate``)."""
+    deps = {name: _JITTED[obj] for name in func.__code__.co_names
+            if (obj := func.__globals__.get(name)) is not None and callable(obj) and obj in _JITTED}
+    if not deps:
+        return func
+    return types.FunctionType(func.__code__, {**func.__globals__, **deps}, func.__name__, func.__defaults__,
+                              func.__closure__)
 
 
 def _jit(func, inline: str = "always"):
@@ -218,13 +326,7 @@ def _jit(func, inline: str = "always"):
     """
     if numba is None:
         return func
-    deps = {name: _JITTED[obj] for name in func.__code__.co_names
-            if (obj := func.__globals__.get(name)) is not None and callable(obj) and obj in _JITTED}
-    target = func
-    if deps:    # e.g. pid_step calls saturate: the compiled pid_step calls the compiled saturate
-        target = types.FunctionType(func.__code__, {**func.__globals__, **deps}, func.__name__, func.__defaults__,
-                                    func.__closure__)
-    _JITTED[func] = numba.njit(inline=inline)(target)
+    _JITTED[func] = numba.njit(inline=inline)(_bound(func))
     return _JITTED[func]
 
 
@@ -237,9 +339,24 @@ _delayed_indicator = _jit(delayed_indicator)
 _human_force_noise_step = _jit(human_force_noise_step)
 _pressure_reading = _jit(pressure_reading_n)
 _pid_step = _jit(pid_step)
+_bumpless_offset = _jit(bumpless_offset)
 _kalman_predict = _jit(kalman_predict)
 _kalman_correct = _jit(kalman_correct)
 _finite_difference_update = _jit(finite_difference_update)
+_mmae_step = _jit(mmae_step)
+_tracking_penalty = _jit(tracking_penalty)
+_comfort_penalty = _jit(comfort_penalty)
+_effort_reward = _jit(effort_reward)
+
+
+def window_reward_terms(position_deg, reference_deg, indicator):
+    """``(r_m, r_c, r_e)`` of eqs. (2)-(4) (:mod:`rl.rewards`) on decision-rate windows (n, k), newest last.
+
+    Called from numpy by the decision tracker of a simulator on the numpy path; a compiled
+    simulator calls :func:`reward_terms`, this function compiled (one call instead of a few dozen
+    numpy ones).
+    """
+    return tracking_penalty(position_deg, reference_deg), comfort_penalty(position_deg), effort_reward(indicator)
 
 
 def _estimator_update_py(e, angle_meas, motor_mean, dp_meas, kind, prev, xe, age, gains, steady_gain, f, b, h, xp,
@@ -274,8 +391,53 @@ def _estimator_update_py(e, angle_meas, motor_mean, dp_meas, kind, prev, xe, age
 _estimator_update = _jit(_estimator_update_py)
 
 
+def _mmae_update_py(e, dp_meas, mm):
+    """One sensor sample of the multiple-model estimator for episode ``e`` (:meth:`BatchedMMAE.update`).
+
+    ``mm``: :meth:`MMAEBinding.args`. Each sub-model's filter steps as
+    :meth:`BatchedKalmanFilter.step` (``B u`` over the indicator window, predict, the gain of its
+    age, correct); then :func:`mmae_step` on the innovations.
+    """
+    (_, indicator, v_window, f, b_index, b_value, h, gains, s_inv, log_det, x, x_prior, innovation, age, prob, work,
+     floor) = mm
+    for j in range(v_window.shape[1] - 1, 0, -1):
+        v_window[e, j] = v_window[e, j - 1]
+    v_window[e, 0] = indicator[e]
+    last = gains.shape[1] - 1
+    bu, z = work[0], work[1]
+    z[0] = dp_meas
+    for i in range(f.shape[0]):
+        for r in range(f.shape[1]):
+            bu[r] = 0.0
+        for q in range(b_value.shape[1]):                       # B u: B's nonzero entries, in row order
+            bu[b_index[i, q, 0]] += b_value[i, q] * v_window[e, b_index[i, q, 1]]
+        _kalman_predict(x[i, e], bu, f[i], x_prior[i, e])
+        age[i, e] += 1
+        row = min(age[i, e], last)
+        _kalman_correct(x_prior[i, e], z, h[i], gains[i, row], x[i, e], innovation[i, e])
+        work[2, i], work[3, i], work[4, i] = innovation[i, e, 0], s_inv[i, row], log_det[i, row]
+    _mmae_step(prob[e], work[2], work[3], work[4], floor, prob[e])
+
+
+_mmae_update = _jit(_mmae_update_py)
+
+
+def _switch_py(bank, const, table, index, e):
+    """:meth:`ControllerBank.select` of episode ``e``'s loop in a bank block: to sub-controller ``index[e]``,
+    bumplessly."""
+    j = index[e]
+    kp, ki, kd = table[0, j], table[1, j], table[2, j]
+    if const[4] > 0.0:
+        bank[7, e] = _bumpless_offset(bank[7, e], bank[4, e], bank[6, e], bank[5, e], bank[0, e], bank[1, e],
+                                      bank[2, e], kp, ki, kd)
+    bank[0, e], bank[1, e], bank[2, e], bank[3, e] = kp, ki, kd, table[3, j]
+
+
+_switch = _jit(_switch_py)
+
+
 def _run_episode_py(e, steps, dec, dt, ref_rad, nonlinear, s, delay_r, v_before, v_jump, noise, st, step_count,
-                    mb, mc, hb, hc, kind, prev, x, age, gains, f, b, h, x_prior, innovation, ec, est, stats):
+                    mb, mc, hb, hc, kind, prev, x, age, gains, f, b, h, x_prior, innovation, ec, mm, est, stats):
     """One decision period of episode ``e``, in the order of :meth:`BatchedRehabSim._simulate_period_numpy`.
 
     The numeric kernel: the episode's state, gains and constants (``st``, ``mb``, ``hb``, ``s``: rows
@@ -336,6 +498,8 @@ def _run_episode_py(e, steps, dec, dt, ref_rad, nonlinear, s, delay_r, v_before,
         _estimator_update(e, theta_meas, sum_sensor_motor / dec, dp_meas, kind, prev, xe, age, gains, steady_gain,
                           f, b, h, xp, inn, ec, bu, z, est)
         sum_sensor_motor = 0.0
+        if mm[0]:                                       # the multiple-model estimator (its indicator: this decision's)
+            _mmae_update(e, dp_meas, mm)
     st[0, e], st[1, e], st[2, e], st[3, e], st[4, e] = theta, omega, xb0, xb1, hn
     st[5, e], st[6, e], st[7, e] = dp_true, theta_meas, dp_meas
     step_count[e] = count
@@ -349,23 +513,28 @@ _run_episode = _jit(_run_episode_py, inline="never")
 
 
 def _simulate_period(steps, dec, dt, w_ref, amp, nonlinear, s, delay_r, v_before, v_jump, noise, st, step_count,
-                     mb, mc, hb, hc, kind, prev, x, age, gains, f, b, h, x_prior, innovation, ec, est, stats):
+                     mb, mc, m_table, m_index, hb, hc, h_table, h_index, kind, prev, x, age, gains, f, b, h, x_prior,
+                     innovation, ec, mm, est, stats):
     """Every episode's decision period (``steps`` servo samples, the estimator every ``dec``).
 
-    The blocks ``st``, ``mb``, ``hb``, ``step_count`` and the estimator's ``prev``, ``x``, ``age``,
-    ``x_prior``, ``innovation`` are advanced in place; ``est`` (angle, velocity, human torque) and
-    ``stats`` are filled.
+    First each bank block (``mb``, ``hb``) switches to its sub-controllers ``m_index`` / ``h_index``
+    (gain tables ``m_table`` / ``h_table``, :func:`bank_gains`). The blocks ``st``, ``mb``, ``hb``,
+    ``step_count``, the estimator's ``prev``, ``x``, ``age``, ``x_prior``, ``innovation`` and the
+    multiple-model estimator's arrays (``mm``, :meth:`MMAEBinding.args`) are advanced in place;
+    ``est`` (angle, velocity, human torque) and ``stats`` are filled.
     """
     ref_rad = np.empty(steps)
     ref_time0 = np.nan
     for e in range(s.shape[1]):
+        _switch(mb, mc, m_table, m_index, e)
+        _switch(hb, hc, h_table, h_index, e)
         time0 = step_count[e] * dt
         if time0 != ref_time0:          # episodes in step share the reference (reset together)
             for j in range(steps):
                 ref_rad[j] = amp * np.sin(w_ref * (time0 + j * dt))
             ref_time0 = time0
         _run_episode(e, steps, dec, dt, ref_rad, nonlinear, s, delay_r, v_before, v_jump, noise, st, step_count,
-                     mb, mc, hb, hc, kind, prev, x, age, gains, f, b, h, x_prior, innovation, ec, est, stats)
+                     mb, mc, hb, hc, kind, prev, x, age, gains, f, b, h, x_prior, innovation, ec, mm, est, stats)
 
 
 def _fingerprint() -> str:
@@ -376,49 +545,63 @@ def _fingerprint() -> str:
     return digest.hexdigest()[:16]
 
 
-def _compile_kernel(cache: bool = True):
-    """The numba dispatcher of :func:`_simulate_period`, cached on disk where a cache directory is writable."""
+def _compile(func, cache: bool = True):
+    """The numba dispatcher of ``func`` (:func:`_simulate_period` or :func:`window_reward_terms`), cached on disk
+    where a cache directory is writable, under a name that carries :func:`_fingerprint`."""
     if numba is None:
         return None
-    _simulate_period.__qualname__ = f"_simulate_period_{_fingerprint()}"
+    target = _bound(func)
+    target.__qualname__ = f"{func.__name__}_{_fingerprint()}"
     if cache:
         try:
-            return numba.njit(cache=True)(_simulate_period)
+            return numba.njit(cache=True)(target)
         except RuntimeError as exc:             # no cache locator: no writable cache directory
             warnings.warn(f"numba cannot cache the simulator kernel ({exc}); it is compiled in memory",
                           RuntimeWarning, stacklevel=2)
-    return numba.njit(_simulate_period)
+    return numba.njit(target)
 
 
-def _prune_cache(dispatcher) -> None:
-    """Delete this kernel's cache entries of other fingerprints (earlier versions of the declarations)."""
+def _prune_cache(dispatcher, name: str) -> None:
+    """Delete the cache entries of function ``name`` with other fingerprints (earlier versions of the declarations)."""
     path = getattr(getattr(dispatcher, "_cache", None), "_cache_path", None)
     current = dispatcher.py_func.__qualname__ if dispatcher is not None else None
     if not path or not current:
         return
     try:
-        for name in os.listdir(path):
-            if name.startswith("kernel._simulate_period_") and not name.startswith(f"kernel.{current}-"):
-                os.remove(os.path.join(path, name))
+        for entry in os.listdir(path):
+            if entry.startswith(f"kernel.{name}_") and not entry.startswith(f"kernel.{current}-"):
+                os.remove(os.path.join(path, entry))
     except OSError:
         pass
 
 
-_dispatcher = _compile_kernel()
-_prune_cache(_dispatcher)
+#: the module's compiled entry points: global name of the dispatcher -> the function it compiles
+_ENTRY_POINTS = {"_dispatcher": _simulate_period, "_reward_dispatcher": window_reward_terms}
+_dispatcher = _compile(_simulate_period)
+_reward_dispatcher = _compile(window_reward_terms)
+for _name, _func in _ENTRY_POINTS.items():
+    _prune_cache(globals()[_name], _func.__name__)
+
+
+def _call(name: str, args: tuple):
+    """Call the dispatcher in global ``name``, compiling on first use; a cache directory that stops being writable
+    between import and the first compilation (numba then raises ``OSError`` while saving) costs a warning and an
+    in-memory compilation."""
+    try:
+        return globals()[name](*args)
+    except OSError as exc:
+        warnings.warn(f"numba could not save the simulator kernel to its cache ({exc}); compiling it in memory",
+                      RuntimeWarning, stacklevel=3)
+        globals()[name] = _compile(_ENTRY_POINTS[name], cache=False)
+        return globals()[name](*args)
 
 
 def simulate_period(*args) -> None:
-    """Run the compiled decision period (arguments of :func:`_simulate_period`), compiling on first use.
+    """Run the compiled decision period (arguments of :func:`_simulate_period`), compiling on first use."""
+    _call("_dispatcher", args)
 
-    A cache directory that stops being writable between import and the first compilation
-    (numba then raises ``OSError`` while saving) costs a warning and an in-memory compilation.
-    """
-    global _dispatcher
-    try:
-        _dispatcher(*args)
-    except OSError as exc:
-        warnings.warn(f"numba could not save the simulator kernel to its cache ({exc}); compiling it in memory",
-                      RuntimeWarning, stacklevel=2)
-        _dispatcher = _compile_kernel(cache=False)
-        _dispatcher(*args)
+
+def reward_terms(position_deg: np.ndarray, reference_deg: np.ndarray, indicator: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`window_reward_terms` compiled (compiling on first use)."""
+    return _call("_reward_dispatcher", (position_deg, reference_deg, indicator))

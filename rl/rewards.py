@@ -32,12 +32,12 @@ def effort_reward(actions: np.ndarray) -> np.ndarray:
     indicator), else 0. The sum runs over the ``k - 1`` actions before the current one, the
     mean over all ``k``.
     """
-    a = np.asarray(actions, dtype=float)
+    a = np.asarray(actions) * 1.0                       # (numpy calls only, so that rl.kernel compiles it too)
     k = a.shape[-1]
     if k < 3:
         raise ValueError("the effort reward needs a window of at least 3 actions")
-    changed = (a[..., -1] != a[..., -2]).astype(float)                     # E
-    mean = a.mean(axis=-1, keepdims=True)
+    changed = (a[..., -1] != a[..., -2]) * 1.0                             # E
+    mean = np.expand_dims(np.sum(a, axis=-1) / k, -1)
     return changed / (k - 2) * np.sum((a[..., :-1] - mean) ** 2, axis=-1)
 
 

@@ -255,10 +255,14 @@ class DecisionTracker:
     config : EnvConfig
     setting : Setting
         Supplies the reward weights.
+    window_terms : callable, optional
+        ``(r_m, r_c, r_e)`` of eqs. (2)-(4) on the windows: :func:`rl.kernel.window_reward_terms`
+        (default, numpy) or its compiled version :func:`rl.kernel.reward_terms` (the compiled simulator).
     """
 
-    def __init__(self, n: int, config: EnvConfig, setting: Setting):
+    def __init__(self, n: int, config: EnvConfig, setting: Setting, window_terms: Any = None):
         self.config = config
+        self.window_terms = window_terms or _kernel.window_reward_terms
         self.weights = setting.reward
         k = config.reward_window
         self.position_deg = np.zeros((n, k))
@@ -269,7 +273,7 @@ class DecisionTracker:
         self.position_scale = config.reward_position_scale
         self.shown_action = np.full(n, REST_ACTION, dtype=np.int64)
         self.decisions_shown = np.full(n, self.hold_decisions, dtype=np.int64)
-        self._comfort: np.ndarray | None = None      # eq. (3) of the current window, computed once per push
+        self._terms: tuple[np.ndarray, ...] | None = None   # eqs. (2)-(4) of the current windows, once per push
 
     def reset_envs(self, mask: np.ndarray, position_deg: np.ndarray, reference_deg: np.ndarray) -> None:
         """Fill the windows of the masked episodes with their initial sample (no motion, rest)."""
@@ -278,7 +282,7 @@ class DecisionTracker:
         self.indicator[mask] = 0.0
         self.shown_action[mask] = REST_ACTION
         self.decisions_shown[mask] = self.hold_decisions
-        self._comfort = None
+        self._terms = None
 
     def shown_human_action(self, requested: np.ndarray) -> np.ndarray:
         """The human action (indicator level index) that takes effect at this decision.
@@ -301,22 +305,25 @@ class DecisionTracker:
                          (self.indicator, indicator)):
             win[:, :-1] = win[:, 1:]
             win[:, -1] = new
-        self._comfort = None
+        self._terms = None
 
     def comfort(self) -> np.ndarray:
         """``r_c`` (eq. 3) of the current position window."""
-        if self._comfort is None:
-            self._comfort = rewards.comfort_penalty(self.position_deg)
-        return self._comfort
+        return self._window_terms()[1]
+
+    def _window_terms(self) -> tuple[np.ndarray, ...]:
+        """Eqs. (2)-(4) of the current windows in degrees (computed once per push)."""
+        if self._terms is None:
+            self._terms = self.window_terms(self.position_deg, self.reference_deg, self.indicator)
+        return self._terms
 
     def reward_terms(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(r_m, r_c, r_e)`` of eqs. (2)-(4) on the current windows, positions in ``reward_position_unit``."""
         u = self.position_scale
-        r_m = rewards.tracking_penalty(self.position_deg, self.reference_deg)
-        r_c = self.comfort()
+        r_m, r_c, r_e = self._window_terms()
         if u != 1.0:   # r_m is a sum of squared positions, r_c a sum of absolute ones
             r_m, r_c = r_m * (u * u), r_c * u
-        return r_m, r_c, rewards.effort_reward(self.indicator)
+        return r_m, r_c, r_e
 
     def reward(self, speed_deg_s: np.ndarray | float = 0.0) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
         """Eq. (5) (with the SPEC's signs) and its terms."""
@@ -393,8 +400,8 @@ class BatchedRehabSim:
     kernel : {"auto", "compiled", "numpy"}, optional
         Inner loop: the compiled one (:mod:`rl.kernel`, numba) or the numpy reference; default
         the environment variable ``DAMMRL_SIM_KERNEL``, else ``"auto"`` (compiled when numba
-        imports). Both give the same results to rounding. With ``observed_model_bank`` (or an
-        estimator the kernel does not know) the numpy loop runs.
+        imports). Both give the same results to rounding. With an estimator the kernel does not
+        know the numpy loop runs.
 
     Notes
     -----
@@ -460,12 +467,15 @@ class BatchedRehabSim:
             self.mmae.reset(self.n)
         self.model_probabilities = np.zeros((self.n, len(observed_model_bank or ())))
         #: True when the decision period runs compiled (:mod:`rl.kernel`), False for the numpy loop
-        self.compiled = _kernel.use_compiled(kernel) and _kernel.supports(self.estimator, self.mmae is not None)
+        self.compiled = _kernel.use_compiled(kernel) and _kernel.supports(self.estimator)
         if self.compiled:
+            self.tracker.window_terms = _kernel.reward_terms
             self._kernel_state = _kernel.ArrayBlock([(self, k) for k in _kernel.STATE_FIELDS], self.n)
             self._kernel_banks = tuple((_kernel.ArrayBlock([(bank, k) for k in _kernel.BANK_FIELDS], self.n),
-                                        _kernel.bank_constants(bank)) for bank in (self.machine_bank, self.human_bank))
+                                        _kernel.bank_constants(bank), _kernel.bank_gains(bank))
+                                       for bank in (self.machine_bank, self.human_bank))
             self._kernel_estimator = _kernel.EstimatorBinding(self.estimator, self.n)
+            self._kernel_mmae = _kernel.MMAEBinding(self.mmae, self.n)
         max_delay = int(self._table.arrays["delay"].max())
         self._hist_len = max_delay // cfg.agent_decimation + 2
         self.rng = np.random.default_rng(self.seed)
@@ -643,14 +653,19 @@ class BatchedRehabSim:
         requested, a_m = self._checked_actions(human_action, machine_action)
         a_h = self.tracker.shown_human_action(requested)    # the level on show (minimum hold)
         indicator = _INDICATOR_OF_ACTION[a_h]
-        self.human_bank.select(self._pd_for_action[a_h])
-        self.machine_bank.select(a_m)
+        human_pd = self._pd_for_action[a_h]
+        if self.compiled:           # the kernel switches the banks (the bumpless switch of ControllerBank.select)
+            # copies: resets write into ``active``, and ``a_m`` may be the caller's array
+            self.human_bank.active, self.machine_bank.active = human_pd.copy(), a_m.copy()
+        else:
+            self.human_bank.select(human_pd)
+            self.machine_bank.select(a_m)
         self.v_hist[:, 1:] = self.v_hist[:, :-1]
         self.v_hist[:, 0] = indicator
         v_after = self.v_hist[self._rows, self._delay_q]          # decision in force after the delay boundary
         v_before = self.v_hist[self._rows, self._delay_q + 1]
         v_jump = v_after - v_before
-        stats = self._simulate_period(v_before, v_jump, indicator)
+        stats = self._simulate_period(v_before, v_jump, indicator, human_pd, a_m)
         # decision-rate bookkeeping
         t = self.step_count * cfg.dt_plant_s
         ref_deg = reference_angle_deg(t, cfg)
@@ -705,12 +720,16 @@ class BatchedRehabSim:
         new_h, new_m = self._observe()
         return np.where(done[:, None], new_h, obs_h), np.where(done[:, None], new_m, obs_m)
 
-    def _simulate_period(self, v_before: np.ndarray, v_jump: np.ndarray, indicator: np.ndarray
-                         ) -> dict[str, np.ndarray]:
-        """Run one decision period at the servo rate (compiled or numpy, see ``kernel``); returns period statistics."""
+    def _simulate_period(self, v_before: np.ndarray, v_jump: np.ndarray, indicator: np.ndarray,
+                         human_pd: np.ndarray, machine_pid: np.ndarray) -> dict[str, np.ndarray]:
+        """Run one decision period at the servo rate (compiled or numpy, see ``kernel``); returns period statistics.
+
+        The banks' sub-controllers ``human_pd`` / ``machine_pid``: selected by the numpy path before
+        this call, switched to by the compiled kernel at the start of the period.
+        """
         noise = self.rng.standard_normal((self.config.agent_decimation, 3, self.n))
         if self.compiled:
-            return self._simulate_period_compiled(v_before, v_jump, noise)
+            return self._simulate_period_compiled(v_before, v_jump, indicator, noise, human_pd, machine_pid)
         return self._simulate_period_numpy(v_before, v_jump, indicator, noise)
 
     def _simulate_period_numpy(self, v_before: np.ndarray, v_jump: np.ndarray, indicator: np.ndarray,
@@ -763,34 +782,38 @@ class BatchedRehabSim:
                 if self.mmae is not None:   # indicator shown over the interval that just ended
                     self.model_probabilities = self.mmae.update(indicator, self.dp_meas)
         self.xb0, self.xb1, self.human_noise = xb0, xb1, hn
-        return self._period_stats(hit_any, sum_m, sum_h, sum_motor, max_abs_torque, sq_track, sq_dp)
+        return self._period_stats(np.stack([sum_m, sum_h, sum_motor, max_abs_torque, sq_track, sq_dp,
+                                            hit_any.astype(float)]))
 
-    def _simulate_period_compiled(self, v_before: np.ndarray, v_jump: np.ndarray, noise: np.ndarray
+    def _simulate_period_compiled(self, v_before: np.ndarray, v_jump: np.ndarray, indicator: np.ndarray,
+                                  noise: np.ndarray, human_pd: np.ndarray, machine_pid: np.ndarray
                                   ) -> dict[str, np.ndarray]:
         """The decision period as one call of the compiled kernel (:func:`rl.kernel.simulate_period`)."""
         cfg = self.config
         n, steps, dec = self.n, cfg.agent_decimation, cfg.sensor_decimation
-        (machine, machine_const), (human, human_const) = self._kernel_banks
+        (machine, machine_const, machine_gains), (human, human_const, human_gains) = self._kernel_banks
         est = np.empty((3, n))
         stats = np.zeros((len(_kernel.STAT_FIELDS), n))
         _kernel.simulate_period(steps, dec, cfg.dt_plant_s, 2.0 * np.pi * cfg.frequency_hz,
                                 np.deg2rad(cfg.amplitude_deg), self._table.nonlinear, self._subject_matrix,
                                 self._delay_r, v_before, v_jump, noise, self._kernel_state.gather(), self.step_count,
-                                machine.gather(), machine_const, human.gather(), human_const,
-                                *self._kernel_estimator.args(steps // dec), est, stats)
+                                machine.gather(), machine_const, machine_gains, machine_pid, human.gather(),
+                                human_const, human_gains, human_pd, *self._kernel_estimator.args(steps // dec),
+                                self._kernel_mmae.args(indicator, steps // dec), est, stats)
         self._kernel_estimator.done(steps // dec)
+        if self.mmae is not None:
+            self.model_probabilities = self._kernel_mmae.done(steps // dec)
         self.est_angle, self.est_velocity, self.est_human = est
-        return self._period_stats(stats[6] > 0.0, *stats[:6])
+        return self._period_stats(stats)
 
-    def _period_stats(self, hit_stop: np.ndarray, sum_m: np.ndarray, sum_h: np.ndarray, sum_motor: np.ndarray,
-                      peak_motor: np.ndarray, sq_track: np.ndarray, sq_dp: np.ndarray) -> dict[str, np.ndarray]:
-        """Period means from the sums over its servo samples (and the torque means kept for the observations)."""
-        steps = self.config.agent_decimation
-        self.mean_machine_torque = sum_m / steps
-        self.mean_human_pd_torque = sum_h / steps
-        return dict(hit_stop=hit_stop, motor_torque_nm=sum_motor / steps, machine_torque_nm=self.mean_machine_torque,
-                    human_pd_torque_nm=self.mean_human_pd_torque, peak_motor_torque_nm=peak_motor,
-                    tracking_sq_error_deg2=sq_track / steps, human_action_sq_n2=sq_dp / steps)
+    def _period_stats(self, sums: np.ndarray) -> dict[str, np.ndarray]:
+        """Period means from the sums over its servo samples, rows :data:`rl.kernel.STAT_FIELDS` (and the torque
+        means kept for the observations)."""
+        means = sums / self.config.agent_decimation
+        self.mean_machine_torque, self.mean_human_pd_torque = means[0], means[1]
+        return dict(hit_stop=sums[6] > 0.0, motor_torque_nm=means[2], machine_torque_nm=means[0],
+                    human_pd_torque_nm=means[1], peak_motor_torque_nm=sums[3], tracking_sq_error_deg2=means[4],
+                    human_action_sq_n2=means[5])
 
     # ------------------------------------------------------------------------------------
     def state_summary(self) -> dict[str, np.ndarray]:

@@ -77,6 +77,16 @@ def pid_step(error, e_prev, deriv, integ, offset, kp, ki, kd, aw, filter_pole, f
     return u, deriv, integ, offset * offset_decay
 
 
+def bumpless_offset(offset, e_prev, integ, deriv, kp, ki, kd, new_kp, new_ki, new_kd):
+    """Offset after switching a loop's gains ``(kp, ki, kd)`` to ``(new_kp, new_ki, new_kd)``, elementwise.
+
+    It absorbs the jump the switch would cause in the output at the loop's state (bumpless
+    transfer; it then decays with ``offset_decay``). One declaration for
+    :meth:`ControllerBank.select` (arrays) and the compiled simulator (:mod:`rl.kernel`, scalars).
+    """
+    return offset + ((kp - new_kp) * e_prev + (ki - new_ki) * integ + (kd - new_kd) * deriv)
+
+
 @dataclass(frozen=True)
 class PIDGains:
     """Gains of one sub-controller. A PD controller has ``ki = 0``.
@@ -222,7 +232,8 @@ class ControllerBank:
         kp, ki, kd = self._kp[index], self._ki[index], self._kd[index]
         if self.offset_decay > 0.0:
             # output jump the switch would cause at the current state, absorbed by the offset
-            self.offset += (self.kp - kp) * self.e_prev + (self.ki - ki) * self.integ + (self.kd - kd) * self.deriv
+            self.offset[...] = bumpless_offset(self.offset, self.e_prev, self.integ, self.deriv, self.kp, self.ki,
+                                               self.kd, kp, ki, kd)
         self.active = index.copy()
         self.kp, self.ki, self.kd, self.aw = kp, ki, kd, self._aw[index]
 

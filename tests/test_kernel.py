@@ -13,7 +13,7 @@ import pytest
 
 import rl.kernel as kernel
 from rl.simulator import BatchedRehabSim, EnvConfig
-from submodels.biofeedback import FOPDT
+from submodels.biofeedback import FOPDT, SOPDT
 from submodels.errors import ConfigError
 from submodels.plant import PedalParams
 from submodels.subject import SubjectModel
@@ -52,7 +52,13 @@ def _run_lockstep(ref, fast, decisions, seed):
     got_ref, got_fast = [], []
     for k in range(decisions):
         a_h, a_m = rng.integers(0, 5, ref.n), rng.integers(0, ref.n_machine_actions, ref.n)
-        out_ref, out_fast = ref.step(a_h, a_m), fast.step(a_h, a_m)
+        given = a_h.copy(), a_m.copy()
+        if k % 2:           # either steps first with the same action arrays: neither may change them
+            out_fast, out_ref = fast.step(a_h, a_m), ref.step(a_h, a_m)
+        else:
+            out_ref, out_fast = ref.step(a_h, a_m), fast.step(a_h, a_m)
+        np.testing.assert_array_equal(a_h, given[0], err_msg=f"human actions changed at decision {k}")
+        np.testing.assert_array_equal(a_m, given[1], err_msg=f"machine actions changed at decision {k}")
         assert sorted(out_ref[5]) == sorted(out_fast[5]), f"info keys at decision {k}"
         got_ref.append(_flat(out_ref))
         got_fast.append(_flat(out_fast))
@@ -107,11 +113,35 @@ def test_numpy_path_when_forced_or_without_numba(monkeypatch):
     assert np.isfinite(oh).all() and np.isfinite(r).all()
 
 
-def test_multiple_model_estimator_runs_the_numpy_path():
-    bank = [FOPDT(gain_n=20.0, time_constant_s=0.1, delay_s=0.2), FOPDT(gain_n=10.0, time_constant_s=0.2,
-                                                                          delay_s=0.25)]
-    sim = BatchedRehabSim(2, n_envs=2, seed=0, observed_model_bank=bank, kernel="compiled")
-    assert not sim.compiled and sim.obs_dim_human == 7
+#: a bank of biofeedback sub-models for the multiple-model estimator: the subjects' own, a weaker and slower
+#: FOPDT and a second-order one (so the posterior moves between them)
+MODEL_BANK = (SubjectModel().biofeedback, FOPDT(gain_n=10.0, time_constant_s=0.2, delay_s=0.25),
+              SOPDT(gain_n=25.0, natural_frequency_rad_s=9.0, damping_ratio=0.8, delay_s=0.15))
+
+
+@pytest.mark.parametrize("setting, estimator", [(2, "kalman"), (5, "finite_difference"), (8, "kalman")])
+def test_compiled_equals_numpy_with_the_multiple_model_estimator(setting, estimator):
+    """The observation's model probabilities (and everything else) over a full episode, plant terms and stops on."""
+    cfg = EnvConfig(estimator=estimator, initial_angle_std_deg=2.0)
+    subjects = [NONLINEAR, STOPS, SubjectModel()]
+    ref, fast = (BatchedRehabSim(setting, n_envs=3, seed=setting, config=cfg, subjects=subjects,
+                                 observed_model_bank=MODEL_BANK, kernel=k) for k in ("numpy", "compiled"))
+    assert fast.compiled and not ref.compiled and fast.obs_dim_human == 5 + len(MODEL_BANK)
+    _run_lockstep(ref, fast, ref.config.max_agent_steps - 5, seed=200 + setting)   # (stops restart episodes)
+    p = fast.model_probabilities
+    np.testing.assert_allclose(p.sum(axis=1), 1.0, atol=1e-12)
+    assert p.max() > 0.6 and p.min() < 0.3                              # the posterior moved away from the prior
+    for f_ref, f_fast in zip(ref.mmae.filters, fast.mmae.filters):     # the filters' states and ages too
+        np.testing.assert_allclose(f_fast.x, f_ref.x, rtol=0.0, atol=TOL)
+        np.testing.assert_array_equal(f_fast.age, f_ref.age)
+
+
+def test_multiple_model_estimator_with_a_linear_plant():
+    """Two full episodes: the time limit restarts every episode (the estimator's reset) once."""
+    ref, fast = (BatchedRehabSim(4, n_envs=2, seed=9, observed_model_bank=MODEL_BANK[:2], kernel=k)
+                 for k in ("numpy", "compiled"))
+    assert not ref._table.nonlinear and fast.compiled
+    assert _run_lockstep(ref, fast, 2 * ref.config.max_agent_steps - 3, seed=4) == 2
 
 
 def test_no_writable_cache_directory_compiles_in_memory():

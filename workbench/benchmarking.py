@@ -1,11 +1,15 @@
-"""Shared helpers for the scripts under benchmarks/: one-core pinning, best-of timing, machine description."""
+"""Shared helpers for the scripts under benchmarks/: one-core pinning, best-of timing, machine description, output."""
 
 from __future__ import annotations
 
+import json
 import os
 import platform
 import time
+from pathlib import Path
 from typing import Callable
+
+from submodels.io import write_text_atomic
 
 
 def pin_one_core() -> None:
@@ -29,3 +33,11 @@ def machine() -> dict[str, str | int]:
 
 def timer() -> float:
     return time.perf_counter()
+
+
+def emit(out: dict, path: str | Path | None = None) -> None:
+    """Print a benchmark's JSON result, and write it (atomically) to ``path`` when given."""
+    text = json.dumps(out, indent=2)
+    print(text)
+    if path is not None:
+        write_text_atomic(path, text + "\n")

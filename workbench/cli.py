@@ -44,8 +44,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     only : str, optional
         Add the arguments of this command alone (the others are listed with their help line
         but their ``add_arguments`` is not called), so that a command whose options come from
-        a heavy module (``train`` builds them from ``rl.ppo.PPOConfig``, which imports torch)
-        does not slow every other command down.
+        a heavy module does not slow every other command down.
     """
     parser = argparse.ArgumentParser(
         prog="workbench",

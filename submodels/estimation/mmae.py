@@ -70,6 +70,39 @@ def biofeedback_filter_model(model: BiofeedbackModel, noise: SensorNoise, dt_s: 
                                   measurement_names=("pressure_difference_n",), delay_samples=d)
 
 
+def mmae_step(probabilities, innovation, s_inv, log_det_2pi_s, floor, out) -> None:
+    """One Bayes step of the multiple-model estimator after a scalar measurement, written into ``out``.
+
+    ``p_i <- p_i N(y_i; 0, S_i) / sum_j p_j N(y_j; 0, S_j)`` (in logs, shifted for range), then
+    ``p_i <- floor + (1 - M floor) p_i``. Model ``i`` on the first axis of every argument: arrays of
+    episodes in :meth:`BatchedMMAE.update`, scalars in the compiled simulator (:mod:`rl.kernel`);
+    ``out`` may be ``probabilities``.
+
+    Parameters
+    ----------
+    probabilities : (M, ...)
+        Prior probabilities.
+    innovation, s_inv, log_det_2pi_s : (M, ...)
+        Each model's innovation ``y``, ``1 / S`` and ``log(2 pi S)``.
+    floor : float
+    out : (M, ...)
+        Output: the posterior probabilities.
+    """
+    m = len(out)
+    for i in range(m):
+        out[i] = np.log(np.maximum(probabilities[i], 1e-300)) - 0.5 * (innovation[i] * s_inv[i] * innovation[i]
+                                                                         + log_det_2pi_s[i])
+    top = out[0] + 0.0
+    for i in range(1, m):
+        top = np.maximum(top, out[i])
+    total = 0.0
+    for i in range(m):
+        out[i] = np.exp(out[i] - top)
+        total = total + out[i]
+    for i in range(m):
+        out[i] = floor + (1.0 - m * floor) * (out[i] / total)
+
+
 class BatchedMMAE:
     """Posterior probabilities of a bank of biofeedback sub-models, batched over episodes.
 
@@ -136,19 +169,16 @@ class BatchedMMAE:
         self.v_window[:, 1:] = self.v_window[:, :-1]
         self.v_window[:, 0] = v
         z = np.broadcast_to(np.asarray(pressure_difference_n, dtype=float), (self.n,))[:, None]
-        ll = np.empty((self.n, len(self.filters)))
-        for i, f in enumerate(self.filters):
+        y, s_inv, log_det = [], [], []
+        for f in self.filters:
             f.step(self.v_window, z)
-            ll[:, i] = f.log_likelihood
-        # p_i <- p_i L_i / sum_j p_j L_j   (in logs, shifted for range)
-        logp = np.log(np.maximum(self.probabilities, 1e-300)) + ll
-        logp -= logp.max(axis=1, keepdims=True)
-        p = np.exp(logp)
-        p /= p.sum(axis=1, keepdims=True)
-        if self.floor > 0:
-            p = self.floor + (1.0 - p.shape[1] * self.floor) * p   # p_i >= floor, sum p = 1
-        self.probabilities = p
-        return p.copy()
+            y.append(f.innovation[:, 0])
+            s_inv.append(f.schedule.S_inv[f._rows, 0, 0])
+            log_det.append(f.schedule.log_det_2pi_S[f._rows])
+        p = np.empty((len(self.filters), self.n))
+        mmae_step(self.probabilities.T, y, s_inv, log_det, self.floor, p)
+        self.probabilities = np.ascontiguousarray(p.T)
+        return self.probabilities.copy()
 
     def states(self) -> np.ndarray:
         """Posterior state of every sub-model filter, shape (n, M, nx)."""
