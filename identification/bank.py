@@ -16,7 +16,10 @@ Entries are ordered by gain, strongest first. File schema ``dammrl.model-bank/1`
      "features": ["ln_gain_n", "delay_s", "ln_rise_time_63_s"],
      "normalisation": {"mean": [...], "std": [...]},
      "entries": [{"weight": 0.4, "representative": "subject01", "members": ["subject01", ...],
-                  "centroid": [...], "model": {a dammrl.submodels/1 model}}, ...]}
+                  "centroid": [...], "spread": {"ln_gain_n": ..., "delay_s": ..., "ln_rise_time_63_s": ...},
+                  "model": {a dammrl.submodels/1 model}}, ...]}
+
+``spread``: the members' standard deviation on each feature (absent in older files: read as 0).
 
 :func:`submodels.model_bank.load_model_bank` (re-exported here) returns ``(models, weights)`` for the
 environment, which draws its simulated subject from the bank at each reset (``workbench train
@@ -36,10 +39,9 @@ import scipy.cluster.vq
 from submodels.biofeedback import BiofeedbackModel
 from submodels.errors import InputError
 from submodels.io import write_json_atomic
-from submodels.model_bank import BANK_SCHEMA, load_model_bank
+from submodels.model_bank import BANK_SCHEMA, FEATURES, load_model_bank, read_model_bank  # noqa: F401 (re-exported)
 from submodels.subject import SubjectModel
 
-FEATURES = ("ln_gain_n", "delay_s", "ln_rise_time_63_s")
 
 
 def rise_time_63_s(model: BiofeedbackModel, dt_s: float = 1e-3, horizon_s: float = 5.0) -> float:
@@ -77,6 +79,10 @@ class ModelBank:
     seed : int
     inertia : float
         Within-cluster sum of squares (normalised features).
+    spreads : ndarray, shape (K, 3)
+        Standard deviation of each cluster's members on each feature, in the features' own units
+        (``ln`` gain, delay [s], ``ln`` t63); 0 for a cluster of one. Training over the bank may
+        perturb each representative within it (:func:`submodels.model_bank.perturbed_population`).
     """
 
     models: tuple[SubjectModel, ...]
@@ -90,6 +96,7 @@ class ModelBank:
     inertia: float
     n_init: int = 10
     sources: list[str] = field(default_factory=list)
+    spreads: np.ndarray | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -103,10 +110,13 @@ class ModelBank:
             "inertia": self.inertia,
             "sources": list(self.sources),
             "entries": [{"weight": float(w), "representative": rep, "members": list(mem), "centroid": c.tolist(),
-                         "model": m.to_dict()}
-                        for m, w, mem, rep, c in zip(self.models, self.weights, self.members,
-                                                     self.representatives, self.centroids)],
+                         "spread": dict(zip(FEATURES, map(float, sp))), "model": m.to_dict()}
+                        for m, w, mem, rep, c, sp in zip(self.models, self.weights, self.members,
+                                                         self.representatives, self.centroids, self._spreads())],
         }
+
+    def _spreads(self) -> np.ndarray:
+        return np.zeros((len(self.models), len(FEATURES))) if self.spreads is None else np.asarray(self.spreads)
 
     def save(self, path: str | Path) -> Path:
         """Write ``MODELBANK.json`` atomically."""
@@ -175,11 +185,12 @@ def build_bank(models: Sequence[SubjectModel], clusters: int, *, seed: int = 0, 
     for c in range(clusters):
         idx = np.flatnonzero(assign == c)
         rep = idx[np.argmin(np.sum((z[idx] - centres[c]) ** 2, axis=1))]
-        entries.append((feats[rep, 0], rep, idx, centres[c]))
+        entries.append((feats[rep, 0], rep, idx, centres[c], feats[idx].std(axis=0)))
     entries.sort(key=lambda e: -e[0])
     return ModelBank(models=tuple(models[e[1]] for e in entries),
                      weights=np.array([e[2].size / n for e in entries]),
                      members=[[labels[i] for i in e[2]] for e in entries],
                      representatives=[labels[e[1]] for e in entries],
                      centroids=np.array([e[3] for e in entries]), mean=mean, std=std, seed=seed,
-                     inertia=inertia, n_init=n_init, sources=list(sources or []))
+                     inertia=inertia, n_init=n_init, sources=list(sources or []),
+                     spreads=np.array([e[4] for e in entries]))

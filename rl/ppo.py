@@ -44,11 +44,15 @@ Every piece (:func:`compute_gae`, :func:`clipped_surrogate_loss`, :func:`critic_
 Speed (issue 14): the update does not go through autograd. The gradient of ``ppo_loss`` with
 respect to the logits and values is written out (:func:`ppo_loss_gradients`) and back-propagated
 through the two hidden layers by hand (:func:`mlp_forward_t`, :func:`mlp_backward_t`); a test
-checks it against autograd of the functions above to 1e-9 in float64. Gradients are clipped as
-one flat buffer per agent and stepped with torch's fused Adam. Rollouts evaluate every agent's
+checks it against autograd of the functions above to 1e-9 in float64. During an update both agents'
+actors and critics live as zero-padded rows of one :class:`MLPStack` (parameters, gradients and Adam's
+moments), so that one norm per agent clips them and one call of torch's fused Adam kernel steps them all
+(:class:`_StackedAdam`); each network still runs its own products (batching the four into one product per
+layer was measured 1.7x slower: see the comment above :class:`MLPStack`). Rollouts evaluate every agent's
 normaliser, actor and critic as one network (:class:`RolloutPolicies`). These round differently
 from the module path (float32, 1e-7); learning is the same within seed noise (``tests/test_ppo.py``,
-``benchmarks/bench_ppo.py``). The ``nn.Module`` networks remain what is saved, evaluated and exported.
+``benchmarks/bench_ppo.py``). The ``nn.Module`` networks remain what is saved, evaluated and exported:
+the stack is copied from them and their optimisers at the start of an update and back at its end.
 """
 
 from __future__ import annotations
@@ -265,18 +269,80 @@ def mlp3(in_dim: int, hidden: int, out_dim: int, activation: str = "tanh", out_s
                          layer_init(nn.Linear(hidden, out_dim), std=out_std))
 
 
-# The learner's own forward and backward of an :func:`mlp3` (its update and rollouts; the modules
-# serve evaluation, export and checkpoints). One agent's minibatch step costs 2.0 ms this way
-# against 4.1 ms through the modules and autograd (docs/rl.md): torch's ``tanh`` is not vectorised
-# on this project's CPUs and its sigmoid is, ``log_softmax`` over 5 logits is 16x faster along the
-# first axis of a (5, 1200) array than along the last of (1200, 5), and MKL's product for the first
-# layer's weight gradient is 5x faster as ``(x^T g)^T`` than as ``g^T x``.
+# The learner's own forward and backward of an :func:`mlp3` (its update and rollouts; the modules serve
+# evaluation, export and checkpoints). Torch's ``tanh`` is not vectorised on this project's CPUs and its
+# sigmoid is; ``log_softmax`` over 5 logits is 16x faster along the first axis of a (5, 1200) array than
+# along the last of (1200, 5); MKL's product for the first layer's weight gradient is 5x faster as
+# ``(x^T g)^T`` than as ``g^T x``, and the hidden layer's forward product 1.2x faster with the weight
+# transposed into a contiguous copy than as a transposed view. The update runs each network on its own
+# (1200 x 64 activations stay in the core's cache; one batched product over all four networks, tried,
+# was 1.7x slower) and keeps the parameters, gradients and Adam's state of all of them in one
+# :class:`MLPStack`, so that one norm clips and one fused Adam call steps them all.
 MLPLayers = tuple[tuple[torch.Tensor, torch.Tensor], ...]
+#: A stack of ``k`` :func:`mlp3` networks: ``(w1_t, b1, w2, b2, w3, b3)`` of shapes (k, in, hidden),
+#: (k, 1, hidden), (k, hidden, hidden), (k, 1, hidden), (k, out, hidden), (k, out, 1) (first weight transposed)
+StackedMLP = tuple[torch.Tensor, ...]
 
 
 def mlp_layers(net: nn.Sequential) -> MLPLayers:
     """``(weight, bias)`` of each linear layer of an :func:`mlp3` (detached views of its parameters)."""
     return tuple((m.weight.detach(), m.bias.detach()) for m in net if isinstance(m, nn.Linear))
+
+
+class MLPStack:
+    """``k`` :func:`mlp3` networks with one hidden width, their parameters as rows of one zero-padded tensor.
+
+    Network ``j``'s parameters are row ``j`` of :attr:`flat` (k, P), in the layout of :data:`StackedMLP`
+    (first weight transposed), padded with zeros to the largest input and output size of the stack;
+    :meth:`net_layers` gives a network's unpadded parts as :data:`MLPLayers` views. Gradients and optimiser
+    state laid out alike (:meth:`views`) let one norm and one fused Adam call treat all the networks. Every
+    row is laid out and aligned alike whatever ``k``, so a network's arithmetic does not depend on what it is
+    stacked with.
+
+    Parameters
+    ----------
+    nets : sequence of MLPLayers
+        The networks (:func:`mlp_layers`); copied in.
+    in_dim, out_dim : int, optional
+        Padded sizes (default: the largest of ``nets``).
+    """
+
+    def __init__(self, nets: list[MLPLayers] | tuple[MLPLayers, ...], in_dim: int | None = None,
+                 out_dim: int | None = None):
+        self.in_dims = [int(layers[0][0].shape[1]) for layers in nets]
+        self.out_dims = [int(layers[2][0].shape[0]) for layers in nets]
+        hidden, dtype = int(nets[0][0][0].shape[0]), nets[0][0][0].dtype
+        self.in_dim, self.out_dim = in_dim or max(self.in_dims), out_dim or max(self.out_dims)
+        self.shapes = ((self.in_dim, hidden), (1, hidden), (hidden, hidden), (1, hidden), (self.out_dim, hidden),
+                       (self.out_dim, 1))
+        # each row a whole number of 64-byte lines: every row is aligned alike (vectorised kernels split an
+        # unaligned row differently, which would make a network's rounding depend on its row)
+        size = sum(a * b for a, b in self.shapes)
+        self.flat = torch.zeros((len(nets), -(-size // 16) * 16), dtype=dtype)
+        self.layers = self.views(self.flat)
+        for j, layers in enumerate(nets):
+            for view, p in zip(self.net_views(self.layers, j), (w for layer in layers for w in layer)):
+                view.copy_(p)
+
+    def __len__(self) -> int:
+        return self.flat.shape[0]
+
+    def views(self, flat: torch.Tensor) -> StackedMLP:
+        """``flat`` (k, P) as a :data:`StackedMLP` (:attr:`flat`, or a gradient or optimiser state laid out like it)."""
+        sizes = [a * b for a, b in self.shapes]
+        parts = flat[:, :sum(sizes)].split(sizes, dim=1)
+        return tuple(part.view(-1, *shape) for part, shape in zip(parts, self.shapes))
+
+    def net_views(self, stacked: StackedMLP, j: int) -> list[torch.Tensor]:
+        """Network ``j``'s entries of ``stacked``, unpadded, shaped like its parameters (``parameters()`` order)."""
+        w1_t, b1, w2, b2, w3, b3 = stacked
+        i, o = self.in_dims[j], self.out_dims[j]
+        return [w1_t[j, :i].t(), b1[j, 0], w2[j], b2[j, 0], w3[j, :o], b3[j, :o, 0]]
+
+    def net_layers(self, stacked: StackedMLP, j: int) -> MLPLayers:
+        """:meth:`net_views` as :data:`MLPLayers` (the arguments of :func:`mlp_forward_t`, :func:`mlp_backward_t`)."""
+        w1, b1, w2, b2, w3, b3 = self.net_views(stacked, j)
+        return (w1, b1), (w2, b2), (w3, b3)
 
 
 #: Factor the hidden layers' products are computed with, for :func:`activate_` (exact in binary)
@@ -301,10 +367,14 @@ def dense_activation(x: torch.Tensor, weight_t: torch.Tensor, bias: torch.Tensor
 
 
 def activation_backward(grad_out: torch.Tensor, out: torch.Tensor, activation: str) -> torch.Tensor:
-    """Gradient at a hidden layer's pre-activation from the one at its output ``out`` (may overwrite ``grad_out``)."""
+    """Gradient at a hidden layer's pre-activation from the one at its output ``out``.
+
+    Torch's own derivative kernels (those autograd runs), one pass each: ``g (1 - tanh^2)``, and ``g``
+    where the ReLU's output is positive, else 0.
+    """
     if activation == "tanh":
-        return torch.addcmul(grad_out, grad_out * out, out, value=-1.0)      # g (1 - tanh^2)
-    return grad_out.masked_fill_(out <= 0.0, 0.0)
+        return torch.ops.aten.tanh_backward(grad_out, out)
+    return torch.ops.aten.threshold_backward(grad_out, out, 0.0)
 
 
 def mlp_forward_t(layers: MLPLayers, x: torch.Tensor, activation: str
@@ -312,7 +382,7 @@ def mlp_forward_t(layers: MLPLayers, x: torch.Tensor, activation: str
     """An :func:`mlp3` on ``x`` (B, in): its output *transposed*, (out, B), and what :func:`mlp_backward_t` needs."""
     (w1, b1), (w2, b2), (w3, b3) = layers
     h1 = dense_activation(x, w1.t(), b1, activation)
-    h2 = dense_activation(h1, w2.t(), b2, activation)
+    h2 = dense_activation(h1, w2.t().contiguous(), b2, activation)
     return torch.addmm(b3[:, None], w3, h2.t()), (x, h1, h2)
 
 
@@ -320,7 +390,8 @@ def mlp_backward_t(layers: MLPLayers, saved: tuple[torch.Tensor, ...], grad_out_
                    activation: str, out: list[torch.Tensor] | None = None) -> list[torch.Tensor]:
     """Gradients of an :func:`mlp3`'s parameters (``parameters()`` order) from its output's, ``grad_out_t`` (out, B).
 
-    ``out``: tensors of the parameters' shapes to write them into (returned); default new ones.
+    ``out``: tensors of the parameters' shapes to write them into (returned; e.g. :meth:`MLPStack.net_views`
+    of a gradient buffer); default new ones.
     """
     w2, w3 = layers[1][0], layers[2][0]
     x, h1, h2 = saved
@@ -644,6 +715,84 @@ class _AgentBatch:
         return (self.obs, self.critic_obs, self.actions, self.logprobs, self.advantages, self.returns, self.values)
 
 
+class _StackedAdam:
+    """The agents' ``torch.optim.Adam`` (fused) steps on an :class:`MLPStack` of their actors then critics.
+
+    Holds the gradients and Adam's moments laid out like the stack's parameters (the moments and step
+    counts copied in from each optimiser's state, or zero before its first step, as torch creates them).
+    :meth:`clip_and_step` is ``clip_grad_norm_`` over each agent's parameters followed by its optimiser's
+    ``step()``: torch's fused Adam kernel, the one ``step()`` runs, called once over all the networks' rows
+    (each agent's rows with its step count). :meth:`store` writes the parameters and the state back.
+
+    Parameters
+    ----------
+    stack : MLPStack
+        Rows ``0 .. n-1``: the agents' actors; ``n .. 2n-1``: their critics.
+    optimizers : list of torch.optim.Adam
+        Each agent's (fused, plain Adam; one hyper-parameter set for all).
+    parameters : list of list of nn.Parameter
+        Each agent's actor then critic parameters, the optimiser's order.
+    """
+
+    def __init__(self, stack: MLPStack, optimizers: list[torch.optim.Adam], parameters: list[list[nn.Parameter]]):
+        n = len(optimizers)
+        self.stack, self.optimizers, self.parameters = stack, optimizers, parameters
+        groups = [opt.param_groups[0] for opt in optimizers]
+        hyper = {(g["lr"], *g["betas"], g["eps"], g["weight_decay"]) for g in groups}
+        if len(hyper) > 1 or any(g["amsgrad"] or g["maximize"] or not g["fused"] or g["capturable"] for g in groups):
+            raise ValueError("the stacked update needs one plain fused Adam configuration for every agent")
+        self.group = groups[0]
+        self.grad_flat = torch.zeros_like(stack.flat)
+        self.grads = stack.views(self.grad_flat)
+        self.moments = {key: torch.zeros_like(stack.flat) for key in ("exp_avg", "exp_avg_sq")}
+        self.steps = []
+        for i, opt in enumerate(optimizers):
+            states = [opt.state.get(p) for p in parameters[i]]
+            self.steps.append(states[0]["step"].clone() if all(states) else torch.zeros((), dtype=torch.float32))
+            if all(states):
+                for key, flat in self.moments.items():
+                    for j in (i, n + i):
+                        for view, state in zip(stack.net_views(stack.views(flat), j), states[6 * (j // n):]):
+                            view.copy_(state[key])
+        self.net_steps = [self.steps[j % n] for j in range(len(stack))]
+        # each network's parameters and gradients as views (made once: the steps update them in place), and the rows
+        self.net_layers = [stack.net_layers(stack.layers, j) for j in range(len(stack))]
+        self.net_grads = [stack.net_views(self.grads, j) for j in range(len(stack))]
+        self.rows = [list(flat.unbind(0)) for flat in (stack.flat, self.grad_flat, self.moments["exp_avg"],
+                                                       self.moments["exp_avg_sq"])]
+
+    def clip_and_step(self, max_grad_norm: float) -> None:
+        """Clip each agent's gradient (:attr:`grads`) to global norm ``max_grad_norm``, then Adam-step the stack."""
+        # nn.utils.clip_grad_norm_ per agent: each network's norm (a row each), then each agent's actor's and
+        # critic's combined elementwise, so that an agent's arithmetic does not depend on the stack
+        n = len(self.optimizers)
+        net_norm = torch.linalg.vector_norm(self.grad_flat, dim=1)
+        coef = torch.clamp(max_grad_norm / (torch.hypot(net_norm[:n], net_norm[n:]) + 1e-6), max=1.0)
+        self.grad_flat.view(2, n, -1).mul_(coef[None, :, None])
+        torch._foreach_add_(self.steps, 1)
+        g = self.group
+        torch._fused_adam_(*self.rows, [], self.net_steps, amsgrad=False, lr=g["lr"], beta1=g["betas"][0],
+                           beta2=g["betas"][1], weight_decay=g["weight_decay"], eps=g["eps"], maximize=False)
+
+    @torch.no_grad()
+    def store(self) -> None:
+        """Write the parameters into the modules and the moments and step counts into the optimisers' states."""
+        stack, n = self.stack, len(self.optimizers)
+        moments = {key: stack.views(flat) for key, flat in self.moments.items()}
+        for j in range(len(stack)):
+            i = j % n
+            params, opt = self.parameters[i][6 * (j // n): 6 * (j // n) + 6], self.optimizers[i]
+            for k, (p, w) in enumerate(zip(params, stack.net_views(stack.layers, j))):
+                p.copy_(w)
+                state = opt.state[p]
+                if not state:                                   # the first step: the state torch's would create
+                    state.update(step=torch.zeros((), dtype=torch.float32), exp_avg=torch.zeros_like(p),
+                                 exp_avg_sq=torch.zeros_like(p))
+                state["step"].copy_(self.steps[i])
+                for key, m in moments.items():
+                    state[key].copy_(stack.net_views(m, j)[k])
+
+
 class DualAgentPPO:
     """Two PPO learners (human, machine) on one shared reward.
 
@@ -676,13 +825,12 @@ class DualAgentPPO:
         self.models = {a: AgentModel(obs_dims[a], n_actions[a], joint if config.centralised_critic else obs_dims[a],
                                      config.hidden_units, config.activation, config.value_norm,
                                      config.value_norm_beta) for a in self.agents}
-        # each agent's actor then critic parameters: the order of AgentModel.parameters() and of mlp_backward_t;
-        # their gradients are views of one flat buffer per agent (one norm and one product clip them)
+        # each agent's actor then critic parameters: the order of AgentModel.parameters() and of mlp_backward_t
         self._parameters = {a: list(self.models[a].actor.parameters()) + list(self.models[a].critic.parameters())
                             for a in self.agents}
-        self._grad_flat = {a: torch.zeros(sum(p.numel() for p in ps)) for a, ps in self._parameters.items()}
-        self._grads = {a: [g.view(p.shape) for g, p in zip(self._grad_flat[a].split([p.numel() for p in ps]), ps)]
-                       for a, ps in self._parameters.items()}
+        # every network of the update padded to one input and one output size (see _epochs)
+        self._stack_dims = (max(max(m.obs_dim, m.critic_dim) for m in self.models.values()),
+                            max(m.n_actions for m in self.models.values()))
         # fused: torch's one-kernel Adam (the same update as the per-tensor default, rounded differently)
         self.optimizers = {a: torch.optim.Adam(self._parameters[a], lr=config.learning_rate, eps=1e-5, fused=True)
                            for a in self.agents}
@@ -849,26 +997,36 @@ class DualAgentPPO:
         ``perms``: each agent's permutation per epoch; None: draw them epoch by epoch (one agent,
         stopping early when its approximate KL passes ``target_kl``). Returns the loss metrics:
         those of each agent's last minibatch, and the clip fraction over all of them.
+
+        The agents' actors and critics step as one :class:`MLPStack` (rows: the actors, then the critics),
+        padded to the sizes of all of this learner's networks, so that an agent's arithmetic is the same
+        whether it steps alone or with the other: the parameters and Adam's state are copied into the stack
+        here and back into the modules and optimisers at the end (:class:`_StackedAdam`).
         """
         cfg = self.config
         agents = tuple(batches)
         clipfracs: dict[str, list[torch.Tensor]] = {a: [] for a in agents}
         stats: dict[str, dict[str, float]] = {}
         n_mb, size = cfg.num_minibatches, cfg.minibatch_size
-        # the networks' weights as tensors (views: the optimiser updates them in place)
-        layers = {a: (mlp_layers(self.models[a].actor.net), mlp_layers(self.models[a].critic.net)) for a in agents}
-        for epoch in range(cfg.update_epochs):
-            shuffled = {a: batches[a].take(perms[a][epoch] if perms is not None else torch.randperm(batches[a].size))
-                        for a in agents}
-            for k in range(n_mb):
-                for a in agents:
-                    clipfrac, st = self._minibatch_step(a, layers[a], shuffled[a].rows(k * size, (k + 1) * size),
-                                                        k == n_mb - 1)
-                    clipfracs[a].append(clipfrac)
-                    if st is not None:
-                        stats[a] = st
-            if perms is None and cfg.target_kl is not None and stats[agents[0]]["approx_kl"] > cfg.target_kl:
-                break
+        models = [self.models[a] for a in agents]
+        stack = MLPStack([mlp_layers(m.actor.net) for m in models] + [mlp_layers(m.critic.net) for m in models],
+                         *self._stack_dims)
+        adam = _StackedAdam(stack, [self.optimizers[a] for a in agents], [self._parameters[a] for a in agents])
+        try:
+            for epoch in range(cfg.update_epochs):
+                shuffled = {a: batches[a].take(perms[a][epoch] if perms is not None else
+                                               torch.randperm(batches[a].size)) for a in agents}
+                for k in range(n_mb):
+                    step = self._minibatch_step(adam, {a: shuffled[a].rows(k * size, (k + 1) * size)
+                                                       for a in agents}, k == n_mb - 1)
+                    for a, (clipfrac, st) in step.items():
+                        clipfracs[a].append(clipfrac)
+                        if st is not None:
+                            stats[a] = st
+                if perms is None and cfg.target_kl is not None and stats[agents[0]]["approx_kl"] > cfg.target_kl:
+                    break
+        finally:
+            adam.store()
         out: dict[str, float] = {}
         for a in agents:
             out.update({f"losses/{a}/{k}": v for k, v in stats[a].items()})
@@ -876,46 +1034,27 @@ class DualAgentPPO:
         return out
 
     @torch.no_grad()
-    def _minibatch_step(self, a: str, layers: tuple[MLPLayers, MLPLayers], mb: _AgentBatch, with_stats: bool
-                        ) -> tuple[torch.Tensor, dict[str, float] | None]:
-        """One gradient step of agent ``a`` (``layers``: its actor's and critic's :func:`mlp_layers`) on a
-        minibatch; its clip fraction and (``with_stats``) the loss metrics.
+    def _minibatch_step(self, adam: _StackedAdam, minibatches: Mapping[str, _AgentBatch], with_stats: bool
+                        ) -> dict[str, tuple[torch.Tensor, dict[str, float] | None]]:
+        """One gradient step of the agents of ``minibatches`` (``adam``: the stack of their actors, then their
+        critics); per agent its clip fraction and (``with_stats``) the loss metrics.
 
         The loss of :func:`ppo_loss_gradients` through :func:`mlp_forward_t` / :func:`mlp_backward_t`
-        (autograd's gradient, computed directly), the global norm clip over the agent's actor and
-        critic, then its Adam step.
+        (autograd's gradient, computed directly), then each agent's global norm clip over its actor and critic
+        and its Adam step (:class:`_StackedAdam`).
         """
         cfg, act = self.config, self.config.activation
-        actor, critic = layers
-        logits_t, saved_actor = mlp_forward_t(actor, mb.obs, act)
-        values_t, saved_critic = mlp_forward_t(critic, mb.obs if mb.critic_obs is None else mb.critic_obs, act)
-        grad_logits, grad_values, clipfrac, stats = ppo_loss_gradients(logits_t, values_t[0], mb, cfg, with_stats)
-        grads = self._grads[a]
-        mlp_backward_t(actor, saved_actor, grad_logits, act, out=grads[:6])
-        mlp_backward_t(critic, saved_critic, grad_values[None], act, out=grads[6:])
-        flat = self._grad_flat[a]                   # nn.utils.clip_grad_norm_ on the agent's parameters:
-        flat.mul_(torch.clamp(cfg.max_grad_norm / (torch.linalg.vector_norm(flat) + 1e-6), max=1.0))
-        for p, g in zip(self._parameters[a], grads):
-            p.grad = g
-        self._adam_step(a)
-        return clipfrac, stats
-
-    def _adam_step(self, a: str) -> None:
-        """``self.optimizers[a].step()``: the two operations torch's fused Adam runs on CPU, on the optimizer's own
-        state (bit for bit its step; ``tests/test_ppo.py``), without ``Optimizer.step``'s per-call bookkeeping
-        (160 us against the update's 15 us here). The first step, which creates the state, runs ``step()``."""
-        opt = self.optimizers[a]
-        group, params = opt.param_groups[0], self._parameters[a]
-        states = [opt.state.get(p) for p in params]
-        if not all(states) or group["amsgrad"] or group["maximize"] or not group["fused"] or group["capturable"]:
-            opt.step()
-            return
-        steps = [s["step"] for s in states]
-        torch._foreach_add_(steps, 1)
-        torch._fused_adam_(params, [p.grad for p in params], [s["exp_avg"] for s in states],
-                           [s["exp_avg_sq"] for s in states], [], steps, amsgrad=False, lr=group["lr"],
-                           beta1=group["betas"][0], beta2=group["betas"][1], weight_decay=group["weight_decay"],
-                           eps=group["eps"], maximize=False)
+        n, result = len(minibatches), {}
+        for i, (a, mb) in enumerate(minibatches.items()):
+            actor, critic = adam.net_layers[i], adam.net_layers[n + i]
+            logits_t, saved_actor = mlp_forward_t(actor, mb.obs, act)
+            values_t, saved_critic = mlp_forward_t(critic, mb.obs if mb.critic_obs is None else mb.critic_obs, act)
+            grad_logits, grad_values, clipfrac, stats = ppo_loss_gradients(logits_t, values_t[0], mb, cfg, with_stats)
+            mlp_backward_t(actor, saved_actor, grad_logits, act, out=adam.net_grads[i])
+            mlp_backward_t(critic, saved_critic, grad_values[None], act, out=adam.net_grads[n + i])
+            result[a] = clipfrac, stats
+        adam.clip_and_step(cfg.max_grad_norm)
+        return result
 
     def train_iteration(self, env: BatchedEnv, reset_seed: int | None = None) -> dict[str, float]:
         """Collect one rollout (see :meth:`collect` for ``reset_seed``), update on it; returns metrics."""
@@ -968,6 +1107,6 @@ def run_ppo(env: BatchedEnv, config: PPOConfig, seed: int = 0,
 
 __all__ = ["PPOConfig", "compute_gae", "clipped_surrogate_loss", "critic_loss", "categorical_entropy",
            "ppo_loss", "ppo_loss_gradients", "sample_categorical", "explained_variance", "approx_kl", "layer_init",
-           "mlp3", "mlp_layers", "dense_activation", "activate_", "activation_backward", "mlp_forward_t",
-           "mlp_backward_t", "merge_moments", "RunningMeanStd", "Actor", "Critic", "AgentModel", "RolloutPolicies",
-           "PopArtNormalizer", "BatchedStep", "BatchedEnv", "Rollout", "DualAgentPPO", "run_ppo"]
+           "mlp3", "mlp_layers", "MLPStack", "StackedMLP", "dense_activation", "activate_", "activation_backward",
+           "mlp_forward_t", "mlp_backward_t", "merge_moments", "RunningMeanStd", "Actor", "Critic", "AgentModel",
+           "RolloutPolicies", "PopArtNormalizer", "BatchedStep", "BatchedEnv", "Rollout", "DualAgentPPO", "run_ppo"]

@@ -40,7 +40,7 @@ from rl.runs import (
 from rl.simulator import BatchedRehabSim, EnvConfig
 from submodels.errors import ConfigError, InputError
 from submodels.io import atomic_path
-from submodels.model_bank import load_model_bank
+from submodels.model_bank import FEATURES, perturbed_population, read_model_bank
 from submodels.settings import Setting, load_controller_bank, load_setting
 from submodels.subject import SubjectModel
 
@@ -114,16 +114,17 @@ def make_env(setting: Setting, subject: SubjectModel | Sequence[SubjectModel], n
 
 
 def load_population(model_bank: str | Path | tuple[Sequence[SubjectModel], Sequence[float]]
-                    ) -> tuple[tuple[SubjectModel, ...], np.ndarray, str]:
-    """The subjects of a model bank (``MODELBANK.json`` or ``(models, weights)``), their weights and source."""
+                    ) -> tuple[tuple[SubjectModel, ...], np.ndarray, str, np.ndarray]:
+    """The subjects of a model bank (``MODELBANK.json`` or ``(models, weights)``), their weights, source and
+    spreads on :data:`submodels.model_bank.FEATURES` (zeros for ``(models, weights)``)."""
     if isinstance(model_bank, (str, Path)):
-        models, weights = load_model_bank(model_bank)
-        return tuple(models), np.asarray(weights, dtype=float), str(model_bank)
+        models, weights, spreads = read_model_bank(model_bank)
+        return tuple(models), np.asarray(weights, dtype=float), str(model_bank), spreads
     models, weights = model_bank
     models, weights = tuple(models), np.asarray(weights, dtype=float)
     if not models or weights.shape != (len(models),) or np.any(weights <= 0) or not np.isfinite(weights).all():
         raise ConfigError("a model bank needs one weight > 0 per model", column="model_bank")
-    return models, weights / weights.sum(), f"{len(models)} models"
+    return models, weights / weights.sum(), f"{len(models)} models", np.zeros((len(models), len(FEATURES)))
 
 
 def with_population(env_cfg: EnvConfig, models: Sequence[SubjectModel], observe: bool) -> EnvConfig:
@@ -172,15 +173,18 @@ def _new_run(out: Path, set_obj: Setting, subject: SubjectModel, source: str, ba
 
 def _fresh_start(out: Path, setting: int | Setting | None, model: str | Path | SubjectModel | None,
                  bank: str | Path | None, config: PPOConfig | None, seed: int, env_config: EnvConfig | None,
-                 model_bank: Any = None, observe_bank: bool = True) -> _Start:
+                 model_bank: Any = None, observe_bank: bool = True, perturb: int = 0) -> _Start:
     set_obj = resolve_setting(setting, bank)
     population = None
     if model_bank is not None:
         if model is not None:
             raise ConfigError("give a subject model or a model bank, not both", column="model_bank")
-        models, weights, source = load_population(model_bank)
+        models, weights, source, spreads = load_population(model_bank)
         subject = models[0]
-        population = {"models": [m.to_dict() for m in models], "weights": weights.tolist(), "source": source}
+        drawn, drawn_w = perturbed_population(models, weights, spreads, perturb, seed)
+        population = {"models": [m.to_dict() for m in drawn], "weights": drawn_w.tolist(), "source": source,
+                      "bank_size": len(models), "perturb": {"per_member": int(perturb), "seed": int(seed),
+                                                             "spreads": spreads.tolist(), "features": list(FEATURES)}}
         source = f"model bank {source}"
     else:
         subject = load_subject(model)
@@ -189,7 +193,7 @@ def _fresh_start(out: Path, setting: int | Setting | None, model: str | Path | S
                   (f"SubjectModel '{subject.subject}'" if model is not None else "default SubjectModel()"))
     # the run stores the timing it trains with (the nominal subject's) and the models it observes
     env_cfg = (env_config or EnvConfig()).resolved(subject)
-    if population is not None:
+    if population is not None:         # the posterior is over the bank's members, not their perturbed copies
         env_cfg = with_population(env_cfg, models, observe_bank)
     run = _new_run(out, set_obj, subject, source, bank, config or PPOConfig(), env_cfg, seed, population)
     return _Start(run, set_obj, subject, env_cfg)
@@ -285,7 +289,7 @@ def train(setting: int | Setting | None = None, out: str | Path = "run", *, mode
           env_config: EnvConfig | None = None, resume: bool = False, init_from: str | Path | None = None,
           checkpoint_every: int = 5, max_updates: int | None = None, progress: bool = True,
           log=None, tensorboard: str | Path | None = None, model_bank: Any = None,
-          observe_bank: bool = True) -> TrainingRun:
+          observe_bank: bool = True, perturb: int = 0) -> TrainingRun:
     """Train both agents on one setting and write the run directory ``out``.
 
     Parameters
@@ -321,13 +325,13 @@ def train(setting: int | Setting | None = None, out: str | Path = "run", *, mode
     log : callable, optional
         ``log(str)`` for one-line notes (default: print to stderr).
     tensorboard : path, optional
-        Also write the per-update metrics to this TensorBoard log directory (:class:`rl.runs.MetricsLog`;
-        the ``[tensorboard]`` extra).
+        Also write the metrics to this TensorBoard log directory (the ``[tensorboard]`` extra).
     model_bank : path or (models, weights), optional
         Train over a bank (``MODELBANK.json``) instead of ``model``: each episode draws its subject
-        with the cluster weights, so one policy pair serves every level of incapacity.
-    observe_bank : bool
-        With ``model_bank``, the agents observe the MMAE posterior over it (``EnvConfig.observed_models``).
+        with the cluster weights. With ``observe_bank`` the agents observe the MMAE posterior over
+        it (``EnvConfig.observed_models``); ``perturb``: also this many perturbations of each member
+        within its cluster's spread (:func:`submodels.model_bank.perturbed_population`, seeded by ``seed``).
+    observe_bank : bool, perturb : int
 
     Returns
     -------
@@ -342,12 +346,12 @@ def train(setting: int | Setting | None = None, out: str | Path = "run", *, mode
         if start.state is None:
             note(f"{out}: run already complete ({start.run.updates} updates)")
             return start.run
+    elif init_from is not None:
+        start = _warm_start(out, init_from, setting, model, bank, config, seed, env_config)
     else:
-        start = (_warm_start(out, init_from, setting, model, bank, config, seed, env_config) if init_from is not None
-                 else _fresh_start(out, setting, model, bank, config, seed, env_config, model_bank, observe_bank))
-    run, cfg = start.run, start.run.config
+        start = _fresh_start(out, setting, model, bank, config, seed, env_config, model_bank, observe_bank, perturb)
+    run, cfg, (models, weights) = start.run, start.run.config, start.population
     out.mkdir(parents=True, exist_ok=True)
-    models, weights = start.population
     env = make_env(start.setting, models, cfg.num_envs, rollout_seed(run.seed, 0), start.env_config, weights)
     ppo = build_trainer(run, env)
     _restore(ppo, start, out, resume, note)

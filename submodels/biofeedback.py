@@ -189,6 +189,22 @@ class _LinearDelayModel:
         subject's pressure difference has mostly followed it (visual reaction, then force rise)."""
         return float(self.delay_s + self.rise_time_s())
 
+    def perturbed(self, gain_factor: float, delay_shift_s: float, time_factor: float) -> "BiofeedbackModel":
+        """This model with its gain times ``gain_factor``, its dead time shifted by ``delay_shift_s`` (at
+        least 0) and its lag's time scale times ``time_factor`` (every rise time scales by exactly that).
+
+        The three axes of :func:`identification.bank.features` (``ln gain``, delay, ``ln t63``), so a
+        bank member's spread on them perturbs it within its cluster (:mod:`submodels.model_bank`).
+        """
+        if not (gain_factor > 0.0 and time_factor > 0.0 and math.isfinite(delay_shift_s)):
+            raise ConfigError(f"a perturbation needs factors > 0 and a finite delay shift, got {gain_factor!r}, "
+                              f"{delay_shift_s!r}, {time_factor!r}", column="biofeedback")
+        return dataclasses.replace(self, gain_n=self.gain_n * gain_factor,
+                                   delay_s=max(self.delay_s + delay_shift_s, 0.0), **self._time_scaled(time_factor))
+
+    def _time_scaled(self, factor: float) -> dict[str, float]:  # pragma: no cover - overridden
+        raise NotImplementedError
+
     def to_dict(self) -> dict[str, Any]:
         return {"structure": self.structure,
                 "params": {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}}
@@ -223,6 +239,9 @@ class FOPDT(_LinearDelayModel):
     def casadi_params(self) -> np.ndarray:
         return np.array([self.gain_n, self.time_constant_s])
 
+    def _time_scaled(self, factor: float) -> dict[str, float]:
+        return {"time_constant_s": self.time_constant_s * factor}
+
 
 @dataclass(frozen=True)
 class SOPDT(_LinearDelayModel):
@@ -255,6 +274,9 @@ class SOPDT(_LinearDelayModel):
     @property
     def casadi_params(self) -> np.ndarray:
         return np.array([self.gain_n, self.natural_frequency_rad_s, self.damping_ratio])
+
+    def _time_scaled(self, factor: float) -> dict[str, float]:
+        return {"natural_frequency_rad_s": self.natural_frequency_rad_s / factor}
 
 
 BiofeedbackModel = Union[FOPDT, SOPDT]

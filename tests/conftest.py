@@ -6,9 +6,21 @@ import os
 
 import pytest
 
-from lsl_fixtures import LSL_API_CFG, use_loopback_lsl  # tests dir on sys.path
+import background_check  # tests dir on sys.path
+from lsl_fixtures import LSL_API_CFG, use_loopback_lsl
 
 use_loopback_lsl()      # Lab Streaming Layer on loopback only, before any test module can import pylsl
+
+
+@pytest.hookimpl(trylast=True)          # after the -m / -k deselection
+def pytest_collection_modifyitems(config, items):
+    """The packaging check starts now, in the background (``tests/background_check.py``); its test runs last."""
+    if not config.option.collectonly:
+        background_check.start(items)
+
+
+def pytest_sessionfinish(session, exitstatus):
+    background_check.stop()
 
 
 @pytest.fixture(autouse=True, scope="session")

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import scipy.integrate
 import scipy.linalg
-from filterpy.kalman import KalmanFilter, MMAEFilterBank, rts_smoother
+from filterpy.kalman import MMAEFilterBank, rts_smoother
 
 from submodels.estimation.observers import ESTIMATORS, FiniteDifferenceEstimator, make_estimator
 from submodels.biofeedback import FOPDT, SOPDT
@@ -242,6 +242,33 @@ def test_steady_gain_equals_dare_solution(subject):
     p = scipy.linalg.solve_discrete_are(model.F.T, model.H.T, model.Q, model.R)     # prior covariance
     k = p @ model.H.T @ np.linalg.inv(model.H @ p @ model.H.T + model.R)
     np.testing.assert_allclose(sched.K[-1], k, rtol=1e-7, atol=1e-12)
+
+
+def test_shared_schedule_grown_in_steps_equals_one_grown_at_once(subject):
+    """Filters of one model share one table; rows appended in many small extensions equal a table grown at once
+    (the MMAE filters' pressure-bias states never reach a steady gain, so their tables keep growing)."""
+    from submodels.estimation.mmae import biofeedback_filter_model
+
+    model = biofeedback_filter_model(subject.biofeedback, subject.noise, DT, 40, True)
+    a, b = BatchedKalmanFilter(model), BatchedKalmanFilter(model)
+    assert a.schedule is b.schedule
+    longer = biofeedback_filter_model(subject.biofeedback, subject.noise, DT, 41, True)   # another B only
+    assert BatchedKalmanFilter(longer).schedule is a.schedule
+    no_bias = biofeedback_filter_model(subject.biofeedback, subject.noise, DT, 40, False)
+    assert BatchedKalmanFilter(no_bias).schedule is not a.schedule
+    stepped = GainSchedule(model)
+    for age in range(1, 700, 7):
+        stepped.extend(age)
+    at_once = GainSchedule(model)
+    at_once.extend(len(stepped.K) - 1)
+    assert stepped.steady_age is None and len(stepped.K) == len(at_once.K) > 700
+    for name in ("P_prior", "P_post", "S", "K", "S_inv", "log_det_2pi_S"):
+        np.testing.assert_array_equal(getattr(stepped, name), getattr(at_once, name), err_msg=name)
+    s = at_once.S[1:, 0, 0]
+    np.testing.assert_allclose(at_once.S_inv[1:, 0, 0], 1.0 / s, rtol=1e-14)
+    np.testing.assert_allclose(at_once.log_det_2pi_S[1:], np.log(2 * np.pi * s), rtol=1e-14)
+    assert np.isnan(at_once.S_inv[0]).all() and np.isnan(at_once.log_det_2pi_S[0])
+
 
 
 def test_make_estimator_builds_kalman_and_resets_per_episode(subject):

@@ -102,3 +102,91 @@ def test_a_hand_written_actors_file_with_a_bad_observed_model_is_refused(tmp_pat
     cfg = EnvConfig(observed_models=({"structure": "FOPDT", "params": {"gain_n": -1}},))
     with pytest.raises(InputError, match="observed_models"):
         cfg.observed_biofeedback()
+
+
+def test_a_perturbation_moves_the_features_by_exactly_its_draw():
+    """gain x exp(d0), delay + d1, every rise time x exp(d2) (the bank's feature axes), for both structures."""
+    from identification.bank import features
+    from submodels.biofeedback import SOPDT
+
+    for bio in (FOPDT(gain_n=20.0, time_constant_s=0.1, delay_s=0.2),
+                SOPDT(gain_n=15.0, natural_frequency_rad_s=9.0, damping_ratio=0.8, delay_s=0.15)):
+        m = SubjectModel(biofeedback=bio)
+        moved = SubjectModel(biofeedback=bio.perturbed(math.exp(0.3), -0.05, math.exp(-0.2)))
+        d = features(moved) - features(m)
+        np.testing.assert_allclose(d[:2], [0.3, -0.05], atol=1e-12)
+        assert abs(d[2] + 0.2) < 0.02        # t63 is read off a 1 ms simulation: within its resolution
+        assert moved.biofeedback.rise_time_s() == pytest.approx(bio.rise_time_s() * math.exp(-0.2), abs=2e-3)
+    assert FOPDT(delay_s=0.1).perturbed(1.0, -0.5, 1.0).delay_s == 0.0
+    with pytest.raises(Exception, match="factors > 0"):
+        FOPDT().perturbed(0.0, 0.0, 1.0)
+
+
+def test_perturbed_population_shares_each_members_weight_and_draws_within_its_spread():
+    from submodels.model_bank import perturbed_population
+
+    spreads = np.array([[0.2, 0.03, 0.1], [0.0, 0.0, 0.0]])      # the second: a cluster of one
+    models, w = perturbed_population([WEAK, STRONG], [0.75, 0.25], spreads, 400, seed=3)
+    assert [m.subject for m in models[:3]] == ["weak", "strong", "weak~1"] and len(models) == 402
+    np.testing.assert_allclose(w[:2], [0.75 / 401, 0.25])
+    np.testing.assert_allclose(w.sum(), 1.0)
+    copies = models[2:]
+    ln_gain = np.log([m.biofeedback.gain_n for m in copies]) - math.log(WEAK.biofeedback.gain_n)
+    delay = np.array([m.biofeedback.delay_s for m in copies]) - WEAK.biofeedback.delay_s
+    ln_tau = np.log([m.biofeedback.time_constant_s for m in copies]) - math.log(WEAK.biofeedback.time_constant_s)
+    for x, s in ((ln_gain, 0.2), (delay, 0.03), (ln_tau, 0.1)):   # N(0, s): mean within 4 s/sqrt(n), std within 10 %
+        assert abs(x.mean()) < 4 * s / math.sqrt(len(x)) and abs(x.std() / s - 1) < 0.1
+    assert all(m.plant == WEAK.plant for m in copies)
+    again, _ = perturbed_population([WEAK, STRONG], [0.75, 0.25], spreads, 400, seed=3)
+    assert again == models                                     # seeded
+    assert perturbed_population([WEAK], [1.0], spreads[:1], 0)[0] == (WEAK,)
+
+
+def test_a_bank_file_carries_each_clusters_spread(tmp_path):
+    from identification.bank import build_bank, features
+    from submodels.model_bank import load_model_bank, read_model_bank
+
+    subjects = [SubjectModel(subject=f"s{i}", biofeedback=FOPDT(gain_n=g, time_constant_s=t, delay_s=d))
+                for i, (g, t, d) in enumerate([(10, 0.09, 0.19), (11, 0.10, 0.2), (40, 0.2, 0.3)])]
+    bank = build_bank(subjects, 2, seed=0)
+    path = bank.save(tmp_path / "bank.json")
+    models, weights, spreads = read_model_bank(path)
+    assert [m.subject for m in models] == ["s2", "s1"] or [m.subject for m in models] == ["s2", "s0"]
+    f = np.array([features(m) for m in subjects[:2]])
+    np.testing.assert_allclose(spreads, [[0, 0, 0], f.std(axis=0)], atol=1e-12)
+    assert len(load_model_bank(path)[0]) == 2
+    data = __import__("json").loads(path.read_text())
+    data["entries"][1]["spread"]["delay_s"] = -1.0
+    bad = tmp_path / "bad.json"
+    bad.write_text(__import__("json").dumps(data))
+    with pytest.raises(InputError, match=r"entries\[1\]\.spread\.delay_s"):
+        read_model_bank(bad)
+    del data["entries"][1]["spread"]                           # older files: no spread, read as 0
+    bad.write_text(__import__("json").dumps(data))
+    assert read_model_bank(bad)[2].tolist() == [[0, 0, 0], [0, 0, 0]]
+
+
+def test_training_over_a_perturbed_bank_records_its_population_and_observes_the_members(tmp_path):
+    from rl.train import train
+    from identification.bank import build_bank
+
+    subjects = [SubjectModel(subject=f"s{i}", biofeedback=FOPDT(gain_n=g, time_constant_s=t, delay_s=d))
+                for i, (g, t, d) in enumerate([(10, 0.09, 0.19), (11, 0.10, 0.2), (40, 0.2, 0.3)])]
+    path = build_bank(subjects, 2, seed=0).save(tmp_path / "bank.json")
+    tiny = PPOConfig(total_steps=4 * 10, num_envs=4, num_steps=10, num_minibatches=1, update_epochs=1, hidden_units=8)
+    train(4, tmp_path / "run", model_bank=path, perturb=3, config=tiny, env_config=EnvConfig(episode_s=1.0),
+          progress=False, log=lambda s: None)
+    run = TrainingRun.load(tmp_path / "run")
+    models, weights = run.population_obj()
+    assert len(models) == 2 + 3 and run.population["perturb"]["per_member"] == 3
+    assert [m.subject for m in models[2:]] == ["s1~1", "s1~2", "s1~3"] or \
+        [m.subject for m in models[2:]] == ["s0~1", "s0~2", "s0~3"]
+    np.testing.assert_allclose(weights, [1 / 3] + [2 / 3 / 4] * 4)
+    assert len(run.env_config_obj().observed_models) == 2
+
+
+def test_perturb_without_a_model_bank_is_refused_by_name(tmp_path, capsys):
+    from workbench.cli import main
+
+    assert main(["train", "--setting", "4", "--perturb", "2", "--out", str(tmp_path / "run")]) == 2
+    assert "--perturb" in capsys.readouterr().err and not (tmp_path / "run").exists()

@@ -8,13 +8,12 @@ versions of ``constraints-min.txt``) by ``scripts/ci_packaging.sh``, which the s
 
 from __future__ import annotations
 
-import os
 import re
-import subprocess
 import sys
 import tomllib
 from pathlib import Path
 
+import background_check
 import pytest
 from packaging.requirements import Requirement
 from packaging.version import Version
@@ -135,10 +134,17 @@ def test_constraints_min_pins_every_lower_bound():
 
 
 @pytest.mark.slow
-def test_wheel_installs(tmp_path):
-    """The built wheel in fresh venvs: [train] and the demo, the core without torch, the minimum versions."""
-    r = subprocess.run(["bash", str(ROOT / "scripts" / "ci_packaging.sh"), str(tmp_path)], cwd=tmp_path,
-                       env=dict(os.environ, PYTHON=sys.executable), capture_output=True, text=True, timeout=1800)
+def test_wheel_installs():
+    """The built wheel in fresh venvs: [train] and the demo, the core without torch, the minimum versions.
+
+    The script runs in the background from the end of collection (``tests/background_check.py``); this
+    test, the session's last, waits for it.
+    """
+    check = background_check.take()
+    try:
+        r = check.result(timeout_s=1800)
+    finally:
+        check.cleanup()
     steps = re.findall(r"^ci-packaging: (.*) ok in (\d+) s$", r.stderr, flags=re.M)
     print("\n".join(f"{name}: {sec} s" for name, sec in steps))
     assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-8000:]

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 import torch
 
-from rl.ppo import (AgentModel, BatchedStep, DualAgentPPO, PopArtNormalizer, PPOConfig, RolloutPolicies,
-                    RunningMeanStd, _AgentBatch, approx_kl, categorical_entropy, clipped_surrogate_loss, compute_gae,
-                    critic_loss, explained_variance, mlp3, mlp_backward_t, mlp_forward_t, mlp_layers, ppo_loss,
-                    ppo_loss_gradients, run_ppo)
+from rl.ppo import (AgentModel, BatchedStep, DualAgentPPO, MLPStack, PopArtNormalizer, PPOConfig,
+                    RolloutPolicies, RunningMeanStd, _AgentBatch, _StackedAdam, approx_kl, categorical_entropy,
+                    clipped_surrogate_loss, compute_gae, critic_loss, explained_variance, mlp3, mlp_backward_t,
+                    mlp_forward_t, mlp_layers, ppo_loss, ppo_loss_gradients, run_ppo)
 from submodels.errors import ConfigError
 
 
@@ -463,6 +463,20 @@ def test_lockstep_update_equals_the_agent_after_agent_loop():
     assert b.update_index == 0 and a.update_index == 1
 
 
+@pytest.mark.parametrize("target_kl, epochs_run", [(1e-12, 1), (None, 3)], ids=["early-stop", "all-epochs"])
+def test_target_kl_stops_each_agents_epochs_early(target_kl, epochs_run):
+    """With ``target_kl`` each agent updates on its own and stops after the epoch whose last minibatch's
+    approximate KL passes it (here after the first: any step moves the policy by more than 1e-12); its Adam
+    step count says how many minibatch steps it took. Without, every agent runs every epoch."""
+    env = CoordinationGame(num_envs=8, length=4)
+    cfg = small_config(num_envs=8, num_steps=8, num_minibatches=2, update_epochs=3, target_kl=target_kl)
+    ppo = DualAgentPPO(env.obs_dims, env.n_actions, cfg, seed=0)
+    m = ppo.train_iteration(env)
+    for a in ppo.agents:
+        assert {float(s["step"]) for s in ppo.optimizers[a].state.values()} == {2.0 * epochs_run}
+        assert len(ppo.optimizers[a].state) == 12 and m[f"losses/{a}/approx_kl"] > 1e-12
+
+
 @pytest.mark.parametrize("written_with", [{"foreach": None}, {"foreach": True}], ids=["per-tensor", "multi-tensor"])
 def test_adam_stays_fused_after_loading_a_checkpoint_of_another_implementation(written_with):
     env = CoordinationGame(num_envs=4, length=4)
@@ -480,21 +494,44 @@ def test_adam_stays_fused_after_loading_a_checkpoint_of_another_implementation(w
     assert other.update_index == 2
 
 
-def test_the_learners_adam_step_is_torchs_fused_adam_bit_for_bit():
-    env = CoordinationGame(num_envs=8, length=4)
-    cfg = small_config(num_envs=8, num_steps=8, num_minibatches=2, update_epochs=3)
-    a, b = (DualAgentPPO(env.obs_dims, env.n_actions, cfg, seed=2) for _ in range(2))
-    ro = a.collect(env)
-    state = copy.deepcopy(a.state_dict())
-    a.update(ro)
-    b.load_state_dict(state)                                         # (the torch RNG too: the same minibatches)
-    b._adam_step = lambda agent: b.optimizers[agent].step()          # torch's own Optimizer.step
-    b.update(ro)
-    for agent in a.agents:
-        assert a.optimizers[agent].state and all(torch.equal(x, y) for x, y in zip(
-            a.models[agent].state_dict().values(), b.models[agent].state_dict().values()))
-        for sa, sb in zip(a.optimizers[agent].state.values(), b.optimizers[agent].state.values()):
-            assert all(torch.equal(sa[k], sb[k]) for k in ("step", "exp_avg", "exp_avg_sq"))
+@pytest.mark.parametrize("max_grad_norm", [math.inf, 0.05], ids=["unclipped", "clipped"])
+def test_the_learners_stacked_adam_is_clip_grad_norm_and_torchs_fused_adam(max_grad_norm):
+    """_StackedAdam (both agents' networks as zero-padded rows of one stack, one norm per agent, one fused Adam
+    call) against nn.utils.clip_grad_norm_ and each agent's own torch.optim.Adam(fused=True).step(), over three
+    steps from a fresh state, to float32 rounding: the same fused kernel, but it runs its vectorised loop
+    over a stacked row where it runs its scalar tail over a small tensor alone (they round differently), and
+    each agent's norm is combined from its networks' norms, not summed over one flat buffer. The padding
+    stays zero, and the optimisers end up holding the state torch's step would have made."""
+    torch.manual_seed(0)
+    ours = [AgentModel(3, 5, 3, hidden=16), AgentModel(4, 2, 4, hidden=16)]
+    ref = copy.deepcopy(ours)
+    params = [[list(m.actor.parameters()) + list(m.critic.parameters()) for m in models] for models in (ours, ref)]
+    opts = [[torch.optim.Adam(ps, lr=1e-2, eps=1e-5, fused=True) for ps in agent_params] for agent_params in params]
+    for _ in range(3):
+        grads = [[torch.randn_like(p) for p in ps] for ps in params[0]]
+        stack = MLPStack([mlp_layers(m.actor.net) for m in ours] + [mlp_layers(m.critic.net) for m in ours], 4, 5)
+        adam = _StackedAdam(stack, opts[0], params[0])
+        for j in range(4):                                 # rows: the actors, then the critics
+            for view, g in zip(adam.net_grads[j], grads[j % 2][6 * (j // 2):]):
+                view.copy_(g)
+        adam.clip_and_step(max_grad_norm)
+        adam.store()
+        again = MLPStack([mlp_layers(m.actor.net) for m in ours] + [mlp_layers(m.critic.net) for m in ours], 4, 5)
+        assert torch.equal(adam.stack.flat, again.flat)    # the padded entries are still zero
+        for ps, gs, opt in zip(params[1], grads, opts[1]):
+            for p, g in zip(ps, gs):
+                p.grad = g.clone()
+            torch.nn.utils.clip_grad_norm_(ps, max_grad_norm)
+            opt.step()
+    for opt_ours, opt_ref in zip(*opts):
+        s_ours, s_ref = opt_ours.state_dict(), opt_ref.state_dict()
+        assert s_ours["state"].keys() == s_ref["state"].keys()
+        for k, st in s_ref["state"].items():
+            assert s_ours["state"][k]["step"].dtype == st["step"].dtype and float(s_ours["state"][k]["step"]) == 3.0
+            for key in ("exp_avg", "exp_avg_sq"):
+                torch.testing.assert_close(s_ours["state"][k][key], st[key], rtol=1e-5, atol=0)   # (a few float32 ulps)
+    for p, q in zip(*([p for ps in agent_params for p in ps] for agent_params in params)):
+        torch.testing.assert_close(p, q, rtol=1e-6, atol=1e-8)      # (atol: lr 1e-2 times 1e-6)
 
 
 # Reference for the learning-equivalence test: mean training return over the first 12 updates on the

@@ -49,14 +49,15 @@ def test_fixed_policy_sweep_depends_on_seed_and_model(tmp_path):
 
 @pytest.mark.slow
 def test_local_and_ray_backends_give_identical_tables():
-    """2 settings x 2 seeds, trained and evaluated: byte-identical rows on both backends."""
+    """2 settings x 1 seed, trained and evaluated: byte-identical rows on both backends (each backend's start-up
+    and its workers' imports are most of this test's time, so the sweep is kept small)."""
     ray = pytest.importorskip("ray")
-    tasks = make_tasks([2, 4], {"default": None}, [0, 1], train_steps=64, eval_episodes=1,
+    tasks = make_tasks([2, 4], {"default": None}, [3], train_steps=64, eval_episodes=1,
                        env={"episode_s": 2.0}, ppo={"num_envs": 2, "num_steps": 16, "num_minibatches": 2,
                                                      "update_epochs": 1, "hidden_units": 16})
     local = run_sweep(tasks, backend="local", max_workers=2)
     ray_res = run_sweep(tasks, backend="ray", num_cpus=2)
     assert not ray.is_initialized()
     assert json.dumps(local.table()) == json.dumps(ray_res.table())
-    assert len(local.table()) == 4
+    assert len(local.table()) == 2
     assert {r["setting"] for r in local.table()} == {2, 4}

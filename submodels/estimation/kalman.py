@@ -71,6 +71,11 @@ def kalman_correct(x_prior, z, h, k, x_post, innovation) -> None:
         x_post[i] = x_prior[i] + acc
 
 
+#: :meth:`GainSchedule.shared`'s schedules, by model and tolerance (at most ``_SHARED_SCHEDULES_MAX``)
+_SHARED_SCHEDULES: dict[tuple, "GainSchedule"] = {}
+_SHARED_SCHEDULES_MAX = 64
+
+
 class GainSchedule:
     """Data-independent covariance recursion of an LTI Kalman filter, indexed by filter age.
 
@@ -96,21 +101,47 @@ class GainSchedule:
         self._S = [np.full((nz, nz), np.nan)]
         self._K = [np.zeros((nx, nz))]
         self.steady_age: int | None = None
+        self.P_prior = self.P_post = self.S = self.K = self.S_inv = self.log_det_2pi_S = None
         self._freeze()
 
+    @classmethod
+    def shared(cls, model: LinearGaussianModel, tolerance: float = 1e-13) -> "GainSchedule":
+        """The process's one schedule of ``model`` (its matrices, by value) and ``tolerance``.
+
+        The recursion depends on the model alone, so every filter of the same model (each new
+        simulator, evaluation or session of a study) extends and reads one table instead of
+        growing its own from age 0. Filters only read the table and extend it; rows never change.
+        """
+        arrays = (np.asarray(a, dtype=float) for a in (model.F, model.H, model.Q, model.R, model.P0))
+        key = (float(tolerance), *((a.shape, a.tobytes()) for a in arrays))
+        sched = _SHARED_SCHEDULES.get(key)
+        if sched is None:
+            if len(_SHARED_SCHEDULES) >= _SHARED_SCHEDULES_MAX:     # a long session of many models: start over
+                _SHARED_SCHEDULES.clear()
+            sched = _SHARED_SCHEDULES[key] = cls(model, tolerance)
+        return sched
+
     def _freeze(self) -> None:
-        self.P_prior = np.array(self._P_prior)
-        self.P_post = np.array(self._P_post)
-        self.S = np.array(self._S)
-        self.K = np.array(self._K)
-        self.S_inv = np.array([np.linalg.inv(s) if np.all(np.isfinite(s)) else np.full_like(s, np.nan)
-                               for s in self._S])
-        self.log_det_2pi_S = np.array([np.linalg.slogdet(2 * np.pi * s)[1] if np.all(np.isfinite(s)) else np.nan
-                                       for s in self._S])
+        """The tables as arrays: the rows added since the last call appended (the recursion's lists keep them all)."""
+        done = 0 if self.K is None else len(self.K)
+        if done == len(self._K):
+            return
+        new_s = np.array(self._S[done:])
+        finite = np.all(np.isfinite(new_s), axis=(1, 2))
+        s_inv = np.full_like(new_s, np.nan)
+        log_det = np.full(len(new_s), np.nan)
+        if finite.any():
+            s_inv[finite] = np.linalg.inv(new_s[finite])
+            log_det[finite] = np.linalg.slogdet(2 * np.pi * new_s[finite])[1]
+        parts = ((np.array(self._P_prior[done:]), "P_prior"), (np.array(self._P_post[done:]), "P_post"),
+                 (new_s, "S"), (np.array(self._K[done:]), "K"), (s_inv, "S_inv"), (log_det, "log_det_2pi_S"))
+        for rows, name in parts:
+            old = getattr(self, name)
+            setattr(self, name, rows if old is None else np.concatenate([old, rows]))
 
     def extend(self, age: int) -> None:
-        """Make rows up to ``age`` available (or up to convergence)."""
-        if self.steady_age is not None or age < len(self._K):
+        """Make rows up to ``age`` available (or up to convergence, or to ``max_age``)."""
+        if self.steady_age is not None or age < len(self._K) or len(self._K) > self.max_age:
             return
         m = self.model
         F, H, Q, R = m.F, m.H, m.Q, m.R
@@ -170,7 +201,7 @@ class BatchedKalmanFilter:
 
     def __init__(self, model: LinearGaussianModel, tolerance: float = 1e-13, constrain_prior=None):
         self.model = model
-        self.schedule = GainSchedule(model, tolerance)
+        self.schedule = GainSchedule.shared(model, tolerance)
         #: optional in-place projection of the predicted states (e.g. mechanical stops); None: linear filter
         self.constrain_prior = constrain_prior
         self.reset(1)

@@ -93,6 +93,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "the multiple-model (MMAE) posterior over the bank (--no-observe-bank: not)")
     parser.add_argument("--observe-bank", action=argparse.BooleanOptionalAction, default=True,
                         help="with --model-bank, the MMAE posterior in the observations (default on)")
+    parser.add_argument("--perturb", type=int, default=0, metavar="N",
+                        help="with --model-bank, also train on N perturbations of each bank member within its "
+                             "cluster's spread (gain, delay, rise time; seeded by --seed; default 0)")
     parser.add_argument("--controllers", "--bank", dest="bank", default=None, metavar="CONTROLLERS.json",
                         help="designed sub-controller banks (dammrl.controller-bank/1, from workbench design) instead "
                              "of the paper's; --bank is the old name of this option, still accepted")
@@ -126,6 +129,8 @@ def run(args: argparse.Namespace) -> int:
                                                              flag="--model", what="subject model", required=False)
     if args.model_bank and args.model:
         raise InputError("give --model or --model-bank, not both", column="--model-bank")
+    if args.perturb and not args.model_bank:
+        raise InputError("--perturb perturbs the members of a --model-bank; give one", column="--perturb")
     # on --resume the run's own configuration is used unless options are given (then they must agree)
     config = None if args.resume and not ppo_overrides_given(args) else ppo_config_from_args(args)
     env_config = env_config_from_args(args.env)
@@ -134,7 +139,7 @@ def run(args: argparse.Namespace) -> int:
                        env_config=env_config, resume=args.resume, checkpoint_every=args.checkpoint_every,
                        progress=_options.progress_enabled(args), log=_options.say(args),
                        tensorboard=args.tensorboard, model_bank=args.model_bank,
-                       observe_bank=args.observe_bank)
+                       observe_bank=args.observe_bank, perturb=args.perturb)
     out = st.final_path
     ret = "-" if result.final_return is None else f"{result.final_return:.6g}"
     print(f"{out}: {result.status}, {result.updates} updates, {result.global_step} steps in "
@@ -152,7 +157,7 @@ def _run_directory(args: argparse.Namespace, model: str | None, to_workspace: bo
     label = "bank" if args.bank else f"s{args.setting}"
     inputs = [p for p in (model, args.bank, args.model_bank) if p is not None]
     params = {"setting": args.setting, "bank": args.bank, "model": model, "model_bank": args.model_bank,
-              "observe_bank": args.observe_bank, "env": args.env or [],
+              "observe_bank": args.observe_bank, "perturb": args.perturb, "env": args.env or [],
               "ppo": {f.name: getattr(args, f"ppo_{f.name}") for f, _, _ in _ppo_fields()
                       if getattr(args, f"ppo_{f.name}", None) is not None}}
     with ws.new_artifact("runs", f"run-{label}", directory=True, inputs=inputs, parameters=params, seed=args.seed,
