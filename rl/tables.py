@@ -15,6 +15,8 @@ states :func:`relation_sentences`. Both use the same groups, pairs and paper num
 * Within each reward group, the two settings of the paper's Table 3 form the tested pair
   (lower paper value, higher paper value) (:func:`paper_tested_pairs`): 2/4 and 6/8 in the paper's
   numbering, the same settings under any other numbering.
+* Settings of the two rewards with the same human PD and machine PID banks are bank-matched pairs
+  (:func:`bank_matched_pairs`: 1/5, 2/6, 3/8, 4/7), the comparison of the rewards that no bank confounds.
 
 Table 3's value column is the setting's ``paper_value`` in the settings data (the paper's Tables 2
 and 3 give the same values); the settings data holds no MSEs, so those two columns are
@@ -133,6 +135,24 @@ def paper_tested_pairs(settings: Mapping[Hashable, Setting]) -> list[tuple[Any, 
         tested = sorted((k for k in keys if table3_row(settings[k])), key=lambda k: table3_row(settings[k]).value)
         if len(tested) > 1:
             pairs.append((tested[0], tested[-1]))
+    return pairs
+
+
+def bank_matched_pairs(settings: Mapping[Hashable, Setting]) -> list[tuple[Any, Any]]:
+    """(effort-weighted, comfort-weighted) settings with the same human PD and machine PID banks, in setting order.
+
+    The fair comparison of the two rewards: the banks set how much pressure a level asks for and how
+    hard the machine drives, so only a pair that shares both isolates the reward (1/5, 2/6, 3/8, 4/7
+    in the paper's numbering; from the settings data, under any numbering).
+    """
+    groups = effort_and_comfort(settings)
+    if groups is None:
+        return []
+    effort, comfort = groups
+    pairs = []
+    for e in effort:
+        banks = (settings[e].human_pd, settings[e].machine_pid)
+        pairs += [(e, c) for c in comfort if (settings[c].human_pd, settings[c].machine_pid) == banks]
     return pairs
 
 
@@ -331,6 +351,14 @@ def _claims(settings: Mapping[Hashable, Setting], mean_value: Mapping[Any, float
     check of our own ranking; ``mean_value`` (mean over seeds) picks each reward's best and worst here."""
     groups, pairs = effort_and_comfort(settings), paper_tested_pairs(settings)
     out = _group_claims(groups, pairs) if groups and len(pairs) == 2 else []
+    matched = bank_matched_pairs(settings)
+    if matched:     # the paper's direction between the rewards, where the banks are the same
+        names = ", ".join(f"{e}/{c}" for e, c in matched)
+        for name, q, unit in _QUANTITIES:
+            out.append(_Claim(
+                f"{name}: effort-weighted above comfort-weighted in every pair with the same controller banks "
+                f"({names})", lambda t, q=q: min(t[e][q] - t[c][q] for e, c in matched),
+                tuple(k for pair in matched for k in pair), q, unit, False))
     for lo, hi in pairs:
         out.append(_Claim(f"setting {hi} (higher paper value) tracks better than setting {lo}",
                           lambda t, lo=lo, hi=hi: t[lo]["tracking_mse_deg2"] - t[hi]["tracking_mse_deg2"],
@@ -672,5 +700,6 @@ class TablesResult:
 
 __all__ = ["PAPER_TABLE3_MSE", "Table3Row", "RULES", "SUMMARISED", "Estimate", "decide", "seed_tables", "summarise",
            "Relation", "TablesResult", "paper_setting", "table3_row", "as_setting",
-           "setting_order", "reward_groups", "effort_and_comfort", "paper_tested_pairs", "paper_table3", "kendall_tau",
+           "setting_order", "reward_groups", "effort_and_comfort", "paper_tested_pairs", "bank_matched_pairs",
+           "paper_table3", "kendall_tau",
            "relations", "relation_sentences", "rankings", "gains_text"]

@@ -39,7 +39,7 @@ def test_reward_groups_follow_the_settings_file():
 
 def test_relations_on_the_papers_own_numbers_hold_as_the_paper_says():
     rels = relations(paper_like(), SETTINGS)
-    assert len(rels) == 10
+    assert len(rels) == 12
     for r in rels:
         if r.paper is not None:
             assert r.here == r.paper, r.claim
@@ -48,6 +48,22 @@ def test_relations_on_the_papers_own_numbers_hold_as_the_paper_says():
     c = by_claim(rels)
     assert c["human action MSE: mean over settings 1-4 above mean over 5-8"].here
     assert c["tracking error MSE: mean over settings 1-4 above mean over 5-8"].here
+
+
+def test_bank_matched_pairs_come_from_the_settings_data_and_decide_per_seed():
+    """1/5, 2/6, 3/8, 4/7 share both banks (Table 2); the claim holds in a seed only if every pair has the sign."""
+    from rl.tables import bank_matched_pairs
+
+    assert bank_matched_pairs(SETTINGS) == [(1, 5), (2, 6), (3, 8), (4, 7)]
+    assert bank_matched_pairs({n: SETTINGS[n] for n in (2, 4, 6, 8)}) == [(2, 6)]
+    key = ("human action MSE: effort-weighted above comfort-weighted in every pair with the same controller banks "
+           "(1/5, 2/6, 3/8, 4/7)")
+    seed0, seed1 = paper_like(), paper_like()
+    seed1[7]["human_action_mse"] = 470.0            # 4/7: 468.17 - 470 < 0 in this seed only
+    r = by_claim(relations({n: [seed0[n], seed1[n]] for n in seed0}, SETTINGS))[key]
+    assert r.verdict == "mixed" and r.seeds_agree == 1 and r.paper is None
+    assert r.effect.values == pytest.approx([480.0 - 460.84, 468.17 - 470.0])   # each seed's smallest pair (3/8, 4/7)
+    assert "(paper: only 2, 4, 6, 8 reported)" in r.detail
 
 
 def test_relations_report_a_reversal():
@@ -190,7 +206,7 @@ def test_reproduce_end_to_end_tiny(tmp_path):
         assert r["per_seed"]["0"]["train_steps"] == 120 and len(r["ci95"]["value"]) == 2
         assert r["human_action_mse"] > 0 and r["tracking_mse_deg2"] > 0
         assert 0.0 <= r["rest_fraction"] <= 1.0 and r["indicator_changes_per_s"] >= 0.0
-    assert len(data["relations"]) == 10 and (tmp_path / "tables.md").exists()
+    assert len(data["relations"]) == 12 and (tmp_path / "tables.md").exists()
     assert {rel["verdict"] for rel in data["relations"]} <= {"holds", "reversed", "mixed"}
     assert sorted(data["figures"].values()) == ["traces-reward1.svg", "traces-reward2.svg"]
     assert (tmp_path / "traces-reward1.svg").read_text().lstrip().startswith("<?xml")
@@ -209,7 +225,7 @@ def test_study_of_an_open_decision_one_row_per_variant(tmp_path):
     assert [v["variant"] for v in data["variants"]] == ["reward_position_unit=deg", "reward_position_unit=rad"]
     assert [t.env_config["reward_position_unit"] for t in tables] == ["deg", "rad"]
     for v in data["variants"]:
-        assert (tmp_path / v["tables"]).exists() and len(v["relations"]) == 10
+        assert (tmp_path / v["tables"]).exists() and len(v["relations"]) == 12
         assert all(r["verdict"] in ("holds", "reversed", "mixed") for r in v["relations"])
     # same seed, same episodes: the rad variant's tracking MSE (in deg^2) is measured alike, its value differs
     deg, rad = tables
