@@ -25,6 +25,7 @@ import casadi as ca
 import numpy as np
 
 from submodels.errors import ConfigError
+from submodels.io import is_finite_number
 from submodels.lti import casadi_dm_to_numpy, zoh_discretize
 
 # ---------------------------------------------------------------------------------------
@@ -101,7 +102,7 @@ def _check_fields(obj: Any, positive: tuple[str, ...], nonneg: tuple[str, ...] =
         if f.name.startswith("_"):
             continue
         v = getattr(obj, f.name)
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        if not is_finite_number(v):
             raise ConfigError(f"must be a finite number, got {v!r}", column=f.name)
     for name in positive:
         if getattr(obj, name) <= 0:

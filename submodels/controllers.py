@@ -34,6 +34,7 @@ import control as ct
 import numpy as np
 
 from submodels.errors import ConfigError
+from submodels.io import is_finite_number
 
 
 def saturate(value, limit):
@@ -108,7 +109,7 @@ class PIDGains:
     def __post_init__(self) -> None:
         for name in ("kp", "ki", "kd"):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+            if not is_finite_number(v) or v < 0:
                 raise ConfigError(f"gain must be a finite number >= 0, got {v!r}", column=name)
 
     @classmethod

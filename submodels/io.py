@@ -72,6 +72,11 @@ def write_text_atomic(path: str | Path, text: str) -> Path:
     return Path(path)
 
 
+def is_finite_number(value: Any) -> bool:
+    """True for an int or float (not a bool) that is finite: the check of every number read from a file."""
+    return not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value)
+
+
 def jsonable(value: Any, *, non_finite: str = "null") -> Any:
     """``value`` as plain JSON types, recursively: the project's one JSON encoding (NaN policy included).
 

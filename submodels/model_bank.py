@@ -14,7 +14,7 @@ from typing import Sequence
 import numpy as np
 
 from submodels.errors import InputError
-from submodels.io import read_json, require_schema
+from submodels.io import is_finite_number, read_json, require_schema
 from submodels.subject import SubjectModel
 
 BANK_SCHEMA = "dammrl.model-bank/1"
@@ -47,7 +47,7 @@ def read_model_bank(path: str | Path) -> tuple[tuple[SubjectModel, ...], np.ndar
         if not isinstance(e, dict):
             raise InputError("entry must be an object", path=where, column=f"entries[{i}]")
         w = e.get("weight")
-        if not _number(w) or w <= 0:
+        if not is_finite_number(w) or w <= 0:
             raise InputError(f"weight must be a number > 0, got {w!r}", path=where, column=f"entries[{i}].weight")
         try:
             models.append(SubjectModel.from_dict(e.get("model"), where=where))
@@ -64,17 +64,13 @@ def read_model_bank(path: str | Path) -> tuple[tuple[SubjectModel, ...], np.ndar
                                  column=f"entries[{i}].spread.{key}")
         row = [spread.get(k, 0.0) for k in FEATURES]
         for k, v in zip(FEATURES, row):
-            if not _number(v) or v < 0:
+            if not is_finite_number(v) or v < 0:
                 raise InputError(f"must be a number >= 0, got {v!r}", path=where, column=f"entries[{i}].spread.{k}")
         spreads.append(row)
     weights = np.array(weights)
     if abs(weights.sum() - 1.0) > 1e-6:
         raise InputError(f"weights must sum to 1, they sum to {weights.sum():.6g}", path=where, column="entries")
     return tuple(models), weights, np.array(spreads, dtype=float)
-
-
-def _number(v) -> bool:
-    return not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
 
 
 def perturbed_population(models: Sequence[SubjectModel], weights: Sequence[float], spreads: np.ndarray,

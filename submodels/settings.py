@@ -19,7 +19,6 @@ The bundled file is ``submodels/data/paper_settings.json``.
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -27,7 +26,7 @@ from typing import Any, Mapping
 
 from submodels.controllers import PIDGains
 from submodels.errors import ConfigError, InputError
-from submodels.io import read_json, require_schema
+from submodels.io import is_finite_number, read_json, require_schema
 
 SCHEMA = "dammrl.settings/1"
 #: Schema of a designed controller bank (``CONTROLLERS.json``, written by ``workbench design``).
@@ -67,7 +66,7 @@ class RewardWeights:
     def __post_init__(self) -> None:
         for name in ("tracking", "comfort", "effort", "speed"):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+            if not is_finite_number(v) or v < 0:
                 raise ConfigError(f"reward weight must be a finite number >= 0, got {v!r}", column=f"reward.{name}")
 
     def label(self) -> str:

@@ -27,7 +27,7 @@ from typing import Any, Mapping
 
 from submodels.biofeedback import FOPDT, BiofeedbackModel, biofeedback_from_dict
 from submodels.errors import ConfigError, InputError
-from submodels.io import read_json, require_schema, write_json_atomic
+from submodels.io import is_finite_number, read_json, require_schema, write_json_atomic
 from submodels.plant import PedalParams
 
 SCHEMA = "dammrl.submodels/1"
@@ -64,7 +64,7 @@ class SensorNoise:
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+            if not is_finite_number(v) or v < 0:
                 raise ConfigError(f"must be a finite number >= 0, got {v!r}", column=f"noise.{f.name}")
         if self.encoder_counts_per_rev < 1 or self.human_noise_time_constant_s <= 0:
             raise ConfigError("encoder_counts_per_rev must be >= 1 and human_noise_time_constant_s > 0",
@@ -111,7 +111,7 @@ class SubjectModel:
     def __post_init__(self) -> None:
         for name in ("max_pressure_difference_n", "lever_arm_m"):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+            if not is_finite_number(v) or v <= 0:
                 raise ConfigError(f"must be a finite number > 0, got {v!r}", column=f"calibration.{name}")
 
     # -- serialisation ------------------------------------------------------------------

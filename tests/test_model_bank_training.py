@@ -3,6 +3,7 @@ posterior in the observations, the same posterior online at deployment, and a ti
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -142,27 +143,32 @@ def test_perturbed_population_shares_each_members_weight_and_draws_within_its_sp
     assert perturbed_population([WEAK], [1.0], spreads[:1], 0)[0] == (WEAK,)
 
 
+def _three_weak_one_strong() -> list[SubjectModel]:
+    """s0-s2 evenly spaced (s1 in the middle: the weak cluster's representative), s3 far from them."""
+    return [SubjectModel(subject=f"s{i}", biofeedback=FOPDT(gain_n=g, time_constant_s=t, delay_s=d))
+            for i, (g, t, d) in enumerate([(10, 0.09, 0.19), (11, 0.10, 0.2), (12, 0.11, 0.21), (40, 0.2, 0.3)])]
+
+
 def test_a_bank_file_carries_each_clusters_spread(tmp_path):
     from identification.bank import build_bank, features
     from submodels.model_bank import load_model_bank, read_model_bank
 
-    subjects = [SubjectModel(subject=f"s{i}", biofeedback=FOPDT(gain_n=g, time_constant_s=t, delay_s=d))
-                for i, (g, t, d) in enumerate([(10, 0.09, 0.19), (11, 0.10, 0.2), (40, 0.2, 0.3)])]
+    subjects = _three_weak_one_strong()
     bank = build_bank(subjects, 2, seed=0)
     path = bank.save(tmp_path / "bank.json")
     models, weights, spreads = read_model_bank(path)
-    assert [m.subject for m in models] == ["s2", "s1"] or [m.subject for m in models] == ["s2", "s0"]
-    f = np.array([features(m) for m in subjects[:2]])
+    assert [m.subject for m in models] == ["s3", "s1"] and weights.tolist() == [0.25, 0.75]   # strongest first
+    f = np.array([features(m) for m in subjects[:3]])
     np.testing.assert_allclose(spreads, [[0, 0, 0], f.std(axis=0)], atol=1e-12)
     assert len(load_model_bank(path)[0]) == 2
-    data = __import__("json").loads(path.read_text())
+    data = json.loads(path.read_text())
     data["entries"][1]["spread"]["delay_s"] = -1.0
     bad = tmp_path / "bad.json"
-    bad.write_text(__import__("json").dumps(data))
+    bad.write_text(json.dumps(data))
     with pytest.raises(InputError, match=r"entries\[1\]\.spread\.delay_s"):
         read_model_bank(bad)
     del data["entries"][1]["spread"]                           # older files: no spread, read as 0
-    bad.write_text(__import__("json").dumps(data))
+    bad.write_text(json.dumps(data))
     assert read_model_bank(bad)[2].tolist() == [[0, 0, 0], [0, 0, 0]]
 
 
@@ -170,8 +176,7 @@ def test_training_over_a_perturbed_bank_records_its_population_and_observes_the_
     from rl.train import train
     from identification.bank import build_bank
 
-    subjects = [SubjectModel(subject=f"s{i}", biofeedback=FOPDT(gain_n=g, time_constant_s=t, delay_s=d))
-                for i, (g, t, d) in enumerate([(10, 0.09, 0.19), (11, 0.10, 0.2), (40, 0.2, 0.3)])]
+    subjects = _three_weak_one_strong()
     path = build_bank(subjects, 2, seed=0).save(tmp_path / "bank.json")
     tiny = PPOConfig(total_steps=4 * 10, num_envs=4, num_steps=10, num_minibatches=1, update_epochs=1, hidden_units=8)
     train(4, tmp_path / "run", model_bank=path, perturb=3, config=tiny, env_config=EnvConfig(episode_s=1.0),
@@ -179,9 +184,8 @@ def test_training_over_a_perturbed_bank_records_its_population_and_observes_the_
     run = TrainingRun.load(tmp_path / "run")
     models, weights = run.population_obj()
     assert len(models) == 2 + 3 and run.population["perturb"]["per_member"] == 3
-    assert [m.subject for m in models[2:]] == ["s1~1", "s1~2", "s1~3"] or \
-        [m.subject for m in models[2:]] == ["s0~1", "s0~2", "s0~3"]
-    np.testing.assert_allclose(weights, [1 / 3] + [2 / 3 / 4] * 4)
+    assert [m.subject for m in models[2:]] == ["s1~1", "s1~2", "s1~3"]
+    np.testing.assert_allclose(weights, [1 / 4] + [3 / 4 / 4] * 4)
     assert len(run.env_config_obj().observed_models) == 2
 
 
