@@ -545,24 +545,67 @@ def _fingerprint() -> str:
     return digest.hexdigest()[:16]
 
 
-def _compile(func, cache: bool = True):
-    """The numba dispatcher of ``func`` (:func:`_simulate_period` or :func:`window_reward_terms`), cached on disk
-    where a cache directory is writable, under a name that carries :func:`_fingerprint`."""
+def compile_cached(target, cache: bool = True, **options):
+    """``numba.njit(target, **options)``, cached on disk where a cache directory is writable, else in memory.
+
+    The one place the workbench compiles numba code (the simulator's kernel here, the learner's in
+    :mod:`rl.mlp_kernels`). Where numba finds no cache locator (no writable cache directory) it warns and
+    compiles in memory.
+    """
+    if cache:
+        try:
+            return numba.njit(cache=True, **options)(target)
+        except RuntimeError as exc:             # no cache locator: no writable cache directory
+            warnings.warn(f"numba cannot cache {target.__name__} ({exc}); it is compiled in memory",
+                          RuntimeWarning, stacklevel=2)
+    return numba.njit(**options)(target)
+
+
+class Compiled:
+    """A function compiled with :func:`compile_cached` on first call; a cache directory that stops being writable
+    between import and that first compilation (numba then raises ``OSError`` while saving) costs a warning and an
+    in-memory compilation.
+
+    Parameters
+    ----------
+    target : function
+        The Python function to compile (numba's nopython subset).
+    **options
+        ``numba.njit`` options (``fastmath``, ``error_model``, ...).
+
+    Attributes
+    ----------
+    dispatcher : numba dispatcher
+    """
+
+    def __init__(self, target, **options):
+        self.target, self.options = target, options
+        self.dispatcher = compile_cached(target, **options)
+
+    def __call__(self, *args):
+        try:
+            return self.dispatcher(*args)
+        except OSError as exc:
+            warnings.warn(f"numba could not save {self.target.__name__} to its cache ({exc}); compiling it in memory",
+                          RuntimeWarning, stacklevel=2)
+            self.dispatcher = compile_cached(self.target, cache=False, **self.options)
+            return self.dispatcher(*args)
+
+
+def _compile(func) -> Compiled | None:
+    """:class:`Compiled` of ``func`` (:func:`_simulate_period` or :func:`window_reward_terms`) with the declarations
+    it calls bound to their compiled versions, under a name that carries :func:`_fingerprint` (which names its
+    on-disk cache entry); None without numba."""
     if numba is None:
         return None
     target = _bound(func)
     target.__qualname__ = f"{func.__name__}_{_fingerprint()}"
-    if cache:
-        try:
-            return numba.njit(cache=True)(target)
-        except RuntimeError as exc:             # no cache locator: no writable cache directory
-            warnings.warn(f"numba cannot cache the simulator kernel ({exc}); it is compiled in memory",
-                          RuntimeWarning, stacklevel=2)
-    return numba.njit(target)
+    return Compiled(target)
 
 
-def _prune_cache(dispatcher, name: str) -> None:
+def _prune_cache(compiled: Compiled | None, name: str) -> None:
     """Delete the cache entries of function ``name`` with other fingerprints (earlier versions of the declarations)."""
+    dispatcher = getattr(compiled, "dispatcher", None)
     path = getattr(getattr(dispatcher, "_cache", None), "_cache_path", None)
     current = dispatcher.py_func.__qualname__ if dispatcher is not None else None
     if not path or not current:
@@ -575,33 +618,18 @@ def _prune_cache(dispatcher, name: str) -> None:
         pass
 
 
-#: the module's compiled entry points: global name of the dispatcher -> the function it compiles
-_ENTRY_POINTS = {"_dispatcher": _simulate_period, "_reward_dispatcher": window_reward_terms}
-_dispatcher = _compile(_simulate_period)
-_reward_dispatcher = _compile(window_reward_terms)
-for _name, _func in _ENTRY_POINTS.items():
-    _prune_cache(globals()[_name], _func.__name__)
-
-
-def _call(name: str, args: tuple):
-    """Call the dispatcher in global ``name``, compiling on first use; a cache directory that stops being writable
-    between import and the first compilation (numba then raises ``OSError`` while saving) costs a warning and an
-    in-memory compilation."""
-    try:
-        return globals()[name](*args)
-    except OSError as exc:
-        warnings.warn(f"numba could not save the simulator kernel to its cache ({exc}); compiling it in memory",
-                      RuntimeWarning, stacklevel=3)
-        globals()[name] = _compile(_ENTRY_POINTS[name], cache=False)
-        return globals()[name](*args)
+_simulate = _compile(_simulate_period)
+_rewards = _compile(window_reward_terms)
+_prune_cache(_simulate, _simulate_period.__name__)
+_prune_cache(_rewards, window_reward_terms.__name__)
 
 
 def simulate_period(*args) -> None:
     """Run the compiled decision period (arguments of :func:`_simulate_period`), compiling on first use."""
-    _call("_dispatcher", args)
+    _simulate(*args)
 
 
 def reward_terms(position_deg: np.ndarray, reference_deg: np.ndarray, indicator: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:func:`window_reward_terms` compiled (compiling on first use)."""
-    return _call("_reward_dispatcher", (position_deg, reference_deg, indicator))
+    return _rewards(position_deg, reference_deg, indicator)

@@ -67,6 +67,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from rl import mlp_kernels
+
 # the hyper-parameters live apart, without torch (reading a run back needs no torch)
 from rl.ppo_config import ACTIVATIONS, PPOConfig
 
@@ -197,6 +199,9 @@ def ppo_loss_gradients(logits_t: torch.Tensor, values: torch.Tensor, batch: Any,
         dL/dz_j = [g (1[j = a] - T_j) + alpha T_j (ln T_j + K)] / B     g = -A rho where the unclipped
         dL/dV   = c_v (V - R) / B                                        term is the larger, else 0
 
+    (with ``clip_vloss``, ``dL/dV`` is that of the larger of the two critic terms; a tie, where the two
+    are equal to rounding, counts as the unclipped one).
+
     Parameters
     ----------
     logits_t : Tensor, (n_actions, B)
@@ -217,6 +222,14 @@ def ppo_loss_gradients(logits_t: torch.Tensor, values: torch.Tensor, batch: Any,
     stats : dict or None
     """
     n, clip = values.shape[0], config.clip_coef
+    if not with_stats and mlp_kernels.ppo_gradients is not None and mlp_kernels.enabled() and all(
+            t.dtype == torch.float32 for t in (logits_t, values, batch.logprobs, batch.advantages, batch.returns)):
+        grad_logits, grad_values = torch.empty_like(logits_t), torch.empty_like(values)
+        clipfrac = mlp_kernels.ppo_gradients(
+            logits_t.numpy(), values.numpy(), batch.actions.numpy(), batch.logprobs.numpy(), batch.advantages.numpy(),
+            batch.returns.numpy(), batch.values.numpy(), config.norm_adv, clip, config.ent_coef, config.vf_coef,
+            config.clip_vloss, grad_logits.numpy(), grad_values.numpy())
+        return grad_logits, grad_values, torch.tensor(clipfrac), None
     logp_all = torch.log_softmax(logits_t, dim=0)
     probs = logp_all.exp()
     new_logp = logp_all.gather(0, batch.actions[None]).squeeze(0)
@@ -233,9 +246,11 @@ def ppo_loss_gradients(logits_t: torch.Tensor, values: torch.Tensor, batch: Any,
     grad_logits.scatter_add_(0, batch.actions[None], g[None]).div_(n)
     diff = values - batch.returns
     grad_values = diff
-    if config.clip_vloss:       # where the clipped term is the larger, V is outside the clip: no gradient
-        clipped_diff = batch.values + (values - batch.values).clamp(-clip, clip) - batch.returns
-        grad_values = diff.masked_fill(clipped_diff * clipped_diff > diff * diff, 0.0)
+    if config.clip_vloss:       # where the clipped term is the larger, its gradient (none where V is outside the clip)
+        moved = values - batch.values
+        clipped_diff = batch.values + moved.clamp(-clip, clip) - batch.returns
+        inside = (moved >= -clip) & (moved <= clip)
+        grad_values = torch.where(clipped_diff * clipped_diff > diff * diff, clipped_diff * inside, diff)
     grad_values = grad_values * (config.vf_coef / n)
     clipfrac = ((ratio - 1.0).abs() > clip).float().mean()
     if not with_stats:
@@ -361,20 +376,41 @@ def activate_(z: torch.Tensor, activation: str) -> torch.Tensor:
 
 
 def dense_activation(x: torch.Tensor, weight_t: torch.Tensor, bias: torch.Tensor, activation: str) -> torch.Tensor:
-    """``activation(x weight_t + bias)`` for a hidden layer (``weight_t``: its weight transposed, (in, out))."""
+    """``activation(x weight_t + bias)`` for a hidden layer (``weight_t``: its weight transposed, (in, out)).
+
+    Float32 with :func:`rl.mlp_kernels.enabled`: torch's product, then the compiled activation in place;
+    otherwise torch's operations (:func:`activate_`).
+    """
+    fast = mlp_kernels.kernels(activation, x)
+    if fast is not None:
+        z = torch.addmm(bias, x, weight_t)
+        fast.activate_(z.numpy())
+        return z
     scale = PRODUCT_SCALE[activation]
     return activate_(torch.addmm(bias, x, weight_t, beta=scale, alpha=scale), activation)
 
 
-def activation_backward(grad_out: torch.Tensor, out: torch.Tensor, activation: str) -> torch.Tensor:
-    """Gradient at a hidden layer's pre-activation from the one at its output ``out``.
+def activation_backward(grad_out: torch.Tensor, out: torch.Tensor, activation: str,
+                        column_sums: torch.Tensor | None = None) -> torch.Tensor:
+    """Gradient at a hidden layer's pre-activation from the one at its output ``out`` (``grad_out`` may be overwritten).
 
-    Torch's own derivative kernels (those autograd runs), one pass each: ``g (1 - tanh^2)``, and ``g``
-    where the ReLU's output is positive, else 0.
+    ``g (1 - tanh^2)``, or ``g`` where the ReLU's output is positive, else 0: float32 with
+    :func:`rl.mlp_kernels.enabled`, the compiled kernel in place; otherwise torch's own derivative
+    kernels (those autograd runs). ``column_sums``: where to write the result's sums over the rows
+    (the layer's bias gradient), if given.
     """
+    fast = mlp_kernels.kernels(activation, grad_out)
+    if fast is not None:
+        sums = torch.empty(grad_out.shape[1]) if column_sums is None else column_sums
+        fast.activation_backward_(grad_out.numpy(), out.numpy(), sums.numpy())
+        return grad_out
     if activation == "tanh":
-        return torch.ops.aten.tanh_backward(grad_out, out)
-    return torch.ops.aten.threshold_backward(grad_out, out, 0.0)
+        grad = torch.ops.aten.tanh_backward(grad_out, out)
+    else:
+        grad = torch.ops.aten.threshold_backward(grad_out, out, 0.0)
+    if column_sums is not None:
+        torch.sum(grad, 0, out=column_sums)
+    return grad
 
 
 def mlp_forward_t(layers: MLPLayers, x: torch.Tensor, activation: str
@@ -397,12 +433,10 @@ def mlp_backward_t(layers: MLPLayers, saved: tuple[torch.Tensor, ...], grad_out_
     x, h1, h2 = saved
     if out is None:
         out = [torch.empty_like(w) for layer in layers for w in layer]
-    g2 = activation_backward(torch.mm(grad_out_t.t(), w3), h2, activation)
-    g1 = activation_backward(torch.mm(g2, w2), h1, activation)
+    g2 = activation_backward(torch.mm(grad_out_t.t(), w3), h2, activation, out[3])
+    g1 = activation_backward(torch.mm(g2, w2), h1, activation, out[1])
     out[0].copy_(torch.mm(x.t(), g1).t())          # (an ``out=`` of the transpose would take the slow layout)
-    torch.sum(g1, 0, out=out[1])
     torch.mm(g2.t(), h1, out=out[2])
-    torch.sum(g2, 0, out=out[3])
     torch.mm(grad_out_t, h2, out=out[4])
     torch.sum(grad_out_t, 1, out=out[5])
     return out
@@ -590,6 +624,8 @@ class RolloutPolicies:
             self.w1[rows, block], self.b1[block] = w1.t(), b1
             self.w2[j], self.b2[j, 0] = w2.t(), b2
             self.w3[j, :, :w3.shape[0]], self.b3[j, 0, :w3.shape[0]] = w3.t(), b3
+        widths = np.array([w3.shape[0] for _, _, (w3, _) in nets], dtype=np.int64)
+        self._arrays = (*(t.numpy() for t in (self.w1, self.b1, self.w2, self.b2, self.w3, self.b3)), widths)
         scale = np.array([m.value_scale() for m in self.models])
         self.value_mu, self.value_sigma = scale[:, :1], scale[:, 1:]
         self.mean = np.concatenate([m.obs_rms.mean.numpy() for m in self.models])
@@ -611,14 +647,31 @@ class RolloutPolicies:
     def __call__(self, x_n: np.ndarray) -> tuple[torch.Tensor, np.ndarray]:
         """Actors' logits (n_agents, n, width) and critics' values in reward units (n_agents, n) of ``x_n``
         (normalised joint observations, :meth:`normalize`)."""
+        a = len(self.models)
+        fast = mlp_kernels.kernels(self.activation)
+        if fast is not None:
+            out = np.empty((self.w3.shape[0], x_n.shape[0], self.w3.shape[2]), dtype=np.float32)
+            fast.policy_forward(x_n, *self._arrays, out)
+            return torch.from_numpy(out[:a]), out[a:, :, 0].astype(np.float64) * self.value_sigma + self.value_mu
         x = torch.from_numpy(x_n)
         n, k, hidden = x.shape[0], self.w2.shape[0], self.w2.shape[1]
         scale = PRODUCT_SCALE[self.activation]
         h = dense_activation(x, self.w1, self.b1, self.activation).view(n, k, hidden).transpose(0, 1)
         h = activate_(torch.baddbmm(self.b2, h, self.w2, beta=scale, alpha=scale), self.activation)
         out = torch.baddbmm(self.b3, h, self.w3)
-        a = len(self.models)
         return out[:a], out[a:, :, 0].numpy().astype(np.float64) * self.value_sigma + self.value_mu
+
+    def sample(self, logits: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`sample_categorical` of the actors' ``logits`` (:meth:`__call__`): actions and their log
+        probabilities, (n_agents, n) each (one compiled call with :func:`rl.mlp_kernels.enabled`, on the same
+        uniforms from torch's RNG)."""
+        if mlp_kernels.sample_actions is None or not mlp_kernels.enabled():
+            action, logp = sample_categorical(logits)
+            return action.numpy(), logp.numpy()
+        u = torch.rand(logits.shape).numpy()
+        actions, logprobs = np.empty(logits.shape[:2], dtype=np.int64), np.empty(logits.shape[:2], dtype=np.float32)
+        mlp_kernels.sample_actions(logits.numpy(), u, actions, logprobs)
+        return actions, logprobs
 
     def store(self) -> None:
         """Write the observation statistics back to each agent's :class:`RunningMeanStd`."""
@@ -705,7 +758,7 @@ class _AgentBatch:
 
     def take(self, index: torch.Tensor) -> "_AgentBatch":
         """Rows ``index`` (one gather per field, e.g. an epoch's permutation)."""
-        return _AgentBatch(*(None if x is None else x[index] for x in self._tensors()))
+        return _AgentBatch(*(None if x is None else x.index_select(0, index) for x in self._tensors()))
 
     def rows(self, start: int, stop: int) -> "_AgentBatch":
         """Rows ``start:stop`` as views."""
@@ -911,9 +964,8 @@ class DualAgentPPO:
         x = policies.normalize(policies.joint(obs), update=True)
         logits, v_cur = policies(x)
         for t in range(ro.rewards.shape[0]):
-            act, logp = sample_categorical(logits)
-            act_np = act.numpy()
-            obs_buf[t], act_buf[:, t], logp_buf[:, t], value_buf[:, t] = x, act_np, logp.numpy(), v_cur
+            act_np, logp = policies.sample(logits)
+            obs_buf[t], act_buf[:, t], logp_buf[:, t], value_buf[:, t] = x, act_np, logp, v_cur
             step = env.step({a: act_np[i] for i, a in enumerate(self.agents)})
             self.global_step += n
             ro.rewards[t] = step.reward
@@ -1016,9 +1068,12 @@ class DualAgentPPO:
             for epoch in range(cfg.update_epochs):
                 shuffled = {a: batches[a].take(perms[a][epoch] if perms is not None else
                                                torch.randperm(batches[a].size)) for a in agents}
+                # the loss metrics: of the last minibatch of an epoch whose metrics are used (the early stop's
+                # test of each epoch, else the last epoch's)
+                watch = perms is None and cfg.target_kl is not None or epoch == cfg.update_epochs - 1
                 for k in range(n_mb):
                     step = self._minibatch_step(adam, {a: shuffled[a].rows(k * size, (k + 1) * size)
-                                                       for a in agents}, k == n_mb - 1)
+                                                       for a in agents}, watch and k == n_mb - 1)
                     for a, (clipfrac, st) in step.items():
                         clipfracs[a].append(clipfrac)
                         if st is not None:

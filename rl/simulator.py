@@ -265,9 +265,9 @@ class DecisionTracker:
         self.window_terms = window_terms or _kernel.window_reward_terms
         self.weights = setting.reward
         k = config.reward_window
-        self.position_deg = np.zeros((n, k))
-        self.reference_deg = np.zeros((n, k))
-        self.indicator = np.zeros((n, k))
+        # the three windows are rows of one block, so that a push shifts them in one copy
+        self._windows = np.zeros((3, n, k))
+        self.position_deg, self.reference_deg, self.indicator = self._windows
         self.n = n
         self.hold_decisions = config.human_hold_decisions
         self.position_scale = config.reward_position_scale
@@ -301,10 +301,10 @@ class DecisionTracker:
 
     def push(self, position_deg: np.ndarray, reference_deg: np.ndarray, indicator: np.ndarray) -> None:
         """Append one decision-rate sample (newest last) to every window."""
-        for win, new in ((self.position_deg, position_deg), (self.reference_deg, reference_deg),
-                         (self.indicator, indicator)):
-            win[:, :-1] = win[:, 1:]
-            win[:, -1] = new
+        self._windows[:, :, :-1] = self._windows[:, :, 1:]
+        self.position_deg[:, -1] = position_deg
+        self.reference_deg[:, -1] = reference_deg
+        self.indicator[:, -1] = indicator
         self._terms = None
 
     def comfort(self) -> np.ndarray:
@@ -334,14 +334,32 @@ class DecisionTracker:
 
     def observations(self, *, reference_deg: np.ndarray, angle_deg: np.ndarray, velocity_deg_s: np.ndarray,
                      human_torque_nm: np.ndarray, machine_torque_nm: np.ndarray, prev_indicator: np.ndarray,
-                     prev_machine_action: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Build ``(obs_human (n, 5), obs_machine (n, 6))`` from estimated signals (see module doc)."""
+                     prev_machine_action: np.ndarray, probabilities: np.ndarray | None = None
+                     ) -> tuple[np.ndarray, np.ndarray]:
+        """Build ``(obs_human (n, 5 + m), obs_machine (n, 6 + m))`` from estimated signals (see module doc).
+
+        ``probabilities`` (n, m), the multiple-model posterior, ends both vectors where given (m = 0 without).
+        """
         error = reference_deg - angle_deg
-        smooth = self.comfort()
-        obs_h = np.stack([angle_deg, error, smooth, prev_indicator, machine_torque_nm], axis=1)
-        obs_m = np.stack([reference_deg, angle_deg, error, velocity_deg_s, prev_machine_action, human_torque_nm],
-                         axis=1)
-        return obs_h, obs_m
+        # both vectors' entries as the rows of one array (one call), then each vector as a new C-ordered array
+        entries = np.array([angle_deg, error, self.comfort(), prev_indicator, machine_torque_nm,
+                            reference_deg, angle_deg, error, velocity_deg_s, prev_machine_action, human_torque_nm])
+        obs_h, obs_m = entries[:len(HUMAN_OBS_NAMES)].T, entries[len(HUMAN_OBS_NAMES):].T
+        if probabilities is None:
+            return obs_h.copy(), obs_m.copy()
+        return np.concatenate((obs_h, probabilities), axis=1), np.concatenate((obs_m, probabilities), axis=1)
+
+
+def _check_actions(actions: np.ndarray, n_actions: int, name: str) -> None:
+    """Raise :class:`ConfigError` (column ``name``) unless every entry of the int array ``actions`` is in
+    ``0..n_actions - 1``.
+
+    On a list of Python ints: for a batch of tens of episodes, several times cheaper than numpy's
+    reductions between the simulator's other calls, and a small cost per episode next to the kernel's.
+    """
+    values = actions.tolist()
+    if min(values) < 0 or max(values) >= n_actions:
+        raise ConfigError(f"{name.replace('_', ' ')} must be in 0..{n_actions - 1}", column=name)
 
 
 class _SubjectTable:
@@ -476,6 +494,10 @@ class BatchedRehabSim:
                                        for bank in (self.machine_bank, self.human_bank))
             self._kernel_estimator = _kernel.EstimatorBinding(self.estimator, self.n)
             self._kernel_mmae = _kernel.MMAEBinding(self.mmae, self.n)
+        self._servo_steps = (cfg.agent_decimation, cfg.sensor_decimation)   # per decision, per sensor sample
+        self._truncation_step = cfg.max_agent_steps * cfg.agent_decimation   # step_count at the time limit
+        # the reference A sin(w t) as the kernel takes it: w [rad/s], A [rad]
+        self._reference_rad = (2.0 * np.pi * cfg.frequency_hz, np.deg2rad(cfg.amplitude_deg))
         max_delay = int(self._table.arrays["delay"].max())
         self._hist_len = max_delay // cfg.agent_decimation + 2
         self.rng = np.random.default_rng(self.seed)
@@ -518,7 +540,10 @@ class BatchedRehabSim:
         self.drift = np.zeros(n)
         self.step_count = np.zeros(n, dtype=np.int64)
         self._rows = np.arange(n)
+        # indicators of the last decisions, a ring buffer per episode: the newest in column ``_v_newest``, each one
+        # before it a column further right (cyclically)
         self.v_hist = np.zeros((n, self._hist_len))
+        self._v_newest = 0
         self.prev_indicator = np.zeros(n)
         self.prev_machine_action = np.zeros(n)
         self.theta_meas = np.zeros(n)
@@ -537,8 +562,12 @@ class BatchedRehabSim:
             self.subject_index[mask] = self.rng.choice(len(self.subjects), size=m, p=self.subject_weights)
         g = self._table.gather(self.subject_index)
         self.p = g
-        self._delay_q = g["delay"].astype(np.int64) // self.config.agent_decimation
+        delay_q = g["delay"].astype(np.int64) // self.config.agent_decimation
         self._delay_r = g["delay"].astype(np.int64) % self.config.agent_decimation
+        # flat indices into v_hist of the decisions in force after / before the delay boundary, (2, n) for each
+        # position of the newest decision in the ring
+        lag, columns = delay_q + np.array([[0], [1]]), self._hist_len
+        self._delay_index = self._rows * columns + (np.arange(columns)[:, None, None] + lag) % columns
         if self.compiled:
             self._subject_matrix = _kernel.subject_matrix(g)
 
@@ -563,11 +592,12 @@ class BatchedRehabSim:
         self.human_noise[mask] = p["hn_sd"][mask] * self.rng.standard_normal(m)
         self.drift[mask] = p["drift_sd"][mask] * math.sqrt(2.0) * self.rng.standard_normal(m)
         self.v_hist[mask] = 0.0
-        self.prev_indicator[mask] = 0.0
+        self.prev_indicator = np.where(mask, 0.0, self.prev_indicator)   # (not in place: info keeps the last one)
         self.prev_machine_action[mask] = 0.0
         self.dp_true[mask] = self.human_noise[mask]
-        self.mean_machine_torque[mask] = 0.0
-        self.mean_human_pd_torque[mask] = 0.0
+        # (not in place: the step's info reports the ended episodes' last period means from the same arrays)
+        self.mean_machine_torque = np.where(mask, 0.0, self.mean_machine_torque)
+        self.mean_human_pd_torque = np.where(mask, 0.0, self.mean_human_pd_torque)
         self.episode_return[mask] = 0.0
         self.machine_bank.reset_loops(mask, 0)
         self.human_bank.reset_loops(mask, self.n_human_pd)
@@ -602,19 +632,25 @@ class BatchedRehabSim:
         self._reset_envs(np.ones(self.n, dtype=bool))
         return self._observe()
 
-    def _observe(self, reference_deg: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def _observe(self, reference_deg: np.ndarray | None = None, velocity_deg_s: np.ndarray | None = None
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """Both agents' observations of the current state (new arrays).
+
+        Parameters
+        ----------
+        reference_deg, velocity_deg_s : ndarray, optional
+            The reference now and the estimated velocity in deg/s, where the caller has them already.
+        """
         if reference_deg is None:
             reference_deg = reference_angle_deg(self.step_count * self.config.dt_plant_s, self.config)
-        obs_h, obs_m = self.tracker.observations(
-            reference_deg=reference_deg, angle_deg=np.rad2deg(self.est_angle),
-            velocity_deg_s=np.rad2deg(self.est_velocity),
+        if velocity_deg_s is None:
+            velocity_deg_s = np.rad2deg(self.est_velocity)
+        return self.tracker.observations(
+            reference_deg=reference_deg, angle_deg=np.rad2deg(self.est_angle), velocity_deg_s=velocity_deg_s,
             human_torque_nm=self.mean_human_pd_torque + self.est_human,
             machine_torque_nm=self.mean_machine_torque, prev_indicator=self.prev_indicator,
-            prev_machine_action=self.prev_machine_action)
-        if self.mmae is None:
-            return obs_h, obs_m
-        return (np.concatenate([obs_h, self.model_probabilities], axis=1),
-                np.concatenate([obs_m, self.model_probabilities], axis=1))
+            prev_machine_action=self.prev_machine_action,
+            probabilities=None if self.mmae is None else self.model_probabilities)
 
     # ------------------------------------------------------------------------------------
     def step(self, human_action: np.ndarray, machine_action: np.ndarray):
@@ -660,40 +696,40 @@ class BatchedRehabSim:
         else:
             self.human_bank.select(human_pd)
             self.machine_bank.select(a_m)
-        self.v_hist[:, 1:] = self.v_hist[:, :-1]
-        self.v_hist[:, 0] = indicator
-        v_after = self.v_hist[self._rows, self._delay_q]          # decision in force after the delay boundary
-        v_before = self.v_hist[self._rows, self._delay_q + 1]
-        v_jump = v_after - v_before
-        stats = self._simulate_period(v_before, v_jump, indicator, human_pd, a_m)
+        self._v_newest = (self._v_newest - 1) % self._hist_len     # the oldest decision's column
+        self.v_hist[:, self._v_newest] = indicator
+        # the decisions in force after / before the delay boundary
+        v_after, v_before = self.v_hist.take(self._delay_index[self._v_newest])
+        stats = self._simulate_period(v_before, v_after - v_before, indicator, human_pd, a_m)
         # decision-rate bookkeeping
         t = self.step_count * cfg.dt_plant_s
         ref_deg = reference_angle_deg(t, cfg)
         angle_deg = np.rad2deg(self.theta_meas)
+        velocity_deg_s = np.rad2deg(self.est_velocity)
         self.tracker.push(angle_deg, ref_deg, indicator)
-        reward, (r_m, r_c, r_e) = self.tracker.reward(np.rad2deg(self.est_velocity))
-        self.prev_indicator = indicator.copy()     # reset in place when an episode ends; info keeps the shown level
+        reward, (r_m, r_c, r_e) = self.tracker.reward(velocity_deg_s)
+        self.prev_indicator = indicator
         self.prev_machine_action = a_m.astype(float)
         terminated = stats.pop("hit_stop")
-        truncated = (self.step_count >= cfg.max_agent_steps * cfg.agent_decimation) & ~terminated
+        done = terminated | (self.step_count >= self._truncation_step)
+        truncated = done ^ terminated              # the time limit, where no stop was hit
+        any_done = np.count_nonzero(done) > 0
         trip_penalty = np.zeros(self.n)
-        if cfg.trip_penalty == "remaining" and terminated.any():
+        if any_done and cfg.trip_penalty == "remaining" and np.count_nonzero(terminated):
             remaining = cfg.max_agent_steps - self.step_count // cfg.agent_decimation
             trip_penalty = np.where(terminated, np.minimum(reward, 0.0) * remaining, 0.0)
             reward = reward + trip_penalty
         self.episode_return += reward
-        obs_h, obs_m = self._observe(ref_deg)
-        info = dict(stats)
-        info.update(
-            time_s=t.astype(float), reference_deg=ref_deg, angle_deg=angle_deg,
+        obs_h, obs_m = self._observe(ref_deg, velocity_deg_s)
+        info = dict(
+            stats, time_s=t, reference_deg=ref_deg, angle_deg=angle_deg,
             tracking_error_deg=ref_deg - angle_deg, human_action_n=self.dp_meas.copy(),
             indicator=indicator, indicator_requested=_INDICATOR_OF_ACTION[requested],
-            human_pd_index=self._pd_for_action[a_h], machine_pid_index=a_m,
+            human_pd_index=human_pd, machine_pid_index=a_m,   # (human_pd: the banks keep copies)
             reward_tracking=r_m, reward_comfort=r_c, reward_effort=r_e, trip_penalty=trip_penalty,
             subject_index=self.subject_index.copy(),
         )
-        done = terminated | truncated
-        if done.any():
+        if any_done:
             obs_h, obs_m = self._restart_ended(done, obs_h, obs_m, info)
         info["done"] = done
         return obs_h, obs_m, reward, terminated, truncated, info
@@ -703,10 +739,8 @@ class BatchedRehabSim:
         """Both agents' actions as int arrays of shape (n,), each checked against its range."""
         a_h = np.asarray(human_action, dtype=np.int64).reshape(self.n)
         a_m = np.asarray(machine_action, dtype=np.int64).reshape(self.n)
-        if a_h.min() < 0 or a_h.max() >= self.n_human_actions:
-            raise ConfigError(f"human action must be in 0..{self.n_human_actions - 1}", column="human_action")
-        if a_m.min() < 0 or a_m.max() >= self.n_machine_actions:
-            raise ConfigError(f"machine action must be in 0..{self.n_machine_actions - 1}", column="machine_action")
+        _check_actions(a_h, self.n_human_actions, "human_action")
+        _check_actions(a_m, self.n_machine_actions, "machine_action")
         return a_h, a_m
 
     def _restart_ended(self, done: np.ndarray, obs_h: np.ndarray, obs_m: np.ndarray, info: dict
@@ -727,7 +761,7 @@ class BatchedRehabSim:
         The banks' sub-controllers ``human_pd`` / ``machine_pid``: selected by the numpy path before
         this call, switched to by the compiled kernel at the start of the period.
         """
-        noise = self.rng.standard_normal((self.config.agent_decimation, 3, self.n))
+        noise = self.rng.standard_normal((self._servo_steps[0], 3, self.n))
         if self.compiled:
             return self._simulate_period_compiled(v_before, v_jump, indicator, noise, human_pd, machine_pid)
         return self._simulate_period_numpy(v_before, v_jump, indicator, noise)
@@ -789,27 +823,27 @@ class BatchedRehabSim:
                                   noise: np.ndarray, human_pd: np.ndarray, machine_pid: np.ndarray
                                   ) -> dict[str, np.ndarray]:
         """The decision period as one call of the compiled kernel (:func:`rl.kernel.simulate_period`)."""
-        cfg = self.config
-        n, steps, dec = self.n, cfg.agent_decimation, cfg.sensor_decimation
+        n, (steps, dec) = self.n, self._servo_steps
+        updates = steps // dec
         (machine, machine_const, machine_gains), (human, human_const, human_gains) = self._kernel_banks
         est = np.empty((3, n))
         stats = np.zeros((len(_kernel.STAT_FIELDS), n))
-        _kernel.simulate_period(steps, dec, cfg.dt_plant_s, 2.0 * np.pi * cfg.frequency_hz,
-                                np.deg2rad(cfg.amplitude_deg), self._table.nonlinear, self._subject_matrix,
-                                self._delay_r, v_before, v_jump, noise, self._kernel_state.gather(), self.step_count,
-                                machine.gather(), machine_const, machine_gains, machine_pid, human.gather(),
-                                human_const, human_gains, human_pd, *self._kernel_estimator.args(steps // dec),
-                                self._kernel_mmae.args(indicator, steps // dec), est, stats)
-        self._kernel_estimator.done(steps // dec)
+        _kernel.simulate_period(steps, dec, self.config.dt_plant_s, *self._reference_rad, self._table.nonlinear,
+                                self._subject_matrix, self._delay_r, v_before, v_jump, noise,
+                                self._kernel_state.gather(), self.step_count, machine.gather(), machine_const,
+                                machine_gains, machine_pid, human.gather(), human_const, human_gains, human_pd,
+                                *self._kernel_estimator.args(updates), self._kernel_mmae.args(indicator, updates),
+                                est, stats)
+        self._kernel_estimator.done(updates)
         if self.mmae is not None:
-            self.model_probabilities = self._kernel_mmae.done(steps // dec)
-        self.est_angle, self.est_velocity, self.est_human = est
+            self.model_probabilities = self._kernel_mmae.done(updates)
+        self.est_angle, self.est_velocity, self.est_human = est[0], est[1], est[2]
         return self._period_stats(stats)
 
     def _period_stats(self, sums: np.ndarray) -> dict[str, np.ndarray]:
         """Period means from the sums over its servo samples, rows :data:`rl.kernel.STAT_FIELDS` (and the torque
         means kept for the observations)."""
-        means = sums / self.config.agent_decimation
+        means = sums / self._servo_steps[0]
         self.mean_machine_torque, self.mean_human_pd_torque = means[0], means[1]
         return dict(hit_stop=sums[6] > 0.0, motor_torque_nm=means[2], machine_torque_nm=means[0],
                     human_pd_torque_nm=means[1], peak_motor_torque_nm=sums[3], tracking_sq_error_deg2=means[4],

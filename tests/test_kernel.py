@@ -151,7 +151,7 @@ def test_no_writable_cache_directory_compiles_in_memory():
             "    warnings.simplefilter('always')\n"
             "    import rl.kernel as k\n"
             "assert any('compiled in memory' in str(x.message) for x in w), [str(x.message) for x in w]\n"
-            "assert type(k._dispatcher._cache).__name__ == 'NullCache'\n"
+            "assert type(k._simulate.dispatcher._cache).__name__ == 'NullCache'\n"
             "print('ok')\n")
     env = {**os.environ, "NUMBA_CACHE_LOCATOR_CLASSES": "IPythonCacheLocator"}   # none fits a plain file
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
@@ -160,4 +160,4 @@ def test_no_writable_cache_directory_compiles_in_memory():
 
 
 def test_fingerprint_names_the_cache_entry():
-    assert kernel._dispatcher.py_func.__qualname__ == f"_simulate_period_{kernel._fingerprint()}"
+    assert kernel._simulate.dispatcher.py_func.__qualname__ == f"_simulate_period_{kernel._fingerprint()}"
