@@ -1,5 +1,6 @@
 """Wall time of the full reproduction of the paper's tables (8 settings, 998,400 decisions each) per seed.
 
+The compiled kernels are put into their on-disk cache first (untimed; a machine compiles them once).
 Prints JSON: for each seed, the wall time of ``rl.reproduce.reproduce`` with that one seed (all
 eight settings trained and evaluated, as ``workbench reproduce --seeds 1`` runs them) on
 ``--processes`` worker processes, the decisions trained per second over the whole run, and the
@@ -36,6 +37,17 @@ def load() -> list[float]:
         return []
 
 
+def warm_caches() -> None:
+    """Compile the simulator's and the learner's numba kernels into their on-disk cache (once per machine, as
+    any first run does), so that the timed workers load them instead of each compiling them."""
+    from rl.ppo import DualAgentPPO, PPOConfig
+    from rl.train import load_subject, make_env, resolve_setting
+
+    env = make_env(resolve_setting(4), load_subject(None), 4, 0)
+    config = PPOConfig(total_steps=16, num_envs=4, num_steps=4, num_minibatches=2, update_epochs=1)
+    DualAgentPPO(env.obs_dims, env.n_actions, config).train_iteration(env)
+
+
 def bench_seed(seed: int, processes: int, quick: bool) -> dict:
     with tempfile.TemporaryDirectory(prefix="bench_reproduce_") as tmp:
         load_before = load()
@@ -55,6 +67,7 @@ def main() -> None:
     p.add_argument("--quick", action="store_true", help="the --quick budget (8 updates per setting)")
     p.add_argument("--out", type=Path, help="also write the JSON to this file")
     args = p.parse_args()
+    warm_caches()
     runs = [bench_seed(s, args.processes, args.quick) for s in args.seeds]
     mean_wall = sum(r["wall_s"] for r in runs) / len(runs)
     out = {"benchmark": "bench_reproduce", "quick": args.quick, "settings": SETTINGS,

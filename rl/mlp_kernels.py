@@ -185,7 +185,7 @@ def _ppo_gradients(logits_t, values, actions, old_logprobs, advantages, returns,
         for b in range(n):
             dev += (advantages[b] - mean) ** 2
         scale = 1.0 / (np.sqrt(dev / (n - 1)) + 1e-8)
-    clipped = 0
+    clipped, inv_n = 0, _f32(1.0 / n)
     logp, probs = np.empty(width, dtype=np.float32), np.empty(width, dtype=np.float32)
     for b in range(n):
         top = logits_t[0, b]
@@ -195,11 +195,11 @@ def _ppo_gradients(logits_t, values, actions, old_logprobs, advantages, returns,
         for j in range(width):
             probs[j] = np.exp(logits_t[j, b] - top)
             total += probs[j]
-        log_total = np.log(total)
+        log_total, inv_total = np.log(total), _f32(1.0) / total
         entropy = _f32(0.0)
         for j in range(width):
             logp[j] = logits_t[j, b] - top - log_total
-            probs[j] /= total
+            probs[j] *= inv_total
             entropy -= probs[j] * logp[j]
         a = actions[b]
         ratio = np.exp(logp[a] - old_logprobs[b])
@@ -207,7 +207,7 @@ def _ppo_gradients(logits_t, values, actions, old_logprobs, advantages, returns,
         unclipped = ratio <= 1.0 + clip if adv >= 0.0 else ratio >= 1.0 - clip
         g = -(adv * ratio) if unclipped else _f32(0.0)
         for j in range(width):
-            grad_logits_t[j, b] = (probs[j] * (ent_coef * (logp[j] + entropy) - g) + (g if j == a else 0.0)) / n
+            grad_logits_t[j, b] = (probs[j] * (ent_coef * (logp[j] + entropy) - g) + (g if j == a else 0.0)) * inv_n
         clipped += abs(ratio - 1.0) > clip
         diff = values[b] - returns[b]
         if clip_vloss:          # where the clipped term is the larger, its gradient (none where V is outside the clip)
@@ -215,7 +215,7 @@ def _ppo_gradients(logits_t, values, actions, old_logprobs, advantages, returns,
             clipped_diff = old_values[b] + min(max(moved, -clip), clip) - returns[b]
             if clipped_diff * clipped_diff > diff * diff:
                 diff = clipped_diff if -clip <= moved <= clip else _f32(0.0)
-        grad_values[b] = diff * (vf_coef / n)
+        grad_values[b] = diff * (vf_coef * inv_n)
     return clipped / n
 
 
