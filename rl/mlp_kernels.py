@@ -255,11 +255,14 @@ if numba is not None:
     ppo_gradients = _kernel.Compiled(_ppo_gradients, **_OPTIONS)
 
 
-def kernels(activation: str, *arrays) -> Kernels | None:
-    """The compiled kernels of ``activation`` when :func:`enabled` and every one of ``arrays`` is float32, else None."""
-    if not KERNELS or not enabled() or any(a.dtype != torch.float32 for a in arrays):
-        return None
-    return KERNELS[activation]
+def compiled(*tensors: torch.Tensor) -> bool:
+    """Whether the learner runs its compiled kernels on ``tensors``: numba imports, :func:`enabled`, all float32."""
+    return bool(KERNELS) and enabled() and all(t.dtype == torch.float32 for t in tensors)
 
 
-__all__ = ["enabled", "kernels", "Kernels", "KERNELS", "TANH_CLAMP", "tanh_f32", "sample_actions", "ppo_gradients"]
+def kernels(activation: str, *tensors: torch.Tensor) -> Kernels | None:
+    """The compiled kernels of ``activation`` where :func:`compiled` holds for ``tensors``, else None."""
+    return KERNELS[activation] if compiled(*tensors) else None
+
+
+__all__ = ["enabled", "compiled", "kernels", "Kernels", "KERNELS", "TANH_CLAMP", "tanh_f32", "sample_actions", "ppo_gradients"]

@@ -222,8 +222,8 @@ def ppo_loss_gradients(logits_t: torch.Tensor, values: torch.Tensor, batch: Any,
     stats : dict or None
     """
     n, clip = values.shape[0], config.clip_coef
-    if not with_stats and mlp_kernels.ppo_gradients is not None and mlp_kernels.enabled() and all(
-            t.dtype == torch.float32 for t in (logits_t, values, batch.logprobs, batch.advantages, batch.returns)):
+    if not with_stats and mlp_kernels.compiled(logits_t, values, batch.logprobs, batch.advantages, batch.returns,
+                                               batch.values):
         grad_logits, grad_values = torch.empty_like(logits_t), torch.empty_like(values)
         clipfrac = mlp_kernels.ppo_gradients(
             logits_t.numpy(), values.numpy(), batch.actions.numpy(), batch.logprobs.numpy(), batch.advantages.numpy(),
@@ -285,8 +285,10 @@ def mlp3(in_dim: int, hidden: int, out_dim: int, activation: str = "tanh", out_s
 
 
 # The learner's own forward and backward of an :func:`mlp3` (its update and rollouts; the modules serve
-# evaluation, export and checkpoints). Torch's ``tanh`` is not vectorised on this project's CPUs and its
-# sigmoid is; ``log_softmax`` over 5 logits is 16x faster along the first axis of a (5, 1200) array than
+# evaluation, export and checkpoints). Products run in torch (MKL); in float32 the elementwise passes around
+# them (activations, their derivatives, the loss's gradient, the rollouts' networks) run compiled
+# (:mod:`rl.mlp_kernels`), and in torch's operations otherwise, the reference: there torch's ``tanh`` is not
+# vectorised on this project's CPUs and its sigmoid is (:func:`activate_`); ``log_softmax`` over 5 logits is 16x faster along the first axis of a (5, 1200) array than
 # along the last of (1200, 5); MKL's product for the first layer's weight gradient is 5x faster as
 # ``(x^T g)^T`` than as ``g^T x``, and the hidden layer's forward product 1.2x faster with the weight
 # transposed into a contiguous copy than as a transposed view. The update runs each network on its own
@@ -665,7 +667,7 @@ class RolloutPolicies:
         """:func:`sample_categorical` of the actors' ``logits`` (:meth:`__call__`): actions and their log
         probabilities, (n_agents, n) each (one compiled call with :func:`rl.mlp_kernels.enabled`, on the same
         uniforms from torch's RNG)."""
-        if mlp_kernels.sample_actions is None or not mlp_kernels.enabled():
+        if not mlp_kernels.compiled(logits):
             action, logp = sample_categorical(logits)
             return action.numpy(), logp.numpy()
         u = torch.rand(logits.shape).numpy()
@@ -1070,7 +1072,7 @@ class DualAgentPPO:
                                                torch.randperm(batches[a].size)) for a in agents}
                 # the loss metrics: of the last minibatch of an epoch whose metrics are used (the early stop's
                 # test of each epoch, else the last epoch's)
-                watch = perms is None and cfg.target_kl is not None or epoch == cfg.update_epochs - 1
+                watch = (perms is None and cfg.target_kl is not None) or epoch == cfg.update_epochs - 1
                 for k in range(n_mb):
                     step = self._minibatch_step(adam, {a: shuffled[a].rows(k * size, (k + 1) * size)
                                                        for a in agents}, watch and k == n_mb - 1)
