@@ -168,3 +168,16 @@ def test_float64_networks_take_torchs_path():
     out, _ = mlp_forward_t(mlp_layers(model.actor.net), x, "tanh")
     assert out.dtype == torch.float64
     torch.testing.assert_close(out.t(), model.actor.net(x), rtol=1e-12, atol=1e-12)
+
+
+def test_without_numba_the_learner_trains_on_torchs_operations(monkeypatch):
+    """No compiled kernels (numba missing): every path falls back to torch, and training runs."""
+    monkeypatch.setattr(mlp_kernels, "KERNELS", {})
+    for name in ("ppo_gradients", "sample_actions"):
+        monkeypatch.setattr(mlp_kernels, name, None)     # would fail if called
+    assert not mlp_kernels.compiled(torch.zeros(1)) and mlp_kernels.kernels("tanh", torch.zeros(1)) is None
+    from test_ppo import CoordinationGame, small_config        # (tests dir on sys.path)
+    env = CoordinationGame(num_envs=16)
+    ppo = DualAgentPPO(env.obs_dims, env.n_actions, small_config(), seed=1)
+    metrics = ppo.train_iteration(env)
+    assert np.isfinite(metrics["losses/human/pg_loss"]) and metrics["charts/episodes"] > 0
