@@ -1,13 +1,15 @@
-"""The learner's elementwise float32 work compiled with numba: activations, their derivatives, the rollout policies.
+"""The learner's elementwise float32 work compiled with numba: activations, derivatives, loss gradient, rollout networks.
 
 :mod:`rl.ppo` runs its networks' matrix products in torch (MKL); around them, at the sizes PPO uses
 here, the time goes to elementwise passes and to torch's per-call cost:
 
 * an update's hidden activations (1,200 x 64 per layer and network) and their derivatives:
   torch's ``tanh`` is not vectorised on this project's CPUs, and its ``sigmoid`` (the torch path's
-  ``tanh(y) = 2 sigmoid(2 y) - 1``) takes 2.2x the time of :func:`activate_` here;
+  ``tanh(y) = 2 sigmoid(2 y) - 1``) takes about 2.5x the time of the compiled activation here;
+* the loss's gradient with respect to the logits and values, two dozen torch calls per agent and
+  minibatch: one pass of :func:`_ppo_gradients` here;
 * a rollout step's four networks on a few dozen rows, about twenty torch calls, and the sampling:
-  one call of :func:`policy_forward` and one of :func:`sample_actions` here.
+  one call of :func:`_policy_forward` and one of :func:`_sample_actions` here.
 
 ``tanh`` is Eigen's float32 rational approximation (``ptanh_float``, degree 13/6 on ``[-7.9, 7.9]``,
 clamped outside; within 3e-7 of the true ``tanh``, ``tests/test_mlp_kernels.py``), written with
@@ -39,6 +41,7 @@ try:
     from numba import float32 as _f32
 except ImportError:  # pragma: no cover - exercised by forcing the torch path
     numba = None
+    _f32 = np.float32
 
 #: Clamp of the rational ``tanh``: beyond it ``tanh`` is 1 in float32
 TANH_CLAMP = 7.90531110763549805
@@ -265,4 +268,5 @@ def kernels(activation: str, *tensors: torch.Tensor) -> Kernels | None:
     return KERNELS[activation] if compiled(*tensors) else None
 
 
-__all__ = ["enabled", "compiled", "kernels", "Kernels", "KERNELS", "TANH_CLAMP", "tanh_f32", "sample_actions", "ppo_gradients"]
+__all__ = ["enabled", "compiled", "kernels", "Kernels", "KERNELS", "TANH_CLAMP", "tanh_f32", "sample_actions",
+           "ppo_gradients"]
