@@ -64,6 +64,31 @@ def test_the_runtime_computes_the_simulators_posterior_from_the_same_signals(tmp
     assert len(seen) == every * len(posteriors) and posteriors[-1][1] > 0.9   # it tells the strong subject
 
 
+def test_the_runtimes_decision_observes_the_posterior_after_the_simulators_vector(tmp_path):
+    """Both actors get the simulator's observation vector with the session's posterior at its end."""
+    cfg = EnvConfig(observed_models=(WEAK.biofeedback.to_dict(), STRONG.biofeedback.to_dict()))
+    rt = DeployRuntime(ActorsFile.load(_actors_file(tmp_path, cfg)),
+                       DeployConfig("tcp://127.0.0.1:1", 1.0, tmp_path / "s.csv"), subject=STRONG)
+    seen = {}
+
+    class Recording:
+        def __init__(self, name, actor):
+            self.name, self.actor = name, actor
+
+        def act(self, obs):
+            seen[self.name] = obs.copy()
+            return self.actor.act(obs)
+    for name in ("human", "machine"):
+        setattr(rt, f"{name}_actor", Recording(name, getattr(rt, f"{name}_actor")))
+    st = _SessionState()
+    st.probabilities = np.array([0.3, 0.7])
+    rt._decide(st, theta_meas_deg=1.0, ref_deg=2.0, est_angle=0.01, est_vel=0.1, est_h=0.5)
+    assert seen["human"].shape == (7,) and seen["machine"].shape == (8,)
+    np.testing.assert_array_equal(seen["human"][5:], [0.3, 0.7])
+    np.testing.assert_array_equal(seen["machine"][6:], [0.3, 0.7])
+    assert seen["machine"][1] == pytest.approx(math.degrees(0.01))        # estimated angle, deg
+
+
 def _actors_file(tmp_path, cfg: EnvConfig):
     """An actors file with random weights for ``cfg`` (5 + K and 6 + K observations)."""
     import torch

@@ -946,10 +946,8 @@ class DeployRuntime:
             reference_deg=np.array([ref_deg]), angle_deg=np.array([math.degrees(est_angle)]),
             velocity_deg_s=np.array([math.degrees(est_vel)]), human_torque_nm=np.array([mean_h + est_h]),
             machine_torque_nm=np.array([mean_m]), prev_indicator=np.array([float(st.indicator)]),
-            prev_machine_action=np.array([float(st.machine_action)]))
-        if self.mmae is not None:
-            obs_h = np.concatenate([obs_h, st.probabilities[None, :]], axis=1)
-            obs_m = np.concatenate([obs_m, st.probabilities[None, :]], axis=1)
+            prev_machine_action=np.array([float(st.machine_action)]),
+            probabilities=None if self.mmae is None else st.probabilities[None, :])
         # the indicator level the policy asks for takes effect only after the minimum hold of the
         # level on show (EnvConfig.human_min_hold_s), exactly as in training
         a_h = int(self.tracker.shown_human_action(np.array([int(self.human_actor.act(obs_h[0]))]))[0])
