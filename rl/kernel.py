@@ -307,15 +307,19 @@ class MMAEBinding:
 _JITTED: dict[Any, Any] = {}
 
 
+def with_globals(func, bindings: dict[str, Any]):
+    """A copy of ``func`` whose global names ``bindings`` refer to the given objects (numba compiles globals as
+    constants: the way a kernel calls compiled functions, or one specialised per choice, :mod:`rl.mlp_kernels`)."""
+    return types.FunctionType(func.__code__, {**func.__globals__, **bindings}, func.__name__, func.__defaults__,
+                              func.__closure__)
+
+
 def _bound(func):
     """``func`` with the declarations it calls bound to their compiled versions (e.g. ``pid_step`` calls ``saturate``:
     the compiled ``pid_step`` calls the compiled ``saturate``)."""
     deps = {name: _JITTED[obj] for name in func.__code__.co_names
             if (obj := func.__globals__.get(name)) is not None and callable(obj) and obj in _JITTED}
-    if not deps:
-        return func
-    return types.FunctionType(func.__code__, {**func.__globals__, **deps}, func.__name__, func.__defaults__,
-                              func.__closure__)
+    return with_globals(func, deps) if deps else func
 
 
 def _jit(func, inline: str = "always"):

@@ -26,7 +26,6 @@ rounding, not bit for bit.
 from __future__ import annotations
 
 import os
-import types
 from dataclasses import dataclass
 from typing import Any
 
@@ -226,8 +225,7 @@ def _specialise(func, activation: str):
     """:class:`rl.kernel.Compiled` of ``func`` with ``_act`` / ``_deriv`` bound to ``activation``'s (named apart, so
     that the two specialisations have their own cache entries)."""
     act, deriv = {"tanh": (_tanh, _tanh_deriv), "relu": (_relu_jit, _relu_deriv)}[activation]
-    target = types.FunctionType(func.__code__, {**func.__globals__, "_act": act, "_deriv": deriv}, func.__name__,
-                                func.__defaults__, func.__closure__)
+    target = _kernel.with_globals(func, {"_act": act, "_deriv": deriv})
     target.__qualname__ = f"{func.__name__}_{activation}"
     return _kernel.Compiled(target, **_OPTIONS)
 
