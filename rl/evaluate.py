@@ -334,5 +334,14 @@ def evaluate_run(run_dir: str | Path, *, episodes: int = 16, seed: int = DEFAULT
     return ev
 
 
-__all__ = ["behaviour_means", "EpisodeStats", "Evaluation", "run_episodes", "compare_policies", "baseline_policies", "ppo_policy", "fixed_policy", "random_policy",
+def evaluation_row(ev: Mapping[str, Any]) -> dict[str, Any]:
+    """The table row (value, MSEs, completion, behaviour) of an ``evaluation.json`` (``dammrl.evaluation/1``)."""
+    eps = ev.get("episodes_table") or []
+    completion = (sum(1 for r in eps if not r.get("terminated")) / len(eps)) if eps else None
+    return {"value": ev["value"], "value_std": ev.get("value_std"), "human_action_mse_n2": ev["human_action_mse_n2"],
+            "tracking_mse_deg2": ev["tracking_mse_deg2"], "completion": completion, "episodes": ev.get("episodes"),
+            **{k: v for k, v in (ev.get("behaviour") or {}).items() if k in BEHAVIOUR_COLUMNS}}
+
+
+__all__ = ["evaluation_row", "behaviour_means", "EpisodeStats", "Evaluation", "run_episodes", "compare_policies", "baseline_policies", "ppo_policy", "fixed_policy", "random_policy",
            "evaluate_trainer", "evaluate_run", "DEFAULT_EVAL_SEED", "EPISODE_COLUMNS"]

@@ -49,6 +49,10 @@ CHECKPOINT = "checkpoint.pt"
 METRICS = "metrics.jsonl"
 RUN_JSON = "run.json"
 ACTORS = "actors.json"
+#: The greedy evaluation of a run (``dammrl.evaluation/1``, :func:`rl.evaluate.evaluate_run`).
+EVALUATION_JSON = "evaluation.json"
+#: The greedy trace of a run (``workbench.report_traces.SessionTrace``), written by the pipeline.
+TRACE_JSON = "trace.json"
 
 
 def _distribution_version(name: str) -> str:
@@ -314,5 +318,5 @@ def load_trainer(run_dir: str | Path) -> tuple[TrainingRun, DualAgentPPO]:
     return run, ppo
 
 
-__all__ = ["RUN_SCHEMA", "CHECKPOINT", "METRICS", "RUN_JSON", "ACTORS", "TrainingRun", "load_trainer",
+__all__ = ["RUN_SCHEMA", "CHECKPOINT", "METRICS", "RUN_JSON", "ACTORS", "EVALUATION_JSON", "TRACE_JSON", "TrainingRun", "load_trainer",
            "read_metrics", "clean_metrics", "MetricsLog", "save_checkpoint", "load_checkpoint", "versions"]

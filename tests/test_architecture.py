@@ -8,6 +8,9 @@ apart from the fitting code) are import-linter contracts in ``pyproject.toml``, 
 from __future__ import annotations
 
 import ast
+import io
+import re
+import tokenize
 from pathlib import Path
 
 import grimp
@@ -98,3 +101,84 @@ def test_no_function_over_80_lines(package):
             if n > MAX_FUNCTION_LINES and f"{rel}::{name}" not in NUMERIC_KERNELS:
                 long.append(f"{rel}:{line} {name} ({n} lines)")
     assert long == []
+
+
+MAX_MODULE_LINES = 600
+#: The packages whose modules are kept under MAX_MODULE_LINES (each module one topic).
+SIZED_PACKAGES = ("rl", "workbench/robot")
+MAX_PARAMETERS = 12
+#: Functions allowed more parameters: the compiled kernels' entry points, whose arguments are the
+#: arrays numba receives (``module::function``).
+KERNEL_ENTRY_POINTS: frozenset[str] = frozenset()
+
+
+def _parameter_count(node: ast.FunctionDef | ast.AsyncFunctionDef) -> int:
+    a = node.args
+    n = len(a.posonlyargs) + len(a.args) + len(a.kwonlyargs)
+    n += a.vararg is not None
+    n += a.kwarg is not None
+    first = (a.posonlyargs + a.args)[:1]
+    if first and first[0].arg in ("self", "cls"):
+        n -= 1
+    return n
+
+
+def _all_functions(package: str):
+    for path in sorted((ROOT / package).rglob("*.py")):
+        rel = path.relative_to(ROOT).as_posix()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                yield rel, node
+
+
+def test_parameter_count_on_a_small_case():
+    tree = ast.parse("class A:\n def f(self, a, /, b, *c, d, **e): pass\ndef g(x, y=1): pass\n")
+    counts = {n.name: _parameter_count(n) for n in ast.walk(tree) if isinstance(n, ast.FunctionDef)}
+    assert counts == {"f": 5, "g": 2}
+
+
+@pytest.mark.parametrize("package", SIZED_PACKAGES)
+def test_no_module_over_600_lines(package):
+    big = []
+    for path in sorted((ROOT / package).rglob("*.py")):
+        n = len(path.read_text().splitlines())
+        if n > MAX_MODULE_LINES:
+            big.append(f"{path.relative_to(ROOT).as_posix()} ({n} lines)")
+    assert big == []
+
+
+@pytest.mark.parametrize("package", PACKAGES)
+def test_no_function_with_more_than_12_parameters(package):
+    wide = [f"{rel}:{node.lineno} {node.name} ({_parameter_count(node)} parameters)"
+            for rel, node in _all_functions(package)
+            if _parameter_count(node) > MAX_PARAMETERS and f"{rel}::{node.name}" not in KERNEL_ENTRY_POINTS]
+    assert wide == []
+
+
+ISSUE_REFERENCE = re.compile(r"#.*\b(issue|task)s? \d+|\((issue|task)s? \d+", re.I)
+
+
+def _comments_and_docstrings(text: str):
+    """Yield (line, text) of every comment and docstring line of a Python source."""
+    for tok in tokenize.generate_tokens(io.StringIO(text).readline):
+        if tok.type == tokenize.COMMENT:
+            yield tok.start[0], tok.string
+        elif tok.type == tokenize.STRING and tok.string.lstrip("rbuRBU").startswith(('"""', "'''")):
+            for k, line in enumerate(tok.string.splitlines()):
+                yield tok.start[0] + k, "# " + line
+
+
+def test_issue_reference_pattern_on_small_cases():
+    hits = [bool(ISSUE_REFERENCE.search(s)) for s in
+            ("# Speed (issue 14)", "# see issue 3 for why", "# the tissue 4 model", "x = issue(4)")]
+    assert hits == [True, True, False, False]
+
+
+@pytest.mark.parametrize("package", PACKAGES)
+def test_no_comment_cites_an_issue_number(package):
+    cited = []
+    for path in sorted((ROOT / package).rglob("*.py")):
+        for line, text in _comments_and_docstrings(path.read_text()):
+            if ISSUE_REFERENCE.search(text):
+                cited.append(f"{path.relative_to(ROOT).as_posix()}:{line} {text.strip()[:80]}")
+    assert cited == []

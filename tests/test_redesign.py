@@ -20,7 +20,7 @@ from submodels.subject import SubjectModel
 from test_demo import DEMO_ARGS, run_demo_once  # noqa: E402  (tests dir on sys.path)
 from workbench.cli import main
 from submodels.errors import ConfigError, InputError
-from workbench.redesign import redesign, simulate_session
+from workbench.redesign import RetrainOptions, redesign, simulate_session
 from workbench.session_spec import SessionSpec, check_spec, evaluate_session, evaluate_signals
 from workbench.workspace import SubjectWorkspace
 
@@ -119,7 +119,8 @@ def test_strong_subject_session_fails_and_the_redesign_meets_the_spec(tmp_path):
     seed, session, ev = sessions[-1]
     assert ev.duration_s >= 5.0, [e.duration_s for _, _, e in sessions]
 
-    res = redesign(session, root=root, subject="subject01", run=run, steps=48_000, seed=0, eval_episodes=2)
+    res = redesign(session, root=root, subject="subject01", run=run,
+                   options=RetrainOptions(steps=48_000, seed=0, eval_episodes=2))
     print("redesign before:", {i.name: round(i.value, 4) for i in res.before.items},
           "after:", None if res.after is None else {i.name: round(i.value, 4) for i in res.after.items})
     assert not res.before.passed

@@ -35,28 +35,15 @@ from typing import Any, Callable, Mapping, Sequence
 from identification.design import DesignSpec, design_bank
 from identification.identify import identify
 from rl.jobs import EvaluatePart, Job, TracePart, TrainPart, run_jobs
-from rl.rollout import BEHAVIOUR_COLUMNS
-from rl.runs import TrainingRun, read_metrics
+from rl.runs import TRACE_JSON
 from submodels.errors import ConfigError, InputError
 from submodels.io import read_json, write_json_atomic
 from submodels.settings import load_setting
 from submodels.subject import SubjectModel
-from workbench.report import Figure, Report
-from workbench.report_sections import (
-    bank_section,
-    comparison_section,
-    fit_replays,
-    identification_section,
-    provenance_section,
-    tables_section,
-    training_section,
-)
-from workbench.report_traces import SessionTrace, trace_from_record
-from workbench.workspace import SubjectWorkspace, commit_model, import_recordings, package_versions
+from workbench.report_build import report_step
+from workbench.report_traces import trace_from_record
+from workbench.workspace import SubjectWorkspace, commit_model, import_recordings
 
-#: Files a run directory holds after :func:`train_step` (the trainer's files plus ours).
-EVALUATION_JSON = "evaluation.json"
-TRACE_JSON = "trace.json"
 #: The bundled study in a source checkout (editable install or ``PYTHONPATH=.``); a wheel ships
 #: the same files as the package data ``workbench._data`` (pyproject.toml maps ``data/`` there).
 CHECKOUT_DATA_DIR = Path(__file__).resolve().parent.parent / "data"
@@ -92,15 +79,6 @@ class TrainSpec:
     setting: Any = None
     bank: str | None = None
     extra_inputs: tuple[str, ...] = ()
-
-
-def evaluation_row(ev: Mapping[str, Any]) -> dict[str, Any]:
-    """The table row of an ``evaluation.json`` (``dammrl.evaluation/1``)."""
-    eps = ev.get("episodes_table") or []
-    completion = (sum(1 for r in eps if not r.get("terminated")) / len(eps)) if eps else None
-    return {"value": ev["value"], "value_std": ev.get("value_std"), "human_action_mse_n2": ev["human_action_mse_n2"],
-            "tracking_mse_deg2": ev["tracking_mse_deg2"], "completion": completion, "episodes": ev.get("episodes"),
-            **{k: v for k, v in (ev.get("behaviour") or {}).items() if k in BEHAVIOUR_COLUMNS}}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -256,73 +234,6 @@ def train_step(ws: SubjectWorkspace, specs: Sequence[TrainSpec], model_path: Pat
     return {label: st.final_path for label, st in staged.items()}
 
 
-def report_step(ws: SubjectWorkspace, *, model: Path | None, bank: Path | None, runs: Mapping[str, Path],
-                title: str | None = None, command: str = "report", extra_sections: Sequence[Any] = (),
-                budget_note: str = "") -> Path:
-    """Render the report from the artifacts; commits ``reports/report-vNNN/``."""
-    report = build_report(ws, model=model, bank=bank, runs=runs, title=title, extra_sections=extra_sections,
-                          budget_note=budget_note)
-    inputs = [p for p in [model, bank, *runs.values()] if p is not None]
-    with ws.new_artifact("reports", "report", directory=True, inputs=inputs, command=command,
-                         parameters={"runs": sorted(runs)}) as st:
-        report.write(st.path)
-    return st.final_path
-
-
-def build_report(ws: SubjectWorkspace, *, model: Path | None, bank: Path | None, runs: Mapping[str, Path],
-                 title: str | None = None, extra_sections: Sequence[Any] = (), budget_note: str = ""):
-    """The :class:`workbench.report.Report` of a subject's artifacts (nothing is written)."""
-
-    sections = []
-    if model is not None:
-        mdata = read_json(model)
-        png = model.with_suffix(".png")
-        sec = identification_section(mdata, model_label=ws.relative(model))
-        if png.is_file():
-            sec = dataclasses.replace(sec, figures=(Figure("identification-fits", "Measured vs simulated",
-                                                           png.read_bytes(), "the identification result's own "
-                                                           "plot: every experiment, validation part shaded"),))
-        else:  # replay on the recordings it was identified from (a re-identified model has a session instead)
-            recs = [ws.dir / i["path"] for i in ws.artifact(model).inputs if i["path"].startswith("recordings/")
-                    and not i["path"].endswith(".json")]
-            sec = identification_section(mdata, fit_replays(mdata, recs) if recs else (),
-                                         model_label=ws.relative(model))
-        sections.append(sec)
-    if bank is not None:
-        sections.append(bank_section(read_json(bank)))
-    metrics: dict[str, list] = {}
-    rows, settings, traces = [], {}, []
-    for label, rd in runs.items():
-        run = TrainingRun.load(rd)
-        metrics[f"{label} ({ws.relative(rd)})"] = read_metrics(Path(rd) / "metrics.jsonl")
-        key = run.setting.get("number") if label.startswith("s") and label[1:].isdigit() else label
-        settings[key] = run.setting
-        ev_path = Path(rd) / EVALUATION_JSON
-        if ev_path.is_file():
-            rows.append({"setting": key, **evaluation_row(read_json(ev_path))})
-        tr_path = Path(rd) / TRACE_JSON
-        if tr_path.is_file():
-            traces.append(SessionTrace.from_dict(read_json(tr_path), where=str(tr_path)))
-    if metrics:
-        sections.append(training_section(metrics))
-    if rows:
-        sections.append(tables_section(rows, settings, subject=ws.subject, budget_note=budget_note))
-    if traces:
-        sections.append(comparison_section(traces))
-    sections.extend(extra_sections)
-    used = [p for p in [model, bank, *runs.values()] if p is not None]
-    arts = [ws.artifact(p).to_dict() for p in used]
-    for p in used:
-        for inp in ws.artifact(p).inputs:
-            if not any(a["path"] == inp["path"] for a in arts):
-                with contextlib.suppress(InputError):
-                    arts.insert(0, ws.artifact(ws.dir / inp["path"]).to_dict())
-    sections.append(provenance_section(arts, versions=package_versions(),
-                                       notes=(f"Subject workspace {ws.dir}.",)))
-    return Report(title or f"DAMMRL workbench report: subject {ws.subject}", tuple(sections),
-                  meta={"subject": ws.subject, "artifacts": arts})
-
-
 def run_pipeline(root: str | Path, cfg: PipelineConfig, *, progress: Callable[[str], None] | None = None,
                  command: str = "pipeline", progress_bars: bool = False) -> PipelineResult:
     """Run every step for one subject and return what was committed (``progress_bars``: the trainers')."""
@@ -389,5 +300,5 @@ def bundled_recordings(subject: str = "subject01", data_dir: str | Path | None =
     return found
 
 
-__all__ = ["TrainSpec", "PipelineConfig", "PipelineResult", "evaluation_row", "import_recordings", "identify_step", "commit_model", "design_step", "train_step",
-           "report_step", "build_report", "run_pipeline", "bundled_data_dir", "bundled_recordings"]
+__all__ = ["TrainSpec", "PipelineConfig", "PipelineResult", "import_recordings", "identify_step", "commit_model", "design_step", "train_step",
+           "run_pipeline", "bundled_data_dir", "bundled_recordings"]

@@ -182,12 +182,41 @@ def _s(p: Path | None) -> str | None:
     return None if p is None else str(p)
 
 
+@dataclass(frozen=True)
+class RetrainOptions:
+    """How :func:`redesign` redesigns and retrains.
+
+    Attributes
+    ----------
+    steps : int
+        Retraining budget [decisions summed over parallel episodes].
+    seed : int
+        Seed of the retraining and of the simulated session.
+    eval_episodes : int
+        Greedy evaluation episodes of the retrained run.
+    design_options : mapping, optional
+        :class:`identification.design.DesignSpec` overrides (the bank size always follows the
+        previous policy's machine bank, so the policy can be retrained rather than restarted).
+    ppo : mapping, optional
+        PPO overrides of the retraining (shape fields must match the previous run's).
+    keep_machine_bank : bool
+        Retrain with the redesigned human PD bank and the previous machine PID bank (default:
+        the session changes what is known about the subject's biofeedback, not about the pedal,
+        and the machine design depends on the pedal only); False uses both redesigned banks.
+    """
+
+    steps: int = 48_000
+    seed: int = 0
+    eval_episodes: int = 4
+    design_options: Mapping[str, Any] | None = None
+    ppo: Mapping[str, Any] | None = None
+    keep_machine_bank: bool = True
+
+
 def redesign(session_csv: str | Path, *, root: str | Path, subject: str, spec: SessionSpec | None = None,
-             run: str | Path | None = None, steps: int = 48_000, seed: int = 0, eval_episodes: int = 4,
-             design_options: Mapping[str, Any] | None = None, ppo: Mapping[str, Any] | None = None,
-             keep_machine_bank: bool = True, progress: Callable[[str], None] | None = None,
-             command: str = "workbench redesign", markers: Callable[..., None] | None = None,
-             model: str | Path | None = None) -> RedesignResult:
+             run: str | Path | None = None, model: str | Path | None = None,
+             options: RetrainOptions | None = None, progress: Callable[[str], None] | None = None,
+             command: str = "workbench redesign", markers: Callable[..., None] | None = None) -> RedesignResult:
     """Procedure Step 3 on one session (see the module docstring).
 
     Parameters
@@ -203,20 +232,12 @@ def redesign(session_csv: str | Path, *, root: str | Path, subject: str, spec: S
     run, model : path, optional
         The training run whose policies ran the session (default: the subject's newest run), and the subject's
         model whose plant and calibration are kept (default: the model that run was trained on).
-    steps : int
-        Retraining budget [decisions summed over parallel episodes].
-    seed : int
-        Seed of the retraining and of the simulated session.
-    eval_episodes : int
-    design_options : mapping, optional
-        :class:`identification.design.DesignSpec` overrides (the bank size always follows the
-        previous policy's machine bank, so the policy can be retrained rather than restarted).
-    ppo : mapping, optional
-        PPO overrides of the retraining (shape fields must match the previous run's).
-    keep_machine_bank : bool
-        Retrain with the redesigned human PD bank and the previous machine PID bank (default:
-        the session changes what is known about the subject's biofeedback, not about the pedal,
-        and the machine design depends on the pedal only); False uses both redesigned banks.
+    options : RetrainOptions, optional
+        The retraining budget, seed and design overrides (default: ``RetrainOptions()``).
+    progress : callable, optional
+        ``progress(text)`` for each stage.
+    command : str
+        The command recorded in the workspace manifest.
     markers : callable, optional
         ``markers(event, **fields)`` (e.g. an LSL marker stream): each verdict, :func:`spec_verdict_marker`.
 
@@ -225,6 +246,7 @@ def redesign(session_csv: str | Path, *, root: str | Path, subject: str, spec: S
     RedesignResult
     """
     say, spec = progress or (lambda _s: None), spec or SessionSpec.load()
+    opt = options or RetrainOptions()
     ws = SubjectWorkspace(root, subject, create=False)
     prev = _previous_policy(ws, run, model)
     sess, before = _import_session(ws, Path(session_csv), spec, prev, command, markers)
@@ -239,16 +261,17 @@ def redesign(session_csv: str | Path, *, root: str | Path, subject: str, spec: S
     say("re-identifying the biofeedback sub-model from the session")
     new_model, model_path = _reidentify_step(ws, sess, prev, command, say)
     say("redesigning the sub-controller banks")
-    bank_path, retrain_setting = _redesign_banks(ws, model_path, prev, design_options, keep_machine_bank, command)
-    say(f"retraining from {ws.relative(prev.run_dir)} ({steps} steps)")
+    bank_path, retrain_setting = _redesign_banks(ws, model_path, prev, opt.design_options,
+                                                 opt.keep_machine_bank, command)
+    say(f"retraining from {ws.relative(prev.run_dir)} ({opt.steps} steps)")
     runs = pipeline.train_step(ws, [pipeline.TrainSpec("redesign", setting=retrain_setting, bank=None,
                                                          extra_inputs=(str(bank_path),))], model_path,
-                               steps=steps, seed=seed, eval_episodes=eval_episodes, workers=1,
-                               env=prev.run.env_config, ppo=ppo, init_from={"redesign": prev.run_dir},
+                               steps=opt.steps, seed=opt.seed, eval_episodes=opt.eval_episodes, workers=1,
+                               env=prev.run.env_config, ppo=opt.ppo, init_from={"redesign": prev.run_dir},
                                command=command, progress=progress)
     new_run = runs["redesign"]
     say("simulating the new design on the re-identified model")
-    sim_sess = _simulate_step(ws, new_run, new_model, model_path, seed, command)
+    sim_sess = _simulate_step(ws, new_run, new_model, model_path, opt.seed, command)
     after = _check_simulated(sim_sess, spec, new_model, markers, Path(session_csv).name)
     say("new design in simulation: " + ("meets the specification" if after.passed else
                                         "still FAILS: " + "; ".join(after.failures)))
@@ -259,7 +282,7 @@ def redesign(session_csv: str | Path, *, root: str | Path, subject: str, spec: S
                               traces=[before_trace, after_trace], inputs=[sess, model_path, bank_path, new_run,
                                                                           sim_sess],
                               command=command, spec=spec, models=(prev.model, new_model),
-                              extra=_bank_sections(ws, prev, bank_path, keep_machine_bank), run=new_run)
+                              extra=_bank_sections(ws, prev, bank_path, opt.keep_machine_bank), run=new_run)
     return RedesignResult(before=before, after=after, session=sess, report=report, model=model_path,
                           bank=bank_path, run=new_run, simulated_session=sim_sess, previous=prev.record(ws))
 

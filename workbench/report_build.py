@@ -1,6 +1,7 @@
 """Assemble reports from result files: a subject workspace, or loose JSON results.
 
-Used by ``workbench report``. The sections come from :mod:`workbench.report_sections`; the
+The one owner of report assembly: ``workbench report``, the pipeline's report step and the
+workbench's other reports build their sections here. The sections come from :mod:`workbench.report_sections`; the
 result files are the JSON forms of the result objects: ``MODEL.json`` (``dammrl.submodels/1``),
 ``BANK.json`` (``dammrl.controller-bank/1``), run directories (``dammrl.run/1``, metrics,
 ``evaluation.json``, ``trace.json``), ``tables.json`` (``dammrl.tables/1`` from ``workbench
@@ -9,21 +10,23 @@ reproduce``) and ``sweep.json`` (``dammrl.sweep/1``).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import re
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 from rl.rollout import BEHAVIOUR_COLUMNS
-from rl.runs import TrainingRun, read_metrics
+from rl.evaluate import evaluation_row
+from rl.runs import EVALUATION_JSON, METRICS, TRACE_JSON, TrainingRun, read_metrics
 from submodels.errors import InputError
 from submodels.io import read_json, require_schema
 from submodels.settings import load_settings
-from workbench.pipeline import EVALUATION_JSON, TRACE_JSON, evaluation_row, report_step
-from workbench.report import Report, Section, Table
+from workbench.report import Figure, Report, Section, Table
 from workbench.report_sections import (
     bank_section,
     comparison_section,
+    fit_replays,
     identification_section,
     provenance_section,
     tables_section,
@@ -87,7 +90,7 @@ def _file_sections(model: str | None, bank: str | None, runs: Sequence[str], tab
     if bank:
         sections.append(bank_section(read_json(bank)))
     if runs:
-        sections.extend(run_sections({Path(r).name: Path(r) for r in runs}))
+        sections.extend(run_sections({run_label(r): Path(r) for r in runs}))
     if tables:
         rows, rel = tables_rows(read_json(tables), where=str(tables))
         settings = {n: s.to_dict() for n, s in load_settings().items()}
@@ -103,14 +106,48 @@ def _file_sections(model: str | None, bank: str | None, runs: Sequence[str], tab
     return sections
 
 
-def run_sections(runs: Mapping[str, Path], *, subject: str = "") -> list[Any]:
-    """Training curves, Table 2/3 analogues and comparison plots of run directories."""
+def run_label(run_dir: str | Path) -> str:
+    """The label of a run directory: ``s2`` for a workspace's ``run-s2-v003``, else the directory's name."""
+    name = Path(run_dir).name
+    m = re.match(r"^run-(.+)-v\d+$", name)
+    return m.group(1) if m else name
+
+
+def run_key(label: str, run: TrainingRun) -> Any:
+    """The key of a run's rows in the Table 2/3 analogues.
+
+    A run of one of the paper's settings as the paper gives it (no controller bank file, the
+    setting equal to the packaged Table 2 entry) keys by that setting's number, so it stands beside
+    the paper's row; any other run (a designed bank, a redesign, a modified setting) by its label.
+    """
+    number = run.setting.get("number")
+    if run.bank_source is None and isinstance(number, int):
+        paper = load_settings().get(number)
+        if paper is not None and paper.to_dict() == run.setting:
+            return number
+    return label
+
+
+def run_sections(runs: Mapping[str, Path], *, subject: str = "", budget_note: str = "",
+                 metric_label: Callable[[str, Path], str] | None = None) -> list[Any]:
+    """Training curves, Table 2/3 analogues and comparison plots of run directories.
+
+    Parameters
+    ----------
+    runs : mapping label -> run directory
+    subject : str
+        Named in the tables' title.
+    budget_note : str
+        A paragraph under the tables (the training budget).
+    metric_label : callable, optional
+        ``metric_label(label, run_dir)``: the name of a run's training curve (default: its label).
+    """
 
     metrics, rows, settings, traces = {}, [], {}, []
     for label, rd in runs.items():
         run = TrainingRun.load(rd)
-        metrics[label] = read_metrics(Path(rd) / "metrics.jsonl")
-        key: Any = run.setting.get("number") if run.bank_source is None else label
+        metrics[metric_label(label, Path(rd)) if metric_label else label] = read_metrics(Path(rd) / METRICS)
+        key = run_key(label, run)
         settings[key] = run.setting
         if (Path(rd) / EVALUATION_JSON).is_file():
             rows.append({"setting": key, **evaluation_row(read_json(Path(rd) / EVALUATION_JSON))})
@@ -118,7 +155,7 @@ def run_sections(runs: Mapping[str, Path], *, subject: str = "") -> list[Any]:
             traces.append(SessionTrace.from_dict(read_json(Path(rd) / TRACE_JSON), where=str(Path(rd) / TRACE_JSON)))
     out = [training_section(metrics)] if metrics else []
     if rows:
-        out.append(tables_section(rows, settings, subject=subject))
+        out.append(tables_section(rows, settings, subject=subject, budget_note=budget_note))
     if traces:
         out.append(comparison_section(traces))
     return out
@@ -134,6 +171,56 @@ def build_files_report(out: Path, *, model: str | None = None, bank: str | None 
     arts = [{"path": str(p), "kind": "input", "sha256": sha256_path(p)} for p in files]
     sections.append(provenance_section(arts, versions=package_versions()))
     return Report(title or "DAMMRL workbench report", tuple(sections), meta={"inputs": arts}).write(out)
+
+
+def report_step(ws: SubjectWorkspace, *, model: Path | None, bank: Path | None, runs: Mapping[str, Path],
+                title: str | None = None, command: str = "report", extra_sections: Sequence[Any] = (),
+                budget_note: str = "") -> Path:
+    """Render the report from the artifacts; commits ``reports/report-vNNN/``."""
+    report = build_report(ws, model=model, bank=bank, runs=runs, title=title, extra_sections=extra_sections,
+                          budget_note=budget_note)
+    inputs = [p for p in [model, bank, *runs.values()] if p is not None]
+    with ws.new_artifact("reports", "report", directory=True, inputs=inputs, command=command,
+                         parameters={"runs": sorted(runs)}) as st:
+        report.write(st.path)
+    return st.final_path
+
+
+def build_report(ws: SubjectWorkspace, *, model: Path | None, bank: Path | None, runs: Mapping[str, Path],
+                 title: str | None = None, extra_sections: Sequence[Any] = (), budget_note: str = "") -> Report:
+    """The :class:`workbench.report.Report` of a subject's artifacts (nothing is written)."""
+
+    sections = []
+    if model is not None:
+        mdata = read_json(model)
+        png = model.with_suffix(".png")
+        sec = identification_section(mdata, model_label=ws.relative(model))
+        if png.is_file():
+            sec = dataclasses.replace(sec, figures=(Figure("identification-fits", "Measured vs simulated",
+                                                           png.read_bytes(), "the identification result's own "
+                                                           "plot: every experiment, validation part shaded"),))
+        else:  # replay on the recordings it was identified from (a re-identified model has a session instead)
+            recs = [ws.dir / i["path"] for i in ws.artifact(model).inputs if i["path"].startswith("recordings/")
+                    and not i["path"].endswith(".json")]
+            sec = identification_section(mdata, fit_replays(mdata, recs) if recs else (),
+                                         model_label=ws.relative(model))
+        sections.append(sec)
+    if bank is not None:
+        sections.append(bank_section(read_json(bank)))
+    sections.extend(run_sections(runs, subject=ws.subject, budget_note=budget_note,
+                                 metric_label=lambda label, rd: f"{label} ({ws.relative(rd)})"))
+    sections.extend(extra_sections)
+    used = [p for p in [model, bank, *runs.values()] if p is not None]
+    arts = [ws.artifact(p).to_dict() for p in used]
+    for p in used:
+        for inp in ws.artifact(p).inputs:
+            if not any(a["path"] == inp["path"] for a in arts):
+                with contextlib.suppress(InputError):
+                    arts.insert(0, ws.artifact(ws.dir / inp["path"]).to_dict())
+    sections.append(provenance_section(arts, versions=package_versions(),
+                                       notes=(f"Subject workspace {ws.dir}.",)))
+    return Report(title or f"DAMMRL workbench report: subject {ws.subject}", tuple(sections),
+                  meta={"subject": ws.subject, "artifacts": arts})
 
 
 def _newest_runs(ws: Any) -> dict[str, Path]:
@@ -156,13 +243,7 @@ def workspace_report(root: str | Path, subject: str, *, model: str | None = None
     ws = SubjectWorkspace(root, subject, create=False)
     model_p = Path(model) if model else ws.latest("models", "model", ".json")
     bank_p = Path(bank) if bank else ws.latest("banks", "bank", ".json")
-    if runs:
-        run_map = {}
-        for r in runs:
-            m = re.match(r"^run-(.+)-v\d+$", Path(r).name)
-            run_map[m.group(1) if m else Path(r).name] = Path(r)
-    else:
-        run_map = _newest_runs(ws)
+    run_map = {run_label(r): Path(r) for r in runs} if runs else _newest_runs(ws)
     if model_p is None and bank_p is None and not run_map:
         raise InputError("the subject's workspace has no model, bank or run yet", path=ws.dir)
     extra = _file_sections(None, None, (), tables, sweep)
@@ -170,4 +251,4 @@ def workspace_report(root: str | Path, subject: str, *, model: str | None = None
                        extra_sections=extra)
 
 
-__all__ = ["tables_rows", "sweep_sections", "run_sections", "build_files_report", "workspace_report"]
+__all__ = ["tables_rows", "sweep_sections", "run_label", "run_key", "run_sections", "build_report", "report_step", "build_files_report", "workspace_report"]

@@ -1,4 +1,4 @@
-"""The paper's study over subjects as one protocol (``workbench study``, issue 15).
+"""The paper's study over subjects as one protocol (``workbench study``).
 
 The paper trained both agents on subject 1 in simulation, tested settings 2, 4, 6 and 8 on 13
 subjects, and observed that (a) under the comfort-weighted reward (settings 5-8) the subjects'
@@ -65,7 +65,7 @@ from submodels.io import jsonable, read_json, write_json_atomic
 from submodels.recording_file import base_name
 from submodels.settings import load_settings
 from submodels.subject import SubjectModel
-from workbench.redesign import redesign, simulate_session
+from workbench.redesign import RetrainOptions, redesign, simulate_session
 from workbench.robot.session_log import sidecar_paths
 from workbench.session_spec import SessionSpec, check_spec, evaluate_session
 from workbench.workspace import SubjectWorkspace, import_recordings, utc_now
@@ -389,8 +389,8 @@ def redesign_task(task: RedesignTask) -> dict[str, Any]:
                             "run_dir": task.run_dir, "workspace": str(ws.dir), "before": list(task.before)}
     try:
         res = redesign(task.session_csv, root=root, subject=task.subject, spec=SessionSpec(**task.spec),
-                       run=task.run_dir, model=model, steps=task.steps, eval_episodes=task.eval_episodes,
-                       command=COMMAND)
+                       run=task.run_dir, model=model,
+                       options=RetrainOptions(steps=task.steps, eval_episodes=task.eval_episodes), command=COMMAND)
     except InputError as exc:
         data.update(outcome="not redesigned", reason=str(exc), passed_after=None)
     else:

@@ -44,7 +44,7 @@ from submodels.errors import ConfigError, InputError
 from submodels.io import require_schema, write_json_atomic, write_text_atomic
 from submodels.settings import load_setting
 from submodels.subject import SubjectModel
-from workbench.pipeline import evaluation_row
+from rl.evaluate import evaluation_row
 from workbench.workspace import SubjectWorkspace
 
 SCHEMA = "dammrl.sweep/1"
@@ -373,7 +373,7 @@ def train_and_evaluate(task: SweepTask) -> dict[str, Any]:
     (mean squared pressure difference [N^2]), ``tracking_mse_deg2`` (mean squared tracking
     error [deg^2]) and ``completion`` (fraction of evaluation episodes that reached the time
     limit without a mechanical stop): one :func:`rl.jobs.run_job` in a temporary run directory,
-    its evaluation as :func:`workbench.pipeline.evaluation_row` reads it.
+    its evaluation as :func:`rl.evaluate.evaluation_row` reads it.
     """
     job = Job(f"{task.setting}/{task.subject}/{task.seed}", train=TrainPart(
         setting=task.setting, settings_path=task.settings_path, model=task.model, steps=task.train_steps,

@@ -32,7 +32,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from workbench.redesign import redesign, spec_verdict_marker
+    from workbench.redesign import RetrainOptions, redesign, spec_verdict_marker
     from workbench.robot.lsl import MarkerStream
     from workbench.session_spec import SessionSpec, check_spec, evaluate_session
 
@@ -51,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"{'ok  ' if item.passed else 'FAIL'} {item.name} = {item.value:.4g} (needs {item.limit})")
         return 0 if chk.passed else 1
     res = redesign(args.session, root=args.workspace, subject=args.subject, spec=spec, run=args.run,
-                   steps=args.steps, seed=args.seed, eval_episodes=args.episodes,
+                   options=RetrainOptions(steps=args.steps, seed=args.seed, eval_episodes=args.episodes),
                    progress=_options.say(args), markers=markers)
     if stream is not None:
         stream.close()
