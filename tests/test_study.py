@@ -163,7 +163,7 @@ def test_two_subject_study_end_to_end_and_resumed(tmp_path):
     recs = {s: tuple(str(p) for p in pipeline.bundled_recordings(s)) for s in ("subject01", "subject13")}
     budget = study.StudyBudget(steps=400, seeds=1, folds=None, episodes=2, redesign_steps=200, max_redesigns=1)
     plan = study.plan_study(tmp_path / "out", recs, budget=budget, settings=(2, 6), env={"episode_s": 5.0},
-                            ppo=TINY_PPO, workers=1)
+                            ppo=TINY_PPO, workers=1, strategies=("single", "bank"))
     seen = []
 
     class Count(study.StudyProgress):
@@ -196,7 +196,8 @@ def test_two_subject_study_end_to_end_and_resumed(tmp_path):
             assert all(r["subject"] not in e["members"] for e in bank["entries"])
             assert {m["subject"] for m in run.population["models"]} == {"subject01", "subject13"} - {r["subject"]}
             assert len(run.env_config["observed_models"]) == len(bank["entries"])
-    failing = [r for r in rows if r["policy"] == SINGLE and not r["spec_passed"]]
+    best = study.best_strategy(rows)
+    failing = [r for r in rows if r["policy"] == best and not r["spec_passed"]]
     failing.sort(key=lambda r: (-r["gain_n"], r["setting"]))
     red = record["redesigns"]
     assert [(d["subject"], d["setting"]) for d in red] == [(r["subject"], r["setting"]) for r in failing]
@@ -234,3 +235,48 @@ def test_the_command_refuses_bad_options_before_any_work(tmp_path, capsys):
     assert main(["study", "--out", str(tmp_path / "o"), "--settings", "2,9"]) == 2
     assert "unknown setting(s) [9]" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+def test_own_and_fine_tuned_strategies_train_for_each_held_out_subject(tmp_path):
+    recs = {s: tuple(str(p) for p in pipeline.bundled_recordings(s)) for s in ("subject01", "subject13")}
+    budget = study.StudyBudget(steps=400, seeds=1, folds=None, episodes=2, redesign_steps=200, max_redesigns=0,
+                               own_steps=600, finetune_steps=200)
+    plan = study.plan_study(tmp_path / "out", recs, budget=budget, settings=(4,), env={"episode_s": 5.0},
+                            ppo=TINY_PPO, workers=1, strategies=("own", "finetune"))
+    record = study.run_study(plan)
+    rows = record["rows"]
+    assert [(r["subject"], r["policy"]) for r in rows] == [
+        ("subject01", study.OWN), ("subject01", study.FINETUNE), ("subject13", study.OWN), ("subject13", study.FINETUNE)]
+    assert record["per_subject_steps"] == {study.OWN: 600, study.FINETUNE: 200}
+    for r in rows:
+        run = TrainingRun.load(r["run_dir"])
+        assert run.subject["subject"] == r["subject"]                     # trained on the held-out subject's model
+        if r["policy"] == study.OWN:
+            assert run.global_step == 600 and not run.env_config["observed_models"]
+        else:
+            bank_run = TrainingRun.load(plan.out / "runs" / f"fold{r['fold']}" / "seed0" / "s4")
+            bank = read_json(out_bank := plan.out / "banks" / f"fold{r['fold']}.json")
+            assert all(r["subject"] not in e["members"] for e in bank["entries"]), out_bank
+            assert run.global_step == bank_run.global_step + 200           # warm-started, 200 further decisions
+            assert run.env_config["observed_models"] == bank_run.env_config["observed_models"]
+            assert len(run.env_config["observed_models"]) == len(bank["entries"])
+    comp = study.compare_policies(rows)
+    assert comp["policies"] == [study.OWN, study.FINETUNE] and comp["failures"]["verdict"] == "not tested"
+    for p in comp["policies"]:
+        mine = [r for r in rows if r["policy"] == p]
+        assert comp["pass_rate"][p]["per_seed"] == [sum(r["spec_passed"] for r in mine) / len(mine)]
+    paths = study_report.write_study_report(plan.out, record)
+    text = paths["md"].read_text()
+    assert "A policy for a new subject: the strategies" in text and study.FINETUNE in text
+    assert [o["verdict"] for o in read_json(paths["json"])["observations"]] == ["not tested"] * 3
+
+
+def test_the_best_strategy_has_the_fewest_failures():
+    rows = [_row("A", 2, 0, 5, policy=SINGLE, passed=False), _row("B", 2, 0, 5, policy=SINGLE, passed=False),
+            _row("A", 2, 0, 5, policy=MULTIPLE, passed=False), _row("B", 2, 0, 5, policy=MULTIPLE),
+            _row("A", 2, 0, 5, policy=study.OWN), _row("B", 2, 0, 5, policy=study.OWN)]
+    assert study.best_strategy(rows) == study.OWN
+    assert study.best_strategy(rows[:4]) == MULTIPLE
+    assert study.best_strategy(rows[:2] + [{**r, "spec_passed": False} for r in rows[2:4]]) == SINGLE   # a tie
+    with pytest.raises(InputError, match="unknown strategy"):
+        study.plan_study("o", {"a": ("x",), "b": ("y",)}, budget=study.StudyBudget.quick(), strategies=("best",))

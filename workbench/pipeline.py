@@ -192,18 +192,39 @@ def design_step(ws: SubjectWorkspace, model_path: Path, *, reward_setting: int |
     return st.final_path
 
 
-def train_step(ws: SubjectWorkspace, specs: Sequence[TrainSpec], model_path: Path, *, steps: int, seed: int,
-               eval_episodes: int, workers: int = 2, env: Mapping[str, Any] | None = None,
-               ppo: Mapping[str, Any] | None = None, init_from: Mapping[str, Path] | None = None,
-               command: str = "train", progress: Callable[[str], None] | None = None,
-               progress_bars: bool = False) -> dict[str, Path]:
+@dataclass(frozen=True)
+class TrainBudget:
+    """How each run of :func:`train_step` trains and is evaluated.
+
+    Attributes
+    ----------
+    steps : int
+        Training budget per run [decisions summed over parallel episodes].
+    seed : int
+    eval_episodes : int
+        Greedy evaluation episodes per run.
+    env, ppo : mapping, optional
+        :class:`rl.simulator.EnvConfig` / PPO configuration overrides.
+    """
+
+    steps: int
+    seed: int = 0
+    eval_episodes: int = 4
+    env: Mapping[str, Any] | None = None
+    ppo: Mapping[str, Any] | None = None
+
+
+def train_step(ws: SubjectWorkspace, specs: Sequence[TrainSpec], model_path: Path, budget: TrainBudget, *,
+               workers: int = 2, init_from: Mapping[str, Path] | None = None, command: str = "train",
+               progress: Callable[[str], None] | None = None, progress_bars: bool = False) -> dict[str, Path]:
     """Train, evaluate and trace every spec in parallel; commits ``runs/run-<label>-vNNN/`` each.
 
     ``init_from`` maps a spec's label to a previous run directory its training starts from (a
     warm start, :func:`rl.train.train` ``init_from``; that run's PPO hyper-parameters and seed
-    carry on, ``steps`` further steps). ``progress_bars``: the trainers' bars from the workers.
+    carry on, ``budget.steps`` further steps). ``progress_bars``: the trainers' bars from the workers.
     """
 
+    steps, seed, eval_episodes, env, ppo = budget.steps, budget.seed, budget.eval_episodes, budget.env, budget.ppo
     model = SubjectModel.load(model_path).to_dict()
     with contextlib.ExitStack() as stack:
         staged = {}
@@ -260,8 +281,8 @@ def run_pipeline(root: str | Path, cfg: PipelineConfig, *, progress: Callable[[s
     if cfg.train_bank:
         specs.insert(0, TrainSpec("bank", setting=cfg.bank_reward_setting, bank=str(bank)))
     t = step(4, f"train and evaluate {len(specs)} run(s): {', '.join(s.label for s in specs)}")
-    runs = train_step(ws, specs, model, steps=cfg.steps, seed=cfg.seed, eval_episodes=cfg.eval_episodes,
-                      workers=cfg.workers, env=cfg.env, ppo=cfg.ppo, command=command, progress=progress,
+    runs = train_step(ws, specs, model, TrainBudget(cfg.steps, cfg.seed, cfg.eval_episodes, cfg.env, cfg.ppo),
+                      workers=cfg.workers, command=command, progress=progress,
                       progress_bars=progress_bars)
     timings["train_evaluate"] = time.perf_counter() - t
     step(5, "evaluation done inside each run (evaluation.json, trace.json)")
@@ -300,5 +321,5 @@ def bundled_recordings(subject: str = "subject01", data_dir: str | Path | None =
     return found
 
 
-__all__ = ["TrainSpec", "PipelineConfig", "PipelineResult", "import_recordings", "identify_step", "commit_model", "design_step", "train_step",
+__all__ = ["TrainSpec", "TrainBudget", "PipelineConfig", "PipelineResult", "import_recordings", "identify_step", "commit_model", "design_step", "train_step",
            "run_pipeline", "bundled_data_dir", "bundled_recordings"]

@@ -266,13 +266,13 @@ def redesign(session_csv: str | Path, *, root: str | Path, subject: str, spec: S
     say(f"retraining from {ws.relative(prev.run_dir)} ({opt.steps} steps)")
     runs = pipeline.train_step(ws, [pipeline.TrainSpec("redesign", setting=retrain_setting, bank=None,
                                                          extra_inputs=(str(bank_path),))], model_path,
-                               steps=opt.steps, seed=opt.seed, eval_episodes=opt.eval_episodes, workers=1,
-                               env=prev.run.env_config, ppo=opt.ppo, init_from={"redesign": prev.run_dir},
-                               command=command, progress=progress)
+                               pipeline.TrainBudget(opt.steps, opt.seed, opt.eval_episodes, prev.run.env_config,
+                                                    opt.ppo),
+                               workers=1, init_from={"redesign": prev.run_dir}, command=command, progress=progress)
     new_run = runs["redesign"]
     say("simulating the new design on the re-identified model")
-    sim_sess = _simulate_step(ws, new_run, new_model, model_path, opt.seed, command)
-    after = _check_simulated(sim_sess, spec, new_model, markers, Path(session_csv).name)
+    sim_sess = simulate_step(ws, new_run, new_model, model_path, opt.seed, command)
+    after = check_simulated(sim_sess, spec, new_model, markers, Path(session_csv).name)
     say("new design in simulation: " + ("meets the specification" if after.passed else
                                         "still FAILS: " + "; ".join(after.failures)))
     after_trace = SessionTrace.from_session_log(sim_sess, subject=subject, setting="redesigned",
@@ -287,7 +287,7 @@ def redesign(session_csv: str | Path, *, root: str | Path, subject: str, spec: S
                           bank=bank_path, run=new_run, simulated_session=sim_sess, previous=prev.record(ws))
 
 
-def _check_simulated(sim_sess: Path, spec: SessionSpec, model: SubjectModel, markers: Callable[..., None] | None,
+def check_simulated(sim_sess: Path, spec: SessionSpec, model: SubjectModel, markers: Callable[..., None] | None,
                      session: str) -> SpecCheck:
     """Step 4's verdict: the simulated session of the new design against ``spec`` (and its marker)."""
     after = check_spec(dataclasses.replace(evaluate_session(sim_sess, spec, max_pressure_difference_n=model
@@ -400,7 +400,7 @@ def _redesign_banks(ws: SubjectWorkspace, model_path: Path, prev: _PreviousPolic
     return bank_path, dataclasses.replace(designed, number=prev_setting.number, reward=prev_setting.reward)
 
 
-def _simulate_step(ws: SubjectWorkspace, new_run: Path, new_model: SubjectModel, model_path: Path, seed: int,
+def simulate_step(ws: SubjectWorkspace, new_run: Path, new_model: SubjectModel, model_path: Path, seed: int,
                    command: str) -> Path:
     """Step 4: the retrained policy simulated on the re-identified model as a session log."""
     with ws.new_artifact("sessions", "simulated", ".csv", inputs=[new_run / "actors.json", model_path], seed=seed,

@@ -50,7 +50,7 @@ import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Mapping, NamedTuple, Sequence
 
 import numpy as np
 
@@ -58,6 +58,7 @@ from identification.bank import ModelBank, build_bank
 from identification.identify import identify
 from identification.recording import load_sidecar
 from rl.jobs import EvaluatePart, Job, TrainPart, run_job, run_jobs
+from rl.runs import TrainingRun
 from rl.reproduce import FULL_STEPS
 from rl.tables import RULES, Estimate, decide, effort_and_comfort
 from submodels.errors import InputError
@@ -72,8 +73,13 @@ from workbench.workspace import SubjectWorkspace, import_recordings, utc_now
 
 STUDY_SCHEMA = "dammrl.subject-study/1"
 COMMAND = "workbench study"
-SINGLE, MULTIPLE = "single-model", "multiple-model"
-POLICIES = (SINGLE, MULTIPLE)
+SINGLE, MULTIPLE, OWN, FINETUNE = "single-model", "multiple-model", "own-model", "fine-tuned"
+#: The strategies for a new subject, in report order: the subject-1 policy (the paper's), the fold's bank
+#: policy zero-shot, a policy trained on the subject's own identified model (the Procedure per subject),
+#: and the fold's bank policy fine-tuned on the subject's model.
+POLICIES = (SINGLE, MULTIPLE, OWN, FINETUNE)
+#: ``--strategies`` names of the policies.
+STRATEGIES = {"single": SINGLE, "bank": MULTIPLE, "own": OWN, "finetune": FINETUNE}
 DEFAULT_SETTINGS = (2, 4, 6, 8)
 #: Seed of every test session (the same episode conditions for every policy and subject).
 SESSION_SEED = 0
@@ -107,6 +113,11 @@ class StudyBudget:
         Redesigns run at most (None: every failure of the first seed's single-model policy).
     clusters : int
         Representatives per fold's model bank (fewer when the fold's bank has fewer models).
+    own_steps : int or None
+        Training budget of each own-model policy, per subject (None: ``steps``).
+    finetune_steps : int or None
+        Fine-tuning budget of each fine-tuned policy, per subject, on top of the bank policy's
+        (None: a quarter of ``steps``).
     """
 
     steps: int
@@ -116,6 +127,16 @@ class StudyBudget:
     redesign_steps: int
     max_redesigns: int | None
     clusters: int = 3
+    own_steps: int | None = None
+    finetune_steps: int | None = None
+
+    def per_subject_steps(self, policy: str) -> int:
+        """Training decisions spent per new subject by ``policy`` (0 for the policies trained once)."""
+        if policy == OWN:
+            return int(self.own_steps or self.steps)
+        if policy == FINETUNE:
+            return int(self.finetune_steps or max(1, self.steps // 4))
+        return 0
 
     @classmethod
     def quick(cls) -> "StudyBudget":
@@ -161,6 +182,7 @@ class StudyPlan:
     workers: int = 2
     backend: str = "local"
     rule: str = "seeds"
+    strategies: tuple[str, ...] = POLICIES
 
     @property
     def subjects(self) -> list[str]:
@@ -235,12 +257,13 @@ def plan_study(out: str | Path, recordings: Mapping[str, Sequence[str]], *, budg
                settings: Sequence[int] = DEFAULT_SETTINGS, reference: str | None = None,
                spec: SessionSpec | None = None, env: Mapping[str, Any] | None = None,
                ppo: Mapping[str, Any] | None = None, workers: int = 2, backend: str = "local",
-               rule: str = "seeds") -> StudyPlan:
+               rule: str = "seeds", strategies: Sequence[str] = tuple(STRATEGIES)) -> StudyPlan:
     """Check the study's arguments and fix its plan (nothing is run).
 
     ``reference`` is the subject whose identified model trains the single-model policy
     (default: ``subject01`` when present, else the first subject in name order). More folds
-    than subjects (``--quick``'s 3 on a two-subject study) is leave-one-out.
+    than subjects (``--quick``'s 3 on a two-subject study) is leave-one-out. ``strategies``:
+    names of :data:`STRATEGIES` (``single``, ``bank``, ``own``, ``finetune``).
     """
     recs = {str(k): tuple(str(p) for p in v) for k, v in recordings.items()}
     names = sorted(recs)
@@ -255,10 +278,14 @@ def plan_study(out: str | Path, recordings: Mapping[str, Sequence[str]], *, budg
         raise InputError(f"unknown rule {rule!r} (known: {sorted(RULES)})", column="rule")
     if budget.seeds < 1 or budget.episodes < 1 or budget.steps < 1:
         raise InputError("seeds, episodes and steps must be >= 1", column="budget")
+    unknown = [k for k in strategies if k not in STRATEGIES]
+    if unknown or not strategies:
+        raise InputError(f"unknown strategy {unknown} (known: {', '.join(STRATEGIES)})", column="--strategies")
+    chosen = tuple(p for k, p in STRATEGIES.items() if k in set(strategies))
     folds = make_folds(names, budget.folds if budget.folds is None else min(budget.folds, len(names)))
     return StudyPlan(Path(out), recs, ref, tuple(sorted(set(int(n) for n in settings))), budget, tuple(folds),
                      spec or SessionSpec.load(), dict(env or {}), dict(ppo or {}), max(1, int(workers)), backend,
-                     rule)
+                     rule, chosen)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -353,6 +380,7 @@ class RedesignTask:
     label: str
     subject: str
     setting: int
+    policy: str
     root: str
     recordings: tuple[str, ...]
     model_path: str
@@ -385,7 +413,8 @@ def redesign_task(task: RedesignTask) -> dict[str, Any]:
     import_recordings(ws, task.recordings, command=COMMAND)
     model = ws.add_file(task.model_path, "models", "model", command=COMMAND,
                         parameters={"identified": "Step 0 of the study"})
-    data: dict[str, Any] = {"subject": task.subject, "setting": task.setting, "session": task.session_csv,
+    data: dict[str, Any] = {"subject": task.subject, "setting": task.setting, "policy": task.policy,
+                            "session": task.session_csv,
                             "run_dir": task.run_dir, "workspace": str(ws.dir), "before": list(task.before)}
     try:
         res = redesign(task.session_csv, root=root, subject=task.subject, spec=SessionSpec(**task.spec),
@@ -443,44 +472,81 @@ def bank_stage(plan: StudyPlan, models: Mapping[str, SubjectModel]) -> list[dict
     return banks
 
 
-def _policy_dir(policy: str, fold: int) -> str:
-    return "single" if policy == SINGLE else f"fold{fold}"
+class PolicyKey(NamedTuple):
+    """One trained policy of the study: strategy, fold (-1 for the single-model policy), seed, setting, and
+    the subject it was trained for (None for the policies trained once and tested on several subjects)."""
+
+    policy: str
+    fold: int
+    seed: int
+    setting: int
+    subject: str | None = None
+
+    def relative(self) -> Path:
+        """The run directory under ``OUT/runs/`` (and the sessions' and tests' directory under theirs)."""
+        where = {SINGLE: Path("single"), MULTIPLE: Path(f"fold{self.fold}"), OWN: Path("own") / str(self.subject),
+                 FINETUNE: Path("finetune") / str(self.subject)}[self.policy]
+        return where / f"seed{self.seed}" / f"s{self.setting}"
+
+
+def _train(plan: StudyPlan, parts: Sequence[tuple[PolicyKey, TrainPart]], progress: StudyProgress) -> None:
+    jobs = [Job(f"train/{k.relative().as_posix()}", str(plan.out / "runs" / k.relative()), train=part)
+            for k, part in parts]
+    _run(plan, jobs, run_job, progress, "train")
 
 
 def train_stage(plan: StudyPlan, models: Mapping[str, SubjectModel], banks: Sequence[Mapping[str, Any]],
-                progress: StudyProgress) -> dict[tuple[str, int, int, int], str]:
-    """Train every policy (resumable); run directories by ``(policy, fold, seed, setting)``.
+                progress: StudyProgress) -> dict[PolicyKey, str]:
+    """Train every policy of the plan's strategies (resumable); their run directories by :class:`PolicyKey`.
 
-    The single-model policy has fold -1 (it is tested on every fold).
+    The single-model, bank and own-model policies train first (the bank policies also when only
+    the fine-tuned ones are tested, which start from them); then every fine-tuned policy, warm-started
+    from its fold's bank policy with the bank's environment (the MMAE posterior over the bank stays
+    in the observation).
     """
-    jobs, keys = [], []
+    first: list[tuple[PolicyKey, TrainPart]] = []
     ref = models[plan.reference].to_dict()
+    common = {"ppo": plan.ppo, "env": plan.env, "resume": True}
     for seed in plan.seeds:
         for n in plan.settings:
-            keys.append((SINGLE, -1, seed, n))
-            jobs.append(TrainPart(setting=n, model=ref, steps=plan.budget.steps, ppo=plan.ppo, env=plan.env,
-                                  seed=seed, resume=True))
-            for b in banks:
-                keys.append((MULTIPLE, b["fold"], seed, n))
-                jobs.append(TrainPart(setting=n, model_bank=b["bank"], steps=plan.budget.steps, ppo=plan.ppo,
-                                      env=plan.env, seed=seed, resume=True))
-    dirs = {k: str(plan.out / "runs" / _policy_dir(k[0], k[1]) / f"seed{k[2]}" / f"s{k[3]}") for k in keys}
-    labelled = [Job(f"train/{_policy_dir(k[0], k[1])}/seed{k[2]}/s{k[3]}", dirs[k], train=part)
-                for k, part in zip(keys, jobs)]
-    _run(plan, labelled, run_job, progress, "train")
-    return dirs
+            if SINGLE in plan.strategies:
+                first.append((PolicyKey(SINGLE, -1, seed, n),
+                              TrainPart(setting=n, model=ref, steps=plan.budget.steps, seed=seed, **common)))
+            if MULTIPLE in plan.strategies or FINETUNE in plan.strategies:
+                first += [(PolicyKey(MULTIPLE, b["fold"], seed, n),
+                           TrainPart(setting=n, model_bank=b["bank"], steps=plan.budget.steps, seed=seed, **common))
+                          for b in banks]
+            if OWN in plan.strategies:
+                first += [(PolicyKey(OWN, plan.fold_of(s), seed, n, s),
+                           TrainPart(setting=n, model=models[s].to_dict(), steps=plan.budget.per_subject_steps(OWN),
+                                     seed=seed, **common)) for s in plan.subjects]
+    _train(plan, first, progress)
+    dirs = {k: str(plan.out / "runs" / k.relative()) for k, _ in first}
+    if FINETUNE in plan.strategies:
+        tuned = []
+        for k, d in dirs.items():
+            if k.policy != MULTIPLE:
+                continue
+            env = TrainingRun.load(d).env_config
+            tuned += [(PolicyKey(FINETUNE, k.fold, k.seed, k.setting, s),
+                       TrainPart(model=models[s].to_dict(), steps=plan.budget.per_subject_steps(FINETUNE),
+                                 init_from=d, env=env, resume=True)) for s in plan.folds[k.fold]]
+        _train(plan, tuned, progress)
+        dirs.update({k: str(plan.out / "runs" / k.relative()) for k, _ in tuned})
+    return {k: d for k, d in dirs.items() if k.policy in plan.strategies}
 
 
 def sessions_stage(plan: StudyPlan, models: Mapping[str, SubjectModel],
-                   runs: Mapping[tuple[str, int, int, int], str], progress: StudyProgress) -> list[dict[str, Any]]:
+                   runs: Mapping[PolicyKey, str], progress: StudyProgress) -> list[dict[str, Any]]:
     """Every policy on each of its test subjects (:func:`session_task`); the rows in a fixed order."""
     tasks = []
-    for (policy, fold, seed, n), run_dir in runs.items():
-        tested = plan.subjects if policy == SINGLE else plan.folds[fold]
+    for key, run_dir in runs.items():
+        tested = (plan.subjects if key.policy == SINGLE else plan.folds[key.fold] if key.policy == MULTIPLE
+                  else [key.subject])
         for s in tested:
-            rel = Path(_policy_dir(policy, fold)) / f"seed{seed}" / f"s{n}" / s
-            tasks.append(SessionTask(f"test/{rel.as_posix()}", policy, n, seed, plan.fold_of(s), s,
-                                     models[s].to_dict(), run_dir, str(plan.out / "sessions" / f"{rel}.csv"),
+            rel = key.relative() / s
+            tasks.append(SessionTask(f"test/{rel.as_posix()}", key.policy, key.setting, key.seed, plan.fold_of(s),
+                                     s, models[s].to_dict(), run_dir, str(plan.out / "sessions" / f"{rel}.csv"),
                                      str(plan.out / "tests" / f"{rel}.json"), plan.budget.episodes,
                                      plan.spec.to_dict()))
     rows = _run(plan, tasks, session_task, progress, "test")
@@ -490,14 +556,23 @@ def sessions_stage(plan: StudyPlan, models: Mapping[str, SubjectModel],
     return sorted(rows, key=lambda r: (r["subject"], r["setting"], POLICIES.index(r["policy"]), r["seed"]))
 
 
-def redesign_candidates(rows: Sequence[Mapping[str, Any]], max_redesigns: int | None
+def best_strategy(rows: Sequence[Mapping[str, Any]]) -> str:
+    """The policy with the fewest failing cells over every seed (ties: the earlier in :data:`POLICIES`)."""
+    present = [p for p in POLICIES if any(r["policy"] == p for r in rows)]
+    if not present:
+        return SINGLE
+    return min(present, key=lambda p: (sum(1 for r in rows if r["policy"] == p and not r["spec_passed"]),
+                                       POLICIES.index(p)))
+
+
+def redesign_candidates(rows: Sequence[Mapping[str, Any]], max_redesigns: int | None, policy: str = SINGLE
                         ) -> tuple[list[Mapping[str, Any]], list[Mapping[str, Any]]]:
-    """The failing single-model cells of the first seed, strongest identified gain first: (run, skipped).
+    """The failing cells of ``policy`` in the first seed, strongest identified gain first: (run, skipped).
 
     ``max_redesigns`` (None: no limit) splits them into those redesigned and those left out.
     """
     seed0 = min((r["seed"] for r in rows), default=0)
-    failing = [r for r in rows if r["policy"] == SINGLE and r["seed"] == seed0 and not r["spec_passed"]]
+    failing = [r for r in rows if r["policy"] == policy and r["seed"] == seed0 and not r["spec_passed"]]
     failing.sort(key=lambda r: (-abs(r["gain_n"]), r["setting"], r["subject"]))
     n = len(failing) if max_redesigns is None else max(0, int(max_redesigns))
     return failing[:n], failing[n:]
@@ -505,18 +580,20 @@ def redesign_candidates(rows: Sequence[Mapping[str, Any]], max_redesigns: int | 
 
 def redesign_stage(plan: StudyPlan, rows: Sequence[Mapping[str, Any]], progress: StudyProgress
                    ) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
-    """Step 3 on the failing cells (:func:`redesign_candidates`); outcomes, and the cells left out."""
-    chosen, skipped = redesign_candidates(rows, plan.budget.max_redesigns)
+    """Step 3 on the failing cells of the best strategy (:func:`best_strategy`, :func:`redesign_candidates`);
+    outcomes, and the cells left out."""
+    policy = best_strategy(rows)
+    chosen, skipped = redesign_candidates(rows, plan.budget.max_redesigns, policy)
     tasks = []
     for r in chosen:
         label = f"{r['subject']}-s{r['setting']}"
-        tasks.append(RedesignTask(f"redesign/{label}", r["subject"], r["setting"],
+        tasks.append(RedesignTask(f"redesign/{label}", r["subject"], r["setting"], policy,
                                   str(plan.out / "redesign" / label), plan.recordings[r["subject"]],
                                   str(plan.out / "models" / f"{r['subject']}.json"), r["session"], r["run_dir"],
                                   plan.spec.to_dict(), plan.budget.redesign_steps, plan.budget.episodes,
                                   str(plan.out / "redesign" / f"{label}.json"), tuple(r["failing_checks"])))
     done = _run(plan, tasks, redesign_task, progress, "redesign")
-    left = [{"subject": r["subject"], "setting": r["setting"], "outcome": "not redesigned",
+    left = [{"subject": r["subject"], "setting": r["setting"], "policy": policy, "outcome": "not redesigned",
              "reason": f"over the limit of {plan.budget.max_redesigns} redesigns", "before": r["failing_checks"],
              "passed_after": None} for r in skipped]
     return done, left
@@ -558,6 +635,8 @@ def run_study(plan: StudyPlan, *, progress: StudyProgress | None = None,
                              "max_pressure_difference_n": models[s].max_pressure_difference_n}
                          for s in plan.subjects},
             "reference": plan.reference, "settings": list(plan.settings), "seeds": plan.seeds,
+            "strategies": list(plan.strategies),
+            "per_subject_steps": {p: plan.budget.per_subject_steps(p) for p in plan.strategies},
             "budget": plan.budget.to_dict(), "spec": plan.spec.to_dict(), "env": dict(plan.env),
             "ppo": dict(plan.ppo), "workers": plan.workers, "backend": plan.backend, "rule": plan.rule,
             "folds": banks, "rows": rows, "redesigns": redesigns + left, "timings_s": timings,
@@ -732,6 +811,9 @@ def strongest_subject_observation(rows: Sequence[Mapping[str, Any]], setting: in
 def observations(study: Mapping[str, Any]) -> list[Observation]:
     """The paper's observations (a)-(c) on a study record (:func:`run_study`), for both quantities."""
     rows, rule = study["rows"], study.get("rule", "seeds")
+    if not any(r["policy"] == SINGLE for r in rows):
+        return [Observation(k, f"observation ({k}) of the paper, on the single-model policy", "not tested",
+                            "the study ran without the single-model strategy") for k in "abc"]
     settings = load_settings()
     groups = effort_and_comfort({n: settings[n] for n in study["settings"]})
     out: list[Observation] = []
@@ -751,36 +833,46 @@ def observations(study: Mapping[str, Any]) -> list[Observation]:
 
 
 def compare_policies(rows: Sequence[Mapping[str, Any]], rule: str = "seeds") -> dict[str, Any]:
-    """Single-model vs multiple-model: spec failures and worst-subject tracking MSE, per setting and seed.
+    """The strategies side by side: spec failures, pass rates and worst-subject tracking MSE, per setting and seed.
 
-    ``failures``: per seed the failing sessions of each policy over every subject and setting,
-    and the verdict of "the multiple-model policy has no more failures" (``holds`` when true in
-    every seed, ``reversed`` when false in every seed, else ``mixed``). ``worst_tracking``: per
-    setting, per seed the largest evaluation tracking MSE over the subjects [deg^2] of each
-    policy, and the verdict of "the multiple-model policy's is lower" (:func:`rl.tables.decide`).
+    ``failures``: per seed the failing sessions of each policy present over every subject and setting,
+    and the verdict of "the multiple-model policy has no more failures than the single-model one"
+    (``holds`` when true in every seed, ``reversed`` when false in every seed, else ``mixed``; ``not
+    tested`` without both). ``pass_rate``: per policy the share of its cells passing, per seed and as an
+    :class:`rl.tables.Estimate` over seeds. ``worst_tracking``: per setting, per seed the largest
+    evaluation tracking MSE over the subjects [deg^2] of each policy, and the verdict of "the
+    multiple-model policy's is lower" (:func:`rl.tables.decide`).
     """
     seeds = sorted({r["seed"] for r in rows})
+    present = [p for p in POLICIES if any(r["policy"] == p for r in rows)]
+    both = SINGLE in present and MULTIPLE in present
     fails = {p: [sum(1 for r in rows if r["policy"] == p and r["seed"] == s and not r["spec_passed"]) for s in seeds]
-             for p in POLICIES}
-    ok = [m <= s for s, m in zip(fails[SINGLE], fails[MULTIPLE])]
-    out: dict[str, Any] = {"seeds": seeds, "failures": {**fails, "verdict": "holds" if all(ok) else
-                                                         "reversed" if not any(ok) else "mixed"},
-                           "worst_tracking": {}}
+             for p in present}
+    cells = {p: [sum(1 for r in rows if r["policy"] == p and r["seed"] == s) for s in seeds] for p in present}
+    ok = [m <= s for s, m in zip(fails[SINGLE], fails[MULTIPLE])] if both else []
+    verdict = ("not tested" if not both else "holds" if all(ok) else "reversed" if not any(ok) else "mixed")
+    rates = {}
+    for p in present:
+        per = [(c - f) / c for f, c in zip(fails[p], cells[p]) if c]
+        rates[p] = {"per_seed": per, "cells": cells[p], **(Estimate.of(per).to_dict() if per else {})}
+    out: dict[str, Any] = {"seeds": seeds, "policies": present, "failures": {**fails, "verdict": verdict},
+                           "pass_rate": rates, "worst_tracking": {}}
     for n in sorted({r["setting"] for r in rows}):
         worst = {p: [max(_by_seed(rows, p, n, "tracking_mse_deg2").get(s, [math.nan])) for s in seeds]
-                 for p in POLICIES}
+                 for p in present}
         per = {p: [sum(1 for r in rows if r["policy"] == p and r["setting"] == n and r["seed"] == s
-                       and not r["spec_passed"]) for s in seeds] for p in POLICIES}
-        d = [a - b for a, b in zip(worst[SINGLE], worst[MULTIPLE])]
+                       and not r["spec_passed"]) for s in seeds] for p in present}
+        d = [a - b for a, b in zip(worst[SINGLE], worst[MULTIPLE])] if both else [math.nan]
         out["worst_tracking"][n] = {**worst, "failures": per,
                                     "verdict": decide(d, rule) if all(math.isfinite(x) for x in d) else "not tested"}
     return out
 
 
-__all__ = ["STUDY_SCHEMA", "SINGLE", "MULTIPLE", "POLICIES", "DEFAULT_SETTINGS", "QUANTITIES", "StudyBudget",
+__all__ = ["STUDY_SCHEMA", "SINGLE", "MULTIPLE", "OWN", "FINETUNE", "POLICIES", "STRATEGIES", "PolicyKey", "DEFAULT_SETTINGS", "QUANTITIES", "StudyBudget",
            "StudyProgress", "StudyPlan", "discover_subjects", "make_folds", "fold_bank", "plan_study",
            "IdentifyTask", "identify_task", "SessionTask", "session_task", "RedesignTask", "redesign_task",
-           "identify_stage", "bank_stage", "train_stage", "sessions_stage", "redesign_candidates", "redesign_stage",
+           "identify_stage", "bank_stage", "train_stage", "sessions_stage", "best_strategy", "redesign_candidates",
+           "redesign_stage",
            "run_study", "coefficient_of_variation", "across_subjects", "Observation", "spread_observation",
            "subject_effect", "variation_observation", "strongest_subject_observation", "observations",
            "compare_policies"]

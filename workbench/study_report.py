@@ -95,34 +95,63 @@ def spread_table(study: Mapping[str, Any], stats: Mapping[str, Any]) -> Table:
         f"within a seed and averaged over {len(study['seeds'])} seed(s); study.json has the 95 % intervals."))
 
 
+def _column(policy: str) -> str:
+    return policy.replace("-", "_")
+
+
 def comparison_table(comp: Mapping[str, Any]) -> Table:
-    """Single-model vs multiple-model per setting: failing sessions and worst-subject tracking MSE."""
+    """The strategies per setting: failing sessions and worst-subject tracking MSE of each policy present."""
+    policies = comp.get("policies") or [p for p in POLICIES if p in comp["failures"]]
     recs = []
     for n, w in comp["worst_tracking"].items():
-        recs.append({"setting": n, "failures_single_model": sum(w["failures"][SINGLE]),
-                     "failures_multiple_model": sum(w["failures"][MULTIPLE]),
-                     "worst_tracking_mse_single_model_deg2": float(np.mean(w[SINGLE])),
-                     "worst_tracking_mse_multiple_model_deg2": float(np.mean(w[MULTIPLE])),
-                     "multiple_model_lower_worst_tracking": w["verdict"]})
-    recs.append({"setting": "all", "failures_single_model": sum(comp["failures"][SINGLE]),
-                 "failures_multiple_model": sum(comp["failures"][MULTIPLE]),
+        rec: dict[str, Any] = {"setting": n}
+        rec.update({f"failures_{_column(p)}": sum(w["failures"][p]) for p in policies})
+        rec.update({f"worst_tracking_mse_{_column(p)}_deg2": float(np.mean(w[p])) for p in policies})
+        rec["multiple_model_lower_worst_tracking"] = w["verdict"]
+        recs.append(rec)
+    recs.append({"setting": "all", **{f"failures_{_column(p)}": sum(comp["failures"][p]) for p in policies},
                  "multiple_model_lower_worst_tracking": None})
-    return Table.from_records("comparison", "Single-model vs multiple-model policy", recs, note=(
+    return Table.from_records("comparison", "The strategies per setting", recs, note=(
         "Failures: sessions failing the specification, summed over subjects (and seeds). Worst-subject tracking "
         "MSE: the largest evaluation tracking MSE over the subjects, mean over seeds. Verdict: the multiple-model "
-        "policy's worst-subject tracking MSE is lower (holds / reversed / mixed over seeds)."))
+        "policy's worst-subject tracking MSE is lower than the single-model one's (holds / reversed / mixed over "
+        "seeds; not tested without both)."))
+
+
+def strategies_table(study: Mapping[str, Any], comp: Mapping[str, Any]) -> Table:
+    """Each strategy's pass rate over its held-out cells per seed, with the 95 % interval over seeds, and its cost."""
+    steps = study.get("per_subject_steps") or {}
+    budget = study.get("budget") or {}
+    recs = []
+    for p in comp.get("policies") or []:
+        r = comp["pass_rate"][p]
+        ci = r.get("ci95")
+        recs.append({"strategy": p, "cells_per_seed": ", ".join(str(c) for c in r["cells"]),
+                     "failing_per_seed": ", ".join(str(f) for f in comp["failures"][p]),
+                     "pass_rate_per_seed": ", ".join(f"{x:.3f}" for x in r["per_seed"]),
+                     "pass_rate_mean": r.get("mean"), "pass_rate_ci95": None if ci is None else
+                     f"[{ci[0]:.3f}, {ci[1]:.3f}]",
+                     "decisions_per_new_subject": steps.get(p, 0),
+                     "decisions_trained_once": budget.get("steps") if p in (SINGLE, MULTIPLE) else None})
+    return Table.from_records("strategies", "A policy for a new subject: the strategies", recs, note=(
+        "single-model: the policy trained on the reference subject, tested on every subject; multiple-model: the "
+        "fold's policy trained over the bank of the other folds' subjects, zero-shot; own-model: trained on the "
+        "held-out subject's identified model; fine-tuned: the fold's bank policy warm-started on the held-out "
+        "subject's model. Decisions per new subject: the training a new subject costs (0 for a policy trained "
+        "once, whose cost is amortised over the subjects it serves). Interval: 95 % Student-t over seeds."))
 
 
 def redesign_table(redesigns: Sequence[Mapping[str, Any]]) -> Table:
     """Step 3 outcomes: before and after checks, the re-identified gain."""
-    recs = [{"subject": d["subject"], "setting": d["setting"], "outcome": d["outcome"],
+    recs = [{"subject": d["subject"], "setting": d["setting"], "policy": d.get("policy"), "outcome": d["outcome"],
              "before": "; ".join(d.get("before") or []) or None,
              "after": None if d.get("after") is None else ("; ".join(d["after"]) or "every check passes"),
              "reidentified_gain_n": d.get("reidentified_gain_n"), "reason": d.get("reason"),
              "report": d.get("report")} for d in redesigns]
     return Table.from_records("redesign", "Redesign outcomes (Step 3)", recs, columns=(
-        "subject", "setting", "outcome", "before", "after", "reidentified_gain_n", "reason", "report"), note=(
-        "Each failing (subject, setting) of the single-model policy (first seed), strongest subject first: "
+        "subject", "setting", "policy", "outcome", "before", "after", "reidentified_gain_n", "reason", "report"), note=(
+        "Each failing (subject, setting) of the best strategy (the fewest failures; first seed), strongest subject "
+        "first: "
         "re-identified from its session (the subject's plant and calibration kept), banks redesigned, retrained "
         "from the failing policy, and the new design simulated on the re-identified model and re-checked."))
 
@@ -283,17 +312,17 @@ def build_study_report(study: Mapping[str, Any], stats: Mapping[str, Any]) -> Re
         Section("observations", "The paper's observations", paragraphs=(
             "Each verdict is measured here, whichever way it comes out: holds, reversed (the opposite holds) or "
             "mixed (the seeds disagree).",), tables=(observations_table(obs),)),
-        Section("comparison", "Single-model vs multiple-model policies", paragraphs=(
-            f"Spec failures per seed: single-model {comp['failures'][SINGLE]}, multiple-model "
-            f"{comp['failures'][MULTIPLE]}; 'the multiple-model policy has no more failures': "
-            f"{comp['failures']['verdict']}.",), tables=(comparison_table(comp),)),
+        Section("comparison", "A policy for a new subject: the strategies compared", paragraphs=(
+            "Spec failures per seed: " + "; ".join(f"{p} {comp['failures'][p]}" for p in comp["policies"]) +
+            f". 'The multiple-model policy has no more failures than the single-model one': "
+            f"{comp['failures']['verdict']}.",), tables=(strategies_table(study, comp), comparison_table(comp))),
         Section("spread", "Across subjects: mean and spread", tables=(spread_table(study, stats),)),
         Section("redesign", "Redesign of the failing sessions", tables=(redesign_table(study["redesigns"]),)),
         Section("plots", "Plots", figures=tuple(figs)),
         Section("cells", "Every subject, setting and policy", tables=(cells_table(study["rows"]),)),
         Section("subjects", "Subjects and folds", tables=(subjects_table(study), folds_table(study))),
     ]
-    return Report("Study over subjects: single-model and multiple-model policies", tuple(sections),
+    return Report("Study over subjects: a policy for each new subject", tuple(sections),
                   meta={"schema": study["schema"]})
 
 
@@ -323,6 +352,6 @@ def write_study_report(out: str | Path, study: Mapping[str, Any], stats: Mapping
             "html": write_text_atomic(out / "study.html", report.to_html())}
 
 
-__all__ = ["CSV_COLUMNS", "study_statistics", "cells_table", "spread_table", "comparison_table", "redesign_table",
+__all__ = ["CSV_COLUMNS", "study_statistics", "cells_table", "spread_table", "comparison_table", "strategies_table", "redesign_table",
            "subjects_table", "folds_table", "observations_table", "plot_outcomes", "plot_traces",
            "build_study_report", "csv_rows", "write_study_report"]

@@ -11,8 +11,9 @@ import dataclasses
 
 from workbench.commands import _options
 
-HELP = ("identify every subject, train settings on subject 1 and over leave-one-out model banks, test every "
-        "policy on every subject against the design spec, redesign the failures (writes DIR/study.{md,html,csv,json})")
+HELP = ("identify every subject, train settings on subject 1, over leave-one-out model banks, on each subject and "
+        "fine-tuned from the banks; test every policy against the design spec, redesign the failures "
+        "(writes DIR/study.{md,html,csv,json})")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -48,6 +49,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--spec", default=None, metavar="SPEC.toml",
                         help="design specification (default workbench/specs/default.toml)")
     parser.add_argument("--episode-s", type=float, default=None, metavar="S", help="episode length [s] (default 30)")
+    parser.add_argument("--strategies", default="single,bank,own,finetune", metavar="LIST",
+                        help="the policies for a new subject to test: single (trained on the reference subject), "
+                             "bank (the fold's bank policy, zero-shot), own (trained on the held-out subject's "
+                             "model), finetune (the fold's bank policy fine-tuned on it); default all four")
+    parser.add_argument("--own-steps", type=int, default=None, metavar="N",
+                        help="training decisions of each own-model policy, per subject (default: --steps)")
+    parser.add_argument("--finetune-steps", type=int, default=None, metavar="N",
+                        help="fine-tuning decisions of each fine-tuned policy, per subject (default: a quarter "
+                             "of --steps)")
     parser.add_argument("--backend", choices=("local", "ray"), default="local",
                         help="local worker processes (default) or Ray")
     _options.add_workers(parser, what="jobs run in parallel")
@@ -59,7 +69,8 @@ def _budget(args: argparse.Namespace):
 
     budget = StudyBudget.quick() if args.quick else StudyBudget.full()
     given = {"seeds": args.seeds, "folds": args.folds, "clusters": args.clusters, "steps": args.steps,
-             "episodes": args.episodes, "max_redesigns": args.max_redesigns, "redesign_steps": args.redesign_steps}
+             "episodes": args.episodes, "max_redesigns": args.max_redesigns, "redesign_steps": args.redesign_steps,
+             "own_steps": args.own_steps, "finetune_steps": args.finetune_steps}
     return dataclasses.replace(budget, **{k: v for k, v in given.items() if v is not None})
 
 
@@ -93,7 +104,8 @@ def run(args: argparse.Namespace) -> int:
     env = {} if args.episode_s is None else {"episode_s": float(args.episode_s)}
     plan = study.plan_study(args.out, recordings, budget=_budget(args), settings=settings, reference=args.reference,
                             spec=SessionSpec.load(args.spec), env=env, workers=_options.workers(args),
-                            backend=args.backend)
+                            backend=args.backend,
+                            strategies=[k.strip() for k in args.strategies.split(",") if k.strip()])
     say = _options.say(args, prefix="study: ")
     bar = _Bar(_options.progress_enabled(args), _options.detail(args))
     try:
@@ -105,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
     for o in stats["observations"]:
         print(f"({o['id']}) [{o['verdict']}] {o['claim']}")
     comp = stats["comparison"]["failures"]
-    print(f"spec failures per seed: single-model {comp[study.SINGLE]}, multiple-model {comp[study.MULTIPLE]}")
+    print("spec failures per seed: " + ", ".join(f"{p} {comp[p]}" for p in stats["comparison"]["policies"]))
     for d in record["redesigns"]:
         print(f"redesign {d['subject']} setting {d['setting']}: {d['outcome']}")
     print(f"{paths['html']} ({record['wall_time_s']:.0f} s)")
