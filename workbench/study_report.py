@@ -187,8 +187,9 @@ def observations_table(obs: Sequence[Mapping[str, Any]]) -> Table:
 def plot_outcomes(study: Mapping[str, Any]) -> Any:
     """One panel per setting: every subject's session tracking MSE and effort against the specification.
 
-    Subjects on the x axis in order of identified gain; circles the single-model policy, squares the
-    multiple-model one (first seed); hollow red markers fail the specification.
+    Subjects on the x axis in order of identified gain; one marker per strategy (circles single-model,
+    squares multiple-model, diamonds own-model, triangles fine-tuned; first seed); hollow red markers
+    fail the specification.
     """
     spec, settings = study["spec"], study["settings"]
     subjects = sorted(study["subjects"], key=lambda s: study["subjects"][s]["gain_n"])
@@ -197,12 +198,13 @@ def plot_outcomes(study: Mapping[str, Any]) -> Any:
     axes = fig.subplots(2, len(settings), sharex=True, sharey="row", squeeze=False)
     x = {s: i for i, s in enumerate(subjects)}
     for j, n in enumerate(settings):
-        for k, (policy, marker, colour) in enumerate(((SINGLE, "o", "C0"), (MULTIPLE, "s", "C1"))):
+        for k, (policy, marker) in enumerate(zip(POLICIES, "osD^")):
+            colour = f"C{k}"
             cells = [r for r in study["rows"] if r["setting"] == n and r["policy"] == policy and r["seed"] == seed0]
             for row, q in enumerate(("session_tracking_mse_deg2", "session_human_action_rms_fraction")):
                 for r in cells:
                     ok = r["spec_passed"]
-                    axes[row, j].plot(x[r["subject"]] + (k - 0.5) * 0.3, max(r[q], 1e-6), marker, ms=5,
+                    axes[row, j].plot(x[r["subject"]] + (k - 1.5) * 0.2, max(r[q], 1e-6), marker, ms=5,
                                       mfc=colour if ok else "none", mec=colour if ok else "red",
                                       label=policy if r is cells[0] and row == 0 else None)
         axes[0, j].axhline(spec["max_tracking_mse_deg2"], color="k", ls="--", lw=0.8)
