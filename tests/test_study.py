@@ -240,24 +240,28 @@ def test_the_command_refuses_bad_options_before_any_work(tmp_path, capsys):
 def test_own_and_fine_tuned_strategies_train_for_each_held_out_subject(tmp_path):
     recs = {s: tuple(str(p) for p in pipeline.bundled_recordings(s)) for s in ("subject01", "subject13")}
     budget = study.StudyBudget(steps=400, seeds=1, folds=None, episodes=2, redesign_steps=200, max_redesigns=0,
-                               own_steps=600, finetune_steps=200)
+                               own_steps=600, finetune_steps=400, curve=(200,))
     plan = study.plan_study(tmp_path / "out", recs, budget=budget, settings=(4,), env={"episode_s": 5.0},
                             ppo=TINY_PPO, workers=1, strategies=("own", "finetune"))
     record = study.run_study(plan)
     rows = record["rows"]
     assert [(r["subject"], r["policy"]) for r in rows] == [
         ("subject01", study.OWN), ("subject01", study.FINETUNE), ("subject13", study.OWN), ("subject13", study.FINETUNE)]
-    assert record["per_subject_steps"] == {study.OWN: 600, study.FINETUNE: 200}
-    for r in rows:
+    assert record["per_subject_steps"] == {study.OWN: 600, study.FINETUNE: 400}
+    assert sorted((r["subject"], r["policy"], r["per_subject_steps"]) for r in record["curve_rows"]) == [
+        ("subject01", study.FINETUNE, 200), ("subject01", study.OWN, 200),
+        ("subject13", study.FINETUNE, 200), ("subject13", study.OWN, 200)]
+    for r in rows + record["curve_rows"]:
         run = TrainingRun.load(r["run_dir"])
         assert run.subject["subject"] == r["subject"]                     # trained on the held-out subject's model
         if r["policy"] == study.OWN:
-            assert run.global_step == 600 and not run.env_config["observed_models"]
+            assert run.global_step == r["per_subject_steps"] and not run.env_config["observed_models"]
         else:
             bank_run = TrainingRun.load(plan.out / "runs" / f"fold{r['fold']}" / "seed0" / "s4")
             bank = read_json(out_bank := plan.out / "banks" / f"fold{r['fold']}.json")
             assert all(r["subject"] not in e["members"] for e in bank["entries"]), out_bank
-            assert run.global_step == bank_run.global_step + 200           # warm-started, 200 further decisions
+            # warm-started from the bank policy (through the curve's earlier point): its decisions on top
+            assert run.global_step == bank_run.global_step + r["per_subject_steps"]
             assert run.env_config["observed_models"] == bank_run.env_config["observed_models"]
             assert len(run.env_config["observed_models"]) == len(bank["entries"])
     comp = study.compare_policies(rows)
@@ -265,7 +269,17 @@ def test_own_and_fine_tuned_strategies_train_for_each_held_out_subject(tmp_path)
     for p in comp["policies"]:
         mine = [r for r in rows if r["policy"] == p]
         assert comp["pass_rate"][p]["per_seed"] == [sum(r["spec_passed"] for r in mine) / len(mine)]
+    curves = study.learning_curves(rows + record["curve_rows"])
+    assert {p: [pt["decisions_per_subject"] for pt in pts] for p, pts in curves.items()} == {
+        study.OWN: [200, 600], study.FINETUNE: [200, 400]}
+    for p, pts in curves.items():
+        for pt in pts:
+            cells = [r for r in rows + record["curve_rows"] if r["policy"] == p
+                     and r["per_subject_steps"] == pt["decisions_per_subject"]]
+            assert pt["pass_rate"] == [sum(r["spec_passed"] for r in cells) / len(cells)]
+            assert pt["worst_tracking_mse_deg2"] == [max(r["tracking_mse_deg2"] for r in cells)]
     paths = study_report.write_study_report(plan.out, record)
+    assert b"<svg" in (plan.out / "images" / "study-learning-curves.svg").read_bytes()[:2000]
     text = paths["md"].read_text()
     assert "A policy for a new subject: the strategies" in text and study.FINETUNE in text
     assert [o["verdict"] for o in read_json(paths["json"])["observations"]] == ["not tested"] * 3
@@ -280,3 +294,15 @@ def test_the_best_strategy_has_the_fewest_failures():
     assert study.best_strategy(rows[:2] + [{**r, "spec_passed": False} for r in rows[2:4]]) == SINGLE   # a tie
     with pytest.raises(InputError, match="unknown strategy"):
         study.plan_study("o", {"a": ("x",), "b": ("y",)}, budget=study.StudyBudget.quick(), strategies=("best",))
+
+
+def test_a_curve_stops_improving_within_one_cell_of_its_best():
+    def pt(d, rate, cells=4):
+        return {"decisions_per_subject": d, "pass_rate_estimate": {"mean": rate}, "cells_per_seed": cells}
+    assert study.chosen_budget([pt(100, 0.25), pt(200, 0.75), pt(400, 1.0), pt(800, 1.0)]) == 200   # 0.75 >= 1 - 1/4
+    assert study.chosen_budget([pt(100, 0.25), pt(200, 0.5), pt(400, 1.0)]) == 400
+    assert study.chosen_budget([pt(100, 1.0), pt(200, 0.5)]) == 100
+    assert study.chosen_budget([]) is None
+    assert study.curve_points(study.StudyBudget(steps=400, seeds=1, folds=None, episodes=1, redesign_steps=1,
+                                                max_redesigns=0, own_steps=600, curve=(900, 200, 0, 600)),
+                              study.OWN) == [200, 600]

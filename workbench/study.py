@@ -44,6 +44,7 @@ are the pure functions at the end of this module (:func:`across_subjects`, :func
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import os
 import shutil
@@ -118,6 +119,9 @@ class StudyBudget:
     finetune_steps : int or None
         Fine-tuning budget of each fine-tuned policy, per subject, on top of the bank policy's
         (None: a quarter of ``steps``).
+    curve : tuple of int
+        Further per-subject budgets [decisions] below those, at which the own-model and fine-tuned
+        policies are also tested (their learning curves; each point a warm start from the previous).
     """
 
     steps: int
@@ -129,6 +133,7 @@ class StudyBudget:
     clusters: int = 3
     own_steps: int | None = None
     finetune_steps: int | None = None
+    curve: tuple[int, ...] = ()
 
     def per_subject_steps(self, policy: str) -> int:
         """Training decisions spent per new subject by ``policy`` (0 for the policies trained once)."""
@@ -140,13 +145,18 @@ class StudyBudget:
 
     @classmethod
     def quick(cls) -> "StudyBudget":
-        """``--quick``: 48,000 steps, one seed, three folds, four episodes, at most four redesigns."""
-        return cls(steps=48_000, seeds=1, folds=3, episodes=4, redesign_steps=19_200, max_redesigns=4)
+        """``--quick``: 48,000 steps, one seed, three folds, four episodes, at most four redesigns; own-model
+        policies 48,000 and fine-tuning 12,000 decisions per subject, curve points at 4,800 and 19,200."""
+        return cls(steps=48_000, seeds=1, folds=3, episodes=4, redesign_steps=19_200, max_redesigns=4,
+                   own_steps=48_000, finetune_steps=12_000, curve=(4_800, 19_200))
 
     @classmethod
     def full(cls) -> "StudyBudget":
-        """The full study: :data:`rl.reproduce.FULL_STEPS` per policy, three seeds, leave-one-out."""
-        return cls(steps=FULL_STEPS, seeds=3, folds=None, episodes=16, redesign_steps=48_000, max_redesigns=None)
+        """The full study: :data:`rl.reproduce.FULL_STEPS` for the policies trained once, three seeds,
+        leave-one-out, every failure redesigned; own-model policies 249,600 and fine-tuning 62,400 decisions per
+        subject, with curve points at 19,200, 48,000, 96,000 and 124,800."""
+        return cls(steps=FULL_STEPS, seeds=3, folds=None, episodes=16, redesign_steps=48_000, max_redesigns=None,
+                   own_steps=249_600, finetune_steps=62_400, curve=(19_200, 48_000, 96_000, 124_800))
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -325,6 +335,7 @@ class SessionTask:
     out: str
     episodes: int
     spec: Mapping[str, Any]
+    key: PolicyKey | None = None
 
 
 def session_task(task: SessionTask) -> dict[str, Any]:
@@ -481,12 +492,15 @@ class PolicyKey(NamedTuple):
     seed: int
     setting: int
     subject: str | None = None
+    #: A learning-curve point below the strategy's budget: its decisions per new subject (None: the budget).
+    point: int | None = None
 
     def relative(self) -> Path:
         """The run directory under ``OUT/runs/`` (and the sessions' and tests' directory under theirs)."""
         where = {SINGLE: Path("single"), MULTIPLE: Path(f"fold{self.fold}"), OWN: Path("own") / str(self.subject),
                  FINETUNE: Path("finetune") / str(self.subject)}[self.policy]
-        return where / f"seed{self.seed}" / f"s{self.setting}"
+        rel = where / f"seed{self.seed}" / f"s{self.setting}"
+        return rel if self.point is None else rel / f"d{self.point}"
 
 
 def _train(plan: StudyPlan, parts: Sequence[tuple[PolicyKey, TrainPart]], progress: StudyProgress) -> None:
@@ -495,44 +509,71 @@ def _train(plan: StudyPlan, parts: Sequence[tuple[PolicyKey, TrainPart]], progre
     _run(plan, jobs, run_job, progress, "train")
 
 
+def curve_points(budget: StudyBudget, policy: str) -> list[int]:
+    """The per-subject budgets at which ``policy`` is trained and tested: ``budget.curve`` below its budget, then
+    the budget itself (one point for the policies trained once)."""
+    final = budget.per_subject_steps(policy)
+    if final == 0:
+        return [0]
+    return sorted({int(p) for p in budget.curve if 0 < int(p) < final} | {final})
+
+
+def _warm_part(prev_dir: str, model: Mapping[str, Any], steps: int) -> TrainPart:
+    """A run that starts from ``prev_dir``'s last checkpoint and trains ``steps`` more on ``model``, in the
+    previous run's environment (its observation, the MMAE posterior over a bank included)."""
+    return TrainPart(model=model, steps=steps, init_from=prev_dir, env=TrainingRun.load(prev_dir).env_config,
+                     resume=True)
+
+
 def train_stage(plan: StudyPlan, models: Mapping[str, SubjectModel], banks: Sequence[Mapping[str, Any]],
                 progress: StudyProgress) -> dict[PolicyKey, str]:
     """Train every policy of the plan's strategies (resumable); their run directories by :class:`PolicyKey`.
 
-    The single-model, bank and own-model policies train first (the bank policies also when only
-    the fine-tuned ones are tested, which start from them); then every fine-tuned policy, warm-started
-    from its fold's bank policy with the bank's environment (the MMAE posterior over the bank stays
-    in the observation).
+    Training goes in rounds, each run starting from one finished in an earlier round: first the
+    single-model, bank (also when only the fine-tuned policies are tested: they start from them) and
+    the own-model policies' first curve point; each further curve point of a subject's own-model or
+    fine-tuned policy is a warm start (:func:`_warm_part`) from its previous point, and the first
+    fine-tuned point from the fold's bank policy, so a learning curve costs its largest budget once.
     """
-    first: list[tuple[PolicyKey, TrainPart]] = []
+    rounds: list[list[tuple[PolicyKey, Callable[[], TrainPart]]]] = []
+
+    def at(r: int) -> list[tuple[PolicyKey, Callable[[], TrainPart]]]:
+        while len(rounds) <= r:
+            rounds.append([])
+        return rounds[r]
+
+    def runs_dir(key: PolicyKey) -> str:
+        return str(plan.out / "runs" / key.relative())
+
     ref = models[plan.reference].to_dict()
     common = {"ppo": plan.ppo, "env": plan.env, "resume": True}
     for seed in plan.seeds:
         for n in plan.settings:
             if SINGLE in plan.strategies:
-                first.append((PolicyKey(SINGLE, -1, seed, n),
-                              TrainPart(setting=n, model=ref, steps=plan.budget.steps, seed=seed, **common)))
+                at(0).append((PolicyKey(SINGLE, -1, seed, n), functools.partial(
+                    TrainPart, setting=n, model=ref, steps=plan.budget.steps, seed=seed, **common)))
             if MULTIPLE in plan.strategies or FINETUNE in plan.strategies:
-                first += [(PolicyKey(MULTIPLE, b["fold"], seed, n),
-                           TrainPart(setting=n, model_bank=b["bank"], steps=plan.budget.steps, seed=seed, **common))
-                          for b in banks]
-            if OWN in plan.strategies:
-                first += [(PolicyKey(OWN, plan.fold_of(s), seed, n, s),
-                           TrainPart(setting=n, model=models[s].to_dict(), steps=plan.budget.per_subject_steps(OWN),
-                                     seed=seed, **common)) for s in plan.subjects]
-    _train(plan, first, progress)
-    dirs = {k: str(plan.out / "runs" / k.relative()) for k, _ in first}
-    if FINETUNE in plan.strategies:
-        tuned = []
-        for k, d in dirs.items():
-            if k.policy != MULTIPLE:
-                continue
-            env = TrainingRun.load(d).env_config
-            tuned += [(PolicyKey(FINETUNE, k.fold, k.seed, k.setting, s),
-                       TrainPart(model=models[s].to_dict(), steps=plan.budget.per_subject_steps(FINETUNE),
-                                 init_from=d, env=env, resume=True)) for s in plan.folds[k.fold]]
-        _train(plan, tuned, progress)
-        dirs.update({k: str(plan.out / "runs" / k.relative()) for k, _ in tuned})
+                at(0).extend((PolicyKey(MULTIPLE, b["fold"], seed, n), functools.partial(
+                    TrainPart, setting=n, model_bank=b["bank"], steps=plan.budget.steps, seed=seed, **common))
+                    for b in banks)
+            for policy in (OWN, FINETUNE):
+                if policy not in plan.strategies:
+                    continue
+                points = curve_points(plan.budget, policy)
+                for s in plan.subjects:
+                    model, fold = models[s].to_dict(), plan.fold_of(s)
+                    prev = runs_dir(PolicyKey(MULTIPLE, fold, seed, n)) if policy == FINETUNE else None
+                    for i, p in enumerate(points):
+                        key = PolicyKey(policy, fold, seed, n, s, None if p == points[-1] else p)
+                        steps = p - (points[i - 1] if i else 0)
+                        make = (functools.partial(_warm_part, prev, model, steps) if prev is not None else
+                                functools.partial(TrainPart, setting=n, model=model, steps=steps, seed=seed, **common))
+                        at(i + (policy == FINETUNE)).append((key, make))
+                        prev = runs_dir(key)
+    dirs: dict[PolicyKey, str] = {}
+    for jobs in rounds:
+        _train(plan, [(k, make()) for k, make in jobs], progress)
+        dirs.update({k: runs_dir(k) for k, _ in jobs})
     return {k: d for k, d in dirs.items() if k.policy in plan.strategies}
 
 
@@ -548,12 +589,15 @@ def sessions_stage(plan: StudyPlan, models: Mapping[str, SubjectModel],
             tasks.append(SessionTask(f"test/{rel.as_posix()}", key.policy, key.setting, key.seed, plan.fold_of(s),
                                      s, models[s].to_dict(), run_dir, str(plan.out / "sessions" / f"{rel}.csv"),
                                      str(plan.out / "tests" / f"{rel}.json"), plan.budget.episodes,
-                                     plan.spec.to_dict()))
+                                     plan.spec.to_dict(), key))
     rows = _run(plan, tasks, session_task, progress, "test")
     gains = {s: float(m.biofeedback.gain_n) for s, m in models.items()}
-    for r in rows:
+    for r, key in zip(rows, [t.key for t in tasks]):
         r["gain_n"] = gains[r["subject"]]
-    return sorted(rows, key=lambda r: (r["subject"], r["setting"], POLICIES.index(r["policy"]), r["seed"]))
+        r["per_subject_steps"] = plan.budget.per_subject_steps(key.policy) if key.point is None else key.point
+        r["curve_point"] = key.point is not None
+    return sorted(rows, key=lambda r: (r["subject"], r["setting"], POLICIES.index(r["policy"]), r["seed"],
+                                       r["per_subject_steps"]))
 
 
 def best_strategy(rows: Sequence[Mapping[str, Any]]) -> str:
@@ -625,7 +669,9 @@ def run_study(plan: StudyPlan, *, progress: StudyProgress | None = None,
     models = timed("identify", lambda: identify_stage(plan, bar))
     banks = timed("banks", lambda: bank_stage(plan, models))
     runs = timed("train", lambda: train_stage(plan, models, banks, bar))
-    rows = timed("test", lambda: sessions_stage(plan, models, runs, bar))
+    tested = timed("test", lambda: sessions_stage(plan, models, runs, bar))
+    rows = [r for r in tested if not r["curve_point"]]
+    curve_rows = [r for r in tested if r["curve_point"]]
     redesigns, left = timed("redesign", lambda: redesign_stage(plan, rows, bar))
     return {"schema": STUDY_SCHEMA, "created_utc": utc_now(), "command": COMMAND,
             "subjects": {s: {"recordings": list(plan.recordings[s]), "model": str(plan.out / "models" / f"{s}.json"),
@@ -639,7 +685,8 @@ def run_study(plan: StudyPlan, *, progress: StudyProgress | None = None,
             "per_subject_steps": {p: plan.budget.per_subject_steps(p) for p in plan.strategies},
             "budget": plan.budget.to_dict(), "spec": plan.spec.to_dict(), "env": dict(plan.env),
             "ppo": dict(plan.ppo), "workers": plan.workers, "backend": plan.backend, "rule": plan.rule,
-            "folds": banks, "rows": rows, "redesigns": redesigns + left, "timings_s": timings,
+            "folds": banks, "rows": rows, "curve_rows": curve_rows, "redesigns": redesigns + left,
+            "timings_s": timings,
             "wall_time_s": time.perf_counter() - t_start,
             "load_average": {"start": load_start, "end": list(os.getloadavg()), "cpus": os.cpu_count()}}
 
@@ -832,6 +879,43 @@ def observations(study: Mapping[str, Any]) -> list[Observation]:
     return out
 
 
+def learning_curves(rows: Sequence[Mapping[str, Any]]) -> dict[str, list[dict[str, Any]]]:
+    """Each policy's pass rate and worst-cell tracking MSE against its training decisions per new subject.
+
+    ``rows``: the study's rows and curve rows together (each with ``per_subject_steps``; a row without it
+    counts 0). Per policy, one point per budget in increasing order: ``decisions_per_subject``, per seed the
+    share of its cells passing the specification (``pass_rate``) and the largest evaluation tracking MSE
+    over its cells [deg^2] (``worst_tracking_mse_deg2``), each with its :class:`rl.tables.Estimate` over seeds
+    (``*_estimate``), and the cells per seed.
+    """
+    out: dict[str, list[dict[str, Any]]] = {}
+    for p in POLICIES:
+        mine = [r for r in rows if r["policy"] == p]
+        points = []
+        for d in sorted({int(r.get("per_subject_steps") or 0) for r in mine}):
+            at = [r for r in mine if int(r.get("per_subject_steps") or 0) == d]
+            seeds = sorted({r["seed"] for r in at})
+            rate = [float(np.mean([bool(r["spec_passed"]) for r in at if r["seed"] == s])) for s in seeds]
+            worst = [max(float(r["tracking_mse_deg2"]) for r in at if r["seed"] == s) for s in seeds]
+            points.append({"decisions_per_subject": d, "seeds": seeds, "pass_rate": rate,
+                           "pass_rate_estimate": Estimate.of(rate).to_dict(), "worst_tracking_mse_deg2": worst,
+                           "worst_tracking_estimate": Estimate.of(worst).to_dict() if all(map(math.isfinite, worst))
+                           else None, "cells_per_seed": len(at) // max(1, len(seeds))})
+        if points:
+            out[p] = points
+    return out
+
+
+def chosen_budget(points: Sequence[Mapping[str, Any]]) -> int | None:
+    """Where a learning curve stops improving: the smallest budget whose mean pass rate is within one cell of
+    the curve's best (None for an empty curve)."""
+    if not points:
+        return None
+    means = [pt["pass_rate_estimate"]["mean"] for pt in points]
+    cell = 1.0 / max(1, max(pt["cells_per_seed"] for pt in points))
+    return next(pt["decisions_per_subject"] for pt, m in zip(points, means) if m >= max(means) - cell - 1e-12)
+
+
 def compare_policies(rows: Sequence[Mapping[str, Any]], rule: str = "seeds") -> dict[str, Any]:
     """The strategies side by side: spec failures, pass rates and worst-subject tracking MSE, per setting and seed.
 
@@ -875,4 +959,5 @@ __all__ = ["STUDY_SCHEMA", "SINGLE", "MULTIPLE", "OWN", "FINETUNE", "POLICIES", 
            "redesign_stage",
            "run_study", "coefficient_of_variation", "across_subjects", "Observation", "spread_observation",
            "subject_effect", "variation_observation", "strongest_subject_observation", "observations",
+           "curve_points", "learning_curves", "chosen_budget",
            "compare_policies"]

@@ -27,7 +27,17 @@ from identification.recording import load_recording
 from submodels.io import atomic_open, jsonable, write_json_atomic, write_text_atomic
 from submodels.settings import load_settings
 from workbench.report import Figure, Report, Section, Table, new_figure
-from workbench.study import MULTIPLE, POLICIES, QUANTITIES, SINGLE, across_subjects, compare_policies, observations
+from workbench.study import (
+    MULTIPLE,
+    POLICIES,
+    QUANTITIES,
+    SINGLE,
+    across_subjects,
+    chosen_budget,
+    compare_policies,
+    learning_curves,
+    observations,
+)
 
 #: The per-row columns of ``study.csv`` (lists are joined with "; ").
 CSV_COLUMNS = ("subject", "gain_n", "setting", "policy", "seed", "fold", "human_action_mse_n2", "tracking_mse_deg2",
@@ -48,7 +58,9 @@ def study_statistics(study: Mapping[str, Any]) -> dict[str, Any]:
             "across_subjects": {q: [{"policy": p, "setting": n, "mean": st["mean"].to_dict(),
                                      "cv": None if st["cv"] is None else st["cv"].to_dict()}
                                     for (p, n), st in across_subjects(rows, q).items()] for q in QUANTITIES},
-            "comparison": compare_policies(rows, study.get("rule", "seeds"))}
+            "comparison": compare_policies(rows, study.get("rule", "seeds")),
+            "learning_curves": (curves := learning_curves(list(rows) + list(study.get("curve_rows") or ()))),
+            "chosen_budgets": {p: chosen_budget(pts) for p, pts in curves.items() if len(pts) > 1}}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -118,7 +130,8 @@ def comparison_table(comp: Mapping[str, Any]) -> Table:
         "seeds; not tested without both)."))
 
 
-def strategies_table(study: Mapping[str, Any], comp: Mapping[str, Any]) -> Table:
+def strategies_table(study: Mapping[str, Any], comp: Mapping[str, Any],
+                     chosen: Mapping[str, int | None] | None = None) -> Table:
     """Each strategy's pass rate over its held-out cells per seed, with the 95 % interval over seeds, and its cost."""
     steps = study.get("per_subject_steps") or {}
     budget = study.get("budget") or {}
@@ -132,13 +145,16 @@ def strategies_table(study: Mapping[str, Any], comp: Mapping[str, Any]) -> Table
                      "pass_rate_mean": r.get("mean"), "pass_rate_ci95": None if ci is None else
                      f"[{ci[0]:.3f}, {ci[1]:.3f}]",
                      "decisions_per_new_subject": steps.get(p, 0),
+                     "budget_from_its_curve": (chosen or {}).get(p),
                      "decisions_trained_once": budget.get("steps") if p in (SINGLE, MULTIPLE) else None})
     return Table.from_records("strategies", "A policy for a new subject: the strategies", recs, note=(
         "single-model: the policy trained on the reference subject, tested on every subject; multiple-model: the "
         "fold's policy trained over the bank of the other folds' subjects, zero-shot; own-model: trained on the "
         "held-out subject's identified model; fine-tuned: the fold's bank policy warm-started on the held-out "
         "subject's model. Decisions per new subject: the training a new subject costs (0 for a policy trained "
-        "once, whose cost is amortised over the subjects it serves). Interval: 95 % Student-t over seeds."))
+        "once, whose cost is amortised over the subjects it serves). Budget from its curve: the smallest tested "
+        "budget whose mean pass rate is within one cell of its curve's best (where the curve stops improving). "
+        "Interval: 95 % Student-t over seeds."))
 
 
 def redesign_table(redesigns: Sequence[Mapping[str, Any]]) -> Table:
@@ -285,11 +301,50 @@ def _summary(study: Mapping[str, Any]) -> tuple[str, ...]:
             f"{load['start'][0]:.2f} at the start and {load['end'][0]:.2f} at the end on {load['cpus']} CPUs.")
 
 
-def _figures(study: Mapping[str, Any], strongest: Mapping[str, Any] | None) -> list[Figure]:
-    """The outcome panels, and the strongest subject's sessions against the reference subject's: on the
-    setting of observation (c), and on the first other setting it fails with the single-model policy."""
-    figs = [_figure("study-outcomes", "Every subject's outcome per setting", plot_outcomes(study),
-                    "session tracking MSE and RMS effort of each subject (by identified gain), first seed")]
+def plot_learning_curves(curves: Mapping[str, Sequence[Mapping[str, Any]]]) -> Any:
+    """Pass rate over held-out cells and worst-cell tracking MSE against training decisions per new subject.
+
+    One line per strategy (a policy trained once is one point at 0 decisions per subject); error bars: the
+    95 % interval over seeds where there are several.
+    """
+    fig = new_figure((8.0, 3.4))
+    axes = fig.subplots(1, 2, sharex=True)
+    for k, (policy, marker) in enumerate(zip(POLICIES, "osD^")):
+        pts = curves.get(policy) or []
+        if not pts:
+            continue
+        x = [pt["decisions_per_subject"] for pt in pts]
+        for ax, key in zip(axes, ("pass_rate_estimate", "worst_tracking_estimate")):
+            est = [pt[key] for pt in pts]
+            if any(e is None for e in est):
+                continue
+            y = [e["mean"] for e in est]
+            err = [[m - (e["ci95"] or [m, m])[0] for m, e in zip(y, est)],
+                   [(e["ci95"] or [m, m])[1] - m for m, e in zip(y, est)]]
+            ax.errorbar(x, y, yerr=err, marker=marker, ms=5, lw=1, capsize=2, color=f"C{k}", label=policy)
+    axes[0].set_ylabel("pass rate over held-out cells")
+    axes[0].set_ylim(-0.02, 1.02)
+    axes[1].set_ylabel("worst-cell tracking MSE [deg²]")
+    axes[1].set_yscale("log")
+    for ax in axes:
+        ax.set_xscale("symlog", linthresh=1_000)
+        ax.set_xlabel("training decisions per new subject")
+    axes[0].legend(fontsize=7, loc="lower right")
+    fig.suptitle("What a new subject costs: the strategies' learning curves", fontsize=10)
+    fig.set_layout_engine("constrained")
+    return fig
+
+
+def _figures(study: Mapping[str, Any], strongest: Mapping[str, Any] | None,
+             curves: Mapping[str, Sequence[Mapping[str, Any]]] | None = None) -> list[Figure]:
+    """The learning curves, the outcome panels, and the strongest subject's sessions against the reference
+    subject's: on the setting of observation (c), and on the first other setting it fails with the
+    single-model policy."""
+    figs = [_figure("study-learning-curves", "Learning curves per new subject", plot_learning_curves(curves),
+                    "pass rate and worst-cell tracking MSE against the training each new subject costs")
+            ] if curves else []
+    figs.append(_figure("study-outcomes", "Every subject's outcome per setting", plot_outcomes(study),
+                        "session tracking MSE and RMS effort of each subject (by identified gain), first seed"))
     if not strongest:
         return figs
     top, ref = strongest["subject"], strongest["reference"]
@@ -307,7 +362,8 @@ def _figures(study: Mapping[str, Any], strongest: Mapping[str, Any] | None) -> l
 def build_study_report(study: Mapping[str, Any], stats: Mapping[str, Any]) -> Report:
     """The :class:`workbench.report.Report` of a study record and its :func:`study_statistics`."""
     obs = stats["observations"]
-    figs = _figures(study, next((o["values"] for o in obs if o["id"] == "c" and o["values"]), None))
+    figs = _figures(study, next((o["values"] for o in obs if o["id"] == "c" and o["values"]), None),
+                    stats.get("learning_curves"))
     comp = stats["comparison"]
     sections = [
         Section("summary", "Protocol", paragraphs=_summary(study)),
@@ -317,7 +373,8 @@ def build_study_report(study: Mapping[str, Any], stats: Mapping[str, Any]) -> Re
         Section("comparison", "A policy for a new subject: the strategies compared", paragraphs=(
             "Spec failures per seed: " + "; ".join(f"{p} {comp['failures'][p]}" for p in comp["policies"]) +
             f". 'The multiple-model policy has no more failures than the single-model one': "
-            f"{comp['failures']['verdict']}.",), tables=(strategies_table(study, comp), comparison_table(comp))),
+            f"{comp['failures']['verdict']}.",),
+                tables=(strategies_table(study, comp, stats.get("chosen_budgets")), comparison_table(comp))),
         Section("spread", "Across subjects: mean and spread", tables=(spread_table(study, stats),)),
         Section("redesign", "Redesign of the failing sessions", tables=(redesign_table(study["redesigns"]),)),
         Section("plots", "Plots", figures=tuple(figs)),
@@ -354,6 +411,6 @@ def write_study_report(out: str | Path, study: Mapping[str, Any], stats: Mapping
             "html": write_text_atomic(out / "study.html", report.to_html())}
 
 
-__all__ = ["CSV_COLUMNS", "study_statistics", "cells_table", "spread_table", "comparison_table", "strategies_table", "redesign_table",
+__all__ = ["CSV_COLUMNS", "study_statistics", "cells_table", "spread_table", "comparison_table", "strategies_table", "redesign_table", "plot_learning_curves",
            "subjects_table", "folds_table", "observations_table", "plot_outcomes", "plot_traces",
            "build_study_report", "csv_rows", "write_study_report"]

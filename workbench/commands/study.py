@@ -58,6 +58,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--finetune-steps", type=int, default=None, metavar="N",
                         help="fine-tuning decisions of each fine-tuned policy, per subject (default: a quarter "
                              "of --steps)")
+    parser.add_argument("--curve", default=None, metavar="LIST",
+                        help="further per-subject budgets [decisions], e.g. 19200,48000, at which the own and "
+                             "finetune policies are also tested (their learning curves; default 4800,19200 with "
+                             "--quick, else 19200,48000,96000,124800)")
     parser.add_argument("--backend", choices=("local", "ray"), default="local",
                         help="local worker processes (default) or Ray")
     _options.add_workers(parser, what="jobs run in parallel")
@@ -66,11 +70,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _budget(args: argparse.Namespace):
     from workbench.study import StudyBudget
+    from workbench.sweep import parse_int_list
 
     budget = StudyBudget.quick() if args.quick else StudyBudget.full()
     given = {"seeds": args.seeds, "folds": args.folds, "clusters": args.clusters, "steps": args.steps,
              "episodes": args.episodes, "max_redesigns": args.max_redesigns, "redesign_steps": args.redesign_steps,
-             "own_steps": args.own_steps, "finetune_steps": args.finetune_steps}
+             "own_steps": args.own_steps, "finetune_steps": args.finetune_steps,
+             "curve": None if args.curve is None else tuple(parse_int_list(args.curve, name="--curve", low=1))}
     return dataclasses.replace(budget, **{k: v for k, v in given.items() if v is not None})
 
 
