@@ -167,6 +167,34 @@ def read_toml(path: str | Path, *, noun: str = "file") -> dict[str, Any]:
         raise InputError(f"not a TOML file: {exc}", path=path, line=int(at.group(1)) if at else None) from None
 
 
+#: Suffixes :func:`read_mapping` reads, and the reader of each.
+MAPPING_SUFFIXES = (".toml", ".json")
+
+
+def read_mapping(path: str | Path, *, noun: str = "file") -> dict[str, Any]:
+    """Read a configuration file holding one table: TOML or JSON, by its suffix (``.toml``, ``.json``).
+
+    The one reader of files a lab may write in either format (the patient's limits, the robot's
+    limits): the same keys and values in both, so ``schema = "dammrl.safety/1"`` in TOML is
+    ``{"schema": "dammrl.safety/1"}`` in JSON. NaN is refused in JSON and left to the caller's
+    range checks in TOML (where ``nan`` is a float).
+
+    Raises
+    ------
+    InputError
+        The suffix is neither, the file cannot be read or parsed (naming the line), or it does
+        not hold a table / an object.
+    """
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in MAPPING_SUFFIXES:
+        raise InputError(f"a {noun} must be TOML (.toml) or JSON (.json), got the suffix {path.suffix!r}", path=path)
+    data = read_toml(path, noun=noun) if suffix == ".toml" else read_json(path)
+    if not isinstance(data, dict):
+        raise InputError(f"a {noun} must hold one JSON object, got {type(data).__name__}", path=path)
+    return data
+
+
 def require_schema(data: Any, schema: str, kind: str, where: str | Path | None) -> None:
     """Check that ``data`` is a JSON object whose ``schema`` field is ``schema``.
 

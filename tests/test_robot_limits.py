@@ -260,7 +260,7 @@ def test_bad_robot_limits_files_name_the_field(tmp_path, text, column):
 
 
 def test_robot_limits_file_errors_are_clean():
-    with pytest.raises(InputError, match="cannot read"):
+    with pytest.raises(InputError, match="robot limits file not found"):
         RobotLimits.load("/nonexistent/robot.toml", PedalParams())
     with pytest.raises(ConfigError, match="must be a number"):
         RobotLimits.for_plant(PedalParams(), max_gain="big")

@@ -127,7 +127,7 @@ class PipelineConfig:
     seed : int
     eval_episodes : int
     workers : int
-        Parallel training processes (1-2).
+        Parallel training processes (at most one per run).
     env, ppo : dict
         :class:`rl.simulator.EnvConfig` / :class:`rl.ppo.PPOConfig` overrides.
     design : dict
@@ -246,8 +246,9 @@ def train_step(ws: SubjectWorkspace, specs: Sequence[TrainSpec], model_path: Pat
                 setting=sp.setting, bank=sp.bank, model=model, steps=steps, seed=seed, env=dict(env or {}),
                 ppo=dict(ppo or {}), init_from=None if prev is None else str(prev), progress=progress_bars),
                 evaluate=EvaluatePart(episodes=eval_episodes), trace=TracePart(seed=seed, model=model)))
-        _say(progress, f"  {len(jobs)} run(s) of {steps} steps each, {min(workers, 2)} worker(s)")
-        results = run_jobs(jobs, workers=max(1, min(int(workers), 2)),
+        n_workers = max(1, min(int(workers), len(jobs)))           # run_jobs starts no more than one per job
+        _say(progress, f"  {len(jobs)} run(s) of {steps} steps each, {n_workers} worker(s)")
+        results = run_jobs(jobs, workers=n_workers,
                            progress=lambda job, r: _say(progress, f"  trained {job.label} in {r['seconds']:.0f} s"))
         for job, r in zip(jobs, results):
             label = job.label[1:] if job.label.startswith("s") and job.label[1:].isdigit() else job.label

@@ -29,6 +29,7 @@ import csv
 import dataclasses
 import functools
 import importlib
+import inspect
 import io
 import math
 import os
@@ -48,8 +49,6 @@ from workbench.pipeline import evaluation_row
 from workbench.workspace import SubjectWorkspace
 
 SCHEMA = "dammrl.sweep/1"
-#: Most local worker processes (the project's machines have two cores).
-MAX_LOCAL_WORKERS = 2
 DEFAULT_TASK_FUNCTION = "workbench.sweep:train_and_evaluate"
 #: Result columns aggregated over seeds in :meth:`SweepResult.summary_rows`.
 METRIC_COLUMNS = ("value", "human_action_mse_n2", "tracking_mse_deg2", "completion")
@@ -298,12 +297,22 @@ def resolve_task_function(name: str) -> Callable[[SweepTask], Mapping[str, Any]]
     return fn
 
 
-def _run_one(task_function: str, task: SweepTask) -> tuple[dict[str, Any], float]:
-    """Worker entry point (module level, so both backends can import it)."""
+def _takes_progress(fn: Callable[..., Any]) -> bool:
+    try:
+        return "progress" in inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        return False
+
+
+def _run_one(task_function: str, progress_bars: bool, task: SweepTask) -> tuple[dict[str, Any], float]:
+    """Worker entry point (module level, so both backends can import it).
+
+    ``progress_bars``: passed as ``progress=True`` to a task function that takes a ``progress`` keyword.
+    """
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     t0 = time.perf_counter()
     fn = resolve_task_function(task_function)
-    result = dict(fn(task))
+    result = dict(fn(task, progress=True) if progress_bars and _takes_progress(fn) else fn(task))
     row: dict[str, Any] = {"setting": task.setting, "subject": task.subject, "seed": task.seed}
     for k, v in result.items():
         if k in row:
@@ -313,8 +322,8 @@ def _run_one(task_function: str, task: SweepTask) -> tuple[dict[str, Any], float
 
 
 def run_sweep(tasks: Sequence[SweepTask], *, backend: str = "local", task_function: str = DEFAULT_TASK_FUNCTION,
-              max_workers: int = MAX_LOCAL_WORKERS, address: str | None = None, num_cpus: int | None = None,
-              progress: Callable[[str], None] | None = None) -> SweepResult:
+              max_workers: int = 2, address: str | None = None, num_cpus: int | None = None,
+              progress: Callable[[str], None] | None = None, progress_bars: bool = False) -> SweepResult:
     """Run every task and gather the rows.
 
     Parameters
@@ -325,13 +334,16 @@ def run_sweep(tasks: Sequence[SweepTask], *, backend: str = "local", task_functi
     task_function : str
         ``"module:function"`` taking a :class:`SweepTask` and returning a mapping.
     max_workers : int
-        Local worker processes (capped at :data:`MAX_LOCAL_WORKERS`; 1 runs in this process).
+        Local worker processes, at most one per task (1 runs in this process); the ``ray``
+        backend does not use it (the cluster runs each task on one of its CPUs).
     address : str, optional
         Ray cluster address (``ray://host:10001`` or ``auto``); None starts a local Ray.
     num_cpus : int, optional
         CPUs of a local Ray instance (ignored with ``address``).
     progress : callable, optional
         Called with one line per finished task.
+    progress_bars : bool
+        The trainers' progress bars from the workers (a task function taking a ``progress`` keyword).
 
     Returns
     -------
@@ -344,11 +356,13 @@ def run_sweep(tasks: Sequence[SweepTask], *, backend: str = "local", task_functi
         raise InputError("duplicate (setting, subject, seed) tasks in the sweep", column="tasks")
     if not tasks:
         raise InputError("the sweep has no tasks", column="tasks")
+    if isinstance(max_workers, bool) or not isinstance(max_workers, int) or max_workers < 1:
+        raise InputError(f"must be an integer >= 1, got {max_workers!r}", column="max_workers")
     resolve_task_function(task_function)  # fail fast, before starting workers
     say = progress or (lambda _line: None)
     t0 = time.perf_counter()
-    pairs = run_jobs(tasks, functools.partial(_run_one, task_function), backend=backend,
-                     workers=max(1, min(int(max_workers), MAX_LOCAL_WORKERS)), address=address, num_cpus=num_cpus,
+    pairs = run_jobs(tasks, functools.partial(_run_one, task_function, bool(progress_bars)), backend=backend,
+                     workers=max_workers, address=address, num_cpus=num_cpus,
                      progress=lambda task, pair: say(_describe(task, pair[1])))
     wall = time.perf_counter() - t0
     order = sorted(range(len(tasks)), key=lambda i: tasks[i].key)
@@ -366,18 +380,19 @@ def _describe(task: SweepTask, seconds: float) -> str:
 # ---------------------------------------------------------------------------------------------
 # Task functions
 # ---------------------------------------------------------------------------------------------
-def train_and_evaluate(task: SweepTask) -> dict[str, Any]:
+def train_and_evaluate(task: SweepTask, *, progress: bool = False) -> dict[str, Any]:
     """Default task: train both agents on the task's model and setting, evaluate greedily.
 
     Returns ``value`` (mean greedy episode return in reward units), ``human_action_mse_n2``
     (mean squared pressure difference [N^2]), ``tracking_mse_deg2`` (mean squared tracking
     error [deg^2]) and ``completion`` (fraction of evaluation episodes that reached the time
     limit without a mechanical stop): one :func:`rl.jobs.run_job` in a temporary run directory,
-    its evaluation as :func:`workbench.pipeline.evaluation_row` reads it.
+    its evaluation as :func:`workbench.pipeline.evaluation_row` reads it. ``progress``: the
+    trainer's progress bar on stderr.
     """
     job = Job(f"{task.setting}/{task.subject}/{task.seed}", train=TrainPart(
         setting=task.setting, settings_path=task.settings_path, model=task.model, steps=task.train_steps,
-        seed=task.seed, env=task.env, ppo=task.ppo),
+        seed=task.seed, env=task.env, ppo=task.ppo, progress=progress),
         evaluate=EvaluatePart(episodes=task.eval_episodes, seed=task.seed, model=task.model))
     ev = evaluation_row(run_job(job)["evaluation"])
     return {k: ev[k] for k in METRIC_COLUMNS}

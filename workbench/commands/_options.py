@@ -10,11 +10,17 @@ option                           meaning (every command that has it)
                                  details (:func:`configure_output`, called once by the CLI)
 ``--progress/--no-progress``     live progress bars of training; default: on when stderr is
                                  a terminal and ``-q`` is not given (:func:`progress_enabled`)
-``--workers N``                  worker processes for independent jobs (``--processes`` is
-                                 a deprecated alias on ``reproduce``)
+``--workers N``                  worker processes for independent jobs, at most one per job
+                                 (no other cap; ``--processes`` is a deprecated alias on
+                                 ``reproduce``)
 ``--workspace DIR``              the workspace root; its subject lives in ``DIR/subjects/ID``
 ``--subject ID``                 the subject's id: the workspace subject, the ``subject`` of
                                  models written, the bundled recording of ``demo``
+``--limits FILE``                a limits file, TOML (``.toml``) or JSON (``.json``) by its
+                                 suffix on every command (``deploy``: the patient's,
+                                 ``robot-sim``: the robot's; :func:`submodels.io.read_mapping`)
+``--key-file KEY``               the robot link's shared session key (``deploy``,
+                                 ``robot-sim``, ``robot-check``)
 ===============================  ===========================================================
 
 A command that makes a subject artefact writes it into the workspace as a new version with
@@ -166,7 +172,7 @@ def add_workers(parser: argparse.ArgumentParser, *, default: int = 2, what: str 
                 aliases: tuple[str, ...] = ()) -> None:
     """``--workers N``: worker processes (``aliases``: hidden deprecated old names)."""
     parser.add_argument("--workers", type=int, default=default, metavar="N",
-                        help=f"worker processes, {what} (default {default})")
+                        help=f"worker processes, {what} (default {default}; at most one per job)")
     for old in aliases:
         add_deprecated_alias(parser, old, "--workers", "workers", type=int, metavar="N")
 
@@ -177,6 +183,21 @@ def workers(args: argparse.Namespace, *, low: int = 1) -> int:
     if n < low:
         raise InputError(f"must be >= {low}, got {n}", column="--workers")
     return n
+
+
+# ---------------------------------------------------------------------------------------------
+# The robot link: --limits, --key-file
+# ---------------------------------------------------------------------------------------------
+def add_limits(parser: argparse.ArgumentParser, *, what: str, schema: str, default: str) -> None:
+    """``--limits FILE``: ``what`` (schema ``schema``), TOML or JSON by the file's suffix; ``default`` without it."""
+    parser.add_argument("--limits", metavar="LIMITS.toml|.json",
+                        help=f"{what} ({schema}; TOML or JSON, by the suffix); default: {default}")
+
+
+def add_key_file(parser: argparse.ArgumentParser, *, without: str) -> None:
+    """``--key-file KEY``: the shared session key of the robot link; ``without``: what happens with none."""
+    parser.add_argument("--key-file", metavar="KEY", help="shared session key file (mode 600); default: the "
+                        f"DAMMRL_ROBOT_KEY environment variable, else none ({without})")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -268,5 +289,6 @@ def input_path(args: argparse.Namespace, attr: str, kind: str, stem: str | None,
 
 
 __all__ = ["add_global_options", "verbosity", "configure_output", "say", "detail", "warn", "add_progress",
-           "progress_enabled", "DeprecatedAlias", "add_deprecated_alias", "add_workers", "workers",
+           "progress_enabled", "DeprecatedAlias", "add_deprecated_alias", "add_workers", "workers", "add_limits",
+           "add_key_file",
            "add_workspace", "workspace", "writes_to_workspace", "newest", "input_path"]

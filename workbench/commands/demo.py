@@ -35,7 +35,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--num-envs", type=int, default=None, help="parallel episodes per PPO update (default 16)")
     parser.add_argument("--num-steps", type=int, default=None, help="rollout length per update [decisions]")
     parser.add_argument("--seed", type=int, default=0, help="seed of training and evaluation (default 0)")
-    _options.add_workers(parser, what="runs trained in parallel, 1-2")
+    _options.add_workers(parser, what="runs trained in parallel")
     _options.add_progress(parser, "progress bars of the training workers")
 
 

@@ -23,14 +23,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "DIR --subject ID")
     parser.add_argument("--model", metavar="MODEL.json", help="the subject's model file (default: RUN/subject.json "
                         "if present, else the default subject)")
-    parser.add_argument("--limits", metavar="LIMITS.json", help="the patient's safety limits (dammrl.safety/1); "
-                        "default: the built-in limits")
+    _options.add_limits(parser, what="the patient's safety limits", schema="dammrl.safety/1",
+                        default="the built-in limits")
     parser.add_argument("--watchdog", type=float, metavar="S", help="link watchdog [s wall] (overrides the limits file)")
     parser.add_argument("--max-backlog", type=float, metavar="S",
                         help="unread sensor data that trips, in robot seconds (overrides the limits file)")
     parser.add_argument("--hmi-port", type=int, metavar="P", help="serve the patient's indicator page on 127.0.0.1:P")
-    parser.add_argument("--key-file", metavar="KEY", help="shared session key file (mode 600); default: the "
-                        "DAMMRL_ROBOT_KEY environment variable; without a key only a loopback robot is allowed")
+    _options.add_key_file(parser, without="only a loopback robot is allowed")
     parser.add_argument("--block-rows", type=int, default=10, help="log rows per flushed block (default 10)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing session log")
     _options.add_workspace(parser, workspace_help="deploy the subject's newest run (unless RUN) and commit the session "

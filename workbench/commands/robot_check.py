@@ -18,8 +18,7 @@ HELP = "check a robot end against the robot protocol dammrl.robot/1 (safe on har
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("url", metavar="URL", nargs="?", help="the robot end, tcp://HOST:PORT")
-    parser.add_argument("--key-file", metavar="KEY", help="shared session key file (mode 600); default: the "
-                        "DAMMRL_ROBOT_KEY environment variable, else none (an unkeyed robot on loopback)")
+    _options.add_key_file(parser, without="checks an unkeyed robot, on loopback only")
     parser.add_argument("--mode", choices=("drive-off", "bench"), default="drive-off",
                         help="drive-off (default): every command disables the drive; bench: enabling commands too, "
                              "with zero-gain banks and the torque caps at --bench-torque (the checks of gains, "

@@ -1,6 +1,6 @@
 """``workbench robot-sim``: the simulated robot server (pedal, servo loop, synthetic subject) on loopback.
 
-The robot's own hard limits come from ``--limits LIMITS.toml`` (built-in defaults from the
+The robot's own hard limits come from ``--limits LIMITS.toml`` (or ``.json``; built-in defaults from the
 subject's pedal otherwise); a controller may only tighten them. A protective stop stays latched
 until the operator resets it locally: ``kill -USR1 PID`` (the reset button of the simulated robot).
 """
@@ -19,11 +19,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--port", type=int, required=True, help="TCP port (0 picks a free one, printed)")
     parser.add_argument("--host", default="127.0.0.1",
                         help="address to listen on (default 127.0.0.1; any other needs the session key)")
-    parser.add_argument("--limits", metavar="LIMITS.toml",
-                        help="the robot's hard limits (dammrl.robot_limits/1, TOML); default: the pedal's stops "
-                             "and motor limit, 150 deg/s, 0.25 s watchdog")
-    parser.add_argument("--key-file", metavar="KEY", help="shared session key file (mode 600); default: the "
-                        "DAMMRL_ROBOT_KEY environment variable, else none (loopback only)")
+    _options.add_limits(parser, what="the robot's hard limits", schema="dammrl.robot_limits/1",
+                        default="the pedal's stops and motor limit, 150 deg/s, 0.25 s watchdog")
+    _options.add_key_file(parser, without="loopback only")
     parser.add_argument("--model", metavar="MODEL.json", help="subject model file (dammrl.submodels/1); default: "
                         "with --workspace the subject's newest, else the default subject")
     parser.add_argument("--speed", type=float, default=1.0, help="robot time per wall time (default 1 = real time)")

@@ -29,8 +29,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="'train': train and evaluate (default); 'fixed-policy': no training, the fixed pair "
                              "(human rest, machine PID 1) as a baseline")
     parser.add_argument("--backend", choices=("local", "ray"), default="local",
-                        help="local processes (default, at most 2) or Ray")
-    _options.add_workers(parser, what="local backend, 1-2")
+                        help="local processes (default) or Ray")
+    _options.add_workers(parser, what="tasks run in parallel on the local backend (Ray runs each task on one of "
+                         "its CPUs instead)")
+    _options.add_progress(parser, "the trainers' progress bars from the local workers")
     parser.add_argument("--address", default=None,
                         help="Ray cluster address (e.g. ray://head:10001 or auto); default: start a local Ray")
     parser.add_argument("--num-cpus", type=int, default=None, help="CPUs of a local Ray instance")
@@ -53,7 +55,8 @@ def run(args: argparse.Namespace) -> int:
     say = _options.say(args)
     say(f"sweep: {len(tasks)} tasks on the {args.backend} backend")
     result = sweep.run_sweep(tasks, backend=args.backend, task_function=fn, max_workers=_options.workers(args),
-                             address=args.address, num_cpus=args.num_cpus, progress=_options.say(args, prefix="  "))
+                             address=args.address, num_cpus=args.num_cpus, progress=_options.say(args, prefix="  "),
+                             progress_bars=_options.progress_enabled(args))
     paths = result.save(Path(args.out))
     say(f"sweep: {len(result.rows)} rows in {result.timings['wall_s']:.1f} s")
     print(paths["json"])

@@ -37,7 +37,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 from submodels.controllers import PIDGains
 from submodels.errors import ConfigError, InputError
-from submodels.io import read_json
+from submodels.io import read_mapping
 from submodels.plant import PedalParams
 from workbench.robot import protocol as proto
 
@@ -165,7 +165,7 @@ class SafetyLimits:
     def from_dict(cls, data: Mapping[str, Any], *, where: str | None = None) -> "SafetyLimits":
         """Build from a ``dammrl.safety/1`` mapping; unknown or bad fields raise naming the field."""
         if not isinstance(data, Mapping):
-            raise InputError("a safety limits file must hold a JSON object", path=where)
+            raise InputError("a safety limits file must hold one table (a JSON object)", path=where)
         if data.get("schema", SCHEMA) != SCHEMA:
             raise InputError(f"'schema' must be {SCHEMA!r}", path=where, column="schema")
         names = {f.name for f in dataclasses.fields(cls)}
@@ -180,8 +180,8 @@ class SafetyLimits:
 
     @classmethod
     def load(cls, path: str | Path) -> "SafetyLimits":
-
-        return cls.from_dict(read_json(path), where=str(path))
+        """Read a ``dammrl.safety/1`` file, TOML (``.toml``) or JSON (``.json``); missing entries take the defaults."""
+        return cls.from_dict(read_mapping(path, noun="safety limits file"), where=str(path))
 
 
 @dataclass(frozen=True)

@@ -42,13 +42,13 @@ import socket
 import struct
 import threading
 import time
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 from submodels.controllers import PIDGains
 from submodels.errors import ConfigError, InputError
+from submodels.io import read_mapping
 from submodels.plant import PedalParams
 from submodels.subject import SubjectModel
 from workbench.robot import protocol as proto
@@ -184,15 +184,11 @@ class RobotLimits:
 
     @classmethod
     def load(cls, path: str | Path, plant: PedalParams) -> "RobotLimits":
-        """Read the robot's limits file (TOML, ``dammrl.robot_limits/1``); missing entries take the built-in values."""
-        p = Path(path)
-        try:
-            data = tomllib.loads(p.read_text(encoding="utf-8"))
-        except OSError as exc:
-            raise InputError(f"cannot read the robot limits file: {exc.strerror or exc}", path=p) from None
-        except (tomllib.TOMLDecodeError, ValueError, UnicodeDecodeError) as exc:
-            raise InputError(f"invalid TOML: {exc}", path=p) from None
-        return cls.from_mapping(data, plant, where=str(p))
+        """Read the robot's limits file (``dammrl.robot_limits/1``, TOML ``.toml`` or JSON ``.json``).
+
+        Missing entries take the built-in values.
+        """
+        return cls.from_mapping(read_mapping(path, noun="robot limits file"), plant, where=str(path))
 
     def to_dict(self) -> dict[str, Any]:
         return {"schema": ROBOT_LIMITS_SCHEMA, **dataclasses.asdict(self)}
