@@ -229,3 +229,17 @@ def test_welcome_problems_name_what_is_missing():
     broken = {**good, "limits": {k: v for k, v in limits.items() if k != "max_ack_lag_s"}}
     assert "limits lacks one of" in welcome_problems(broken, keyed=False)[0]
     assert "modes" in welcome_problems({**good, "modes": ["torque"]}, keyed=False)[0]
+
+
+def test_the_dp_max_and_tracking_switch_adds_both_fields_in_one_place(monkeypatch):
+    from workbench.robot import check_link
+
+    limits = {"angle_min_deg": -30.0, "angle_max_deg": 40.0, "torque_min_nm": -43.7, "torque_max_nm": 43.7,
+              "speed_limit_deg_s": 150.0, "link_timeout_s": 0.25, "max_ack_lag_s": 0.5}
+    body = check_link.configure_body(limits, torque_cap_nm=2.0)
+    assert "dp_max_n" not in body and "tracking_time_constant_s" not in body      # the robot ends refuse them today
+    assert (body["torque_min_nm"], body["torque_max_nm"], body["human_torque_limit_nm"]) == (-2.0, 2.0, 2.0)
+    assert body["machine_pid"] == [[0.0, 0.0, 0.0]] * 2 and body["human_pd"] == [[0.0, 0.0]] * 2
+    monkeypatch.setattr(check_link, "SEND_DP_MAX_AND_TRACKING", True)
+    body = check_link.configure_body(limits, torque_cap_nm=2.0)
+    assert body["dp_max_n"] == check_link.DP_MAX_N > 0 and body["tracking_time_constant_s"] == 0.1

@@ -152,7 +152,7 @@ def _after_welcome(ck: Checker, name: str, sent: str, build: Callable[[Probe], b
                                                         ", then closed" if closed else ", and the link stayed open"))
         elif must_name is not None:
             reason = str((reply.body or {}).get("reason", "")) if reply.kind == "REJECT" else ""
-            ok = reply.kind == "REJECT" and any(f"'{f}'" in reason or f in reason for f in must_name)
+            ok = reply.kind == "REJECT" and any(f in reason for f in must_name)
             ck.record(name, ok, sent, reply.text + ("" if ok or reply.kind != "REJECT" else
                                                     f" (does not name {' or '.join(must_name)})"))
         else:
