@@ -7,6 +7,8 @@ the deployment runtime and crash-safe session logs.
 * :mod:`workbench.robot.safety`: :class:`~workbench.robot.safety.SafetyLayer` and per-patient limits.
 * :mod:`workbench.robot.runtime`: :class:`~workbench.robot.runtime.DeployRuntime` (``workbench deploy``).
 * :mod:`workbench.robot.session_log`: the session CSV writer and :func:`~workbench.robot.session_log.read_session_log`.
+* :mod:`workbench.robot.check`, :mod:`workbench.robot.check_link`: the conformance checker of a robot end
+  (``workbench robot-check``, ``docs/robot-check.md``).
 
 Only :mod:`~workbench.robot.runtime` imports the RL code, so the protocol, the log reader and
 the robot simulator stay usable without it.
