@@ -243,3 +243,5 @@ def test_the_dp_max_and_tracking_switch_adds_both_fields_in_one_place(monkeypatc
     monkeypatch.setattr(check_link, "SEND_DP_MAX_AND_TRACKING", True)
     body = check_link.configure_body(limits, torque_cap_nm=2.0)
     assert body["dp_max_n"] == check_link.DP_MAX_N > 0 and body["tracking_time_constant_s"] == 0.1
+    assert "limits lacks one of" in welcome_problems({**good, "limits": {**limits, "link_timeout_s": 10 ** 400}},
+                                                     keyed=False)[0]

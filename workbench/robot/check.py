@@ -26,17 +26,17 @@ from submodels.errors import InputError
 from workbench.robot import protocol as proto
 from workbench.robot.check_link import (
     NO_COMMAND,
-    REQUIRED_LIMITS,
     SEND_DP_MAX_AND_TRACKING,
-    SIMULATED_ROBOTS,
     STOP_BOUND_S,
-    STOP_LINGER_S,
     Checker,
     CheckOptions,
     Probe,
     Reply,
     SkipRest,
+    is_simulated,
+    number,
     valid_command,
+    welcome_problems,
 )
 
 #: A check: records the verdicts of its :attr:`names` on the checker.
@@ -55,37 +55,9 @@ def names_of(fn: Case) -> tuple[str, ...]:
     return getattr(fn, "names", ())
 
 
-def _number(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-
-
 # ---------------------------------------------------------------------------------------------
 # The handshake (always first)
 # ---------------------------------------------------------------------------------------------
-def welcome_problems(body: Mapping[str, Any], keyed: bool) -> list[str]:
-    """What a WELCOME lacks or gets wrong (``docs/protocol.md``, Session step 2)."""
-    problems = []
-    if body.get("protocol") != proto.PROTOCOL_NAME or body.get("version") != proto.PROTOCOL_VERSION:
-        problems.append(f"protocol {body.get('protocol')!r} version {body.get('version')!r}")
-    for name in ("sensor_rate_hz", "servo_rate_hz"):
-        if not (_number(body.get(name)) and body[name] > 0):
-            problems.append(f"{name} {body.get(name)!r}")
-    if not (isinstance(body.get("modes"), list) and "selection" in body["modes"]):
-        problems.append(f"modes {body.get('modes')!r} (must list 'selection')")
-    mech = body.get("mechanical")
-    if not (isinstance(mech, dict) and all(_number(mech.get(k)) for k in
-                                           ("angle_min_deg", "angle_max_deg", "torque_limit_nm"))):
-        problems.append(f"mechanical {mech!r}")
-    lim = body.get("limits")
-    if not (isinstance(lim, dict) and all(_number(lim.get(k)) for k in REQUIRED_LIMITS)):
-        problems.append(f"limits lacks one of {', '.join(REQUIRED_LIMITS)}")
-    elif not (lim["angle_min_deg"] < 0 < lim["angle_max_deg"] and lim["torque_min_nm"] < 0 < lim["torque_max_nm"]):
-        problems.append("limits: the range of motion or the torque caps do not straddle 0")
-    if body.get("authenticated") is not keyed:
-        problems.append(f"authenticated {body.get('authenticated')!r} on a link {'with' if keyed else 'without'} a key")
-    return problems
-
-
 def handshake(ck: Checker) -> bool:
     """HELLO -> WELCOME with every field; keeps the robot's limits for the other checks. False: nothing else runs."""
     sent = "HELLO versions [1]" + (" with a nonce, tagged" if ck.opt.key else "")
@@ -103,17 +75,11 @@ def handshake(ck: Checker) -> bool:
         ck.record("handshake", False, sent, "WELCOME with " + "; ".join(problems))
         return False
     ck.welcome = dict(reply.body or {})
-    ck.limits = {k: float(v) for k, v in ck.welcome["limits"].items() if _number(v)}
+    ck.limits = {k: float(v) for k, v in ck.welcome["limits"].items() if number(v)}
     ck.record("handshake", True, sent, f"WELCOME from {str(ck.welcome.get('robot'))[:60]!r}, version 1, "
                                        f"{ck.welcome['sensor_rate_hz']:g} Hz sensor, {ck.welcome['servo_rate_hz']:g} "
                                        f"Hz servo")
     return True
-
-
-def is_simulated(welcome: Mapping[str, Any]) -> bool:
-    """Whether WELCOME's ``robot`` names a simulated robot end (:data:`SIMULATED_ROBOTS`)."""
-    name = welcome.get("robot")
-    return isinstance(name, str) and any(name.startswith(s) for s in SIMULATED_ROBOTS)
 
 
 @case("version.none_common", "hello.protocol_name")
@@ -494,11 +460,13 @@ def command_cases(ck: Checker) -> list[tuple[str, str, str | None, Callable[[Pro
          send(enable=True, mode=proto.MODE_TORQUE, torque_nm=2 * cap)),
         ("command.unsent_ack", "COMMAND acknowledging a sample 1000 ahead (not sent)", None,
          lambda p, s: p.send(_command(ck, s, sensor_seq_ack=s.seq + 1000))),
-        ("command.bad_crc", "COMMAND with its CRC inverted", None, lambda p, s: p.send_bytes(_flip_command_crc(ck, p, s))),
+        ("command.bad_crc", "COMMAND with its CRC inverted", None,
+         lambda p, s: p.send_bytes(_flip_command_crc(ck, p, s))),
         ("command.replay", "the previous COMMAND's bytes again (an old seq)", None,
          lambda p, s: p.send_bytes(p.last_bytes)),
         ("command.bad_field", "COMMAND enable = 2", None, lambda p, s: p.send_bytes(_raw_command(ck, p, s, 1, 2))),
-        ("command.nan", "COMMAND ref_angle_rad NaN", None, lambda p, s: p.send_bytes(_raw_command(ck, p, s, 12, math.nan))),
+        ("command.nan", "COMMAND ref_angle_rad NaN", None,
+         lambda p, s: p.send_bytes(_raw_command(ck, p, s, 12, math.nan))),
         ("command.wrong_size", f"COMMAND payload of {proto.COMMAND_PAYLOAD.size - 1} bytes", None,
          lambda p, s: p.send_bytes(p.raw(proto.FrameType.COMMAND, _command(ck, s).payload()[:-1]))),
     ]
@@ -596,5 +564,5 @@ def run_checks(options: CheckOptions, out: Callable[[str], None] = lambda line: 
     return ck
 
 
-__all__ = ["CASES", "case", "names_of", "check_names", "welcome_problems", "handshake", "is_simulated",
+__all__ = ["CASES", "case", "names_of", "check_names", "handshake", "is_simulated", "welcome_problems",
            "echo_problems", "configure_cases", "command_cases", "run_checks"]

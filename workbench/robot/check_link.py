@@ -253,6 +253,49 @@ class Probe:
 
 
 # ---------------------------------------------------------------------------------------------
+# WELCOME
+# ---------------------------------------------------------------------------------------------
+def number(value: Any) -> bool:
+    """A finite number that is no bool (what a JSON field holding a number must be; a 400-digit integer is not)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return False
+    try:
+        return math.isfinite(value)
+    except OverflowError:
+        return False
+
+
+def welcome_problems(body: Mapping[str, Any], keyed: bool) -> list[str]:
+    """What a WELCOME lacks or gets wrong (``docs/protocol.md``, Session step 2)."""
+    problems = []
+    if body.get("protocol") != proto.PROTOCOL_NAME or body.get("version") != proto.PROTOCOL_VERSION:
+        problems.append(f"protocol {body.get('protocol')!r} version {body.get('version')!r}")
+    for name in ("sensor_rate_hz", "servo_rate_hz"):
+        if not (number(body.get(name)) and body[name] > 0):
+            problems.append(f"{name} {body.get(name)!r}")
+    if not (isinstance(body.get("modes"), list) and "selection" in body["modes"]):
+        problems.append(f"modes {body.get('modes')!r} (must list 'selection')")
+    mech = body.get("mechanical")
+    if not (isinstance(mech, dict) and all(number(mech.get(k)) for k in
+                                           ("angle_min_deg", "angle_max_deg", "torque_limit_nm"))):
+        problems.append(f"mechanical {mech!r}")
+    lim = body.get("limits")
+    if not (isinstance(lim, dict) and all(number(lim.get(k)) for k in REQUIRED_LIMITS)):
+        problems.append(f"limits lacks one of {', '.join(REQUIRED_LIMITS)}")
+    elif not (lim["angle_min_deg"] < 0 < lim["angle_max_deg"] and lim["torque_min_nm"] < 0 < lim["torque_max_nm"]):
+        problems.append("limits: the range of motion or the torque caps do not straddle 0")
+    if body.get("authenticated") is not keyed:
+        problems.append(f"authenticated {body.get('authenticated')!r} on a link {'with' if keyed else 'without'} a key")
+    return problems
+
+
+def is_simulated(welcome: Mapping[str, Any]) -> bool:
+    """Whether WELCOME's ``robot`` names a simulated robot end (:data:`SIMULATED_ROBOTS`)."""
+    name = welcome.get("robot")
+    return isinstance(name, str) and any(name.startswith(s) for s in SIMULATED_ROBOTS)
+
+
+# ---------------------------------------------------------------------------------------------
 # CONFIGURE and commands
 # ---------------------------------------------------------------------------------------------
 def configure_body(limits: Mapping[str, float], *, torque_cap_nm: float) -> dict[str, Any]:
@@ -469,4 +512,5 @@ class Checker:
 
 
 __all__ = ["SIMULATED_ROBOTS", "SEND_DP_MAX_AND_TRACKING", "MODES", "CheckOptions", "CheckResult", "Reply", "Probe",
-           "Checker", "StreamRun", "SkipRest", "configure_body", "valid_command"]
+           "Checker", "StreamRun", "SkipRest", "number", "welcome_problems", "is_simulated", "configure_body",
+           "valid_command"]
