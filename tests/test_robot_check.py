@@ -229,6 +229,8 @@ def test_welcome_problems_name_what_is_missing():
     broken = {**good, "limits": {k: v for k, v in limits.items() if k != "max_ack_lag_s"}}
     assert "limits lacks one of" in welcome_problems(broken, keyed=False)[0]
     assert "modes" in welcome_problems({**good, "modes": ["torque"]}, keyed=False)[0]
+    assert "limits lacks one of" in welcome_problems({**good, "limits": {**limits, "link_timeout_s": 10 ** 400}},
+                                                     keyed=False)[0]
 
 
 def test_the_dp_max_and_tracking_switch_adds_both_fields_in_one_place(monkeypatch):
@@ -243,5 +245,3 @@ def test_the_dp_max_and_tracking_switch_adds_both_fields_in_one_place(monkeypatc
     monkeypatch.setattr(check_link, "SEND_DP_MAX_AND_TRACKING", True)
     body = check_link.configure_body(limits, torque_cap_nm=2.0)
     assert body["dp_max_n"] == check_link.DP_MAX_N > 0 and body["tracking_time_constant_s"] == 0.1
-    assert "limits lacks one of" in welcome_problems({**good, "limits": {**limits, "link_timeout_s": 10 ** 400}},
-                                                     keyed=False)[0]
