@@ -113,6 +113,16 @@ def test_command_line_errors_name_the_option(capsys):
     assert rc == exit_codes.CHECK_FAILED and "FAIL  handshake" in out.out and "cannot connect" in out.out
 
 
+def test_a_robot_that_goes_away_fails_the_remaining_checks_without_a_crash():
+    srv = make_server().start()
+    lines = []
+    checker = run_checks(CheckOptions(srv.url, only=("version", "frame.bad_crc")), lines.append,
+                         confirm=lambda welcome: srv.stop() or True)      # the robot goes after the handshake
+    outcomes = {r.name: r.outcome for r in checker.results}
+    assert outcomes == {"handshake": "PASS", "version.none_common": "FAIL", "frame.bad_crc": "FAIL"}
+    assert all("cannot connect" in r.got for r in checker.results[1:]), lines
+
+
 # -- robot ends with one rule broken: the check that tests it fails, naming it -----------------------
 class _LooseTorque(RobotSimServer):
     """Accepts a CONFIGURE loosening its torque limits (quietly clamps them)."""

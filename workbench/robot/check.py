@@ -548,7 +548,7 @@ def run_checks(options: CheckOptions, out: Callable[[str], None] = lambda line: 
                 fn(ck)
             except SkipRest as exc:
                 skip_reason = str(exc)
-            except proto.LinkClosed as exc:
+            except (proto.LinkClosed, InputError) as exc:          # the robot went away, or refuses connections
                 for n in names:
                     if not any(r.name == n for r in ck.results):
                         ck.record(n, False, "see docs/robot-check.md", f"the link failed: {exc}")
