@@ -202,6 +202,37 @@ def test_a_broken_rule_fails_the_check_that_tests_it(cls, kw, only, failing):
         assert any(ln.startswith(f"FAIL  {name} ") for ln in lines)
 
 
+class _FedByHeartbeats(server_module._ServoLoop):
+    """Its command watchdog is fed by heartbeats too."""
+
+    def _take(self, items, arrival_robot):
+        if any(isinstance(i, proto.Heartbeat) for i in items):
+            self.st.last_rx_s = proto.now_s()
+        return super()._take(items, arrival_robot)
+
+
+class _WrongEcho(server_module._ServoLoop):
+    """Reports a command sequence number it never received."""
+
+    def _apply_commands_due(self, t_j):
+        super()._apply_commands_due(t_j)
+        if self.st.cmd_seq != 0xFFFFFFFF:
+            self.st.cmd_seq = (self.st.cmd_seq + 100_000) & 0xFFFFFFFF
+
+
+@pytest.mark.parametrize("loop, only, failing", [
+    (_FedByHeartbeats, ("watchdog",), {"watchdog.heartbeats"}),
+    (_WrongEcho, ("echo",), {"echo"}),
+], ids=["heartbeats-feed-the-watchdog", "wrong-echo"])
+def test_a_broken_servo_loop_fails_the_check_that_tests_it(monkeypatch, loop, only, failing):
+    monkeypatch.setattr(server_module, "_ServoLoop", loop)
+    with make_server() as srv:
+        results, lines = check(srv, *only)
+    assert {n for n, r in results.items() if r.outcome == "FAIL"} == failing, lines
+    assert all(r.outcome == "PASS" for n, r in results.items() if n not in failing), lines
+    assert all(n == "handshake" or n.split(".")[0] in only for n in results)        # only what was selected
+
+
 def test_the_command_line_exit_code_of_a_failed_check(capsys):
     with make_server(_LooseTorque) as srv:
         rc, out = cli([srv.url, "--check", "limits.torque_max_nm", "--margin", str(MARGIN_S)], capsys)

@@ -374,13 +374,16 @@ class Checker:
 
     # -- results ---------------------------------------------------------------------------
     def wanted(self, name: str) -> bool:
-        return not self.opt.only or any(name == o or name.startswith(o.rstrip(".") + ".") for o in self.opt.only)
+        """Whether ``name`` is selected (``handshake`` always is)."""
+        return (not self.opt.only or name == "handshake"
+                or any(name == o or name.startswith(o.rstrip(".") + ".") for o in self.opt.only))
 
     def record(self, name: str, ok: bool | None, sent: str, got: str) -> CheckResult:
-        """Record a verdict (``ok`` None: skipped) and print its line."""
+        """Record a verdict (``ok`` None: skipped) and print its line; a check not selected is not recorded."""
         result = CheckResult(name, "SKIP" if ok is None else "PASS" if ok else "FAIL", sent, got)
-        self.results.append(result)
-        self.out(result.line())
+        if self.wanted(name):
+            self.results.append(result)
+            self.out(result.line())
         return result
 
     @property
