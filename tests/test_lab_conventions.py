@@ -115,7 +115,7 @@ def test_the_pipeline_trains_on_as_many_workers_as_asked(tmp_path, monkeypatch):
     lines = []
     for asked, started in ((3, 3), (8, 4)):                 # one worker per run at most
         with pytest.raises(_Seen) as seen:
-            pipeline.train_step(ws, specs, model, steps=64, seed=0, eval_episodes=1, workers=asked,
+            pipeline.train_step(ws, specs, model, pipeline.TrainBudget(64, 0, 1), workers=asked,
                                 progress=lines.append)
         assert seen.value.args == (started, 4)
         assert lines[-1].endswith(f"{started} worker(s)")
