@@ -22,6 +22,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from rl.networks import mlp_layers
 from rl.numpy_policy import ActorsFile, NumpyActor
 from rl.ppo import DualAgentPPO
 from rl.runs import load_trainer
@@ -29,28 +30,19 @@ from submodels.errors import InputError
 from submodels.io import atomic_path
 from submodels.settings import Setting
 
-_ACT_NAMES = {nn.Tanh: "tanh", nn.ReLU: "relu"}
-
-
 def numpy_actor(ppo: DualAgentPPO, agent: str) -> NumpyActor:
     """One agent's actor (with its observation normalisation) as a :class:`NumpyActor`."""
     model = ppo.models[agent]
-    layers = list(model.actor.net)
-    weights, biases, acts = [], [], []
-    for i, layer in enumerate(layers):
-        if isinstance(layer, nn.Linear):
-            nxt = layers[i + 1] if i + 1 < len(layers) else None
-            acts.append(_ACT_NAMES[type(nxt)] if nxt is not None else "none")
-            weights.append(layer.weight.detach().double().numpy().copy())
-            biases.append(layer.bias.detach().double().numpy().copy())
-        elif type(layer) not in _ACT_NAMES:
-            raise TypeError(f"cannot export layer {layer!r}")
+    layers = mlp_layers(model.actor.net)
+    acts = (ppo.config.activation,) * (len(layers) - 1) + ("none",)
+    weights = tuple(w.double().numpy().copy() for w, _ in layers)
+    biases = tuple(b.double().numpy().copy() for _, b in layers)
     if ppo.config.normalize_obs:
         mean = model.obs_rms.mean.detach().numpy().copy()
         std = model.obs_rms.std.detach().numpy().copy()
     else:
         mean, std = np.zeros(model.obs_dim), np.ones(model.obs_dim)
-    return NumpyActor(tuple(weights), tuple(biases), tuple(acts), mean, std)
+    return NumpyActor(weights, biases, acts, mean, std)
 
 
 def actors_file(ppo: DualAgentPPO, setting: Setting | Mapping[str, Any], env_config: Any) -> ActorsFile:
@@ -103,11 +95,13 @@ def export_onnx(ppo: DualAgentPPO, out_dir: str | Path, *, opset: int = 18) -> d
             module = _NormalisedActor(ppo, agent).eval()
             example = torch.zeros((2, ppo.models[agent].obs_dim), dtype=torch.float32)
             path = out_dir / f"actor_{agent}.onnx"
+            # optimize=False: onnxscript's optimiser takes an addition of a constant within 1e-8 of zero for an
+            # addition of zero and drops it, which would drop two coefficients of the float32 tanh
             with atomic_path(path) as tmp, warnings.catch_warnings():
                 warnings.simplefilter("ignore", FutureWarning)
                 torch.onnx.export(module, (example,), str(tmp), input_names=["obs"], output_names=["logits"],
                                   dynamic_shapes={"obs": {0: batch}}, opset_version=opset, dynamo=True,
-                                  external_data=False, verbose=False)
+                                  external_data=False, verbose=False, optimize=False)
             paths[agent] = path
     finally:
         onnx_log.setLevel(level)

@@ -1,26 +1,29 @@
-"""The learner's elementwise float32 work compiled with numba: activations, derivatives, loss gradient, rollout networks.
+"""The policy network's float32 arithmetic, compiled with numba: the activation, the dense layer, and the learner's
+elementwise passes (the activations' derivatives, the loss's gradient, the sampling).
 
-:mod:`rl.ppo` runs its networks' matrix products in torch (MKL); around them, at the sizes PPO uses
-here, the time goes to elementwise passes and to torch's per-call cost:
+The network (:mod:`rl.networks`) is a chain of dense layers ``y = act(x W^T + b)``. Its float32 arithmetic is
+defined here, once, as plain Python on scalars that numba compiles:
 
-* an update's hidden activations (1,200 x 64 per layer and network) and their derivatives:
-  torch's ``tanh`` is not vectorised on this project's CPUs, and its ``sigmoid`` (the torch path's
-  ``tanh(y) = 2 sigmoid(2 y) - 1``) takes about 2.5x the time of the compiled activation here;
-* the loss's gradient with respect to the logits and values, two dozen torch calls per agent and
-  minibatch: one pass of :func:`_ppo_gradients` here;
-* a rollout step's four networks on a few dozen rows, about twenty torch calls, and the sampling:
-  one call of :func:`_policy_forward` and one of :func:`_sample_actions` here.
+* :func:`tanh_f32`, the one ``tanh`` of every float32 path: Eigen's float32 rational approximation
+  (``ptanh_float``, degree 13/6 on ``[-7.9, 7.9]``, clamped outside; within 3e-7 of the true ``tanh``,
+  ``tests/test_mlp_kernels.py``). Its odd polynomial quotient, :func:`tanh_odd`, is written with multiplies, adds
+  and one IEEE division only, and runs on numba scalars, numpy arrays and torch tensors alike (the torch path
+  and the ONNX graph of :mod:`rl.networks` call it on tensors);
+* :func:`_dense`, a dense layer over a stack of networks: ``out[r, m] = act(b[m] + sum_i x[r, m, i] w_t[m, i])``,
+  the sum taken in the order of ``i``. The rollouts (every agent's actor and critic at once, :mod:`rl.networks`)
+  and the deployment actor (:class:`rl.numpy_policy.NumpyActor`) both run it, so an actor's logits are the same
+  bits in training and in deployment.
 
-``tanh`` is Eigen's float32 rational approximation (``ptanh_float``, degree 13/6 on ``[-7.9, 7.9]``,
-clamped outside; within 3e-7 of the true ``tanh``, ``tests/test_mlp_kernels.py``), written with
-multiplies, adds and one IEEE division only, so that the vectorised loop and its scalar remainder round
-alike: a value's result never depends on its position in an array or on the batch it came in. The
-loops run row by row over the hidden width, so no reduction is reordered.
+The kernels are compiled with floating-point contraction (a multiply and the add that follows it become one
+fused multiply-add, rounded once) and without reassociation: no sum is reordered, and the vectorised loop and its
+scalar remainder round alike (a value's result never depends on its position in an array or on the batch it came
+in). The same source run uncompiled (where numba is missing, :func:`dense_layer`), numpy or torch round each
+multiply and add on its own, within a float32 rounding of the compiled results.
 
-Which path runs: :func:`enabled` (the simulator's switch, :data:`rl.kernel.KERNEL_ENV`: ``numpy``
-selects torch's own operations in the learner too) and float32 arrays; otherwise :mod:`rl.ppo`
-runs the same arithmetic in torch (the reference, and the path without numba). The two agree to float32
-rounding, not bit for bit.
+Which path the learner runs: :func:`enabled` (the simulator's switch, :data:`rl.kernel.KERNEL_ENV`: ``numpy``
+selects torch's own operations in the learner too) and float32 arrays; otherwise :mod:`rl.networks` runs the same
+network in torch (the reference, and the path without numba). The two agree to float32 rounding (the matrix
+products differ), not bit for bit.
 """
 
 from __future__ import annotations
@@ -30,7 +33,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import torch
 
 from rl import kernel as _kernel
 from rl.ppo_config import ACTIVATIONS
@@ -53,12 +55,8 @@ def enabled() -> bool:
     return numba is not None and (os.environ.get(_kernel.KERNEL_ENV) or "auto").strip().lower() != "numpy"
 
 
-def tanh_f32(x):
-    """``tanh`` of a float32 scalar (Eigen's rational approximation; see the module docstring)."""
-    lim = _f32(TANH_CLAMP)
-    # (conditional expressions: numba's min/max do not vectorise)
-    x = x if x < lim else lim  # noqa: FURB136
-    x = x if x > -lim else -lim  # noqa: FURB136
+def tanh_odd(x):
+    """Eigen's rational ``tanh`` of ``x`` within ``[-TANH_CLAMP, TANH_CLAMP]`` (float32 scalars, arrays or tensors)."""
     x2 = x * x
     p = x2 * _f32(-2.76076847742355e-16) + _f32(2.00018790482477e-13)
     p = p * x2 + _f32(-8.60467152213735e-11)
@@ -70,6 +68,19 @@ def tanh_f32(x):
     q = q * x2 + _f32(2.26843463243900e-03)
     q = q * x2 + _f32(4.89352518554385e-03)
     return (p * x) / q
+
+
+def tanh_f32(x):
+    """``tanh`` of a float32 scalar: :func:`tanh_odd` of ``x`` clamped to ``[-TANH_CLAMP, TANH_CLAMP]``."""
+    lim = _f32(TANH_CLAMP)
+    # (conditional expressions: numba's min/max do not vectorise)
+    x = x if x < lim else lim  # noqa: FURB136
+    x = x if x > -lim else -lim  # noqa: FURB136
+    return tanh_odd(x)
+
+
+def _identity(x):
+    return x
 
 
 def _relu(x):
@@ -99,7 +110,8 @@ def _activate(z):
 
 
 def _activation_backward(g, y, column_sums):
-    """``g`` (B, H) times the activation's derivative at output ``y``, in place; ``column_sums`` (H,) its column sums."""
+    """``g`` (B, H) times the activation's derivative at output ``y``, in place; ``column_sums`` (H,) its column
+    sums."""
     rows, width = g.shape
     acc = np.zeros(width, dtype=np.float32)
     for b in range(rows):
@@ -110,46 +122,25 @@ def _activation_backward(g, y, column_sums):
     column_sums[:] = acc
 
 
-def _policy_forward(x, w1, b1, w2, b2, w3, b3, widths, out):
-    """``k`` two-hidden-layer networks on the rows of ``x`` (n, d): ``out`` (k, n, W) their outputs.
+def _dense(x, w_t, b, out):
+    """The dense layer of ``k`` networks on ``n`` rows: ``out[r, m] = act(b[m] + sum_i x[r, m, i] w_t[m, i])``.
 
-    ``w1`` (d, k H) holds every network's first-layer weight (transposed) in its own block of
-    columns, ``b1`` (k H,); ``w2`` (k, H, H) and ``w3`` (k, H, W) are transposed (in, out),
-    ``b2`` (k, 1, H), ``b3`` (k, 1, W). Network ``m`` has ``widths[m]`` outputs; its columns beyond them
-    are ``b3``'s (``-inf``: logits never sampled).
+    ``x`` (n, k, d_in), ``w_t`` (k, d_in, d_out) (the weights transposed), ``b`` (k, d_out), ``out`` (n, k, d_out);
+    the sum runs over ``i`` in order, from the bias.
     """
-    n, d = x.shape
-    k, hidden, width = w3.shape
-    h1 = np.empty(k * hidden, dtype=np.float32)
-    h2 = np.empty(hidden, dtype=np.float32)
-    acc = np.empty(width, dtype=np.float32)
-    for b in range(n):
-        for j in range(k * hidden):
-            h1[j] = b1[j]
-        for i in range(d):
-            xv = x[b, i]
-            for j in range(k * hidden):
-                h1[j] += xv * w1[i, j]
-        for j in range(k * hidden):
-            h1[j] = _act(h1[j])
+    n, k, d_in = x.shape
+    d_out = w_t.shape[2]
+    acc = np.empty(d_out, dtype=np.float32)
+    for r in range(n):
         for m in range(k):
-            for j in range(hidden):
-                h2[j] = b2[m, 0, j]
-            for i in range(hidden):
-                hv = h1[m * hidden + i]
-                for j in range(hidden):
-                    h2[j] += hv * w2[m, i, j]
-            for j in range(hidden):
-                h2[j] = _act(h2[j])
-            used = widths[m]
-            for o in range(width):
-                acc[o] = b3[m, 0, o]
-            for i in range(hidden):
-                hv = h2[i]
-                for o in range(used):
-                    acc[o] += hv * w3[m, i, o]
-            for o in range(width):
-                out[m, b, o] = acc[o]
+            for j in range(d_out):
+                acc[j] = b[m, j]
+            for i in range(d_in):
+                xv = x[r, m, i]
+                for j in range(d_out):
+                    acc[j] += xv * w_t[m, i, j]
+            for j in range(d_out):
+                out[r, m, j] = _act(acc[j])
 
 
 def _sample_actions(logits, u, actions, logprobs):
@@ -221,10 +212,19 @@ def _ppo_gradients(logits_t, values, actions, old_logprobs, advantages, returns,
     return clipped / n
 
 
-def _specialise(func, activation: str):
-    """:class:`rl.kernel.Compiled` of ``func`` with ``_act`` / ``_deriv`` bound to ``activation``'s (named apart, so
-    that the two specialisations have their own cache entries)."""
-    act, deriv = {"tanh": (_tanh, _tanh_deriv), "relu": (_relu_jit, _relu_deriv)}[activation]
+#: A layer's activation name -> its scalar function and derivative (from the output); ``none``: the output layer
+_SCALAR = {"tanh": (tanh_f32, _tanh_derivative), "relu": (_relu, _relu_derivative), "none": (_identity, None)}
+#: The activations of a layer of a ``dammrl.actors/1`` file and of :data:`DENSE`
+LAYER_ACTIVATIONS = tuple(_SCALAR)
+
+
+def _specialise(func, activation: str, compile_: bool = True):
+    """``func`` with ``_act`` / ``_deriv`` bound to ``activation``'s: a :class:`rl.kernel.Compiled` (named apart, so
+    that the specialisations have their own cache entries), or with ``compile_`` false the Python function."""
+    if not compile_:
+        act, deriv = _SCALAR[activation]
+        return _kernel.with_globals(func, {"_act": act, "_deriv": deriv})
+    act, deriv = _JITTED[activation]
     target = _kernel.with_globals(func, {"_act": act, "_deriv": deriv})
     target.__qualname__ = f"{func.__name__}_{activation}"
     return _kernel.Compiled(target, **_OPTIONS)
@@ -239,32 +239,51 @@ class Kernels:
     activation_backward_: Any
     """``activation_backward_(g, y, column_sums)``: ``g`` times the derivative at output ``y``, in place, and
     ``column_sums`` (H,) of the result."""
-    policy_forward: Any
-    """``policy_forward(x, w1, b1, w2, b2, w3, b3, widths, out)``: :func:`_policy_forward`."""
+    dense_: Any
+    """``dense_(x, w_t, b, out)``: the dense layer :func:`_dense` with this activation."""
 
 
 #: activation name -> :class:`Kernels` (empty without numba)
 KERNELS: dict[str, Kernels] = {}
+#: layer activation name (:data:`LAYER_ACTIVATIONS`) -> :func:`_dense` with it, compiled (uncompiled without numba)
+DENSE: dict[str, Any] = {a: _specialise(_dense, a, compile_=False) for a in LAYER_ACTIVATIONS}
 sample_actions = ppo_gradients = None
 if numba is not None:
     _jit = numba.njit(inline="always", **_OPTIONS)
-    _tanh, _relu_jit, _tanh_deriv, _relu_deriv = (_jit(f) for f in (tanh_f32, _relu, _tanh_derivative,
-                                                                    _relu_derivative))
-    KERNELS = {a: Kernels(*(_specialise(f, a) for f in (_activate, _activation_backward, _policy_forward)))
+    _tanh_odd = _jit(tanh_odd)
+    _JITTED = {a: (_jit(_kernel.with_globals(act, {"tanh_odd": _tanh_odd})), deriv and _jit(deriv))
+               for a, (act, deriv) in _SCALAR.items()}
+    KERNELS = {a: Kernels(*(_specialise(f, a) for f in (_activate, _activation_backward, _dense)))
                for a in ACTIVATIONS}
+    DENSE = {a: KERNELS[a].dense_ if a in KERNELS else _specialise(_dense, a) for a in LAYER_ACTIVATIONS}
     sample_actions = _kernel.Compiled(_sample_actions, **_OPTIONS)
     ppo_gradients = _kernel.Compiled(_ppo_gradients, **_OPTIONS)
 
 
-def compiled(*tensors: torch.Tensor) -> bool:
-    """Whether the learner runs its compiled kernels on ``tensors``: numba imports, :func:`enabled`, all float32."""
-    return bool(KERNELS) and enabled() and all(t.dtype == torch.float32 for t in tensors)
+def dense_layer(x: np.ndarray, w_t: np.ndarray, b: np.ndarray, activation: str) -> np.ndarray:
+    """:func:`_dense` of float32 ``x`` (n, k, d_in), ``w_t`` (k, d_in, d_out), ``b`` (k, d_out): a new (n, k, d_out).
+
+    Compiled where numba imports (whatever :func:`enabled` says: this is the network's float32 forward, which
+    the deployment actor runs without torch), else the same Python source run uncompiled (slowly, and without the
+    fused multiply-adds: within float32 rounding of the compiled result).
+    """
+    out = np.empty((x.shape[0], w_t.shape[0], w_t.shape[2]), dtype=np.float32)
+    DENSE[activation](x, w_t, b, out)
+    return out
 
 
-def kernels(activation: str, *tensors: torch.Tensor) -> Kernels | None:
+def compiled(*tensors: Any) -> bool:
+    """Whether the learner runs its compiled kernels on the torch ``tensors``: numba imports, :func:`enabled`, all
+    float32 and none needing a gradient (autograd and tracing run torch's operations)."""
+    import torch
+
+    return bool(KERNELS) and enabled() and all(t.dtype == torch.float32 and not t.requires_grad for t in tensors)
+
+
+def kernels(activation: str, *tensors: Any) -> Kernels | None:
     """The compiled kernels of ``activation`` where :func:`compiled` holds for ``tensors``, else None."""
     return KERNELS[activation] if compiled(*tensors) else None
 
 
-__all__ = ["enabled", "compiled", "kernels", "Kernels", "KERNELS", "TANH_CLAMP", "tanh_f32", "sample_actions",
-           "ppo_gradients"]
+__all__ = ["enabled", "compiled", "kernels", "Kernels", "KERNELS", "DENSE", "LAYER_ACTIVATIONS", "TANH_CLAMP",
+           "tanh_f32", "tanh_odd", "dense_layer", "sample_actions", "ppo_gradients"]

@@ -15,10 +15,16 @@ File format ``dammrl.actors/1`` (JSON; plain numbers only, so loading runs no co
 
 ``weight`` has shape ``(out, in)`` (torch's ``nn.Linear`` convention); the last layer gives
 the logits. Activations: ``tanh``, ``relu``, ``none``.
+
+The actor runs the training network's float32 arithmetic (:mod:`rl.networks`): the observation normalised in
+float64 and rounded to float32, then each layer through :func:`rl.mlp_kernels.dense_layer`, the kernel the
+rollouts run, with the one float32 ``tanh`` (:func:`rl.mlp_kernels.tanh_f32`). Its logits are those the actor had
+in training on the same observation, bit for bit.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
@@ -29,7 +35,8 @@ from submodels.errors import InputError
 from submodels.io import read_json, require_schema, write_json_atomic
 
 SCHEMA = "dammrl.actors/1"
-_ACTIVATIONS = {"tanh": np.tanh, "relu": lambda x: np.maximum(x, 0.0), "none": lambda x: x}
+#: The activations a layer may name (those of :data:`rl.mlp_kernels.LAYER_ACTIVATIONS`)
+ACTIVATIONS = ("tanh", "relu", "none")
 
 
 @dataclass(frozen=True)
@@ -49,6 +56,15 @@ class NumpyActor:
     activations: tuple[str, ...]
     obs_mean: np.ndarray
     obs_std: np.ndarray
+    _layers: tuple[tuple[np.ndarray, np.ndarray, str], ...] = dataclasses.field(init=False, repr=False,
+                                                                              compare=False)
+
+    def __post_init__(self) -> None:
+        # each layer as the kernel takes it: float32, one network, the weight transposed (1, in, out)
+        layers = tuple((np.ascontiguousarray(np.asarray(w, dtype=np.float32).T)[None],
+                        np.asarray(b, dtype=np.float32)[None], act)
+                       for w, b, act in zip(self.weights, self.biases, self.activations))
+        object.__setattr__(self, "_layers", layers)
 
     @property
     def obs_dim(self) -> int:
@@ -59,11 +75,14 @@ class NumpyActor:
         return self.weights[-1].shape[0]
 
     def logits(self, obs: np.ndarray) -> np.ndarray:
-        """Logits for ``obs`` of shape (obs_dim,) or (batch, obs_dim)."""
-        x = (np.asarray(obs, dtype=np.float64) - self.obs_mean) / self.obs_std
-        for w, b, act in zip(self.weights, self.biases, self.activations):
-            x = _ACTIVATIONS[act](x @ w.T + b)
-        return x
+        """Logits for ``obs`` of shape (obs_dim,) or (batch, obs_dim): float32 values (as float64 arrays)."""
+        from rl.mlp_kernels import dense_layer
+
+        obs = np.asarray(obs, dtype=np.float64)
+        x = ((obs - self.obs_mean) / self.obs_std).astype(np.float32).reshape(-1, 1, self.obs_dim)
+        for w_t, b, act in self._layers:
+            x = dense_layer(x, w_t, b, act)
+        return x.reshape(*obs.shape[:-1], self.n_actions).astype(np.float64)
 
     def probs(self, obs: np.ndarray) -> np.ndarray:
         """Softmax action probabilities."""
@@ -104,8 +123,8 @@ class NumpyActor:
             w = arr(layer.get("weight"), f"layers[{i}].weight", 2)
             b = arr(layer.get("bias"), f"layers[{i}].bias", 1)
             act = layer.get("activation", "none")
-            if act not in _ACTIVATIONS:
-                raise InputError(f"unknown activation {act!r} (expected {sorted(_ACTIVATIONS)})",
+            if act not in ACTIVATIONS:
+                raise InputError(f"unknown activation {act!r} (expected {sorted(ACTIVATIONS)})",
                                  path=where, column=f"{field}.layers[{i}].activation")
             if b.shape[0] != w.shape[0] or (ws and w.shape[1] != ws[-1].shape[0]):
                 raise InputError("layer shapes do not chain", path=where, column=f"{field}.layers[{i}]")

@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 import torch
 
+from rl import mlp_kernels
 from rl.export import actors_file, export_onnx, numpy_actor
+from rl.networks import RolloutPolicies
 from rl.numpy_policy import ActorsFile
 from rl.ppo import DualAgentPPO, PPOConfig
 from submodels.settings import load_setting
@@ -48,16 +50,41 @@ def test_numpy_forward_equals_torch(activation, normalize_obs):
                 / (ppo.models[agent].obs_rms.std if normalize_obs else 1.0)).numpy()
             ppo.models[agent].actor.float()
         assert np.abs(logits32).max() > 1.0                      # a real test, not near-zero logits
-        # the export is exact: numpy (float64) equals torch's forward pass in float64 far inside 1e-6
-        np.testing.assert_allclose(actor.logits(x), logits64, rtol=0, atol=1e-12)
+        # the deployed net is float32 (the training network's arithmetic, bit for bit: the test below); against
+        # torch's forward pass in float64 (the exact tanh) it rounds at ~1e-7 relative per operation, ~1e-6 on
+        # logits of a few units after normalisation and 64-term sums, plus the float32 tanh's 3e-7
+        np.testing.assert_allclose(actor.logits(x), logits64, rtol=0, atol=1e-5)
         np.testing.assert_allclose(actor.probs(x), torch.softmax(torch.as_tensor(logits64), -1).numpy(),
-                                   rtol=0, atol=1e-12)
-        # torch's own float32 inference rounds at ~1e-7 relative per operation, ~1e-6 on logits of a few
-        # units after normalisation and 64-term sums; the deployed float32 net agrees to that precision
+                                   rtol=0, atol=1e-6)
+        # torch's own float32 inference rounds its products differently; the deployed net agrees to that precision
         np.testing.assert_allclose(actor.logits(x), logits32, rtol=0, atol=1e-5)
         top2 = np.sort(logits32, axis=1)[:, -2:]
         clear = top2[:, 1] - top2[:, 0] > 1e-4
         np.testing.assert_array_equal(actor.act(x)[clear], np.argmax(logits32, axis=1)[clear])
+
+
+@pytest.mark.skipif(not mlp_kernels.enabled(), reason="the learner runs torch's operations (DAMMRL_SIM_KERNEL=numpy "
+                                                      "or no numba): its float32 products are not the kernel's")
+@pytest.mark.parametrize("activation,normalize_obs", [("tanh", True), ("relu", True), ("tanh", False)])
+def test_deployment_actor_is_the_training_actor_bit_for_bit(tmp_path, activation, normalize_obs):
+    """The exported actor, read back from its file, gives the logits the training rollouts computed for the same raw
+    observations (:class:`rl.networks.RolloutPolicies`, every agent's networks in one joint stack) to the last bit,
+    row by row as well as in a batch; greedy evaluation (:meth:`DualAgentPPO.act`) picks the deployed actions."""
+    ppo = trained_like(activation, normalize_obs)
+    path = actors_file(ppo, load_setting(4), {}).save(tmp_path / "actors.json")
+    deployed = ActorsFile.load(path).actors
+    obs = {agent: raw_obs(agent, 300, seed=7) for agent in OBS}
+    policies = RolloutPolicies(ppo.models, ppo.config)
+    logits, _ = policies(policies.normalize(policies.joint(obs), update=False))
+    greedy = ppo.act(obs, greedy=True)
+    for i, agent in enumerate(ppo.agents):
+        training = logits[i, :, :ACTS[agent]].numpy()
+        got = deployed[agent].logits(obs[agent])
+        assert training.dtype == np.float32 and np.abs(training).max() > 1.0
+        np.testing.assert_array_equal(got, training)
+        for row in (0, 131, 299):
+            np.testing.assert_array_equal(deployed[agent].logits(obs[agent][row]), training[row])
+        np.testing.assert_array_equal(deployed[agent].act(obs[agent]), greedy[agent])
 
 
 def test_actors_file_round_trip(tmp_path):

@@ -8,24 +8,11 @@ import torch
 
 from rl import kernel as sim_kernel
 from rl import mlp_kernels
-from rl.ppo import (
-    AgentModel,
-    DualAgentPPO,
-    PPOConfig,
-    RolloutPolicies,
-    _AgentBatch,
-    activation_backward,
-    categorical_entropy,
-    clipped_surrogate_loss,
-    critic_loss,
-    dense_activation,
-    mlp_backward_t,
-    mlp_forward_t,
-    mlp_layers,
-    ppo_loss,
-    ppo_loss_gradients,
-    sample_categorical,
-)
+from rl.fast_update import activation_backward, mlp_backward_t
+from rl.losses import (AgentBatch, categorical_entropy, clipped_surrogate_loss, critic_loss, ppo_loss,
+                       ppo_loss_gradients, sample_categorical)
+from rl.networks import AgentModel, RolloutPolicies, dense_activation, mlp_forward_t, mlp_layers
+from rl.ppo import DualAgentPPO, PPOConfig
 
 pytestmark = pytest.mark.skipif(mlp_kernels.numba is None, reason="numba is not installed")
 
@@ -124,7 +111,7 @@ def test_loss_gradient_kernel_equals_float64_autograd(norm_adv, clip_vloss):
                     critic_loss(v, returns, old_values if clip_vloss else None, cfg.clip_coef if clip_vloss else None),
                     categorical_entropy(z), cfg.ent_coef, cfg.vf_coef)
     want_z, want_v = torch.autograd.grad(loss, (z, v))
-    f32 = _AgentBatch(torch.zeros(n, 1), None, actions, old_logp.float(), adv.float(), returns.float(),
+    f32 = AgentBatch(torch.zeros(n, 1), None, actions, old_logp.float(), adv.float(), returns.float(),
                       old_values.float())
     g_z, g_v, clipfrac, stats = ppo_loss_gradients(logits.float().t().contiguous(), values.float(), f32, cfg)
     assert stats is None and 0.1 < float(clipfrac) < 0.9

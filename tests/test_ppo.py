@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 import torch
 
-from rl.ppo import (AgentModel, BatchedStep, DualAgentPPO, MLPStack, PopArtNormalizer, PPOConfig,
-                    RolloutPolicies, RunningMeanStd, _AgentBatch, _StackedAdam, approx_kl, categorical_entropy,
-                    clipped_surrogate_loss, compute_gae, critic_loss, explained_variance, mlp3, mlp_backward_t,
-                    mlp_forward_t, mlp_layers, ppo_loss, ppo_loss_gradients, run_ppo)
+from rl.fast_update import MLPStack, StackedAdam, mlp_backward_t
+from rl.losses import (AgentBatch, approx_kl, categorical_entropy, clipped_surrogate_loss, compute_gae, critic_loss,
+                       explained_variance, ppo_loss, ppo_loss_gradients)
+from rl.networks import AgentModel, PopArtNormalizer, RolloutPolicies, RunningMeanStd, mlp3, mlp_forward_t, mlp_layers
+from rl.ppo import BatchedStep, DualAgentPPO, PPOConfig, run_ppo
 from submodels.errors import ConfigError
 
 
@@ -384,7 +385,7 @@ def test_hand_written_gradients_equal_autograd_of_the_loss_functions(activation,
     old_logp = logp_now + 0.4 * torch.randn(n, dtype=torch.float64)     # ratios on both sides of the clip
     adv = 2.0 * torch.randn(n, dtype=torch.float64) + 0.3
     returns = torch.randn(n, dtype=torch.float64)
-    batch = _AgentBatch(obs, None, actions, old_logp, adv, returns, old_values)
+    batch = AgentBatch(obs, None, actions, old_logp, adv, returns, old_values)
     params = list(model.actor.parameters()) + list(model.critic.parameters())
 
     logits, values = model.actor(obs), model.critic(obs)
@@ -496,7 +497,7 @@ def test_adam_stays_fused_after_loading_a_checkpoint_of_another_implementation(w
 
 @pytest.mark.parametrize("max_grad_norm", [math.inf, 0.05], ids=["unclipped", "clipped"])
 def test_the_learners_stacked_adam_is_clip_grad_norm_and_torchs_fused_adam(max_grad_norm):
-    """_StackedAdam (both agents' networks as zero-padded rows of one stack, one norm per agent, one fused Adam
+    """StackedAdam (both agents' networks as zero-padded rows of one stack, one norm per agent, one fused Adam
     call) against nn.utils.clip_grad_norm_ and each agent's own torch.optim.Adam(fused=True).step(), over three
     steps from a fresh state, to float32 rounding: the same fused kernel, but it runs its vectorised loop
     over a stacked row where it runs its scalar tail over a small tensor alone (they round differently), and
@@ -510,7 +511,7 @@ def test_the_learners_stacked_adam_is_clip_grad_norm_and_torchs_fused_adam(max_g
     for _ in range(3):
         grads = [[torch.randn_like(p) for p in ps] for ps in params[0]]
         stack = MLPStack([mlp_layers(m.actor.net) for m in ours] + [mlp_layers(m.critic.net) for m in ours], 4, 5)
-        adam = _StackedAdam(stack, opts[0], params[0])
+        adam = StackedAdam(stack, opts[0], params[0])
         for j in range(4):                                 # rows: the actors, then the critics
             for view, g in zip(adam.net_grads[j], grads[j % 2][6 * (j // 2):]):
                 view.copy_(g)
