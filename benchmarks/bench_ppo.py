@@ -17,10 +17,11 @@ entropy 0.001, value 0.5, gradient norm 0.5) and observation normalisation:
     behind SB3's ``VecEnv`` interface. It separates what batching the simulation buys from what
     the PPO implementation does.
 ``baseline`` (with ``--baseline-ppo FILE``)
-    An earlier version of our learner, e.g. the one before issue 14 (``git show 9313fde:rl/ppo.py >
-    /tmp/ppo_before.py``), loaded from that file, on the simulator loop ``--baseline-kernel`` (``numpy``:
-    the issue's baseline of 2,491 decisions/s); ``speedup_vs_baseline`` and both learners' returns
-    show the speed-up at equal return.
+    An earlier version of our learner loaded from a copy of its ``rl/ppo.py``, with copies of the ``rl``
+    modules of that version it needs beside it (e.g. ``mkdir /tmp/before && for m in ppo mlp_kernels; do git
+    show main:rl/$m.py > /tmp/before/$m.py; done``, then ``--baseline-ppo /tmp/before/ppo.py``), on the
+    simulator loop ``--baseline-kernel``; ``speedup_vs_baseline`` and both learners' returns show the speed-up
+    at equal return.
 
 Returns: ``final_train_return`` is the mean episode return of the last rollout (sampled actions);
 ``eval_return`` the mean return of the most probable actions on 16 fresh episodes, the same
@@ -67,7 +68,7 @@ import rl.ppo  # noqa: E402
 from rl.evaluate import run_episodes  # noqa: E402
 from rl.kernel import KERNEL_ENV  # noqa: E402
 from rl.ppo import PPOConfig  # noqa: E402
-from rl.train import make_env, rollout_seed  # noqa: E402
+from rl.training import make_env, rollout_seed  # noqa: E402
 from submodels.settings import load_setting  # noqa: E402
 from submodels.subject import SubjectModel  # noqa: E402
 
@@ -124,15 +125,40 @@ def clock() -> tuple[float, float]:
     return time.perf_counter(), time.process_time()
 
 
-def load_learner(path: Path) -> ModuleType:
-    """A copy of an earlier ``rl/ppo.py``, imported from ``path`` as module ``baseline_ppo``."""
-    spec = importlib.util.spec_from_file_location("baseline_ppo", path)
+def _import_file(name: str, path: Path) -> ModuleType:
+    spec = importlib.util.spec_from_file_location(name, path)
     if spec is None or spec.loader is None:
         raise SystemExit(f"--baseline-ppo: cannot import {path}")
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module                 # dataclasses look their module up there
     spec.loader.exec_module(module)
     return module
+
+
+def load_learner(path: Path) -> ModuleType:
+    """A copy of an earlier ``rl/ppo.py``, imported from ``path`` as module ``baseline_ppo``.
+
+    Copies of other modules of ``rl`` beside it (``mlp_kernels.py``, ...: the earlier versions of what it imports
+    from ``rl``) are imported first, as ``baseline_<name>``, and stand in for ``rl.<name>`` while it is imported.
+    """
+    import rl
+
+    here = Path(rl.__file__).parent
+    stand_ins = {p.stem: _import_file(f"baseline_{p.stem}", p) for p in sorted(path.parent.glob("*.py"))
+                 if p != path and (here / p.name).is_file()}
+    saved = {name: (sys.modules.get(f"rl.{name}"), rl.__dict__.get(name)) for name in stand_ins}
+    try:
+        for name, module in stand_ins.items():
+            sys.modules[f"rl.{name}"] = module
+            rl.__dict__[name] = module
+        return _import_file("baseline_ppo", path)
+    finally:
+        for name, (module, attr) in saved.items():
+            for table, key, value in ((sys.modules, f"rl.{name}", module), (rl.__dict__, name, attr)):
+                if value is None:
+                    table.pop(key, None)
+                else:
+                    table[key] = value
 
 
 @contextlib.contextmanager

@@ -1,7 +1,7 @@
 """Wall time of the full reproduction of the paper's tables (8 settings, 998,400 decisions each) per seed.
 
 The compiled kernels are put into their on-disk cache first (untimed; a machine compiles them once).
-Prints JSON: for each seed, the wall time of ``rl.reproduce.reproduce`` with that one seed (all
+Prints JSON: for each seed, the wall time of ``rl.reproduction.reproduce`` with that one seed (all
 eight settings trained and evaluated, as ``workbench reproduce --seeds 1`` runs them) on
 ``--processes`` worker processes, the decisions trained per second over the whole run, and the
 machine's load average before and after (the machine is shared: a busy one stretches the wall
@@ -21,7 +21,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from rl.reproduce import FULL_STEPS, QUICK_STEPS, reproduce
+from rl.reproduction import FULL_STEPS, QUICK_STEPS, reproduce
 from workbench.benchmarking import emit, machine
 
 SETTINGS = 8
@@ -41,7 +41,7 @@ def warm_caches() -> None:
     """Compile the simulator's and the learner's numba kernels into their on-disk cache (once per machine, as
     any first run does), so that the timed workers load them instead of each compiling them."""
     from rl.ppo import DualAgentPPO, PPOConfig
-    from rl.train import load_subject, make_env, resolve_setting
+    from rl.training import load_subject, make_env, resolve_setting
 
     env = make_env(resolve_setting(4), load_subject(None), 4, 0)
     config = PPOConfig(total_steps=16, num_envs=4, num_steps=4, num_minibatches=2, update_epochs=1)

@@ -7,9 +7,8 @@ costs nothing and needs no torch; the torch-backed names (:func:`train`, :class:
 :func:`export_run`, ...) need the ``[train]`` extra when used, and the environments
 (:func:`parallel_env`, :class:`RehabVectorEnv`) PettingZoo/gymnasium, in the same extra.
 
-``rl.train`` and ``rl.reproduce`` are the functions :func:`rl.train.train` and
-:func:`rl.reproduce.reproduce`; their modules are ``importlib.import_module("rl.train")``
-(``from rl.train import ...`` works as always; see :mod:`submodels.lazy`).
+``rl.train`` and ``rl.reproduce`` are the functions :func:`rl.training.train` and
+:func:`rl.reproduction.reproduce`, defined in the modules :mod:`rl.training` and :mod:`rl.reproduction`.
 
 Modules
 -------
@@ -19,12 +18,15 @@ Modules
 * :mod:`rl.env`: the PettingZoo ``ParallelEnv`` (:class:`RehabParallelEnv`, :func:`parallel_env`);
 * :mod:`rl.vector_env`: the batched simulator as a gymnasium ``VectorEnv`` (:class:`RehabVectorEnv`);
 * :mod:`rl.sb3_wrapper`: the joint gymnasium ``Env`` and an SB3 ``VecEnv`` (benchmarks);
-* :mod:`rl.ppo_config`, :mod:`rl.ppo`: dual-agent PPO (:class:`PPOConfig`, :class:`DualAgentPPO`);
-* :mod:`rl.train`, :mod:`rl.runs`: training runs on disk (:func:`train`, :class:`TrainingRun`);
+* :mod:`rl.ppo_config`, :mod:`rl.ppo`: dual-agent PPO (:class:`PPOConfig`, :class:`DualAgentPPO`, the loop);
+  :mod:`rl.losses` (its losses and their gradient), :mod:`rl.networks` (the actor and critic networks),
+  :mod:`rl.fast_update` (the hand-written backward pass and the fused Adam step), :mod:`rl.mlp_kernels`
+  (the networks' compiled float32 arithmetic);
+* :mod:`rl.training`, :mod:`rl.runs`: training runs on disk (:func:`train`, :class:`TrainingRun`);
 * :mod:`rl.rollout`, :mod:`rl.evaluate`: the one rollout and the evaluation of a run;
 * :mod:`rl.export`, :mod:`rl.numpy_policy`: torch-free actors (``dammrl.actors/1``) and ONNX;
 * :mod:`rl.jobs`: the one job runner (local processes or Ray);
-* :mod:`rl.tables`, :mod:`rl.reproduce`: the paper's Tables 2 and 3.
+* :mod:`rl.tables`, :mod:`rl.reproduction`: the paper's Tables 2 and 3.
 """
 
 from submodels.lazy import lazy_exports
@@ -40,7 +42,7 @@ _SOURCES = {
     "tracking_penalty": "rl.rewards", "comfort_penalty": "rl.rewards", "effort_reward": "rl.rewards",
     "machine_reward": "rl.rewards", "combined_reward": "rl.rewards",
     # training
-    "PPOConfig": "rl.ppo_config", "DualAgentPPO": "rl.ppo", "train": "rl.train",
+    "PPOConfig": "rl.ppo_config", "DualAgentPPO": "rl.ppo", "train": "rl.training",
     "TrainingRun": "rl.runs", "MetricsLog": "rl.runs", "load_trainer": "rl.runs", "read_metrics": "rl.runs",
     # policies, rollouts, evaluation
     "NumpyActor": "rl.numpy_policy", "ActorsFile": "rl.numpy_policy",
@@ -55,7 +57,7 @@ _SOURCES = {
     # batch jobs, the paper's tables
     "Job": "rl.jobs", "TrainPart": "rl.jobs", "EvaluatePart": "rl.jobs", "TracePart": "rl.jobs",
     "run_jobs": "rl.jobs",
-    "TablesResult": "rl.tables", "reproduce": "rl.reproduce",
+    "TablesResult": "rl.tables", "reproduce": "rl.reproduction",
 }
 
 __all__ = list(_SOURCES)

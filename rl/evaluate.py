@@ -317,7 +317,7 @@ def evaluate_run(run_dir: str | Path, *, episodes: int = 16, seed: int = DEFAULT
     Parameters
     ----------
     run_dir : path
-        A run directory from :func:`rl.train.train` (``run.json`` and ``checkpoint.pt``).
+        A run directory from :func:`rl.training.train` (``run.json`` and ``checkpoint.pt``).
     episodes : int
     seed : int
     greedy : bool

@@ -114,7 +114,7 @@ def export_run(run_dir: str | Path, out_dir: str | Path | None = None, *, onnx: 
     Parameters
     ----------
     run_dir : path
-        A run directory written by :func:`rl.train.train`.
+        A run directory written by :func:`rl.training.train`.
     out_dir : path, optional
         Where to write (default: ``run_dir``).
     """

@@ -4,7 +4,7 @@ A :class:`Job` names a run directory and up to three parts, which :func:`run_job
 order (every part is optional):
 
 =========  ==================================================================================
-train      :func:`rl.train.train`: a new run, a resumed one (``resume`` and a checkpoint in the
+train      :func:`rl.training.train`: a new run, a resumed one (``resume`` and a checkpoint in the
            run directory) or a warm start from another run (``init_from``)
 evaluate   greedy evaluation (:mod:`rl.evaluate`) on the run's own subject, written into the run
            directory (``evaluation.json``/``.csv``), or on another model (nothing written);
@@ -49,7 +49,7 @@ R = TypeVar("R")
 
 @dataclass(frozen=True)
 class TrainPart:
-    """How to train a job's run (:func:`rl.train.train`).
+    """How to train a job's run (:func:`rl.training.train`).
 
     Attributes
     ----------
@@ -78,7 +78,7 @@ class TrainPart:
         Show the trainer's progress bar.
     model_bank : str, mapping or None
         Train over a model bank instead of ``model``: a ``MODELBANK.json`` path or ``{"models":
-        [model mappings], "weights": [...]}`` (:func:`rl.train.train`'s ``model_bank``); the agents
+        [model mappings], "weights": [...]}`` (:func:`rl.training.train`'s ``model_bank``); the agents
         observe the MMAE posterior over it.
     """
 
@@ -140,7 +140,7 @@ def _subject(model: Any) -> SubjectModel | None:
 
 
 def _train(part: TrainPart, run_dir: Path) -> None:
-    from rl.train import train   # torch: only a worker that trains imports it
+    from rl.training import train   # torch: only a worker that trains imports it
 
     setting = part.setting
     if isinstance(setting, int) and part.settings_path is not None:

@@ -69,7 +69,7 @@ class BatchedStep:
 
 
 class BatchedEnv(Protocol):
-    """What :class:`DualAgentPPO` needs from an environment (see :mod:`rl.train` for the adapter)."""
+    """What :class:`DualAgentPPO` needs from an environment (see :mod:`rl.training` for the adapter)."""
 
     num_envs: int
     obs_dims: Mapping[str, int]
@@ -402,7 +402,7 @@ class DualAgentPPO:
         self.update_index = int(state["update_index"])
         self.global_step = int(state["global_step"])
         torch.set_rng_state(state["torch_rng"])
-        self._next_obs = None  # the environment restarts at a resume (see rl.train)
+        self._next_obs = None  # the environment restarts at a resume (see rl.training)
 
 
 def run_ppo(env: BatchedEnv, config: PPOConfig, seed: int = 0,

@@ -13,7 +13,7 @@ A run directory ``RUN/`` holds::
                       ``torch.load(path, weights_only=True)`` (no pickled objects)
     actors.json       the exported actors (``dammrl.actors/1``, see :mod:`rl.numpy_policy`)
 
-:mod:`rl.train` writes it; :mod:`rl.evaluate`, :mod:`rl.export` and the workbench read it. Reading a
+:mod:`rl.training` writes it; :mod:`rl.evaluate`, :mod:`rl.export` and the workbench read it. Reading a
 run (``run.json``, the metrics) needs no torch; torch is imported only to save or load a checkpoint
 and to build the trainer (:func:`load_trainer`), so a core install (no ``[train]``) reports runs.
 """

@@ -7,12 +7,12 @@ name is imported from its module on first access and then kept in the package.
 
 Names that are also submodules
 ------------------------------
-``rl.train`` is both the module ``rl/train.py`` and the function :func:`rl.train.train`. The
-import system binds every submodule it loads onto its package (``rl.train = <module>``), which
-would make ``from rl import train`` give the module or the function depending on what was
-imported before. For an exported name the package keeps the function: that binding is
-ignored, and the module stays reachable as ``importlib.import_module("rl.train")`` (or
-``sys.modules["rl.train"]``, or ``from rl.train import ...``, which work as always).
+``workbench.redesign`` is both the module ``workbench/redesign.py`` and the function
+:func:`workbench.redesign.redesign`. The import system binds every submodule it loads onto its package
+(``workbench.redesign = <module>``), which would make ``from workbench import redesign`` give the module or
+the function depending on what was imported before. For an exported name the package keeps the function: that
+binding is ignored, and the module stays reachable as ``importlib.import_module("workbench.redesign")`` (or
+``sys.modules["workbench.redesign"]``, or ``from workbench.redesign import ...``, which work as always).
 """
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ def lazy_exports(package: str, sources: Mapping[str, str]) -> None:
     package : str
         The package's ``__name__`` (the call sits in its ``__init__``).
     sources : mapping of str to str
-        Exported name -> the module that defines it (e.g. ``{"train": "rl.train"}``).
+        Exported name -> the module that defines it (e.g. ``{"train": "rl.training"}``).
 
     Raises
     ------

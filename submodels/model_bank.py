@@ -1,7 +1,7 @@
 """Reading a model bank file (``MODELBANK.json``, schema ``dammrl.model-bank/1``).
 
 :mod:`identification.bank` builds and writes banks; this reader sits in the bottom layer because
-training (:func:`rl.train.train` with ``model_bank``) and the study read them too.
+training (:func:`rl.training.train` with ``model_bank``) and the study read them too.
 """
 
 from __future__ import annotations

@@ -105,7 +105,7 @@ def _actors_file(tmp_path, cfg: EnvConfig):
 @pytest.mark.slow
 def test_train_over_a_bank_end_to_end(tmp_path):
     from rl.evaluate import evaluate_run
-    from rl.train import train
+    from rl.training import train
 
     run = train(4, tmp_path / "run", model_bank=([WEAK, STRONG], [3, 1]), config=TINY,
                 env_config=EnvConfig(episode_s=3.0), progress=False, log=lambda s: None)
@@ -198,7 +198,7 @@ def test_a_bank_file_carries_each_clusters_spread(tmp_path):
 
 
 def test_training_over_a_perturbed_bank_records_its_population_and_observes_the_members(tmp_path):
-    from rl.train import train
+    from rl.training import train
     from identification.bank import build_bank
 
     subjects = _three_weak_one_strong()

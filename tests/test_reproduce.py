@@ -1,4 +1,4 @@
-"""Tests of rl.reproduce and rl.tables: the relations, rankings and tables on hand-made numbers, and
+"""Tests of rl.reproduction and rl.tables: the relations, rankings and tables on hand-made numbers, and
 a tiny end-to-end reproduction through the command line."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ import pytest
 
 from rl.simulator import EnvConfig
 from rl.ppo import PPOConfig
-from rl.reproduce import Variant, find_subject1_model, parse_vary, reproduce, study
+from rl.reproduction import Variant, find_subject1_model, parse_vary, reproduce, study
 from rl.tables import Estimate, TablesResult, decide, kendall_tau, paper_table3, rankings, relations, reward_groups
 from submodels.settings import load_settings
 from submodels.errors import InputError

@@ -1,4 +1,4 @@
-"""Tests of rl.train and rl.evaluate and of the train/evaluate/export commands: run directories,
+"""Tests of rl.training and rl.evaluate and of the train/evaluate/export commands: run directories,
 metrics log, checkpoints loaded with weights_only=True, exact resume, errors naming the input,
 and (slow) the trained pair on setting 4 against random and every fixed action pair."""
 
@@ -14,7 +14,7 @@ from rl.simulator import BatchedRehabSim, EnvConfig
 from rl.evaluate import baseline_policies, compare_policies, fixed_policy, run_episodes
 from rl.numpy_policy import ActorsFile
 from rl.ppo import PPOConfig
-from rl.train import train
+from rl.training import train
 from rl.runs import TrainingRun, load_checkpoint, load_trainer, read_metrics
 from submodels.settings import load_setting
 from workbench import cli
@@ -99,9 +99,7 @@ def test_resume_is_identical_to_an_uninterrupted_run(tiny_run, tmp_path):
 
 def test_warm_start_loads_the_previous_trainer_exactly(tiny_run, tmp_path, monkeypatch):
     """init_from: before its first update the new run's trainer is the previous checkpoint, tensor for tensor."""
-    import importlib
-
-    train_module = importlib.import_module("rl.train")       # rl.train is the function (rl/__init__.py)
+    from rl import training as train_module
     out, _ = tiny_run
     seen = {}
     monkeypatch.setattr(train_module, "_run_updates", lambda ppo, *a, **k: seen.setdefault("state", ppo.state_dict()))
@@ -213,7 +211,7 @@ def test_setting4_trained_pair_beats_random_and_every_fixed_pair():
     """Margin: the trained pair's (greedy) mean return is at least 75 % closer to zero than the best fixed
     pair's (returns are negative), and above random. Budget: 8 updates of 32 episodes (76,800 decisions)."""
     from rl.ppo import DualAgentPPO
-    from rl.train import make_env, rollout_seed
+    from rl.training import make_env, rollout_seed
     from submodels.subject import SubjectModel
 
     setting = load_setting(4)

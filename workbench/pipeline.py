@@ -10,7 +10,7 @@ step       does                                                                a
 import     copies the recordings (and their metadata sidecars) in              ``recordings/rec-vNNN.csv.gz``
 identify   :func:`identification.identify.identify` (CasADi fits)             ``models/model-vNNN.json`` (+ ``.png``)
 design     :func:`identification.design.design_bank` on the identified model  ``banks/bank-vNNN.json``
-train      :func:`rl.jobs.run_jobs`: :func:`rl.train.train` per setting       ``runs/run-<label>-vNNN/``
+train      :func:`rl.jobs.run_jobs`: :func:`rl.training.train` per setting       ``runs/run-<label>-vNNN/``
 evaluate   :func:`rl.evaluate.evaluate_run` + a greedy trace (same job)        inside the run directory
 report     :mod:`workbench.report_sections` from the artifacts above           ``reports/report-vNNN/``
 =========  ==================================================================  =============================
@@ -68,7 +68,7 @@ def _say(progress: Callable[[str], None] | None, text: str) -> None:
 
 
 # ---------------------------------------------------------------------------------------------
-# Training and evaluation (adapters over rl.train / rl.evaluate)
+# Training and evaluation (adapters over rl.training / rl.evaluate)
 # ---------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class TrainSpec:
@@ -222,7 +222,7 @@ def train_step(ws: SubjectWorkspace, specs: Sequence[TrainSpec], model_path: Pat
     """Train, evaluate and trace every spec in parallel; commits ``runs/run-<label>-vNNN/`` each.
 
     ``init_from`` maps a spec's label to a previous run directory its training starts from (a
-    warm start, :func:`rl.train.train` ``init_from``; that run's PPO hyper-parameters and seed
+    warm start, :func:`rl.training.train` ``init_from``; that run's PPO hyper-parameters and seed
     carry on, ``steps`` further steps). ``progress_bars``: the trainers' bars from the workers.
     """
 

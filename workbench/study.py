@@ -58,7 +58,7 @@ from identification.bank import ModelBank, build_bank
 from identification.identify import identify
 from identification.recording import load_sidecar
 from rl.jobs import EvaluatePart, Job, TrainPart, run_job, run_jobs
-from rl.reproduce import FULL_STEPS
+from rl.reproduction import FULL_STEPS
 from rl.tables import RULES, Estimate, decide, effort_and_comfort
 from submodels.errors import InputError
 from submodels.io import jsonable, read_json, write_json_atomic
@@ -124,7 +124,7 @@ class StudyBudget:
 
     @classmethod
     def full(cls) -> "StudyBudget":
-        """The full study: :data:`rl.reproduce.FULL_STEPS` per policy, three seeds, leave-one-out."""
+        """The full study: :data:`rl.reproduction.FULL_STEPS` per policy, three seeds, leave-one-out."""
         return cls(steps=FULL_STEPS, seeds=3, folds=None, episodes=16, redesign_steps=48_000, max_redesigns=None)
 
     def to_dict(self) -> dict[str, Any]:

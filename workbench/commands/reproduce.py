@@ -40,7 +40,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import dataclasses
 
-    from rl.reproduce import DEFAULT_SEEDS, full_config, parse_vary, quick_config, study
+    from rl.reproduction import DEFAULT_SEEDS, full_config, parse_vary, quick_config, study
     from submodels.errors import InputError
 
     config = quick_config() if args.quick else full_config()

@@ -117,7 +117,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rl.train import train
+    from rl.training import train
 
     if args.setting is None and args.bank is None and not args.resume:
         raise InputError("give --setting N (paper setting 1-8) or --controllers CONTROLLERS.json", column="--setting")
