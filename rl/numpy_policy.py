@@ -162,4 +162,6 @@ class ActorsFile:
         if not isinstance(agents, Mapping) or not agents:
             raise InputError("'agents' must be a non-empty object", path=where, column="agents")
         actors = {name: NumpyActor.from_dict(spec, where=where, agent=name) for name, spec in agents.items()}
+        for actor in actors.values():       # the kernels compiled (or read from numba's cache) now, not in a session
+            actor.logits(np.zeros(actor.obs_dim))
         return cls(actors=actors, setting=data.get("setting", {}), env_config=data.get("env_config", {}))
