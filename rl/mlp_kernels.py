@@ -145,7 +145,7 @@ def _dense(x, w_t, b, out):
 
 def _sample_actions(logits, u, actions, logprobs):
     """Gumbel-max samples of ``softmax(logits)`` (a, n, W) with uniforms ``u`` (same shape): ``actions`` (a, n)
-    and their ``log softmax`` ``logprobs`` (a, n); :func:`rl.ppo.sample_categorical` on the same ``u``."""
+    and their ``log softmax`` ``logprobs`` (a, n); :func:`rl.losses.sample_categorical` on the same ``u``."""
     a, n, width = logits.shape
     for m in range(a):
         for b in range(n):
@@ -165,7 +165,7 @@ def _sample_actions(logits, u, actions, logprobs):
 
 def _ppo_gradients(logits_t, values, actions, old_logprobs, advantages, returns, old_values, norm_adv, clip, ent_coef,
                    vf_coef, clip_vloss, grad_logits_t, grad_values):
-    """:func:`rl.ppo.ppo_loss_gradients` in one pass: ``grad_logits_t`` (W, B) and ``grad_values`` (B,); returns
+    """:func:`rl.losses.ppo_loss_gradients` in one pass: ``grad_logits_t`` (W, B) and ``grad_values`` (B,); returns
     the clip fraction. The advantages' mean and (Bessel-corrected) standard deviation accumulate in float64."""
     width, n = logits_t.shape
     mean, scale = 0.0, 1.0
