@@ -2,7 +2,7 @@
 
 Prints JSON. Both pipelines do the same work on the same bundled recordings (``data/``): load and
 segment the recordings, fit FOPDT and SOPDT (each: grid start, output-error pass, prewhitened
-pass) and the pedal plant. Ours is :func:`identification.identify.identify` (which also selects
+pass) and the pedal plant. Ours is :func:`identification.subject_fit.identify` (which also selects
 the structure, estimates noise levels and prepares the plots); the peer is
 :mod:`identification.baseline` (finite-difference ``least_squares``, scipy ``expm`` discretisation).
 
@@ -41,7 +41,7 @@ pin_one_core()
 
 from identification import baseline, codegen, lsq  # noqa: E402
 from identification.biofeedback_fit import BiofeedbackExperiment  # noqa: E402
-from identification.identify import identify  # noqa: E402
+from identification.subject_fit import identify  # noqa: E402
 from identification.plant_fit import PlantExperiment  # noqa: E402
 from identification.recording import check_segment, find_segments, load_recordings  # noqa: E402
 from identification.synthetic import SUBJECTS, recordings_of  # noqa: E402

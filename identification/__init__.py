@@ -3,7 +3,7 @@
 * :mod:`identification.recording`: the recording CSV format, validation and segmentation;
 * :mod:`identification.biofeedback_fit`: FOPDT/SOPDT fits with the delay estimated (CasADi, IPOPT);
 * :mod:`identification.plant_fit`: the pedal plant ``J, b, k`` fit;
-* :mod:`identification.identify`: one subject end to end (``workbench identify``);
+* :mod:`identification.subject_fit`: one subject end to end (``workbench identify``);
 * :mod:`identification.bank`: banks of representative sub-models (``workbench bank``);
 * :mod:`identification.synthetic`: the seeded synthetic study bundled in ``data/``;
 * :mod:`identification.baseline`: the same fits with scipy ``least_squares`` (cross-check, benchmark);
@@ -17,9 +17,8 @@
 
 The notebook API: every name of ``__all__`` is importable from ``identification`` (``from
 identification import identify, load_recording, design_bank``), imported from its module on
-first use. ``identification.identify`` is the function :func:`identification.identify.identify`;
-the module is ``importlib.import_module("identification.identify")`` (``from
-identification.identify import ...`` works as always; see :mod:`submodels.lazy`).
+first use. ``identification.identify`` is the function :func:`identification.subject_fit.identify`, defined in
+the module :mod:`identification.subject_fit`.
 """
 
 from submodels.lazy import lazy_exports
@@ -31,8 +30,8 @@ _SOURCES = {
     "load_recordings": "identification.recording", "find_segments": "identification.recording",
     "check_segment": "identification.recording", "sidecar_path": "identification.recording",
     # one subject end to end, and the fits it runs
-    "identify": "identification.identify", "IdentificationOptions": "identification.identify",
-    "IdentificationResult": "identification.identify", "STRUCTURES": "identification.identify",
+    "identify": "identification.subject_fit", "IdentificationOptions": "identification.subject_fit",
+    "IdentificationResult": "identification.subject_fit", "STRUCTURES": "identification.subject_fit",
     "BiofeedbackEstimator": "identification.biofeedback_fit", "BiofeedbackFit": "identification.biofeedback_fit",
     "select_structure": "identification.biofeedback_fit",
     "PlantEstimator": "identification.plant_fit", "PlantFit": "identification.plant_fit",

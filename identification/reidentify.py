@@ -3,7 +3,7 @@
 A failed session is itself an identification experiment for the biofeedback sub-model: the
 indicator the agent showed is the input, the measured pressure difference the output. This
 module segments the session log and refits the sub-model with the same estimator and
-structure selection as the pre-experiment (:mod:`identification.identify`); the pedal plant and
+structure selection as the pre-experiment (:mod:`identification.subject_fit`); the pedal plant and
 the sensor noise are kept, since closed-loop torque is no identification experiment for the
 plant. :func:`workbench.redesign.redesign` calls it.
 """

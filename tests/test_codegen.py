@@ -11,7 +11,7 @@ import pytest
 
 from identification import codegen, lsq
 from identification.biofeedback_fit import BiofeedbackEstimator
-from identification.identify import identify
+from identification.subject_fit import identify
 from identification.plant_fit import PlantEstimator
 from identification.recording import find_segments, load_recordings
 from identification.synthetic import recordings_of

@@ -13,7 +13,7 @@ import scipy.linalg
 
 from identification.biofeedback_fit import (STRUCTURES, BiofeedbackEstimator, BiofeedbackExperiment, select_structure,
                                         simulate_experiment, whitening_filter)
-from identification.identify import IdentificationOptions, identify
+from identification.subject_fit import IdentificationOptions, identify
 from identification.lsq import expm_symbolic
 from identification.plant_fit import PlantEstimator, PlantExperiment
 from identification.recording import find_segments, load_recording, sidecar_path

@@ -13,7 +13,7 @@ import scipy.io
 import scipy.signal
 
 from identification.bank import build_bank
-from identification.identify import identify
+from identification.subject_fit import identify
 from identification.lab_formats import (
     UNITS,
     column_map_from_dict,

@@ -8,7 +8,7 @@ and seed in the manifest. The steps call the project's packages and hold no scie
 step       does                                                                artifact
 =========  ==================================================================  =============================
 import     copies the recordings (and their metadata sidecars) in              ``recordings/rec-vNNN.csv.gz``
-identify   :func:`identification.identify.identify` (CasADi fits)             ``models/model-vNNN.json`` (+ ``.png``)
+identify   :func:`identification.subject_fit.identify` (CasADi fits)             ``models/model-vNNN.json`` (+ ``.png``)
 design     :func:`identification.design.design_bank` on the identified model  ``banks/bank-vNNN.json``
 train      :func:`rl.jobs.run_jobs`: :func:`rl.training.train` per setting       ``runs/run-<label>-vNNN/``
 evaluate   :func:`rl.evaluate.evaluate_run` + a greedy trace (same job)        inside the run directory
@@ -33,7 +33,7 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 from identification.design import DesignSpec, design_bank
-from identification.identify import identify
+from identification.subject_fit import identify
 from rl.jobs import EvaluatePart, Job, TracePart, TrainPart, run_jobs
 from rl.rollout import BEHAVIOUR_COLUMNS
 from rl.runs import TrainingRun, read_metrics

@@ -8,7 +8,7 @@ what Step 3 (redesign) is for. :func:`run_study` runs that protocol on any set o
 (default: the bundled study) and adds the multiple-model policy trained over a bank of the
 *other* subjects' sub-models:
 
-1. **Step 0**: every subject's recordings are identified (:func:`identification.identify.identify`,
+1. **Step 0**: every subject's recordings are identified (:func:`identification.subject_fit.identify`,
    jointly when a subject has several sessions) into ``OUT/models/<subject>.json``.
 2. **Folds** (:func:`make_folds`): the subjects, in name order, are dealt round-robin into K
    folds; K = the number of subjects (the default) is leave-one-out. Fold k's model bank
@@ -55,7 +55,7 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 
 from identification.bank import ModelBank, build_bank
-from identification.identify import identify
+from identification.subject_fit import identify
 from identification.recording import load_sidecar
 from rl.jobs import EvaluatePart, Job, TrainPart, run_job, run_jobs
 from rl.reproduction import FULL_STEPS
@@ -275,7 +275,7 @@ class IdentifyTask:
 
 
 def identify_task(task: IdentifyTask) -> dict[str, Any]:
-    """Identify one subject (:func:`identification.identify.identify`); returns ``{"subject", "model"}``."""
+    """Identify one subject (:func:`identification.subject_fit.identify`); returns ``{"subject", "model"}``."""
     out = Path(task.out)
     if not out.is_file():
         identify(list(task.recordings), subject=task.subject).save(out)

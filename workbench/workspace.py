@@ -508,8 +508,8 @@ def commit_model(ws: SubjectWorkspace, result: Any, inputs: Sequence[str | Path]
 
     Parameters
     ----------
-    result : identification.identify.IdentificationResult
-        What :func:`identification.identify.identify` returned (``save`` and ``figure``).
+    result : identification.subject_fit.IdentificationResult
+        What :func:`identification.subject_fit.identify` returned (``save`` and ``figure``).
     inputs : sequence of path
         The recordings it was identified from (recorded in the manifest).
     plot_format : str or None

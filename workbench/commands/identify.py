@@ -1,6 +1,6 @@
 """``workbench identify``: Procedure Step 0 for one subject (recordings -> ``MODEL.json`` and a fit plot).
 
-Parses and dispatches only; the science is :func:`identification.identify.identify`.
+Parses and dispatches only; the science is :func:`identification.subject_fit.identify`.
 """
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from identification.identify import IdentificationOptions, identify
+    from identification.subject_fit import IdentificationOptions, identify
     from submodels.errors import InputError
     from submodels.io import atomic_path
     from workbench.report import figure_format
