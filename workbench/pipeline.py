@@ -8,9 +8,9 @@ and seed in the manifest. The steps call the project's packages and hold no scie
 step       does                                                                artifact
 =========  ==================================================================  =============================
 import     copies the recordings (and their metadata sidecars) in              ``recordings/rec-vNNN.csv.gz``
-identify   :func:`identification.identify.identify` (CasADi fits)             ``models/model-vNNN.json`` (+ ``.png``)
+identify   :func:`identification.subject_fit.identify` (CasADi fits)             ``models/model-vNNN.json`` (+ ``.png``)
 design     :func:`identification.design.design_bank` on the identified model  ``banks/bank-vNNN.json``
-train      :func:`rl.jobs.run_jobs`: :func:`rl.train.train` per setting       ``runs/run-<label>-vNNN/``
+train      :func:`rl.jobs.run_jobs`: :func:`rl.training.train` per setting       ``runs/run-<label>-vNNN/``
 evaluate   :func:`rl.evaluate.evaluate_run` + a greedy trace (same job)        inside the run directory
 report     :mod:`workbench.report_sections` from the artifacts above           ``reports/report-vNNN/``
 =========  ==================================================================  =============================
@@ -33,7 +33,7 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 from identification.design import DesignSpec, design_bank
-from identification.identify import identify
+from identification.subject_fit import identify
 from rl.jobs import EvaluatePart, Job, TracePart, TrainPart, run_jobs
 from rl.runs import TRACE_JSON
 from submodels.errors import ConfigError, InputError
@@ -55,7 +55,7 @@ def _say(progress: Callable[[str], None] | None, text: str) -> None:
 
 
 # ---------------------------------------------------------------------------------------------
-# Training and evaluation (adapters over rl.train / rl.evaluate)
+# Training and evaluation (adapters over rl.training / rl.evaluate)
 # ---------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class TrainSpec:
@@ -220,7 +220,7 @@ def train_step(ws: SubjectWorkspace, specs: Sequence[TrainSpec], model_path: Pat
     """Train, evaluate and trace every spec in parallel; commits ``runs/run-<label>-vNNN/`` each.
 
     ``init_from`` maps a spec's label to a previous run directory its training starts from (a
-    warm start, :func:`rl.train.train` ``init_from``; that run's PPO hyper-parameters and seed
+    warm start, :func:`rl.training.train` ``init_from``; that run's PPO hyper-parameters and seed
     carry on, ``budget.steps`` further steps). ``progress_bars``: the trainers' bars from the workers.
     """
 

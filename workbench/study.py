@@ -8,7 +8,7 @@ what Step 3 (redesign) is for. :func:`run_study` runs that protocol on any set o
 (default: the bundled study) and adds the multiple-model policy trained over a bank of the
 *other* subjects' sub-models:
 
-1. **Step 0**: every subject's recordings are identified (:func:`identification.identify.identify`,
+1. **Step 0**: every subject's recordings are identified (:func:`identification.subject_fit.identify`,
    jointly when a subject has several sessions) into ``OUT/models/<subject>.json``.
 2. **Folds** (:func:`make_folds`): the subjects, in name order, are dealt round-robin into K
    folds; K = the number of subjects (the default) is leave-one-out. Fold k's model bank
@@ -56,11 +56,11 @@ from typing import Any, Callable, Mapping, NamedTuple, Sequence
 import numpy as np
 
 from identification.bank import ModelBank, build_bank
-from identification.identify import identify
+from identification.subject_fit import identify
 from identification.recording import load_sidecar
 from rl.jobs import EvaluatePart, Job, TrainPart, run_job, run_jobs
 from rl.runs import TrainingRun
-from rl.reproduce import FULL_STEPS
+from rl.reproduction import FULL_STEPS
 from rl.tables import RULES, Estimate, decide, effort_and_comfort
 from submodels.errors import InputError
 from submodels.io import jsonable, read_json, write_json_atomic
@@ -152,7 +152,7 @@ class StudyBudget:
 
     @classmethod
     def full(cls) -> "StudyBudget":
-        """The full study: :data:`rl.reproduce.FULL_STEPS` for the policies trained once, three seeds,
+        """The full study: :data:`rl.reproduction.FULL_STEPS` for the policies trained once, three seeds,
         leave-one-out, every failure redesigned; own-model policies 249,600 and fine-tuning 62,400 decisions per
         subject, with curve points at 19,200, 48,000, 96,000 and 124,800."""
         return cls(steps=FULL_STEPS, seeds=3, folds=None, episodes=16, redesign_steps=48_000, max_redesigns=None,
@@ -312,7 +312,7 @@ class IdentifyTask:
 
 
 def identify_task(task: IdentifyTask) -> dict[str, Any]:
-    """Identify one subject (:func:`identification.identify.identify`); returns ``{"subject", "model"}``."""
+    """Identify one subject (:func:`identification.subject_fit.identify`); returns ``{"subject", "model"}``."""
     out = Path(task.out)
     if not out.is_file():
         identify(list(task.recordings), subject=task.subject).save(out)
