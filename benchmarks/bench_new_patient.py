@@ -54,7 +54,7 @@ def bank_policy(tmp: Path, subject: str, setting: int, clusters: int, steps: int
 def own_policy(tmp: Path, subject: str, setting: int, steps: int, seed: int) -> dict:
     """The peer: identify, train from scratch on the subject's own model, the same check."""
     from workbench import pipeline
-    from workbench.redesign import check_simulated, simulate_step
+    from workbench.redesign_loop import check_simulated, simulate_step
     from workbench.session_spec import SessionSpec
     from submodels.subject import SubjectModel
     from workbench.workspace import SubjectWorkspace, import_recordings

@@ -5,7 +5,7 @@ indicator the agent showed is the input, the measured pressure difference the ou
 module segments the session log and refits the sub-model with the same estimator and
 structure selection as the pre-experiment (:mod:`identification.subject_fit`); the pedal plant and
 the sensor noise are kept, since closed-loop torque is no identification experiment for the
-plant. :func:`workbench.redesign.redesign` calls it.
+plant. :func:`workbench.redesign_loop.redesign` calls it.
 """
 
 from __future__ import annotations

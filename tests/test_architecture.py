@@ -182,3 +182,14 @@ def test_no_comment_cites_an_issue_number(package):
             if ISSUE_REFERENCE.search(text):
                 cited.append(f"{path.relative_to(ROOT).as_posix()}:{line} {text.strip()[:80]}")
     assert cited == []
+
+
+@pytest.mark.parametrize("package", PACKAGES)
+def test_no_export_is_also_the_name_of_a_submodule(package):
+    import importlib
+    import pkgutil
+
+    pkg = importlib.import_module(package)
+    exported = set(getattr(pkg, "__lazy_exports__", {})) | set(getattr(pkg, "__all__", ()))
+    submodules = {m.name for m in pkgutil.iter_modules(pkg.__path__)}
+    assert exported & submodules == set()

@@ -20,7 +20,7 @@ from submodels.subject import SubjectModel
 from test_demo import DEMO_ARGS, run_demo_once  # noqa: E402  (tests dir on sys.path)
 from workbench.cli import main
 from submodels.errors import ConfigError, InputError
-from workbench.redesign import RetrainOptions, redesign, simulate_session
+from workbench.redesign_loop import RetrainOptions, redesign, simulate_session
 from workbench.session_spec import SessionSpec, check_spec, evaluate_session, evaluate_signals
 from workbench.workspace import SubjectWorkspace
 

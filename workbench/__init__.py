@@ -5,8 +5,8 @@ run_pipeline, SubjectWorkspace, build_files_report``) and is imported from its m
 so the ``workbench`` command line, which imports this package, pays for none of them. The
 science is in the packages below: :mod:`identification` (Step 0/3 fits and controller design),
 :mod:`rl` (simulation, training, evaluation), :mod:`submodels` (the models and file formats);
-``docs/api.md`` walks through Steps 0-3 in Python. ``workbench.redesign`` is the function
-:func:`workbench.redesign.redesign` (the module: ``importlib.import_module("workbench.redesign")``).
+``docs/api.md`` walks through Steps 0-3 in Python (``from workbench import redesign`` is the function of
+:mod:`workbench.redesign_loop`).
 """
 
 from submodels.lazy import lazy_exports
@@ -27,8 +27,8 @@ _SOURCES = {
     # Step 3: the design specification, session checks and the redesign loop
     "SessionSpec": "workbench.session_spec", "check_spec": "workbench.session_spec",
     "evaluate_session": "workbench.session_spec",
-    "redesign": "workbench.redesign", "RedesignResult": "workbench.redesign",
-    "simulate_session": "workbench.redesign",
+    "redesign": "workbench.redesign_loop", "RedesignResult": "workbench.redesign_loop",
+    "simulate_session": "workbench.redesign_loop",
     # sweeps
     "run_sweep": "workbench.sweep", "SweepResult": "workbench.sweep",
     # Step 2: deployment, the simulated robot, session logs

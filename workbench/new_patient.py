@@ -11,9 +11,9 @@ budget, checked against the design specification in a simulated session, and han
    with ``init_from``: the policy's networks, normalisers and optimiser state carry on, and so do
    its banks and its observation, the MMAE posterior over its bank included);
 3. the fine-tuned actors run one simulated session on the identified model
-   (:func:`workbench.redesign.simulate_step`), checked against the specification
-   (:func:`workbench.redesign.check_simulated`);
-4. a failing check goes through Step 3 (:func:`workbench.redesign.redesign`, at most
+   (:func:`workbench.redesign_loop.simulate_step`), checked against the specification
+   (:func:`workbench.redesign_loop.check_simulated`);
+4. a failing check goes through Step 3 (:func:`workbench.redesign_loop.redesign`, at most
    ``max_redesigns`` times), each redesign checked the same way.
 
 The run directory of the policy that passed (or of the last attempt) holds ``actors.json``, ready
@@ -34,7 +34,7 @@ from submodels.errors import InputError
 from submodels.io import write_json_atomic
 from submodels.subject import SubjectModel
 from workbench import pipeline
-from workbench.redesign import RetrainOptions, check_simulated, redesign, simulate_step
+from workbench.redesign_loop import RetrainOptions, check_simulated, redesign, simulate_step
 from workbench.session_spec import SessionSpec, SpecCheck
 from workbench.workspace import SubjectWorkspace, import_recordings
 

@@ -12,7 +12,7 @@ trips; :func:`evaluate_signals` does the same for signals in memory (a simulated
 The metrics themselves (:func:`tracking_mse_deg2`, :func:`human_action_mse_n2`,
 :func:`time_span_s`, :func:`logged_duration_s`) are defined here once; the report's session
 traces (:class:`workbench.report_traces.SessionTrace`) use them too.
-:func:`workbench.redesign.redesign` is the loop that acts on a failed check.
+:func:`workbench.redesign_loop.redesign` is the loop that acts on a failed check.
 """
 
 from __future__ import annotations

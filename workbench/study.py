@@ -25,10 +25,10 @@ what Step 3 (redesign) is for. :func:`run_study` runs that protocol on any set o
 4. **Tests** (:func:`session_task`): each policy on each of its test subjects' identified model:
    ``episodes`` greedy evaluation episodes (:class:`rl.jobs.EvaluatePart`: human action MSE,
    tracking MSE, completion, rest share) and one simulated session
-   (:func:`workbench.redesign.simulate_session`, the same seed for every cell) checked against
+   (:func:`workbench.redesign_loop.simulate_session`, the same seed for every cell) checked against
    the design specification (:func:`workbench.session_spec.check_spec`).
 5. **Step 3** (:func:`redesign_task`): every failing (subject, setting) of the single-model
-   policy of the first seed goes once through :func:`workbench.redesign.redesign` (re-identify
+   policy of the first seed goes once through :func:`workbench.redesign_loop.redesign` (re-identify
    from the session keeping the subject's plant and calibration, redesign the banks, retrain from
    the policy, re-check), each in its own workspace ``OUT/redesign/<subject>-s<N>/``; at most
    ``max_redesigns`` of them, the strongest subjects first.
@@ -67,7 +67,7 @@ from submodels.io import jsonable, read_json, write_json_atomic
 from submodels.recording_file import base_name
 from submodels.settings import load_settings
 from submodels.subject import SubjectModel
-from workbench.redesign import RetrainOptions, redesign, simulate_session
+from workbench.redesign_loop import RetrainOptions, redesign, simulate_session
 from workbench.robot.session_log import sidecar_paths
 from workbench.session_spec import SessionSpec, check_spec, evaluate_session
 from workbench.workspace import SubjectWorkspace, import_recordings, utc_now
@@ -405,7 +405,7 @@ class RedesignTask:
 
 
 def redesign_task(task: RedesignTask) -> dict[str, Any]:
-    """Run :func:`workbench.redesign.redesign` once on a failing session, in a workspace of its own.
+    """Run :func:`workbench.redesign_loop.redesign` once on a failing session, in a workspace of its own.
 
     The workspace ``task.root`` gets the subject's recordings and identified model (the model
     whose plant and calibration the re-identification keeps); an unfinished one (an

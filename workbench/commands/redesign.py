@@ -32,7 +32,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from workbench.redesign import RetrainOptions, redesign, spec_verdict_marker
+    from workbench.redesign_loop import RetrainOptions, redesign, spec_verdict_marker
     from workbench.robot.lsl import MarkerStream
     from workbench.session_spec import SessionSpec, check_spec, evaluate_session
 
