@@ -21,7 +21,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from rl.reproduction import FULL_STEPS, QUICK_STEPS, reproduce
+from rl.reproduction import FULL_STEPS, QUICK_STEPS, ReproduceOptions, reproduce
 from workbench.benchmarking import emit, machine
 
 SETTINGS = 8
@@ -52,8 +52,8 @@ def bench_seed(seed: int, processes: int, quick: bool) -> dict:
     with tempfile.TemporaryDirectory(prefix="bench_reproduce_") as tmp:
         load_before = load()
         t0 = time.perf_counter()
-        reproduce(Path(tmp) / "out", quick=quick, seeds=[seed], processes=processes, figures=False,
-                  log=lambda s: None)
+        reproduce(Path(tmp) / "out", quick=quick, seeds=[seed],
+                  options=ReproduceOptions(processes=processes, figures=False), log=lambda s: None)
         wall = time.perf_counter() - t0
     steps = SETTINGS * (QUICK_STEPS if quick else FULL_STEPS)
     return {"seed": seed, "wall_s": wall, "decisions_per_s": steps / wall, "load_before": load_before,

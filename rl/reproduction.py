@@ -223,7 +223,40 @@ def _seeds(seeds: int | Sequence[int] | None) -> list[int]:
     return out
 
 
-def _run_plans(plans: Sequence[_Plan], processes: int, note: Callable[[str], None]) -> dict[str, dict[str, Any]]:
+@dataclass(frozen=True)
+class ReproduceOptions:
+    """How :func:`reproduce` and :func:`study` evaluate, where they run, and how they decide the relations.
+
+    Attributes
+    ----------
+    episodes : int
+        Evaluation episodes per setting and seed.
+    baseline_episodes : int
+        Episodes per baseline policy (random and every fixed action pair).
+    processes : int
+        Parallel jobs: local worker processes (at most one per run), or Ray tasks with ``backend="ray"``.
+    backend : {"local", "ray"}
+        The job runner's backend (:func:`rl.jobs.run_jobs`).
+    progress : bool
+        The trainers' progress bars from the workers.
+    rule : str
+        How seeds decide each relation (:data:`rl.tables.RULES`).
+    figures : bool
+        Write one figure per reward function (indicator, pressure difference, angle of the first
+        seed's evaluation episode).
+    """
+
+    episodes: int = 16
+    baseline_episodes: int = 4
+    processes: int = 2
+    backend: str = "local"
+    progress: bool = False
+    rule: str = "seeds"
+    figures: bool = True
+
+
+def _run_plans(plans: Sequence[_Plan], opts: ReproduceOptions, note: Callable[[str], None]
+               ) -> dict[str, dict[str, Any]]:
     """Every plan's jobs on the one job runner; results by job label."""
     jobs = [j for p in plans for j in p.jobs]
     results: dict[str, dict[str, Any]] = {}
@@ -232,13 +265,13 @@ def _run_plans(plans: Sequence[_Plan], processes: int, note: Callable[[str], Non
         results[job.label] = dict(result)
         note(f"{job.label}: value {result['evaluation']['value']:.6g} ({result['seconds']:.0f} s)")
 
-    run_jobs(jobs, workers=max(1, min(int(processes), len(jobs))), progress=done)
+    run_jobs(jobs, workers=max(1, min(int(opts.processes), len(jobs))), backend=opts.backend, progress=done)
     return results
 
 
 def _collect(plan: _Plan, results: Mapping[str, Mapping[str, Any]], *, settings: dict[int, Setting],
-             seeds: Sequence[int], source: str, quick: bool, episodes: int, wall: float, processes: int,
-             notes: list[str], rule: str, figures: bool) -> TablesResult:
+             seeds: Sequence[int], source: str, quick: bool, wall: float, notes: list[str],
+             opts: ReproduceOptions) -> TablesResult:
     per: dict[int, list[dict[str, Any]]] = {n: [] for n in settings}
     traces: dict[int, Mapping[str, Any]] = {}
     for job in plan.jobs:
@@ -248,9 +281,9 @@ def _collect(plan: _Plan, results: Mapping[str, Mapping[str, Any]], *, settings:
         if "trace" in res:
             traces[n] = res["trace"]
     tables = TablesResult(results=per, settings=settings, subject_source=source, config=plan.config, quick=quick,
-                          seeds=list(seeds), episodes=episodes, wall_time_s=wall, processes=processes,
-                          notes=list(notes), rule=rule, env_config=plan.env_cfg.to_dict())
-    if figures and traces:
+                          seeds=list(seeds), episodes=opts.episodes, wall_time_s=wall, processes=opts.processes,
+                          notes=list(notes), rule=opts.rule, env_config=plan.env_cfg.to_dict())
+    if opts.figures and traces:
         tables.figures = plot_reward_traces(traces, settings, plan.out)
     tables.save(plan.out)
     return tables
@@ -259,8 +292,7 @@ def _collect(plan: _Plan, results: Mapping[str, Mapping[str, Any]], *, settings:
 def reproduce(out: str | Path, *, quick: bool = False, config: PPOConfig | None = None,
               seeds: int | Sequence[int] | None = None, model: str | Path | SubjectModel | None = None,
               data_root: str | Path = "data", env_config: EnvConfig | None = None,
-              settings: Sequence[int] | None = None, episodes: int = 16, baseline_episodes: int = 4,
-              processes: int = 2, progress: bool = False, rule: str = "seeds", figures: bool = True,
+              settings: Sequence[int] | None = None, options: ReproduceOptions | None = None,
               log: Callable[[str], None] | None = None) -> TablesResult:
     """Train and evaluate every setting with several seeds, then write ``out/tables.json`` and ``out/tables.md``.
 
@@ -282,28 +314,19 @@ def reproduce(out: str | Path, *, quick: bool = False, config: PPOConfig | None 
         Its subject-derived defaults (the virtual human's hold) are resolved from the subject model.
     settings : sequence of int, optional
         Paper settings to run (default all eight; the relations need 2, 4, 6 and 8).
-    episodes : int
-        Evaluation episodes per setting and seed.
-    baseline_episodes : int
-        Episodes per baseline policy (random and every fixed action pair).
-    processes : int
-        Worker processes (runs in parallel; at most 2 on this project's machines).
-    rule : str
-        How seeds decide each relation (:data:`rl.tables.RULES`).
-    figures : bool
-        Write one figure per reward function (indicator, pressure difference, angle of the first
-        seed's evaluation episode).
+    options : ReproduceOptions, optional
+        Evaluation episodes, parallel jobs and their backend, the relations' rule, figures.
+    log : callable, optional
+        ``log(text)`` for each finished job.
     """
     return study(out, [Variant()], quick=quick, config=config, seeds=seeds, model=model, data_root=data_root,
-                 env_config=env_config, settings=settings, episodes=episodes, baseline_episodes=baseline_episodes,
-                 processes=processes, progress=progress, rule=rule, figures=figures, log=log)[0]
+                 env_config=env_config, settings=settings, options=options, log=log)[0]
 
 
 def study(out: str | Path, variants: Sequence[Variant], *, quick: bool = False, config: PPOConfig | None = None,
           seeds: int | Sequence[int] | None = None, model: str | Path | SubjectModel | None = None,
           data_root: str | Path = "data", env_config: EnvConfig | None = None,
-          settings: Sequence[int] | None = None, episodes: int = 16, baseline_episodes: int = 4,
-          processes: int = 2, progress: bool = False, rule: str = "seeds", figures: bool = True,
+          settings: Sequence[int] | None = None, options: ReproduceOptions | None = None,
           log: Callable[[str], None] | None = None) -> list[TablesResult]:
     """:func:`reproduce` for each variant of the open decisions, all runs on the one job runner.
 
@@ -312,8 +335,9 @@ def study(out: str | Path, variants: Sequence[Variant], *, quick: bool = False, 
     one row per variant with every relation's verdict and effect size (:func:`write_study`).
     """
     note = log or (lambda s: print(s, file=sys.stderr))
-    if rule not in RULES:
-        raise InputError(f"unknown rule {rule!r} (known: {sorted(RULES)})", column="rule")
+    opts = options or ReproduceOptions()
+    if opts.rule not in RULES:
+        raise InputError(f"unknown rule {opts.rule!r} (known: {sorted(RULES)})", column="rule")
     out = Path(out)
     chosen, numbers = _check_settings(settings)
     seed_list = _seeds(seeds)
@@ -322,13 +346,13 @@ def study(out: str | Path, variants: Sequence[Variant], *, quick: bool = False, 
     cfg = config or (quick_config() if quick else full_config())
     single = len(variants) == 1 and variants[0] == Variant()
     plans = [_plan(out if single else out / "variants" / v.label, v, numbers=numbers, seeds=seed_list,
-                   subject=subject, config=cfg, env_config=env_config or EnvConfig(), episodes=episodes,
-                   baseline_episodes=baseline_episodes, progress=progress) for v in variants]
+                   subject=subject, config=cfg, env_config=env_config or EnvConfig(), episodes=opts.episodes,
+                   baseline_episodes=opts.baseline_episodes, progress=opts.progress) for v in variants]
     t0 = time.perf_counter()
-    results = _run_plans(plans, processes, note)
+    results = _run_plans(plans, opts, note)
     wall = time.perf_counter() - t0
-    tables = [_collect(p, results, settings=chosen, seeds=seed_list, source=source, quick=quick, episodes=episodes,
-                       wall=wall, processes=processes, notes=notes, rule=rule, figures=figures) for p in plans]
+    tables = [_collect(p, results, settings=chosen, seeds=seed_list, source=source, quick=quick, wall=wall,
+                       notes=notes, opts=opts) for p in plans]
     if not single:
         write_study(out, variants, tables, wall)
     return tables
@@ -408,5 +432,5 @@ def plot_reward_traces(traces: Mapping[int, Mapping[str, Any]], settings: Mappin
     return written
 
 
-__all__ = ["DEFAULT_SEEDS", "DESIGNS", "Variant", "find_subject1_model", "quick_config", "full_config", "parse_vary",
+__all__ = ["DEFAULT_SEEDS", "DESIGNS", "Variant", "ReproduceOptions", "find_subject1_model", "quick_config", "full_config", "parse_vary",
            "reproduce", "study", "write_study", "plot_reward_traces"]

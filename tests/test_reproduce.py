@@ -9,7 +9,7 @@ import pytest
 
 from rl.simulator import EnvConfig
 from rl.ppo import PPOConfig
-from rl.reproduction import Variant, find_subject1_model, parse_vary, reproduce, study
+from rl.reproduction import ReproduceOptions, Variant, find_subject1_model, parse_vary, reproduce, study
 from rl.tables import Estimate, TablesResult, decide, kendall_tau, paper_table3, rankings, relations, reward_groups
 from submodels.settings import load_settings
 from submodels.errors import InputError
@@ -191,8 +191,8 @@ def test_reproduce_end_to_end_tiny(tmp_path):
     cfg = PPOConfig(total_steps=4 * 30, num_envs=4, num_steps=30, num_minibatches=2, update_epochs=1,
                     hidden_units=8)
     notes = []
-    t = reproduce(tmp_path, config=cfg, env_config=EnvConfig(episode_s=3.0), episodes=2, baseline_episodes=1,
-                  processes=1, seeds=2, data_root=tmp_path / "no-data", log=notes.append)
+    t = reproduce(tmp_path, config=cfg, env_config=EnvConfig(episode_s=3.0), seeds=2, data_root=tmp_path / "no-data",
+                  options=ReproduceOptions(episodes=2, baseline_episodes=1, processes=1), log=notes.append)
     assert any("default SubjectModel()" in n for n in notes)
     data = json.loads((tmp_path / "tables.json").read_text())
     assert set(data["settings"]) == {str(n) for n in range(1, 9)} and data["steps_per_setting"] == 120
@@ -218,8 +218,8 @@ def test_study_of_an_open_decision_one_row_per_variant(tmp_path):
     cfg = PPOConfig(total_steps=2 * 30, num_envs=2, num_steps=30, num_minibatches=1, update_epochs=1,
                     hidden_units=8)
     variants = parse_vary(["reward_position_unit=deg,rad"])
-    tables = study(tmp_path, variants, config=cfg, env_config=EnvConfig(episode_s=3.0), episodes=1,
-                   baseline_episodes=1, processes=1, seeds=1, settings=[2, 4, 6, 8], figures=False,
+    tables = study(tmp_path, variants, config=cfg, env_config=EnvConfig(episode_s=3.0), seeds=1, settings=[2, 4, 6, 8],
+                   options=ReproduceOptions(episodes=1, baseline_episodes=1, processes=1, figures=False),
                    data_root=tmp_path / "no-data", log=lambda s: None)
     data = json.loads((tmp_path / "study.json").read_text())
     assert [v["variant"] for v in data["variants"]] == ["reward_position_unit=deg", "reward_position_unit=rad"]

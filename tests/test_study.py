@@ -306,3 +306,36 @@ def test_a_curve_stops_improving_within_one_cell_of_its_best():
     assert study.curve_points(study.StudyBudget(steps=400, seeds=1, folds=None, episodes=1, redesign_steps=1,
                                                 max_redesigns=0, own_steps=600, curve=(900, 200, 0, 600)),
                               study.OWN) == [200, 600]
+
+
+STUDY_ROW_NUMBERS = ("subject", "setting", "policy", "seed", "fold", "human_action_mse_n2", "tracking_mse_deg2",
+                     "completion", "rest_fraction", "session_tracking_mse_deg2", "session_human_action_mse_n2",
+                     "spec_passed", "failing_checks", "episode_values", "per_subject_steps")
+
+
+@pytest.mark.slow
+def test_a_study_on_a_two_node_ray_cluster_equals_the_local_one(tmp_path):
+    """The same plan on the local backend and on Ray's own two-node test cluster: equal rows."""
+    ray = pytest.importorskip("ray")
+    from ray.cluster_utils import Cluster
+
+    recs = {s: tuple(str(p) for p in pipeline.bundled_recordings(s)) for s in ("subject01", "subject13")}
+    budget = study.StudyBudget(steps=200, seeds=1, folds=None, episodes=1, redesign_steps=200, max_redesigns=0,
+                               finetune_steps=200)
+
+    def plan(out, backend):
+        return study.plan_study(out, recs, budget=budget, settings=(4,), env={"episode_s": 3.0}, ppo=TINY_PPO,
+                                workers=2, backend=backend, strategies=("single", "bank", "finetune"))
+    local = study.run_study(plan(tmp_path / "local", "local"))
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
+    try:
+        cluster.add_node(num_cpus=1)
+        ray.init(address=cluster.address, include_dashboard=False, log_to_driver=False)
+        assert len([n for n in ray.nodes() if n["Alive"]]) == 2
+        remote = study.run_study(plan(tmp_path / "ray", "ray"))
+    finally:
+        ray.shutdown()
+        cluster.shutdown()
+    keep = [[{k: r[k] for k in STUDY_ROW_NUMBERS} for r in rec["rows"]] for rec in (local, remote)]
+    assert keep[0] == keep[1] and len(keep[0]) == 2 + 2 + 2          # single on both, bank and finetune on each
+    assert [len(r["subjects"]) for r in (local, remote)] == [2, 2]

@@ -34,13 +34,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="subject model (default: data/*subject01*.json if present, else SubjectModel())")
     parser.add_argument("--episodes", type=int, default=16, help="evaluation episodes per setting (default 16)")
     _options.add_workers(parser, what="settings trained in parallel", aliases=("--processes",))
+    parser.add_argument("--backend", choices=("local", "ray"), default="local",
+                        help="local worker processes (default) or Ray (the [ray] extra); the same runs and tables")
     _options.add_progress(parser, "progress bars from the workers")
 
 
 def run(args: argparse.Namespace) -> int:
     import dataclasses
 
-    from rl.reproduction import DEFAULT_SEEDS, full_config, parse_vary, quick_config, study
+    from rl.reproduction import DEFAULT_SEEDS, ReproduceOptions, full_config, parse_vary, quick_config, study
     from submodels.errors import InputError
 
     config = quick_config() if args.quick else full_config()
@@ -55,8 +57,9 @@ def run(args: argparse.Namespace) -> int:
     variants = parse_vary(args.vary, args.design)
     tables = study(args.out, variants, quick=args.quick, config=config,
                    seeds=list(range(args.seed, args.seed + n_seeds)), model=args.model, settings=settings,
-                   episodes=args.episodes, processes=_options.workers(args),
-                   progress=_options.progress_enabled(args), rule=args.rule,
+                   options=ReproduceOptions(episodes=args.episodes, processes=_options.workers(args),
+                                            backend=args.backend, progress=_options.progress_enabled(args),
+                                            rule=args.rule),
                    log=print)
     for variant, t in zip(variants, tables):
         if len(tables) > 1:
