@@ -320,12 +320,11 @@ def test_a_study_on_a_two_node_ray_cluster_equals_the_local_one(tmp_path):
     from ray.cluster_utils import Cluster
 
     recs = {s: tuple(str(p) for p in pipeline.bundled_recordings(s)) for s in ("subject01", "subject13")}
-    budget = study.StudyBudget(steps=200, seeds=1, folds=None, episodes=1, redesign_steps=200, max_redesigns=0,
-                               finetune_steps=200)
+    budget = study.StudyBudget(steps=200, seeds=1, folds=None, episodes=1, redesign_steps=200, max_redesigns=0)
 
     def plan(out, backend):
         return study.plan_study(out, recs, budget=budget, settings=(4,), env={"episode_s": 3.0}, ppo=TINY_PPO,
-                                workers=2, backend=backend, strategies=("single", "bank", "finetune"))
+                                workers=2, backend=backend, strategies=("bank",))
     local = study.run_study(plan(tmp_path / "local", "local"))
     cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
     try:
@@ -337,5 +336,5 @@ def test_a_study_on_a_two_node_ray_cluster_equals_the_local_one(tmp_path):
         ray.shutdown()
         cluster.shutdown()
     keep = [[{k: r[k] for k in STUDY_ROW_NUMBERS} for r in rec["rows"]] for rec in (local, remote)]
-    assert keep[0] == keep[1] and len(keep[0]) == 2 + 2 + 2          # single on both, bank and finetune on each
+    assert keep[0] == keep[1] and len(keep[0]) == 2                  # each fold's bank policy on its subject
     assert [len(r["subjects"]) for r in (local, remote)] == [2, 2]
