@@ -48,7 +48,7 @@ from workbench.robot.session_log import read_events, read_session_log, sidecar_p
 
 SETTING = load_setting(3)
 BANKS = {"machine_pid": [[g.kp, g.ki, g.kd] for g in SETTING.machine_pid],
-         "human_pd": [[g.kp, g.kd] for g in SETTING.human_pd]}
+         "human_pd": [[g.kp, g.kd] for g in SETTING.human_pd], "dp_max_n": 50.0, "tracking_time_constant_s": 0.1}
 #: The robot-side invariants' margins: encoder noise and one servo sample of motion.
 ROM_MARGIN_DEG = 0.5
 #: A fault the robot must refuse is a STOP within this [s wall] (one sensor period, plus a loaded CI machine).

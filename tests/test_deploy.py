@@ -221,7 +221,8 @@ def handshake(url, **configure):
     got = []
     while not any(isinstance(i, proto.JsonMessage) and i.type == proto.FrameType.WELCOME for i in got):
         got += link.receive(2.0)
-    body = {"machine_pid": [[12, 1.2, 12], [6, 0.6, 6]], "human_pd": [[5, 0.1], [2.5, 0.05]], **configure}
+    body = {"machine_pid": [[12, 1.2, 12], [6, 0.6, 6]], "human_pd": [[5, 0.1], [2.5, 0.05]], "dp_max_n": 50.0,
+            "tracking_time_constant_s": 0.1, **configure}
     link.send(proto.JsonMessage(proto.FrameType.CONFIGURE, body))
     return link
 

@@ -72,6 +72,9 @@ from workbench.robot.session_log import (
     sidecar_paths,
 )
 
+#: Back-calculation anti-windup tracking time constant sent in CONFIGURE [s] (ControllerBank's, as in training).
+ANTI_WINDUP_TRACKING_TIME_CONSTANT_S = 0.1
+
 EXIT_OK = 0
 EXIT_PROTECTIVE_STOP = 3
 
@@ -476,6 +479,8 @@ class DeployRuntime:
             "torque_min_nm": lim.torque_min_nm, "torque_max_nm": lim.torque_max_nm,
             "angle_min_deg": lim.angle_min_deg, "angle_max_deg": lim.angle_max_deg,
             "pressure_baseline_n": env.pressure_baseline_n,
+            "dp_max_n": self.subject.max_pressure_difference_n,
+            "tracking_time_constant_s": ANTI_WINDUP_TRACKING_TIME_CONSTANT_S,
             "link_timeout_s": cfg.robot_link_timeout_s if cfg.robot_link_timeout_s is not None else lim.link_timeout_s,
             "max_ack_lag_s": (cfg.robot_max_ack_lag_s if cfg.robot_max_ack_lag_s is not None
                               else 2.0 * lim.max_backlog_s)}

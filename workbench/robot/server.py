@@ -40,6 +40,7 @@ import math
 import os
 import socket
 import struct
+import sys
 import threading
 import time
 import tomllib
@@ -573,7 +574,8 @@ class RobotSimServer:
         lim = self.limits
         known = {"machine_pid", "human_pd", "derivative_time_constant_s", "bumpless_time_constant_s",
                  "human_torque_limit_nm", "torque_min_nm", "torque_max_nm", "pressure_baseline_n",
-                 "link_timeout_s", "max_ack_lag_s", "angle_min_deg", "angle_max_deg", "velocity_limit_deg_s"}
+                 "link_timeout_s", "max_ack_lag_s", "angle_min_deg", "angle_max_deg", "velocity_limit_deg_s",
+                 "dp_max_n", "tracking_time_constant_s"}
         for key in body:
             if key not in known:
                 raise ConfigError(f"unknown field (expected one of {sorted(known)})", column=str(key)[:40])
@@ -591,6 +593,10 @@ class RobotSimServer:
                 ("angle_min_deg", lim.angle_min_deg, lim.angle_min_deg, lim.angle_max_deg),
                 ("angle_max_deg", lim.angle_max_deg, lim.angle_min_deg, lim.angle_max_deg)):
             nums[name] = checked_number(body.get(name, default), name, lo, hi)
+        for name in ("dp_max_n", "tracking_time_constant_s"):       # required: the robot cannot guess them
+            if name not in body:
+                raise ConfigError("missing (a required field)", column=name)
+            nums[name] = checked_number(body[name], name, 1e-9, sys.float_info.max)
         tmin, tmax = nums["torque_min_nm"], nums["torque_max_nm"]
         if tmax > lim.torque_max_nm or tmin < lim.torque_min_nm:
             beyond = (f"exceed the motor limit {motor:g} N m" if max(tmax, -tmin) > motor else
@@ -603,7 +609,8 @@ class RobotSimServer:
                           nums["bumpless_time_constant_s"], nums["human_torque_limit_nm"], tmin, tmax,
                           nums["pressure_baseline_n"], math.radians(nums["angle_min_deg"]),
                           math.radians(nums["angle_max_deg"]),
-                          math.radians(min(lim.reference_rate_limit_deg_s, nums["velocity_limit_deg_s"])))
+                          math.radians(min(lim.reference_rate_limit_deg_s, nums["velocity_limit_deg_s"])),
+                          dp_max_n=nums["dp_max_n"], tracking_time_constant_s=nums["tracking_time_constant_s"])
         return cfg, {"link_timeout_s": nums["link_timeout_s"], "max_ack_lag_s": nums["max_ack_lag_s"],
                      "speed_limit_rad_s": math.radians(nums["velocity_limit_deg_s"])}
 

@@ -151,6 +151,10 @@ class ServoConfig:
     reference_rate_limit_rad_s : float or None
         Slew-rate limit of the reference the servo follows [rad/s]; on enabling, the reference
         starts from the measured angle (None: no limit, the reference is followed as commanded).
+    dp_max_n : float or None
+        Normaliser of the human PD input ``dp / dp_max`` [N] (CONFIGURE's ``dp_max_n``; None: the subject's).
+    tracking_time_constant_s : float
+        Back-calculation anti-windup tracking time constant of both banks [s] (CONFIGURE's).
     """
 
     machine_pid: tuple[PIDGains, ...]
@@ -164,6 +168,8 @@ class ServoConfig:
     angle_min_rad: float | None = None
     angle_max_rad: float | None = None
     reference_rate_limit_rad_s: float | None = None
+    dp_max_n: float | None = None
+    tracking_time_constant_s: float = 0.1
 
 
 class RobotPhysics:
@@ -224,10 +230,11 @@ class RobotPhysics:
         self.hn_a = math.exp(-self.dt_s / nz.human_noise_time_constant_s)
         self.hn_b = nz.human_noise_n * math.sqrt(1.0 - self.hn_a * self.hn_a)
         self.lever = subject.lever_arm_m
-        self.inv_dp_max = 1.0 / subject.max_pressure_difference_n
+        self.inv_dp_max = 1.0 / (subject.max_pressure_difference_n if config.dp_max_n is None else config.dp_max_n)
         self.rng = random.Random(seed)
         kw = dict(derivative_time_constant_s=config.derivative_time_constant_s,
-                  bumpless_time_constant_s=config.bumpless_time_constant_s)
+                  bumpless_time_constant_s=config.bumpless_time_constant_s,
+                  tracking_time_constant_s=config.tracking_time_constant_s)
         self.machine = ScalarPidBank(config.machine_pid, self.dt_s, output_limit=self.tau_max, **kw)
         self.rest_index = len(config.human_pd)
         self.human = ScalarPidBank(tuple(config.human_pd) + (PIDGains(0.0, 0.0, 0.0),), self.dt_s,
