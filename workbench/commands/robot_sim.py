@@ -8,14 +8,29 @@ until the operator resets it locally: ``kill -USR1 PID`` (the reset button of th
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+from pathlib import Path
 
 from workbench.commands import _options
 
 HELP = "serve a simulated robot (pedal, 1 kHz servo, synthetic subject) on 127.0.0.1 over the robot protocol"
 
 
+#: The C++ robot end's simulated robot (built by ``./run`` or ``cmake --build robot-end/build``); the environment
+#: variable ``DAMMRL_ROBOT_SIM_CPP`` names another build (``./run test``: the sanitizer build).
+CPP_BINARY = Path(os.environ.get("DAMMRL_ROBOT_SIM_CPP") or
+                  Path(__file__).resolve().parents[2] / "robot-end" / "build" / "dammrl-robot-sim")
+#: Options the C++ end takes as they are (``--workspace`` and ``--lsl`` are the Python end's only).
+_CPP_OPTIONS = (("port", "--port"), ("host", "--host"), ("limits", "--limits"), ("key_file", "--key-file"),
+                ("model", "--model"), ("speed", "--speed"), ("seed", "--seed"), ("sessions", "--sessions"),
+                ("link_timeout", "--link-timeout"))
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--end", choices=("python", "cpp"), default="python",
+                        help="which robot end serves: python (the reference, default) or cpp (the C++ robot end, "
+                             "robot-end/, docs/robot-end.md)")
     parser.add_argument("--port", type=int, required=True, help="TCP port (0 picks a free one, printed)")
     parser.add_argument("--host", default="127.0.0.1",
                         help="address to listen on (default 127.0.0.1; any other needs the session key)")
@@ -46,6 +61,34 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "Streaming Layer as dammrl-sim-truth (docs/lab.md); needs the extra [lsl]")
 
 
+def cpp_argv(args: argparse.Namespace, model: Path | None) -> list[str]:
+    """The C++ robot end's command line for these options (the same options, the model resolved)."""
+    argv = [str(CPP_BINARY)]
+    for name, flag in _CPP_OPTIONS:
+        value = str(model) if name == "model" and model else getattr(args, name)
+        if value is not None:
+            argv += [flag, str(value)]
+    if args.strict_timing:
+        argv.append("--strict-timing")
+    for spec in args.fault:
+        argv += ["--fault", spec]
+    return argv
+
+
+def _exec_cpp(args: argparse.Namespace, model: Path | None) -> int:
+    from submodels.errors import InputError
+
+    if args.lsl:
+        raise InputError("--lsl is served by the Python robot end only (--end python)", column="end")
+    if not os.access(CPP_BINARY, os.X_OK):
+        raise InputError(f"the C++ robot end is not built ({CPP_BINARY} is missing): run "
+                         f"`cmake -S robot-end -B robot-end/build && cmake --build robot-end/build` "
+                         f"(or ./run, which builds it where a C++ compiler and CMake are present)", column="end")
+    sys.stdout.flush()
+    os.execv(str(CPP_BINARY), cpp_argv(args, model))
+    return 0          # not reached
+
+
 def run(args: argparse.Namespace) -> int:
     import signal
     import threading
@@ -60,6 +103,8 @@ def run(args: argparse.Namespace) -> int:
         import_pylsl()                  # without the extra [lsl], stop here, before anything else
     model = _options.input_path(args, "model", "models", "model", ".json", flag="--model", what="subject model",
                                 required=False)
+    if args.end == "cpp":
+        return _exec_cpp(args, model)
     subject = SubjectModel.load(model) if model else SubjectModel()
     if args.sessions is not None and args.sessions < 1:
         raise InputError("must be >= 1", column="sessions")
