@@ -43,3 +43,11 @@ def _compiled_function_cache(tmp_path_factory):
         os.environ.pop("DAMMRL_CACHE_DIR", None)
     else:
         os.environ["DAMMRL_CACHE_DIR"] = old
+
+
+@pytest.fixture(params=("python", "cpp"))
+def robot_end(request):
+    """``robot-sim`` arguments for each robot end (the Python reference and the C++ robot end, robot-end/)."""
+    from robot_helpers import robot_end_args
+
+    return robot_end_args(request.param)

@@ -8,6 +8,7 @@ file format (``dammrl.actors/1``) and the observation and action sizes.
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import subprocess
 import sys
@@ -126,6 +127,22 @@ def deploy_main(argv: list[str] | None = None) -> int:
     return command_main(deploy, "deploy", argv)
 
 
+#: The robot ends every parametrised robot suite runs against (``robot-sim --end``).
+ROBOT_ENDS = ("python", "cpp")
+
+
+def robot_end_args(end: str) -> tuple[str, ...]:
+    """The ``robot-sim`` arguments selecting ``end``; skips the test when the C++ end is not built.
+
+    ``./run test`` (and CI) builds it, so the C++ end is skipped only where there is no compiler.
+    """
+    if end == "cpp" and not os.access(robot_sim.CPP_BINARY, os.X_OK):
+        import pytest
+
+        pytest.skip(f"the C++ robot end is not built ({robot_sim.CPP_BINARY}); ./run test builds it")
+    return ("--end", end)
+
+
 class RobotSimProcess:
     """``workbench robot-sim`` in a child process on an ephemeral loopback port (a context manager).
 
@@ -189,7 +206,7 @@ class RobotSimProcess:
             self.proc.stdout.close()
 
 
-__all__ = ["random_actor", "random_actors_file", "coach_actors_file", "RobotSimProcess", "robot_sim_main",
+__all__ = ["ROBOT_ENDS", "robot_end_args", "random_actor", "random_actors_file", "coach_actors_file", "RobotSimProcess", "robot_sim_main",
            "deploy_main", "command_main"]
 
 

@@ -225,6 +225,17 @@ void write_trace_command(std::ofstream& tr, const AppliedRecord& r) {
     tr << buf;
 }
 
+void write_trace_sample(std::ofstream& tr, const proto::SensorPayload& p) {
+    char buf[512];
+    std::snprintf(buf, sizeof buf,
+                  "{\"sample_time_s\":%.17g,\"angle_rad\":%.17g,\"front_pressure_n\":%.17g,\"back_pressure_n\":%.17g,"
+                  "\"motor_torque_nm\":%.17g,\"machine_torque_nm\":%.17g,\"human_pd_torque_nm\":%.17g,\"status\":%d,"
+                  "\"indicator\":%d,\"command_seq\":%u}\n",
+                  p.time_s, p.angle_rad, p.front_pressure_n, p.back_pressure_n, p.motor_torque_nm, p.machine_torque_nm,
+                  p.human_pd_torque_nm, p.status, p.indicator, p.command_seq);
+    tr << buf;
+}
+
 // Serve one configured session: pace the pedal and the servo until the link ends the session.
 void run_session(RobotEnd& end, const Options& o, const sim::Subject& subject, Clock& clock, int index,
                  std::ofstream* trace) {
@@ -243,6 +254,7 @@ void run_session(RobotEnd& end, const Options& o, const sim::Subject& subject, C
         if (!t.session_active) return false;
         pedal.step(t.motor_torque_nm, t.indicator);
         ++n;
+        if (trace && t.sample_published) write_trace_sample(*trace, t.sample);
         if (trace) {
             AppliedRecord r;
             while (end.pop_applied(r)) write_trace_command(*trace, r);
@@ -257,7 +269,9 @@ void run_session(RobotEnd& end, const Options& o, const sim::Subject& subject, C
         while (RobotEnd::now_s() < target && end.session_active())
             sleep_until(std::min(target, RobotEnd::now_s() + 0.002));
         if (!end.session_active()) return;
-        if (elastic && !end.stopped() && end.acked_sample() >= 0 && !injected) {
+        // elastic: never more than max_lead samples ahead of the acknowledgements (before the first one too:
+        // a controller's first decision may take longer than many samples at 20x)
+        if (elastic && !end.stopped() && !injected) {
             bool waited = false;
             clock.following.store(true);
             while (k - end.acked_sample() > max_lead && !end.stopped() && end.session_active()) {

@@ -85,6 +85,8 @@ Tick RobotEnd::tick(const Sensors& s, double t) {
         p.indicator = static_cast<int8_t>(rt.cmd.enable ? rt.cmd.indicator : 0);
         p.command_seq = rt.cmd_seq;
         samples_.push(rec);                       // full: the link thread is gone; the sample is dropped
+        out.sample_published = true;
+        out.sample = p;
         rt.sums[0] = rt.sums[1] = rt.sums[2] = 0.0;
         rt.sat = rt.at_stop = false;
     }

@@ -24,7 +24,7 @@ CPP_BINARY = Path(os.environ.get("DAMMRL_ROBOT_SIM_CPP") or
 #: Options the C++ end takes as they are (``--workspace`` and ``--lsl`` are the Python end's only).
 _CPP_OPTIONS = (("port", "--port"), ("host", "--host"), ("limits", "--limits"), ("key_file", "--key-file"),
                 ("model", "--model"), ("speed", "--speed"), ("seed", "--seed"), ("sessions", "--sessions"),
-                ("link_timeout", "--link-timeout"))
+                ("link_timeout", "--link-timeout"), ("trace", "--trace"))
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -55,6 +55,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="inject a fault at robot time T [s] (repeatable): stall@T:SECONDS, malformed@T:COUNT, "
                              "garbage@T, oversized@T, nan@T[:FIELD], out_of_order@T:COUNT, freeze@T, deadman@T, "
                              "disconnect@T")
+    parser.add_argument("--trace", metavar="TRACE.jsonl",
+                        help="(--end cpp) write the configuration, every command applied with its servo sample, and "
+                             "every sample sent, one JSON object a line (a replay checks the C++ servo against Python)")
     _options.add_workspace(parser, workspace_help="simulate the subject's newest model from its workspace (unless "
                            "--model)")
     parser.add_argument("--lsl", action="store_true", help="publish the simulated robot's true state over Lab "
@@ -105,6 +108,8 @@ def run(args: argparse.Namespace) -> int:
                                 required=False)
     if args.end == "cpp":
         return _exec_cpp(args, model)
+    if args.trace:
+        raise InputError("--trace is written by the C++ robot end only (--end cpp)", column="trace")
     subject = SubjectModel.load(model) if model else SubjectModel()
     if args.sessions is not None and args.sessions < 1:
         raise InputError("must be >= 1", column="sessions")

@@ -45,6 +45,8 @@ struct Tick {
     int indicator = 0;             // to show the patient (0 while the drive is off)
     uint16_t status = 0;           // proto::Status bits
     bool session_active = false;   // a configured session is streaming
+    bool sample_published = false; // this tick handed a sample to the link (a copy of it follows)
+    proto::SensorPayload sample;
 };
 
 // A sample handed from the tick to the link thread (sensor period k).
