@@ -4,6 +4,7 @@
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
+#include <algorithm>
 
 namespace dammrl::json {
 
@@ -241,12 +242,20 @@ void dump_number(std::string& out, const Value& v) {
         out += buf;
         return;
     }
-    for (int prec = 1; prec <= 17; ++prec) {          // the shortest text that reads back exactly
-        std::snprintf(buf, sizeof buf, "%.*g", prec, v.number);
+    int prec = 1;                                      // the fewest digits that read back exactly (Python's repr)
+    for (; prec < 17; ++prec) {
+        std::snprintf(buf, sizeof buf, "%.*e", prec - 1, v.number);
         if (std::strtod(buf, nullptr) == v.number) break;
     }
-    out += buf;
-    if (!std::strpbrk(buf, ".eEn")) out += ".0";
+    std::snprintf(buf, sizeof buf, "%.*e", prec - 1, v.number);
+    int exp10 = std::atoi(std::strchr(buf, 'e') + 1);
+    if (exp10 >= -4 && exp10 < 16) {                   // fixed notation, as repr() writes it
+        std::snprintf(buf, sizeof buf, "%.*f", std::max(prec - 1 - exp10, 0), v.number);
+        out += buf;
+        if (!std::strchr(buf, '.')) out += ".0";
+    } else {
+        out += buf;
+    }
 }
 
 void dump_into(std::string& out, const Value& v) {
