@@ -48,9 +48,9 @@ def trip_events(log):
 # -- issue table, row 5: SIGTERM (and SIGINT) --------------------------------------------------------
 @pytest.mark.parametrize("sig, cause", [(signal.SIGTERM, "terminated by SIGTERM"),
                                         (signal.SIGINT, "interrupted by the operator (Ctrl-C)")])
-def test_signal_is_a_protective_stop(run_dir, tmp_path, sig, cause):
+def test_signal_is_a_protective_stop(run_dir, tmp_path, sig, cause, robot_end):
     log, err = tmp_path / "s.csv", tmp_path / "sim.err"
-    with RobotSimProcess("--speed", "2", "--sessions", "1", stderr_path=err) as sim:
+    with RobotSimProcess(*robot_end, "--speed", "2", "--sessions", "1", stderr_path=err) as sim:
         proc = subprocess.Popen([sys.executable, str(HELPERS), "deploy", str(run_dir), "--robot", sim.url, "--log",
                                  str(log), "--duration", "30"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                 text=True)

@@ -83,12 +83,12 @@ def check_log_intact(log, fault_time_s, dt=0.01):
 
 # -- the done-when run --------------------------------------------------------------------------
 @pytest.mark.slow
-def test_sixty_second_session_completes_with_6000_rows(capsys, run_dir, tmp_path):
+def test_sixty_second_session_completes_with_6000_rows(capsys, run_dir, tmp_path, robot_end):
     log = tmp_path / "session.csv"
     # Default limits, except the wall-clock watchdog: on a shared CI machine a 0.25 s watchdog
     # measures the scheduler, not this code (the stall test checks the 0.25 s watchdog itself).
     # The robot's own watchdog is its configuration (a controller can only shorten it), so both get 1 s.
-    with RobotSimProcess("--speed", "20", "--sessions", "1", "--link-timeout", "1.0", stderr_path=tmp_path / "sim.err",
+    with RobotSimProcess(*robot_end, "--speed", "20", "--sessions", "1", "--link-timeout", "1.0", stderr_path=tmp_path / "sim.err",
                          via_cli=True) as sim:
         code, out = deploy(capsys, run_dir, sim.url, log, "--duration", "60", "--watchdog", "1.0")
     assert code == 0, out + (tmp_path / "sim.err").read_text()
@@ -122,10 +122,10 @@ FAST = ("--speed", "5", "--sessions", "1")
     ("freeze@1.0", "freeze", "frozen", "frozen sensor", 0.3 / 5 + 0.5),
     ("deadman@1.0", "deadman", "deadman", "dead-man) switch released", 0.5),
 ])
-def test_fault_ends_in_a_protective_stop(capsys, run_dir, tmp_path, fault, kind, check, cause, bound_s):
+def test_fault_ends_in_a_protective_stop(capsys, run_dir, tmp_path, fault, kind, check, cause, bound_s, robot_end):
     log = tmp_path / "s.csv"
     err = tmp_path / "sim.err"
-    with RobotSimProcess(*FAST, "--fault", fault, stderr_path=err) as sim:
+    with RobotSimProcess(*robot_end, *FAST, "--fault", fault, stderr_path=err) as sim:
         code, out = deploy(capsys, run_dir, sim.url, log, "--duration", "10")
     assert code == 3, out
     assert f"PROTECTIVE STOP ({check})" in out and cause in out
@@ -145,10 +145,10 @@ def test_fault_ends_in_a_protective_stop(capsys, run_dir, tmp_path, fault, kind,
         assert summ["drive_disabled_confirmed"] is True                  # the link still works: robot confirms
 
 
-def test_link_stall_longer_than_the_watchdog(capsys, run_dir, tmp_path):
+def test_link_stall_longer_than_the_watchdog(capsys, run_dir, tmp_path, robot_end):
     log = tmp_path / "s.csv"
     err = tmp_path / "sim.err"
-    with RobotSimProcess(*FAST, "--fault", "stall@1.0:1.5", stderr_path=err) as sim:
+    with RobotSimProcess(*robot_end, *FAST, "--fault", "stall@1.0:1.5", stderr_path=err) as sim:
         code, out = deploy(capsys, run_dir, sim.url, log, "--duration", "10", "--watchdog", "0.25")
     assert code == 3 and "PROTECTIVE STOP (link_watchdog)" in out and "no sensor sample for 0.2" in out
     fault_t, fault_wall = injected_at(err, "stall")
@@ -157,10 +157,10 @@ def test_link_stall_longer_than_the_watchdog(capsys, run_dir, tmp_path):
     check_log_intact(log, fault_t)
 
 
-def test_server_killed_mid_session(capsys, run_dir, tmp_path):
+def test_server_killed_mid_session(capsys, run_dir, tmp_path, robot_end):
     log = tmp_path / "s.csv"
     killed = {}
-    with RobotSimProcess(*FAST, stderr_path=tmp_path / "sim.err") as sim:
+    with RobotSimProcess(*robot_end, *FAST, stderr_path=tmp_path / "sim.err") as sim:
         def killer():
             deadline = time.monotonic() + 30
             while time.monotonic() < deadline:
@@ -184,7 +184,7 @@ def test_server_killed_mid_session(capsys, run_dir, tmp_path):
     np.testing.assert_allclose(np.diff(s["time_s"]), 0.01, atol=1e-9)
 
 
-def test_client_that_reads_too_slowly(capsys, run_dir, tmp_path, monkeypatch):
+def test_client_that_reads_too_slowly(capsys, run_dir, tmp_path, monkeypatch, robot_end):
     """Real time (as on hardware): the controller's filter becomes slow at t = 1 s and falls behind."""
     slow_from = {}
 
@@ -205,7 +205,7 @@ def test_client_that_reads_too_slowly(capsys, run_dir, tmp_path, monkeypatch):
     real = estimators.make_estimator
     monkeypatch.setattr(runtime_mod, "make_estimator", lambda *a, **k: SlowEstimator(real(*a, **k)))
     log = tmp_path / "s.csv"
-    with RobotSimProcess("--speed", "1", "--sessions", "1", stderr_path=tmp_path / "sim.err") as sim:
+    with RobotSimProcess(*robot_end, "--speed", "1", "--sessions", "1", stderr_path=tmp_path / "sim.err") as sim:
         code, out = deploy(capsys, run_dir, sim.url, log, "--duration", "5")
     assert code == 3 and "PROTECTIVE STOP (backlog)" in out and "cannot keep up" in out
     assert 0.0 < summary_of(log)["trip"]["wall_time_s"] - slow_from["wall"] <= 1.0
@@ -367,14 +367,14 @@ def test_hmi_receives_the_session_state(capsys, run_dir, tmp_path):
     assert len({st["time_s"] for st in states}) >= 5
 
 
-def test_patient_limits_and_subject_model_reach_the_robot(capsys, run_dir, tmp_path):
+def test_patient_limits_and_subject_model_reach_the_robot(capsys, run_dir, tmp_path, robot_end):
     """--limits caps the motor torque on the robot itself; --model is the subject on both sides."""
     model = SubjectModel(subject="patient7", biofeedback=FOPDT(gain_n=12.0, time_constant_s=0.12, delay_s=0.25))
     model.save(tmp_path / "patient7.json")
     (tmp_path / "limits.json").write_text(json.dumps({"schema": "dammrl.safety/1", "torque_min_nm": -1.5,
                                                       "torque_max_nm": 1.0}))
     log = tmp_path / "s.csv"
-    with RobotSimProcess("--speed", "5", "--sessions", "1", "--model", str(tmp_path / "patient7.json")) as sim:
+    with RobotSimProcess(*robot_end, "--speed", "5", "--sessions", "1", "--model", str(tmp_path / "patient7.json")) as sim:
         code, out = deploy(capsys, run_dir, sim.url, log, "--duration", "6", "--model",
                            str(tmp_path / "patient7.json"), "--limits", str(tmp_path / "limits.json"))
     assert code == 0, out

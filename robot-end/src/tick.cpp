@@ -49,15 +49,13 @@ Tick RobotEnd::tick(const Sensors& s, double t) {
                 why = {StopCode::SpeedLimit, ts, omega, ahead, cfg.speed_limit_rad_s};
             }
         }
-        if (why.code == StopCode::None && !s.deadman_pressed) why = {StopCode::Deadman, ts, 0, 0, 0};
-        if (why.code == StopCode::None && s.sensor_fault) why = {StopCode::SensorFault, ts, 0, 0, 0};
         if (why.code != StopCode::None) {
             int expected = 0;
             rt_stop_ = why;
             stop_owner_.compare_exchange_strong(expected, 2, std::memory_order_acq_rel);
         }
     }
-    const bool stopped = stop_owner_.load(std::memory_order_acquire) != 0;
+    bool stopped = stop_owner_.load(std::memory_order_acquire) != 0;
     rt.at_stop = rt.at_stop || s.at_mechanical_stop;
 
     // one sample per sensor period: the readings now, the means over the period just ended
@@ -89,6 +87,14 @@ Tick RobotEnd::tick(const Sensors& s, double t) {
         out.sample = p;
         rt.sums[0] = rt.sums[1] = rt.sums[2] = 0.0;
         rt.sat = rt.at_stop = false;
+    }
+
+    // the enable switch and the sensor self-test: the sample above shows the switch as read (as the
+    // Python robot, whose protections run once per period after the sample), the drive is off from now
+    if (!stopped && (!s.deadman_pressed || s.sensor_fault)) {
+        int expected = 0;
+        rt_stop_ = {s.deadman_pressed ? StopCode::SensorFault : StopCode::Deadman, ts, 0, 0, 0};
+        stopped = stop_owner_.compare_exchange_strong(expected, 2, std::memory_order_acq_rel) || expected != 0;
     }
 
     // commands that arrived before this servo sample, in order
