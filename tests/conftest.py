@@ -51,3 +51,12 @@ def robot_end(request):
     from robot_helpers import robot_end_args
 
     return robot_end_args(request.param)
+
+
+@pytest.fixture(params=("python", "cpp"))
+def robot_server_cls(request):
+    """The robot server of each end: ``RobotSimServer`` (Python) or ``CppRobotServer`` (the C++ end, a child process)."""
+    from robot_helpers import robot_end_args, robot_server
+
+    robot_end_args(request.param)
+    return robot_server(request.param)

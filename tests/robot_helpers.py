@@ -143,6 +143,147 @@ def robot_end_args(end: str) -> tuple[str, ...]:
     return ("--end", end)
 
 
+class CppRobotServer:
+    """The C++ robot end (``dammrl-robot-sim``) behind the part of :class:`RobotSimServer`'s interface the suites use.
+
+    A child process on an ephemeral loopback port; ``sessions`` are read from its event lines
+    (``robot-sim-event: {json}`` on stderr), ``operator_reset`` is SIGUSR1, the reset button.
+    Parameters as :class:`workbench.robot.server.RobotSimServer` (``limits`` and
+    ``max_ack_lag_s`` travel in a limits file, the key in a key file).
+    """
+
+    def __init__(self, subject=None, *, speed: float = 1.0, seed: int = 0, faults=(), sessions: int | None = 1,
+                 link_timeout_s: float | None = None, max_ack_lag_s: float | None = None, limits=None,
+                 key: bytes | None = None, host: str = "127.0.0.1", stop_linger_s: float = 0.5, elastic: bool = True):
+        import tempfile
+
+        robot_end_args("cpp")
+        self._dir = Path(tempfile.mkdtemp(prefix="dammrl-cpp-robot-"))
+        self.key, self.host, self.speed = key, host, speed
+        args = [str(robot_sim.CPP_BINARY), "--port", "0", "--host", host, "--speed", repr(float(speed)), "--seed",
+                str(seed), "--stop-linger", repr(float(stop_linger_s))]
+        if sessions is not None:
+            args += ["--sessions", str(sessions)]
+        if link_timeout_s is not None:
+            args += ["--link-timeout", repr(float(link_timeout_s))]
+        if not elastic:
+            args.append("--strict-timing")
+        values = {} if limits is None else {k: v for k, v in limits.to_dict().items() if k != "schema"}
+        if max_ack_lag_s is not None:
+            values["max_ack_lag_s"] = float(max_ack_lag_s)
+        if values:
+            path = self._dir / "limits.toml"
+            path.write_text('schema = "dammrl.robot_limits/1"\n' + "".join(f"{k} = {v!r}\n" for k, v in values.items()))
+            args += ["--limits", str(path)]
+        if subject is not None:
+            args += ["--model", str(subject.save(self._dir / "subject.json"))]
+        if key is not None:
+            kf = self._dir / "key"
+            kf.write_bytes(key)
+            os.chmod(kf, 0o600)
+            args += ["--key-file", str(kf)]
+        for f in faults:
+            args += ["--fault", f"{f.kind}@{f.at_s!r}" + (f":{f.arg}" if f.arg is not None else "")]
+        self.args = args
+        self.proc = None
+        self.url: str | None = None
+        self._err = self._dir / "stderr.txt"
+        self._reset_seen = 0
+
+    def start(self) -> "CppRobotServer":
+        with open(self._err, "w") as err:
+            self.proc = subprocess.Popen(self.args, stdout=subprocess.PIPE, stderr=err, text=True)
+        line = self.proc.stdout.readline()
+        m = re.search(r"tcp://\S+:\d+", line)
+        if not m:
+            self.proc.kill()
+            self.proc.wait()
+            raise RuntimeError(f"the C++ robot end did not start: {line!r} {self._err.read_text()[-500:]}")
+        self.url = m.group(0)
+        self.port = int(self.url.rsplit(":", 1)[1])
+        return self
+
+    def _events(self) -> list[dict]:
+        import json
+
+        out = []
+        for line in self._err.read_text(errors="replace").splitlines():
+            if line.startswith("robot-sim-event: "):
+                try:
+                    out.append(json.loads(line[len("robot-sim-event: "):]))
+                except ValueError:
+                    pass                      # a line being written
+        return out
+
+    @property
+    def sessions(self) -> list:
+        from types import SimpleNamespace
+
+        found: dict[int, SimpleNamespace] = {}
+        for e in self._events():
+            if e["event"] == "session_start":
+                found[e["index"]] = SimpleNamespace(outcome="running", stop_cause=None, configured=False, wall_end_s=0.0,
+                                                    samples_sent=0, commands_applied=0)
+            elif e["event"] == "session_end":
+                found[e["index"]] = SimpleNamespace(**{k: v for k, v in e.items() if k not in ("event", "index", "latched")})
+        return [found[i] for i in sorted(found)]
+
+    @property
+    def latched_stop(self) -> str | None:
+        cause = None
+        for e in self._events():
+            if e["event"] == "session_end" and e.get("latched"):
+                cause = e["latched"]
+            elif e["event"] == "operator_reset":
+                cause = None
+        return cause
+
+    def operator_reset(self) -> str | None:
+        """SIGUSR1 (the reset button); waits for the robot to take it and returns the cause it cleared."""
+        import signal
+        import time
+
+        cause = self.latched_stop
+        before = sum(e["event"] == "operator_reset" for e in self._events())
+        self.proc.send_signal(signal.SIGUSR1)
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline and sum(e["event"] == "operator_reset" for e in self._events()) == before:
+            time.sleep(0.005)
+        return cause
+
+    def join(self, timeout_s: float | None = None) -> None:
+        try:
+            self.proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            pass
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        if self.proc is not None and self.proc.stdout:
+            self.proc.stdout.close()
+
+    def __enter__(self) -> "CppRobotServer":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+def robot_server(end: str):
+    """The robot server class of ``end``: :class:`RobotSimServer` (Python) or :class:`CppRobotServer`."""
+    if end == "cpp":
+        return CppRobotServer
+    from workbench.robot.server import RobotSimServer
+
+    return RobotSimServer
+
+
 class RobotSimProcess:
     """``workbench robot-sim`` in a child process on an ephemeral loopback port (a context manager).
 
@@ -206,7 +347,7 @@ class RobotSimProcess:
             self.proc.stdout.close()
 
 
-__all__ = ["ROBOT_ENDS", "robot_end_args", "random_actor", "random_actors_file", "coach_actors_file", "RobotSimProcess", "robot_sim_main",
+__all__ = ["ROBOT_ENDS", "robot_end_args", "CppRobotServer", "robot_server", "random_actor", "random_actors_file", "coach_actors_file", "RobotSimProcess", "robot_sim_main",
            "deploy_main", "command_main"]
 
 

@@ -74,8 +74,8 @@ def collect(client, seconds, items):
 
 
 # -- an authenticated session end to end -----------------------------------------------------------
-def test_keyed_deploy_session_runs_end_to_end(capsys, run_dir, tmp_path):
-    with RobotSimServer(speed=5.0, key=KEY) as srv:
+def test_keyed_deploy_session_runs_end_to_end(capsys, run_dir, tmp_path, robot_server_cls):
+    with robot_server_cls(speed=5.0, key=KEY) as srv:
         code = main(["deploy", str(run_dir), "--robot", srv.url, "--log", str(tmp_path / "s.csv"), "--duration", "2",
                      "--key-file", str(key_file(tmp_path))])
         srv.join(5)
@@ -93,8 +93,8 @@ def test_key_from_the_environment(run_dir, tmp_path, monkeypatch):
 
 
 # -- a wrong key: every frame rejected --------------------------------------------------------------
-def test_wrong_key_is_refused_at_the_first_frame():
-    with RobotSimServer(speed=1.0, key=KEY, sessions=3) as srv:
+def test_wrong_key_is_refused_at_the_first_frame(robot_server_cls):
+    with robot_server_cls(speed=1.0, key=KEY, sessions=3) as srv:
         for key, match in ((key_for_tests(), "authentication failed"), (None, "unauthenticated frame refused")):
             client = RawClient(srv.url, key)
             reply = client.hello()
@@ -106,24 +106,24 @@ def test_wrong_key_is_refused_at_the_first_frame():
     assert not any(s.configured for s in srv.sessions[:2])             # never configured: no drive, no latch
 
 
-def test_deploy_with_a_wrong_key_is_refused(capsys, run_dir, tmp_path):
-    with RobotSimServer(speed=1.0, key=KEY) as srv:
+def test_deploy_with_a_wrong_key_is_refused(capsys, run_dir, tmp_path, robot_server_cls):
+    with robot_server_cls(speed=1.0, key=KEY) as srv:
         code = main(["deploy", str(run_dir), "--robot", srv.url, "--log", str(tmp_path / "s.csv"),
                      "--key-file", str(key_file(tmp_path, key_for_tests()))])
     assert code == 2 and "authentication failed" in capsys.readouterr().err
     assert not (tmp_path / "s.csv").exists()
 
 
-def test_keyed_client_and_keyless_robot_refuse_each_other():
-    with RobotSimServer(speed=1.0, sessions=1) as srv:
+def test_keyed_client_and_keyless_robot_refuse_each_other(robot_server_cls):
+    with robot_server_cls(speed=1.0, sessions=1) as srv:
         client = RawClient(srv.url, KEY)
         reply = client.hello()
         client.close()
     assert reply.type == proto.FrameType.REJECT and "carries an authentication tag" in reply.body["reason"]
 
 
-def test_forged_command_mid_session_stops_the_robot():
-    with RobotSimServer(speed=1.0, key=KEY) as srv:
+def test_forged_command_mid_session_stops_the_robot(robot_server_cls):
+    with robot_server_cls(speed=1.0, key=KEY) as srv:
         client = keyed_session(srv)
         items = []
         forger = proto.LinkAuth(key_for_tests(), "controller")
@@ -142,8 +142,8 @@ def test_forged_command_mid_session_stops_the_robot():
 
 
 # -- replayed frames ----------------------------------------------------------------------------------
-def test_replayed_frame_within_a_session_is_rejected():
-    with RobotSimServer(speed=1.0, key=KEY) as srv:
+def test_replayed_frame_within_a_session_is_rejected(robot_server_cls):
+    with robot_server_cls(speed=1.0, key=KEY) as srv:
         client = keyed_session(srv)
         items = []
         sent = answer_until(client, 10, items)
@@ -153,8 +153,8 @@ def test_replayed_frame_within_a_session_is_rejected():
     assert "out of order" in stop_of(items)
 
 
-def test_frame_captured_in_another_session_is_rejected():
-    with RobotSimServer(speed=1.0, key=KEY, sessions=None) as srv:
+def test_frame_captured_in_another_session_is_rejected(robot_server_cls):
+    with robot_server_cls(speed=1.0, key=KEY, sessions=None) as srv:
         client = keyed_session(srv)
         captured = answer_until(client, 5, [])
         client.close()

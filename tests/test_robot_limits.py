@@ -59,8 +59,8 @@ def watch(monkeypatch):
 
 # -- issue table, row 1: a client cannot raise the robot's watchdogs ------------------------------
 @pytest.mark.parametrize("field, own", [("link_timeout_s", "0.25"), ("max_ack_lag_s", "0.5")])
-def test_configure_cannot_raise_the_robot_watchdogs(field, own):
-    with RobotSimServer(speed=1.0, sessions=2) as srv:
+def test_configure_cannot_raise_the_robot_watchdogs(field, own, robot_server_cls):
+    with robot_server_cls(speed=1.0, sessions=2) as srv:
         client, reply = configured(srv, link_timeout_s=1e9, max_ack_lag_s=1e9) if field == "link_timeout_s" \
             else configured(srv, **{field: 1e9})
         client.close()
@@ -71,8 +71,8 @@ def test_configure_cannot_raise_the_robot_watchdogs(field, own):
         assert reply.type == proto.FrameType.READY
 
 
-def test_silent_client_is_stopped_by_the_robot_watchdog():
-    with RobotSimServer(speed=1.0) as srv:
+def test_silent_client_is_stopped_by_the_robot_watchdog(robot_server_cls):
+    with robot_server_cls(speed=1.0) as srv:
         client, reply = configured(srv)
         assert reply.type == proto.FrameType.READY
         items = stream(client, 3.0, stop_answering_after=20)          # enables the drive, then goes silent
@@ -90,8 +90,8 @@ def test_silent_client_is_stopped_by_the_robot_watchdog():
 @pytest.mark.parametrize("fields, cause", [({"ref_dt": 1000.0, "ref_acceleration_rad_s2": 1.0}, "ref_time_s"),
                                            ({"ref_acceleration_rad_s2": 1000.0}, "ref_acceleration_rad_s2"),
                                            ({"ref_velocity_rad_s": 10.0}, "ref_velocity_rad_s")])
-def test_reference_beyond_its_bounds_is_a_protective_stop(watch, fields, cause):
-    with RobotSimServer(speed=1.0) as srv:
+def test_reference_beyond_its_bounds_is_a_protective_stop(watch, fields, cause, robot_server_cls):
+    with robot_server_cls(speed=1.0) as srv:
         client, _ = configured(srv)
         n = [0]
 
@@ -109,9 +109,9 @@ def test_reference_beyond_its_bounds_is_a_protective_stop(watch, fields, cause):
     assert max(map(abs, angles)) < 5.0                     # no sweep to the stops
 
 
-def test_reference_jump_is_rate_limited(watch):
+def test_reference_jump_is_rate_limited(watch, robot_server_cls):
     """A reference stepped to the far stop inside its time window is followed at the rate limit, never faster."""
-    with RobotSimServer(speed=1.0) as srv:
+    with robot_server_cls(speed=1.0) as srv:
         client, _ = configured(srv, velocity_limit_deg_s=60.0)
         items = stream(client, 0.6, lambda c, s: c.command(s, ref_angle_rad=math.radians(35.0), ref_velocity_rad_s=0.0))
         client.close()
@@ -124,8 +124,8 @@ def test_reference_jump_is_rate_limited(watch):
 
 
 # -- row 3: torque mode against the patient's range ------------------------------------------------
-def test_torque_mode_cannot_leave_the_patient_range_or_exceed_the_speed_limit(watch):
-    with RobotSimServer(speed=1.0) as srv:
+def test_torque_mode_cannot_leave_the_patient_range_or_exceed_the_speed_limit(watch, robot_server_cls):
+    with robot_server_cls(speed=1.0) as srv:
         client, reply = configured(srv, angle_min_deg=-10.0, angle_max_deg=10.0)
         assert reply.type == proto.FrameType.READY
         items = stream(client, 1.5, lambda c, s: c.command(s, torque=15.0))
@@ -148,8 +148,8 @@ def test_torque_mode_cannot_leave_the_patient_range_or_exceed_the_speed_limit(wa
     ({"human_pd": [[10 ** 400, 0.1]]}, "human_pd[0]"),
     ({"machine_pid": [[1e9, 0, 0]]}, "machine_pid[0]"),
 ])
-def test_hostile_configure_values_are_rejected_and_the_server_keeps_serving(body, field):
-    with RobotSimServer(speed=1.0, sessions=2) as srv:
+def test_hostile_configure_values_are_rejected_and_the_server_keeps_serving(body, field, robot_server_cls):
+    with robot_server_cls(speed=1.0, sessions=2) as srv:
         client, reply = configured(srv, **body)
         client.close()
         assert reply.type == proto.FrameType.REJECT and field in reply.body["reason"]
@@ -161,11 +161,11 @@ def test_hostile_configure_values_are_rejected_and_the_server_keeps_serving(body
     assert [s.outcome for s in srv.sessions] == ["rejected", "link_lost"]
 
 
-def test_configure_at_exactly_the_mechanical_stops_is_accepted():
+def test_configure_at_exactly_the_mechanical_stops_is_accepted(robot_server_cls):
     """Found by the 10-minute fuzz run: -30 deg came back from radians as -29.999999999999996 deg,
     so a client asking for exactly the stop was refused."""
     assert RobotLimits.for_plant(PedalParams()).angle_min_deg == -30.0
-    with RobotSimServer(speed=1.0, sessions=1) as srv:
+    with robot_server_cls(speed=1.0, sessions=1) as srv:
         client, reply = configured(srv, angle_min_deg=-30.0, angle_max_deg=40.0)
         assert reply.type == proto.FrameType.READY, reply.body
         client.close()
@@ -173,8 +173,8 @@ def test_configure_at_exactly_the_mechanical_stops_is_accepted():
 
 
 # -- heartbeats are no commands -------------------------------------------------------------------
-def test_heartbeats_do_not_feed_the_command_watchdog():
-    with RobotSimServer(speed=1.0, max_ack_lag_s=5.0) as srv:     # the robot's own setting: only the watchdog is left
+def test_heartbeats_do_not_feed_the_command_watchdog(robot_server_cls):
+    with robot_server_cls(speed=1.0, max_ack_lag_s=5.0) as srv:     # the robot's own setting: only the watchdog is left
         client, _ = configured(srv, max_ack_lag_s=5.0)
         t0 = time.monotonic()
         items = []
@@ -191,8 +191,8 @@ def test_heartbeats_do_not_feed_the_command_watchdog():
 
 
 # -- a latched stop needs the operator ------------------------------------------------------------
-def test_protective_stop_stays_latched_until_operator_reset():
-    with RobotSimServer(speed=1.0, sessions=None) as srv:
+def test_protective_stop_stays_latched_until_operator_reset(robot_server_cls):
+    with robot_server_cls(speed=1.0, sessions=None) as srv:
         client, _ = configured(srv)
         items = stream(client, 0.5, lambda c, s: c.command(s, machine_kp=99.0))     # refused: a stop
         client.close()
@@ -230,14 +230,14 @@ def test_operator_reset_of_robot_sim_is_sigusr1(tmp_path):
 
 
 # -- the robot's own limits file ------------------------------------------------------------------
-def test_robot_limits_file_sets_hard_limits_that_configure_may_only_tighten(tmp_path):
+def test_robot_limits_file_sets_hard_limits_that_configure_may_only_tighten(tmp_path, robot_server_cls):
     path = tmp_path / "robot.toml"
     path.write_text('schema = "dammrl.robot_limits/1"\nangle_min_deg = -12.0\nangle_max_deg = 15\n'
                     'speed_limit_deg_s = 80.0\nlink_timeout_s = 0.2\n')
     lim = RobotLimits.load(path, PedalParams())
     assert (lim.angle_min_deg, lim.angle_max_deg, lim.speed_limit_deg_s, lim.link_timeout_s) == (-12, 15, 80, 0.2)
     assert lim.torque_max_nm == 43.7 and lim.max_ack_lag_s == 0.5          # the rest: built-in, from the pedal
-    with RobotSimServer(speed=1.0, limits=lim, sessions=3) as srv:
+    with robot_server_cls(speed=1.0, limits=lim, sessions=3) as srv:
         for body, ok in (({"angle_max_deg": 20.0}, False), ({"velocity_limit_deg_s": 120.0}, False),
                          ({"angle_max_deg": 10.0, "velocity_limit_deg_s": 60.0, "link_timeout_s": 0.1}, True)):
             client, reply = configured(srv, **body)

@@ -42,6 +42,7 @@ struct Options {
     int sessions = 0;
     double link_timeout = -1;
     bool strict = false;
+    double stop_linger = 0.5;
     std::vector<Fault> faults;
 };
 
@@ -117,6 +118,7 @@ Options parse_args(int argc, char** argv) {
         else if (a == "--strict-timing") o.strict = true;
         else if (a == "--fault") o.faults.push_back(parse_fault(value()));
         else if (a == "--trace") o.trace = value();
+        else if (a == "--stop-linger") o.stop_linger = to_number(value(), "--stop-linger");
         else if (a == "--lsl" || a == "--workspace")
             usage_error("argument " + a + ": not supported by the C++ robot end (use --end python)");
         else usage_error("unrecognized arguments: " + a);
@@ -346,6 +348,7 @@ int main(int argc, char** argv) {
     ro.subject = subject.name;
     ro.speed = o.speed;
     ro.trace = !o.trace.empty();
+    ro.stop_linger_s = o.stop_linger;
     ro.log = [](const std::string& m) { std::fprintf(stderr, "%s\n", m.c_str()); std::fflush(stderr); };
     Clock clock{ro.sensor_period_s, o.speed};
     ro.arrival_time_s = [&clock] { return clock.arrival(); };

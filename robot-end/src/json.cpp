@@ -295,6 +295,14 @@ void dump_into(std::string& out, const Value& v) {
 
 Value parse(const std::string& text) { return Parser(text).document(); }
 
+std::string py_repr(double x) {
+    if (std::isnan(x)) return "nan";
+    if (std::isinf(x)) return x > 0 ? "inf" : "-inf";
+    std::string out;
+    dump_number(out, Value::make_number(x));
+    return out;
+}
+
 std::string dump(const Value& v) {
     std::string out;
     dump_into(out, v);

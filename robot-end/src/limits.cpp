@@ -41,16 +41,7 @@ std::string trim(const std::string& s) {
 }
 
 // Python's repr of a float for messages ("0.5", "1e-308", "nan").
-std::string repr(double x) {
-    if (std::isnan(x)) return "nan";
-    if (std::isinf(x)) return x > 0 ? "inf" : "-inf";
-    char buf[40];
-    for (int p = 1; p <= 17; ++p) {
-        std::snprintf(buf, sizeof buf, "%.*g", p, x);
-        if (std::strtod(buf, nullptr) == x) break;
-    }
-    return buf;
-}
+std::string repr(double x) { return json::py_repr(x); }
 }  // namespace
 
 std::string fmt_g(double x) {

@@ -132,28 +132,40 @@ bool RobotEnd::pop_applied(AppliedRecord& out) {
     return true;
 }
 
+void RobotEnd::take_reset() {
+    if (!reset_request_.exchange(false)) return;
+    std::string cause = latched_.load() ? latched_cause_ : std::string();
+    if (!cause.empty()) log("robot-sim: operator reset of the protective stop (" + cause + ")");
+    latched_.store(false);
+    json::Value e = json::Value::make_object();
+    e.set("event", str("operator_reset"));
+    e.set("cause", cause.empty() ? json::Value() : str(cause));
+    log("robot-sim-event: " + json::dump(e));
+}
+
 void RobotEnd::serve(int sessions) {
     int index = 0;
     while (!stopping_.load() && (sessions <= 0 || index < sessions)) {
-        if (reset_request_.exchange(false) && latched_.load()) {
-            log("robot-sim: operator reset of the protective stop (" + latched_cause_ + ")");
-            latched_.store(false);
-        }
+        take_reset();
         pollfd p{listen_fd_, POLLIN, 0};
-        if (::poll(&p, 1, 200) <= 0) continue;
+        if (::poll(&p, 1, 50) <= 0) continue;
         sockaddr_storage peer{};
         socklen_t plen = sizeof peer;
         int fd = ::accept(listen_fd_, reinterpret_cast<sockaddr*>(&peer), &plen);
         if (fd < 0) continue;
-        if (reset_request_.exchange(false) && latched_.load()) {
-            log("robot-sim: operator reset of the protective stop (" + latched_cause_ + ")");
-            latched_.store(false);
+        take_reset();
+        {
+            json::Value e = json::Value::make_object();
+            e.set("event", str("session_start"));
+            e.set("index", num(index));
+            log("robot-sim-event: " + json::dump(e));
         }
         if (!opt_.key && !is_loopback(peer)) {
             SessionReport r;
             r.outcome = "rejected";
             r.stop_cause = "peer is not on loopback and has no key";
             reports_.push_back(r);
+            report_event(r, index);
             ::close(fd);
             ++index;
             continue;
@@ -654,6 +666,21 @@ void RobotEnd::serve_one(int fd, int index) {
         " samples sent, " + std::to_string(s.rep.commands_applied) + " commands applied" +
         (latched_.load() ? "; protective stop latched until an operator reset" : ""));
     reports_.push_back(s.rep);
+    report_event(s.rep, index);
+}
+
+void RobotEnd::report_event(const SessionReport& r, int index) const {
+    json::Value e = json::Value::make_object();
+    e.set("event", str("session_end"));
+    e.set("index", num(index));
+    e.set("outcome", str(r.outcome));
+    e.set("stop_cause", r.stop_cause.empty() ? json::Value() : str(r.stop_cause));
+    e.set("configured", json::Value::make_bool(r.configured));
+    e.set("samples_sent", num(static_cast<double>(r.samples_sent)));
+    e.set("commands_applied", num(static_cast<double>(r.commands_applied)));
+    e.set("latched", latched_.load() ? str(latched_cause_) : json::Value());
+    e.set("wall_end_s", num(now_s()));
+    log("robot-sim-event: " + json::dump(e));
 }
 
 }  // namespace dammrl

@@ -57,13 +57,7 @@ double get_f64(const uint8_t*& p) {
     return x;
 }
 
-std::string repr(double x) {
-    if (std::isnan(x)) return "nan";
-    if (std::isinf(x)) return x > 0 ? "inf" : "-inf";
-    char buf[32];
-    std::snprintf(buf, sizeof buf, "%.17g", x);
-    return buf;
-}
+std::string repr(double x) { return json::py_repr(x); }
 
 std::string hex2(int v) {
     char buf[8];

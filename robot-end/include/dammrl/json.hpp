@@ -49,6 +49,8 @@ struct ParseError : std::runtime_error { using std::runtime_error::runtime_error
 Value parse(const std::string& text);
 // Serialise compactly with sorted keys (like json.dumps(sort_keys=True, separators=(",", ":"))).
 std::string dump(const Value& v);
+// Python's repr of a float ("1000000000.0", "1e-05", "nan", "inf").
+std::string py_repr(double x);
 // True when the bytes are valid UTF-8.
 bool valid_utf8(const std::string& s);
 // Python-style repr of a JSON value's type name ("int", "float", "str", "list", "dict", "bool", "NoneType").

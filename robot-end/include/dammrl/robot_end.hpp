@@ -152,6 +152,8 @@ private:
 
     void serve(int sessions);
     void serve_one(int fd, int index);
+    void take_reset();
+    void report_event(const SessionReport& r, int index) const;
     void log(const std::string& msg) const;
 
     RobotEndOptions opt_;
