@@ -144,6 +144,34 @@ class ServoWatch:
         if self.violations:
             raise InvariantViolated("servo invariant: " + "; ".join(self.violations[:3]))
 
+    def observe_frame(self, frame: proto.SensorFrame, configure: dict) -> None:
+        """Samples on the wire: the in-process robot is watched servo sample by servo sample instead."""
+
+
+class FrameWatch(ServoWatch):
+    """The servo invariants a robot in another process shows on the wire (the C++ robot end).
+
+    Every sample with the drive on and torque applied must lie inside the patient's range (the
+    margin of one servo sample of motion); the speed is not on the wire, so only the robot's
+    own STOP (checked per case) bounds it.
+    """
+
+    def install(self, monkeypatch: Any = None) -> "FrameWatch":
+        return self
+
+    def uninstall(self) -> None:
+        pass
+
+    def observe_frame(self, frame: proto.SensorFrame, configure: dict) -> None:
+        self.samples += 1
+        lo = max(-30.0, float(configure.get("angle_min_deg", -30.0)))
+        hi = min(40.0, float(configure.get("angle_max_deg", 40.0)))
+        deg = math.degrees(frame.angle_rad)
+        if frame.status & proto.Status.DRIVE_ENABLED and frame.motor_torque_nm != 0.0:
+            self.max_angle_deg, self.min_angle_deg = max(self.max_angle_deg, deg), min(self.min_angle_deg, deg)
+            if not lo - ROM_MARGIN_DEG <= deg <= hi + ROM_MARGIN_DEG:
+                self._fail(f"drive on at {deg:.2f} deg, outside the patient's range {lo:g} .. {hi:g} deg")
+
 
 # ---------------------------------------------------------------------------------------------
 # The robot: strategies
@@ -344,7 +372,8 @@ def _encoded(client: RawClient, sample: proto.SensorFrame) -> bytes:
     return proto.encode(frame, client.link.next_seq(), auth=client.link.auth)
 
 
-def _stream_robot(client: RawClient, case: RobotCase, observe_s: float) -> tuple[float | None, float | None]:
+def _stream_robot(client: RawClient, case: RobotCase, observe_s: float,
+                  watch: ServoWatch | None = None) -> tuple[float | None, float | None]:
     """Answer samples, inject the fault after ``case.steps``; (wall time of the fault, of the first STOP seen)."""
     kind, arg, _ = case.fault
     sent: list[bytes] = []
@@ -360,6 +389,9 @@ def _stream_robot(client: RawClient, case: RobotCase, observe_s: float) -> tuple
             break
         if t_stop is None and robot_stopped(items):
             t_stop = time.monotonic()
+        if watch is not None:
+            for frame in (i for i in items if isinstance(i, proto.SensorFrame)):
+                watch.observe_frame(frame, case.configure)
         if now < quiet_until:
             if kind == "heartbeats" and now >= hb_next:
                 client.link.send(proto.Heartbeat(now))
@@ -408,11 +440,11 @@ def run_robot_case(server: RobotSimServer, watch: ServoWatch, case: RobotCase, s
             stats.count("configure", False)
             return
         watch.speed_limit_rad_s = math.radians(min(150.0, case.configure.get("velocity_limit_deg_s", 150.0)))
-        t_fault, t_stop = _stream_robot(client, case, observe_s)
+        t_fault, t_stop = _stream_robot(client, case, observe_s, watch)
     finally:
         client.close()
     _await_session_end(server)
-    if len(server.sessions) <= n_before or server._thread is None or not server._thread.is_alive():
+    if len(server.sessions) <= n_before or not _serving(server):
         raise InvariantViolated("the robot server stopped serving")
     _check_robot_stop(case, t_fault, t_stop)
     watch.check()
@@ -438,6 +470,14 @@ def _check_robot_stop(case: RobotCase, t_fault: float | None, t_stop: float | No
         raise InvariantViolated(f"fault {kind} {arg!r}: {late} (bound {bound:g} s)")
 
 
+def _serving(server: Any) -> bool:
+    """The robot still serves: its thread (in-process) or its process (the C++ end) is alive."""
+    proc = getattr(server, "proc", None)
+    if proc is not None:
+        return proc.poll() is None
+    return server._thread is not None and server._thread.is_alive()
+
+
 def _await_session_end(server: RobotSimServer, timeout_s: float = 3.0) -> None:
     deadline = time.monotonic() + timeout_s
     while server.sessions and server.sessions[-1].wall_end_s == 0.0 and time.monotonic() < deadline:
@@ -446,9 +486,12 @@ def _await_session_end(server: RobotSimServer, timeout_s: float = 3.0) -> None:
         raise InvariantViolated("a robot session did not end within 3 s of the client leaving")
 
 
-def fuzz_server(**kwargs: Any) -> RobotSimServer:
-    """The robot under test: serves sessions until stopped, short linger after a stop."""
-    return RobotSimServer(speed=5.0, sessions=None, stop_linger_s=0.05, **kwargs).start()
+def fuzz_server(server_cls: Any = RobotSimServer, **kwargs: Any) -> RobotSimServer:
+    """The robot under test: serves sessions until stopped, short linger after a stop.
+
+    ``server_cls``: :class:`RobotSimServer` (in-process) or ``robot_helpers.CppRobotServer`` (the C++ end).
+    """
+    return server_cls(speed=5.0, sessions=None, stop_linger_s=0.05, **kwargs).start()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -718,7 +761,7 @@ def key_for_tests() -> bytes:
     return os.urandom(24).hex().encode()
 
 
-__all__ = ["Stats", "ServoWatch", "RobotCase", "robot_cases", "RawClient", "run_robot_case", "fuzz_server",
+__all__ = ["Stats", "ServoWatch", "FrameWatch", "RobotCase", "robot_cases", "RawClient", "run_robot_case", "fuzz_server",
            "ControllerCase", "controller_cases", "FakeRobot", "run_controller_case", "deploy_against_fake",
            "InvariantViolated", "BANKS", "SETTING",
            "robot_stopped", "key_for_tests", "CONFIGURE_CHOICES"]

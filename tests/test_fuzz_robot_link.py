@@ -11,9 +11,9 @@ stop within its stated time; the session log whole and regular up to the fault.
 import pytest
 from hypothesis import HealthCheck, given, settings
 
-from fuzz_link import (ServoWatch, Stats, controller_cases, fuzz_server, robot_cases, run_controller_case,
+from fuzz_link import (FrameWatch, ServoWatch, Stats, controller_cases, fuzz_server, robot_cases, run_controller_case,
                        run_robot_case)
-from robot_helpers import coach_actors_file
+from robot_helpers import ROBOT_ENDS, coach_actors_file, robot_end_args, robot_server
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -22,10 +22,12 @@ FUZZ = dict(derandomize=True, deadline=None, database=None, print_blob=True,
                                    HealthCheck.data_too_large])
 
 
-@pytest.fixture(scope="module")
-def robot():
-    watch = ServoWatch().install()
-    srv = fuzz_server()
+@pytest.fixture(scope="module", params=ROBOT_ENDS)
+def robot(request):
+    """The robot under test, each end: in-process (its servo watched sample by sample) or the C++ end (on the wire)."""
+    robot_end_args(request.param)
+    watch = (ServoWatch() if request.param == "python" else FrameWatch()).install()
+    srv = fuzz_server(robot_server(request.param))
     yield srv, watch
     srv.stop()
     watch.uninstall()
