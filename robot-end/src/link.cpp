@@ -120,6 +120,29 @@ int RobotEnd::join() {
     return reports_.back().outcome == "finished" ? 0 : 3;
 }
 
+void RobotEnd::local_session(const ServoConfig& cfg) {
+    auto p = std::make_unique<Prepared>();
+    p->cfg = cfg;
+    p->servo = Servo(p->cfg);
+    stop_owner_.store(0);
+    pending_.store(p.get(), std::memory_order_release);
+    prepared_.push_back(std::move(p));
+    active_.store(true, std::memory_order_release);
+    gen_.fetch_add(1, std::memory_order_acq_rel);
+}
+
+bool RobotEnd::local_command(const ServoCommand& cmd, uint32_t seq, double arrival_s) {
+    return commands_.push(CommandRecord{gen_.load(), arrival_s, seq, cmd});
+}
+
+bool RobotEnd::local_sample(SampleRecord& out) {
+    const SampleRecord* r = samples_.front();
+    if (!r) return false;
+    out = *r;
+    samples_.pop();
+    return true;
+}
+
 void RobotEnd::operator_reset() { reset_request_.store(true); }
 
 void RobotEnd::inject(const LinkFaultRequest& f) { faults_.push(f); }

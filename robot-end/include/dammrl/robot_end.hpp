@@ -127,6 +127,11 @@ public:
     // One servo sample at robot time t_s (any clock; streams start at the tick that adopts a session).
     Tick tick(const Sensors& s, double t_s);
 
+    // ---- a session without a link (benchmarks, commissioning; only while no link thread runs) ----
+    void local_session(const ServoConfig& cfg);
+    bool local_command(const ServoCommand& cmd, uint32_t seq, double arrival_s);
+    bool local_sample(SampleRecord& out);
+
     // ---- supervision (any thread) ------------------------------------------------------------
     void operator_reset();                          // the reset button: clears a latched stop (SIGUSR1)
     bool latched() const { return latched_.load(); }
