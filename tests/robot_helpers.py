@@ -143,6 +143,17 @@ def robot_end_args(end: str) -> tuple[str, ...]:
     return ("--end", end)
 
 
+def _child_url(proc: subprocess.Popen, pattern: str, what: str) -> str:
+    """The address a robot child prints on its first stdout line (the child is killed if there is none)."""
+    line = proc.stdout.readline()
+    m = re.search(pattern, line)
+    if not m:
+        proc.kill()
+        proc.wait()
+        raise RuntimeError(f"{what} did not start: {line!r}")
+    return m.group(0)
+
+
 class CppRobotServer:
     """The C++ robot end (``dammrl-robot-sim``) behind the part of :class:`RobotSimServer`'s interface the suites use.
 
@@ -193,13 +204,7 @@ class CppRobotServer:
     def start(self) -> "CppRobotServer":
         with open(self._err, "w") as err:
             self.proc = subprocess.Popen(self.args, stdout=subprocess.PIPE, stderr=err, text=True)
-        line = self.proc.stdout.readline()
-        m = re.search(r"tcp://\S+:\d+", line)
-        if not m:
-            self.proc.kill()
-            self.proc.wait()
-            raise RuntimeError(f"the C++ robot end did not start: {line!r} {self._err.read_text()[-500:]}")
-        self.url = m.group(0)
+        self.url = _child_url(self.proc, r"tcp://\S+:\d+", "the C++ robot end")
         self.port = int(self.url.rsplit(":", 1)[1])
         return self
 
@@ -319,13 +324,7 @@ class RobotSimProcess:
         finally:
             if self.stderr_path:
                 err.close()
-        line = self.proc.stdout.readline()
-        m = re.search(r"tcp://127\.0\.0\.1:\d+", line)
-        if not m:
-            self.proc.kill()
-            self.proc.wait()
-            raise RuntimeError(f"robot-sim did not start: {line!r}")
-        self.url = m.group(0)
+        self.url = _child_url(self.proc, r"tcp://127\.0\.0\.1:\d+", "robot-sim")
         return self
 
     def wait(self, timeout_s: float | None = None) -> int:

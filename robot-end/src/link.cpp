@@ -135,25 +135,13 @@ bool RobotEnd::local_command(const ServoCommand& cmd, uint32_t seq, double arriv
     return commands_.push(CommandRecord{gen_.load(), arrival_s, seq, cmd});
 }
 
-bool RobotEnd::local_sample(SampleRecord& out) {
-    const SampleRecord* r = samples_.front();
-    if (!r) return false;
-    out = *r;
-    samples_.pop();
-    return true;
-}
+bool RobotEnd::local_sample(SampleRecord& out) { return samples_.pop_into(out); }
 
 void RobotEnd::operator_reset() { reset_request_.store(true); }
 
 void RobotEnd::inject(const LinkFaultRequest& f) { faults_.push(f); }
 
-bool RobotEnd::pop_applied(AppliedRecord& out) {
-    const AppliedRecord* r = applied_.front();
-    if (!r) return false;
-    out = *r;
-    applied_.pop();
-    return true;
-}
+bool RobotEnd::pop_applied(AppliedRecord& out) { return applied_.pop_into(out); }
 
 void RobotEnd::take_reset() {
     if (!reset_request_.exchange(false)) return;

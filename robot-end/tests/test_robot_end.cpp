@@ -11,16 +11,13 @@
 #include "dammrl/limits.hpp"
 #include "dammrl/servo.hpp"
 
+#include "check.hpp"
+
 using namespace dammrl;
 
 namespace {
-int failures = 0;
-void check(bool ok, const std::string& what) {
-    if (!ok) {
-        std::fprintf(stderr, "FAIL: %s\n", what.c_str());
-        ++failures;
-    }
-}
+using testing::check;
+using testing::failures;
 bool close(double a, double b, double tol = 1e-12) { return std::fabs(a - b) <= tol; }
 
 std::string refused_field(const std::string& body_text) {

@@ -8,16 +8,13 @@
 
 #include "dammrl/protocol.hpp"
 
+#include "check.hpp"
+
 using namespace dammrl;
 
 namespace {
-int failures = 0;
-void check(bool ok, const std::string& what) {
-    if (!ok) {
-        std::fprintf(stderr, "FAIL: %s\n", what.c_str());
-        ++failures;
-    }
-}
+using testing::check;
+using testing::failures;
 std::string text(const json::Value& v, const char* key) {
     const json::Value* f = v.find(key);
     return f && f->kind == json::Kind::String ? f->text : std::string();

@@ -28,6 +28,14 @@ public:
         return &buf_[t];
     }
     void pop() { tail_.store(next(tail_.load(std::memory_order_relaxed)), std::memory_order_release); }
+    // Consumer: move the oldest element into out; false when empty.
+    bool pop_into(T& out) {
+        const T* v = front();
+        if (!v) return false;
+        out = *v;
+        pop();
+        return true;
+    }
     // Consumer: drop everything (only while the producer is idle).
     void clear() { tail_.store(head_.load(std::memory_order_acquire), std::memory_order_release); }
 
