@@ -50,6 +50,11 @@ bool is_loopback(const sockaddr_storage& a) {
 
 json::Value num(double x) { return json::Value::make_number(x); }
 json::Value str(const std::string& s) { return json::Value::make_string(s); }
+json::Value count(int64_t n) {
+    json::Value v = json::Value::make_number(static_cast<double>(n));
+    v.integer = true;
+    return v;
+}
 
 }  // namespace
 
@@ -168,7 +173,7 @@ void RobotEnd::serve(int sessions) {
         {
             json::Value e = json::Value::make_object();
             e.set("event", str("session_start"));
-            e.set("index", num(index));
+            e.set("index", count(index));
             log("robot-sim-event: " + json::dump(e));
         }
         if (!opt_.key && !is_loopback(peer)) {
@@ -683,12 +688,12 @@ void RobotEnd::serve_one(int fd, int index) {
 void RobotEnd::report_event(const SessionReport& r, int index) const {
     json::Value e = json::Value::make_object();
     e.set("event", str("session_end"));
-    e.set("index", num(index));
+    e.set("index", count(index));
     e.set("outcome", str(r.outcome));
     e.set("stop_cause", r.stop_cause.empty() ? json::Value() : str(r.stop_cause));
     e.set("configured", json::Value::make_bool(r.configured));
-    e.set("samples_sent", num(static_cast<double>(r.samples_sent)));
-    e.set("commands_applied", num(static_cast<double>(r.commands_applied)));
+    e.set("samples_sent", count(r.samples_sent));
+    e.set("commands_applied", count(r.commands_applied));
     e.set("latched", latched_.load() ? str(latched_cause_) : json::Value());
     e.set("wall_end_s", num(now_s()));
     log("robot-sim-event: " + json::dump(e));
