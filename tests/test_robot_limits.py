@@ -264,3 +264,20 @@ def test_robot_limits_file_errors_are_clean():
         RobotLimits.load("/nonexistent/robot.toml", PedalParams())
     with pytest.raises(ConfigError, match="must be a number"):
         RobotLimits.for_plant(PedalParams(), max_gain="big")
+
+
+# -- CONFIGURE carries the human PD's normaliser and the anti-windup constant ---------------------------
+@pytest.mark.parametrize("field, value", [("dp_max_n", None), ("tracking_time_constant_s", None), ("dp_max_n", 0.0),
+                                          ("tracking_time_constant_s", -0.1), ("dp_max_n", "50")])
+def test_configure_without_dp_max_or_tracking_constant_is_rejected_naming_it(field, value, robot_server_cls):
+    body = {k: v for k, v in BANKS.items() if k != field}
+    if value is not None:
+        body[field] = value
+    with robot_server_cls(speed=1.0, sessions=1) as srv:
+        client = RawClient(srv.url, srv.key)
+        assert client.hello().type == proto.FrameType.WELCOME
+        reply = client.configure(body)
+        client.close()
+        srv.join(3)
+    assert reply.type == proto.FrameType.REJECT and f"column '{field}'" in reply.body["reason"], reply.body
+    assert [s.outcome for s in srv.sessions] == ["rejected"]
