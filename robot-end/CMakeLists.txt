@@ -43,8 +43,6 @@ target_link_libraries(test_vectors PRIVATE dammrl_robot_end)
 add_executable(test_robot_end tests/test_robot_end.cpp)
 target_link_libraries(test_robot_end PRIVATE dammrl_sim_pedal)
 add_test(NAME robot_end COMMAND test_robot_end ${CMAKE_CURRENT_SOURCE_DIR}/tests)
-set(DAMMRL_VECTORS "${CMAKE_CURRENT_SOURCE_DIR}/../docs/protocol-vectors.json")
-if(NOT EXISTS "${DAMMRL_VECTORS}")
-  set(DAMMRL_VECTORS "${CMAKE_CURRENT_SOURCE_DIR}/tests/protocol-vectors.json")
-endif()
-add_test(NAME vectors COMMAND test_vectors ${DAMMRL_VECTORS})
+# the golden vectors of docs/ where they exist, and the ones generated for these tests
+add_test(NAME vectors COMMAND test_vectors "${CMAKE_CURRENT_SOURCE_DIR}/../docs/protocol-vectors.json"
+                                           "${CMAKE_CURRENT_SOURCE_DIR}/tests/protocol-vectors.json")

@@ -1,6 +1,6 @@
 // The codec against golden vectors (dammrl.robot-vectors/1, generated from the Python codec):
 // every payload encodes to its frame, every frame decodes back to its payload, and the key
-// derivation gives the derived keys. Usage: test_vectors VECTORS.json
+// derivation gives the derived keys. Usage: test_vectors VECTORS.json...
 #include <cstdio>
 #include <fstream>
 #include <sstream>
@@ -38,16 +38,29 @@ std::string payload_of(const proto::Item& it) {
 }
 }  // namespace
 
+int check_file(const char* path);
+
 int main(int argc, char** argv) {
-    if (argc != 2) {
-        std::fprintf(stderr, "usage: test_vectors VECTORS.json\n");
+    if (argc < 2) {
+        std::fprintf(stderr, "usage: test_vectors VECTORS.json...  (missing files are skipped; one must exist)\n");
         return 2;
     }
-    std::ifstream in(argv[1]);
-    if (!in) {
-        std::fprintf(stderr, "cannot read %s\n", argv[1]);
-        return 2;
+    int read = 0;
+    for (int i = 1; i < argc; ++i) {
+        std::ifstream probe(argv[i]);
+        if (!probe) {
+            std::printf("{\"vectors\": \"%s\", \"skipped\": \"absent\"}\n", argv[i]);
+            continue;
+        }
+        ++read;
+        check_file(argv[i]);
     }
+    if (!read) std::fprintf(stderr, "FAIL: none of the vector files exists\n");
+    return failures || !read ? 1 : 0;
+}
+
+int check_file(const char* path) {
+    std::ifstream in(path);
     std::stringstream ss;
     ss << in.rdbuf();
     json::Value v = json::parse(ss.str());
@@ -114,6 +127,7 @@ int main(int argc, char** argv) {
         ++n_frames;
     }
     check(n_keys >= 6 && n_frames >= 10, "the vectors cover every derived key and frame type");
-    std::printf("{\"derived_keys\": %d, \"frames\": %d, \"failures\": %d}\n", n_keys, n_frames, failures);
-    return failures ? 1 : 0;
+    std::printf("{\"vectors\": \"%s\", \"derived_keys\": %d, \"frames\": %d, \"failures\": %d}\n", path, n_keys,
+                n_frames, failures);
+    return failures;
 }
