@@ -228,7 +228,7 @@ class CppRobotServer:
         for e in self._events():
             if e["event"] == "session_start":
                 found[e["index"]] = SimpleNamespace(outcome="running", stop_cause=None, configured=False, wall_end_s=0.0,
-                                                    samples_sent=0, commands_applied=0)
+                                                    samples_sent=0, commands_applied=0, rejected=[])
             elif e["event"] == "session_end":
                 found[e["index"]] = SimpleNamespace(**{k: v for k, v in e.items() if k not in ("event", "index", "latched")})
         return [found[i] for i in sorted(found)]

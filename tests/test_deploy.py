@@ -237,8 +237,8 @@ def collect(link, seconds):
     return items
 
 
-def test_robot_stops_a_controller_that_never_acknowledges():
-    with RobotSimServer(speed=1.0, max_ack_lag_s=0.2, link_timeout_s=1.0) as srv:
+def test_robot_stops_a_controller_that_never_acknowledges(robot_server_cls):
+    with robot_server_cls(speed=1.0, max_ack_lag_s=0.2, link_timeout_s=1.0) as srv:
         link = handshake(srv.url)
         items = collect(link, 1.5)                            # reads, but never commands
         link.close()
@@ -251,8 +251,8 @@ def test_robot_stops_a_controller_that_never_acknowledges():
     assert srv.sessions[0].outcome == "protective_stop"
 
 
-def test_robot_refuses_commands_with_gains_it_was_not_configured_for():
-    with RobotSimServer(speed=1.0) as srv:
+def test_robot_refuses_commands_with_gains_it_was_not_configured_for(robot_server_cls):
+    with robot_server_cls(speed=1.0) as srv:
         link = handshake(srv.url)
         items = collect(link, 0.05)
         seq = next(i.seq for i in items if isinstance(i, proto.SensorFrame))
@@ -268,8 +268,8 @@ def test_robot_refuses_commands_with_gains_it_was_not_configured_for():
 @pytest.mark.parametrize("configure, match", [({"torque_max_nm": 80.0}, "exceed the motor limit"),
                                               ({"machine_pid": [[1, 2, 3, 4]]}, "machine_pid[0]"),
                                               ({"colour": "red"}, "unknown field")])
-def test_robot_rejects_a_bad_configuration(configure, match):
-    with RobotSimServer(speed=1.0) as srv:
+def test_robot_rejects_a_bad_configuration(configure, match, robot_server_cls):
+    with robot_server_cls(speed=1.0) as srv:
         link = handshake(srv.url, **configure)
         items = collect(link, 0.5)
         link.close()

@@ -284,7 +284,10 @@ struct RobotEnd::Session {
             if (left <= 0 || end.stopping_.load())
                 throw LinkClosed(std::string("no ") + proto::type_name(want) + " within " + fmt_g(timeout_s) + " s");
             for (auto& it : receive(std::min(left, 0.2))) {
-                if (it.kind == proto::Item::Rejected) reject("handshake frame rejected: " + it.reason);
+                if (it.kind == proto::Item::Rejected) {
+                    rep.rejected.push_back(it.reason);
+                    reject("handshake frame rejected: " + it.reason);
+                }
                 if (it.kind != proto::Item::Frame) continue;
                 if (it.type == want) return it.body;
                 if (proto::is_json_type(it.type) || it.type == proto::COMMAND || it.type == proto::SENSOR)
@@ -441,7 +444,7 @@ struct RobotEnd::Session {
     bool take(std::vector<proto::Item>& items) {
         for (auto& it : items) {
             if (it.kind == proto::Item::Rejected) {
-                rep.stop_cause = it.reason;
+                rep.rejected.push_back(it.reason);
                 robot_stop("frame from controller rejected: " + it.reason);
                 if (it.fatal) {
                     announce();
@@ -461,6 +464,7 @@ struct RobotEnd::Session {
                     why = "COMMAND seq " + std::to_string(it.seq) + " acknowledges sensor seq " +
                           std::to_string(it.command.sensor_seq_ack) + ", which this robot did not send (recently)";
                 if (why) {
+                    rep.rejected.push_back(*why);
                     robot_stop("refused command: " + *why);
                     continue;
                 }
@@ -695,6 +699,9 @@ void RobotEnd::report_event(const SessionReport& r, int index) const {
     e.set("samples_sent", count(r.samples_sent));
     e.set("commands_applied", count(r.commands_applied));
     e.set("latched", latched_.load() ? str(latched_cause_) : json::Value());
+    json::Value rejected = json::Value::make_array();
+    for (const auto& why : r.rejected) rejected.push(str(why.substr(0, 300)));
+    e.set("rejected", rejected);
     e.set("wall_end_s", num(now_s()));
     log("robot-sim-event: " + json::dump(e));
 }

@@ -91,6 +91,7 @@ struct SessionReport {
     std::string stop_cause;
     int64_t samples_sent = 0, commands_applied = 0;
     bool configured = false;
+    std::vector<std::string> rejected;   // reasons of the frames and commands refused
 };
 
 struct RobotEndOptions {
