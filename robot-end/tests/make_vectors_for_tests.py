@@ -1,4 +1,11 @@
-import json, hmac, hashlib
+"""Writes robot-end/tests/protocol-vectors.json (dammrl.robot-vectors/1) from the Python codec.
+
+The C++ test's own vectors until docs/protocol-vectors.json exists (ctest reads both):
+``PYTHONPATH=. python robot-end/tests/make_vectors_for_tests.py > robot-end/tests/protocol-vectors.json``.
+A fixed key and nonces; every frame type, plain and authenticated.
+"""
+import json
+
 from workbench.robot import protocol as proto
 key = b"0123456789abcdef-golden-key"
 cn = bytes(range(16)); sn = bytes(range(16, 32))
