@@ -137,3 +137,17 @@ def test_cpp_ctest_passes():
     build = robot_sim.CPP_BINARY.parent
     result = subprocess.run(["ctest", "--output-on-failure"], cwd=build, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stdout + result.stderr
+
+
+def test_cpp_end_off_loopback_needs_a_key(tmp_path):
+    """As the Python robot: without a session key it listens on loopback only."""
+    robot_end_args("cpp")
+    result = subprocess.run([str(robot_sim.CPP_BINARY), "--port", "0", "--host", "0.0.0.0"], capture_output=True,
+                            text=True, timeout=30)
+    assert result.returncode == 2 and "needs the shared session key" in result.stderr
+    key = tmp_path / "key"
+    key.write_bytes(b"x" * 20)
+    key.chmod(0o644)
+    result = subprocess.run([str(robot_sim.CPP_BINARY), "--port", "0", "--key-file", str(key)], capture_output=True,
+                            text=True, timeout=30)
+    assert result.returncode == 2 and "accessible by other users" in result.stderr
