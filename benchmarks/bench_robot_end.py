@@ -20,6 +20,7 @@ Run: ``python benchmarks/bench_robot_end.py`` after ``./run`` (or ``cmake --buil
 
 from __future__ import annotations
 
+import contextlib
 import json
 import subprocess
 import sys
@@ -57,7 +58,8 @@ def deploy_session(end: str, tmp: Path) -> dict:
     run.mkdir()
     coach_actors_file(run / "actors.json", setting=3)
     log = tmp / f"{end}.csv"
-    with RobotSimProcess("--end", end, "--speed", "20", "--sessions", "1") as sim:
+    with RobotSimProcess("--end", end, "--speed", "20", "--sessions", "1") as sim, \
+            contextlib.redirect_stdout(sys.stderr):                 # stdout is the JSON only
         code = deploy_main([str(run), "--robot", sim.url, "--duration", "5", "--log", str(log)])
     summary = json.loads(log.with_suffix(".summary.json").read_text())
     step = summary["latency"]["step"]
