@@ -20,7 +20,7 @@ setting's number: the paper's settings are told by their reward weights and bank
 from __future__ import annotations
 
 import dataclasses
-import sys
+import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,6 +33,7 @@ from rl.simulator import EnvConfig
 from rl.tables import RULES, TablesResult, paper_table3, reward_groups
 from submodels.errors import InputError
 from submodels.io import atomic_path, write_json_atomic, write_text_atomic
+from submodels.locking import lock_directory
 from submodels.settings import Setting, load_settings
 from submodels.subject import SubjectModel
 
@@ -40,6 +41,7 @@ QUICK_STEPS = 76_800       # 8 updates of 32 episodes x 300 decisions per settin
 FULL_STEPS = 998_400       # 104 updates
 #: Training seeds per setting unless told otherwise (the relations are decided over them).
 DEFAULT_SEEDS = 3
+_LOG = logging.getLogger(__name__)
 
 
 def quick_config() -> PPOConfig:
@@ -311,27 +313,28 @@ def study(out: str | Path, variants: Sequence[Variant], *, quick: bool = False, 
     variant's tables go to ``out/variants/<label>/`` and ``out/study.json`` / ``out/study.md`` hold
     one row per variant with every relation's verdict and effect size (:func:`write_study`).
     """
-    note = log or (lambda s: print(s, file=sys.stderr))
+    note = log or _LOG.info
     if rule not in RULES:
         raise InputError(f"unknown rule {rule!r} (known: {sorted(RULES)})", column="rule")
     out = Path(out)
-    chosen, numbers = _check_settings(settings)
-    seed_list = _seeds(seeds)
-    notes: list[str] = []
-    subject, source = _subject(model, data_root, notes, note)
-    cfg = config or (quick_config() if quick else full_config())
-    single = len(variants) == 1 and variants[0] == Variant()
-    plans = [_plan(out if single else out / "variants" / v.label, v, numbers=numbers, seeds=seed_list,
-                   subject=subject, config=cfg, env_config=env_config or EnvConfig(), episodes=episodes,
-                   baseline_episodes=baseline_episodes, progress=progress) for v in variants]
-    t0 = time.perf_counter()
-    results = _run_plans(plans, processes, note)
-    wall = time.perf_counter() - t0
-    tables = [_collect(p, results, settings=chosen, seeds=seed_list, source=source, quick=quick, episodes=episodes,
-                       wall=wall, processes=processes, notes=notes, rule=rule, figures=figures) for p in plans]
-    if not single:
-        write_study(out, variants, tables, wall)
-    return tables
+    with lock_directory(out, what="reproduction output"):      # one writer per output directory
+        chosen, numbers = _check_settings(settings)
+        seed_list = _seeds(seeds)
+        notes: list[str] = []
+        subject, source = _subject(model, data_root, notes, note)
+        cfg = config or (quick_config() if quick else full_config())
+        single = len(variants) == 1 and variants[0] == Variant()
+        plans = [_plan(out if single else out / "variants" / v.label, v, numbers=numbers, seeds=seed_list,
+                       subject=subject, config=cfg, env_config=env_config or EnvConfig(), episodes=episodes,
+                       baseline_episodes=baseline_episodes, progress=progress) for v in variants]
+        t0 = time.perf_counter()
+        results = _run_plans(plans, processes, note)
+        wall = time.perf_counter() - t0
+        tables = [_collect(p, results, settings=chosen, seeds=seed_list, source=source, quick=quick, episodes=episodes,
+                           wall=wall, processes=processes, notes=notes, rule=rule, figures=figures) for p in plans]
+        if not single:
+            write_study(out, variants, tables, wall)
+        return tables
 
 
 def write_study(out: str | Path, variants: Sequence[Variant], tables: Sequence[TablesResult], wall_s: float

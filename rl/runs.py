@@ -37,7 +37,7 @@ from rl.simulator import (
     EnvConfig,
 )
 from submodels.errors import InputError
-from submodels.io import atomic_path, read_json, require_schema, write_json_atomic
+from submodels.io import read_json, refused_write, require_schema, write_bytes_atomic, write_json_atomic
 from submodels.settings import Setting
 from submodels.subject import SubjectModel
 
@@ -255,10 +255,16 @@ class MetricsLog:
         return self
 
     def write(self, metrics: Mapping[str, Any]) -> dict[str, Any]:
-        """Log one update's metrics; returns the row as written to ``metrics.jsonl``."""
+        """Log one update's metrics; returns the row as written to ``metrics.jsonl``.
+
+        A refused write is a :class:`submodels.errors.WriteFailure`; a torn last line it may leave
+        is skipped by :func:`read_metrics` and dropped on resume.
+        """
         row = clean_metrics(metrics)
-        self._fh.write(json.dumps(row, allow_nan=False) + "\n")
-        self._fh.flush()
+        line = json.dumps(row, allow_nan=False) + "\n"
+        with refused_write(self.path, needed_bytes=len(line.encode())):
+            self._fh.write(line)
+            self._fh.flush()
         if self._writer is not None:
             step = int(row["global_step"])
             for key, value in row.items():
@@ -269,17 +275,29 @@ class MetricsLog:
 
     def __exit__(self, *exc: Any) -> None:
         if self._fh is not None:
-            self._fh.close()
+            try:
+                self._fh.close()
+            except OSError:                  # the buffered rest of a refused write: already raised
+                if exc[0] is None:
+                    raise
         if self._writer is not None:
             self._writer.close()
 
 
 def save_checkpoint(ppo: DualAgentPPO, path: str | Path) -> None:
-    """Write the trainer's state dict atomically (``torch.save`` of tensors and plain values)."""
+    """Write the trainer's state dict atomically (``torch.save`` of tensors and plain values).
+
+    The checkpoint is serialised in memory first and then written, so a refused write (disk full,
+    quota, file size limit) is a :class:`submodels.errors.WriteFailure` naming the bytes needed,
+    not torch's ``inline_container`` error, and the previous checkpoint stays in place.
+    """
+    import io
+
     import torch
 
-    with atomic_path(path) as tmp:
-        torch.save(ppo.state_dict(), tmp)
+    buf = io.BytesIO()
+    torch.save(ppo.state_dict(), buf)
+    write_bytes_atomic(path, buf.getvalue())
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:

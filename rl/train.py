@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import sys
 import time
 from dataclasses import dataclass
@@ -40,10 +41,12 @@ from rl.runs import (
 from rl.simulator import BatchedRehabSim, EnvConfig
 from submodels.errors import ConfigError, InputError
 from submodels.io import atomic_path
+from submodels.locking import lock_directory
 from submodels.model_bank import FEATURES, perturbed_population, read_model_bank
 from submodels.settings import Setting, load_controller_bank, load_setting
 from submodels.subject import SubjectModel
 
+_LOG = logging.getLogger(__name__)
 
 # --------------------------------------------------------------------------------------------
 # The batched simulator as the trainer's environment
@@ -323,7 +326,7 @@ def train(setting: int | Setting | None = None, out: str | Path = "run", *, mode
     progress : bool
         Show a tqdm progress bar on stderr.
     log : callable, optional
-        ``log(str)`` for one-line notes (default: print to stderr).
+        ``log(str)`` for one-line notes (default: the ``rl.train`` logger, level INFO).
     tensorboard : path, optional
         Also write the metrics to this TensorBoard log directory (the ``[tensorboard]`` extra).
     model_bank : path or (models, weights), optional
@@ -336,34 +339,43 @@ def train(setting: int | Setting | None = None, out: str | Path = "run", *, mode
     Returns
     -------
     TrainingRun
+
+    Raises
+    ------
+    submodels.errors.BusyError
+        Another process is writing ``out`` (:func:`submodels.locking.lock_directory`).
+    submodels.errors.WriteFailure
+        A checkpoint, ``run.json`` or the metrics could not be written (disk full, ...); the
+        previous checkpoint stays, so ``resume=True`` carries on once there is space.
     """
     out = Path(out)
-    note = log or (lambda s: print(s, file=sys.stderr))
-    if checkpoint_every < 1:
-        raise ConfigError("must be >= 1", column="checkpoint_every")
-    if resume:
-        start = _resumed_start(out, config)
-        if start.state is None:
-            note(f"{out}: run already complete ({start.run.updates} updates)")
-            return start.run
-    elif init_from is not None:
-        start = _warm_start(out, init_from, setting, model, bank, config, seed, env_config)
-    else:
-        start = _fresh_start(out, setting, model, bank, config, seed, env_config, model_bank, observe_bank, perturb)
-    run, cfg, (models, weights) = start.run, start.run.config, start.population
-    out.mkdir(parents=True, exist_ok=True)
-    env = make_env(start.setting, models, cfg.num_envs, rollout_seed(run.seed, 0), start.env_config, weights)
-    ppo = build_trainer(run, env)
-    _restore(ppo, start, out, resume, note)
-    run.status = "running"
-    run.save()
-    t_start, wall0 = time.perf_counter(), run.wall_time_s
-    stop_at = cfg.num_updates if max_updates is None else min(cfg.num_updates, ppo.update_index + int(max_updates))
-    _run_updates(ppo, env, run, out, stop_at=stop_at, checkpoint_every=checkpoint_every, progress=progress,
-                 wall_time=lambda: wall0 + time.perf_counter() - t_start, tensorboard=tensorboard)
-    if ppo.update_index >= cfg.num_updates:
-        _complete(ppo, start, out, wall0 + time.perf_counter() - t_start)
-    return run
+    note = log or _LOG.info
+    with lock_directory(out, what="training run"):    # one writer per run directory
+        if checkpoint_every < 1:
+            raise ConfigError("must be >= 1", column="checkpoint_every")
+        if resume:
+            start = _resumed_start(out, config)
+            if start.state is None:
+                note(f"{out}: run already complete ({start.run.updates} updates)")
+                return start.run
+        elif init_from is not None:
+            start = _warm_start(out, init_from, setting, model, bank, config, seed, env_config)
+        else:
+            start = _fresh_start(out, setting, model, bank, config, seed, env_config, model_bank, observe_bank, perturb)
+        run, cfg, (models, weights) = start.run, start.run.config, start.population
+        out.mkdir(parents=True, exist_ok=True)
+        env = make_env(start.setting, models, cfg.num_envs, rollout_seed(run.seed, 0), start.env_config, weights)
+        ppo = build_trainer(run, env)
+        _restore(ppo, start, out, resume, note)
+        run.status = "running"
+        run.save()
+        t_start, wall0 = time.perf_counter(), run.wall_time_s
+        stop_at = cfg.num_updates if max_updates is None else min(cfg.num_updates, ppo.update_index + int(max_updates))
+        _run_updates(ppo, env, run, out, stop_at=stop_at, checkpoint_every=checkpoint_every, progress=progress,
+                     wall_time=lambda: wall0 + time.perf_counter() - t_start, tensorboard=tensorboard)
+        if ppo.update_index >= cfg.num_updates:
+            _complete(ppo, start, out, wall0 + time.perf_counter() - t_start)
+        return run
 
 
 def _complete(ppo: DualAgentPPO, start: _Start, out: Path, wall_time_s: float) -> None:

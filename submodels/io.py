@@ -1,7 +1,10 @@
 """Crash-safe file output: every artefact is written to a temporary file and renamed.
 
 A reader never sees a half-written JSON, CSV or plot, and a failure leaves the previous
-version (or nothing) in place.
+version (or nothing) in place. A write the file system refuses (disk full, quota, the file size
+limit, read-only, permission, a failed ``fsync``) is raised as one error,
+:class:`~submodels.errors.WriteFailure`, naming the file, the bytes needed when known and the
+free space (:func:`refused_write`); the temporary file is removed first.
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Iterator
 
-from submodels.errors import InputError
+from submodels.errors import InputError, WriteFailure
 
 
 def _umask() -> int:
@@ -27,32 +30,65 @@ def _umask() -> int:
 
 
 @contextlib.contextmanager
-def atomic_path(path: str | Path) -> Iterator[Path]:
+def refused_write(path: str | Path, *, needed_bytes: int | None = None, detail: str | None = None) -> Iterator[None]:
+    """Raise a refused write in the block (:data:`submodels.errors.WRITE_ERRNOS`) as :class:`WriteFailure` of ``path``.
+
+    For writers that are not atomic (append-only logs); other errors pass unchanged.
+    """
+    try:
+        yield
+    except OSError as exc:
+        failure = WriteFailure.from_os_error(exc, path, needed_bytes=needed_bytes, detail=detail)
+        if failure is None or failure is exc:
+            raise
+        raise failure from exc
+
+
+def fsync(fd: int, path: str | Path) -> None:
+    """``os.fsync(fd)``; any failure is a :class:`WriteFailure` of ``path`` (the data may not be on disk)."""
+    try:
+        os.fsync(fd)
+    except OSError as exc:
+        if isinstance(exc, WriteFailure) or exc.errno is None:
+            raise
+        raise WriteFailure(path, exc.errno, None, None, "fsync failed") from exc
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | Path, *, needed_bytes: int | None = None) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it onto ``path`` only on success.
 
     Parameters
     ----------
     path : str or Path
         Final destination. Its parent directory is created if needed.
+    needed_bytes : int, optional
+        The size to be written, for the message of a refused write.
 
     Yields
     ------
     Path
         A temporary file name in the same directory (same file system, so the rename is atomic).
+
+    Raises
+    ------
+    WriteFailure
+        The file system refused the write (the temporary file is removed, ``path`` unchanged).
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    tmp_path = Path(tmp)
-    os.chmod(tmp_path, 0o666 & ~_umask())  # mkstemp creates 0600; give the file ordinary permissions
-    try:
-        yield tmp_path
-        os.replace(tmp_path, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            tmp_path.unlink()
-        raise
+    with refused_write(path, needed_bytes=needed_bytes):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        os.close(fd)
+        tmp_path = Path(tmp)
+        try:
+            os.chmod(tmp_path, 0o666 & ~_umask())  # mkstemp creates 0600; give the file ordinary permissions
+            yield tmp_path
+            os.replace(tmp_path, path)
+        except BaseException:
+            with contextlib.suppress(FileNotFoundError):
+                tmp_path.unlink()
+            raise
 
 
 @contextlib.contextmanager
@@ -62,13 +98,23 @@ def atomic_open(path: str | Path, mode: str = "w", **kwargs: Any):
         with open(tmp, mode, **kwargs) as fh:
             yield fh
             fh.flush()
-            os.fsync(fh.fileno())
+            fsync(fh.fileno(), path)
 
 
 def write_text_atomic(path: str | Path, text: str) -> Path:
     """Write ``text`` to ``path`` atomically and return the path."""
     with atomic_open(path, "w", encoding="utf-8") as fh:
         fh.write(text)
+    return Path(path)
+
+
+def write_bytes_atomic(path: str | Path, data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically (fsync-ed) and return the path; a refusal names the size needed."""
+    with atomic_path(path, needed_bytes=len(data)) as tmp:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            fsync(fh.fileno(), path)
     return Path(path)
 
 

@@ -174,7 +174,7 @@ def test_failed_fsync_is_raised_on_the_next_block(tmp_path, monkeypatch):
     deadline = time.monotonic() + 2
     while w.sync_error is None and time.monotonic() < deadline:
         time.sleep(0.001)
-    with pytest.raises(OSError, match="fsync of the session log failed: Input/output error"):
+    with pytest.raises(OSError, match=r"s.csv \(fsync failed\): Input/output error \(EIO\)"):
         w.append((0.01,))
     with pytest.raises(OSError):
         w.close()

@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import contextlib
 import datetime as _dt
-import fcntl
 import hashlib
 import os
 import platform
@@ -50,6 +49,7 @@ from typing import Any, Callable, Iterator, Mapping, Sequence
 from identification.recording import sidecar_path
 from submodels.errors import InputError
 from submodels.io import jsonable, read_json, require_schema, write_json_atomic
+from submodels.locking import lock_directory
 
 MANIFEST_SCHEMA = "dammrl.workspace/1"
 #: The artifact kinds, one sub-directory each.
@@ -271,15 +271,16 @@ class SubjectWorkspace:
             self._read_manifest()  # validate early
 
     # -- manifest I/O -------------------------------------------------------------------------
+    def writer(self) -> contextlib.AbstractContextManager[Path]:
+        """Hold the subject workspace's one-writer lock for a whole command (:func:`writer_lock`)."""
+        return writer_lock(self.root, self.subject)
+
     @contextlib.contextmanager
     def _locked(self) -> Iterator[None]:
+        """The manifest's read-modify-write: a short lock that waits (beside the writer's lock)."""
         self.dir.mkdir(parents=True, exist_ok=True)
-        with open(self.dir / ".manifest.lock", "a") as fh:
-            fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
-            try:
-                yield
-            finally:
-                fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
+        with lock_directory(self.dir, what="workspace manifest", wait=True, name=".manifest.lock"):
+            yield
 
     def _read_manifest(self) -> dict[str, Any]:
         where = str(self.manifest_path)
@@ -481,6 +482,15 @@ class SubjectWorkspace:
 # ---------------------------------------------------------------------------------------------
 # Artefacts the commands and the pipeline commit (torch-free: the core install uses them)
 # ---------------------------------------------------------------------------------------------
+def writer_lock(root: str | Path, subject: str) -> contextlib.AbstractContextManager[Path]:
+    """The one-writer lock of subject ``subject``'s workspace under ``root`` (re-entrant in a thread).
+
+    Created with the subject's directory when missing (the command is about to write into it).
+    """
+    check_subject_id(subject)
+    return lock_directory(Path(root) / "subjects" / subject, what="subject workspace")
+
+
 def import_recordings(ws: SubjectWorkspace, paths: Sequence[str | Path], *, command: str = "import") -> list[Path]:
     """Copy recordings into ``recordings/`` (with their sidecars); an identical file already there is reused."""
 
@@ -575,5 +585,5 @@ def _check_kind(kind: str) -> None:
         raise InputError(f"unknown artifact kind {kind!r} (expected one of {list(KINDS)})", column="kind")
 
 
-__all__ = ["MANIFEST_SCHEMA", "KINDS", "Artifact", "StagedArtifact", "SubjectWorkspace", "check_subject_id",
+__all__ = ["MANIFEST_SCHEMA", "KINDS", "Artifact", "StagedArtifact", "SubjectWorkspace", "check_subject_id", "writer_lock",
            "import_recordings", "commit_model", "commit_with_plot", "sha256_file", "sha256_path", "package_versions", "utc_now"]

@@ -29,8 +29,11 @@ on stderr.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import functools
 import logging
 import sys
+import time
 from pathlib import Path
 from typing import Any, Callable
 
@@ -72,6 +75,7 @@ def add_global_options(parser: argparse.ArgumentParser, *, in_command: bool = Fa
                        help="no messages on stderr except warnings and errors (results still go to stdout)")
     group.add_argument("-v", "--verbose", action="count", default=default_v,
                        help="more detail on stderr (repeatable)")
+    add_log_file_options(group, in_command=in_command)
 
 
 def verbosity(args: argparse.Namespace | None) -> int:
@@ -267,6 +271,161 @@ def input_path(args: argparse.Namespace, attr: str, kind: str, stem: str | None,
     return None
 
 
+# ---------------------------------------------------------------------------------------------
+# --log-file PATH [--log-format text|json]
+# ---------------------------------------------------------------------------------------------
+#: Loggers of the lower layers whose records reach the command's stderr and log file too.
+LIBRARY_LOGGERS = ("rl", "identification", "submodels")
+
+
+def add_log_file_options(group: Any, *, in_command: bool = False) -> None:
+    """``--log-file PATH`` and ``--log-format {text,json}`` (global, like ``-q``/``-v``)."""
+    default = argparse.SUPPRESS if in_command else None
+    group.add_argument("--log-file", metavar="PATH", default=default,
+                       help="also write every message (details and an internal error's traceback included) "
+                            "to PATH, appended; JSON lines when PATH ends with .jsonl or with --log-format json")
+    group.add_argument("--log-format", choices=("text", "json"), default=default,
+                       help="format of --log-file (default: json for a .jsonl path, else text)")
+
+
+class _JsonLinesFormatter(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        import json
+
+        row = {"time_utc": self.formatTime(record), "level": record.levelname.lower(), "logger": record.name,
+               "pid": record.process, "message": record.getMessage()}
+        if record.exc_info:
+            row["traceback"] = self.formatException(record.exc_info)
+        return json.dumps(row, ensure_ascii=False)
+
+
+class _TextFormatter(logging.Formatter):
+    def __init__(self) -> None:
+        super().__init__("%(asctime)s %(levelname)s %(name)s[%(process)d]: %(message)s")
+
+
+for _formatter in (_JsonLinesFormatter, _TextFormatter):
+    _formatter.converter = time.gmtime
+    _formatter.default_time_format = "%Y-%m-%dT%H:%M:%S"
+    _formatter.default_msec_format = "%s.%03dZ"
+
+
+class _LogFileHandler(logging.FileHandler):
+    """The ``--log-file`` handler (told apart from the stderr handler when the CLI sets up again)."""
+
+
+class _Forward(logging.Handler):
+    """Hands a lower layer's record to the ``workbench`` logger's handlers (stderr, log file)."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        logging.getLogger(LOGGER).handle(record)
+
+
+def configure_log_file(path: str | Path | None, log_format: str | None = None) -> logging.Handler | None:
+    """Route messages to the ``--log-file``: every level, plain text or JSON lines; returns its handler.
+
+    Also routes the lower layers' loggers (:data:`LIBRARY_LOGGERS`) to the ``workbench`` logger's
+    handlers, so their notes reach stderr (at the ``-q``/``-v`` level) and the log file.
+    Called by the CLI after :func:`configure_output`; ``path`` None: no log file.
+    """
+    log = logging.getLogger(LOGGER)
+    for h in [h for h in log.handlers if isinstance(h, _LogFileHandler)]:
+        log.removeHandler(h)
+        h.close()
+    stderr_level = log.level or logging.INFO
+    for h in log.handlers:
+        if isinstance(h, _StderrHandler):
+            h.setLevel(stderr_level)
+    handler = None
+    if path is not None:
+        fmt = log_format or ("json" if str(path).endswith(".jsonl") else "text")
+        try:
+            handler = _LogFileHandler(path, mode="a", encoding="utf-8")
+        except OSError as exc:
+            from submodels.errors import WriteFailure
+
+            failure = WriteFailure.from_os_error(exc, path, detail="opening the log file")
+            if failure is None:
+                raise InputError(f"cannot open the log file: {exc.strerror or exc}", path=path) from None
+            raise failure from None
+        handler.setFormatter(_JsonLinesFormatter() if fmt == "json" else _TextFormatter())
+        handler.setLevel(logging.DEBUG)
+        log.addHandler(handler)
+        log.setLevel(logging.DEBUG)          # the stderr handler keeps its own level
+    for name in LIBRARY_LOGGERS:
+        lib = logging.getLogger(name)
+        if not any(isinstance(h, _Forward) for h in lib.handlers):
+            lib.addHandler(_Forward())
+        lib.setLevel(min(log.level, stderr_level))
+        lib.propagate = False
+    return handler
+
+
+def to_log_file(level: int, text: str) -> None:
+    """A record for the ``--log-file`` alone (the CLI's own error lines, which it prints itself)."""
+    log = logging.getLogger(LOGGER)
+    record = log.makeRecord(LOGGER, level, __file__, 0, text, None, None)
+    for h in log.handlers:
+        if isinstance(h, _LogFileHandler):
+            h.handle(record)
+
+
+def log_file_of(args: argparse.Namespace | None) -> str | None:
+    """The ``--log-file`` given, or None."""
+    return getattr(args, "log_file", None) if args is not None else None
+
+
+# ---------------------------------------------------------------------------------------------
+# One writer per directory: the lock a writing command holds
+# ---------------------------------------------------------------------------------------------
+def writer_lock(args: argparse.Namespace, directory: str | Path | None = None, *,
+                what: str = "output directory") -> contextlib.AbstractContextManager[Any]:
+    """The lock a writing command holds from start to end (:func:`submodels.locking.lock_directory`).
+
+    With ``--workspace DIR --subject ID``: the subject workspace's lock
+    (:func:`workbench.workspace.writer_lock`); otherwise ``directory`` (an output or run
+    directory), or nothing when the command writes single files (they are atomic).
+    """
+    if getattr(args, "workspace", None) is not None and getattr(args, "subject", None):
+        from workbench.workspace import check_subject_id, writer_lock as workspace_lock
+
+        check_subject_id(args.subject, column="--subject")
+        return workspace_lock(args.workspace, args.subject)
+    if directory is not None:
+        from submodels.locking import lock_directory
+
+        return lock_directory(directory, what=what)
+    return contextlib.nullcontext()
+
+
+def run_dir_written(args: argparse.Namespace) -> str | None:
+    """The directory ``evaluate``/``export`` write outside a workspace: ``--out``, else an existing ``RUN``."""
+    if getattr(args, "out", None):
+        return args.out
+    run_dir = getattr(args, "run_dir", None)
+    return run_dir if run_dir and Path(run_dir).is_dir() else None
+
+
+def locks_output(directory: Callable[[argparse.Namespace], str | Path | None] | None = None, *,
+                 what: str = "output directory") -> Callable[[Callable[[argparse.Namespace], int]],
+                                                             Callable[[argparse.Namespace], int]]:
+    """Decorate a command's ``run(args)`` to hold :func:`writer_lock` while it runs.
+
+    ``directory(args)``: the directory it writes outside a workspace (None: none to lock).
+    A second writer of the same directory stops at once (:class:`submodels.errors.BusyError`,
+    exit code :data:`workbench.exit_codes.BUSY`).
+    """
+    def decorate(run: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
+        @functools.wraps(run)
+        def locked(args: argparse.Namespace) -> int:
+            with writer_lock(args, None if directory is None else directory(args), what=what):
+                return run(args)
+        return locked
+    return decorate
+
+
 __all__ = ["add_global_options", "verbosity", "configure_output", "say", "detail", "warn", "add_progress",
            "progress_enabled", "DeprecatedAlias", "add_deprecated_alias", "add_workers", "workers",
-           "add_workspace", "workspace", "writes_to_workspace", "newest", "input_path"]
+           "add_workspace", "workspace", "writes_to_workspace", "newest", "input_path", "writer_lock",
+           "locks_output", "run_dir_written", "add_log_file_options", "configure_log_file", "log_file_of",
+           "to_log_file", "LIBRARY_LOGGERS"]

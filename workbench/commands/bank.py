@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from workbench import exit_codes
 from workbench.commands import _options
 
 HELP = "cluster identified models (MODEL.json ...) into K representatives with weights (writes MODELBANK.json)"
@@ -27,6 +28,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                            workspace_help="write the bank into the subject's workspace as models/modelbank-vNNN.json")
 
 
+@_options.locks_output()
 def run(args: argparse.Namespace) -> int:
     from identification.bank import build_bank
     from submodels.io import atomic_path
@@ -53,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
         b = m.biofeedback
         say(f"{b.structure} gain {b.gain_n:.3g} N, delay {b.delay_s:.3g} s, weight {w:.2f} ({', '.join(mem)})")
     print(out)
-    return 0
+    return exit_codes.OK
 
 
 def _commit(args: argparse.Namespace, bank, models, labels, fmt: str | None) -> Path:

@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from workbench import exit_codes
 from workbench.commands import _options
 
 HELP = "convert a recording (.xdf, .mat, or a CSV with a foreign header, through --map) to the recording format"
@@ -37,4 +38,4 @@ def run(args: argparse.Namespace) -> int:
     save_recording(rec, out)
     say(f"wrote {out} and {sidecar_path(out)}")
     print(out)
-    return 0
+    return exit_codes.OK

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import time
 
+from workbench import exit_codes
 from workbench.commands import _options
 
 HELP = "run the whole procedure (identify, design, train, evaluate, report) on bundled data; prints the report path"
@@ -39,6 +40,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     _options.add_progress(parser, "progress bars of the training workers")
 
 
+@_options.locks_output()
 def run(args: argparse.Namespace) -> int:
     from submodels.errors import InputError
     from workbench.pipeline import PipelineConfig, bundled_recordings, run_pipeline
@@ -63,4 +65,4 @@ def run(args: argparse.Namespace) -> int:
                           progress_bars=_options.progress_enabled(args))
     say(f"demo finished in {time.perf_counter() - t0:.0f} s; report:")
     print(result.report_html)
-    return 0
+    return exit_codes.OK

@@ -42,6 +42,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "seconds for a consumer of every stream (e.g. LabRecorder) before connecting (default 0)")
 
 
+@_options.locks_output()
 def run(args: argparse.Namespace) -> int:
     import dataclasses
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from workbench import exit_codes
 from workbench.commands import _options
 
 HELP = "design the PID/PD sub-controller banks for a subject model; writes CONTROLLERS.json with metrics"
@@ -41,6 +42,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                            "workspace as banks/bank-vNNN.json")
 
 
+@_options.locks_output()
 def run(args: argparse.Namespace) -> int:
     from identification.design import DesignSpec, design_bank, preset_torque_budgets
     from submodels.errors import ConfigError, InputError
@@ -78,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
     if not bank.all_constraints_met and not args.keep_failed:
         print("workbench design: error: a member misses its constraints; nothing written (--keep-failed writes it)",
               file=sys.stderr)
-        return 1
+        return exit_codes.CHECK_FAILED
     if to_workspace:
         ws = _options.workspace(args, create=True)
         with ws.new_artifact("banks", "bank", ".json", inputs=[model_path], command="workbench design",
@@ -88,4 +90,4 @@ def run(args: argparse.Namespace) -> int:
     else:
         out = bank.save(args.out)
     print(out)
-    return 0 if bank.all_constraints_met else 1
+    return exit_codes.OK if bank.all_constraints_met else exit_codes.CHECK_FAILED

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
+from workbench import exit_codes
 from workbench.commands import _options
 
 HELP = "evaluate a training run: value, critics' V(s0), human action MSE [N^2], tracking MSE [deg^2]"
@@ -25,6 +26,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                            "evaluation to its workspace as evaluations/evaluation-vNNN/")
 
 
+@_options.locks_output(_options.run_dir_written, what="training run")
 def run(args: argparse.Namespace) -> int:
     from rl.evaluate import DEFAULT_EVAL_SEED, evaluate_run
 
@@ -42,4 +44,4 @@ def run(args: argparse.Namespace) -> int:
         ev = evaluate_run(run_dir, episodes=args.episodes, seed=seed, greedy=not args.sample, out=args.out)
     summary = {k: v for k, v in ev.to_dict().items() if k != "episodes_table"}
     print(json.dumps(summary, indent=2))
-    return 0
+    return exit_codes.OK

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from workbench import exit_codes
 from workbench.commands import _options
 
 HELP = "export a run's actors to dammrl.actors/1 (numpy, no torch) and ONNX"
@@ -21,6 +22,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                            "actors to its workspace as exports/actors-vNNN/")
 
 
+@_options.locks_output(_options.run_dir_written, what="training run")
 def run(args: argparse.Namespace) -> int:
     from rl.export import export_run
 
@@ -36,4 +38,4 @@ def run(args: argparse.Namespace) -> int:
         paths = export_run(run_dir, args.out, onnx=not args.no_onnx)
     for name, path in paths.items():
         print(f"{name}: {path}")
-    return 0
+    return exit_codes.OK

@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from workbench import exit_codes
 from workbench.commands import _options
 
 HELP = ("export a subject model or model bank for MATLAB/Simulink: transfer functions, gains, delays, "
@@ -41,4 +42,4 @@ def run(args: argparse.Namespace) -> int:
     export_model(src, out, fmt=fmt, sample_time_s=sample_time)
     _options.say(args, prefix="export-model: ")(f"wrote {out} ({fmt}, sample time {sample_time:g} s)")
     print(out)
-    return 0
+    return exit_codes.OK

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 
+from workbench import exit_codes
 from workbench.commands import _options
 
 HELP = "estimate pedal angle, velocity and human torque of a recording (Kalman filter; --smooth: RTS)"
@@ -42,6 +43,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                            "its workspace as estimates/estimates-vNNN.csv")
 
 
+@_options.locks_output()
 def run(args: argparse.Namespace) -> int:
     import dataclasses
 
@@ -107,7 +109,7 @@ def run(args: argparse.Namespace) -> int:
             _write_table(tmp, table)
         out = args.out
     print(out)
-    return 0
+    return exit_codes.OK
 
 
 def _write_table(path, table) -> None:

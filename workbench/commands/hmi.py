@@ -11,6 +11,7 @@ import sys
 import threading
 
 from submodels.errors import InputError
+from workbench import exit_codes
 
 HELP = "serve the patient's visual indicator page (HMI): replay a session log or run a demo"
 
@@ -66,4 +67,4 @@ def run(args: argparse.Namespace) -> int:
         if timer is not None:
             timer.cancel()
         server.stop()
-    return 0
+    return exit_codes.OK

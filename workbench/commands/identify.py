@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from workbench import exit_codes
 from workbench.commands import _options
 
 HELP = "identify a subject's biofeedback and pedal sub-models from recordings (writes MODEL.json and a plot)"
@@ -43,6 +44,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                            "the next version, importing the recordings; created if missing")
 
 
+@_options.locks_output()
 def run(args: argparse.Namespace) -> int:
     from identification.identify import IdentificationOptions, identify
     from submodels.errors import InputError
@@ -83,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
         say(f"wrote {plot}")
     say(f"wrote {out}")
     print(out)
-    return 0
+    return exit_codes.OK
 
 
 def _commit(args: argparse.Namespace, result, opts, fmt: str | None) -> Path:

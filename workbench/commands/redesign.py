@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from workbench import exit_codes
 from workbench.commands import _options
 
 HELP = "check a session log against the design specification; re-identify, redesign and retrain when it fails"
@@ -29,6 +30,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="with --lsl: wait up to S seconds for a consumer of the markers first (default 0)")
 
 
+@_options.locks_output()
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
@@ -49,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
             stream.close()
         for item in chk.items:
             print(f"{'ok  ' if item.passed else 'FAIL'} {item.name} = {item.value:.4g} (needs {item.limit})")
-        return 0 if chk.passed else 1
+        return exit_codes.OK if chk.passed else exit_codes.CHECK_FAILED
     res = redesign(args.session, root=args.workspace, subject=args.subject, spec=spec, run=args.run,
                    steps=args.steps, seed=args.seed, eval_episodes=args.episodes,
                    progress=_options.say(args), markers=markers)
@@ -61,4 +63,4 @@ def run(args: argparse.Namespace) -> int:
         _options.say(args)("redesign " + ("meets" if res.after.passed else "does NOT meet") +
                            " the specification in simulation")
     print(res.report / "report.html")
-    return 0 if (res.after is None or res.after.passed) else 1
+    return exit_codes.OK if (res.after is None or res.after.passed) else exit_codes.CHECK_FAILED

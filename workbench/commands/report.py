@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from workbench import exit_codes
 from workbench.commands import _options
 
 HELP = "render a report (one self-contained HTML file, Markdown and CSV) from workspace or result files"
@@ -32,6 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default=None, help="output directory for a report outside a workspace")
 
 
+@_options.locks_output(lambda args: args.out, what="report directory")
 def run(args: argparse.Namespace) -> int:
     from submodels.errors import InputError
     from workbench.report_build import build_files_report, workspace_report
@@ -42,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
         path = workspace_report(args.workspace, args.subject, model=args.model, bank=args.bank,
                                 runs=args.run, tables=args.tables, sweep=args.sweep, title=args.title)
         print(path / "report.html")
-        return 0
+        return exit_codes.OK
     if not args.out:
         raise InputError("give --workspace ROOT --subject ID, or --out DIR with result files", column="--out")
     if not any((args.model, args.bank, args.run, args.tables, args.sweep)):
@@ -50,4 +52,4 @@ def run(args: argparse.Namespace) -> int:
     paths = build_files_report(Path(args.out), model=args.model, bank=args.bank, runs=args.run,
                                tables=args.tables, sweep=args.sweep, title=args.title)
     print(paths["html"])
-    return 0
+    return exit_codes.OK

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from workbench import exit_codes
 from workbench.commands import _options
 
 HELP = ("train the 8 settings of Table 2 on subject 1 with several seeds and write DIR/tables.json and "
@@ -37,6 +38,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     _options.add_progress(parser, "progress bars from the workers")
 
 
+@_options.locks_output(lambda args: args.out, what="reproduction output")
 def run(args: argparse.Namespace) -> int:
     import dataclasses
 
@@ -57,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
                    seeds=list(range(args.seed, args.seed + n_seeds)), model=args.model, settings=settings,
                    episodes=args.episodes, processes=_options.workers(args),
                    progress=_options.progress_enabled(args), rule=args.rule,
-                   log=print)
+                   log=_options.say(args))
     for variant, t in zip(variants, tables):
         if len(tables) > 1:
             print(f"{variant.label}:")
@@ -65,4 +67,4 @@ def run(args: argparse.Namespace) -> int:
             print(f"[{rel.verdict}] {rel.claim}")
     written = "study.json, study.md" if len(tables) > 1 else "tables.json, tables.md"
     print(f"{args.out}: {written} written in {tables[0].wall_time_s:.0f} s")
-    return 0
+    return exit_codes.OK

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 
+from workbench import exit_codes
 from workbench.commands import _options
 
 HELP = ("identify every subject, train settings on subject 1 and over leave-one-out model banks, test every "
@@ -83,6 +84,7 @@ class _Bar:
         self.say(label)
 
 
+@_options.locks_output(lambda args: args.out, what="study output")
 def run(args: argparse.Namespace) -> int:
     from workbench import pipeline, study, study_report
     from workbench.session_spec import SessionSpec
@@ -109,4 +111,4 @@ def run(args: argparse.Namespace) -> int:
     for d in record["redesigns"]:
         print(f"redesign {d['subject']} setting {d['setting']}: {d['outcome']}")
     print(f"{paths['html']} ({record['wall_time_s']:.0f} s)")
-    return 0
+    return exit_codes.OK

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from workbench import exit_codes
 from workbench.commands import _options
 
 HELP = "train and evaluate settings x subjects x seeds on local processes or a Ray cluster"
@@ -37,6 +38,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="out/sweep", help="output directory (default out/sweep)")
 
 
+@_options.locks_output(lambda args: args.out, what="sweep output")
 def run(args: argparse.Namespace) -> int:
     from submodels.errors import InputError
     from workbench import sweep
@@ -57,4 +59,4 @@ def run(args: argparse.Namespace) -> int:
     paths = result.save(Path(args.out))
     say(f"sweep: {len(result.rows)} rows in {result.timings['wall_s']:.1f} s")
     print(paths["json"])
-    return 0
+    return exit_codes.OK

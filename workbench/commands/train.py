@@ -10,6 +10,7 @@ import types
 import typing
 
 from submodels.errors import ConfigError, InputError
+from workbench import exit_codes
 from workbench.commands import _options
 
 HELP = "train the human and machine agents (dual-agent PPO) on one setting; writes RUN/"
@@ -116,6 +117,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_ppo_arguments(parser)
 
 
+@_options.locks_output()
 def run(args: argparse.Namespace) -> int:
     from rl.train import train
 
@@ -144,7 +146,7 @@ def run(args: argparse.Namespace) -> int:
     ret = "-" if result.final_return is None else f"{result.final_return:.6g}"
     print(f"{out}: {result.status}, {result.updates} updates, {result.global_step} steps in "
           f"{result.wall_time_s:.1f} s ({result.steps_per_second:.0f} steps/s); last mean episode return {ret}")
-    return 0
+    return exit_codes.OK
 
 
 @contextlib.contextmanager

@@ -36,8 +36,8 @@ is refused unless ``recover=True``, in which case the torn rows are dropped and 
 
 from __future__ import annotations
 
+import contextlib
 import json
-import os
 import threading
 import time
 from dataclasses import dataclass, field
@@ -46,8 +46,8 @@ from typing import Any, Iterable, NamedTuple, Sequence
 
 import numpy as np
 
-from submodels.errors import InputError
-from submodels.io import jsonable
+from submodels.errors import InputError, WriteFailure
+from submodels.io import fsync, jsonable, refused_write
 from submodels.recording_file import (
     RECORDING_COLUMNS,
     DroppedLine,
@@ -150,8 +150,10 @@ class SessionLogWriter:
             raise InputError("session log already exists; choose a new name (a session log is never "
                              "overwritten unless asked)", path=self.path) from None
         except OSError as exc:
+            _raise_refused(exc, self.path)
             raise InputError(f"cannot create session log: {exc.strerror or exc}", path=self.path) from None
-        self._fh.write(",".join(self.columns) + "\n")
+        with refused_write(self.path):
+            self._fh.write(",".join(self.columns) + "\n")
         self._sync()
         # fsync off the control loop: a slow disk must not stall the loop (flush already hands
         # every block to the OS, which is what survives a crash of this process)
@@ -173,7 +175,7 @@ class SessionLogWriter:
                 return
 
     def _fsync(self) -> None:
-        os.fsync(self._fh.fileno())
+        fsync(self._fh.fileno(), self.path)
 
     def append(self, row: Sequence[float]) -> None:
         """Buffer one row (values in :attr:`columns` order); writes a block when it is full."""
@@ -188,16 +190,19 @@ class SessionLogWriter:
 
         Raises
         ------
-        OSError
-            The write failed (e.g. the disk is full), or an earlier ``fsync`` did (:attr:`sync_error`).
+        WriteFailure
+            The write failed (e.g. the disk is full), or an earlier ``fsync`` did (:attr:`sync_error`);
+            an ``OSError``, so the runtime's protective stop for a failing log applies.
         """
         err = self.sync_error
         if err is not None:
-            raise OSError(err.errno, f"fsync of the session log failed: {err.strerror or err}")
+            raise WriteFailure(self.path, err.errno or 0, None, getattr(err, "free_bytes", None), "fsync failed")
         if not self._pending:
             return
-        self._fh.write("".join(self._pending))
-        self._fh.flush()
+        block = "".join(self._pending)
+        with refused_write(self.path, needed_bytes=len(block.encode())):
+            self._fh.write(block)
+            self._fh.flush()
         self.rows_written += len(self._pending)
         self._pending.clear()
         self.blocks_written += 1
@@ -205,7 +210,8 @@ class SessionLogWriter:
             self._sync_wanted.set()
 
     def _sync(self) -> None:
-        self._fh.flush()
+        with refused_write(self.path):
+            self._fh.flush()
         self._fsync()
 
     @property
@@ -253,6 +259,7 @@ class EventLog:
         except FileExistsError:
             raise InputError("event log already exists; choose a new session name", path=self.path) from None
         except OSError as exc:
+            _raise_refused(exc, self.path)
             raise InputError(f"cannot create event log: {exc.strerror or exc}", path=self.path) from None
         self.count = 0
 
@@ -261,18 +268,30 @@ class EventLog:
         record = {"event": event, "wall_time_s": round(self._clock() - self._t0, 6)}
         record.update({k: jsonable(v, non_finite="name") for k, v in fields.items()})  # "nan" stays readable
         if not self._fh.closed:
-            self._fh.write(json.dumps(record, allow_nan=False, separators=(",", ":")) + "\n")
-            self._fh.flush()
+            with refused_write(self.path):
+                self._fh.write(json.dumps(record, allow_nan=False, separators=(",", ":")) + "\n")
+                self._fh.flush()
             if sync:
-                os.fsync(self._fh.fileno())
+                fsync(self._fh.fileno(), self.path)
         self.count += 1
         return record
 
     def close(self) -> None:
         if not self._fh.closed:
-            self._fh.flush()
-            os.fsync(self._fh.fileno())
-            self._fh.close()
+            try:
+                with refused_write(self.path):
+                    self._fh.flush()
+                fsync(self._fh.fileno(), self.path)
+            finally:
+                with contextlib.suppress(OSError):     # the buffered rest of a refused write: raised above
+                    self._fh.close()
+
+
+def _raise_refused(exc: OSError, path: Path) -> None:
+    """A log that cannot be created because the file system refuses (read-only, full): a WriteFailure."""
+    failure = WriteFailure.from_os_error(exc, path, detail="creating it")
+    if failure is not None and not isinstance(exc, (FileNotFoundError, NotADirectoryError)):
+        raise failure from None
 
 
 # ---------------------------------------------------------------------------------------------
