@@ -17,7 +17,7 @@ PID, command line and start time into the lock file; a second writer stops at on
   directory its parent holds gets :class:`BusyError` (the workers write their own run
   directories).
 * **No stale files**: the holder deletes the lock file, while still holding it, when it lets go
-  (and the directory, when the lock created it and nothing was written into it);
+  (and the directories the lock created, when nothing was written into them);
   a writer that locked a file which was deleted meanwhile (``fstat`` and ``stat`` disagree)
   tries again on the new one.
 * ``wait=True`` blocks until the lock is free instead (short critical sections, such as the
@@ -159,7 +159,7 @@ def lock_directory(directory: str | Path, *, what: str = "directory", wait: bool
         The directory or its lock file cannot be created (read-only, permission, disk full).
     """
     directory = Path(directory)
-    created = not directory.exists()
+    created = [d for d in (directory, *directory.parents) if not d.exists()]   # deepest first
     try:
         directory.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -189,12 +189,19 @@ def lock_directory(directory: str | Path, *, what: str = "directory", wait: bool
             last = entry[1] == 0
         if last:
             _release(path, entry[0])
-            if created:                   # a writer that wrote nothing leaves nothing behind
-                with contextlib.suppress(OSError):
-                    directory.rmdir()
+            _remove_empty(created)        # a writer that wrote nothing leaves nothing behind
             with _guard:
                 del _held[key]
                 _guard.notify_all()
+
+
+def _remove_empty(directories: list[Path]) -> None:
+    """Remove the directories the lock created (deepest first) as long as they are empty."""
+    for d in directories:
+        try:
+            d.rmdir()
+        except OSError:
+            return
 
 
 def _enter_held(key: str, directory: Path, what: str, wait: bool) -> list[Any] | None:

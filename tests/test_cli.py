@@ -11,6 +11,7 @@ from submodels.subject import SubjectModel
 from workbench import commands
 from workbench.cli import build_parser, main
 from workbench.workspace import SubjectWorkspace
+from workbench import exit_codes
 
 DATA = Path(__file__).resolve().parent.parent / "data"
 
@@ -27,7 +28,7 @@ def test_help_lists_every_command_module():
 
 def test_no_command_prints_help_and_fails():
     out = subprocess.run([sys.executable, "-m", "workbench"], capture_output=True, text=True)
-    assert out.returncode == 2 and "usage" in out.stdout
+    assert out.returncode == exit_codes.USAGE and "usage" in out.stdout
 
 
 def test_light_commands_do_not_import_torch():
@@ -111,7 +112,7 @@ def test_commands_write_into_a_subject_workspace_created_on_first_write(tmp_path
     ws_args = ["--workspace", str(root), "--subject", "s01"]
     rec = DATA / "subject01.csv.gz"
     # before anything is written, a reader says there is no workspace and how to make one
-    assert main(["filter", str(rec), *ws_args]) == 2
+    assert main(["filter", str(rec), *ws_args]) == exit_codes.BAD_INPUT
     err = capsys.readouterr().err
     assert "no subject workspace here" in err and f"workbench identify REC.csv --workspace {root} --subject s01" in err
     assert main(["identify", str(rec), *ws_args, "-q"]) == 0
@@ -134,9 +135,9 @@ def test_commands_write_into_a_subject_workspace_created_on_first_write(tmp_path
     assert ws.latest("models", "model", ".json") == model                  # a model bank is not "the model"
     assert ws.verify() == []
     # one place for the result: --out and --workspace together, or --workspace alone, are errors
-    assert main(["filter", str(rec), *ws_args, "--out", str(tmp_path / "e.csv")]) == 2
+    assert main(["filter", str(rec), *ws_args, "--out", str(tmp_path / "e.csv")]) == exit_codes.BAD_INPUT
     assert "give --out or --workspace, not both" in capsys.readouterr().err
-    assert main(["identify", str(rec), "--workspace", str(root)]) == 2
+    assert main(["identify", str(rec), "--workspace", str(root)]) == exit_codes.BAD_INPUT
     assert "--workspace needs --subject ID" in capsys.readouterr().err
-    assert main(["identify", str(rec), "--workspace", str(root), "--subject", "../x"]) == 2
+    assert main(["identify", str(rec), "--workspace", str(root), "--subject", "../x"]) == exit_codes.BAD_INPUT
     assert "invalid subject id" in capsys.readouterr().err and not (root / "x").exists()

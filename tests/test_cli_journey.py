@@ -24,6 +24,7 @@ from robot_helpers import RobotSimProcess, coach_actors_file  # noqa: E402  (tes
 from submodels.subject import SubjectModel
 from workbench.cli import main
 from workbench.workspace import SubjectWorkspace
+from workbench import exit_codes
 
 SUBJECT = "subject13"
 #: A two-update training run: the journey checks the workbench's plumbing, not the policy.
@@ -46,7 +47,7 @@ def test_identify_train_deploy_redesign_in_one_subject_workspace(tmp_path, capsy
     ws_args = ["--workspace", str(root), "--subject", SUBJECT]
 
     # Step 0: identify creates the subject's workspace
-    assert main(["redesign", str(rec), *ws_args]) == 2
+    assert main(["redesign", str(rec), *ws_args]) == exit_codes.BAD_INPUT
     err = capsys.readouterr().err
     assert "no subject workspace here" in err and f"--workspace {root} --subject {SUBJECT}" in err
     assert main(["identify", str(rec), *ws_args, "-q"]) == 0

@@ -17,6 +17,7 @@ import pytest
 from test_report import decode_report_images  # noqa: E402  (tests dir on sys.path)
 from workbench.cli import main
 from workbench.workspace import SubjectWorkspace
+from workbench import exit_codes
 
 #: The test demo trains paper setting 4 only (the default demo: all eight and the designed bank,
 #: 48000 decisions each), for 16 PPO updates of 32 x 300 decisions: the budget of ``workbench
@@ -95,7 +96,7 @@ def test_second_demo_adds_versions_beside_the_first():
 
 
 def test_demo_bad_arguments_are_clean_errors(capsys, tmp_path):
-    assert main(["demo", "--out", str(tmp_path), "--subject", "nobody"]) == 2
+    assert main(["demo", "--out", str(tmp_path), "--subject", "nobody"]) == exit_codes.BAD_INPUT
     assert "no bundled recording for 'nobody'" in capsys.readouterr().err
-    assert main(["demo", "--out", str(tmp_path), "--settings", "2-x"]) == 2
+    assert main(["demo", "--out", str(tmp_path), "--settings", "2-x"]) == exit_codes.BAD_INPUT
     assert not (tmp_path / "subjects").exists()

@@ -41,6 +41,7 @@ from workbench.robot.server import RobotSimServer
 from workbench.robot.session_log import read_events, read_session_log, sidecar_paths
 
 from robot_helpers import RobotSimProcess, coach_actors_file, random_actors_file  # tests dir on sys.path
+from workbench import exit_codes
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -282,7 +283,7 @@ def test_existing_log_is_refused_before_connecting(capsys, run_dir, tmp_path):
     log = tmp_path / "s.csv"
     log.write_text("keep me\n")
     code, out = deploy(capsys, run_dir, "tcp://127.0.0.1:9", log)
-    assert code == 2 and "exists already" in out and log.read_text() == "keep me\n"
+    assert code == exit_codes.BAD_INPUT and "exists already" in out and log.read_text() == "keep me\n"
 
 
 def test_unreachable_robot_is_a_clean_error(capsys, run_dir, tmp_path):
@@ -291,7 +292,7 @@ def test_unreachable_robot_is_a_clean_error(capsys, run_dir, tmp_path):
     port = s.getsockname()[1]
     s.close()                                                  # nothing listens there now
     code, out = deploy(capsys, run_dir, f"tcp://127.0.0.1:{port}", tmp_path / "s.csv")
-    assert code == 2 and "cannot connect to the robot" in out
+    assert code == exit_codes.BAD_INPUT and "cannot connect to the robot" in out
     assert not list(tmp_path.iterdir())                        # no half-made session files
 
 
@@ -318,7 +319,7 @@ def test_a_refusing_robot_leaves_no_files(capsys, run_dir, tmp_path):
     code, out = deploy(capsys, run_dir, f"tcp://127.0.0.1:{srv.getsockname()[1]}", tmp_path / "s.csv")
     th.join(3)
     srv.close()
-    assert code == 2 and "refused the session: pedal in maintenance mode" in out
+    assert code == exit_codes.BAD_INPUT and "refused the session: pedal in maintenance mode" in out
     assert not list(tmp_path.iterdir())
 
 
@@ -333,7 +334,7 @@ def test_bad_actors_file(capsys, tmp_path, mutate, match):
     mutate(data)
     p.write_text(json.dumps(data))
     code, out = deploy(capsys, p, "tcp://127.0.0.1:9", tmp_path / "s.csv")
-    assert code == 2 and match in out and "actors.json" in out
+    assert code == exit_codes.BAD_INPUT and match in out and "actors.json" in out
 
 
 def test_hmi_receives_the_session_state(capsys, run_dir, tmp_path):
@@ -387,7 +388,7 @@ def test_patient_limits_and_subject_model_reach_the_robot(capsys, run_dir, tmp_p
 
 
 def test_robot_sim_argument_errors_are_clean(capsys):
-    assert main(["robot-sim", "--port", "0", "--fault", "explode@1"]) == 2
+    assert main(["robot-sim", "--port", "0", "--fault", "explode@1"]) == exit_codes.BAD_INPUT
     assert "unknown fault 'explode'" in capsys.readouterr().err
-    assert main(["robot-sim", "--port", "0", "--speed", "0"]) == 2
+    assert main(["robot-sim", "--port", "0", "--speed", "0"]) == exit_codes.BAD_INPUT
     assert "speed must be in (0, 1000]" in capsys.readouterr().err

@@ -15,6 +15,7 @@ from submodels.controllers import PIDGains
 from submodels.settings import load_settings
 from submodels.subject import SubjectModel
 from submodels.errors import ConfigError, InputError
+from workbench import exit_codes
 
 PM_MIN, OS_MAX = 45.0, 10.0
 
@@ -178,8 +179,8 @@ def test_workbench_design_cli(tmp_path, subject, capsys):
                  "--out", str(out)]) == 0
     s = load_controller_bank(out)
     assert len(s.machine_pid) == 1 and s.reward.comfort == 8.0
-    assert main(["design", "--model", str(tmp_path / "missing.json"), "--out", str(tmp_path / "B2.json")]) == 2
+    assert main(["design", "--model", str(tmp_path / "missing.json"), "--out", str(tmp_path / "B2.json")]) == exit_codes.BAD_INPUT
     assert "missing.json" in capsys.readouterr().err
     assert not (tmp_path / "B2.json").exists()
-    assert main(["design", "--model", str(model), "--bank-size", "0", "--out", str(tmp_path / "B3.json")]) == 2
+    assert main(["design", "--model", str(model), "--bank-size", "0", "--out", str(tmp_path / "B3.json")]) == exit_codes.BAD_INPUT
     assert "--bank-size" in capsys.readouterr().err

@@ -27,6 +27,7 @@ from submodels.estimation import (BatchedKalmanFilter, BatchedMMAE, FilterConfig
 from submodels.settings import load_setting
 from submodels.subject import SensorNoise, SubjectModel
 from submodels.errors import ConfigError, InputError
+from workbench import exit_codes
 
 DT = 0.01
 
@@ -550,9 +551,9 @@ def test_workbench_filter_bad_input_writes_nothing(tmp_path, subject, capsys):
     model = tmp_path / "model.json"
     subject.save(model)
     out = tmp_path / "est.csv"
-    assert main(["filter", str(rec), "--model", str(model), "--out", str(out)]) == 2
+    assert main(["filter", str(rec), "--model", str(model), "--out", str(out)]) == exit_codes.BAD_INPUT
     err = capsys.readouterr().err
     assert "rec.csv" in err and "line 3" in err and "pedal_angle_deg" in err
     assert not out.exists()
-    assert main(["filter", str(rec), "--model", str(tmp_path / "none.json"), "--out", str(out)]) == 2
+    assert main(["filter", str(rec), "--model", str(tmp_path / "none.json"), "--out", str(out)]) == exit_codes.BAD_INPUT
     assert "none.json" in capsys.readouterr().err

@@ -21,6 +21,7 @@ import pytest
 from workbench.cli import main
 from submodels.errors import InputError
 from workbench.hmi import STATE_KEYS, HmiServer, validate_state
+from workbench import exit_codes
 from workbench.hmi.sources import (DEMO_CYCLE, SessionTrace, demo_state, read_session_trace, replay,
                                    run_demo)
 
@@ -403,9 +404,9 @@ def test_hmi_command_serves_demo_and_replay(tmp_path, mode):
 
 def test_hmi_command_reports_bad_replay_file(tmp_path, capsys):
     missing = tmp_path / "none.csv"
-    assert main(["hmi", "--port", "0", "--replay", str(missing)]) == 2
+    assert main(["hmi", "--port", "0", "--replay", str(missing)]) == exit_codes.BAD_INPUT
     assert f"workbench hmi: error: {missing}: file not found" in capsys.readouterr().err
-    assert main(["hmi", "--port", "0", "--demo", "--speed", "-1"]) == 2
+    assert main(["hmi", "--port", "0", "--demo", "--speed", "-1"]) == exit_codes.BAD_INPUT
 
 
 # -- hardening: Host header, connection cap, request deadline (issue 16) ---------------------------------

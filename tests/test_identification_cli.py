@@ -13,6 +13,7 @@ from identification.bank import load_model_bank
 from identification.synthetic import SUBJECTS
 from submodels.subject import SubjectModel
 from workbench.cli import main
+from workbench import exit_codes
 
 DATA = Path(__file__).resolve().parents[1] / "data"
 
@@ -47,7 +48,7 @@ def test_identify_bad_input_exits_nonzero_without_output(tmp_path, capsys, corru
     out = tmp_path / "out" / "model.json"
     out.parent.mkdir()
     rc = main(["identify", str(bad), "--subject", "x", "--out", str(out)])
-    assert rc == 2
+    assert rc == exit_codes.BAD_INPUT
     err = capsys.readouterr().err
     assert "workbench identify: error:" in err
     assert re.search(message, err), err
@@ -59,7 +60,7 @@ def test_identify_short_segment_message(tmp_path, capsys):
     short = tmp_path / "short.csv"
     short.write_text("\n".join(lines[:900]) + "\n")  # 9 s of indicator following, no plant part
     out = tmp_path / "m.json"
-    assert main(["identify", str(short), "--subject", "x", "--out", str(out)]) == 2
+    assert main(["identify", str(short), "--subject", "x", "--out", str(out)]) == exit_codes.BAD_INPUT
     assert "too short to fit" in capsys.readouterr().err
     assert not out.exists() and not out.with_suffix(".png").exists()
 
@@ -94,11 +95,11 @@ def test_bank_command(tmp_path, capsys):
 def test_bank_command_errors(tmp_path, capsys):
     paths = _truth_models(tmp_path)[:2]
     out = tmp_path / "bank.json"
-    assert main(["bank", *map(str, paths), "--clusters", "3", "--out", str(out)]) == 2
+    assert main(["bank", *map(str, paths), "--clusters", "3", "--out", str(out)]) == exit_codes.BAD_INPUT
     assert "2 model(s) cannot form 3 clusters" in capsys.readouterr().err
     assert not out.exists()
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"schema": "nope"}))
-    assert main(["bank", str(bad), "--clusters", "1", "--out", str(out)]) == 2
+    assert main(["bank", str(bad), "--clusters", "1", "--out", str(out)]) == exit_codes.BAD_INPUT
     assert "bad.json, column 'schema'" in capsys.readouterr().err
     assert not out.exists()

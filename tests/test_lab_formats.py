@@ -30,6 +30,7 @@ from submodels.plant import PedalParams
 from submodels.subject import SubjectModel
 from workbench.cli import main
 from xdf_writer import XdfStream, write_xdf
+from workbench import exit_codes
 
 DATA = Path(__file__).resolve().parents[1] / "data"
 LBF_N = 4.4482216152605  # 1 lbf in N (exact by definition: 0.45359237 kg x 9.80665 m/s^2)
@@ -325,7 +326,7 @@ def test_convert_mat_to_csv_and_back_carries_the_sidecar(tmp_path, rec01):
     again = save_recording(back, tmp_path / "again.mat")
     np.testing.assert_array_equal(read_recording(again).columns["front_pressure_n"], rec01.columns["front_pressure_n"])
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["s01.csv.gz", "s01.json"]
-    assert main(["convert", str(mat), "--out", str(mat)]) == 2
+    assert main(["convert", str(mat), "--out", str(mat)]) == exit_codes.BAD_INPUT
 
 
 # ---------------------------------------------------------------------------------------
@@ -508,7 +509,7 @@ def test_xdf_identify_and_convert_commands(tmp_path, rec01):
     direct = SubjectModel.load(model)
     again = identify([out])
     assert direct.biofeedback.gain_n == pytest.approx(again.biofeedback.params["gain_n"], rel=1e-12)
-    assert main(["identify", str(path), "--out", str(model), "--no-plot"]) == 2   # an XDF file needs --map
+    assert main(["identify", str(path), "--out", str(model), "--no-plot"]) == exit_codes.BAD_INPUT   # an XDF file needs --map
 
 
 # ---------------------------------------------------------------------------------------
@@ -585,10 +586,10 @@ def test_export_model_bank_to_mat_and_json(tmp_path):
 
 def test_export_model_errors(tmp_path, capsys):
     (tmp_path / "x.json").write_text(json.dumps({"schema": "dammrl.controller-bank/1"}))
-    assert main(["export-model", str(tmp_path / "x.json")]) == 2
+    assert main(["export-model", str(tmp_path / "x.json")]) == exit_codes.BAD_INPUT
     assert "x.json, column 'schema': not a subject model or model bank" in capsys.readouterr().err
     FOPDT_MODEL.save(tmp_path / "m.json")
-    assert main(["export-model", str(tmp_path / "m.json"), "--sample-time", "0"]) == 2
+    assert main(["export-model", str(tmp_path / "m.json"), "--sample-time", "0"]) == exit_codes.BAD_INPUT
     assert "column '--sample-time': must be a finite number > 0" in capsys.readouterr().err
     assert not (tmp_path / "m.mat").exists()
 
@@ -598,7 +599,7 @@ def test_xdf_without_pyxdf_names_the_extra(tmp_path, monkeypatch, capsys):
     path = write_xdf(tmp_path / "e.xdf", [_pedal_stream(t, 10 * t, np.zeros(10))])
     (tmp_path / "m.toml").write_text("[columns]\npedal_angle_deg = { stream = 'pedal', source = 'angle' }\n")
     monkeypatch.setitem(sys.modules, "pyxdf", None)  # what an install without the [lsl] extra sees
-    assert main(["convert", str(path), "--map", str(tmp_path / "m.toml"), "--out", str(tmp_path / "e.csv")]) == 2
+    assert main(["convert", str(path), "--map", str(tmp_path / "m.toml"), "--out", str(tmp_path / "e.csv")]) == exit_codes.BAD_INPUT
     err = capsys.readouterr().err
     assert "pip install 'dammrl-workbench[lsl]'" in err and "Traceback" not in err
     assert not (tmp_path / "e.csv").exists()

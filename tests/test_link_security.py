@@ -18,6 +18,7 @@ from workbench.cli import main
 from workbench.robot import protocol as proto
 from workbench.robot.runtime import DeployConfig, DeployRuntime, load_actors
 from workbench.robot.server import RobotSimServer
+from workbench import exit_codes
 
 pytestmark = pytest.mark.timeout(60)
 KEY = key_for_tests()
@@ -110,7 +111,7 @@ def test_deploy_with_a_wrong_key_is_refused(capsys, run_dir, tmp_path):
     with RobotSimServer(speed=1.0, key=KEY) as srv:
         code = main(["deploy", str(run_dir), "--robot", srv.url, "--log", str(tmp_path / "s.csv"),
                      "--key-file", str(key_file(tmp_path, key_for_tests()))])
-    assert code == 2 and "authentication failed" in capsys.readouterr().err
+    assert code == exit_codes.BAD_INPUT and "authentication failed" in capsys.readouterr().err
     assert not (tmp_path / "s.csv").exists()
 
 

@@ -18,6 +18,7 @@ from submodels.errors import InputError
 from submodels.settings import load_setting
 from submodels.subject import SubjectModel
 from workbench.robot.runtime import DeployConfig, DeployRuntime, _SessionState
+from workbench import exit_codes
 
 WEAK = SubjectModel(subject="weak", biofeedback=FOPDT(gain_n=10.0, time_constant_s=0.09, delay_s=0.19))
 STRONG = SubjectModel(subject="strong", biofeedback=FOPDT(gain_n=40.0, time_constant_s=0.12, delay_s=0.25))
@@ -217,5 +218,5 @@ def test_training_over_a_perturbed_bank_records_its_population_and_observes_the_
 def test_perturb_without_a_model_bank_is_refused_by_name(tmp_path, capsys):
     from workbench.cli import main
 
-    assert main(["train", "--setting", "4", "--perturb", "2", "--out", str(tmp_path / "run")]) == 2
+    assert main(["train", "--setting", "4", "--perturb", "2", "--out", str(tmp_path / "run")]) == exit_codes.BAD_INPUT
     assert "--perturb" in capsys.readouterr().err and not (tmp_path / "run").exists()

@@ -23,6 +23,7 @@ from submodels.subject import SubjectModel
 from workbench.cli import main
 from workbench.extras import missing_extra_message
 from workbench.pipeline import bundled_data_dir, bundled_recordings
+from workbench import exit_codes
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / "data"
@@ -85,7 +86,7 @@ def test_identify_plot_follows_the_suffix(tmp_path, capsys):
     text = (tmp_path / "fit.svg").read_text()
     assert "<svg" in text[:1000]
     assert main(["identify", str(DATA / "subject01.csv.gz"), "--out", str(out), "--plot",
-                 str(tmp_path / "fit.jpeg"), "--quiet"]) == 2
+                 str(tmp_path / "fit.jpeg"), "--quiet"]) == exit_codes.BAD_INPUT
     assert ".png, .pdf, .svg" in capsys.readouterr().err
 
 

@@ -16,6 +16,7 @@ from submodels.plant import PedalParams
 from submodels.subject import SubjectModel
 from workbench.cli import main
 from submodels.errors import InputError
+from workbench import exit_codes
 
 DATA = Path(__file__).resolve().parents[1] / "data"
 
@@ -117,6 +118,6 @@ def test_cli_fits_the_terms_into_the_model_file(tmp_path, capsys):
     assert model.plant.coulomb_friction_nm == pytest.approx(1.8, rel=0.05)
     capsys.readouterr()
     bad = tmp_path / "bad.json"
-    assert main(["identify", str(segs[0].recording.path), "--out", str(bad), "--plant-terms", "coulomb,spring"]) == 2
+    assert main(["identify", str(segs[0].recording.path), "--out", str(bad), "--plant-terms", "coulomb,spring"]) == exit_codes.BAD_INPUT
     assert "column '--plant-terms': unknown plant term 'spring'" in capsys.readouterr().err
     assert not bad.exists()

@@ -23,6 +23,7 @@ from submodels.errors import ConfigError, InputError
 from workbench.redesign import redesign, simulate_session
 from workbench.session_spec import SessionSpec, check_spec, evaluate_session, evaluate_signals
 from workbench.workspace import SubjectWorkspace
+from workbench import exit_codes
 
 DEMO_STEPS = DEMO_ARGS[DEMO_ARGS.index("--steps") + 1]
 
@@ -84,7 +85,7 @@ def test_session_file_with_bad_rows_is_a_clear_error(tmp_path):
             evaluate_session(p)
     p = tmp_path / "text.csv"
     code = main(["redesign", str(p), "--subject", "s1", "--workspace", str(tmp_path / "ws"), "--check-only"])
-    assert code == 2
+    assert code == exit_codes.BAD_INPUT
     assert not (tmp_path / "ws").exists()       # nothing written for a bad session
 
 

@@ -17,6 +17,7 @@ from submodels.subject import SubjectModel
 from workbench import pipeline, study, study_report
 from workbench.session_spec import SessionSpec, check_spec, evaluate_session
 from workbench.study import MULTIPLE, SINGLE
+from workbench import exit_codes
 
 NAMES = [s.subject for s in SUBJECTS]
 
@@ -227,10 +228,10 @@ def test_the_command_refuses_bad_options_before_any_work(tmp_path, capsys):
 
     empty = tmp_path / "empty"
     empty.mkdir()
-    assert main(["study", "--out", str(tmp_path / "o"), "--data", str(empty)]) == 2
+    assert main(["study", "--out", str(tmp_path / "o"), "--data", str(empty)]) == exit_codes.BAD_INPUT
     assert "a study needs recordings of at least two subjects" in capsys.readouterr().err
-    assert main(["study", "--out", str(tmp_path / "o"), "--folds", "1"]) == 2
+    assert main(["study", "--out", str(tmp_path / "o"), "--folds", "1"]) == exit_codes.BAD_INPUT
     assert "column '--folds': needs 2 to 13 folds for 13 subjects, got 1" in capsys.readouterr().err
-    assert main(["study", "--out", str(tmp_path / "o"), "--settings", "2,9"]) == 2
+    assert main(["study", "--out", str(tmp_path / "o"), "--settings", "2,9"]) == exit_codes.BAD_INPUT
     assert "unknown setting(s) [9]" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()

@@ -19,6 +19,7 @@ from rl.runs import TrainingRun, load_checkpoint, load_trainer, read_metrics
 from submodels.settings import load_setting
 from workbench import cli
 from submodels.errors import ConfigError, InputError
+from workbench import exit_codes
 
 SHORT = EnvConfig(episode_s=3.0)          # 30 decisions per episode
 
@@ -204,7 +205,7 @@ def test_cli_train_evaluate_export(tmp_path, capsys):
     assert rows[0].startswith("episode,return,discounted_return") and len(rows) == 4
     assert json.loads((run_dir / "evaluation.json").read_text())["tracking_mse_deg2"] == summary["tracking_mse_deg2"]
     assert cli.main(["export", str(run_dir), "--no-onnx"]) == 0
-    assert cli.main(["train", "--setting", "4", "--gae-lambda", "2", "--out", str(tmp_path / "r2")]) == 2
+    assert cli.main(["train", "--setting", "4", "--gae-lambda", "2", "--out", str(tmp_path / "r2")]) == exit_codes.BAD_INPUT
     assert "gae_lambda" in capsys.readouterr().err
 
 

@@ -88,7 +88,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ==========================================  ==================================================
     """
     argv = list(sys.argv[1:] if argv is None else argv)
-    command = next((a for a in argv if not a.startswith("-")), None)
+    command = _command_name(argv)
     known = {name for name, _ in _command_modules()}
     args = None
     try:
@@ -123,6 +123,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _fail(command, str(failure), exit_codes.WRITE_FAILED)
     except Exception:
         return _internal(command, args)
+
+
+def _command_name(argv: Sequence[str]) -> str | None:
+    """The command's name: the first word that is neither an option nor a global option's value."""
+    skip = False
+    for a in argv:
+        if skip:
+            skip = False
+        elif a in _options.GLOBAL_OPTIONS_WITH_VALUE:
+            skip = True
+        elif not a.startswith("-"):
+            return a
+    return None
 
 
 def _fail(command: str | None, message: str, code: int, *, prefix: str = "error: ") -> int:

@@ -274,6 +274,8 @@ def input_path(args: argparse.Namespace, attr: str, kind: str, stem: str | None,
 # ---------------------------------------------------------------------------------------------
 # --log-file PATH [--log-format text|json]
 # ---------------------------------------------------------------------------------------------
+#: Global options that take a value (the CLI skips their values when it looks for the command's name).
+GLOBAL_OPTIONS_WITH_VALUE = ("--log-file", "--log-format")
 #: Loggers of the lower layers whose records reach the command's stderr and log file too.
 LIBRARY_LOGGERS = ("rl", "identification", "submodels")
 
@@ -407,17 +409,20 @@ def run_dir_written(args: argparse.Namespace) -> str | None:
 
 
 def locks_output(directory: Callable[[argparse.Namespace], str | Path | None] | None = None, *,
-                 what: str = "output directory") -> Callable[[Callable[[argparse.Namespace], int]],
-                                                             Callable[[argparse.Namespace], int]]:
+                 what: str = "output directory", when: Callable[[argparse.Namespace], bool] | None = None
+                 ) -> Callable[[Callable[[argparse.Namespace], int]], Callable[[argparse.Namespace], int]]:
     """Decorate a command's ``run(args)`` to hold :func:`writer_lock` while it runs.
 
-    ``directory(args)``: the directory it writes outside a workspace (None: none to lock).
+    ``directory(args)``: the directory it writes outside a workspace (None: none to lock);
+    ``when(args)``: whether this invocation writes at all (default: it does).
     A second writer of the same directory stops at once (:class:`submodels.errors.BusyError`,
     exit code :data:`workbench.exit_codes.BUSY`).
     """
     def decorate(run: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
         @functools.wraps(run)
         def locked(args: argparse.Namespace) -> int:
+            if when is not None and not when(args):
+                return run(args)
             with writer_lock(args, None if directory is None else directory(args), what=what):
                 return run(args)
         return locked
@@ -428,4 +433,4 @@ __all__ = ["add_global_options", "verbosity", "configure_output", "say", "detail
            "progress_enabled", "DeprecatedAlias", "add_deprecated_alias", "add_workers", "workers",
            "add_workspace", "workspace", "writes_to_workspace", "newest", "input_path", "writer_lock",
            "locks_output", "run_dir_written", "add_log_file_options", "configure_log_file", "log_file_of",
-           "to_log_file", "LIBRARY_LOGGERS"]
+           "to_log_file", "LIBRARY_LOGGERS", "GLOBAL_OPTIONS_WITH_VALUE"]

@@ -30,7 +30,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="with --lsl: wait up to S seconds for a consumer of the markers first (default 0)")
 
 
-@_options.locks_output()
+@_options.locks_output(when=lambda args: not args.check_only)
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
