@@ -48,6 +48,7 @@ from submodels.subject import SubjectModel
 
 _LOG = logging.getLogger(__name__)
 
+
 # --------------------------------------------------------------------------------------------
 # The batched simulator as the trainer's environment
 # --------------------------------------------------------------------------------------------
@@ -362,20 +363,27 @@ def train(setting: int | Setting | None = None, out: str | Path = "run", *, mode
             start = _warm_start(out, init_from, setting, model, bank, config, seed, env_config)
         else:
             start = _fresh_start(out, setting, model, bank, config, seed, env_config, model_bank, observe_bank, perturb)
-        run, cfg, (models, weights) = start.run, start.run.config, start.population
-        out.mkdir(parents=True, exist_ok=True)
-        env = make_env(start.setting, models, cfg.num_envs, rollout_seed(run.seed, 0), start.env_config, weights)
-        ppo = build_trainer(run, env)
-        _restore(ppo, start, out, resume, note)
-        run.status = "running"
-        run.save()
-        t_start, wall0 = time.perf_counter(), run.wall_time_s
-        stop_at = cfg.num_updates if max_updates is None else min(cfg.num_updates, ppo.update_index + int(max_updates))
-        _run_updates(ppo, env, run, out, stop_at=stop_at, checkpoint_every=checkpoint_every, progress=progress,
-                     wall_time=lambda: wall0 + time.perf_counter() - t_start, tensorboard=tensorboard)
-        if ppo.update_index >= cfg.num_updates:
-            _complete(ppo, start, out, wall0 + time.perf_counter() - t_start)
-        return run
+        return _train_from(start, out, resume=resume, note=note, max_updates=max_updates,
+                           checkpoint_every=checkpoint_every, progress=progress, tensorboard=tensorboard)
+
+
+def _train_from(start: _Start, out: Path, *, resume: bool, note: Callable[[str], None], max_updates: int | None,
+                checkpoint_every: int, progress: bool, tensorboard: str | Path | None) -> TrainingRun:
+    """The training of :func:`train` from its start (fresh, resumed or warm), in the locked run directory."""
+    run, cfg, (models, weights) = start.run, start.run.config, start.population
+    out.mkdir(parents=True, exist_ok=True)
+    env = make_env(start.setting, models, cfg.num_envs, rollout_seed(run.seed, 0), start.env_config, weights)
+    ppo = build_trainer(run, env)
+    _restore(ppo, start, out, resume, note)
+    run.status = "running"
+    run.save()
+    t_start, wall0 = time.perf_counter(), run.wall_time_s
+    stop_at = cfg.num_updates if max_updates is None else min(cfg.num_updates, ppo.update_index + int(max_updates))
+    _run_updates(ppo, env, run, out, stop_at=stop_at, checkpoint_every=checkpoint_every, progress=progress,
+                 wall_time=lambda: wall0 + time.perf_counter() - t_start, tensorboard=tensorboard)
+    if ppo.update_index >= cfg.num_updates:
+        _complete(ppo, start, out, wall0 + time.perf_counter() - t_start)
+    return run
 
 
 def _complete(ppo: DualAgentPPO, start: _Start, out: Path, wall_time_s: float) -> None:
