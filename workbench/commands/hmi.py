@@ -7,11 +7,11 @@ session state; this command serves the same page fed by a session log or by a de
 from __future__ import annotations
 
 import argparse
-import sys
 import threading
 
 from submodels.errors import InputError
 from workbench import exit_codes
+from workbench.commands import _options
 
 HELP = "serve the patient's visual indicator page (HMI): replay a session log or run a demo"
 
@@ -43,8 +43,9 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("--replay and --demo are exclusive")
     trace = read_session_trace(args.replay) if args.replay is not None else None
 
+    say = _options.say(args, prefix="workbench hmi: ")
     server = HmiServer(host=args.host, port=args.port).start()
-    print(f"workbench hmi: indicator page at {server.url} (Ctrl-C to stop)", file=sys.stderr, flush=True)
+    say(f"indicator page at {server.url} (Ctrl-C to stop)")
     stop = threading.Event()
     timer = None
     if args.duration is not None:
@@ -56,13 +57,13 @@ def run(args: argparse.Namespace) -> int:
             run_demo(server.publish, stop=stop)
         elif trace is not None:
             if replay(server.publish, trace, speed=args.speed, stop=stop):
-                print(f"workbench hmi: replay of {args.replay} finished; still serving", file=sys.stderr)
+                say(f"replay of {args.replay} finished; still serving")
             stop.wait()
         else:
-            print("workbench hmi: no --replay or --demo: the page waits for a session", file=sys.stderr)
+            say("no --replay or --demo: the page waits for a session")
             stop.wait()
     except KeyboardInterrupt:
-        print("workbench hmi: stopped", file=sys.stderr)
+        say("stopped")
     finally:
         if timer is not None:
             timer.cancel()

@@ -8,7 +8,6 @@ until the operator resets it locally: ``kill -USR1 PID`` (the reset button of th
 from __future__ import annotations
 
 import argparse
-import sys
 
 from workbench.commands import _options
 
@@ -67,9 +66,7 @@ def run(args: argparse.Namespace) -> int:
     limits = RobotLimits.load(args.limits, subject.plant) if args.limits else None
     key = load_session_key(args.key_file)
 
-    def log(msg: str) -> None:
-        print(msg, file=sys.stderr, flush=True)
-
+    log = _options.say(args)
     server = RobotSimServer(subject, port=args.port, speed=args.speed, seed=args.seed, faults=faults,
                             sessions=args.sessions, link_timeout_s=args.link_timeout, limits=limits, key=key,
                             host=args.host, elastic=not args.strict_timing, log=log)
