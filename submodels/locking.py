@@ -40,7 +40,7 @@ import threading
 from pathlib import Path
 from typing import Any, Iterator
 
-from submodels.errors import BusyError, WriteFailure
+from submodels.errors import BusyError, InputError, WriteFailure
 
 #: The lock file's name inside a locked directory (deleted when the lock is released).
 LOCK_NAME = ".dammrl-writer.lock"
@@ -157,11 +157,15 @@ def lock_directory(directory: str | Path, *, what: str = "directory", wait: bool
         Another process holds the lock (and ``wait`` is False).
     WriteFailure
         The directory or its lock file cannot be created (read-only, permission, disk full).
+    InputError
+        ``directory`` (or a parent) is a file.
     """
     directory = Path(directory)
     created = [d for d in (directory, *directory.parents) if not d.exists()]   # deepest first
     try:
         directory.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError):
+        raise InputError(f"is not a directory (the {what} must be one)", path=directory) from None
     except OSError as exc:
         failure = WriteFailure.from_os_error(exc, directory, detail="creating the directory")
         if failure is None:

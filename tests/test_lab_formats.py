@@ -599,7 +599,7 @@ def test_xdf_without_pyxdf_names_the_extra(tmp_path, monkeypatch, capsys):
     path = write_xdf(tmp_path / "e.xdf", [_pedal_stream(t, 10 * t, np.zeros(10))])
     (tmp_path / "m.toml").write_text("[columns]\npedal_angle_deg = { stream = 'pedal', source = 'angle' }\n")
     monkeypatch.setitem(sys.modules, "pyxdf", None)  # what an install without the [lsl] extra sees
-    assert main(["convert", str(path), "--map", str(tmp_path / "m.toml"), "--out", str(tmp_path / "e.csv")]) == exit_codes.BAD_INPUT
+    assert main(["convert", str(path), "--map", str(tmp_path / "m.toml"), "--out", str(tmp_path / "e.csv")]) == exit_codes.USAGE
     err = capsys.readouterr().err
     assert "pip install 'dammrl-workbench[lsl]'" in err and "Traceback" not in err
     assert not (tmp_path / "e.csv").exists()

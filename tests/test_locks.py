@@ -135,11 +135,11 @@ def test_a_waiting_writer_gets_the_lock_when_the_holder_lets_go(tmp_path):
     t.join()
 
 
-def test_a_lock_that_created_its_directory_removes_it_when_nothing_was_written(tmp_path):
+def test_a_lock_that_created_its_directories_removes_them_when_nothing_was_written(tmp_path):
     d = tmp_path / "new" / "run"
     with lock_directory(d):
         assert d.is_dir()
-    assert not d.exists() and (tmp_path / "new").is_dir()
+    assert not (tmp_path / "new").exists() and tmp_path.is_dir()       # every directory it made, only those
     with lock_directory(d):
         (d / "run.json").write_text("{}")
     assert (d / "run.json").is_file() and not (d / LOCK_NAME).exists()
@@ -276,3 +276,11 @@ def test_two_reproductions_into_one_output(tmp_path):
         kill(first)
     with lock_directory(out):                               # the killed holder stops no new writer
         pass
+
+
+def test_a_file_where_the_directory_should_be_is_bad_input(tmp_path, capsys):
+    f = tmp_path / "run"
+    f.write_text("not a run")
+    assert main(["reproduce", "--out", str(f), "--steps", "120"]) == exit_codes.BAD_INPUT
+    assert f"{f}: is not a directory (the reproduction output must be one)" in capsys.readouterr().err
+    assert f.read_text() == "not a run"
