@@ -130,3 +130,13 @@ def test_rl_notes_go_through_logging(tmp_path, capsys):
     rows = [json.loads(ln) for ln in log.read_text().splitlines()]
     assert rows[-1]["logger"] == "rl.train" and rows[-1]["message"] == f"{run}: run already complete (1 updates)"
     _options.configure_log_file(None)
+
+
+def test_a_commands_own_log_option_is_not_taken_for_log_file():
+    from workbench.cli import build_parser
+
+    argv = ["--log-file", "wb.log", "deploy", "RUN", "--robot", "tcp://127.0.0.1:1", "--log", "s.csv"]
+    args = build_parser(only="deploy").parse_args(argv)
+    assert args.log == "s.csv" and args.log_file == "wb.log" and args.command == "deploy"
+    args = build_parser(only="deploy").parse_args(argv[2:] + ["--log-format", "json"])
+    assert args.log == "s.csv" and args.log_file is None and args.log_format == "json"

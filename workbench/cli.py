@@ -52,7 +52,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
         a heavy module does not slow every other command down.
     """
     parser = argparse.ArgumentParser(
-        prog="workbench",
+        prog="workbench", allow_abbrev=False,   # a command's own --log is not an abbreviation of --log-file
         description="DAMMRL workbench: identify sub-models, design sub-controller banks, "
         "train the dual-agent policy, deploy to the robot and report.",
     )
