@@ -236,3 +236,23 @@ def test_study_on_a_full_disk_fails_named_and_carries_on_once_there_is_more_spac
     assert "checkpoint.pt: file too large" in more.stderr
     assert sorted(p.name for p in (out / "models").glob("*.json")) == ["subject01.json", "subject13.json"]
     assert leftovers(out) == []
+
+
+def test_a_session_log_that_runs_out_of_space_raises_the_same_named_error(tmp_path):
+    """The runtime turns this OSError into its protective stop (tests/test_controller_stop.py)."""
+    path = tmp_path / "s.csv"
+    code = ("import sys\nfrom submodels.errors import WriteFailure\n"
+            "from workbench.robot.session_log import SessionLogWriter\n"
+            "w = SessionLogWriter(sys.argv[1], ('time_s', 'x'), block_rows=100)\n"
+            "try:\n    for i in range(100_000):\n        w.append((i * 0.01, 1.0))\n"
+            "except WriteFailure as exc:\n    print(isinstance(exc, OSError), exc.errno, w.rows_written)\n"
+            "    print(exc)\n")
+    out = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, env=_env(),
+                         check=True, timeout=120, preexec_fn=_file_size_limit(20_000)).stdout.splitlines()
+    ok, code_, rows = out[0].split()
+    assert ok == "True" and int(code_) == errno.EFBIG and int(rows) > 0
+    assert out[1].startswith(f"cannot write {path}: file too large") and "needed" in out[1]
+    lines = path.read_text().split("\n")
+    complete = lines[1:-1]                            # the header, whole rows, a torn last line (or "")
+    assert len(complete) >= int(rows) and all(len(ln.split(",")) == 2 for ln in complete)
+    assert path.stat().st_size <= 20_000              # every block reported written is on disk
