@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import sys
 import time
 from dataclasses import dataclass
@@ -40,9 +41,12 @@ from rl.runs import (
 from rl.simulator import BatchedRehabSim, EnvConfig
 from submodels.errors import ConfigError, InputError
 from submodels.io import atomic_path
+from submodels.locking import lock_directory
 from submodels.model_bank import FEATURES, perturbed_population, read_model_bank
 from submodels.settings import Setting, load_controller_bank, load_setting
 from submodels.subject import SubjectModel
+
+_LOG = logging.getLogger(__name__)
 
 
 # --------------------------------------------------------------------------------------------
@@ -323,7 +327,7 @@ def train(setting: int | Setting | None = None, out: str | Path = "run", *, mode
     progress : bool
         Show a tqdm progress bar on stderr.
     log : callable, optional
-        ``log(str)`` for one-line notes (default: print to stderr).
+        ``log(str)`` for one-line notes (default: the ``rl.train`` logger, level INFO).
     tensorboard : path, optional
         Also write the metrics to this TensorBoard log directory (the ``[tensorboard]`` extra).
     model_bank : path or (models, weights), optional
@@ -336,20 +340,36 @@ def train(setting: int | Setting | None = None, out: str | Path = "run", *, mode
     Returns
     -------
     TrainingRun
+
+    Raises
+    ------
+    submodels.errors.BusyError
+        Another process is writing ``out`` (:func:`submodels.locking.lock_directory`).
+    submodels.errors.WriteFailure
+        A checkpoint, ``run.json`` or the metrics could not be written (disk full, ...); the
+        previous checkpoint stays, so ``resume=True`` carries on once there is space.
     """
     out = Path(out)
-    note = log or (lambda s: print(s, file=sys.stderr))
-    if checkpoint_every < 1:
-        raise ConfigError("must be >= 1", column="checkpoint_every")
-    if resume:
-        start = _resumed_start(out, config)
-        if start.state is None:
-            note(f"{out}: run already complete ({start.run.updates} updates)")
-            return start.run
-    elif init_from is not None:
-        start = _warm_start(out, init_from, setting, model, bank, config, seed, env_config)
-    else:
-        start = _fresh_start(out, setting, model, bank, config, seed, env_config, model_bank, observe_bank, perturb)
+    note = log or _LOG.info
+    with lock_directory(out, what="training run"):    # one writer per run directory
+        if checkpoint_every < 1:
+            raise ConfigError("must be >= 1", column="checkpoint_every")
+        if resume:
+            start = _resumed_start(out, config)
+            if start.state is None:
+                note(f"{out}: run already complete ({start.run.updates} updates)")
+                return start.run
+        elif init_from is not None:
+            start = _warm_start(out, init_from, setting, model, bank, config, seed, env_config)
+        else:
+            start = _fresh_start(out, setting, model, bank, config, seed, env_config, model_bank, observe_bank, perturb)
+        return _train_from(start, out, resume=resume, note=note, max_updates=max_updates,
+                           checkpoint_every=checkpoint_every, progress=progress, tensorboard=tensorboard)
+
+
+def _train_from(start: _Start, out: Path, *, resume: bool, note: Callable[[str], None], max_updates: int | None,
+                checkpoint_every: int, progress: bool, tensorboard: str | Path | None) -> TrainingRun:
+    """The training of :func:`train` from its start (fresh, resumed or warm), in the locked run directory."""
     run, cfg, (models, weights) = start.run, start.run.config, start.population
     out.mkdir(parents=True, exist_ok=True)
     env = make_env(start.setting, models, cfg.num_envs, rollout_seed(run.seed, 0), start.env_config, weights)

@@ -33,6 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the simulated check session")
 
 
+@_options.locks_output()
 def run(args: argparse.Namespace) -> int:
     from submodels.errors import ConfigError
     from workbench.new_patient import NewPatientOptions, new_patient
