@@ -42,7 +42,6 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
-import scipy.signal
 
 from identification.recording import sidecar_path
 from submodels.biofeedback import FOPDT, SOPDT, BiofeedbackModel
@@ -184,8 +183,12 @@ class SyntheticRecording:
     truth: dict[str, Any]
 
 
-def _indicator_sequence(n_log: int, rng: np.random.Generator, protocol: Protocol) -> np.ndarray:
-    """Random indicator levels in -2..2 held ``hold_range_s``; consecutive levels differ; ends at rest."""
+def indicator_sequence(n_log: int, rng: np.random.Generator, protocol: Protocol) -> np.ndarray:
+    """Random indicator levels in -2..2 held ``hold_range_s``; consecutive levels differ; ends at rest.
+
+    The Step-0 biofeedback schedule, one value per logging sample (``protocol.log_dt_s``): the
+    bundled recordings and ``workbench pre-experiment`` on a robot both draw it here.
+    """
     levels = np.array(INDICATOR_LEVELS)
     out = np.zeros(n_log)
     i = 0
@@ -201,7 +204,9 @@ def _indicator_sequence(n_log: int, rng: np.random.Generator, protocol: Protocol
     return out
 
 
-def _torque_sequence(n_log: int, amplitude_nm: float, rng: np.random.Generator, protocol: Protocol) -> np.ndarray:
+def torque_sequence(n_log: int, amplitude_nm: float, rng: np.random.Generator, protocol: Protocol) -> np.ndarray:
+    """Open-loop multilevel random torque [N m], uniform in +-``amplitude_nm``, each level held
+    ``torque_hold_range_s``: the Step-0 plant excitation, one value per logging sample."""
     out = np.zeros(n_log)
     lo, hi = (max(1, int(round(x / protocol.log_dt_s))) for x in protocol.torque_hold_range_s)
     i = 0
@@ -214,6 +219,8 @@ def _torque_sequence(n_log: int, amplitude_nm: float, rng: np.random.Generator, 
 
 def _coloured_noise(n: int, std: float, tau_s: float, dt_s: float, rng: np.random.Generator) -> np.ndarray:
     """Stationary first-order (AR(1)) noise with standard deviation ``std`` and correlation time ``tau_s``."""
+
+    import scipy.signal
 
     a = math.exp(-dt_s / tau_s)
     w = rng.normal(0.0, std * math.sqrt(1 - a * a), n)
@@ -235,10 +242,10 @@ def generate_recording(subject: SyntheticSubject, rng: np.random.Generator,
     i_pl1 = i_pl0 + int(round(p.plant_s / p.log_dt_s))
     # -- schedules at the logging rate (held over each 10 ms interval) -------------------
     v = np.zeros(n_log)
-    v[i_bio0:i_bio1] = _indicator_sequence(i_bio1 - i_bio0, rng, p)
+    v[i_bio0:i_bio1] = indicator_sequence(i_bio1 - i_bio0, rng, p)
     amp = min(subject.plant.stiffness_nm_per_rad * p.angle_amplitude_rad, 0.5 * subject.plant.torque_limit_nm)
     tau_m = np.zeros(n_log)
-    tau_m[i_pl0:i_pl1] = _torque_sequence(i_pl1 - i_pl0, amp, rng, p)
+    tau_m[i_pl0:i_pl1] = torque_sequence(i_pl1 - i_pl0, amp, rng, p)
     tau_m = np.clip(tau_m, -subject.plant.torque_limit_nm, subject.plant.torque_limit_nm)
     # -- subject: biofeedback sub-model plus force variability, at 1 kHz ----------------
     v_fast = np.repeat(v, ratio)

@@ -45,8 +45,11 @@ from submodels.errors import InputError
 
 log = logging.getLogger(__name__)
 
-#: Keys of a published state, each required, no others allowed.
+#: Keys of a published state, each required, no others allowed (but :data:`OPTIONAL_STATE_KEYS`).
 STATE_KEYS = ("time_s", "indicator", "target_angle_deg", "actual_angle_deg", "status", "cause")
+#: Keys a state may have: ``prompt``, an instruction shown instead of the indicator's label (the
+#: pre-experiment's "push with your toes as hard as you can"), a string of at most 200 characters or None.
+OPTIONAL_STATE_KEYS = ("prompt",)
 
 #: Allowed values of ``state["status"]``.
 STATUSES = ("running", "paused", "protective_stop", "finished")
@@ -100,10 +103,10 @@ def validate_state(state: Mapping[str, Any]) -> dict[str, Any]:
     if not isinstance(state, Mapping):
         raise InputError(f"HMI state must be a mapping with keys {', '.join(STATE_KEYS)}, "
                          f"got {type(state).__name__}")
-    unknown = sorted(str(k) for k in state if k not in STATE_KEYS)
+    unknown = sorted(str(k) for k in state if k not in STATE_KEYS + OPTIONAL_STATE_KEYS)
     if unknown:
         raise InputError(f"unknown HMI state key(s) {', '.join(map(repr, unknown))}; "
-                         f"allowed: {', '.join(STATE_KEYS)}", column=unknown[0])
+                         f"allowed: {', '.join(STATE_KEYS + OPTIONAL_STATE_KEYS)}", column=unknown[0])
     missing = [k for k in STATE_KEYS if k not in state]
     if missing:
         raise InputError(f"HMI state is missing key(s) {', '.join(map(repr, missing))}", column=missing[0])
@@ -121,7 +124,14 @@ def validate_state(state: Mapping[str, Any]) -> dict[str, Any]:
     if cause is not None and not isinstance(cause, str):
         raise InputError(f"cause must be a string or None, got {type(cause).__name__}", column="cause")
     out["cause"] = cause
-    return {k: out[k] for k in STATE_KEYS}
+    prompt = state.get("prompt")
+    if prompt is not None and not (isinstance(prompt, str) and len(prompt) <= 200):
+        raise InputError(f"prompt must be a string of at most 200 characters or None, got {str(prompt)[:40]!r}",
+                         column="prompt")
+    clean = {k: out[k] for k in STATE_KEYS}
+    if prompt is not None:
+        clean["prompt"] = prompt
+    return clean
 
 
 def _finite_float(value: Any, key: str) -> float:

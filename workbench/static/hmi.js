@@ -110,7 +110,8 @@
     body.dataset.indicator = v;
     body.dataset.status = s.status;
     $("indicator-digit").textContent = digitText(s.indicator);
-    $("indicator-label").textContent = s.status === "running" ? LABELS[v] : NOT_RUNNING_LABEL[s.status];
+    $("indicator-label").textContent = s.status !== "running" ? NOT_RUNNING_LABEL[s.status]
+      : (s.prompt ? s.prompt : LABELS[v]);
     $("status-text").textContent = STATUS_TEXT[s.status] || s.status;
     $("cause").textContent = s.cause ? s.cause : (s.status === "protective_stop" ? "(no cause given)" : "");
     $("session-time").textContent = fmtTime(s.time_s);
