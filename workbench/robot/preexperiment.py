@@ -10,9 +10,13 @@ stream (sample times in robot seconds):
 ``push_toes``, ``rest_toes``, ``push_heel``, ``rest_heel``
     Calibration: the HMI prompts the maximal toe push, then the maximal heel push (each
     :attr:`PreExperimentPlan.prompt_s`), with the indicator at +2 / -2 while prompting; the
-    largest 0.5 s mean of ``|dp - dp_rest|`` is ``dp_max`` (the larger of toes and heel), and
+    largest 1 s mean of ``|dp - dp_rest|`` is ``dp_max`` (the larger of toes and heel), and
     the rise of the toe push after the prompt gives the person's reaction time (10 %) and
-    rise time (10-90 %).
+    rise time (10-90 %). On ``workbench robot-sim`` the prompt *is* the indicator level: the
+    synthetic subject (:class:`workbench.robot.sim.RobotPhysics`) answers the displayed +-2
+    with its biofeedback response, so there the calibrated ``dp_max`` is about twice the
+    biofeedback gain (not the model file's ``max_pressure_difference_n``); a person answers
+    the prompt with a maximal push.
 ``biofeedback``
     The pedal held at 0 deg by the **machine PID position hold** (the robot's selection mode
     with the hold gains :attr:`PreExperimentPlan.hold_gains` and the human PD at rest; a robot
@@ -183,21 +187,22 @@ def analyse_calibration(dp_rest: np.ndarray, dp_toes: np.ndarray, dp_heel: np.nd
     -------
     dict
         ``max_pressure_difference_n`` (the larger of the toe and heel push, each the largest
-        0.5 s mean of ``|dp - dp_rest|``), ``toe_push_n``, ``heel_push_n``, ``dp_rest_n``,
+        1 s mean of ``|dp - dp_rest|``), ``toe_push_n``, ``heel_push_n``, ``dp_rest_n``,
         ``pressure_baseline_front_n``, ``pressure_baseline_back_n``, ``reaction_time_s`` (first
         crossing of 10 % of the held toe push, the mean of the prompt's second half, after the prompt) and
         ``rise_time_s`` (10 % to 90 %).
     """
     rest = float(np.mean(dp_rest))
-    n = max(1, int(round(0.5 / dt_s)))
+    n = max(1, int(round(1.0 / dt_s)))
     toes = float(np.max(moving_mean(dp_toes - rest, n)))
     heel = float(np.max(moving_mean(rest - dp_heel, n)))
-    smooth = moving_mean(dp_toes - rest, max(1, int(round(0.05 / dt_s))))
+    m = max(1, int(round(0.05 / dt_s)))
+    smooth = moving_mean(dp_toes - rest, m)                    # smooth[i]: the mean of samples i .. i + m - 1
     plateau = float(np.mean(smooth[smooth.size // 2:]))       # the held push, for the rise
     above10 = np.nonzero(smooth >= 0.1 * plateau)[0]
     above90 = np.nonzero(smooth >= 0.9 * plateau)[0]
-    t10 = float(above10[0]) * dt_s if above10.size else math.nan
-    t90 = float(above90[0]) * dt_s if above90.size else math.nan
+    t10 = (above10[0] + (m - 1) / 2) * dt_s if above10.size else math.nan     # at the window's centre
+    t90 = (above90[0] + (m - 1) / 2) * dt_s if above90.size else math.nan
     return {"max_pressure_difference_n": max(toes, heel), "toe_push_n": toes, "heel_push_n": heel,
             "dp_rest_n": rest, "pressure_baseline_front_n": float(np.mean(front_rest)),
             "pressure_baseline_back_n": float(np.mean(back_rest)), "reaction_time_s": t10,
@@ -290,8 +295,11 @@ class PreExperiment:
         if math.isfinite(response_s) and response_s > lo:
             lo, hi = response_s, max(hi, response_s + (hi - lo))
         timing = Protocol(hold_range_s=(lo, hi), log_dt_s=self.dt_s)
-        schedule = np.concatenate([np.zeros(self._n(proto_.rest_s)),
-                                   indicator_sequence(self._n(proto_.biofeedback_s), self.rng, timing)])
+        levels = indicator_sequence(self._n(proto_.biofeedback_s), self.rng, timing)
+        changes = np.nonzero(np.diff(levels))[0]
+        if changes.size >= 2 and changes[-1] - changes[-2] < self._n(lo):
+            levels[changes[-2] + 1:] = 0           # the level the closing rest cut short becomes rest too
+        schedule = np.concatenate([np.zeros(self._n(proto_.rest_s)), levels])
         self.results["schedule"] = {"seed": self.plan.seed, "hold_range_s": [lo, hi],
                                     "levels": int(np.count_nonzero(np.diff(schedule)))}
         bio = _Phase("biofeedback", schedule.astype(int), np.zeros(schedule.size), np.zeros(schedule.size))
@@ -332,8 +340,10 @@ class PreExperiment:
         raw = {n: np.asarray(v) for n, v in self._raw.items()}
         dp = raw["front_n"] - raw["back_n"]
         if ph.name == "rest_heel":
-            b0, b1 = self._span("baseline")
-            rest = slice(b0 + (b1 - b0) // 4, b1)
+            # at rest: the baseline after its first quarter and the second half of each rest after a push
+            rest = np.concatenate([np.arange(a + (b - a) * q // 4, b) for (a, b), q in
+                                   ((self._span("baseline"), 1), (self._span("rest_toes"), 2),
+                                    (self._span("rest_heel"), 2))])
             t0, t1 = self._span("push_toes")
             h0, h1 = self._span("push_heel")
             self.results["calibration"] = cal = analyse_calibration(dp[rest], dp[t0:t1], dp[h0:h1], raw["front_n"][rest],

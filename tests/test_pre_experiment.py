@@ -1,0 +1,138 @@
+"""``workbench pre-experiment`` on ``workbench robot-sim``: Procedure Step 0 recorded on the robot, then identified.
+
+The simulated robot plays a known subject (bundled subjects 1 and 13, and one whose every
+parameter lies outside the bundled range); the recording the command writes into the workspace
+is fitted by ``identify`` and must recover the subject's biofeedback gain, delay and time
+constant and the pedal's inertia, damping and stiffness within the identification tests'
+tolerances (``tests/test_identification.py``). The robot runs 20 times faster than real time in a
+child process (``tests/robot_helpers.RobotSimProcess``).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from identification.identify import identify
+from identification.recording import load_recording
+from identification.synthetic import SUBJECTS, subject_by_name
+from robot_helpers import RobotSimProcess, command_main  # tests dir on sys.path
+from submodels.biofeedback import FOPDT
+from submodels.plant import PedalParams
+from submodels.subject import SubjectModel
+from test_identification import check_recovery
+from workbench.commands import pre_experiment
+from workbench.robot.preexperiment import analyse_calibration, moving_mean, quick_plant_estimate
+from workbench.workspace import SubjectWorkspace
+
+#: A subject outside the bundled range in every parameter: stronger, slower and later than any
+#: bundled subject, on a heavier, more damped and stiffer ankle.
+OUTSIDE = SubjectModel(subject="outside", biofeedback=FOPDT(75.0, 0.40, 0.42),
+                       plant=PedalParams(inertia_kg_m2=0.09, damping_nm_s_per_rad=4.0, stiffness_nm_per_rad=40.0))
+
+
+def _simulated(name: str) -> SubjectModel:
+    if name == "outside":
+        return OUTSIDE
+    s = subject_by_name(name)
+    return SubjectModel(subject=name, biofeedback=s.biofeedback, plant=s.plant, noise=s.noise)
+
+
+def test_the_outside_subject_is_outside_the_bundled_range():
+    fopdt = [s for s in SUBJECTS if s.biofeedback.structure == "fopdt"]
+    for attr in ("gain_n", "time_constant_s", "delay_s"):
+        assert getattr(OUTSIDE.biofeedback, attr) > max(getattr(s.biofeedback, attr) for s in fopdt), attr
+    for attr in ("inertia_kg_m2", "damping_nm_s_per_rad", "stiffness_nm_per_rad"):
+        assert getattr(OUTSIDE.plant, attr) > max(getattr(s.plant, attr) for s in SUBJECTS), attr
+
+
+def _pre_experiment(tmp_path: Path, name: str, *extra_sim: str, seed: int = 2) -> tuple[int, list[str], Path]:
+    model = _simulated(name).save(tmp_path / f"{name}.truth.json")
+    root = tmp_path / "ws"
+    with RobotSimProcess("--model", str(model), "--speed", "20", "--sessions", "1", "--seed", "5", *extra_sim,
+                         stderr_path=tmp_path / "sim.err") as sim:
+        code = command_main(pre_experiment, "pre-experiment", ["--robot", sim.url, "--workspace", str(root),
+                                                                "--subject", name, "--seed", str(seed)])
+    return code, root
+
+
+@pytest.mark.parametrize("name", ["subject01", "subject13", "outside"])
+def test_pre_experiment_then_identify_recovers_the_simulated_subject(tmp_path, capsys, name):
+    code, root = _pre_experiment(tmp_path, name)
+    out = capsys.readouterr().out
+    assert code == 0, out
+    ws = SubjectWorkspace(root, name, create=False)
+    rec = ws.latest("recordings", "rec", ".csv")
+    assert rec is not None and rec.name == "rec-v001.csv"
+    assert f"next: workbench identify {rec} --workspace {root} --subject {name}" in out
+    assert not any((ws.dir / ".staging").iterdir())
+    recording = load_recording(rec)
+    side = recording.metadata
+    assert side["subject"] == name and side["start_time_utc"].endswith("Z")
+    assert set(side["segments"]) == {"biofeedback", "plant"}
+    extra = side["extra"]["pre_experiment"]
+    assert extra["complete"][-2:] == ["plant", "tail"] and extra["interrupted"] is None
+    assert extra["plant_excitation"]["mode"] == "torque"                 # robot-sim offers the torque mode
+    # the schedule holds every level at least the person's reaction plus rise time
+    cal = extra["calibration"]
+    lo = extra["schedule"]["hold_range_s"][0]
+    assert lo >= max(0.8, cal["reaction_time_s"] + cal["rise_time_s"]) - 1e-9
+    (b0, b1), = side["segments"]["biofeedback"]
+    v = recording.indicator[(recording.time_s >= b0) & (recording.time_s <= b1)]
+    runs = np.diff(np.nonzero(np.diff(v))[0])
+    assert runs.min() * recording.dt_s >= lo - 0.02                     # one sample of the robot's latency
+    # robot-sim's subject answers the +-2 prompt with its biofeedback response: dp_max about 2 x gain
+    truth = _simulated(name)
+    assert side["calibration"]["max_pressure_difference_n"] == pytest.approx(2 * truth.biofeedback.gain_n, rel=0.15)
+    # the patient's limits held: angle inside the range, the excitation under the velocity limit
+    assert np.all(np.abs(recording.columns["pedal_angle_deg"]) < 25.0)
+    result = identify([rec])
+    check_recovery(result, truth)
+
+
+def test_interrupted_pre_experiment_keeps_what_it_recorded(tmp_path, capsys):
+    """The link lost during the plant experiment: a protective stop; the biofeedback segment is kept."""
+    code, root = _pre_experiment(tmp_path, "subject01", "--fault", "disconnect@70")
+    out = capsys.readouterr().out
+    assert code == 3, out
+    assert "PROTECTIVE STOP (link_lost)" in out and "segments for identify: biofeedback" in out
+    ws = SubjectWorkspace(root, "subject01", create=False)
+    rec = ws.latest("recordings", "rec", ".csv")
+    assert f"next: workbench identify {rec}" in out
+    recording = load_recording(rec)
+    extra = recording.metadata["extra"]["pre_experiment"]
+    assert "biofeedback" in extra["complete"] and "plant" not in extra["complete"]
+    assert extra["interrupted"] and list(recording.metadata["segments"]) == ["biofeedback"]
+    assert 69.0 < recording.time_s[-1] < 70.5
+    events = [json.loads(line)["event"] for line in rec.with_name("rec-v001.events.jsonl").read_text().splitlines()]
+    assert events[0] == "session_start" and "trip" in events and events[-1] == "session_end"
+
+
+def test_calibration_analysis_on_a_known_push():
+    """A first-order push with a known delay and time constant: dp_max, baseline, reaction and rise time."""
+    dt = 0.01
+    t = np.arange(300) * dt
+    delay, tau, push = 0.2, 0.1, 40.0
+    toes = 3.0 + np.where(t > delay, push * (1 - np.exp(-(t - delay) / tau)), 0.0)
+    heel = 3.0 - np.where(t > delay, 0.5 * push * (1 - np.exp(-(t - delay) / tau)), 0.0)
+    cal = analyse_calibration(np.full(100, 3.0), toes, heel, np.full(100, 23.0), np.full(100, 20.0), dt)
+    assert cal["dp_rest_n"] == pytest.approx(3.0)
+    assert cal["toe_push_n"] == pytest.approx(push, rel=1e-3)          # the held push (1 s mean)
+    assert cal["heel_push_n"] == pytest.approx(0.5 * push, rel=1e-3)
+    assert cal["max_pressure_difference_n"] == cal["toe_push_n"]
+    assert cal["pressure_baseline_front_n"] == 23.0 and cal["pressure_baseline_back_n"] == 20.0
+    # 10 % is reached at delay + tau ln(1/0.9), 90 % at delay + tau ln 10 (to a sample)
+    assert cal["reaction_time_s"] == pytest.approx(delay + tau * np.log(1 / 0.9), abs=0.011)
+    assert cal["rise_time_s"] == pytest.approx(tau * np.log(9.0), abs=0.011)
+    assert moving_mean(np.arange(5.0), 2).tolist() == [0.5, 1.5, 2.5, 3.5]
+
+
+def test_quick_plant_estimate_on_a_noise_free_ramp():
+    dt, k, b = 0.01, 12.0, 2.5
+    theta = np.concatenate([np.linspace(0, 0.1, 30), np.full(50, 0.1), np.linspace(0.1, -0.1, 60)])
+    torque = k * theta + b * np.gradient(theta, dt)
+    est = quick_plant_estimate(theta, torque, dt)
+    assert est["stiffness_nm_per_rad"] == pytest.approx(k) and est["damping_nm_s_per_rad"] == pytest.approx(b)
