@@ -28,7 +28,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--watchdog", type=float, metavar="S", help="link watchdog [s wall] (overrides the limits file)")
     parser.add_argument("--max-backlog", type=float, metavar="S",
                         help="unread sensor data that trips, in robot seconds (overrides the limits file)")
-    parser.add_argument("--hmi-port", type=int, metavar="P", help="serve the patient's indicator page on 127.0.0.1:P")
+    parser.add_argument("--hmi-port", type=int, metavar="P", help="serve the patient's indicator page on 127.0.0.1:P, "
+                        "and the operator's page (pause, resume, end; its address with the session's token is "
+                        "printed at the start)")
     parser.add_argument("--key-file", metavar="KEY", help="shared session key file (mode 600); default: the "
                         "DAMMRL_ROBOT_KEY environment variable; without a key only a loopback robot is allowed")
     parser.add_argument("--block-rows", type=int, default=10, help="log rows per flushed block (default 10)")
@@ -78,6 +80,7 @@ def run(args: argparse.Namespace) -> int:
                           session_key=load_session_key(args.key_file), lsl=args.lsl, lsl_wait_s=args.lsl_wait)
     runtime = DeployRuntime(actors, config, subject=subject, actors_path=str(actors_path))
     runtime.notes.append(subject_note)
+    runtime.announce = lambda message: print(f"deploy: {message}", flush=True)
     print(f"deploy: {actors_path} (setting {runtime.setting.number}, estimator {runtime.estimator_name}) -> "
           f"{args.robot} for {args.duration:g} s, log {log_path}", flush=True)
     if ws is None:

@@ -14,6 +14,17 @@ Routes (all ``GET``):
     arrived for ``stale_after_s``.
 ``/state``
     The latest state as JSON (``null`` before the first publish), for scripts and debugging.
+``/operator``
+    The operator's page (``workbench/static/operator.html``), served only with an ``operator``:
+    the session's state and the buttons Pause, Resume and End session. The page takes the
+    session's token from its address (``/operator#token=...``, :attr:`HmiServer.operator_url`;
+    the fragment never reaches the server or its logs) and sends it with every action.
+
+One route is a ``POST``: ``/operator/<action>`` (``pause``, ``resume``, ``toggle``, ``end``) hands
+the action to the operator (:class:`workbench.robot.operator.OperatorControls`) when the request's
+``X-Operator-Token`` header is the session's token, and answers ``403`` without touching anything
+otherwise (a second screen on the lab network sees the patient's page, read-only, and cannot
+pause or end the session); ``404`` when the server has no operator.
 
 The server is :class:`http.server.ThreadingHTTPServer` on a background thread; each event-stream
 client has its own thread, which waits on a condition variable that :meth:`HmiServer.publish`
@@ -60,6 +71,8 @@ INDICATORS = (-2, -1, 0, 1, 2)
 # Page assets served from workbench/static/, by URL path.
 _ASSETS = {
     "/": ("hmi.html", "text/html; charset=utf-8"),
+    "/operator": ("operator.html", "text/html; charset=utf-8"),
+    "/static/operator.js": ("operator.js", "text/javascript; charset=utf-8"),
     "/index.html": ("hmi.html", "text/html; charset=utf-8"),
     "/static/hmi.css": ("hmi.css", "text/css; charset=utf-8"),
     "/static/hmi.js": ("hmi.js", "text/javascript; charset=utf-8"),
@@ -192,6 +205,9 @@ class HmiServer:
         Connections served at once (event streams included); more are answered ``503``.
     request_deadline_s : float, default 5.0
         Time a client has to send its request line and headers [s]; then the connection is closed.
+    operator : object, optional
+        The session's operator controls (``token``, ``authorised(token)``, ``request(action, source)``,
+        as :class:`workbench.robot.operator.OperatorControls`): enables the operator page and its actions.
 
     Attributes
     ----------
@@ -212,7 +228,7 @@ class HmiServer:
     def __init__(self, host: str = "127.0.0.1", port: int = 0, *, heartbeat_s: float = 0.25,
                  stale_after_s: float = 1.0, max_event_rate_hz: float = 50.0,
                  angle_range_deg: tuple[float, float] = (-30.0, 40.0), allowed_hosts: Sequence[str] = (),
-                 max_connections: int = 16, request_deadline_s: float = 5.0):
+                 max_connections: int = 16, request_deadline_s: float = 5.0, operator: Any = None):
         if not isinstance(port, int) or isinstance(port, bool) or not 0 <= port <= 65535:
             raise InputError(f"port must be an integer in 0..65535, got {port!r}", column="port")
         if not heartbeat_s > 0:
@@ -243,6 +259,7 @@ class HmiServer:
         self.stale_after_s = float(stale_after_s)
         self.min_event_interval_s = 1.0 / float(max_event_rate_hz)
         self.angle_range_deg = (lo, hi)
+        self.operator = operator
 
         self._cond = threading.Condition()
         self._state_json: str | None = None   # latest published state, already serialised
@@ -316,6 +333,11 @@ class HmiServer:
         if ":" in host:
             host = f"[{host}]"
         return f"http://{host}:{self.port}/"
+
+    @property
+    def operator_url(self) -> str | None:
+        """The operator's page with the session's token, ``http://HOST:PORT/operator#token=...`` (None without one)."""
+        return None if self.operator is None else f"{self.url}operator#token={self.operator.token}"
 
     # -- state ------------------------------------------------------------------------------
 
@@ -506,7 +528,7 @@ class _Handler(BaseHTTPRequestHandler):
                         "text/plain; charset=utf-8")
             return
         path = self.path.split("?", 1)[0]
-        if path in hmi._assets:
+        if path in hmi._assets and (hmi.operator is not None or "operator" not in path):
             body, ctype = hmi._assets[path]
             self._reply(HTTPStatus.OK, body, ctype)
         elif path == "/events":
@@ -529,6 +551,29 @@ class _Handler(BaseHTTPRequestHandler):
             self._reply(HTTPStatus.NO_CONTENT, b"", None)
         else:
             self._reply(HTTPStatus.NOT_FOUND, b"not found\n", "text/plain; charset=utf-8")
+
+    def do_POST(self) -> None:  # noqa: N802 (http.server's naming)
+        """``/operator/<action>`` with the session's token in ``X-Operator-Token``; 403 without it."""
+        self._deadline.cancel()
+        hmi = self.server.hmi
+        text = "text/plain; charset=utf-8"
+        if not hmi.host_allowed(self.headers.get("Host")):
+            self._reply(HTTPStatus.MISDIRECTED_REQUEST, b"misdirected request: unknown Host\n", text)
+            return
+        path = self.path.split("?", 1)[0]
+        if hmi.operator is None or not path.startswith("/operator/"):
+            self._reply(HTTPStatus.NOT_FOUND, b"not found\n", text)
+            return
+        if not hmi.operator.authorised(self.headers.get("X-Operator-Token")):
+            log.warning("operator action %s refused from %s: no or wrong token", path, self.address_string())
+            self._reply(HTTPStatus.FORBIDDEN, b"forbidden: the operator's actions need the session's token\n", text)
+            return
+        try:
+            answer = hmi.operator.request(path[len("/operator/"):], f"hmi {self.address_string()}")
+        except ValueError as exc:
+            self._reply(HTTPStatus.NOT_FOUND, f"{exc}\n".encode(), text)
+            return
+        self._reply(HTTPStatus.OK, json.dumps(answer).encode("utf-8"), "application/json")
 
     def _reply(self, status: HTTPStatus, body: bytes, ctype: str | None) -> None:
         self.send_response(status)

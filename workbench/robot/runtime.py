@@ -28,6 +28,7 @@ cause to the event log, writes the summary and closes every file: the exit code 
 from __future__ import annotations
 
 import math
+import os
 import signal
 import socket
 import threading
@@ -57,6 +58,7 @@ from submodels.subject import SubjectModel
 from workbench import __version__
 from workbench.hmi import HmiServer
 from workbench.robot import protocol as proto
+from workbench.robot import operator as op
 from workbench.robot.lsl import SessionStreams
 from workbench.robot.safety import (
     CommandProposal,
@@ -171,7 +173,8 @@ class DeploymentResult:
     Attributes
     ----------
     outcome : str
-        ``"finished"`` or ``"protective_stop"``.
+        ``"finished"``, ``"ended_by_operator"`` (an orderly early end, :mod:`workbench.robot.operator`)
+        or ``"protective_stop"``.
     exit_code : int
         0 or 3.
     rows : int
@@ -197,6 +200,8 @@ class DeploymentResult:
     robot_time_s: float | None
     drive_disabled_confirmed: bool | None = None
     notes: list[str] = field(default_factory=list)
+    #: The operator's pauses and early end (:func:`workbench.robot.operator.summary`).
+    operator: dict[str, Any] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return {"schema": "dammrl.session_summary/1", "outcome": self.outcome, "exit_code": self.exit_code,
@@ -204,13 +209,16 @@ class DeploymentResult:
                 "drive_disabled_confirmed": self.drive_disabled_confirmed,
                 "latency": self.latency, "rejected_frames": self.rejected_frames,
                 "sequence_gaps": self.sequence_gaps, "log": str(self.log_path), "events": str(self.events_path),
-                "wall_duration_s": self.wall_duration_s, "robot_time_s": self.robot_time_s, "notes": self.notes}
+                "wall_duration_s": self.wall_duration_s, "robot_time_s": self.robot_time_s, "notes": self.notes,
+                "operator": self.operator}
 
     def report(self) -> str:
         """Lines for the terminal: outcome, rows, latency statistics."""
         lines = []
         if self.trip is None:
-            lines.append(f"session finished: {self.rows} samples logged to {self.log_path}")
+            early = f" (ended early by the operator, {self.operator['ended_by']})" if self.outcome == \
+                "ended_by_operator" else ""
+            lines.append(f"session finished{early}: {self.rows} samples logged to {self.log_path}")
         else:
             lines.append(f"PROTECTIVE STOP ({self.trip.check}): {self.trip.cause}")
             confirm = {True: "robot confirmed the drive disabled", False: "no confirmation from the robot "
@@ -381,6 +389,12 @@ class DeployRuntime:
         self.start_utc: str | None = None
         self.start_lsl_time_s: float | None = None
         self._metadata: dict[str, Any] = {}
+        #: The operator's requests (HMI operator page, SIGUSR1/SIGUSR2), the pause clock, who ended it early.
+        self.operator = op.OperatorControls()
+        self.pause = op.PauseClock()
+        self.ended_by: str | None = None
+        #: Called with the operator's instructions at the start (the command prints them).
+        self.announce: Callable[[str], None] = lambda message: None
 
     # ---------------------------------------------------------------------------------------
     def _check_outputs_free(self) -> None:
@@ -501,8 +515,13 @@ class DeployRuntime:
 
     def _start_hmi(self):
         if self.config.hmi_port is None:
+            self.announce(f"operator: pause/resume: kill -USR1 {os.getpid()}; orderly end: kill -USR2 "
+                          f"{os.getpid()}; Ctrl-C: protective stop")
             return None
-        return HmiServer(host="127.0.0.1", port=self.config.hmi_port).start()
+        hmi = HmiServer(host="127.0.0.1", port=self.config.hmi_port, operator=self.operator).start()
+        self.announce(f"operator: page {hmi.operator_url} (pause, resume, end); or kill -USR1 {os.getpid()} "
+                      f"(pause/resume), kill -USR2 {os.getpid()} (orderly end); Ctrl-C: protective stop")
+        return hmi
 
     # ---------------------------------------------------------------------------------------
     def run(self) -> DeploymentResult:
@@ -517,7 +536,7 @@ class DeployRuntime:
             Before the session starts: the log exists, the robot cannot be reached or refuses
             the handshake, the rates or limits do not match, a non-loopback robot without a key.
         """
-        with self._signals:
+        with self._signals, op.OperatorSignals(self.operator):
             self._check_outputs_free()
             try:
                 self._open_streams()
@@ -708,6 +727,8 @@ class DeployRuntime:
                 if self._signals.pending is not None:
                     trip = self._signal_trip(self._signals.pending)
                     break
+                if op.take_requests(self, io, st):   # the operator's pause, resume or orderly end
+                    break
                 if not io.queue:
                     trip = self._receive(io, st)
                     if trip is not None:
@@ -771,9 +792,10 @@ class DeployRuntime:
                 return trip
             if io.hmi is not None and self.clock() >= io.hmi_next_s:
                 io.hmi_next_s = self.clock() + io.hmi_period_s
-                io.hmi.publish({"time_s": item.time_s, "indicator": st.indicator,
+                io.hmi.publish({"time_s": item.time_s, "indicator": 0 if self.pause.paused else st.indicator,
                                 "target_angle_deg": st.ref_deg, "actual_angle_deg": math.degrees(item.angle_rad),
-                                "status": "running", "cause": None})
+                                "status": "paused" if self.pause.paused else "running",
+                                "cause": "paused by the operator" if self.pause.paused else None})
         elif isinstance(item, proto.Rejected):
             st.rejected += 1
             events.write("rejected", kind=item.kind, reason=item.reason, seq=item.seq, fatal=item.fatal)
@@ -833,7 +855,7 @@ class DeployRuntime:
     def _result(self, io: "_SessionIO", st: "_SessionState", trip: Trip | None, confirmed: bool | None,
                 wall_duration_s: float) -> DeploymentResult:
         return DeploymentResult(
-            outcome="finished" if trip is None else "protective_stop",
+            outcome=("ended_by_operator" if self.ended_by else "finished") if trip is None else "protective_stop",
             exit_code=EXIT_OK if trip is None else EXIT_PROTECTIVE_STOP, rows=io.log.rows_written, trip=trip,
             latency={"step": latency_stats(st.step), "decision": latency_stats(st.decision_step),
                      "inter_arrival": latency_stats(np.diff(st.arrivals) if len(st.arrivals) > 1 else []),
@@ -841,7 +863,7 @@ class DeployRuntime:
             rejected_frames=st.rejected, sequence_gaps=st.gaps, log_path=Path(self.config.log_path),
             events_path=self.events_path, summary_path=self.summary_path, wall_duration_s=wall_duration_s,
             robot_time_s=st.last_time_s if st.last_k >= 0 else None, drive_disabled_confirmed=confirmed,
-            notes=self.notes)
+            notes=self.notes, operator=op.summary(self))
 
     def _confirm_disabled(self, link: proto.Link) -> bool:
         """After a trip: wait briefly for a sample whose status shows the drive off."""
@@ -877,7 +899,8 @@ class DeployRuntime:
         st.arrivals.append(self.clock())
         theta = frame.angle_rad
         dp = frame.front_pressure_n - frame.back_pressure_n
-        k = int(round(frame.time_s / self.dt_sensor_s)) if math.isfinite(frame.time_s) else st.last_k
+        t_session = self.pause.session_time_s(frame.time_s)      # stands still while the operator pauses
+        k = int(round(t_session / self.dt_sensor_s)) if math.isfinite(t_session) else st.last_k
         if st.last_k < 0:
             self.estimator.reset_envs(np.ones(1, dtype=bool), np.array([theta]))
             est_angle, est_vel, est_h = theta, 0.0, 0.0
@@ -891,15 +914,16 @@ class DeployRuntime:
                               ref_deg=float(reference_angle_deg(frame.time_s, self.env)))
             return trip
         t = frame.time_s
-        ref_deg = float(reference_angle_deg(t, self.env))
+        paused = self.pause.paused
+        ref_deg = math.degrees(self.pause.hold_angle_rad) if paused else float(reference_angle_deg(t_session, self.env))
         st.ref_deg = ref_deg
-        if st.last_k >= 0:
+        if st.last_k >= 0 and not paused:
             st.sum_machine += frame.machine_torque_nm
             st.sum_human += frame.human_pd_torque_nm
             st.n_sum += 1
         else:
             self.tracker.reset_envs(np.ones(1, dtype=bool), np.array([math.degrees(theta)]), np.array([ref_deg]))
-        if self.mmae is not None:
+        if self.mmae is not None and not paused:
             self._update_posterior(st, dp)
         decided = False
         decision_index = k // self.decision_every
@@ -912,10 +936,12 @@ class DeployRuntime:
                 self._publish_decision(st, shown, est_vel, t)
         st.last_k, st.last_seq, st.last_time_s = k, frame.seq, t
         st.last_angle_deg = math.degrees(theta)
-        proposal = CommandProposal(sensor_seq_ack=frame.seq, indicator=st.indicator, machine_index=st.machine_action,
-                                   human_index=st.human_index, ref_time_s=t, ref_angle_rad=math.radians(ref_deg),
-                                   ref_velocity_rad_s=self._amp_rad * self._omega * math.cos(self._omega * t),
-                                   ref_acceleration_rad_s2=-self._amp_rad * self._omega ** 2 * math.sin(self._omega * t))
+        ts = t_session
+        proposal = op.hold_proposal(self.pause, frame.seq, t, st.machine_action) if paused else CommandProposal(
+            sensor_seq_ack=frame.seq, indicator=st.indicator, machine_index=st.machine_action,
+            human_index=st.human_index, ref_time_s=t, ref_angle_rad=math.radians(ref_deg),
+            ref_velocity_rad_s=self._amp_rad * self._omega * math.cos(self._omega * ts),
+            ref_acceleration_rad_s2=-self._amp_rad * self._omega ** 2 * math.sin(self._omega * ts))
         sent = channel.send(proposal)
         latency = time.perf_counter() - t0
         st.step.append(latency)
