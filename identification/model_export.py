@@ -52,6 +52,26 @@ Variables of a model bank (``dammrl.model-bank/1``)
 labels) and ``bank_models`` (1xK cell of structs, each with the subject-model variables above
 except ``export_format``, ``model_schema`` and ``sample_time_s``): ``bank_models{k}.bio_num``.
 
+Variables of a controller bank (``dammrl.controller-bank/1``, ``workbench design``)
+----------------------------------------------------------------------------------
+For a Simulink servo (Discrete PID Controller blocks, parallel form
+``u = Kp e + Ki T/(z - 1) e + Kd N/(1 + N T z/(z - 1)) e``: integrator Forward Euler, filter
+Backward Euler, the difference equations of :class:`submodels.controllers.ControllerBank`):
+
+=====================================  ==================================================================
+``model_schema``                       ``"dammrl.controller-bank/1"``
+``subject``, ``bank_note``             the subject the bank was designed for, and the bank's note
+``machine_pid_kp``, ``_ki``, ``_kd``   the machine PID bank, 1xN each [N m/rad, N m/(rad s), N m s/rad],
+                                       in the order the machine agent's action indexes it
+``human_pd_kp``, ``human_pd_kd``       the human PD bank, 1xM each [N m, N m s] (input ``dp / dp_max``),
+                                       most intense first (PD 1 for ``|v| = 2``, PD 2 for ``|v| = 1``)
+``pid_derivative_time_constant_s``     ``Tf`` of the derivative filter; ``pid_filter_coefficient_n``
+                                       ``= 1 / Tf`` (the block's N)
+``pid_filter_pole``, ``_gain``         the filter at ``T``: ``d_k = pole d_k-1 + gain (e_k - e_k-1)``
+``pid_bumpless_time_constant_s``       decay of the switching offset (bumpless transfer)
+``pid_tracking_time_constant_s``       ``T_t`` of the back-calculation anti-windup
+=====================================  ==================================================================
+
 ``--format json`` writes the same names and values as one JSON object (cells as lists).
 """
 
@@ -67,8 +87,10 @@ import scipy.io
 import scipy.signal
 
 from identification.bank import BANK_SCHEMA, load_model_bank
+from submodels.controllers import ControllerBank
 from submodels.errors import InputError
 from submodels.io import atomic_path, jsonable, read_json, write_json_atomic
+from submodels.settings import CONTROLLERS_SCHEMA, load_controller_bank
 from submodels.subject import SCHEMA as MODEL_SCHEMA
 from submodels.subject import SubjectModel
 
@@ -118,6 +140,27 @@ def bank_variables(models: Sequence[SubjectModel], weights: Sequence[float], rep
             "bank_models": [model_variables(m, sample_time_s) for m in models]}
 
 
+def controller_variables(path: str | Path, sample_time_s: float = DEFAULT_SAMPLE_TIME_S) -> dict[str, Any]:
+    """The variables of a controller bank file (see the module docstring), without the file-level ones."""
+    import inspect
+
+    setting = load_controller_bank(path)
+    data = read_json(path)
+    defaults = {k: v.default for k, v in inspect.signature(ControllerBank).parameters.items()
+                if v.default is not inspect.Parameter.empty and isinstance(v.default, float)}
+    tf = float(defaults["derivative_time_constant_s"])
+    row = lambda values: np.asarray(values, dtype=float)          # noqa: E731  (a 1xN row)
+    return {"subject": str(data.get("subject", "")), "bank_note": setting.note,
+            "machine_pid_kp": row([g.kp for g in setting.machine_pid]),
+            "machine_pid_ki": row([g.ki for g in setting.machine_pid]),
+            "machine_pid_kd": row([g.kd for g in setting.machine_pid]),
+            "human_pd_kp": row([g.kp for g in setting.human_pd]), "human_pd_kd": row([g.kd for g in setting.human_pd]),
+            "pid_derivative_time_constant_s": tf, "pid_filter_coefficient_n": 1.0 / tf if tf > 0 else math.inf,
+            "pid_filter_pole": tf / (tf + sample_time_s), "pid_filter_gain": 1.0 / (tf + sample_time_s),
+            "pid_bumpless_time_constant_s": float(defaults["bumpless_time_constant_s"]),
+            "pid_tracking_time_constant_s": float(defaults["tracking_time_constant_s"])}
+
+
 def _read(path: str | Path, sample_time_s: float) -> dict[str, Any]:
     """The export variables of a model or bank file, chosen by its ``schema``."""
     where = str(path)
@@ -129,8 +172,10 @@ def _read(path: str | Path, sample_time_s: float) -> dict[str, Any]:
         models, weights = load_model_bank(path)
         reps = [str(e.get("representative") or m.subject) for e, m in zip(data["entries"], models)]
         return {"model_schema": schema, **bank_variables(models, weights, reps, sample_time_s)}
-    raise InputError(f"not a subject model or model bank: 'schema' must be {MODEL_SCHEMA!r} or {BANK_SCHEMA!r}",
-                     path=where, column="schema")
+    if schema == CONTROLLERS_SCHEMA:
+        return {"model_schema": schema, **controller_variables(path, sample_time_s)}
+    raise InputError(f"not a subject model, model bank or controller bank: 'schema' must be {MODEL_SCHEMA!r}, "
+                     f"{BANK_SCHEMA!r} or {CONTROLLERS_SCHEMA!r}", path=where, column="schema")
 
 
 def _matlab(value: Any) -> Any:
@@ -154,7 +199,8 @@ def export_model(path: str | Path, out: str | Path, *, fmt: str | None = None,
     Parameters
     ----------
     path : str or Path
-        ``MODEL.json`` (``dammrl.submodels/1``) or ``MODELBANK.json`` (``dammrl.model-bank/1``).
+        ``MODEL.json`` (``dammrl.submodels/1``), ``MODELBANK.json`` (``dammrl.model-bank/1``) or
+        ``CONTROLLERS.json`` (``dammrl.controller-bank/1``).
     out : str or Path
         The file to write (atomically).
     fmt : {"mat", "json"}, optional
@@ -183,4 +229,5 @@ def export_model(path: str | Path, out: str | Path, *, fmt: str | None = None,
     return out
 
 
-__all__ = ["EXPORT_FORMAT", "DEFAULT_SAMPLE_TIME_S", "FORMATS", "model_variables", "bank_variables", "export_model"]
+__all__ = ["EXPORT_FORMAT", "DEFAULT_SAMPLE_TIME_S", "FORMATS", "model_variables", "bank_variables",
+           "controller_variables", "export_model"]

@@ -583,10 +583,37 @@ def test_export_model_bank_to_mat_and_json(tmp_path):
     assert j["bank_models"][0]["bio_den"] == pytest.approx(list(v["bank_models"][0]["bio_den"]), rel=1e-15)
 
 
+def test_export_controller_bank_to_mat_and_json(tmp_path):
+    """A designed controller bank for a Simulink servo: the gains in bank order and the PID's filter at T."""
+    bank = {"schema": "dammrl.controller-bank/1", "subject": "s1",
+            "machine_pid": [{"gains": {"kp": 120.0, "ki": 30.0, "kd": 6.0}}, {"gains": {"kp": 60.0, "ki": 0.0, "kd": 2.0}}],
+            "human_pd": [{"gains": {"kp": 8.0, "ki": 0.0, "kd": 0.5}}, {"gains": {"kp": 4.0, "ki": 0.0, "kd": 0.2}}]}
+    (tmp_path / "c.json").write_text(json.dumps(bank))
+    assert main(["export-model", str(tmp_path / "c.json")]) == 0
+    v = scipy.io.loadmat(tmp_path / "c.mat", simplify_cells=True)
+    assert v["model_schema"] == "dammrl.controller-bank/1" and v["subject"] == "s1"
+    np.testing.assert_array_equal(v["machine_pid_kp"], [120.0, 60.0])
+    np.testing.assert_array_equal(v["machine_pid_ki"], [30.0, 0.0])
+    np.testing.assert_array_equal(v["machine_pid_kd"], [6.0, 2.0])
+    np.testing.assert_array_equal(v["human_pd_kp"], [8.0, 4.0])
+    np.testing.assert_array_equal(v["human_pd_kd"], [0.5, 0.2])
+    tf, T = 0.01, 1e-3                                   # ControllerBank's derivative filter, the 1 kHz servo
+    assert v["pid_derivative_time_constant_s"] == tf and v["pid_filter_coefficient_n"] == pytest.approx(100.0)
+    assert v["pid_filter_pole"] == pytest.approx(tf / (tf + T)) and v["pid_filter_gain"] == pytest.approx(1 / (tf + T))
+    assert v["pid_bumpless_time_constant_s"] == 0.05 and v["pid_tracking_time_constant_s"] == 0.1
+    assert scipy.io.loadmat(tmp_path / "c.mat")["machine_pid_kp"].shape == (1, 2)
+    assert main(["export-model", str(tmp_path / "c.json"), "--format", "json"]) == 0
+    j = json.loads((tmp_path / "c.export.json").read_text())
+    assert j["machine_pid_kd"] == [6.0, 2.0] and set(j) == set(k for k in v if not k.startswith("__"))
+
+
 def test_export_model_errors(tmp_path, capsys):
-    (tmp_path / "x.json").write_text(json.dumps({"schema": "dammrl.controller-bank/1"}))
+    (tmp_path / "x.json").write_text(json.dumps({"schema": "dammrl.settings/1"}))
     assert main(["export-model", str(tmp_path / "x.json")]) == 2
-    assert "x.json, column 'schema': not a subject model or model bank" in capsys.readouterr().err
+    assert "x.json, column 'schema': not a subject model, model bank or controller bank" in capsys.readouterr().err
+    (tmp_path / "c.json").write_text(json.dumps({"schema": "dammrl.controller-bank/1"}))
+    assert main(["export-model", str(tmp_path / "c.json")]) == 2
+    assert "c.json, column 'machine_pid': must be a non-empty list of controllers" in capsys.readouterr().err
     FOPDT_MODEL.save(tmp_path / "m.json")
     assert main(["export-model", str(tmp_path / "m.json"), "--sample-time", "0"]) == 2
     assert "column '--sample-time': must be a finite number > 0" in capsys.readouterr().err

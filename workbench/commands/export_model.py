@@ -1,4 +1,4 @@
-"""``workbench export-model``: a subject model or model bank for MATLAB/Simulink (``.mat``) or as JSON.
+"""``workbench export-model``: a subject model, model bank or controller bank for MATLAB/Simulink (``.mat``) or JSON.
 
 Parses and dispatches only; the variables are :mod:`identification.model_export`'s.
 """
@@ -10,13 +10,14 @@ from pathlib import Path
 
 from workbench.commands import _options
 
-HELP = ("export a subject model or model bank for MATLAB/Simulink: transfer functions, gains, delays, "
-        "sample time (.mat or JSON)")
+HELP = ("export a subject model, model bank or controller bank for MATLAB/Simulink: transfer functions, gains, "
+        "delays, PID banks, sample time (.mat or JSON)")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("model", metavar="MODEL.json",
-                        help="subject model (dammrl.submodels/1) or model bank (dammrl.model-bank/1)")
+                        help="subject model (dammrl.submodels/1), model bank (dammrl.model-bank/1) or controller "
+                             "bank (dammrl.controller-bank/1, from workbench design)")
     parser.add_argument("--format", choices=("mat", "json"), default=None,
                         help="mat (MATLAB v5 variables) or json (the same names); default: by the suffix of --out, "
                              "else mat")
