@@ -229,6 +229,29 @@ def test_foreign_csv_through_a_map(tmp_path, rec01, fit01):
     assert_same_model(fit01, res, 1e-9)
 
 
+#: The README's entry for a lab whose encoder (and motor) read dorsiflexion-positive.
+DORSIFLEXION_POSITIVE_MAP = """
+[columns.pedal_angle_deg]
+scale = -1
+[columns.ref_angle_deg]
+scale = -1
+[columns.motor_torque_nm]
+scale = -1
+"""
+
+
+def test_dorsiflexion_positive_lab_through_the_map(tmp_path, rec01):
+    """The workbench's angles are plantarflexion-positive; a lab's opposite convention is a map entry, scale = -1."""
+    cols = {c: np.array(rec01.columns[c]) for c in REQUIRED_COLUMNS}
+    for c in ("pedal_angle_deg", "ref_angle_deg", "motor_torque_nm"):
+        cols[c] = -cols[c]
+    flipped = save_recording(Recording.from_arrays(cols, name="flipped"), tmp_path / "flipped.csv")
+    (tmp_path / "dorsi.toml").write_text(DORSIFLEXION_POSITIVE_MAP)
+    rec = read_recording(flipped, tmp_path / "dorsi.toml")
+    for c in REQUIRED_COLUMNS:
+        np.testing.assert_array_equal(rec.columns[c], rec01.columns[c], err_msg=c)
+
+
 def test_foreign_csv_errors_name_the_file_column_and_line(tmp_path, rec01):
     (tmp_path / "lab.toml").write_text(FOREIGN_MAP)
     with pytest.raises(InputError, match=r"lab\.csv, line 12, column 'Cue \(as vr_indicator\)': indicator must be "
