@@ -136,3 +136,51 @@ def test_quick_plant_estimate_on_a_noise_free_ramp():
     torque = k * theta + b * np.gradient(theta, dt)
     est = quick_plant_estimate(theta, torque, dt)
     assert est["stiffness_nm_per_rad"] == pytest.approx(k) and est["damping_nm_s_per_rad"] == pytest.approx(b)
+
+
+#: A two-update training run: the chain checks the plumbing from the robot to the robot, not the policy.
+TINY = ["--steps", "2048", "--num-envs", "8", "--num-steps", "128", "--num-minibatches", "1", "--no-progress"]
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_whole_chain_from_the_robot_back_to_the_robot_in_one_workspace(tmp_path, capsys):
+    """pre-experiment -> identify -> design -> train (tiny) -> deploy -> redesign, every step a command."""
+    from workbench.cli import main
+
+    name = "subject01"
+    truth = _simulated(name).save(tmp_path / "truth.json")
+    root = tmp_path / "ws"
+    ws_args = ["--workspace", str(root), "--subject", name]
+    with RobotSimProcess("--model", str(truth), "--speed", "20", "--sessions", "1", stderr_path=tmp_path / "sim.err",
+                         via_cli=True) as sim:
+        assert main(["pre-experiment", "--robot", sim.url, *ws_args]) == 0
+    out = capsys.readouterr().out.splitlines()
+    nxt = next(ln for ln in out if ln.startswith("next: "))[len("next: workbench "):].split()
+    assert main([*nxt, "-q", "--no-plot"]) == 0                                    # the printed command, as given
+    ws = SubjectWorkspace(root, name, create=False)
+    model = ws.latest("models", "model", ".json")
+    assert model.name == "model-v001.json"
+    assert [i["path"] for i in ws.artifact(model).inputs] == ["recordings/rec-v001.csv"]
+    assert main(["design", *ws_args, "-q"]) == 0
+    bank = ws.latest("banks", "bank", ".json")
+    assert bank is not None
+    assert main(["train", "--controllers", str(bank), *ws_args, *TINY]) == 0
+    run = ws.latest("runs", None, "")
+    assert run is not None and (run / "actors.json").is_file()
+    capsys.readouterr()
+    # the designed bank's stiffest PID has an integral gain above robot-sim's default gain limit (1000):
+    # this robot's configuration file allows it
+    limits = tmp_path / "robot.toml"
+    limits.write_text('schema = "dammrl.robot_limits/1"\nmax_gain = 10000.0\n')
+    with RobotSimProcess("--model", str(truth), "--speed", "10", "--sessions", "1", "--limits", str(limits),
+                         stderr_path=tmp_path / "sim2.err", via_cli=True) as sim:
+        code = main(["deploy", *ws_args, "--robot", sim.url, "--duration", "10"])
+    lines = capsys.readouterr().out.splitlines()
+    assert code in (0, 3), lines                                   # a tiny policy may trip a limit: still a session
+    session = Path(next(ln for ln in lines if ln.startswith("deploy: session committed as")).rsplit(" ", 1)[1])
+    code = main(["redesign", str(session), *ws_args, "--steps", "2048", "--episodes", "1"])
+    assert code in (0, 1)                                          # 1: the tiny retraining misses the spec
+    report = Path(capsys.readouterr().out.strip().splitlines()[-1])
+    assert report.is_file() and report.parent.parent == ws.dir / "reports"
+    assert ws.verify() == []
