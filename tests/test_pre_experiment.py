@@ -24,8 +24,9 @@ from submodels.biofeedback import FOPDT
 from submodels.plant import PedalParams
 from submodels.subject import SubjectModel
 from test_identification import check_recovery
+from workbench import exit_codes
 from workbench.commands import pre_experiment
-from workbench.robot.preexperiment import analyse_calibration, moving_mean, quick_plant_estimate
+from workbench.robot.preexperiment_plan import analyse_calibration, moving_mean, quick_plant_estimate
 from workbench.workspace import SubjectWorkspace
 
 #: A subject outside the bundled range in every parameter: stronger, slower and later than any
@@ -179,8 +180,17 @@ def test_whole_chain_from_the_robot_back_to_the_robot_in_one_workspace(tmp_path,
     lines = capsys.readouterr().out.splitlines()
     assert code in (0, 3), lines                                   # a tiny policy may trip a limit: still a session
     session = Path(next(ln for ln in lines if ln.startswith("deploy: session committed as")).rsplit(" ", 1)[1])
+    summary = json.loads(session.with_name(session.stem + ".summary.json").read_text())
+    assert summary["exit_code"] == code
     code = main(["redesign", str(session), *ws_args, "--steps", "2048", "--episodes", "1"])
-    assert code in (0, 1)                                          # 1: the tiny retraining misses the spec
-    report = Path(capsys.readouterr().out.strip().splitlines()[-1])
-    assert report.is_file() and report.parent.parent == ws.dir / "reports"
+    captured = capsys.readouterr()
+    if summary["rows"] >= 600:                                     # enough of a session to re-identify from
+        assert code in (0, 1), captured.err                        # 1: the tiny retraining misses the spec
+        report = Path(captured.out.strip().splitlines()[-1])
+        assert report.is_file() and report.parent.parent == ws.dir / "reports"
+    else:
+        # the untrained policy tripped the robot within seconds (the designed bank's stiffest PID, taken
+        # after the gentler ones had integrated an error): the check runs, the re-identification refuses
+        assert code in (exit_codes.USAGE, exit_codes.BAD_INPUT)
+        assert "FAILS the specification" in captured.err and "too short to fit" in captured.err
     assert ws.verify() == []
