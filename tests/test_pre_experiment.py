@@ -90,6 +90,8 @@ def test_pre_experiment_then_identify_recovers_the_simulated_subject(tmp_path, c
     assert side["calibration"]["max_pressure_difference_n"] == pytest.approx(2 * truth.biofeedback.gain_n, rel=0.15)
     # the patient's limits held: angle inside the range, the excitation under the velocity limit
     assert np.all(np.abs(recording.columns["pedal_angle_deg"]) < 25.0)
+    held = np.abs(recording.columns["pedal_angle_deg"][(recording.time_s >= b0) & (recording.time_s <= b1)])
+    assert held.mean() < 1.5 and held.max() < 6.0          # the machine PID holds the pedal near 0 deg
     result = identify([rec])
     check_recovery(result, truth)
 
