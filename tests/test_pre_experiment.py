@@ -196,3 +196,18 @@ def test_whole_chain_from_the_robot_back_to_the_robot_in_one_workspace(tmp_path,
         assert code in (exit_codes.USAGE, exit_codes.BAD_INPUT)
         assert "FAILS the specification" in captured.err and "too short to fit" in captured.err
     assert ws.verify() == []
+
+
+def test_hmi_state_takes_an_optional_prompt():
+    from submodels.errors import InputError
+    from workbench.hmi import validate_state
+
+    base = {"time_s": 1.0, "indicator": 2, "target_angle_deg": 0.0, "actual_angle_deg": 0.1, "status": "running",
+            "cause": None}
+    assert "prompt" not in validate_state(base)
+    assert validate_state({**base, "prompt": "Push with your toes"})["prompt"] == "Push with your toes"
+    assert "prompt" not in validate_state({**base, "prompt": None})
+    for bad in ("x" * 201, 3):
+        with pytest.raises(InputError) as err:
+            validate_state({**base, "prompt": bad})
+        assert err.value.column == "prompt"
