@@ -211,3 +211,28 @@ def test_hmi_state_takes_an_optional_prompt():
         with pytest.raises(InputError) as err:
             validate_state({**base, "prompt": bad})
         assert err.value.column == "prompt"
+
+
+def test_robot_end_without_torque_mode_gets_a_position_mode_excitation(tmp_path):
+    """A robot end whose WELCOME offers no torque mode: the plant is excited through the hold PID (slew-limited
+    reference levels) and still identified from the measured motor torque."""
+    from workbench.robot.preexperiment import PreExperiment, PreExperimentPlan
+    from workbench.robot.runtime import DeployConfig
+
+    class SelectionOnly(PreExperiment):
+        def _handshake(self, link):
+            return {**super()._handshake(link), "modes": ["selection"]}
+
+    truth = _simulated("subject01")
+    model = truth.save(tmp_path / "truth.json")
+    out = tmp_path / "rec.csv"
+    with RobotSimProcess("--model", str(model), "--speed", "20", "--sessions", "1", stderr_path=tmp_path / "sim.err") as sim:
+        result = SelectionOnly(DeployConfig(sim.url, 1.0, out), PreExperimentPlan(seed=4), subject="s").run()
+    assert result.trip is None, result.report()
+    exc = result.results["plant_excitation"]
+    assert exc["mode"] == "position" and 0.0 < exc["amplitude_rad"] <= 0.2
+    rec = load_recording(out)
+    (p0, p1), = rec.metadata["segments"]["plant"]
+    ref = rec.columns["ref_angle_deg"][(rec.time_s >= p0) & (rec.time_s <= p1)]
+    assert np.abs(np.diff(ref)).max() <= 0.3 * 120.0 * 0.01 + 1e-9   # slew-limited to the velocity margin
+    check_recovery(identify([out]), truth)

@@ -195,11 +195,20 @@ class PreExperiment:
             self.results["plant_excitation"] = {"mode": "torque", "amplitude_nm": amp, "quick_estimate": estimate}
             return [_Phase("plant", np.zeros(n, dtype=int), np.zeros(n), np.zeros(n), seq),
                     _Phase("tail", np.zeros(tail, dtype=int), np.zeros(tail), np.zeros(tail), np.zeros(tail))]
-        ref = seq / k                                     # the same levels as static angles, through the hold PID
-        ref = np.clip(ref, -theta_a, theta_a)
+        # the same levels as static angles, slew-limited to the velocity margin, through the hold PID
+        # (the tail returns to 0 deg at the same rate)
+        levels = np.concatenate([np.clip(seq / k, -theta_a, theta_a), np.zeros(tail)])
+        step = self.plan.velocity_margin * lim.velocity_limit_rad_s * self.dt_s
+        ref = np.empty(levels.size)
+        x = 0.0
+        for i, target in enumerate(levels):
+            x += min(max(target - x, -step), step)
+            ref[i] = x
+        vel = np.diff(ref, append=ref[-1]) / self.dt_s
         self.results["plant_excitation"] = {"mode": "position", "amplitude_rad": float(np.max(np.abs(ref))),
                                             "quick_estimate": estimate}
-        return [_Phase("plant", np.zeros(n, dtype=int), ref, np.zeros(n)), _rest("tail", tail)]
+        return [_Phase("plant", np.zeros(n, dtype=int), ref[:n], vel[:n]),
+                _Phase("tail", np.zeros(tail, dtype=int), ref[n:], vel[n:])]
 
     def _span(self, name: str) -> tuple[int, int]:
         ph = next(ph for ph in self.phases if ph.name == name)
