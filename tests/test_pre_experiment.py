@@ -11,6 +11,9 @@ child process (``tests/robot_helpers.RobotSimProcess``).
 from __future__ import annotations
 
 import json
+import threading
+import time
+import urllib.request
 from pathlib import Path
 
 import numpy as np
@@ -226,9 +229,35 @@ def test_robot_end_without_torque_mode_gets_a_position_mode_excitation(tmp_path)
     truth = _simulated("subject01")
     model = truth.save(tmp_path / "truth.json")
     out = tmp_path / "rec.csv"
-    with RobotSimProcess("--model", str(model), "--speed", "20", "--sessions", "1", stderr_path=tmp_path / "sim.err") as sim:
-        result = SelectionOnly(DeployConfig(sim.url, 1.0, out), PreExperimentPlan(seed=4), subject="s").run()
+    seen: set[tuple] = set()
+    urls: list[str] = []
+    done = threading.Event()
+
+    def watch_the_patients_page():                 # what the patient is told: the page's event stream
+        while not urls and not done.is_set():
+            time.sleep(0.01)
+        if not urls:
+            return
+        with urllib.request.urlopen(urls[0] + "events", timeout=30) as stream:
+            for line in stream:
+                if line.startswith(b"data: {") and b'"indicator"' in line:
+                    state = json.loads(line[len(b"data: "):])
+                    seen.add((state["indicator"], state.get("prompt"), state["status"]))
+                    if state["status"] != "running":
+                        return
+
+    watcher = threading.Thread(target=watch_the_patients_page, daemon=True)
+    watcher.start()
+    with RobotSimProcess("--model", str(model), "--speed", "10", "--sessions", "1", stderr_path=tmp_path / "sim.err") as sim:
+        session = SelectionOnly(DeployConfig(sim.url, 1.0, out, hmi_port=0), PreExperimentPlan(seed=4), subject="s")
+        session.announce = lambda message: urls.append(message.rsplit(" ", 1)[1])
+        result = session.run()
+    done.set()
+    watcher.join(5)
     assert result.trip is None, result.report()
+    assert (2, "Push with your toes as hard as you can", "running") in seen
+    assert (-2, "Push with your heel as hard as you can", "running") in seen
+    assert {v for v, prompt, _ in seen if prompt is None} >= {-1, 1}         # the biofeedback schedule
     exc = result.results["plant_excitation"]
     assert exc["mode"] == "position" and 0.0 < exc["amplitude_rad"] <= 0.2
     rec = load_recording(out)

@@ -54,6 +54,7 @@ def run(args: argparse.Namespace) -> int:
                           overwrite=args.overwrite, hmi_port=args.hmi_port,
                           session_key=load_session_key(args.key_file), lsl=args.lsl)
     session = PreExperiment(config, PreExperimentPlan(seed=args.seed), subject=subject, prior=prior)
+    session.announce = lambda message: print(f"pre-experiment: {message}", flush=True)
     print(f"pre-experiment: subject {subject!r} on {args.robot}, recording {out}", flush=True)
     try:
         result = session.run()

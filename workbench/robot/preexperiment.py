@@ -115,6 +115,7 @@ class PreExperiment:
     _handshake = DeployRuntime._handshake
     _configure = DeployRuntime._configure
     _confirm_disabled = DeployRuntime._confirm_disabled
+    _check_outputs_free = DeployRuntime._check_outputs_free
     _drain_until_bye = DeployRuntime._drain_until_bye
 
     def __init__(self, config: DeployConfig, plan: PreExperimentPlan, *, subject: str,
@@ -145,7 +146,11 @@ class PreExperiment:
         self._k = -1
         self._phase_index = 0
         self.start_time_utc: str | None = None
+        self.start_utc: str | None = None
+        self.start_lsl_time_s: float | None = None
         self.welcome: dict[str, Any] = {}
+        #: Called with what the operator needs to know at the start (the command prints it).
+        self.announce: Callable[[str], None] = lambda message: None
 
     # -- the plan ---------------------------------------------------------------------------
     def _n(self, seconds: float) -> int:
@@ -251,10 +256,13 @@ class PreExperiment:
         """Connect, run every phase, write the recording and its sidecar; the result (exit code 0 or 3)."""
         cfg = self.config
         with self._signals:
+            self._check_outputs_free()
             if cfg.lsl:
                 from workbench.robot.lsl import import_pylsl
                 self.lsl_clock = import_pylsl().local_clock
             hmi = HmiServer(host="127.0.0.1", port=cfg.hmi_port).start() if cfg.hmi_port is not None else None
+            if hmi is not None:
+                self.announce(f"the patient's page: {hmi.url}")
             try:
                 link = self._connect()
                 try:
@@ -263,12 +271,20 @@ class PreExperiment:
                     log = SessionLogWriter(cfg.log_path, PRE_EXPERIMENT_COLUMNS, block_rows=cfg.block_rows,
                                            fsync_every_blocks=cfg.fsync_every_blocks, overwrite=cfg.overwrite)
                     events = EventLog(self.events_path, overwrite=cfg.overwrite, clock=self.clock)
-                    self.start_utc = _iso_utc(datetime.now(timezone.utc))
-                    self.start_lsl_time_s = round(self.lsl_clock(), 6)
-                    events.write("session_start", sync=True, robot=cfg.robot_url, welcome=self.welcome,
-                                 limits=cfg.limits.to_dict(), subject=self.subject_id, plan=repr(self.plan),
-                                 torque_mode=self.torque_mode)
-                    self._configure(link, self.welcome)
+                    try:
+                        self.start_utc = _iso_utc(datetime.now(timezone.utc))
+                        self.start_lsl_time_s = round(self.lsl_clock(), 6)
+                        events.write("session_start", sync=True, robot=cfg.robot_url, welcome=self.welcome,
+                                     limits=cfg.limits.to_dict(), subject=self.subject_id, plan=repr(self.plan),
+                                     torque_mode=self.torque_mode)
+                        self._configure(link, self.welcome)
+                    except BaseException:
+                        # nothing was recorded: no empty files are left behind
+                        log.close()
+                        events.close()
+                        for p in (cfg.log_path, self.events_path):
+                            p.unlink(missing_ok=True)
+                        raise
                     return self._session(link, log, events, hmi)
                 finally:
                     link.close()
