@@ -265,3 +265,30 @@ def test_robot_end_without_torque_mode_gets_a_position_mode_excitation(tmp_path)
     ref = rec.columns["ref_angle_deg"][(rec.time_s >= p0) & (rec.time_s <= p1)]
     assert np.abs(np.diff(ref)).max() <= 0.3 * 120.0 * 0.01 + 1e-9   # slew-limited to the velocity margin
     check_recovery(identify([out]), truth)
+
+
+def test_ctrl_c_during_the_pre_experiment_is_a_protective_stop(tmp_path):
+    """SIGINT: the deploy runtime's stop path (disable + STOP, the trip), the rows kept, the complete phases named."""
+    import signal
+    import subprocess
+    import sys
+
+    out = tmp_path / "rec.csv"
+    with RobotSimProcess("--speed", "5", "--sessions", "1", stderr_path=tmp_path / "sim.err") as sim:
+        proc = subprocess.Popen([sys.executable, "-m", "workbench", "pre-experiment", "--robot", sim.url, "--out",
+                                 str(out), "--subject", "s"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                text=True)
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not (out.exists() and out.read_text().count("\n") > 1300):
+            time.sleep(0.01)                                   # into the biofeedback experiment (12 s)
+        proc.send_signal(signal.SIGINT)
+        text, _ = proc.communicate(timeout=30)
+    assert proc.returncode == exit_codes.PROTECTIVE_STOP, text
+    assert "PROTECTIVE STOP (operator): interrupted by the operator (Ctrl-C)" in text
+    assert "segments for identify: none" in text and "next:" not in text
+    assert "controller protective stop" in (tmp_path / "sim.err").read_text()     # the robot got STOP
+    rec = load_recording(out)
+    extra = rec.metadata["extra"]["pre_experiment"]
+    assert extra["complete"] == ["baseline", "push_toes", "rest_toes", "push_heel", "rest_heel"]
+    assert "segments" not in rec.metadata and rec.metadata["calibration"]["max_pressure_difference_n"] > 0
+    assert rec.n_samples >= 1300
