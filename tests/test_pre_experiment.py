@@ -93,6 +93,9 @@ def test_pre_experiment_then_identify_recovers_the_simulated_subject(tmp_path, c
     assert side["calibration"]["max_pressure_difference_n"] == pytest.approx(2 * truth.biofeedback.gain_n, rel=0.15)
     # the patient's limits held: angle inside the range, the excitation under the velocity limit
     assert np.all(np.abs(recording.columns["pedal_angle_deg"]) < 25.0)
+    (p0, p1), = side["segments"]["plant"]
+    plant = (recording.time_s >= p0) & (recording.time_s <= p1)
+    assert np.abs(np.diff(recording.columns["pedal_angle_deg"][plant])).max() / recording.dt_s < 0.6 * 120.0
     held = np.abs(recording.columns["pedal_angle_deg"][(recording.time_s >= b0) & (recording.time_s <= b1)])
     assert held.mean() < 1.5 and held.max() < 6.0          # the machine PID holds the pedal near 0 deg
     result = identify([rec])
@@ -263,7 +266,8 @@ def test_robot_end_without_torque_mode_gets_a_position_mode_excitation(tmp_path)
     rec = load_recording(out)
     (p0, p1), = rec.metadata["segments"]["plant"]
     ref = rec.columns["ref_angle_deg"][(rec.time_s >= p0) & (rec.time_s <= p1)]
-    assert np.abs(np.diff(ref)).max() <= 0.3 * 120.0 * 0.01 + 1e-9   # slew-limited to the velocity margin
+    step = 0.5 * PreExperimentPlan().velocity_margin * 120.0 * 0.01        # half the margin of the 120 deg/s limit
+    assert np.abs(np.diff(ref)).max() <= step + 1e-9                       # slew-limited to it
     check_recovery(identify([out]), truth)
 
 

@@ -32,11 +32,12 @@ stream (sample times in robot seconds):
 ``plant`` and ``tail``
     Indicator 0, the subject relaxed, the pedal released: an open-loop multilevel random
     torque (:func:`identification.synthetic.torque_sequence`) in the robot's **torque mode**
-    (WELCOME ``modes``), of amplitude ``min(k theta_a, margin b omega_max, torque caps / 2)``
-    so that the angle stays inside the patient's range and the speed under the patient's
-    limit. A robot end without a torque mode gets a **position-mode excitation** instead: a
-    random multilevel reference angle inside the same bounds, through the hold PID (the fit
-    uses the measured motor torque either way).
+    (WELCOME ``modes``), of amplitude ``min(k theta_a, margin b omega_max / 2, torque caps / 2)``
+    (``theta_a``: 0.2 rad or 40 % of the patient's range, ``omega_max`` the patient's velocity
+    limit) so that the angle stays inside the range and the speed under the limit. A robot end
+    without a torque mode gets a **position-mode excitation** instead: the same levels as
+    static angles (``tau / k``, within ``theta_a``), slew-limited to half that margin of the
+    velocity limit, through the hold PID (the fit uses the measured motor torque either way).
 
 The recording is written in the recording format (``time_s, ref_angle_deg, pedal_angle_deg,
 motor_torque_nm, front_pressure_n, back_pressure_n, vr_indicator`` plus ``sample_seq,
@@ -200,10 +201,11 @@ class PreExperiment:
             self.results["plant_excitation"] = {"mode": "torque", "amplitude_nm": amp, "quick_estimate": estimate}
             return [_Phase("plant", np.zeros(n, dtype=int), np.zeros(n), np.zeros(n), seq),
                     _Phase("tail", np.zeros(tail, dtype=int), np.zeros(tail), np.zeros(tail), np.zeros(tail))]
-        # the same levels as static angles, slew-limited to the velocity margin, through the hold PID
+        # the same levels as static angles, slew-limited, through the hold PID
         # (the tail returns to 0 deg at the same rate)
         levels = np.concatenate([np.clip(seq / k, -theta_a, theta_a), np.zeros(tail)])
-        step = self.plan.velocity_margin * lim.velocity_limit_rad_s * self.dt_s
+        # half the margin: the hold PID overshoots a ramp's start in speed (about 1.6 times on the default pedal)
+        step = 0.5 * self.plan.velocity_margin * lim.velocity_limit_rad_s * self.dt_s
         ref = np.empty(levels.size)
         x = 0.0
         for i, target in enumerate(levels):

@@ -47,7 +47,8 @@ class PreExperimentPlan:
         The quick estimate's ramps: their angle, rate and the hold at each end.
     velocity_margin : float
         The excitation's largest torque step over the damping stays under this fraction of
-        the patient's velocity limit (the peak speed of a step is about ``step / b``).
+        the patient's velocity limit (``step / b`` bounds a step's peak speed; on the default
+        pedal the peak measured is about a third of it, 24 deg/s at a margin of 0.3).
     seed : int
         Seed of the schedule and the excitation.
     """
@@ -60,7 +61,7 @@ class PreExperimentPlan:
     probe_angle_deg: float = 6.0
     probe_rate_deg_s: float = 20.0
     probe_hold_s: float = 0.7
-    velocity_margin: float = 0.3
+    velocity_margin: float = 0.6
     seed: int = 0
 
 
