@@ -1,4 +1,4 @@
-"""The robot link protocol ``dammrl.robot``, version 1: framing, messages, and a socket wrapper.
+"""The wire format of ``dammrl.robot/1``: frame header, CRC, the binary real-time payloads, encoding and decoding.
 
 Every message is one length-prefixed binary frame (all integers big-endian)::
 
@@ -16,8 +16,7 @@ Every message is one length-prefixed binary frame (all integers big-endian)::
 Real-time frames (``SENSOR``, ``COMMAND``, ``HEARTBEAT``) have fixed binary payloads
 (:data:`SENSOR_PAYLOAD`, :data:`COMMAND_PAYLOAD`, :data:`HEARTBEAT_PAYLOAD`); session frames
 (``HELLO``, ``WELCOME``, ``CONFIGURE``, ``READY``, ``REJECT``, ``STOP``, ``BYE``) carry one UTF-8
-JSON object (NaN and infinities refused). ``docs/protocol.md`` describes the session and the
-meaning of every field; this module is its executable form.
+JSON object (NaN and infinities refused), a :class:`JsonMessage`.
 
 Rejection rules (:class:`FrameDecoder`): a frame whose CRC, payload size, JSON or field values
 are wrong is *malformed* and rejected, the stream staying in step because its length is known;
@@ -26,39 +25,19 @@ stream can no longer be split into frames, so the rejection is *fatal*; a sequen
 greater than the last accepted one is *out of order* and rejected. Every rejection carries a
 reason that names the frame and the field.
 
-Authentication (:class:`LinkAuth`): with a shared key (:func:`load_session_key`, a file or the
-``DAMMRL_ROBOT_KEY`` environment variable) every frame carries a tag over its header (type,
-length, sequence number) and payload. The keys are derived per direction and per session from
-the shared key and two nonces (the controller's in HELLO, the robot's in WELCOME), so a frame
-cannot be forged, reflected back to its sender, or replayed into another session; a replay
-within the session fails the sequence check. A side without a key accepts no tagged frame, a
-side with one no untagged frame (REJECT excepted: it can only end a session). Without a key
-only loopback peers are allowed (:func:`require_key_for`).
+The tags are made and checked by a :class:`~workbench.robot.protocol.auth.LinkAuth` passed in as
+``auth`` (this module does not import it: authentication sits above the codec).
 """
 
 from __future__ import annotations
 
 import enum
-import errno
-import fcntl
-import hashlib
-import hmac
-import ipaddress
 import json
 import math
-import os
-import select
-import socket
-import stat
 import struct
-import termios
-import time
 import zlib
 from dataclasses import dataclass
-from pathlib import Path
-from typing import Any, Iterable, Mapping, Union
-
-from submodels.errors import InputError
+from typing import Any, Mapping, Union
 
 PROTOCOL_NAME = "dammrl.robot"
 #: Protocol version spoken by this module (the header's version byte).
@@ -74,12 +53,6 @@ MAX_PAYLOAD_BYTES = 1024
 AUTH_FLAG = 0x80
 #: Bytes of the authentication tag (HMAC-SHA256, truncated).
 TAG_BYTES = 16
-#: Environment variable holding the shared session key (when no key file is given).
-KEY_ENV = "DAMMRL_ROBOT_KEY"
-#: Shortest shared key accepted [bytes].
-MIN_KEY_BYTES = 16
-#: The tags' hash: SHA-256, named so that :func:`hmac.digest` takes OpenSSL's one-shot path.
-_DIGEST = hashlib.sha256().name
 
 
 class FrameType(enum.IntEnum):
@@ -128,7 +101,7 @@ class Status(enum.IntFlag):
 
 
 # ---------------------------------------------------------------------------------------------
-# Messages
+# Frames
 # ---------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class SensorFrame:
@@ -328,185 +301,14 @@ class SequenceGap:
 Item = Union[SensorFrame, CommandFrame, Heartbeat, JsonMessage, Rejected, SequenceGap]
 
 
-# ---------------------------------------------------------------------------------------------
-# Authentication
-# ---------------------------------------------------------------------------------------------
-class LinkAuth:
-    """Per-frame authentication of one end of a link: HMAC-SHA256 under keys derived from a shared key.
-
-    Keys, each ``HMAC-SHA256(shared_key, "dammrl.robot/1|" dir "|" phase "|" cn "|" sn)`` with
-    ``dir`` ``c2r`` (controller to robot) or ``r2c``: HELLO uses phase ``hello`` (no nonces),
-    WELCOME phase ``welcome`` with the controller's nonce ``cn`` (so a WELCOME answers this
-    HELLO only), every later frame phase ``session`` with both nonces (``sn`` the robot's, from
-    WELCOME). A REJECT takes the most specific key there is and is accepted unverified (it only
-    ends a session). The nonces travel in the HELLO (``nonce``) and WELCOME (``client_nonce``,
-    ``nonce``) bodies: :meth:`hello_fields`, :meth:`welcome_fields`.
-
-    Parameters
-    ----------
-    key : bytes
-        The shared session key (at least :data:`MIN_KEY_BYTES`).
-    role : {"controller", "robot"}
-    """
-
-    def __init__(self, key: bytes, role: str):
-        if role not in ("controller", "robot"):
-            raise ValueError(f"role must be 'controller' or 'robot', got {role!r}")
-        if not isinstance(key, (bytes, bytearray)) or len(key) < MIN_KEY_BYTES:
-            raise ValueError(f"a session key needs at least {MIN_KEY_BYTES} bytes")
-        self._key = bytes(key)
-        self.role = role
-        self.tx_dir, self.rx_dir = (b"c2r", b"r2c") if role == "controller" else (b"r2c", b"c2r")
-        self.client_nonce: bytes | None = os.urandom(16) if role == "controller" else None
-        self.server_nonce: bytes | None = None
-        self._cache: dict[tuple, bytes] = {}
-
-    def __repr__(self) -> str:
-        return f"LinkAuth(role={self.role!r}, established={self.established})"
-
-    @property
-    def established(self) -> bool:
-        """True once both nonces are known (the session keys exist)."""
-        return self.client_nonce is not None and self.server_nonce is not None
-
-    def _derive(self, direction: bytes, phase: bytes, cn: bytes, sn: bytes) -> bytes:
-        k = (direction, phase, cn, sn)
-        key = self._cache.get(k)
-        if key is None:
-            key = self._cache[k] = hmac.digest(self._key, b"dammrl.robot/1|" + b"|".join(k), _DIGEST)
-        return key
-
-    def key(self, direction: bytes, frame_type: int) -> bytes | None:
-        """The key of a frame of ``frame_type`` in ``direction`` now (None: not established yet)."""
-        cn, sn = self.client_nonce, self.server_nonce
-        if frame_type == FrameType.HELLO:
-            return self._derive(direction, b"hello", b"", b"")
-        if frame_type == FrameType.WELCOME:
-            return None if cn is None else self._derive(direction, b"welcome", cn, b"")
-        if cn is not None and sn is not None:
-            return self._derive(direction, b"session", cn, sn)
-        if frame_type == FrameType.REJECT:
-            return self._derive(direction, b"welcome", cn, b"") if cn else self._derive(direction, b"hello", b"", b"")
-        return None
-
-    def tag(self, frame_type: int, data: bytes) -> bytes:
-        """Tag of an outgoing frame (``data``: its header and payload)."""
-        key = self.key(self.tx_dir, frame_type)
-        if key is None:
-            raise LinkClosed(f"cannot send {FrameType(frame_type).name} before the session keys exist")
-        return hmac.digest(key, data, _DIGEST)[:TAG_BYTES]
-
-    def verify(self, frame_type: int, data: bytes, tag: bytes) -> str | None:
-        """Why an incoming frame's tag is refused, or None when it is authentic."""
-        key = self.key(self.rx_dir, frame_type)
-        if key is None:
-            return "no session key yet (a session frame before the handshake)"
-        if not hmac.compare_digest(hmac.digest(key, data, _DIGEST)[:TAG_BYTES], tag):
-            return "authentication failed (wrong key, forged or from another session)"
-        return None
-
-    def hello_fields(self) -> dict[str, str]:
-        """Fields the controller adds to its HELLO."""
-        return {"nonce": (self.client_nonce or b"").hex()}
-
-    def welcome_fields(self) -> dict[str, str]:
-        """Fields the robot adds to its WELCOME; the session keys exist from here on."""
-        if self.client_nonce is None:
-            raise ValueError("WELCOME before an authenticated HELLO")
-        self.server_nonce = os.urandom(16)
-        self._cache.clear()
-        return {"client_nonce": self.client_nonce.hex(), "nonce": self.server_nonce.hex()}
-
-    def observe(self, frame: "JsonMessage") -> str | None:
-        """Take the nonces from a received HELLO (robot) or WELCOME (controller); a reason to refuse it, or None."""
-        body = frame.body
-        if frame.type == FrameType.HELLO and self.role == "robot":
-            if self.client_nonce is not None:
-                return "a second HELLO in one session"
-            nonce = _nonce(body.get("nonce"))
-            if nonce is None:
-                return "HELLO field 'nonce' must be 32 hex digits on an authenticated link"
-            self.client_nonce = nonce
-        elif frame.type == FrameType.WELCOME and self.role == "controller":
-            if self.server_nonce is not None:
-                return "a second WELCOME in one session"
-            if _nonce(body.get("client_nonce")) != self.client_nonce:
-                return "WELCOME field 'client_nonce' does not answer this session's HELLO (replayed?)"
-            nonce = _nonce(body.get("nonce"))
-            if nonce is None:
-                return "WELCOME field 'nonce' must be 32 hex digits on an authenticated link"
-            self.server_nonce = nonce
-            self._cache.clear()
-        return None
+class LinkClosed(ConnectionError):
+    """The peer closed the connection or the socket failed."""
 
 
-def _nonce(value: Any) -> bytes | None:
-    if not isinstance(value, str) or len(value) != 32:
-        return None
-    try:
-        return bytes.fromhex(value)
-    except ValueError:
-        return None
-
-
-def load_session_key(path: str | Path | None = None, *, environ: Mapping[str, str] | None = None) -> bytes | None:
-    """The shared session key: from the file ``path``, else the :data:`KEY_ENV` variable, else None.
-
-    The file holds the key as text (surrounding whitespace ignored) and must be readable by its
-    owner only (like an ssh key); either source needs at least :data:`MIN_KEY_BYTES` bytes.
-
-    Raises
-    ------
-    InputError
-        The file is missing, unreadable, readable by others, or the key is too short.
-    """
-    if path is not None:
-        p = Path(path)
-        try:
-            mode = p.stat().st_mode
-            key = p.read_bytes().strip()
-        except OSError as exc:
-            raise InputError(f"cannot read the session key: {exc.strerror or exc}", path=p) from None
-        if mode & (stat.S_IRWXG | stat.S_IRWXO):
-            raise InputError("the session key file is accessible by other users (chmod 600 it)", path=p)
-        where = str(p)
-    else:
-        env = os.environ if environ is None else environ
-        text = env.get(KEY_ENV)
-        if not text:
-            return None
-        key, where = text.strip().encode("utf-8"), KEY_ENV
-    if len(key) < MIN_KEY_BYTES:
-        raise InputError(f"the session key in {where} has {len(key)} bytes; at least {MIN_KEY_BYTES} are needed")
-    return key
-
-
-def is_loopback(host: str) -> bool:
-    """True for a loopback address (127.0.0.0/8, ::1, an IPv4-mapped loopback) or the name ``localhost``."""
-    name = str(host).strip("[]").split("%", 1)[0]
-    if name.lower() in ("localhost", "localhost."):
-        return True
-    try:
-        ip = ipaddress.ip_address(name)
-    except ValueError:
-        return False
-    if isinstance(ip, ipaddress.IPv6Address) and ip.ipv4_mapped is not None:
-        ip = ip.ipv4_mapped
-    return ip.is_loopback
-
-
-def require_key_for(host: str, key: bytes | None, *, what: str = "a robot link with") -> None:
-    """The link policy: without a session key only loopback peers are allowed.
-
-    Raises
-    ------
-    InputError
-        ``host`` is not a loopback address (or ``localhost``) and ``key`` is None.
-    """
-    if key is None and not is_loopback(host):
-        raise InputError(f"{what} {host} is not on loopback: it needs the shared session key "
-                         f"(--key-file or the {KEY_ENV} environment variable)", column="key")
-
+#: Bytes of one encoded SENSOR frame (header, payload, CRC).
+SENSOR_FRAME_BYTES = HEADER.size + SENSOR_PAYLOAD.size + TRAILER.size
+#: Bytes of one encoded COMMAND frame.
+COMMAND_FRAME_BYTES = HEADER.size + COMMAND_PAYLOAD.size + TRAILER.size
 
 # ---------------------------------------------------------------------------------------------
 # Encoding and decoding
@@ -721,179 +523,10 @@ class FrameDecoder:
         return frame if gap is None else (gap, frame)
 
 
-# ---------------------------------------------------------------------------------------------
-# Socket wrapper
-# ---------------------------------------------------------------------------------------------
-class LinkClosed(ConnectionError):
-    """The peer closed the connection or the socket failed."""
-
-
-class Link:
-    """One end of a robot link over a connected TCP socket.
-
-    Parameters
-    ----------
-    sock : socket.socket
-        Connected stream socket (``TCP_NODELAY`` is set).
-    send_timeout_s : float
-        Longest a blocking :meth:`send` may wait for the peer to drain its buffer [s].
-    max_payload_bytes : int
-        Decoder limit (see :class:`FrameDecoder`).
-    auth : LinkAuth, optional
-        Tag every frame sent and verify every frame received (see :class:`LinkAuth`).
-    """
-
-    def __init__(self, sock: socket.socket, *, send_timeout_s: float = 0.5,
-                 max_payload_bytes: int = MAX_PAYLOAD_BYTES, auth: LinkAuth | None = None):
-        self.sock = sock
-        with _suppress_oserror():
-            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        self.send_timeout_s = float(send_timeout_s)
-        self.auth = auth
-        #: Bytes a tag adds to every frame on this link.
-        self.tag_bytes = TAG_BYTES if auth is not None else 0
-        self.decoder = FrameDecoder(max_payload_bytes, auth=auth)
-        self.tx_seq = 0
-        self.closed = False
-        self.bytes_sent = 0
-        self.bytes_received = 0
-
-    def fileno(self) -> int:
-        return self.sock.fileno()
-
-    def next_seq(self) -> int:
-        seq = self.tx_seq
-        self.tx_seq = (self.tx_seq + 1) & 0xFFFFFFFF
-        return seq
-
-    def send(self, frame: Frame) -> int:
-        """Send one frame with the next sequence number; returns that number.
-
-        Raises
-        ------
-        LinkClosed
-            If the peer is gone or does not take the bytes within ``send_timeout_s``.
-        """
-        seq = self.next_seq()
-        self.send_bytes(encode(frame, seq, auth=self.auth))
-        return seq
-
-    def send_bytes(self, data: bytes) -> None:
-        """Send raw bytes (already framed), blocking at most ``send_timeout_s``."""
-        if self.closed:
-            raise LinkClosed("link already closed")
-        try:
-            self.sock.settimeout(self.send_timeout_s)
-            self.sock.sendall(data)
-        except socket.timeout:
-            raise LinkClosed(f"peer did not take {len(data)} bytes within {self.send_timeout_s:g} s") from None
-        except OSError as exc:
-            raise LinkClosed(f"send failed: {exc.strerror or exc}") from None
-        self.bytes_sent += len(data)
-
-    def receive(self, timeout_s: float) -> list[Item]:
-        """Wait up to ``timeout_s`` for bytes and return the items they complete ([] on timeout).
-
-        Raises
-        ------
-        LinkClosed
-            If the peer closed the connection (EOF) or the socket failed.
-        """
-        if self.closed:
-            raise LinkClosed("link already closed")
-        try:
-            ready, _, _ = select.select([self.sock], [], [], max(0.0, timeout_s))
-        except (OSError, ValueError) as exc:
-            raise LinkClosed(f"select failed: {exc}") from None
-        if not ready:
-            return []
-        try:
-            self.sock.setblocking(False)
-            data = self.sock.recv(65536)
-        except BlockingIOError:
-            return []
-        except OSError as exc:
-            raise LinkClosed(f"connection failed: {exc.strerror or exc}") from None
-        if not data:
-            raise LinkClosed("connection closed by the peer (EOF)")
-        self.bytes_received += len(data)
-        return self.decoder.feed(data)
-
-    def unread_bytes(self) -> int:
-        """Bytes waiting in the kernel receive buffer plus bytes buffered in the decoder."""
-        try:
-            buf = fcntl.ioctl(self.sock.fileno(), termios.FIONREAD, b"\0\0\0\0")
-            pending = struct.unpack("i", buf)[0]
-        except OSError:
-            pending = 0
-        return pending + self.decoder.buffered_bytes
-
-    def close(self) -> None:
-        if self.closed:
-            return
-        self.closed = True
-        with _suppress_oserror():
-            self.sock.shutdown(socket.SHUT_RDWR)
-        with _suppress_oserror():
-            self.sock.close()
-
-
-class _suppress_oserror:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, exc_type, exc, tb):
-        return exc_type is not None and issubclass(exc_type, OSError)
-
-
-#: Bytes of one encoded SENSOR frame (header, payload, CRC).
-SENSOR_FRAME_BYTES = HEADER.size + SENSOR_PAYLOAD.size + TRAILER.size
-#: Bytes of one encoded COMMAND frame.
-COMMAND_FRAME_BYTES = HEADER.size + COMMAND_PAYLOAD.size + TRAILER.size
-
-
-def parse_robot_url(url: str) -> tuple[str, int]:
-    """Split ``tcp://HOST:PORT`` into ``(host, port)``; raises ``ValueError`` naming the problem."""
-    if not isinstance(url, str) or not url.startswith("tcp://"):
-        raise ValueError(f"robot address must look like tcp://HOST:PORT, got {url!r}")
-    rest = url[len("tcp://"):]
-    host, sep, port_s = rest.rpartition(":")
-    if not sep or not host:
-        raise ValueError(f"robot address {url!r} has no host or port (expected tcp://HOST:PORT)")
-    if host.startswith("[") and host.endswith("]"):
-        host = host[1:-1]
-    try:
-        port = int(port_s)
-    except ValueError:
-        raise ValueError(f"robot address {url!r}: port {port_s!r} is not a number") from None
-    if not 1 <= port <= 65535:
-        raise ValueError(f"robot address {url!r}: port {port} is outside 1..65535")
-    return host, port
-
-
-def wait_readable(socks: Iterable[socket.socket], timeout_s: float) -> list[socket.socket]:
-    """``select`` helper that treats EINTR as a timeout."""
-    try:
-        ready, _, _ = select.select(list(socks), [], [], max(0.0, timeout_s))
-    except InterruptedError:
-        return []
-    except OSError as exc:
-        if exc.errno == errno.EBADF:
-            return []
-        raise
-    return ready
-
-
-def now_s() -> float:
-    """Monotonic wall clock [s] used for every link timing."""
-    return time.monotonic()
-
-
 __all__ = [
     "PROTOCOL_NAME", "PROTOCOL_VERSION", "MAGIC", "HEADER", "TRAILER", "MAX_PAYLOAD_BYTES", "AUTH_FLAG", "TAG_BYTES",
-    "KEY_ENV", "MIN_KEY_BYTES", "LinkAuth", "load_session_key", "is_loopback", "require_key_for", "FrameType",
-    "SENSOR_PAYLOAD", "COMMAND_PAYLOAD", "HEARTBEAT_PAYLOAD", "MODE_SELECTION", "MODE_TORQUE", "Status",
-    "SensorFrame", "CommandFrame", "Heartbeat", "JsonMessage", "Frame", "Rejected", "SequenceGap", "Item",
-    "encode", "encode_raw", "decode_payload", "FrameDecoder", "LinkClosed", "Link", "SENSOR_FRAME_BYTES",
-    "COMMAND_FRAME_BYTES", "parse_robot_url", "wait_readable", "now_s",
+    "FrameType", "JSON_TYPES", "SENSOR_PAYLOAD", "COMMAND_PAYLOAD", "HEARTBEAT_PAYLOAD", "MODE_SELECTION",
+    "MODE_TORQUE", "INDICATOR_RANGE", "Status", "SensorFrame", "CommandFrame", "Heartbeat", "JsonMessage", "Frame",
+    "Rejected", "SequenceGap", "Item", "LinkClosed", "SENSOR_FRAME_BYTES", "COMMAND_FRAME_BYTES", "encode",
+    "encode_raw", "decode_payload", "FrameDecoder",
 ]
