@@ -139,6 +139,11 @@ class PIDGains:
         return {"kp": self.kp, "ki": self.ki, "kd": self.kd}
 
 
+#: Back-calculation anti-windup tracking time constant Tt of every bank the simulator builds [s]
+#: (what ``workbench deploy`` sends the robot in CONFIGURE as ``tracking_time_constant_s``).
+TRACKING_TIME_CONSTANT_S = 0.1
+
+
 class ControllerBank:
     """A bank of N discrete PID sub-controllers run for ``n`` independent loops at once.
 
@@ -164,7 +169,7 @@ class ControllerBank:
 
     def __init__(self, gains: Sequence[PIDGains], dt_s: float, *, derivative_time_constant_s: float = 0.01,
                  output_limit: float | None = None, bumpless_time_constant_s: float = 0.05,
-                 tracking_time_constant_s: float = 0.1):
+                 tracking_time_constant_s: float = TRACKING_TIME_CONSTANT_S):
         if len(gains) == 0:
             raise ConfigError("a controller bank needs at least one sub-controller", column="gains")
         if dt_s <= 0 or derivative_time_constant_s < 0 or bumpless_time_constant_s < 0 \

@@ -43,12 +43,13 @@ from submodels.settings import load_setting
 from workbench.robot import protocol as proto
 from workbench.robot import sim as sim_mod
 from workbench.robot.runtime import DeployConfig, DeployRuntime, load_actors
-from workbench.robot.server import RobotSimServer
+from workbench.robot.server import RobotSimOptions, RobotSimServer
 from workbench.robot.session_log import read_events, read_session_log, sidecar_paths
 
 SETTING = load_setting(3)
+#: The two banks and the two required constants of a CONFIGURE (the default subject's dp_max, the banks' Tt).
 BANKS = {"machine_pid": [[g.kp, g.ki, g.kd] for g in SETTING.machine_pid],
-         "human_pd": [[g.kp, g.kd] for g in SETTING.human_pd]}
+         "human_pd": [[g.kp, g.kd] for g in SETTING.human_pd], "dp_max_n": 50.0, "tracking_time_constant_s": 0.1}
 #: The robot-side invariants' margins: encoder noise and one servo sample of motion.
 ROM_MARGIN_DEG = 0.5
 #: A fault the robot must refuse is a STOP within this [s wall] (one sensor period, plus a loaded CI machine).
@@ -448,7 +449,7 @@ def _await_session_end(server: RobotSimServer, timeout_s: float = 3.0) -> None:
 
 def fuzz_server(**kwargs: Any) -> RobotSimServer:
     """The robot under test: serves sessions until stopped, short linger after a stop."""
-    return RobotSimServer(speed=5.0, sessions=None, stop_linger_s=0.05, **kwargs).start()
+    return RobotSimServer(options=RobotSimOptions(speed=5.0, sessions=None, stop_linger_s=0.05), **kwargs).start()
 
 
 # ---------------------------------------------------------------------------------------------

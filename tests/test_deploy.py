@@ -31,13 +31,13 @@ import numpy as np
 import pytest
 
 from identification.recording import load_recording
-from submodels import SubjectModel
+from submodels import PedalParams, SubjectModel
 from submodels.biofeedback import FOPDT
 from submodels.estimation import observers as estimators
 from workbench.cli import main
 from workbench.robot import protocol as proto
 from workbench.robot import runtime as runtime_mod
-from workbench.robot.server import RobotSimServer
+from workbench.robot.server import RobotLimits, RobotSimOptions, RobotSimServer
 from workbench.robot.session_log import read_events, read_session_log, sidecar_paths
 
 from robot_helpers import RobotSimProcess, coach_actors_file, random_actors_file  # tests dir on sys.path
@@ -221,7 +221,8 @@ def handshake(url, **configure):
     got = []
     while not any(isinstance(i, proto.JsonMessage) and i.type == proto.FrameType.WELCOME for i in got):
         got += link.receive(2.0)
-    body = {"machine_pid": [[12, 1.2, 12], [6, 0.6, 6]], "human_pd": [[5, 0.1], [2.5, 0.05]], **configure}
+    body = {"machine_pid": [[12, 1.2, 12], [6, 0.6, 6]], "human_pd": [[5, 0.1], [2.5, 0.05]], "dp_max_n": 50.0,
+            "tracking_time_constant_s": 0.1, **configure}
     link.send(proto.JsonMessage(proto.FrameType.CONFIGURE, body))
     return link
 
@@ -236,8 +237,19 @@ def collect(link, seconds):
     return items
 
 
+def first_sample_seq(link, timeout_s=5.0):
+    """The sequence number of the first sensor frame (waited for, up to a generous deadline)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        for item in link.receive(0.05):
+            if isinstance(item, proto.SensorFrame):
+                return item.seq
+    raise AssertionError(f"no sensor frame within {timeout_s} s")
+
+
 def test_robot_stops_a_controller_that_never_acknowledges():
-    with RobotSimServer(speed=1.0, max_ack_lag_s=0.2, link_timeout_s=1.0) as srv:
+    limits = RobotLimits.for_plant(PedalParams(), max_ack_lag_s=0.2, link_timeout_s=1.0)
+    with RobotSimServer(limits=limits, options=RobotSimOptions(speed=1.0)) as srv:
         link = handshake(srv.url)
         items = collect(link, 1.5)                            # reads, but never commands
         link.close()
@@ -251,10 +263,9 @@ def test_robot_stops_a_controller_that_never_acknowledges():
 
 
 def test_robot_refuses_commands_with_gains_it_was_not_configured_for():
-    with RobotSimServer(speed=1.0) as srv:
+    with RobotSimServer(options=RobotSimOptions(speed=1.0)) as srv:
         link = handshake(srv.url)
-        items = collect(link, 0.05)
-        seq = next(i.seq for i in items if isinstance(i, proto.SensorFrame))
+        seq = first_sample_seq(link)
         link.send(proto.CommandFrame(seq, True, proto.MODE_SELECTION, 0, 0, -1, 99.0, 1.2, 12.0))
         items = collect(link, 1.0)
         link.close()
@@ -268,7 +279,7 @@ def test_robot_refuses_commands_with_gains_it_was_not_configured_for():
                                               ({"machine_pid": [[1, 2, 3, 4]]}, "machine_pid[0]"),
                                               ({"colour": "red"}, "unknown field")])
 def test_robot_rejects_a_bad_configuration(configure, match):
-    with RobotSimServer(speed=1.0) as srv:
+    with RobotSimServer(options=RobotSimOptions(speed=1.0)) as srv:
         link = handshake(srv.url, **configure)
         items = collect(link, 0.5)
         link.close()

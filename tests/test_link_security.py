@@ -17,7 +17,7 @@ from submodels.errors import InputError
 from workbench.cli import main
 from workbench.robot import protocol as proto
 from workbench.robot.runtime import DeployConfig, DeployRuntime, load_actors
-from workbench.robot.server import RobotSimServer
+from workbench.robot.server import RobotSimOptions, RobotSimServer
 
 pytestmark = pytest.mark.timeout(60)
 KEY = key_for_tests()
@@ -75,7 +75,7 @@ def collect(client, seconds, items):
 
 # -- an authenticated session end to end -----------------------------------------------------------
 def test_keyed_deploy_session_runs_end_to_end(capsys, run_dir, tmp_path):
-    with RobotSimServer(speed=5.0, key=KEY) as srv:
+    with RobotSimServer(options=RobotSimOptions(speed=5.0), key=KEY) as srv:
         code = main(["deploy", str(run_dir), "--robot", srv.url, "--log", str(tmp_path / "s.csv"), "--duration", "2",
                      "--key-file", str(key_file(tmp_path))])
         srv.join(5)
@@ -94,7 +94,7 @@ def test_key_from_the_environment(run_dir, tmp_path, monkeypatch):
 
 # -- a wrong key: every frame rejected --------------------------------------------------------------
 def test_wrong_key_is_refused_at_the_first_frame():
-    with RobotSimServer(speed=1.0, key=KEY, sessions=3) as srv:
+    with RobotSimServer(options=RobotSimOptions(speed=1.0, sessions=3), key=KEY) as srv:
         for key, match in ((key_for_tests(), "authentication failed"), (None, "unauthenticated frame refused")):
             client = RawClient(srv.url, key)
             reply = client.hello()
@@ -107,7 +107,7 @@ def test_wrong_key_is_refused_at_the_first_frame():
 
 
 def test_deploy_with_a_wrong_key_is_refused(capsys, run_dir, tmp_path):
-    with RobotSimServer(speed=1.0, key=KEY) as srv:
+    with RobotSimServer(options=RobotSimOptions(speed=1.0), key=KEY) as srv:
         code = main(["deploy", str(run_dir), "--robot", srv.url, "--log", str(tmp_path / "s.csv"),
                      "--key-file", str(key_file(tmp_path, key_for_tests()))])
     assert code == 2 and "authentication failed" in capsys.readouterr().err
@@ -115,7 +115,7 @@ def test_deploy_with_a_wrong_key_is_refused(capsys, run_dir, tmp_path):
 
 
 def test_keyed_client_and_keyless_robot_refuse_each_other():
-    with RobotSimServer(speed=1.0, sessions=1) as srv:
+    with RobotSimServer(options=RobotSimOptions(speed=1.0, sessions=1)) as srv:
         client = RawClient(srv.url, KEY)
         reply = client.hello()
         client.close()
@@ -123,7 +123,7 @@ def test_keyed_client_and_keyless_robot_refuse_each_other():
 
 
 def test_forged_command_mid_session_stops_the_robot():
-    with RobotSimServer(speed=1.0, key=KEY) as srv:
+    with RobotSimServer(options=RobotSimOptions(speed=1.0), key=KEY) as srv:
         client = keyed_session(srv)
         items = []
         forger = proto.LinkAuth(key_for_tests(), "controller")
@@ -143,7 +143,7 @@ def test_forged_command_mid_session_stops_the_robot():
 
 # -- replayed frames ----------------------------------------------------------------------------------
 def test_replayed_frame_within_a_session_is_rejected():
-    with RobotSimServer(speed=1.0, key=KEY) as srv:
+    with RobotSimServer(options=RobotSimOptions(speed=1.0), key=KEY) as srv:
         client = keyed_session(srv)
         items = []
         sent = answer_until(client, 10, items)
@@ -154,7 +154,7 @@ def test_replayed_frame_within_a_session_is_rejected():
 
 
 def test_frame_captured_in_another_session_is_rejected():
-    with RobotSimServer(speed=1.0, key=KEY, sessions=None) as srv:
+    with RobotSimServer(options=RobotSimOptions(speed=1.0, sessions=None), key=KEY) as srv:
         client = keyed_session(srv)
         captured = answer_until(client, 5, [])
         client.close()
@@ -231,9 +231,10 @@ def test_deploy_to_a_non_loopback_robot_without_a_key_is_refused_before_connecti
 
 def test_robot_sim_off_loopback_needs_a_key():
     with pytest.raises(InputError, match="listening on 0.0.0.0 is not on loopback"):
-        RobotSimServer(host="0.0.0.0")
-    RobotSimServer(host="0.0.0.0", key=KEY)                    # allowed with a key (not bound here)
-    with RobotSimServer(host="127.0.0.2", speed=1.0) as srv:   # the rest of 127.0.0.0/8 is loopback too
+        RobotSimServer(options=RobotSimOptions(host="0.0.0.0"))
+    RobotSimServer(options=RobotSimOptions(host="0.0.0.0"), key=KEY)   # allowed with a key (not bound here)
+    # the rest of 127.0.0.0/8 is loopback too
+    with RobotSimServer(options=RobotSimOptions(host="127.0.0.2", speed=1.0)) as srv:
         assert srv.url.startswith("tcp://127.0.0.2:")
         client = RawClient(srv.url)
         assert client.hello().type == proto.FrameType.WELCOME

@@ -18,7 +18,7 @@ from robot_helpers import RobotSimProcess
 from submodels import PedalParams
 from submodels.errors import ConfigError, InputError
 from workbench.robot import protocol as proto
-from workbench.robot.server import RobotLimits, RobotSimServer
+from workbench.robot.server import RobotLimits, RobotSimOptions, RobotSimServer
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -60,7 +60,7 @@ def watch(monkeypatch):
 # -- issue table, row 1: a client cannot raise the robot's watchdogs ------------------------------
 @pytest.mark.parametrize("field, own", [("link_timeout_s", "0.25"), ("max_ack_lag_s", "0.5")])
 def test_configure_cannot_raise_the_robot_watchdogs(field, own):
-    with RobotSimServer(speed=1.0, sessions=2) as srv:
+    with RobotSimServer(options=RobotSimOptions(speed=1.0, sessions=2)) as srv:
         client, reply = configured(srv, link_timeout_s=1e9, max_ack_lag_s=1e9) if field == "link_timeout_s" \
             else configured(srv, **{field: 1e9})
         client.close()
@@ -72,7 +72,7 @@ def test_configure_cannot_raise_the_robot_watchdogs(field, own):
 
 
 def test_silent_client_is_stopped_by_the_robot_watchdog():
-    with RobotSimServer(speed=1.0) as srv:
+    with RobotSimServer(options=RobotSimOptions(speed=1.0)) as srv:
         client, reply = configured(srv)
         assert reply.type == proto.FrameType.READY
         items = stream(client, 3.0, stop_answering_after=20)          # enables the drive, then goes silent
@@ -91,7 +91,7 @@ def test_silent_client_is_stopped_by_the_robot_watchdog():
                                            ({"ref_acceleration_rad_s2": 1000.0}, "ref_acceleration_rad_s2"),
                                            ({"ref_velocity_rad_s": 10.0}, "ref_velocity_rad_s")])
 def test_reference_beyond_its_bounds_is_a_protective_stop(watch, fields, cause):
-    with RobotSimServer(speed=1.0) as srv:
+    with RobotSimServer(options=RobotSimOptions(speed=1.0)) as srv:
         client, _ = configured(srv)
         n = [0]
 
@@ -111,7 +111,7 @@ def test_reference_beyond_its_bounds_is_a_protective_stop(watch, fields, cause):
 
 def test_reference_jump_is_rate_limited(watch):
     """A reference stepped to the far stop inside its time window is followed at the rate limit, never faster."""
-    with RobotSimServer(speed=1.0) as srv:
+    with RobotSimServer(options=RobotSimOptions(speed=1.0)) as srv:
         client, _ = configured(srv, velocity_limit_deg_s=60.0)
         items = stream(client, 0.6, lambda c, s: c.command(s, ref_angle_rad=math.radians(35.0), ref_velocity_rad_s=0.0))
         client.close()
@@ -125,7 +125,7 @@ def test_reference_jump_is_rate_limited(watch):
 
 # -- row 3: torque mode against the patient's range ------------------------------------------------
 def test_torque_mode_cannot_leave_the_patient_range_or_exceed_the_speed_limit(watch):
-    with RobotSimServer(speed=1.0) as srv:
+    with RobotSimServer(options=RobotSimOptions(speed=1.0)) as srv:
         client, reply = configured(srv, angle_min_deg=-10.0, angle_max_deg=10.0)
         assert reply.type == proto.FrameType.READY
         items = stream(client, 1.5, lambda c, s: c.command(s, torque=15.0))
@@ -149,7 +149,7 @@ def test_torque_mode_cannot_leave_the_patient_range_or_exceed_the_speed_limit(wa
     ({"machine_pid": [[1e9, 0, 0]]}, "machine_pid[0]"),
 ])
 def test_hostile_configure_values_are_rejected_and_the_server_keeps_serving(body, field):
-    with RobotSimServer(speed=1.0, sessions=2) as srv:
+    with RobotSimServer(options=RobotSimOptions(speed=1.0, sessions=2)) as srv:
         client, reply = configured(srv, **body)
         client.close()
         assert reply.type == proto.FrameType.REJECT and field in reply.body["reason"]
@@ -165,7 +165,7 @@ def test_configure_at_exactly_the_mechanical_stops_is_accepted():
     """Found by the 10-minute fuzz run: -30 deg came back from radians as -29.999999999999996 deg,
     so a client asking for exactly the stop was refused."""
     assert RobotLimits.for_plant(PedalParams()).angle_min_deg == -30.0
-    with RobotSimServer(speed=1.0, sessions=1) as srv:
+    with RobotSimServer(options=RobotSimOptions(speed=1.0, sessions=1)) as srv:
         client, reply = configured(srv, angle_min_deg=-30.0, angle_max_deg=40.0)
         assert reply.type == proto.FrameType.READY, reply.body
         client.close()
@@ -174,7 +174,8 @@ def test_configure_at_exactly_the_mechanical_stops_is_accepted():
 
 # -- heartbeats are no commands -------------------------------------------------------------------
 def test_heartbeats_do_not_feed_the_command_watchdog():
-    with RobotSimServer(speed=1.0, max_ack_lag_s=5.0) as srv:     # the robot's own setting: only the watchdog is left
+    own = RobotLimits.for_plant(PedalParams(), max_ack_lag_s=5.0)   # the robot's own setting: only the watchdog is left
+    with RobotSimServer(limits=own, options=RobotSimOptions(speed=1.0)) as srv:
         client, _ = configured(srv, max_ack_lag_s=5.0)
         t0 = time.monotonic()
         items = []
@@ -192,7 +193,7 @@ def test_heartbeats_do_not_feed_the_command_watchdog():
 
 # -- a latched stop needs the operator ------------------------------------------------------------
 def test_protective_stop_stays_latched_until_operator_reset():
-    with RobotSimServer(speed=1.0, sessions=None) as srv:
+    with RobotSimServer(options=RobotSimOptions(speed=1.0, sessions=None)) as srv:
         client, _ = configured(srv)
         items = stream(client, 0.5, lambda c, s: c.command(s, machine_kp=99.0))     # refused: a stop
         client.close()
@@ -237,7 +238,7 @@ def test_robot_limits_file_sets_hard_limits_that_configure_may_only_tighten(tmp_
     lim = RobotLimits.load(path, PedalParams())
     assert (lim.angle_min_deg, lim.angle_max_deg, lim.speed_limit_deg_s, lim.link_timeout_s) == (-12, 15, 80, 0.2)
     assert lim.torque_max_nm == 43.7 and lim.max_ack_lag_s == 0.5          # the rest: built-in, from the pedal
-    with RobotSimServer(speed=1.0, limits=lim, sessions=3) as srv:
+    with RobotSimServer(options=RobotSimOptions(speed=1.0, sessions=3), limits=lim) as srv:
         for body, ok in (({"angle_max_deg": 20.0}, False), ({"velocity_limit_deg_s": 120.0}, False),
                          ({"angle_max_deg": 10.0, "velocity_limit_deg_s": 60.0, "link_timeout_s": 0.1}, True)):
             client, reply = configured(srv, **body)

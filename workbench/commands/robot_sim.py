@@ -47,13 +47,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import dataclasses
     import signal
     import threading
 
     from submodels.errors import InputError
     from submodels.subject import SubjectModel
     from workbench.robot.protocol import load_session_key
-    from workbench.robot.server import Fault, RobotLimits, RobotSimServer
+    from workbench.robot.server import Fault, RobotLimits, RobotSimOptions, RobotSimServer
 
     if args.lsl:
         from workbench.robot.lsl import SimTruthStream, import_pylsl
@@ -64,15 +65,17 @@ def run(args: argparse.Namespace) -> int:
     if args.sessions is not None and args.sessions < 1:
         raise InputError("must be >= 1", column="sessions")
     faults = [Fault.parse(spec) for spec in args.fault]
-    limits = RobotLimits.load(args.limits, subject.plant) if args.limits else None
+    limits = RobotLimits.load(args.limits, subject.plant) if args.limits else RobotLimits.for_plant(subject.plant)
+    if args.link_timeout is not None:
+        limits = dataclasses.replace(limits, link_timeout_s=args.link_timeout)
     key = load_session_key(args.key_file)
 
     def log(msg: str) -> None:
         print(msg, file=sys.stderr, flush=True)
 
-    server = RobotSimServer(subject, port=args.port, speed=args.speed, seed=args.seed, faults=faults,
-                            sessions=args.sessions, link_timeout_s=args.link_timeout, limits=limits, key=key,
-                            host=args.host, elastic=not args.strict_timing, log=log)
+    options = RobotSimOptions(port=args.port, host=args.host, speed=args.speed, seed=args.seed, faults=faults,
+                              sessions=args.sessions, elastic=not args.strict_timing)
+    server = RobotSimServer(subject, limits=limits, options=options, key=key, log=log)
     server.bind()
     truth = SimTruthStream(subject=subject.subject, sensor_rate_hz=1.0 / server.sensor_period_s, speed=args.speed,
                            port=server.port) if args.lsl else None

@@ -95,7 +95,7 @@ class _SessionIO:
 class _SessionLoop:
     """The session loop and stop path of :class:`workbench.robot.runtime.DeployRuntime` (a mixin of its methods)."""
 
-    def _session(self, link: proto.Link, welcome: dict[str, Any], hmi, wall_start: float,
+    def _session(self, link: proto.Link, welcome: proto.Welcome, hmi, wall_start: float,
                  log: SessionLogWriter, events: EventLog) -> DeploymentResult:
         """Run the configured session to its end or a trip, stop or end it, and write the summary.
 
@@ -260,7 +260,7 @@ class _SessionLoop:
                 return self.safety.note_rejected(bad)
         elif isinstance(item, proto.JsonMessage):
             if item.type == proto.FrameType.STOP:
-                return self.safety.trip("robot_stop", f"the robot stopped: {item.body.get('cause', '?')}")
+                return self.safety.trip("robot_stop", f"the robot stopped: {proto.stop_cause(item)}")
             if item.type == proto.FrameType.BYE:
                 return self.safety.trip("link_lost", "the robot ended the session early (BYE)")
             st.rejected += 1
@@ -280,7 +280,7 @@ class _SessionLoop:
         if trip is None:
             try:
                 io.link.send(self.safety.disabled_command(st.last_seq, st.last_time_s))
-                io.link.send(proto.JsonMessage(proto.FrameType.BYE, {"samples": io.log.rows_written}))
+                io.link.send(proto.Bye(samples=io.log.rows_written).frame())
                 self._drain_until_bye(io.link)
             except proto.LinkClosed as exc:
                 self.notes.append(f"link closed during the orderly end: {exc}")

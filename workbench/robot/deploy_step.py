@@ -13,6 +13,7 @@ import time
 import numpy as np
 
 from rl.simulator import reference_angle_deg
+from submodels.settings import INDICATOR_LEVELS
 from workbench.robot import protocol as proto
 from workbench.robot.deploy_result import _SessionState
 from workbench.robot.safety import CommandProposal, SafeCommandChannel, Trip
@@ -107,7 +108,7 @@ class _SampleStep:
         a_h = int(self.tracker.shown_human_action(np.array([int(self.human_actor.act(obs_h[0]))]))[0])
         a_m = int(self.machine_actor.act(obs_m[0]))
         st.human_action = a_h
-        st.indicator = a_h - 2
+        st.indicator = INDICATOR_LEVELS[a_h]
         st.human_index = self.indicator_pd_index[a_h]
         st.machine_action = a_m
         st.sum_machine = st.sum_human = 0.0

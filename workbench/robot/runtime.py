@@ -39,11 +39,14 @@ import numpy as np
 
 from rl.numpy_policy import ActorsFile
 from rl.simulator import (
+    HUMAN_OBS_NAMES,
+    MACHINE_OBS_NAMES,
     N_INDICATOR_LEVELS,
     DecisionTracker,
     EnvConfig,
     reference_angle_deg,
 )
+from submodels.controllers import TRACKING_TIME_CONSTANT_S
 from submodels.errors import ConfigError, InputError
 from submodels.estimation import BatchedMMAE
 from submodels.estimation.observers import DEFAULT_ESTIMATOR, make_estimator
@@ -158,10 +161,6 @@ def _iso_utc(when: datetime) -> str:
     return when.astimezone(timezone.utc).isoformat(timespec="microseconds").replace("+00:00", "Z")
 
 
-class _Stop(Exception):
-    """Internal: the session ends (normally or by a trip)."""
-
-
 class DeployRuntime(_SessionLoop, _SampleStep):
     """Runs one session of the exported actors against a robot.
 
@@ -208,8 +207,8 @@ class DeployRuntime(_SessionLoop, _SampleStep):
         except InputError as exc:
             raise InputError(exc.reason, path=where, column=f"env_config.{exc.column}") from None
         n_obs = len(self.observed_models)
-        for name, dim, n_act in (("human", 5 + n_obs, N_INDICATOR_LEVELS),
-                                 ("machine", 6 + n_obs, len(self.setting.machine_pid))):
+        for name, dim, n_act in (("human", len(HUMAN_OBS_NAMES) + n_obs, N_INDICATOR_LEVELS),
+                                 ("machine", len(MACHINE_OBS_NAMES) + n_obs, len(self.setting.machine_pid))):
             if name not in actors.actors:
                 raise InputError(f"missing the {name} agent's actor", path=where, column=f"agents.{name}")
             a = actors.actors[name]
@@ -297,74 +296,81 @@ class DeployRuntime(_SessionLoop, _SampleStep):
                     raise InputError(f"bad frame from the robot during the handshake: {item.reason}", column="robot")
                 if isinstance(item, proto.JsonMessage):
                     if item.type == proto.FrameType.REJECT:
-                        raise InputError(f"the robot refused the session: {item.body.get('reason')}", column="robot")
+                        raise InputError(f"the robot refused the session: {proto.reject_reason(item)}", column="robot")
                     if item.type == want:
                         self._leftover = list(items[i + 1:])   # e.g. the first sample, in the same read
                         return item
                 if isinstance(item, proto.Heartbeat) and not item.reply:
                     link.send(proto.Heartbeat(item.time_s, True))
 
-    def _handshake(self, link: proto.Link) -> dict[str, Any]:
-        link.send(proto.JsonMessage(proto.FrameType.HELLO, {"protocol": proto.PROTOCOL_NAME,
-                                                            "versions": [proto.PROTOCOL_VERSION],
-                                                            "client": f"workbench deploy {__version__}",
-                                                            **(link.auth.hello_fields() if link.auth else {})}))
-        welcome = self._await(link, proto.FrameType.WELCOME).body
-        if welcome.get("protocol") != proto.PROTOCOL_NAME or welcome.get("version") != proto.PROTOCOL_VERSION:
-            raise InputError(f"the robot speaks {welcome.get('protocol')!r} version {welcome.get('version')!r}, "
+    def _handshake(self, link: proto.Link) -> proto.Welcome:
+        link.send(proto.Hello(protocol=proto.PROTOCOL_NAME, versions=(proto.PROTOCOL_VERSION,),
+                              client=f"workbench deploy {__version__}",
+                              nonce=link.auth.hello_fields()["nonce"] if link.auth else None).frame())
+        try:
+            welcome = proto.Welcome.from_dict(self._await(link, proto.FrameType.WELCOME).body)
+        except ConfigError as exc:
+            raise InputError(f"the robot's WELCOME is malformed: {exc}", column="robot") from None
+        if welcome.protocol != proto.PROTOCOL_NAME or welcome.version != proto.PROTOCOL_VERSION:
+            raise InputError(f"the robot speaks {welcome.protocol[:64]!r} version {welcome.version!r}, "
                              f"this controller {proto.PROTOCOL_NAME!r} version {proto.PROTOCOL_VERSION}",
                              column="robot")
         env = self.env
         for key, want in (("sensor_rate_hz", 1.0 / env.dt_sensor_s), ("servo_rate_hz", 1.0 / env.dt_plant_s)):
-            got = welcome.get(key)
-            if not isinstance(got, (int, float)) or abs(got - want) > 1e-6 * want:
+            got = getattr(welcome, key)
+            if abs(got - want) > 1e-6 * want:
                 raise InputError(f"the robot's {key} is {got!r}, the actors were trained at {want:g} Hz",
                                  column="robot")
-        mech = welcome.get("mechanical", {})
+        mech = welcome.mechanical
         lim = self.config.limits
-        try:
-            if not mech["angle_min_deg"] < lim.angle_min_deg < lim.angle_max_deg < mech["angle_max_deg"]:
-                raise InputError(f"the patient's range {lim.angle_min_deg:g} .. {lim.angle_max_deg:g} deg is not "
-                                 f"inside the robot's stops {mech['angle_min_deg']:g} .. {mech['angle_max_deg']:g} deg",
-                                 column="angle_min_deg")
-            if max(-lim.torque_min_nm, lim.torque_max_nm) > mech["torque_limit_nm"]:
-                raise InputError(f"the patient's torque limits exceed the robot's motor limit "
-                                 f"{mech['torque_limit_nm']:g} N m", column="torque_max_nm")
-        except (KeyError, TypeError):
-            raise InputError(f"the robot's WELCOME lacks its mechanical limits: {mech!r}", column="robot") from None
+        if not mech["angle_min_deg"] < lim.angle_min_deg < lim.angle_max_deg < mech["angle_max_deg"]:
+            raise InputError(f"the patient's range {lim.angle_min_deg:g} .. {lim.angle_max_deg:g} deg is not "
+                             f"inside the robot's stops {mech['angle_min_deg']:g} .. {mech['angle_max_deg']:g} deg",
+                             column="angle_min_deg")
+        if max(-lim.torque_min_nm, lim.torque_max_nm) > mech["torque_limit_nm"]:
+            raise InputError(f"the patient's torque limits exceed the robot's motor limit "
+                             f"{mech['torque_limit_nm']:g} N m", column="torque_max_nm")
         return welcome
 
-    def _configure(self, link: proto.Link, welcome: dict[str, Any]) -> None:
-        """CONFIGURE: the banks, the patient's limits, and robot-side watchdogs no longer than the robot's own."""
+    def configure_message(self, welcome: proto.Welcome) -> proto.Configure:
+        """The CONFIGURE of this session: the banks and their constants as trained, the patient's limits, and
+        robot-side watchdogs no longer than the robot's own.
+
+        ``dp_max_n`` is the subject model's ``max_pressure_difference_n`` (what the simulator
+        normalised the human PD input with), ``tracking_time_constant_s`` the anti-windup constant
+        of the simulator's controller banks (:data:`submodels.controllers.TRACKING_TIME_CONSTANT_S`).
+        """
         env = self.env
         lim = self.config.limits
         cfg = self.config
-        body = {
-            "machine_pid": [[g.kp, g.ki, g.kd] for g in self.setting.machine_pid],
-            "human_pd": [[g.kp, g.kd] for g in self.setting.human_pd],
-            "derivative_time_constant_s": env.derivative_time_constant_s,
-            "bumpless_time_constant_s": env.bumpless_time_constant_s,
-            "human_torque_limit_nm": env.human_torque_limit_nm,
-            "torque_min_nm": lim.torque_min_nm, "torque_max_nm": lim.torque_max_nm,
-            "angle_min_deg": lim.angle_min_deg, "angle_max_deg": lim.angle_max_deg,
-            "pressure_baseline_n": env.pressure_baseline_n,
-            "link_timeout_s": cfg.robot_link_timeout_s if cfg.robot_link_timeout_s is not None else lim.link_timeout_s,
-            "max_ack_lag_s": (cfg.robot_max_ack_lag_s if cfg.robot_max_ack_lag_s is not None
-                              else 2.0 * lim.max_backlog_s)}
-        robot = welcome.get("limits")
-        if isinstance(robot, dict):          # a robot with hard limits: ask only for what it allows
-            for name in ("link_timeout_s", "max_ack_lag_s"):
+        watchdogs = {"link_timeout_s": cfg.robot_link_timeout_s if cfg.robot_link_timeout_s is not None
+                     else lim.link_timeout_s,
+                     "max_ack_lag_s": (cfg.robot_max_ack_lag_s if cfg.robot_max_ack_lag_s is not None
+                                       else 2.0 * lim.max_backlog_s)}
+        robot = welcome.limits
+        if robot is not None:                # a robot with hard limits: ask only for what it allows
+            for name, value in watchdogs.items():
                 own = robot.get(name)
-                if isinstance(own, (int, float)) and not isinstance(own, bool) and 0 < own < body[name]:
-                    body[name] = float(own)
-            body["velocity_limit_deg_s"] = lim.velocity_limit_deg_s
-        link.send(proto.JsonMessage(proto.FrameType.CONFIGURE, body))
+                if own is not None and 0 < own < value:
+                    watchdogs[name] = float(own)
+        return proto.Configure(
+            machine_pid=tuple(self.setting.machine_pid), human_pd=tuple(self.setting.human_pd),
+            dp_max_n=self.subject.max_pressure_difference_n, tracking_time_constant_s=TRACKING_TIME_CONSTANT_S,
+            derivative_time_constant_s=env.derivative_time_constant_s,
+            bumpless_time_constant_s=env.bumpless_time_constant_s, human_torque_limit_nm=env.human_torque_limit_nm,
+            pressure_baseline_n=env.pressure_baseline_n, torque_min_nm=lim.torque_min_nm,
+            torque_max_nm=lim.torque_max_nm, angle_min_deg=lim.angle_min_deg, angle_max_deg=lim.angle_max_deg,
+            velocity_limit_deg_s=lim.velocity_limit_deg_s if robot is not None else None, **watchdogs)
+
+    def _configure(self, link: proto.Link, welcome: proto.Welcome) -> None:
+        """Send CONFIGURE (:meth:`configure_message`) and wait for READY."""
+        link.send(self.configure_message(welcome).frame())
         self._await(link, proto.FrameType.READY)
 
     def _warm_up(self) -> None:
         """One throw-away pass through the pure parts of a decision, so the first sample is not slow."""
-        self.human_actor.act(np.zeros(5))
-        self.machine_actor.act(np.zeros(6))
+        self.human_actor.act(np.zeros(self.human_actor.obs_dim))
+        self.machine_actor.act(np.zeros(self.machine_actor.obs_dim))
         z = np.zeros(1)
         self.tracker.observations(reference_deg=z, angle_deg=z, velocity_deg_s=z, human_torque_nm=z,
                                   machine_torque_nm=z, prev_indicator=z, prev_machine_action=z)
@@ -446,7 +452,7 @@ class DeployRuntime(_SessionLoop, _SampleStep):
                     raise
                 try:
                     self._write_metadata(welcome)
-                    events.write("session_start", sync=True, robot=cfg.robot_url, welcome=welcome,
+                    events.write("session_start", sync=True, robot=cfg.robot_url, welcome=welcome.to_dict(),
                                  duration_s=cfg.duration_s, samples=self.n_samples, setting=self.setting.number,
                                  estimator=self.estimator_name, limits=cfg.limits.to_dict(),
                                  subject=self.subject.subject, start_utc=self.start_utc,
@@ -466,7 +472,7 @@ class DeployRuntime(_SessionLoop, _SampleStep):
             if hmi is not None:
                 hmi.stop()
 
-    def _write_metadata(self, welcome: dict[str, Any]) -> None:
+    def _write_metadata(self, welcome: proto.Welcome) -> None:
         """The recording sidecar ``SESSION.json`` (keys the identification loader accepts).
 
         ``session.start_utc`` (ISO 8601, UTC) and ``session.start_lsl_time_s`` (the ``lsl_time_s``
@@ -482,7 +488,7 @@ class DeployRuntime(_SessionLoop, _SampleStep):
                             "lever_arm_m": subj.lever_arm_m,
                             "encoder_counts_per_rev": subj.noise.encoder_counts_per_rev},
             "generator": f"workbench deploy {__version__}",
-            "session": {"robot": self.config.robot_url, "robot_name": welcome.get("robot"),
+            "session": {"robot": self.config.robot_url, "robot_name": welcome.robot,
                         "setting": self.setting.number, "duration_s": self.config.duration_s,
                         "estimator": self.estimator_name, "events": self.events_path.name,
                         "summary": self.summary_path.name, "start_utc": self.start_utc,

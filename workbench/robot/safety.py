@@ -529,8 +529,7 @@ class SafeCommandChannel:
         try:
             self._link.send(self._safety.disabled_command(sensor_seq_ack))
             t = robot_time_s if robot_time_s is not None and math.isfinite(robot_time_s) else None
-            self._link.send(proto.JsonMessage(proto.FrameType.STOP, {"cause": cause[:400], "source": "controller",
-                                                                     "time_s": t}))
+            self._link.send(proto.Stop(cause=cause[:400], source="controller", time_s=t).frame())
             return True
         except proto.LinkClosed:
             return False

@@ -40,7 +40,7 @@ import dataclasses
 import math
 import socket
 import threading
-from typing import Any, Callable, Sequence
+from typing import Any, Callable
 
 from submodels.controllers import PIDGains
 from submodels.errors import ConfigError, InputError
@@ -48,15 +48,10 @@ from submodels.subject import SubjectModel
 from workbench.robot import protocol as proto
 from workbench.robot.servo_loop import RobotSession, _ServoLoop
 from workbench.robot.sim import RobotPhysics, ServoCommand, ServoConfig
-from workbench.robot.sim_config import FAULT_KINDS, ROBOT_LIMITS_SCHEMA, Fault, RobotLimits, checked_number
+from workbench.robot.protocol.messages import Configure, Hello, Ready, Reject, Stop, Welcome, checked_number
+from workbench.robot.sim_config import FAULT_KINDS, ROBOT_LIMITS_SCHEMA, Fault, RobotLimits, RobotSimOptions
 
 ROBOT_NAME = "workbench robot-sim"
-#: Smallest non-zero integral gain accepted (its anti-windup gain ``1 / (ki T_t)`` must stay finite).
-MIN_INTEGRAL_GAIN = 1e-6
-
-
-class _RobotStop(Exception):
-    pass
 
 
 class RobotSimServer:
@@ -66,42 +61,13 @@ class RobotSimServer:
     ----------
     subject : SubjectModel, optional
         Simulated subject and pedal (default :class:`SubjectModel`).
-    port : int, default 0
-        TCP port; 0 picks a free one (see :attr:`port` after :meth:`bind`).
-    speed : float, default 1.0
-        Robot time per wall time; 20 runs a 60 s session in 3 s if the CPU keeps up.
-    seed : int, default 0
-        Seed of the subject's and sensors' noise (session ``i`` uses ``seed + i``).
-    faults : sequence of Fault
-    sessions : int or None, default 1
-        Sessions to serve before :meth:`serve` returns; None serves until :meth:`stop`.
-    sensor_period_s : float, default 0.01
-        Robot time between sensor frames [s].
-    servo_dt_s : float, default 1e-3
-        Servo sample time [s].
-    link_timeout_s : float, optional
-        Robot-side command watchdog [s wall] (replaces ``limits.link_timeout_s``); the controller
-        may ask for a shorter one in CONFIGURE, never a longer one.
-    max_ack_lag_s : float, optional
-        Robot time the controller's acknowledgements may lag the stream before the robot stops
-        (replaces ``limits.max_ack_lag_s``; CONFIGURE may only shorten it).
     limits : RobotLimits, optional
-        The robot's hard limits (default :meth:`RobotLimits.for_plant` of the subject's pedal).
+        The robot's hard limits (default :meth:`RobotLimits.for_plant` of the subject's pedal),
+        watchdogs included: CONFIGURE may only tighten them.
+    options : RobotSimOptions, optional
+        Address, pace, rates, sessions and faults (default :class:`RobotSimOptions`).
     key : bytes, optional
         Shared session key: every frame is authenticated (:class:`workbench.robot.protocol.LinkAuth`).
-    host : str, default "127.0.0.1"
-        Address to listen on; anything but loopback needs ``key``.
-    stop_linger_s : float, default 0.5
-        After a protective stop, sensor frames keep flowing this long [s wall] so the controller sees it.
-    elastic : bool, default True
-        Faster than real time (``speed > 1``) the simulated clock never runs more than
-        ``max_lead_s`` ahead of the controller's acknowledgements: it waits for the controller
-        (at most the command watchdog) instead of letting a CPU hiccup become, at 20x, a
-        fraction of a second of stale commands. Hardware cannot wait, and at ``speed = 1`` this
-        server does not either; nor after the first injected fault, so that the controller
-        meets every fault with hardware timing.
-    max_lead_s : float, default 0.01
-        Largest lead of robot time over the newest acknowledged sample in elastic mode [s robot].
     log : callable, optional
         ``log(str)`` for one-line messages (the command prints them to stderr).
     truth : callable, optional
@@ -109,43 +75,38 @@ class RobotSimServer:
         :data:`workbench.robot.lsl.SIM_TRUTH_CHANNELS` order (``robot-sim --lsl`` publishes it as
         ``dammrl-sim-truth``, :class:`workbench.robot.lsl.SimTruthStream`); it may also be set
         after construction, before :meth:`serve`.
+
+    Examples
+    --------
+    >>> srv = RobotSimServer(options=RobotSimOptions(speed=5.0, sessions=None)).start()   # doctest: +SKIP
+    >>> srv.url                                                                          # doctest: +SKIP
+    'tcp://127.0.0.1:40123'
     """
 
-    def __init__(self, subject: SubjectModel | None = None, *, port: int = 0, speed: float = 1.0, seed: int = 0,
-                 faults: Sequence[Fault] = (), sessions: int | None = 1, sensor_period_s: float = 0.01,
-                 servo_dt_s: float = 1e-3, link_timeout_s: float | None = None, max_ack_lag_s: float | None = None,
-                 limits: RobotLimits | None = None, key: bytes | None = None, host: str = "127.0.0.1",
-                 stop_linger_s: float = 0.5, elastic: bool = True, max_lead_s: float = 0.01,
+    def __init__(self, subject: SubjectModel | None = None, *, limits: RobotLimits | None = None,
+                 options: RobotSimOptions | None = None, key: bytes | None = None,
                  log: Callable[[str], None] | None = None, truth: Callable[[tuple], None] | None = None):
-        if not (isinstance(speed, (int, float)) and math.isfinite(speed) and 0 < speed <= 1000):
-            raise ConfigError(f"speed must be in (0, 1000], got {speed!r}", column="speed")
-        ratio = sensor_period_s / servo_dt_s
-        if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
-            raise ConfigError("sensor_period_s must be a whole multiple of servo_dt_s", column="sensor_period_s")
-        if not isinstance(port, int) or not 0 <= port <= 65535:
-            raise ConfigError(f"port must be in 0..65535, got {port!r}", column="port")
-        proto.require_key_for(host, key, what="listening on")
+        opt = options if options is not None else RobotSimOptions()
+        proto.require_key_for(opt.host, key, what="listening on")
         self.subject = subject or SubjectModel()
-        base = limits or RobotLimits.for_plant(self.subject.plant)
-        overrides = {k: v for k, v in (("link_timeout_s", link_timeout_s), ("max_ack_lag_s", max_ack_lag_s))
-                     if v is not None}
-        self.limits = dataclasses.replace(base, **overrides) if overrides else base
+        self.limits = limits or RobotLimits.for_plant(self.subject.plant)
         self.limits.check_against(self.subject.plant)
+        self.options = opt
         self.key = key
-        self.host = host
+        self.host = opt.host
         #: Cause of the latched protective stop (None: none latched); only :meth:`operator_reset` clears it.
         self.latched_stop: str | None = None
-        self.port = port
-        self.speed = float(speed)
-        self.seed = int(seed)
-        self.faults = tuple(sorted(faults, key=lambda f: f.at_s))
-        self.max_sessions = sessions
-        self.sensor_period_s = float(sensor_period_s)
-        self.servo_dt_s = float(servo_dt_s)
-        self.decimation = int(round(ratio))
-        self.stop_linger_s = float(stop_linger_s)
-        self.elastic = bool(elastic)
-        self.max_lead_samples = max(0, int(round(max_lead_s / self.sensor_period_s)))
+        self.port = opt.port
+        self.speed = float(opt.speed)
+        self.seed = int(opt.seed)
+        self.faults = opt.faults
+        self.max_sessions = opt.sessions
+        self.sensor_period_s = float(opt.sensor_period_s)
+        self.servo_dt_s = float(opt.servo_dt_s)
+        self.decimation = opt.decimation
+        self.stop_linger_s = float(opt.stop_linger_s)
+        self.elastic = bool(opt.elastic)
+        self.max_lead_samples = max(0, int(round(opt.max_lead_s / self.sensor_period_s)))
         self._log = log or (lambda msg: None)
         self.truth = truth
         self.sessions: list[RobotSession] = []
@@ -257,8 +218,7 @@ class RobotSimServer:
         sess.stop_cause = f"robot fault: {type(exc).__name__}: {exc}"
         self._log(f"robot-sim: {sess.stop_cause}")
         try:
-            link.send(proto.JsonMessage(proto.FrameType.STOP, {"cause": sess.stop_cause[:400], "source": "robot",
-                                                               "time_s": None}))
+            link.send(Stop(cause=sess.stop_cause[:400], source="robot", time_s=None).frame())
         except (proto.LinkClosed, ValueError):
             pass
 
@@ -299,85 +259,67 @@ class RobotSimServer:
         sess.outcome = "rejected"
         sess.stop_cause = reason
         try:
-            link.send(proto.JsonMessage(proto.FrameType.REJECT, {"reason": reason}))
+            link.send(Reject(reason[:1000]).frame())
         except proto.LinkClosed:
             pass
         raise proto.LinkClosed(reason)
 
     def _handshake(self, link: proto.Link, sess: RobotSession) -> tuple[ServoConfig, dict[str, Any]]:
-        hello = self._await_json(link, sess, proto.FrameType.HELLO, 5.0).body
-        if hello.get("protocol") != proto.PROTOCOL_NAME:
-            self._reject(link, sess, f"unknown protocol {hello.get('protocol')!r} (this robot speaks "
+        try:
+            hello = Hello.from_dict(self._await_json(link, sess, proto.FrameType.HELLO, 5.0).body)
+        except ConfigError as exc:
+            self._reject(link, sess, f"HELLO refused: {str(exc)[:600]}")
+        if hello.protocol != proto.PROTOCOL_NAME:
+            self._reject(link, sess, f"unknown protocol {hello.protocol[:64]!r} (this robot speaks "
                                      f"{proto.PROTOCOL_NAME!r})")
-        versions = hello.get("versions")
-        if not isinstance(versions, list) or proto.PROTOCOL_VERSION not in versions:
-            self._reject(link, sess, f"no common protocol version: controller offers {str(versions)[:80]}, robot "
-                                     f"speaks [{proto.PROTOCOL_VERSION}]")
+        if proto.PROTOCOL_VERSION not in hello.versions:
+            self._reject(link, sess, f"no common protocol version: controller offers {str(list(hello.versions))[:80]}, "
+                                     f"robot speaks [{proto.PROTOCOL_VERSION}]")
         if self.latched_stop is not None:
             self._reject(link, sess, f"protective stop latched ({self.latched_stop[:300]}): an operator must reset "
                                      f"the robot first")
-        plant = self.subject.plant
-        lo, hi = plant.angle_limits_rad
-        lim = self.limits
-        link.send(proto.JsonMessage(proto.FrameType.WELCOME, {
-            "protocol": proto.PROTOCOL_NAME, "version": proto.PROTOCOL_VERSION, "robot": ROBOT_NAME,
-            "sensor_rate_hz": 1.0 / self.sensor_period_s, "servo_rate_hz": 1.0 / self.servo_dt_s,
-            "speed": self.speed, "modes": ["selection", "torque"],
-            "mechanical": {"angle_min_deg": math.degrees(lo), "angle_max_deg": math.degrees(hi),
-                           "torque_limit_nm": plant.torque_limit_nm},
-            "limits": {k: v for k, v in dataclasses.asdict(lim).items() if k != "max_gain"},
-            "authenticated": link.auth is not None,
-            "subject": self.subject.subject[:100], **(link.auth.welcome_fields() if link.auth else {})}))
+        link.send(self._welcome(link).frame())
         body = self._await_json(link, sess, proto.FrameType.CONFIGURE, 5.0).body
         try:
-            cfg, extra = self._parse_configure(body)
+            cfg, extra = self._parse_configure(Configure.from_dict(body))
         except (ValueError, TypeError, ArithmeticError) as exc:     # ConfigError names the field
             self._reject(link, sess, f"CONFIGURE refused: {str(exc)[:600]}")
         return cfg, extra
 
-    def _parse_banks(self, body: dict[str, Any]) -> dict[str, tuple[PIDGains, ...]]:
-        """The sub-controller banks of CONFIGURE: 1..250 gain sets, each gain in 0 .. ``max_gain``."""
-        banks = {}
-        for name in ("machine_pid", "human_pd"):
-            raw = body.get(name)
-            if not isinstance(raw, list) or not raw or len(raw) > 250:
-                raise ConfigError("must be a list of 1..250 gain sets", column=name)
-            gains = []
-            for i, g in enumerate(raw):
-                where = f"{name}[{i}]"
-                for v in (g.values() if isinstance(g, dict) else g if isinstance(g, list) else ()):
-                    checked_number(v, where, 0.0, self.limits.max_gain)
-                gain = PIDGains.from_any(g, field=where)
-                if 0.0 < gain.ki < MIN_INTEGRAL_GAIN:
-                    raise ConfigError(f"ki must be 0 or at least {MIN_INTEGRAL_GAIN:g}, got {gain.ki!r}",
-                                      column=f"{where}.ki")
-                gains.append(gain)
-            banks[name] = tuple(gains)
-        return banks
+    def _welcome(self, link: proto.Link) -> Welcome:
+        """The WELCOME of this robot: rates, mechanical stops and motor limit, hard limits (and the nonces)."""
+        plant = self.subject.plant
+        lo, hi = plant.angle_limits_rad
+        nonces = link.auth.welcome_fields() if link.auth else {}
+        return Welcome(protocol=proto.PROTOCOL_NAME, version=proto.PROTOCOL_VERSION, robot=ROBOT_NAME,
+                       sensor_rate_hz=1.0 / self.sensor_period_s, servo_rate_hz=1.0 / self.servo_dt_s,
+                       mechanical={"angle_min_deg": math.degrees(lo), "angle_max_deg": math.degrees(hi),
+                                   "torque_limit_nm": plant.torque_limit_nm},
+                       speed=self.speed, modes=("selection", "torque"),
+                       limits={k: v for k, v in dataclasses.asdict(self.limits).items() if k != "max_gain"},
+                       authenticated=link.auth is not None, subject=self.subject.subject[:100],
+                       client_nonce=nonces.get("client_nonce"), nonce=nonces.get("nonce"))
 
-    def _parse_configure(self, body: dict[str, Any]) -> tuple[ServoConfig, dict[str, Any]]:
-        """Validate CONFIGURE against the robot's hard limits: every value inside them (tighter is fine)."""
+    def _parse_configure(self, msg: Configure) -> tuple[ServoConfig, dict[str, Any]]:
+        """Check a (well-formed) CONFIGURE against the robot's hard limits: every value inside them (tighter is fine)."""
         lim = self.limits
-        known = {"machine_pid", "human_pd", "derivative_time_constant_s", "bumpless_time_constant_s",
-                 "human_torque_limit_nm", "torque_min_nm", "torque_max_nm", "pressure_baseline_n",
-                 "link_timeout_s", "max_ack_lag_s", "angle_min_deg", "angle_max_deg", "velocity_limit_deg_s"}
-        for key in body:
-            if key not in known:
-                raise ConfigError(f"unknown field (expected one of {sorted(known)})", column=str(key)[:40])
-        banks = self._parse_banks(body)
+        for name in ("machine_pid", "human_pd"):
+            for i, g in enumerate(getattr(msg, name)):
+                for v in (g.kp, g.ki, g.kd):
+                    checked_number(v, f"{name}[{i}]", 0.0, lim.max_gain)
         motor = self.subject.plant.torque_limit_nm
+        checked_number(msg.human_torque_limit_nm, "human_torque_limit_nm", 1e-9, motor)
         nums = {}
         for name, default, lo, hi in (
-                ("derivative_time_constant_s", 0.01, 0.0, 1.0), ("bumpless_time_constant_s", 0.05, 0.0, 10.0),
-                ("human_torque_limit_nm", 30.0, 1e-9, motor), ("pressure_baseline_n", 20.0, 0.0, 1e4),
                 ("link_timeout_s", lim.link_timeout_s, 1e-3, lim.link_timeout_s),
                 ("max_ack_lag_s", lim.max_ack_lag_s, self.sensor_period_s, lim.max_ack_lag_s),
                 ("velocity_limit_deg_s", lim.speed_limit_deg_s, 1e-3, lim.speed_limit_deg_s),
-                ("torque_max_nm", lim.torque_max_nm, 1e-9, math.inf), ("torque_min_nm", lim.torque_min_nm, -math.inf,
-                                                                       -1e-9),
+                ("torque_max_nm", lim.torque_max_nm, 1e-9, math.inf),
+                ("torque_min_nm", lim.torque_min_nm, -math.inf, -1e-9),
                 ("angle_min_deg", lim.angle_min_deg, lim.angle_min_deg, lim.angle_max_deg),
                 ("angle_max_deg", lim.angle_max_deg, lim.angle_min_deg, lim.angle_max_deg)):
-            nums[name] = checked_number(body.get(name, default), name, lo, hi)
+            value = getattr(msg, name)
+            nums[name] = checked_number(default if value is None else value, name, lo, hi)
         tmin, tmax = nums["torque_min_nm"], nums["torque_max_nm"]
         if tmax > lim.torque_max_nm or tmin < lim.torque_min_nm:
             beyond = (f"exceed the motor limit {motor:g} N m" if max(tmax, -tmin) > motor else
@@ -386,11 +328,12 @@ class RobotSimServer:
                               column="torque_max_nm" if tmax > lim.torque_max_nm else "torque_min_nm")
         if nums["angle_min_deg"] >= nums["angle_max_deg"]:
             raise ConfigError("angle_min_deg must be below angle_max_deg", column="angle_min_deg")
-        cfg = ServoConfig(banks["machine_pid"], banks["human_pd"], nums["derivative_time_constant_s"],
-                          nums["bumpless_time_constant_s"], nums["human_torque_limit_nm"], tmin, tmax,
-                          nums["pressure_baseline_n"], math.radians(nums["angle_min_deg"]),
+        cfg = ServoConfig(msg.machine_pid, msg.human_pd, msg.derivative_time_constant_s,
+                          msg.bumpless_time_constant_s, msg.human_torque_limit_nm, tmin, tmax,
+                          msg.pressure_baseline_n, math.radians(nums["angle_min_deg"]),
                           math.radians(nums["angle_max_deg"]),
-                          math.radians(min(lim.reference_rate_limit_deg_s, nums["velocity_limit_deg_s"])))
+                          math.radians(min(lim.reference_rate_limit_deg_s, nums["velocity_limit_deg_s"])),
+                          dp_max_n=msg.dp_max_n, tracking_time_constant_s=msg.tracking_time_constant_s)
         return cfg, {"link_timeout_s": nums["link_timeout_s"], "max_ack_lag_s": nums["max_ack_lag_s"],
                      "speed_limit_rad_s": math.radians(nums["velocity_limit_deg_s"])}
 
@@ -436,7 +379,7 @@ class RobotSimServer:
         """Handshake and configure, then run the servo loop until BYE, a protective stop or a reset link."""
         cfg, extra = self._handshake(link, sess)
         physics = RobotPhysics(self.subject, cfg, dt_s=self.servo_dt_s, seed=seed)
-        link.send(proto.JsonMessage(proto.FrameType.READY, {"start_time_s": 0.0}))
+        link.send(Ready(start_time_s=0.0).frame())
         sess.configured = True
         self._event(sess, "ready", config={"machine_pid": len(cfg.machine_pid), "human_pd": len(cfg.human_pd)})
         _ServoLoop(self, link, sess, cfg, physics, link_timeout_s=extra["link_timeout_s"],
@@ -459,5 +402,5 @@ class RobotSimServer:
         return int(s)
 
 
-__all__ = ["ROBOT_NAME", "FAULT_KINDS", "ROBOT_LIMITS_SCHEMA", "Fault", "RobotLimits", "RobotSession", "RobotSimServer",
-           "checked_number"]
+__all__ = ["ROBOT_NAME", "FAULT_KINDS", "ROBOT_LIMITS_SCHEMA", "Fault", "RobotLimits", "RobotSimOptions", "RobotSession",
+           "RobotSimServer", "checked_number"]

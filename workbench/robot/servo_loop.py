@@ -277,10 +277,10 @@ class _ServoLoop:
                 if item.type == proto.FrameType.BYE:
                     self.physics.disable()
                     sess.outcome = "finished" if st.stop_cause is None else "protective_stop"
-                    link.send(proto.JsonMessage(proto.FrameType.BYE, {"samples": sess.samples_sent}))
+                    link.send(proto.Bye(samples=sess.samples_sent).frame())
                     return True
                 if item.type == proto.FrameType.STOP:
-                    self._robot_stop(f"controller protective stop: {item.body.get('cause', '?')}")
+                    self._robot_stop(f"controller protective stop: {proto.stop_cause(item)}")
                     st.stop_announced = True   # the controller knows; no need to tell it
             # SequenceGap: TCP delivers everything, so a gap is the controller's business
         return False
@@ -347,8 +347,8 @@ class _ServoLoop:
         if st.stop_cause is not None and not st.stop_announced:
             st.stop_announced = True
             try:
-                self.link.send(proto.JsonMessage(proto.FrameType.STOP, {"cause": st.stop_cause, "source": "robot",
-                                                                        "time_s": st.k * self.period_s}))
+                self.link.send(proto.Stop(cause=st.stop_cause[:400], source="robot",
+                                          time_s=st.k * self.period_s).frame())
             except proto.LinkClosed:
                 pass
 

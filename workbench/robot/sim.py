@@ -6,7 +6,7 @@ the training simulator :class:`rl.simulator.BatchedRehabSim` (see its module doc
 
     theta_ref  = command's reference, second-order hold from its time stamp, clamped to the ROM
     u_bf       = displayed indicator, delayed by the subject's reaction time (1 ms resolution)
-    tau_hpd    = PD_j(dp_meas / dp_max)               human PD bank (rest = zero-gain slot)
+    tau_hpd    = PD_j(dp_meas / dp_max)               human PD bank (rest = zero-gain slot), dp_max from CONFIGURE
     tau_m      = PID_i(theta_ref - theta_meas)        machine PID bank
     tau_motor  = sat(tau_m + tau_hpd)                 motor limit, then the patient's torque caps
     J theta'' + b theta' + k theta = tau_motor + r dp  exact ZOH step, mechanical stops
@@ -37,7 +37,7 @@ import random
 from dataclasses import dataclass
 from typing import Sequence
 
-from submodels.controllers import PIDGains
+from submodels.controllers import TRACKING_TIME_CONSTANT_S, PIDGains
 from submodels.subject import SubjectModel
 
 
@@ -58,7 +58,7 @@ class ScalarPidBank:
 
     def __init__(self, gains: Sequence[PIDGains], dt_s: float, *, derivative_time_constant_s: float = 0.01,
                  output_limit: float | None = None, bumpless_time_constant_s: float = 0.05,
-                 tracking_time_constant_s: float = 0.1):
+                 tracking_time_constant_s: float = TRACKING_TIME_CONSTANT_S):
         if not gains:
             raise ValueError("a controller bank needs at least one sub-controller")
         self.gains = tuple(gains)
@@ -151,6 +151,11 @@ class ServoConfig:
     reference_rate_limit_rad_s : float or None
         Slew-rate limit of the reference the servo follows [rad/s]; on enabling, the reference
         starts from the measured angle (None: no limit, the reference is followed as commanded).
+    dp_max_n : float or None
+        Pressure-difference normaliser of the human PD, which runs on ``dp / dp_max_n`` [N]
+        (CONFIGURE's ``dp_max_n``; None: the subject's ``max_pressure_difference_n``).
+    tracking_time_constant_s : float
+        Back-calculation anti-windup tracking time constant of both banks [s] (CONFIGURE's).
     """
 
     machine_pid: tuple[PIDGains, ...]
@@ -164,6 +169,8 @@ class ServoConfig:
     angle_min_rad: float | None = None
     angle_max_rad: float | None = None
     reference_rate_limit_rad_s: float | None = None
+    dp_max_n: float | None = None
+    tracking_time_constant_s: float = TRACKING_TIME_CONSTANT_S
 
 
 class RobotPhysics:
@@ -224,10 +231,11 @@ class RobotPhysics:
         self.hn_a = math.exp(-self.dt_s / nz.human_noise_time_constant_s)
         self.hn_b = nz.human_noise_n * math.sqrt(1.0 - self.hn_a * self.hn_a)
         self.lever = subject.lever_arm_m
-        self.inv_dp_max = 1.0 / subject.max_pressure_difference_n
+        self.inv_dp_max = 1.0 / (subject.max_pressure_difference_n if config.dp_max_n is None else config.dp_max_n)
         self.rng = random.Random(seed)
         kw = dict(derivative_time_constant_s=config.derivative_time_constant_s,
-                  bumpless_time_constant_s=config.bumpless_time_constant_s)
+                  bumpless_time_constant_s=config.bumpless_time_constant_s,
+                  tracking_time_constant_s=config.tracking_time_constant_s)
         self.machine = ScalarPidBank(config.machine_pid, self.dt_s, output_limit=self.tau_max, **kw)
         self.rest_index = len(config.human_pd)
         self.human = ScalarPidBank(tuple(config.human_pd) + (PIDGains(0.0, 0.0, 0.0),), self.dt_s,

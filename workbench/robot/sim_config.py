@@ -1,6 +1,7 @@
-"""Configuration of the simulated robot: its hard limits (the robot's limits file) and the faults it can inject.
+"""Configuration of the simulated robot: its hard limits (the robot's limits file), its options, the faults it injects.
 
 :class:`RobotLimits` is what a client can never loosen (CONFIGURE may only tighten it);
+:class:`RobotSimOptions` how the simulator serves (address, pace, rates, sessions);
 :class:`Fault` one fault of the ``--fault KIND@T[:ARG]`` schedule (see :mod:`workbench.robot.server`).
 """
 
@@ -9,38 +10,19 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 from submodels.errors import ConfigError, InputError
 from submodels.plant import PedalParams
+from workbench.robot.protocol.messages import checked_number
 
 FAULT_KINDS = ("stall", "malformed", "garbage", "oversized", "nan", "out_of_order", "freeze", "deadman",
                "disconnect")
 _SENSOR_FIELDS = ("time_s", "angle_rad", "front_pressure_n", "back_pressure_n", "motor_torque_nm",
                   "machine_torque_nm", "human_pd_torque_nm")
 ROBOT_LIMITS_SCHEMA = "dammrl.robot_limits/1"
-
-
-def checked_number(value: Any, name: str, lo: float = -math.inf, hi: float = math.inf) -> float:
-    """``value`` as a float in ``lo .. hi``; anything else (NaN, a string, a 400-digit integer) raises naming ``name``.
-
-    Raises
-    ------
-    ConfigError
-        With ``column = name``.
-    """
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ConfigError(f"must be a number, got {type(value).__name__} {str(value)[:40]!r}", column=name)
-    try:
-        x = float(value)
-    except OverflowError:
-        raise ConfigError(f"must be a number in {lo:g} .. {hi:g}, got an integer of {value.bit_length()} bits",
-                          column=name) from None
-    if not lo <= x <= hi:                        # NaN fails this too
-        raise ConfigError(f"must be a number in {lo:g} .. {hi:g}, got {x!r}", column=name)
-    return x
 
 
 #: Range of each robot limit (a limits file outside it is refused).
@@ -210,4 +192,70 @@ class Fault:
         return default if self.arg is None else float(self.arg)
 
 
-__all__ = ["ROBOT_LIMITS_SCHEMA", "FAULT_KINDS", "checked_number", "RobotLimits", "Fault"]
+@dataclass(frozen=True)
+class RobotSimOptions:
+    """How :class:`workbench.robot.server.RobotSimServer` serves: address, pace, rates, sessions, faults.
+
+    Attributes
+    ----------
+    port : int, default 0
+        TCP port; 0 picks a free one (see ``RobotSimServer.port`` after ``bind``).
+    host : str, default "127.0.0.1"
+        Address to listen on; anything but loopback needs a session key.
+    speed : float, default 1.0
+        Robot time per wall time; 20 runs a 60 s session in 3 s if the CPU keeps up.
+    seed : int, default 0
+        Seed of the subject's and sensors' noise (session ``i`` uses ``seed + i``).
+    faults : tuple of Fault
+        Faults to inject, each at its robot time.
+    sessions : int or None, default 1
+        Sessions to serve before ``serve`` returns; None serves until ``stop``.
+    sensor_period_s : float, default 0.01
+        Robot time between sensor frames [s].
+    servo_dt_s : float, default 1e-3
+        Servo sample time [s]; ``sensor_period_s`` must be a whole multiple of it.
+    stop_linger_s : float, default 0.5
+        After a protective stop, sensor frames keep flowing this long [s wall] so the controller sees it.
+    elastic : bool, default True
+        Faster than real time (``speed > 1``) the simulated clock never runs more than
+        ``max_lead_s`` ahead of the controller's acknowledgements: it waits for the controller
+        (at most the command watchdog) instead of letting a CPU hiccup become, at 20x, a
+        fraction of a second of stale commands. Hardware cannot wait, and at ``speed = 1`` the
+        server does not either; nor after the first injected fault, so that the controller
+        meets every fault with hardware timing.
+    max_lead_s : float, default 0.01
+        Largest lead of robot time over the newest acknowledged sample in elastic mode [s robot].
+    """
+
+    port: int = 0
+    host: str = "127.0.0.1"
+    speed: float = 1.0
+    seed: int = 0
+    faults: Sequence[Fault] = field(default=())
+    sessions: int | None = 1
+    sensor_period_s: float = 0.01
+    servo_dt_s: float = 1e-3
+    stop_linger_s: float = 0.5
+    elastic: bool = True
+    max_lead_s: float = 0.01
+
+    def __post_init__(self) -> None:
+        speed = self.speed
+        if not (isinstance(speed, (int, float)) and math.isfinite(speed) and 0 < speed <= 1000):
+            raise ConfigError(f"speed must be in (0, 1000], got {speed!r}", column="speed")
+        ratio = self.sensor_period_s / self.servo_dt_s
+        if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+            raise ConfigError("sensor_period_s must be a whole multiple of servo_dt_s", column="sensor_period_s")
+        if not isinstance(self.port, int) or not 0 <= self.port <= 65535:
+            raise ConfigError(f"port must be in 0..65535, got {self.port!r}", column="port")
+        if self.sessions is not None and (not isinstance(self.sessions, int) or self.sessions < 1):
+            raise ConfigError(f"must be >= 1 or None, got {self.sessions!r}", column="sessions")
+        object.__setattr__(self, "faults", tuple(sorted(self.faults, key=lambda f: f.at_s)))
+
+    @property
+    def decimation(self) -> int:
+        """Servo samples per sensor period."""
+        return int(round(self.sensor_period_s / self.servo_dt_s))
+
+
+__all__ = ["ROBOT_LIMITS_SCHEMA", "FAULT_KINDS", "checked_number", "RobotLimits", "RobotSimOptions", "Fault"]

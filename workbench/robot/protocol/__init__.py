@@ -6,6 +6,9 @@ executable form, one module per topic:
 * :mod:`~workbench.robot.protocol.codec`: the frame layout (header, CRC-32, tag), the binary
   real-time payloads (SENSOR, COMMAND, HEARTBEAT), :func:`encode` and the incremental
   :class:`FrameDecoder` with its rejection rules;
+* :mod:`~workbench.robot.protocol.messages`: the typed JSON bodies of the session frames
+  (:class:`Hello`, :class:`Welcome`, :class:`Configure`, :class:`Ready`, :class:`Reject`,
+  :class:`Stop`, :class:`Bye`), validated in one place, and their JSON Schemas;
 * :mod:`~workbench.robot.protocol.auth`: :class:`LinkAuth` (session keys per direction and
   phase, HMAC-SHA256 tags), the key file and the loopback policy;
 * :mod:`~workbench.robot.protocol.transport`: :class:`Link`, one end of a link over TCP.
@@ -55,12 +58,26 @@ from workbench.robot.protocol.codec import (
     encode,
     encode_raw,
 )
+from workbench.robot.protocol.messages import (
+    MESSAGES,
+    Bye,
+    Configure,
+    Hello,
+    Message,
+    Ready,
+    Reject,
+    Stop,
+    Welcome,
+    json_schema,
+    parse_message,
+    reject_reason,
+    stop_cause,
+)
 from workbench.robot.protocol.transport import (
     Link,
     _suppress_oserror,
     now_s,
     parse_robot_url,
-    wait_readable,
 )
 
 __all__ = [
@@ -69,5 +86,7 @@ __all__ = [
     "SENSOR_PAYLOAD", "COMMAND_PAYLOAD", "HEARTBEAT_PAYLOAD", "MODE_SELECTION", "MODE_TORQUE", "Status",
     "SensorFrame", "CommandFrame", "Heartbeat", "JsonMessage", "Frame", "Rejected", "SequenceGap", "Item",
     "encode", "encode_raw", "decode_payload", "FrameDecoder", "LinkClosed", "Link", "SENSOR_FRAME_BYTES",
-    "COMMAND_FRAME_BYTES", "parse_robot_url", "wait_readable", "now_s",
+    "COMMAND_FRAME_BYTES", "parse_robot_url", "now_s", "Message", "Hello", "Welcome", "Configure",
+    "Ready", "Reject", "Stop", "Bye", "MESSAGES", "parse_message", "stop_cause", "reject_reason",
+    "json_schema",
 ]

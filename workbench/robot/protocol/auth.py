@@ -18,10 +18,11 @@ import ipaddress
 import os
 import stat
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Mapping
 
 from submodels.errors import InputError
 from workbench.robot.protocol.codec import TAG_BYTES, FrameType, JsonMessage, LinkClosed
+from workbench.robot.protocol.messages import nonce_bytes
 
 #: Environment variable holding the shared session key (when no key file is given).
 KEY_ENV = "DAMMRL_ROBOT_KEY"
@@ -34,13 +35,16 @@ _DIGEST = hashlib.sha256().name
 class LinkAuth:
     """Per-frame authentication of one end of a link: HMAC-SHA256 under keys derived from a shared key.
 
-    Keys, each ``HMAC-SHA256(shared_key, "dammrl.robot/1|" dir "|" phase "|" cn "|" sn)`` with
-    ``dir`` ``c2r`` (controller to robot) or ``r2c``: HELLO uses phase ``hello`` (no nonces),
-    WELCOME phase ``welcome`` with the controller's nonce ``cn`` (so a WELCOME answers this
-    HELLO only), every later frame phase ``session`` with both nonces (``sn`` the robot's, from
-    WELCOME). A REJECT takes the most specific key there is and is accepted unverified (it only
-    ends a session). The nonces travel in the HELLO (``nonce``) and WELCOME (``client_nonce``,
-    ``nonce``) bodies: :meth:`hello_fields`, :meth:`welcome_fields`.
+    Keys, each ``HMAC-SHA256(shared_key, b"dammrl.robot/1|" + dir + b"|" + phase + b"|" + cn + b"|" + sn)``
+    with ``dir`` ``c2r`` (controller to robot) or ``r2c`` and ``phase`` in ASCII: HELLO uses phase
+    ``hello`` (``cn``, ``sn`` empty), WELCOME phase ``welcome`` with the controller's nonce ``cn``
+    (``sn`` empty; so a WELCOME answers this HELLO only), every later frame phase ``session`` with
+    both nonces (``sn`` the robot's, from WELCOME). ``cn`` and ``sn`` are the **16 raw bytes** of
+    each nonce: on the wire a nonce is 32 hex digits in the JSON body (HELLO ``nonce``; WELCOME
+    ``client_nonce`` and ``nonce``), which the derivation decodes first. A REJECT takes the most
+    specific key there is and is accepted unverified (it only ends a session). The tag of a frame
+    is the first :data:`TAG_BYTES` bytes of ``HMAC-SHA256(key, header + payload)``. See
+    :meth:`hello_fields`, :meth:`welcome_fields`.
 
     Parameters
     ----------
@@ -117,35 +121,26 @@ class LinkAuth:
         self._cache.clear()
         return {"client_nonce": self.client_nonce.hex(), "nonce": self.server_nonce.hex()}
 
-    def observe(self, frame: "JsonMessage") -> str | None:
+    def observe(self, frame: JsonMessage) -> str | None:
         """Take the nonces from a received HELLO (robot) or WELCOME (controller); a reason to refuse it, or None."""
         body = frame.body
         if frame.type == FrameType.HELLO and self.role == "robot":
             if self.client_nonce is not None:
                 return "a second HELLO in one session"
-            nonce = _nonce(body.get("nonce"))
+            nonce = nonce_bytes(body.get("nonce"))
             if nonce is None:
                 return "HELLO field 'nonce' must be 32 hex digits on an authenticated link"
             self.client_nonce = nonce
         elif frame.type == FrameType.WELCOME and self.role == "controller":
             if self.server_nonce is not None:
                 return "a second WELCOME in one session"
-            if _nonce(body.get("client_nonce")) != self.client_nonce:
+            if nonce_bytes(body.get("client_nonce")) != self.client_nonce:
                 return "WELCOME field 'client_nonce' does not answer this session's HELLO (replayed?)"
-            nonce = _nonce(body.get("nonce"))
+            nonce = nonce_bytes(body.get("nonce"))
             if nonce is None:
                 return "WELCOME field 'nonce' must be 32 hex digits on an authenticated link"
             self.server_nonce = nonce
             self._cache.clear()
-        return None
-
-
-def _nonce(value: Any) -> bytes | None:
-    if not isinstance(value, str) or len(value) != 32:
-        return None
-    try:
-        return bytes.fromhex(value)
-    except ValueError:
         return None
 
 

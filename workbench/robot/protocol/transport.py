@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-import errno
 import fcntl
 import select
 import socket
 import struct
 import termios
 import time
-from typing import Iterable
 
 from workbench.robot.protocol.auth import LinkAuth
 from workbench.robot.protocol.codec import (
@@ -160,22 +158,9 @@ def parse_robot_url(url: str) -> tuple[str, int]:
     return host, port
 
 
-def wait_readable(socks: Iterable[socket.socket], timeout_s: float) -> list[socket.socket]:
-    """``select`` helper that treats EINTR as a timeout."""
-    try:
-        ready, _, _ = select.select(list(socks), [], [], max(0.0, timeout_s))
-    except InterruptedError:
-        return []
-    except OSError as exc:
-        if exc.errno == errno.EBADF:
-            return []
-        raise
-    return ready
-
-
 def now_s() -> float:
     """Monotonic wall clock [s] used for every link timing."""
     return time.monotonic()
 
 
-__all__ = ["Link", "parse_robot_url", "wait_readable", "now_s"]
+__all__ = ["Link", "parse_robot_url", "now_s"]
