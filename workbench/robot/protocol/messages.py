@@ -474,8 +474,10 @@ def _field_schema(f: Field) -> dict[str, Any]:
         # bounded by the largest double at least: a number JSON can write but a double cannot hold is refused
         s = {"type": "number", "minimum": max(f.lo, -_DBL_MAX), "maximum": min(f.hi, _DBL_MAX)}
         if f.positive:
+            del s["minimum"]
             s["exclusiveMinimum"] = 0
         if f.negative:
+            del s["maximum"]
             s["exclusiveMaximum"] = 0
     elif f.kind == "integer":
         s = {"type": "integer", "minimum": int(f.lo), "maximum": int(f.hi)}
