@@ -9,6 +9,7 @@ the typed messages refuse, the schemas refuse too.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import hmac
 import importlib.util
@@ -290,3 +291,9 @@ def test_the_robots_stop_validates_against_its_schema(sent_bodies):
     assert stop.body["source"] == "robot"
     stops = [b for t, b in sent_bodies if t == proto.FrameType.STOP]
     assert stops and all(validator(proto.FrameType.STOP).is_valid(b) for b in stops)
+
+
+@pytest.mark.parametrize("message", list(proto.MESSAGES.values()), ids=[t.name for t in proto.MESSAGES])
+def test_each_message_declares_every_attribute_as_a_field(message):
+    assert [f.name for f in dataclasses.fields(message)] == [f.name for f in message.FIELDS]
+    assert list(SCHEMAS[message.TYPE]["properties"]) == [f.name for f in message.FIELDS]

@@ -15,10 +15,11 @@ from workbench.robot.sim import RobotPhysics, ScalarPidBank, ServoCommand, Servo
 QUIET = SensorNoise(encoder_noise_rad=0.0, pressure_noise_n=0.0, pressure_drift_n_per_s=0.0, human_noise_n=0.0)
 
 
-def test_scalar_bank_equals_controller_bank_with_switching_and_saturation():
+@pytest.mark.parametrize("tracking_s", [0.1, 0.02])
+def test_scalar_bank_equals_controller_bank_with_switching_and_saturation(tracking_s):
     gains = [PIDGains(24, 2.4, 24), PIDGains(12, 1.2, 12), PIDGains(5, 0.0, 0.1)]
-    ref = ControllerBank(gains, 1e-3, output_limit=3.0)
-    mine = ScalarPidBank(gains, 1e-3, output_limit=3.0)
+    ref = ControllerBank(gains, 1e-3, output_limit=3.0, tracking_time_constant_s=tracking_s)
+    mine = ScalarPidBank(gains, 1e-3, output_limit=3.0, tracking_time_constant_s=tracking_s)
     rng = np.random.default_rng(7)
     errors = 0.3 * rng.standard_normal(3000)
     index = np.repeat(rng.integers(0, 3, size=3000 // 37 + 1), 37)[:3000]
@@ -61,6 +62,31 @@ def test_servo_loop_reproduces_training_simulator(setting):
         assert robot.dp_true == pytest.approx(float(truth["pressure_difference_n"][0]), abs=1e-9)
         moved = max(moved, abs(robot.theta))
     assert moved > math.radians(5), "the comparison must cover real motion"
+
+
+def _human_pd_run(subject: SubjectModel, cfg: ServoConfig, n: int = 3000) -> np.ndarray:
+    """Pedal angle [rad] over ``n`` servo samples, the human PD (bank entry 0) on, the effort cue on and off
+    every 0.5 s (so its output saturates and comes out of saturation again)."""
+    robot = RobotPhysics(subject, cfg, seed=0)
+    out = []
+    for k in range(n):
+        robot.step(ServoCommand(True, 0, 2 if (k // 500) % 2 == 0 else 0, 0, 0, robot.time_s, 0.0, 0.0))
+        out.append(robot.theta)
+    return np.array(out)
+
+
+def test_servo_uses_the_configured_dp_max_and_tracking_constant():
+    """CONFIGURE's dp_max_n replaces the subject's, its tracking constant the built-in 0.1 s."""
+    s = load_setting(4)
+    pd = (PIDGains(1.0, 3.0, 0.0),)                # an integral term, saturated at 0.5 N m: the anti-windup acts
+    base = dict(machine_pid=s.machine_pid, human_pd=pd, human_torque_limit_nm=0.5)
+    configured = _human_pd_run(SubjectModel(noise=QUIET), ServoConfig(**base, dp_max_n=25.0))
+    as_subject = _human_pd_run(SubjectModel(noise=QUIET, max_pressure_difference_n=25.0), ServoConfig(**base))
+    default = _human_pd_run(SubjectModel(noise=QUIET), ServoConfig(**base))
+    np.testing.assert_array_equal(configured, as_subject)
+    assert np.max(np.abs(configured - default)) > 1e-3      # 9e-3 rad here
+    tracked = _human_pd_run(SubjectModel(noise=QUIET), ServoConfig(**base, tracking_time_constant_s=0.01))
+    assert np.max(np.abs(tracked - default)) > 1e-3         # 6e-3 rad here
 
 
 def test_subject_answers_the_displayed_indicator_after_its_reaction_delay():
