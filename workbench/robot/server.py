@@ -46,9 +46,9 @@ from submodels.controllers import PIDGains
 from submodels.errors import ConfigError, InputError
 from submodels.subject import SubjectModel
 from workbench.robot import protocol as proto
+from workbench.robot.protocol.messages import Configure, Hello, Ready, Reject, Stop, Welcome, checked_number
 from workbench.robot.servo_loop import RobotSession, _ServoLoop
 from workbench.robot.sim import RobotPhysics, ServoCommand, ServoConfig
-from workbench.robot.protocol.messages import Configure, Hello, Ready, Reject, Stop, Welcome, checked_number
 from workbench.robot.sim_config import FAULT_KINDS, ROBOT_LIMITS_SCHEMA, Fault, RobotLimits, RobotSimOptions
 
 ROBOT_NAME = "workbench robot-sim"
@@ -301,7 +301,7 @@ class RobotSimServer:
                        client_nonce=nonces.get("client_nonce"), nonce=nonces.get("nonce"))
 
     def _parse_configure(self, msg: Configure) -> tuple[ServoConfig, dict[str, Any]]:
-        """Check a (well-formed) CONFIGURE against the robot's hard limits: every value inside them (tighter is fine)."""
+        """Check a well-formed CONFIGURE against the robot's hard limits: every value inside them (tighter is fine)."""
         lim = self.limits
         for name in ("machine_pid", "human_pd"):
             for i, g in enumerate(getattr(msg, name)):
@@ -402,5 +402,5 @@ class RobotSimServer:
         return int(s)
 
 
-__all__ = ["ROBOT_NAME", "FAULT_KINDS", "ROBOT_LIMITS_SCHEMA", "Fault", "RobotLimits", "RobotSimOptions", "RobotSession",
-           "RobotSimServer", "checked_number"]
+__all__ = ["ROBOT_NAME", "FAULT_KINDS", "ROBOT_LIMITS_SCHEMA", "Fault", "RobotLimits", "RobotSimOptions",
+           "RobotSession", "RobotSimServer", "checked_number"]

@@ -536,6 +536,6 @@ def json_schema(message: type[Message]) -> dict[str, Any]:
     return s
 
 
-__all__ = ["SCHEMA_ID", "MIN_INTEGRAL_GAIN", "MAX_BANK_SIZE", "checked_number", "nonce_bytes", "Field", "check_body", "Message",
-           "Hello", "Welcome", "Configure", "Ready", "Reject", "Stop", "Bye", "MESSAGES", "parse_message", "stop_cause", "reject_reason",
-           "json_schema"]
+__all__ = ["SCHEMA_ID", "MIN_INTEGRAL_GAIN", "MAX_BANK_SIZE", "checked_number", "nonce_bytes", "Field", "check_body",
+           "Message", "Hello", "Welcome", "Configure", "Ready", "Reject", "Stop", "Bye", "MESSAGES", "parse_message",
+           "stop_cause", "reject_reason", "json_schema"]

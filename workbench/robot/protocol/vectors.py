@@ -151,7 +151,8 @@ def markdown(vectors: dict[str, Any]) -> str:
              f"(on the wire the 32 hex digits; the derivation uses the 16 bytes they encode).", "",
              "| direction | phase | derived key (hex) |", "|---|---|---|"]
     lines += [f"| {k['direction']} | {k['phase']} | `{k['key_hex']}` |" for k in vectors["derived_keys"]]
-    lines += ["", "| frame | type byte | seq | dir | phase | CRC-32 | tag | frame (hex) |", "|---|---|---|---|---|---|---|---|"]
+    lines += ["", "| frame | type byte | seq | dir | phase | CRC-32 | tag | frame (hex) |",
+              "|---|---|---|---|---|---|---|---|"]
     for f in vectors["frames"]:
         data = bytes.fromhex(f["frame_hex"])
         n = len(bytes.fromhex(f["payload_hex"]))
