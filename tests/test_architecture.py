@@ -98,3 +98,29 @@ def test_no_function_over_80_lines(package):
             if n > MAX_FUNCTION_LINES and f"{rel}::{name}" not in NUMERIC_KERNELS:
                 long.append(f"{rel}:{line} {name} ({n} lines)")
     assert long == []
+
+
+MAX_MODULE_LINES = 600
+MAX_PARAMETERS = 12
+#: Trees held to the module-size and parameter-count limits (more join as they are split).
+SIZE_LIMITED = ("workbench/robot",)
+
+
+def _parameters(node: ast.FunctionDef | ast.AsyncFunctionDef) -> int:
+    a = node.args
+    names = [p.arg for p in (*a.posonlyargs, *a.args, *a.kwonlyargs)] + [p.arg for p in (a.vararg, a.kwarg) if p]
+    return len([n for n in names if n not in ("self", "cls")])
+
+
+@pytest.mark.parametrize("tree", SIZE_LIMITED)
+def test_no_module_over_600_lines_and_no_function_over_12_parameters(tree):
+    big, wide = [], []
+    for path in sorted((ROOT / tree).rglob("*.py")):
+        rel = path.relative_to(ROOT).as_posix()
+        n = len(path.read_text().splitlines())
+        if n > MAX_MODULE_LINES:
+            big.append(f"{rel} ({n} lines)")
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and _parameters(node) > MAX_PARAMETERS:
+                wide.append(f"{rel}:{node.lineno} {node.name} ({_parameters(node)} parameters)")
+    assert big == [] and wide == []
