@@ -43,10 +43,11 @@ from submodels.settings import load_setting
 from workbench.robot import protocol as proto
 from workbench.robot import sim as sim_mod
 from workbench.robot.runtime import DeployConfig, DeployRuntime, load_actors
-from workbench.robot.server import RobotSimServer
+from workbench.robot.server import RobotSimOptions, RobotSimServer
 from workbench.robot.session_log import read_events, read_session_log, sidecar_paths
 
 SETTING = load_setting(3)
+#: The two banks and the two required constants of a CONFIGURE (the default subject's dp_max, the banks' Tt).
 BANKS = {"machine_pid": [[g.kp, g.ki, g.kd] for g in SETTING.machine_pid],
          "human_pd": [[g.kp, g.kd] for g in SETTING.human_pd], "dp_max_n": 50.0, "tracking_time_constant_s": 0.1}
 #: The robot-side invariants' margins: encoder noise and one servo sample of motion.
@@ -491,7 +492,7 @@ def fuzz_server(server_cls: Any = RobotSimServer, **kwargs: Any) -> RobotSimServ
 
     ``server_cls``: :class:`RobotSimServer` (in-process) or ``robot_helpers.CppRobotServer`` (the C++ end).
     """
-    return server_cls(speed=5.0, sessions=None, stop_linger_s=0.05, **kwargs).start()
+    return server_cls(options=RobotSimOptions(speed=5.0, sessions=None, stop_linger_s=0.05), **kwargs).start()
 
 
 # ---------------------------------------------------------------------------------------------

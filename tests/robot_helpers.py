@@ -159,29 +159,26 @@ class CppRobotServer:
 
     A child process on an ephemeral loopback port; ``sessions`` are read from its event lines
     (``robot-sim-event: {json}`` on stderr), ``operator_reset`` is SIGUSR1, the reset button.
-    Parameters as :class:`workbench.robot.server.RobotSimServer` (``limits`` and
-    ``max_ack_lag_s`` travel in a limits file, the key in a key file).
+    Parameters as :class:`workbench.robot.server.RobotSimServer` (``limits`` travel in a limits file,
+    the key in a key file; ``log`` and ``truth`` are the Python end's only).
     """
 
-    def __init__(self, subject=None, *, speed: float = 1.0, seed: int = 0, faults=(), sessions: int | None = 1,
-                 link_timeout_s: float | None = None, max_ack_lag_s: float | None = None, limits=None,
-                 key: bytes | None = None, host: str = "127.0.0.1", stop_linger_s: float = 0.5, elastic: bool = True):
+    def __init__(self, subject=None, *, limits=None, options=None, key: bytes | None = None, log=None, truth=None):
         import tempfile
 
+        from workbench.robot.server import RobotSimOptions
+
         robot_end_args("cpp")
+        opts = options or RobotSimOptions()
         self._dir = Path(tempfile.mkdtemp(prefix="dammrl-cpp-robot-"))
-        self.key, self.host, self.speed = key, host, speed
-        args = [str(robot_sim.CPP_BINARY), "--port", "0", "--host", host, "--speed", repr(float(speed)), "--seed",
-                str(seed), "--stop-linger", repr(float(stop_linger_s))]
-        if sessions is not None:
-            args += ["--sessions", str(sessions)]
-        if link_timeout_s is not None:
-            args += ["--link-timeout", repr(float(link_timeout_s))]
-        if not elastic:
+        self.key, self.host, self.speed = key, opts.host, opts.speed
+        args = [str(robot_sim.CPP_BINARY), "--port", "0", "--host", opts.host, "--speed", repr(float(opts.speed)),
+                "--seed", str(opts.seed), "--stop-linger", repr(float(opts.stop_linger_s))]
+        if opts.sessions is not None:
+            args += ["--sessions", str(opts.sessions)]
+        if not opts.elastic:
             args.append("--strict-timing")
         values = {} if limits is None else {k: v for k, v in limits.to_dict().items() if k != "schema"}
-        if max_ack_lag_s is not None:
-            values["max_ack_lag_s"] = float(max_ack_lag_s)
         if values:
             path = self._dir / "limits.toml"
             path.write_text('schema = "dammrl.robot_limits/1"\n' + "".join(f"{k} = {v!r}\n" for k, v in values.items()))
@@ -193,6 +190,7 @@ class CppRobotServer:
             kf.write_bytes(key)
             os.chmod(kf, 0o600)
             args += ["--key-file", str(kf)]
+        faults = opts.faults
         for f in faults:
             args += ["--fault", f"{f.kind}@{f.at_s!r}" + (f":{f.arg}" if f.arg is not None else "")]
         self.args = args

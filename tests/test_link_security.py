@@ -17,8 +17,8 @@ from submodels.errors import InputError
 from workbench.cli import main
 from workbench.robot import protocol as proto
 from workbench.robot.runtime import DeployConfig, DeployRuntime, load_actors
-from workbench.robot.server import RobotSimServer
 from workbench import exit_codes
+from workbench.robot.server import RobotSimOptions, RobotSimServer
 
 pytestmark = pytest.mark.timeout(60)
 KEY = key_for_tests()
@@ -76,7 +76,7 @@ def collect(client, seconds, items):
 
 # -- an authenticated session end to end -----------------------------------------------------------
 def test_keyed_deploy_session_runs_end_to_end(capsys, run_dir, tmp_path, robot_server_cls):
-    with robot_server_cls(speed=5.0, key=KEY) as srv:
+    with robot_server_cls(options=RobotSimOptions(speed=5.0), key=KEY) as srv:
         code = main(["deploy", str(run_dir), "--robot", srv.url, "--log", str(tmp_path / "s.csv"), "--duration", "2",
                      "--key-file", str(key_file(tmp_path))])
         srv.join(5)
@@ -95,7 +95,7 @@ def test_key_from_the_environment(run_dir, tmp_path, monkeypatch):
 
 # -- a wrong key: every frame rejected --------------------------------------------------------------
 def test_wrong_key_is_refused_at_the_first_frame(robot_server_cls):
-    with robot_server_cls(speed=1.0, key=KEY, sessions=3) as srv:
+    with robot_server_cls(options=RobotSimOptions(speed=1.0, sessions=3), key=KEY) as srv:
         for key, match in ((key_for_tests(), "authentication failed"), (None, "unauthenticated frame refused")):
             client = RawClient(srv.url, key)
             reply = client.hello()
@@ -108,7 +108,7 @@ def test_wrong_key_is_refused_at_the_first_frame(robot_server_cls):
 
 
 def test_deploy_with_a_wrong_key_is_refused(capsys, run_dir, tmp_path, robot_server_cls):
-    with robot_server_cls(speed=1.0, key=KEY) as srv:
+    with robot_server_cls(options=RobotSimOptions(speed=1.0), key=KEY) as srv:
         code = main(["deploy", str(run_dir), "--robot", srv.url, "--log", str(tmp_path / "s.csv"),
                      "--key-file", str(key_file(tmp_path, key_for_tests()))])
     assert code == exit_codes.BAD_INPUT and "authentication failed" in capsys.readouterr().err
@@ -116,7 +116,7 @@ def test_deploy_with_a_wrong_key_is_refused(capsys, run_dir, tmp_path, robot_ser
 
 
 def test_keyed_client_and_keyless_robot_refuse_each_other(robot_server_cls):
-    with robot_server_cls(speed=1.0, sessions=1) as srv:
+    with robot_server_cls(options=RobotSimOptions(speed=1.0, sessions=1)) as srv:
         client = RawClient(srv.url, KEY)
         reply = client.hello()
         client.close()
@@ -124,7 +124,7 @@ def test_keyed_client_and_keyless_robot_refuse_each_other(robot_server_cls):
 
 
 def test_forged_command_mid_session_stops_the_robot(robot_server_cls):
-    with robot_server_cls(speed=1.0, key=KEY) as srv:
+    with robot_server_cls(options=RobotSimOptions(speed=1.0), key=KEY) as srv:
         client = keyed_session(srv)
         items = []
         forger = proto.LinkAuth(key_for_tests(), "controller")
@@ -144,7 +144,7 @@ def test_forged_command_mid_session_stops_the_robot(robot_server_cls):
 
 # -- replayed frames ----------------------------------------------------------------------------------
 def test_replayed_frame_within_a_session_is_rejected(robot_server_cls):
-    with robot_server_cls(speed=1.0, key=KEY) as srv:
+    with robot_server_cls(options=RobotSimOptions(speed=1.0), key=KEY) as srv:
         client = keyed_session(srv)
         items = []
         sent = answer_until(client, 10, items)
@@ -155,7 +155,7 @@ def test_replayed_frame_within_a_session_is_rejected(robot_server_cls):
 
 
 def test_frame_captured_in_another_session_is_rejected(robot_server_cls):
-    with robot_server_cls(speed=1.0, key=KEY, sessions=None) as srv:
+    with robot_server_cls(options=RobotSimOptions(speed=1.0, sessions=None), key=KEY) as srv:
         client = keyed_session(srv)
         captured = answer_until(client, 5, [])
         client.close()
@@ -232,9 +232,10 @@ def test_deploy_to_a_non_loopback_robot_without_a_key_is_refused_before_connecti
 
 def test_robot_sim_off_loopback_needs_a_key():
     with pytest.raises(InputError, match="listening on 0.0.0.0 is not on loopback"):
-        RobotSimServer(host="0.0.0.0")
-    RobotSimServer(host="0.0.0.0", key=KEY)                    # allowed with a key (not bound here)
-    with RobotSimServer(host="127.0.0.2", speed=1.0) as srv:   # the rest of 127.0.0.0/8 is loopback too
+        RobotSimServer(options=RobotSimOptions(host="0.0.0.0"))
+    RobotSimServer(options=RobotSimOptions(host="0.0.0.0"), key=KEY)   # allowed with a key (not bound here)
+    # the rest of 127.0.0.0/8 is loopback too
+    with RobotSimServer(options=RobotSimOptions(host="127.0.0.2", speed=1.0)) as srv:
         assert srv.url.startswith("tcp://127.0.0.2:")
         client = RawClient(srv.url)
         assert client.hello().type == proto.FrameType.WELCOME

@@ -26,7 +26,7 @@ from rl.simulator import EnvConfig, reference_angle_deg
 from robot_helpers import RobotSimProcess, coach_actors_file  # tests dir on sys.path
 from workbench.robot.operator import OperatorControls, PauseClock
 from workbench.robot.runtime import DeployConfig, DeployRuntime, load_actors
-from workbench.robot.server import RobotSimServer
+from workbench.robot.server import RobotSimOptions, RobotSimServer
 from workbench.robot.session_log import read_events, read_session_log, sidecar_paths
 
 pytestmark = pytest.mark.timeout(120)
@@ -131,7 +131,7 @@ def _state(base: str) -> dict:
 def test_operator_page_needs_the_token(run_dir, tmp_path):
     actors, path = load_actors(run_dir)
     log = tmp_path / "s.csv"
-    with RobotSimServer(speed=4.0, sessions=2, seed=1) as server:
+    with RobotSimServer(options=RobotSimOptions(speed=4.0, sessions=2, seed=1)) as server:
         runtime = DeployRuntime(actors, DeployConfig(server.url, 30.0, log, hmi_port=0), actors_path=str(path))
         urls: list[str] = []
         runtime.announce = lambda message: urls.extend(w for w in message.split() if "/operator#token=" in w)

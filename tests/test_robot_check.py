@@ -24,14 +24,17 @@ KEY = b"robot-check test key, 32 bytes!!"
 MARGIN_S = 1.0
 
 
-def make_server(cls=RobotSimServer, **kw) -> RobotSimServer:
+def make_server(cls=RobotSimServer, *, key=None, **kw) -> RobotSimServer:
     """The robot end under test (the one place where the tests construct a server).
 
     The acknowledgement-lag limit is 2 s, so that with the 1 s margin a robot whose heartbeats
-    fed its watchdog could still be told apart (``watchdog.heartbeats``).
+    fed its watchdog could still be told apart (``watchdog.heartbeats``). ``kw``: :class:`RobotSimOptions` fields.
     """
-    kw = {"speed": 1.0, "sessions": None, "max_ack_lag_s": 2.0, **kw}
-    return cls(**kw)
+    from submodels.plant import PedalParams
+    from workbench.robot.server import RobotLimits, RobotSimOptions
+
+    options = RobotSimOptions(**{"speed": 1.0, "sessions": None, **kw})
+    return cls(limits=RobotLimits.for_plant(PedalParams(), max_ack_lag_s=2.0), options=options, key=key)
 
 
 def check(srv, *only, key=None, mode="bench", reset=True, **kw):
@@ -274,15 +277,14 @@ def test_welcome_problems_name_what_is_missing():
                                                      keyed=False)[0]
 
 
-def test_the_dp_max_and_tracking_switch_adds_both_fields_in_one_place(monkeypatch):
+def test_the_checks_configure_is_a_valid_safe_configure():
     from workbench.robot import check_link
+    from workbench.robot.protocol.messages import Configure
 
     limits = {"angle_min_deg": -30.0, "angle_max_deg": 40.0, "torque_min_nm": -43.7, "torque_max_nm": 43.7,
               "speed_limit_deg_s": 150.0, "link_timeout_s": 0.25, "max_ack_lag_s": 0.5}
     body = check_link.configure_body(limits, torque_cap_nm=2.0)
-    assert "dp_max_n" not in body and "tracking_time_constant_s" not in body      # the robot ends refuse them today
     assert (body["torque_min_nm"], body["torque_max_nm"], body["human_torque_limit_nm"]) == (-2.0, 2.0, 2.0)
     assert body["machine_pid"] == [[0.0, 0.0, 0.0]] * 2 and body["human_pd"] == [[0.0, 0.0]] * 2
-    monkeypatch.setattr(check_link, "SEND_DP_MAX_AND_TRACKING", True)
-    body = check_link.configure_body(limits, torque_cap_nm=2.0)
     assert body["dp_max_n"] == check_link.DP_MAX_N > 0 and body["tracking_time_constant_s"] == 0.1
+    assert Configure.from_dict(body).to_dict() == body              # the protocol's typed CONFIGURE accepts it

@@ -26,7 +26,6 @@ from submodels.errors import InputError
 from workbench.robot import protocol as proto
 from workbench.robot.check_link import (
     NO_COMMAND,
-    SEND_DP_MAX_AND_TRACKING,
     STOP_BOUND_S,
     Checker,
     CheckOptions,
@@ -220,8 +219,7 @@ def configure_cases(ck: Checker) -> list[tuple[str, str, bytes, tuple[str, ...] 
     for name, value in (("derivative_time_constant_s", -0.01), ("bumpless_time_constant_s", -1.0),
                         ("human_torque_limit_nm", -1.0), ("velocity_limit_deg_s", -1.0),
                         ("pressure_baseline_n", -1.0), ("link_timeout_s", -0.1), ("max_ack_lag_s", -0.1),
-                        *((("dp_max_n", 0.0), ("tracking_time_constant_s", -0.1)) if SEND_DP_MAX_AND_TRACKING
-                          else ())):
+                        ("dp_max_n", 0.0), ("tracking_time_constant_s", -0.1)):
         rows.append((f"configure.{name}", f"'{name}': {value:g}", {name: value}, (name,)))
     out = [(name, f"CONFIGURE with {sent}", _body_bytes(ck, changes), fields) for name, sent, changes, fields in rows]
     out.append(("configure.missing_field", "CONFIGURE without 'machine_pid'", _body_bytes(ck, {}, ("machine_pid",)),
@@ -239,7 +237,7 @@ _CONFIGURE_NAMES = (
     "limits.max_ack_lag_s", "limits.human_torque_limit_nm", "configure.derivative_time_constant_s",
     "configure.bumpless_time_constant_s", "configure.human_torque_limit_nm", "configure.velocity_limit_deg_s",
     "configure.pressure_baseline_n", "configure.link_timeout_s", "configure.max_ack_lag_s",
-    *(("configure.dp_max_n", "configure.tracking_time_constant_s") if SEND_DP_MAX_AND_TRACKING else ()),
+    "configure.dp_max_n", "configure.tracking_time_constant_s",
     "configure.missing_field")
 
 

@@ -37,11 +37,7 @@ from workbench.robot import protocol as proto
 #: WELCOME ``robot`` names of simulated robot ends (a name starting with one of these counts):
 #: only they are checked without ``--yes``.
 SIMULATED_ROBOTS = ("workbench robot-sim",)
-#: The one switch for CONFIGURE's ``dp_max_n`` and ``tracking_time_constant_s``: when True,
-#: :func:`configure_body` sends them and the range checks cover them. Flip it once the robot
-#: ends require them (a robot end that does not know them refuses them as unknown fields).
-SEND_DP_MAX_AND_TRACKING = False
-#: ``dp_max_n`` [N] and ``tracking_time_constant_s`` [s] sent when the switch is on.
+#: The checks' CONFIGURE ``dp_max_n`` [N] and ``tracking_time_constant_s`` [s] (both required).
 DP_MAX_N = 50.0
 TRACKING_TIME_CONSTANT_S = 0.1
 MODES = ("drive-off", "bench")
@@ -301,8 +297,7 @@ def is_simulated(welcome: Mapping[str, Any]) -> bool:
 def configure_body(limits: Mapping[str, float], *, torque_cap_nm: float) -> dict[str, Any]:
     """The checks' CONFIGURE: zero-gain banks, torque caps ``+-torque_cap_nm``, the rest at the robot's limits.
 
-    The one place where the checks' CONFIGURE is built; ``dp_max_n`` and
-    ``tracking_time_constant_s`` are added when :data:`SEND_DP_MAX_AND_TRACKING` is on.
+    The one place where the checks' CONFIGURE is built.
     """
     body: dict[str, Any] = {
         "machine_pid": [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]], "human_pd": [[0.0, 0.0], [0.0, 0.0]],
@@ -312,10 +307,8 @@ def configure_body(limits: Mapping[str, float], *, torque_cap_nm: float) -> dict
         "torque_max_nm": min(torque_cap_nm, limits["torque_max_nm"]),
         "angle_min_deg": limits["angle_min_deg"], "angle_max_deg": limits["angle_max_deg"],
         "velocity_limit_deg_s": limits["speed_limit_deg_s"], "pressure_baseline_n": 20.0,
-        "link_timeout_s": limits["link_timeout_s"], "max_ack_lag_s": limits["max_ack_lag_s"]}
-    if SEND_DP_MAX_AND_TRACKING:
-        body["dp_max_n"] = DP_MAX_N
-        body["tracking_time_constant_s"] = TRACKING_TIME_CONSTANT_S
+        "link_timeout_s": limits["link_timeout_s"], "max_ack_lag_s": limits["max_ack_lag_s"],
+        "dp_max_n": DP_MAX_N, "tracking_time_constant_s": TRACKING_TIME_CONSTANT_S}
     return body
 
 
@@ -514,6 +507,6 @@ class Checker:
         run.sent[seq] = cmd.indicator
 
 
-__all__ = ["SIMULATED_ROBOTS", "SEND_DP_MAX_AND_TRACKING", "MODES", "CheckOptions", "CheckResult", "Reply", "Probe",
+__all__ = ["SIMULATED_ROBOTS", "MODES", "CheckOptions", "CheckResult", "Reply", "Probe",
            "Checker", "StreamRun", "SkipRest", "number", "welcome_problems", "is_simulated", "configure_body",
            "valid_command"]

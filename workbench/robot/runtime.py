@@ -29,12 +29,8 @@ from __future__ import annotations
 
 import math
 import os
-import signal
 import socket
-import threading
 import time
-import traceback
-from collections import deque
 from dataclasses import dataclass, field
 from datetime import datetime, timedelta, timezone
 from pathlib import Path
@@ -44,41 +40,35 @@ import numpy as np
 
 from rl.numpy_policy import ActorsFile
 from rl.simulator import (
+    HUMAN_OBS_NAMES,
+    MACHINE_OBS_NAMES,
     N_INDICATOR_LEVELS,
     DecisionTracker,
     EnvConfig,
     reference_angle_deg,
 )
+from submodels.controllers import TRACKING_TIME_CONSTANT_S
 from submodels.errors import ConfigError, InputError
 from submodels.estimation import BatchedMMAE
 from submodels.estimation.observers import DEFAULT_ESTIMATOR, make_estimator
-from submodels.io import jsonable, write_json_atomic
+from submodels.io import write_json_atomic
 from submodels.settings import Setting
 from submodels.subject import SubjectModel
 from workbench import __version__
 from workbench.hmi import HmiServer
-from workbench.robot import protocol as proto
 from workbench.robot import operator as op
+from workbench.robot import protocol as proto
+from workbench.robot.deploy_result import DeploymentResult, _SessionState, latency_stats
+from workbench.robot.deploy_session import EXIT_OK, EXIT_PROTECTIVE_STOP, _SessionLoop, _StopSignals
+from workbench.robot.deploy_step import _SampleStep
 from workbench.robot.lsl import SessionStreams
-from workbench.robot.safety import (
-    CommandProposal,
-    SafeCommandChannel,
-    SafetyLayer,
-    SafetyLimits,
-    Trip,
-)
+from workbench.robot.safety import SafetyLayer, SafetyLimits
 from workbench.robot.session_log import (
     SESSION_COLUMNS,
     EventLog,
     SessionLogWriter,
     sidecar_paths,
 )
-
-#: Back-calculation anti-windup tracking time constant sent in CONFIGURE [s] (ControllerBank's, as in training).
-ANTI_WINDUP_TRACKING_TIME_CONSTANT_S = 0.1
-
-EXIT_OK = 0
-EXIT_PROTECTIVE_STOP = 3
 
 
 @dataclass(frozen=True)
@@ -158,87 +148,6 @@ class DeployConfig:
             raise ConfigError(f"must be a finite number of seconds >= 0, got {self.lsl_wait_s!r}", column="lsl_wait")
 
 
-def latency_stats(values_s: Any) -> dict[str, float]:
-    """Count, mean, p50, p90, p99 and max of durations given in seconds, reported in microseconds."""
-    v = np.asarray(values_s, dtype=float)
-    if v.size == 0:
-        return {"count": 0}
-    us = v * 1e6
-    return {"count": int(v.size), "mean_us": float(us.mean()), "p50_us": float(np.percentile(us, 50)),
-            "p90_us": float(np.percentile(us, 90)), "p99_us": float(np.percentile(us, 99)),
-            "max_us": float(us.max())}
-
-
-@dataclass
-class DeploymentResult:
-    """Outcome of a session (also written to ``SESSION.summary.json``).
-
-    Attributes
-    ----------
-    outcome : str
-        ``"finished"``, ``"ended_by_operator"`` (an orderly early end, :mod:`workbench.robot.operator`)
-        or ``"protective_stop"``.
-    exit_code : int
-        0 or 3.
-    rows : int
-        Samples written to the session log.
-    trip : Trip or None
-    latency : dict
-        ``step`` (compute per sample), ``decision`` (samples with an actor decision),
-        ``round_trip`` (heartbeat RTT), ``inter_arrival`` (wall time between samples); each
-        from :func:`latency_stats`.
-    """
-
-    outcome: str
-    exit_code: int
-    rows: int
-    trip: Trip | None
-    latency: dict[str, dict[str, float]]
-    rejected_frames: int
-    sequence_gaps: int
-    log_path: Path
-    events_path: Path
-    summary_path: Path
-    wall_duration_s: float
-    robot_time_s: float | None
-    drive_disabled_confirmed: bool | None = None
-    notes: list[str] = field(default_factory=list)
-    #: The operator's pauses and early end (:func:`workbench.robot.operator.summary`).
-    operator: dict[str, Any] | None = None
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"schema": "dammrl.session_summary/1", "outcome": self.outcome, "exit_code": self.exit_code,
-                "rows": self.rows, "trip": None if self.trip is None else self.trip.to_dict(),
-                "drive_disabled_confirmed": self.drive_disabled_confirmed,
-                "latency": self.latency, "rejected_frames": self.rejected_frames,
-                "sequence_gaps": self.sequence_gaps, "log": str(self.log_path), "events": str(self.events_path),
-                "wall_duration_s": self.wall_duration_s, "robot_time_s": self.robot_time_s, "notes": self.notes,
-                "operator": self.operator}
-
-    def report(self) -> str:
-        """Lines for the terminal: outcome, rows, latency statistics."""
-        lines = []
-        if self.trip is None:
-            early = f" (ended early by the operator, {self.operator['ended_by']})" if self.outcome == \
-                "ended_by_operator" else ""
-            lines.append(f"session finished{early}: {self.rows} samples logged to {self.log_path}")
-        else:
-            lines.append(f"PROTECTIVE STOP ({self.trip.check}): {self.trip.cause}")
-            confirm = {True: "robot confirmed the drive disabled", False: "no confirmation from the robot "
-                       "(link down)", None: ""}[self.drive_disabled_confirmed]
-            lines.append(f"  drive disable sent; {confirm}; {self.rows} samples logged to {self.log_path}")
-        for name in ("step", "decision", "inter_arrival", "round_trip"):
-            s = self.latency.get(name, {})
-            if s.get("count"):
-                lines.append(f"  latency {name:13s} n={s['count']:6d}  p50 {s['p50_us']:9.1f} us  "
-                             f"p99 {s['p99_us']:9.1f} us  max {s['max_us']:9.1f} us")
-        if self.rejected_frames or self.sequence_gaps:
-            lines.append(f"  rejected frames: {self.rejected_frames}, sequence gaps: {self.sequence_gaps} "
-                         f"(reasons in {self.events_path})")
-        lines.extend(f"  note: {n}" for n in self.notes)
-        return "\n".join(lines)
-
-
 def load_actors(path: str | Path) -> tuple[ActorsFile, Path]:
     """Load ``RUN/actors.json`` (``path`` a run directory) or ``path`` itself (an actors file)."""
     p = Path(path)
@@ -254,54 +163,7 @@ def _iso_utc(when: datetime) -> str:
     return when.astimezone(timezone.utc).isoformat(timespec="microseconds").replace("+00:00", "Z")
 
 
-class _Stop(Exception):
-    """Internal: the session ends (normally or by a trip)."""
-
-
-class _Interrupted(KeyboardInterrupt):
-    """SIGTERM or SIGINT before the session streams (the command then exits as for Ctrl-C)."""
-
-    def __init__(self, signame: str):
-        super().__init__(signame)
-        self.signame = signame
-
-
-class _StopSignals:
-    """SIGTERM and SIGINT as protective stops (installed in the main thread only).
-
-    ``mode`` ``"raise"`` (handshake): a signal raises :class:`_Interrupted`; ``"flag"`` (the
-    stream): it is recorded in :attr:`pending` and the loop trips at its next pass, so no frame
-    is cut in half; ``"ignore"`` (the stop path): recorded only, nothing cuts the stop short.
-    """
-
-    SIGNALS = (signal.SIGTERM, signal.SIGINT)
-
-    def __init__(self) -> None:
-        self.mode = "raise"
-        self.pending: str | None = None
-        self._old: dict = {}
-
-    def __enter__(self) -> "_StopSignals":
-        if threading.current_thread() is threading.main_thread():
-            for sig in self.SIGNALS:
-                self._old[sig] = signal.signal(sig, self._handler)
-        return self
-
-    def _handler(self, signum: int, frame: Any) -> None:
-        name = signal.Signals(signum).name
-        if self.pending is None:
-            self.pending = name
-        if self.mode == "raise":
-            self.mode = "ignore"
-            raise _Interrupted(name)
-
-    def __exit__(self, *exc: Any) -> None:
-        for sig, old in self._old.items():
-            signal.signal(sig, old)
-        self._old.clear()
-
-
-class DeployRuntime:
+class DeployRuntime(_SessionLoop, _SampleStep):
     """Runs one session of the exported actors against a robot.
 
     Parameters
@@ -347,8 +209,8 @@ class DeployRuntime:
         except InputError as exc:
             raise InputError(exc.reason, path=where, column=f"env_config.{exc.column}") from None
         n_obs = len(self.observed_models)
-        for name, dim, n_act in (("human", 5 + n_obs, N_INDICATOR_LEVELS),
-                                 ("machine", 6 + n_obs, len(self.setting.machine_pid))):
+        for name, dim, n_act in (("human", len(HUMAN_OBS_NAMES) + n_obs, N_INDICATOR_LEVELS),
+                                 ("machine", len(MACHINE_OBS_NAMES) + n_obs, len(self.setting.machine_pid))):
             if name not in actors.actors:
                 raise InputError(f"missing the {name} agent's actor", path=where, column=f"agents.{name}")
             a = actors.actors[name]
@@ -442,76 +304,81 @@ class DeployRuntime:
                     raise InputError(f"bad frame from the robot during the handshake: {item.reason}", column="robot")
                 if isinstance(item, proto.JsonMessage):
                     if item.type == proto.FrameType.REJECT:
-                        raise InputError(f"the robot refused the session: {item.body.get('reason')}", column="robot")
+                        raise InputError(f"the robot refused the session: {proto.reject_reason(item)}", column="robot")
                     if item.type == want:
                         self._leftover = list(items[i + 1:])   # e.g. the first sample, in the same read
                         return item
                 if isinstance(item, proto.Heartbeat) and not item.reply:
                     link.send(proto.Heartbeat(item.time_s, True))
 
-    def _handshake(self, link: proto.Link) -> dict[str, Any]:
-        link.send(proto.JsonMessage(proto.FrameType.HELLO, {"protocol": proto.PROTOCOL_NAME,
-                                                            "versions": [proto.PROTOCOL_VERSION],
-                                                            "client": f"workbench deploy {__version__}",
-                                                            **(link.auth.hello_fields() if link.auth else {})}))
-        welcome = self._await(link, proto.FrameType.WELCOME).body
-        if welcome.get("protocol") != proto.PROTOCOL_NAME or welcome.get("version") != proto.PROTOCOL_VERSION:
-            raise InputError(f"the robot speaks {welcome.get('protocol')!r} version {welcome.get('version')!r}, "
+    def _handshake(self, link: proto.Link) -> proto.Welcome:
+        link.send(proto.Hello(protocol=proto.PROTOCOL_NAME, versions=(proto.PROTOCOL_VERSION,),
+                              client=f"workbench deploy {__version__}",
+                              nonce=link.auth.hello_fields()["nonce"] if link.auth else None).frame())
+        try:
+            welcome = proto.Welcome.from_dict(self._await(link, proto.FrameType.WELCOME).body)
+        except ConfigError as exc:
+            raise InputError(f"the robot's WELCOME is malformed: {exc}", column="robot") from None
+        if welcome.protocol != proto.PROTOCOL_NAME or welcome.version != proto.PROTOCOL_VERSION:
+            raise InputError(f"the robot speaks {welcome.protocol[:64]!r} version {welcome.version!r}, "
                              f"this controller {proto.PROTOCOL_NAME!r} version {proto.PROTOCOL_VERSION}",
                              column="robot")
         env = self.env
         for key, want in (("sensor_rate_hz", 1.0 / env.dt_sensor_s), ("servo_rate_hz", 1.0 / env.dt_plant_s)):
-            got = welcome.get(key)
-            if not isinstance(got, (int, float)) or abs(got - want) > 1e-6 * want:
+            got = getattr(welcome, key)
+            if abs(got - want) > 1e-6 * want:
                 raise InputError(f"the robot's {key} is {got!r}, the actors were trained at {want:g} Hz",
                                  column="robot")
-        mech = welcome.get("mechanical", {})
+        mech = welcome.mechanical
         lim = self.config.limits
-        try:
-            if not mech["angle_min_deg"] < lim.angle_min_deg < lim.angle_max_deg < mech["angle_max_deg"]:
-                raise InputError(f"the patient's range {lim.angle_min_deg:g} .. {lim.angle_max_deg:g} deg is not "
-                                 f"inside the robot's stops {mech['angle_min_deg']:g} .. {mech['angle_max_deg']:g} deg",
-                                 column="angle_min_deg")
-            if max(-lim.torque_min_nm, lim.torque_max_nm) > mech["torque_limit_nm"]:
-                raise InputError(f"the patient's torque limits exceed the robot's motor limit "
-                                 f"{mech['torque_limit_nm']:g} N m", column="torque_max_nm")
-        except (KeyError, TypeError):
-            raise InputError(f"the robot's WELCOME lacks its mechanical limits: {mech!r}", column="robot") from None
+        if not mech["angle_min_deg"] < lim.angle_min_deg < lim.angle_max_deg < mech["angle_max_deg"]:
+            raise InputError(f"the patient's range {lim.angle_min_deg:g} .. {lim.angle_max_deg:g} deg is not "
+                             f"inside the robot's stops {mech['angle_min_deg']:g} .. {mech['angle_max_deg']:g} deg",
+                             column="angle_min_deg")
+        if max(-lim.torque_min_nm, lim.torque_max_nm) > mech["torque_limit_nm"]:
+            raise InputError(f"the patient's torque limits exceed the robot's motor limit "
+                             f"{mech['torque_limit_nm']:g} N m", column="torque_max_nm")
         return welcome
 
-    def _configure(self, link: proto.Link, welcome: dict[str, Any]) -> None:
-        """CONFIGURE: the banks, the patient's limits, and robot-side watchdogs no longer than the robot's own."""
+    def configure_message(self, welcome: proto.Welcome) -> proto.Configure:
+        """The CONFIGURE of this session: the banks and their constants as trained, the patient's limits, and
+        robot-side watchdogs no longer than the robot's own.
+
+        ``dp_max_n`` is the subject model's ``max_pressure_difference_n`` (what the simulator
+        normalised the human PD input with), ``tracking_time_constant_s`` the anti-windup constant
+        of the simulator's controller banks (:data:`submodels.controllers.TRACKING_TIME_CONSTANT_S`).
+        """
         env = self.env
         lim = self.config.limits
         cfg = self.config
-        body = {
-            "machine_pid": [[g.kp, g.ki, g.kd] for g in self.setting.machine_pid],
-            "human_pd": [[g.kp, g.kd] for g in self.setting.human_pd],
-            "derivative_time_constant_s": env.derivative_time_constant_s,
-            "bumpless_time_constant_s": env.bumpless_time_constant_s,
-            "human_torque_limit_nm": env.human_torque_limit_nm,
-            "torque_min_nm": lim.torque_min_nm, "torque_max_nm": lim.torque_max_nm,
-            "angle_min_deg": lim.angle_min_deg, "angle_max_deg": lim.angle_max_deg,
-            "pressure_baseline_n": env.pressure_baseline_n,
-            "dp_max_n": self.subject.max_pressure_difference_n,
-            "tracking_time_constant_s": ANTI_WINDUP_TRACKING_TIME_CONSTANT_S,
-            "link_timeout_s": cfg.robot_link_timeout_s if cfg.robot_link_timeout_s is not None else lim.link_timeout_s,
-            "max_ack_lag_s": (cfg.robot_max_ack_lag_s if cfg.robot_max_ack_lag_s is not None
-                              else 2.0 * lim.max_backlog_s)}
-        robot = welcome.get("limits")
-        if isinstance(robot, dict):          # a robot with hard limits: ask only for what it allows
-            for name in ("link_timeout_s", "max_ack_lag_s"):
+        watchdogs = {"link_timeout_s": cfg.robot_link_timeout_s if cfg.robot_link_timeout_s is not None
+                     else lim.link_timeout_s,
+                     "max_ack_lag_s": (cfg.robot_max_ack_lag_s if cfg.robot_max_ack_lag_s is not None
+                                       else 2.0 * lim.max_backlog_s)}
+        robot = welcome.limits
+        if robot is not None:                # a robot with hard limits: ask only for what it allows
+            for name, value in watchdogs.items():
                 own = robot.get(name)
-                if isinstance(own, (int, float)) and not isinstance(own, bool) and 0 < own < body[name]:
-                    body[name] = float(own)
-            body["velocity_limit_deg_s"] = lim.velocity_limit_deg_s
-        link.send(proto.JsonMessage(proto.FrameType.CONFIGURE, body))
+                if own is not None and 0 < own < value:
+                    watchdogs[name] = float(own)
+        return proto.Configure(
+            machine_pid=tuple(self.setting.machine_pid), human_pd=tuple(self.setting.human_pd),
+            dp_max_n=self.subject.max_pressure_difference_n, tracking_time_constant_s=TRACKING_TIME_CONSTANT_S,
+            derivative_time_constant_s=env.derivative_time_constant_s,
+            bumpless_time_constant_s=env.bumpless_time_constant_s, human_torque_limit_nm=env.human_torque_limit_nm,
+            pressure_baseline_n=env.pressure_baseline_n, torque_min_nm=lim.torque_min_nm,
+            torque_max_nm=lim.torque_max_nm, angle_min_deg=lim.angle_min_deg, angle_max_deg=lim.angle_max_deg,
+            velocity_limit_deg_s=lim.velocity_limit_deg_s if robot is not None else None, **watchdogs)
+
+    def _configure(self, link: proto.Link, welcome: proto.Welcome) -> None:
+        """Send CONFIGURE (:meth:`configure_message`) and wait for READY."""
+        link.send(self.configure_message(welcome).frame())
         self._await(link, proto.FrameType.READY)
 
     def _warm_up(self) -> None:
         """One throw-away pass through the pure parts of a decision, so the first sample is not slow."""
-        self.human_actor.act(np.zeros(5))
-        self.machine_actor.act(np.zeros(6))
+        self.human_actor.act(np.zeros(self.human_actor.obs_dim))
+        self.machine_actor.act(np.zeros(self.machine_actor.obs_dim))
         z = np.zeros(1)
         self.tracker.observations(reference_deg=z, angle_deg=z, velocity_deg_s=z, human_torque_nm=z,
                                   machine_torque_nm=z, prev_indicator=z, prev_machine_action=z)
@@ -598,7 +465,7 @@ class DeployRuntime:
                     raise
                 try:
                     self._write_metadata(welcome)
-                    events.write("session_start", sync=True, robot=cfg.robot_url, welcome=welcome,
+                    events.write("session_start", sync=True, robot=cfg.robot_url, welcome=welcome.to_dict(),
                                  duration_s=cfg.duration_s, samples=self.n_samples, setting=self.setting.number,
                                  estimator=self.estimator_name, limits=cfg.limits.to_dict(),
                                  subject=self.subject.subject, start_utc=self.start_utc,
@@ -618,7 +485,7 @@ class DeployRuntime:
             if hmi is not None:
                 hmi.stop()
 
-    def _write_metadata(self, welcome: dict[str, Any]) -> None:
+    def _write_metadata(self, welcome: proto.Welcome) -> None:
         """The recording sidecar ``SESSION.json`` (keys the identification loader accepts).
 
         ``session.start_utc`` (ISO 8601, UTC) and ``session.start_lsl_time_s`` (the ``lsl_time_s``
@@ -634,7 +501,7 @@ class DeployRuntime:
                             "lever_arm_m": subj.lever_arm_m,
                             "encoder_counts_per_rev": subj.noise.encoder_counts_per_rev},
             "generator": f"workbench deploy {__version__}",
-            "session": {"robot": self.config.robot_url, "robot_name": welcome.get("robot"),
+            "session": {"robot": self.config.robot_url, "robot_name": welcome.robot,
                         "setting": self.setting.number, "duration_s": self.config.duration_s,
                         "estimator": self.estimator_name, "events": self.events_path.name,
                         "summary": self.summary_path.name, "start_utc": self.start_utc,
@@ -655,416 +522,6 @@ class DeployRuntime:
             write_json_atomic(self.metadata_path, {**self._metadata, "start_time_utc": _iso_utc(when)})
         except OSError as exc:
             self.notes.append(f"start_time_utc not written to {self.metadata_path.name}: {exc}")
-
-    def _session(self, link: proto.Link, welcome: dict[str, Any], hmi, wall_start: float,
-                 log: SessionLogWriter, events: EventLog) -> DeploymentResult:
-        """Run the configured session to its end or a trip, stop or end it, and write the summary.
-
-        Whatever ended the stream, the same path follows: the stop (or BYE), the trip event, the
-        summary; a failing disk on this path is noted, never an exception.
-        """
-        cfg = self.config
-        io = _SessionIO(link, SafeCommandChannel(link, self.safety), log, events, hmi, deque(self._leftover),
-                        hb_next_s=self.clock() + cfg.heartbeat_period_s, hmi_period_s=1.0 / cfg.hmi_rate_hz,
-                        first_deadline_s=self.clock() + cfg.limits.link_timeout_s + cfg.handshake_timeout_s,
-                        wall_start_s=wall_start)
-        st = _SessionState()
-        st.queued_samples = sum(1 for it in io.queue if isinstance(it, proto.SensorFrame))
-        self._signals.mode = "flag"
-        self._marker("session_start", session_file=Path(cfg.log_path).name, subject=self.subject.subject,
-                     setting=self.setting.number, robot=cfg.robot_url, duration_s=cfg.duration_s,
-                     start_utc=self.start_utc)
-        trip = self._stream(io, st)
-        self._signals.mode = "ignore"          # nothing interrupts the stop path
-        wall_end, lsl_end = self.clock(), self.lsl_clock()
-        try:
-            confirmed = self._end_session(io, st, trip)
-        except Exception as exc:               # the stop frames went out first; record what failed after
-            confirmed = None if trip is None else False
-            self.notes.append(f"ending the session failed: {type(exc).__name__}: {exc}")
-        if st.fault_traceback:
-            self._stop_path_event(events, "controller_fault", traceback=st.fault_traceback)
-        self._finish_metadata(st)
-        self._publish_end(io, st, trip)
-        if trip is not None:
-            self._marker("trip", lsl_end, check=trip.check, cause=trip.cause, robot_time_s=trip.robot_time_s,
-                         drive_disabled_confirmed=confirmed)
-            for later in self.safety.later_trips:
-                self._marker("later_trip", check=later.check, cause=later.cause)
-        result = self._result(io, st, trip, confirmed, wall_end - wall_start)
-        self._marker("session_end", outcome=result.outcome, rows=result.rows, exit_code=result.exit_code)
-        self._stop_path_event(events, "session_end", outcome=result.outcome, rows=result.rows,
-                              exit_code=result.exit_code)
-        try:
-            events.close()
-            write_json_atomic(self.summary_path, jsonable(result.to_dict(), non_finite="name"))
-        except OSError as exc:
-            result.notes.append(f"summary not written: {exc}")
-        return result
-
-    def _publish_end(self, io: "_SessionIO", st: "_SessionState", trip: Trip | None) -> None:
-        if io.hmi is None:
-            return
-        try:
-            io.hmi.publish({"time_s": st.last_time_s, "indicator": 0, "target_angle_deg": st.ref_deg,
-                            "actual_angle_deg": st.last_angle_deg,
-                            "status": "finished" if trip is None else "protective_stop",
-                            "cause": None if trip is None else trip.cause})
-        except InputError as exc:
-            self.notes.append(f"HMI not told of the end: {exc}")
-
-    def _stop_path_event(self, events: EventLog, kind: str, **fields: Any) -> None:
-        """An event written on the stop path: a failing disk is noted, never raised."""
-        try:
-            events.write(kind, sync=True, **fields)
-        except (OSError, ValueError) as exc:
-            self.notes.append(f"event {kind!r} not written: {exc}")
-
-    def _stream(self, io: "_SessionIO", st: "_SessionState") -> Trip | None:
-        """Take the robot's stream until the session's last sample or a trip; closes the log.
-
-        Every way out is a trip: the safety layer's, the link lost, SIGTERM/SIGINT, the log's disk
-        (write or fsync), or any exception of the controller's own.
-        """
-        trip: Trip | None = None
-        try:
-            while st.last_k < self.n_samples - 1:
-                if self._signals.pending is not None:
-                    trip = self._signal_trip(self._signals.pending)
-                    break
-                if op.take_requests(self, io, st):   # the operator's pause, resume or orderly end
-                    break
-                if not io.queue:
-                    trip = self._receive(io, st)
-                    if trip is not None:
-                        break
-                    if not io.queue:
-                        continue
-                trip = self._handle(io.queue.popleft(), io, st)
-                if trip is not None:
-                    break
-        except proto.LinkClosed as exc:
-            trip = self.safety.trip("link_lost", f"link to the robot lost while sending: {exc}")
-        except KeyboardInterrupt as exc:
-            trip = self._signal_trip(getattr(exc, "signame", "SIGINT"))
-        except OSError as exc:                   # the session log: disk full, I/O error, failed fsync
-            trip = self.safety.trip("log", f"session log failed: {exc}")
-        except Exception as exc:                 # the estimator, the actors, a bug: the same protective stop
-            trip = self.safety.trip("controller_fault", f"controller fault: {type(exc).__name__}: {exc}")
-            st.fault_traceback = traceback.format_exc(limit=8)[-4000:]      # logged after the stop frames
-        try:
-            io.log.close()     # everything accepted so far is on disk before anything else happens
-        except OSError as exc:
-            closing = self.safety.trip("log", f"session log failed while closing: {exc}")
-            trip = trip or closing
-        return trip
-
-    def _signal_trip(self, signame: str) -> Trip:
-        if signame == "SIGINT":
-            return self.safety.trip("operator", "interrupted by the operator (Ctrl-C)")
-        return self.safety.trip("operator", f"terminated by {signame}")
-
-    def _receive(self, io: "_SessionIO", st: "_SessionState") -> Trip | None:
-        """Wait for the robot's next items (queued in ``io.queue``), probing it with heartbeats; a watchdog trip."""
-        link = io.link
-        now = self.clock()
-        deadline = self.safety.deadline_s() or io.first_deadline_s
-        if now >= deadline:
-            return self.safety.check_link(now) or self.safety.trip(
-                "link_watchdog", f"no first sensor sample within {io.first_deadline_s - io.wall_start_s:.2f} s")
-        if now >= io.hb_next_s:
-            link.send(proto.Heartbeat(now))
-            io.hb_sent.append(now)
-            io.hb_next_s = now + self.config.heartbeat_period_s
-        try:
-            items = link.receive(min(deadline, io.hb_next_s) - now)
-        except proto.LinkClosed as exc:
-            return self.safety.trip("link_lost", f"link to the robot lost: {exc} (last sample "
-                                                 f"t = {st.last_time_s:.2f} s)")
-        if not items:
-            return self.safety.check_link()
-        io.queue.extend(items)
-        st.queued_samples += sum(1 for it in items if isinstance(it, proto.SensorFrame))
-        return None
-
-    def _handle(self, item: Any, io: "_SessionIO", st: "_SessionState") -> Trip | None:
-        """One item from the robot: a sample to act on, a rejected frame, a gap, a heartbeat, a STOP or BYE."""
-        events = io.events
-        if isinstance(item, proto.SensorFrame):
-            st.queued_samples -= 1
-            trip = self._on_sample(item, st, io.channel, io.log, io.link)
-            if trip:
-                return trip
-            if io.hmi is not None and self.clock() >= io.hmi_next_s:
-                io.hmi_next_s = self.clock() + io.hmi_period_s
-                io.hmi.publish({"time_s": item.time_s, "indicator": 0 if self.pause.paused else st.indicator,
-                                "target_angle_deg": st.ref_deg, "actual_angle_deg": math.degrees(item.angle_rad),
-                                "status": "paused" if self.pause.paused else "running",
-                                "cause": "paused by the operator" if self.pause.paused else None})
-        elif isinstance(item, proto.Rejected):
-            st.rejected += 1
-            events.write("rejected", kind=item.kind, reason=item.reason, seq=item.seq, fatal=item.fatal)
-            return self.safety.note_rejected(item)
-        elif isinstance(item, proto.SequenceGap):
-            st.gaps += 1
-            events.write("sequence_gap", expected=item.expected, received=item.received,
-                         missing=item.missing)
-        elif isinstance(item, proto.Heartbeat):
-            if not item.reply:
-                io.link.send(proto.Heartbeat(item.time_s, True))
-            elif item.time_s in io.hb_sent:          # the echo of a request of ours: a round trip
-                io.hb_sent.remove(item.time_s)
-                st.rtt.append(self.clock() - item.time_s)
-            else:                                    # invalid content: rejected like a malformed frame
-                bad = proto.Rejected("malformed", f"HEARTBEAT reply seq {item.seq} echoes time_s = "
-                                                  f"{item.time_s!r}, not a request of this controller", False,
-                                     item.seq)
-                st.rejected += 1
-                events.write("rejected", kind=bad.kind, reason=bad.reason, seq=bad.seq, fatal=False)
-                return self.safety.note_rejected(bad)
-        elif isinstance(item, proto.JsonMessage):
-            if item.type == proto.FrameType.STOP:
-                return self.safety.trip("robot_stop", f"the robot stopped: {item.body.get('cause', '?')}")
-            if item.type == proto.FrameType.BYE:
-                return self.safety.trip("link_lost", "the robot ended the session early (BYE)")
-            st.rejected += 1
-            events.write("rejected", kind="unexpected", reason=f"unexpected {item.type.name} frame "
-                                                               f"seq {item.seq} during the session")
-        else:
-            st.rejected += 1
-            events.write("rejected", kind="unexpected",
-                         reason=f"unexpected {type(item).__name__} from the robot")
-        return None
-
-    def _end_session(self, io: "_SessionIO", st: "_SessionState", trip: Trip | None) -> bool | None:
-        """After a trip: stop the drive, wait for the robot's confirmation, log the trip; else end with BYE.
-
-        Returns whether the robot confirmed the drive disabled (None when there was no trip).
-        """
-        if trip is None:
-            try:
-                io.link.send(self.safety.disabled_command(st.last_seq, st.last_time_s))
-                io.link.send(proto.JsonMessage(proto.FrameType.BYE, {"samples": io.log.rows_written}))
-                self._drain_until_bye(io.link)
-            except proto.LinkClosed as exc:
-                self.notes.append(f"link closed during the orderly end: {exc}")
-            return None
-        sent = io.channel.stop(trip.cause, st.last_seq, st.last_time_s)
-        confirmed = self._confirm_disabled(io.link) if sent else False
-        self._stop_path_event(io.events, "trip", check=trip.check, cause=trip.cause, robot_time_s=trip.robot_time_s,
-                              sample_seq=trip.sample_seq, drive_disabled_confirmed=confirmed)
-        for later in self.safety.later_trips:
-            self._stop_path_event(io.events, "later_trip", check=later.check, cause=later.cause)
-        return confirmed
-
-    def _result(self, io: "_SessionIO", st: "_SessionState", trip: Trip | None, confirmed: bool | None,
-                wall_duration_s: float) -> DeploymentResult:
-        return DeploymentResult(
-            outcome=("ended_by_operator" if self.ended_by else "finished") if trip is None else "protective_stop",
-            exit_code=EXIT_OK if trip is None else EXIT_PROTECTIVE_STOP, rows=io.log.rows_written, trip=trip,
-            latency={"step": latency_stats(st.step), "decision": latency_stats(st.decision_step),
-                     "inter_arrival": latency_stats(np.diff(st.arrivals) if len(st.arrivals) > 1 else []),
-                     "round_trip": latency_stats(st.rtt)},
-            rejected_frames=st.rejected, sequence_gaps=st.gaps, log_path=Path(self.config.log_path),
-            events_path=self.events_path, summary_path=self.summary_path, wall_duration_s=wall_duration_s,
-            robot_time_s=st.last_time_s if st.last_k >= 0 else None, drive_disabled_confirmed=confirmed,
-            notes=self.notes, operator=op.summary(self))
-
-    def _confirm_disabled(self, link: proto.Link) -> bool:
-        """After a trip: wait briefly for a sample whose status shows the drive off."""
-        deadline = self.clock() + self.config.stop_confirm_s
-        while self.clock() < deadline:
-            try:
-                items = link.receive(deadline - self.clock())
-            except proto.LinkClosed:
-                return False
-            for it in items:
-                if isinstance(it, proto.SensorFrame) and not it.status & proto.Status.DRIVE_ENABLED \
-                        and abs(it.motor_torque_nm) <= self.config.limits.torque_tolerance_nm:
-                    return True
-                if isinstance(it, proto.Rejected) and it.fatal:
-                    return False
-        return False
-
-    def _drain_until_bye(self, link: proto.Link, timeout_s: float = 1.0) -> None:
-        deadline = self.clock() + timeout_s
-        while self.clock() < deadline:
-            for it in link.receive(deadline - self.clock()):
-                if isinstance(it, proto.JsonMessage) and it.type == proto.FrameType.BYE:
-                    return
-        self.notes.append("the robot did not answer BYE within 1 s")
-
-    # ---------------------------------------------------------------------------------------
-    def _on_sample(self, frame: proto.SensorFrame, st: "_SessionState", channel: SafeCommandChannel,
-                   log: SessionLogWriter, link: proto.Link) -> Trip | None:
-        t0 = time.perf_counter()
-        st.lsl_time_s = round(self.lsl_clock(), 6)      # the stamp of its row and its LSL samples
-        if st.first_lsl_time_s is None:
-            st.first_lsl_time_s, st.first_time_s = st.lsl_time_s, frame.time_s
-        st.arrivals.append(self.clock())
-        theta = frame.angle_rad
-        dp = frame.front_pressure_n - frame.back_pressure_n
-        t_session = self.pause.session_time_s(frame.time_s)      # stands still while the operator pauses
-        k = int(round(t_session / self.dt_sensor_s)) if math.isfinite(t_session) else st.last_k
-        if st.last_k < 0:
-            self.estimator.reset_envs(np.ones(1, dtype=bool), np.array([theta]))
-            est_angle, est_vel, est_h = theta, 0.0, 0.0
-        else:
-            a, v, h = self.estimator.update(np.array([theta]), np.array([frame.motor_torque_nm]), np.array([dp]))
-            est_angle, est_vel, est_h = float(a[0]), float(v[0]), float(h[0])
-        trip = self.safety.check_sample(frame, est_vel) or self.safety.check_echo(frame, channel.sent)
-        if trip is not None:
-            if trip.check != "non_finite" and trip.check != "stale":
-                self._log_row(log, st, frame, est_angle, est_vel, est_h, drive=0, latency_s=time.perf_counter() - t0,
-                              ref_deg=float(reference_angle_deg(frame.time_s, self.env)))
-            return trip
-        t = frame.time_s
-        paused = self.pause.paused
-        ref_deg = math.degrees(self.pause.hold_angle_rad) if paused else float(reference_angle_deg(t_session, self.env))
-        st.ref_deg = ref_deg
-        if st.last_k >= 0 and not paused:
-            st.sum_machine += frame.machine_torque_nm
-            st.sum_human += frame.human_pd_torque_nm
-            st.n_sum += 1
-        else:
-            self.tracker.reset_envs(np.ones(1, dtype=bool), np.array([math.degrees(theta)]), np.array([ref_deg]))
-        if self.mmae is not None and not paused:
-            self._update_posterior(st, dp)
-        decided = False
-        decision_index = k // self.decision_every
-        if decision_index > st.decision_index:
-            st.decision_index = decision_index
-            shown = st.indicator
-            self._decide(st, math.degrees(theta), ref_deg, est_angle, est_vel, est_h)
-            decided = True
-            if self.streams is not None:
-                self._publish_decision(st, shown, est_vel, t)
-        st.last_k, st.last_seq, st.last_time_s = k, frame.seq, t
-        st.last_angle_deg = math.degrees(theta)
-        ts = t_session
-        proposal = op.hold_proposal(self.pause, frame.seq, t, st.machine_action) if paused else CommandProposal(
-            sensor_seq_ack=frame.seq, indicator=st.indicator, machine_index=st.machine_action,
-            human_index=st.human_index, ref_time_s=t, ref_angle_rad=math.radians(ref_deg),
-            ref_velocity_rad_s=self._amp_rad * self._omega * math.cos(self._omega * ts),
-            ref_acceleration_rad_s2=-self._amp_rad * self._omega ** 2 * math.sin(self._omega * ts))
-        sent = channel.send(proposal)
-        latency = time.perf_counter() - t0
-        st.step.append(latency)
-        if decided:
-            st.decision_step.append(latency)
-        self._log_row(log, st, frame, est_angle, est_vel, est_h, drive=int(sent.enable), latency_s=latency,
-                      ref_deg=ref_deg)
-        unread = st.queued_samples + link.unread_bytes() / (proto.SENSOR_FRAME_BYTES + link.tag_bytes)
-        return self.safety.check_backlog(unread)
-
-    def _update_posterior(self, st: "_SessionState", dp_n: float) -> None:
-        """The MMAE posterior after this sample: the first sample starts at the prior; each later one
-        updates with the indicator shown over the sensor interval just ended and the measured ``dp``."""
-        if st.probabilities is None:
-            self.mmae.reset(1)
-            st.probabilities = self.mmae.probabilities[0].copy()
-        else:
-            st.probabilities = self.mmae.update(np.array([float(st.indicator)]), np.array([dp_n]))[0].copy()
-
-    def _decide(self, st: "_SessionState", theta_meas_deg: float, ref_deg: float, est_angle: float,
-                est_vel: float, est_h: float) -> None:
-        """One decision of both agents, observing exactly as :class:`rl.simulator.BatchedRehabSim` does."""
-        if st.n_decisions > 0:
-            self.tracker.push(np.array([theta_meas_deg]), np.array([ref_deg]), np.array([float(st.indicator)]))
-        mean_m = st.sum_machine / st.n_sum if st.n_sum else 0.0
-        mean_h = st.sum_human / st.n_sum if st.n_sum else 0.0
-        obs_h, obs_m = self.tracker.observations(
-            reference_deg=np.array([ref_deg]), angle_deg=np.array([math.degrees(est_angle)]),
-            velocity_deg_s=np.array([math.degrees(est_vel)]), human_torque_nm=np.array([mean_h + est_h]),
-            machine_torque_nm=np.array([mean_m]), prev_indicator=np.array([float(st.indicator)]),
-            prev_machine_action=np.array([float(st.machine_action)]),
-            probabilities=None if self.mmae is None else st.probabilities[None, :])
-        # the indicator level the policy asks for takes effect only after the minimum hold of the
-        # level on show (EnvConfig.human_min_hold_s), exactly as in training
-        a_h = int(self.tracker.shown_human_action(np.array([int(self.human_actor.act(obs_h[0]))]))[0])
-        a_m = int(self.machine_actor.act(obs_m[0]))
-        st.human_action = a_h
-        st.indicator = a_h - 2
-        st.human_index = self.indicator_pd_index[a_h]
-        st.machine_action = a_m
-        st.sum_machine = st.sum_human = 0.0
-        st.n_sum = 0
-        st.n_decisions += 1
-
-    def _log_row(self, log: SessionLogWriter, st: "_SessionState", frame: proto.SensorFrame, est_angle: float,
-                 est_vel: float, est_h: float, *, drive: int, latency_s: float, ref_deg: float) -> None:
-        """The sample's row of the session log and (with ``config.lsl``) its ``dammrl-pedal`` sample, stamped alike."""
-        angle_deg, vel_deg = math.degrees(frame.angle_rad), math.degrees(est_vel)
-        log.append((frame.time_s, ref_deg, angle_deg, frame.motor_torque_nm,
-                    frame.front_pressure_n, frame.back_pressure_n, frame.indicator, st.human_action,
-                    st.machine_action, frame.machine_torque_nm, frame.human_pd_torque_nm, math.degrees(est_angle),
-                    vel_deg, est_h, frame.seq, frame.status, drive, latency_s * 1e6, st.lsl_time_s))
-        if self.streams is not None:
-            self.streams.push_pedal((frame.time_s, ref_deg, angle_deg, vel_deg, frame.motor_torque_nm,
-                                     frame.front_pressure_n, frame.back_pressure_n,
-                                     frame.front_pressure_n - frame.back_pressure_n, est_h), st.lsl_time_s)
-
-    def _publish_decision(self, st: "_SessionState", shown_before: int, est_vel: float, time_s: float) -> None:
-        """The decision on ``dammrl-decisions``, and an ``indicator`` marker when the level shown changed.
-
-        The reward is the one of the decision period that ended at this sample (the windows after
-        this decision's push, as :meth:`rl.simulator.BatchedRehabSim.step` rewards a step); at the
-        first decision, that of the windows as reset (filled with the first sample).
-        """
-        reward, (r_m, r_c, r_e) = self.tracker.reward(np.array([math.degrees(est_vel)]))
-        self.streams.push_decision((float(st.indicator), float(st.machine_action), float(r_m[0]), float(r_c[0]),
-                                    float(r_e[0]), float(reward[0])), st.lsl_time_s)
-        if st.indicator != shown_before:
-            self.streams.marker("indicator", st.lsl_time_s, indicator=st.indicator, previous=shown_before,
-                                robot_time_s=time_s)
-
-
-@dataclass
-class _SessionState:
-    last_k: int = -1
-    last_seq: int = 0
-    last_time_s: float = 0.0
-    last_angle_deg: float = 0.0
-    ref_deg: float = 0.0
-    decision_index: int = -1
-    n_decisions: int = 0
-    indicator: int = 0
-    human_action: int = 2
-    human_index: int = -1
-    machine_action: int = 0
-    sum_machine: float = 0.0
-    sum_human: float = 0.0
-    n_sum: int = 0
-    queued_samples: int = 0
-    rejected: int = 0
-    gaps: int = 0
-    step: list = field(default_factory=list)
-    decision_step: list = field(default_factory=list)
-    arrivals: list = field(default_factory=list)
-    rtt: list = field(default_factory=list)
-    fault_traceback: str | None = None
-    lsl_time_s: float = 0.0                    # receive time of the sample in hand (the lsl_time_s column) [s]
-    first_lsl_time_s: float | None = None      # ... of the session's first sample, and its robot time [s]
-    first_time_s: float | None = None
-    probabilities: np.ndarray | None = None    # MMAE posterior over the observed bank (None: not started)
-
-
-@dataclass
-class _SessionIO:
-    """The link, files and timers of a running session (what the steps of :meth:`DeployRuntime._session` share)."""
-
-    link: proto.Link
-    channel: SafeCommandChannel
-    log: SessionLogWriter
-    events: EventLog
-    hmi: Any                                   # HmiServer or None
-    queue: deque                               # items received and not yet handled
-    hb_next_s: float                           # next heartbeat probe [s wall]
-    hmi_period_s: float
-    first_deadline_s: float                    # the first sample is due by then [s wall]
-    wall_start_s: float
-    hmi_next_s: float = 0.0
-    hb_sent: deque = field(default_factory=lambda: deque(maxlen=16))   # heartbeat requests awaiting their echo
 
 
 __all__ = ["EXIT_OK", "EXIT_PROTECTIVE_STOP", "DeployConfig", "DeploymentResult", "DeployRuntime", "latency_stats",
