@@ -39,10 +39,12 @@ import os
 import sys
 import types
 import warnings
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
+from rl import chain as _chain
+from rl.chain import Bank, Chain, PeriodInputs, PeriodSums, PidLoops, PlantState, decision_period, switch_bank
 from rl.rewards import comfort_penalty, effort_reward, tracking_penalty
 from submodels.biofeedback import delayed_indicator, human_force_noise_step, pressure_reading_n
 from submodels.controllers import ControllerBank, bumpless_offset, pid_step, saturate
@@ -52,6 +54,7 @@ from submodels.estimation.mmae import mmae_step
 from submodels.estimation.observers import FiniteDifferenceEstimator, finite_difference_update
 from submodels.lti import zoh_step_2
 from submodels.plant import encoder_reading_rad, friction_gravity_torque_nm, pedal_stops
+from submodels.servo import episode_constants, pedal_step, reference_sine, subject_step
 
 try:
     import numba
@@ -62,22 +65,18 @@ except ImportError:  # pragma: no cover - exercised by forcing the numpy path
 KERNEL_ENV = "DAMMRL_SIM_KERNEL"
 KERNEL_CHOICES = ("auto", "compiled", "numpy")
 
-#: Rows of the per-episode subject matrix (keys of the simulator's subject table).
-SUBJECT_FIELDS = ("p_a00", "p_a01", "p_a10", "p_a11", "p_b0", "p_b1", "h_a00", "h_a01", "h_a10", "h_a11",
-                  "h_b0", "h_b1", "hn_a", "hn_b", "lever", "dp_max", "tau_max", "lo", "hi", "enc_sd", "enc_q",
-                  "dp_sd", "coulomb", "gravity", "w_c")
-#: Rows of the plant-state block.
-STATE_FIELDS = ("theta", "omega", "xb0", "xb1", "human_noise", "dp_true", "theta_meas", "dp_meas", "drift")
-#: Rows of a controller bank's block (gains of the active sub-controller, then the loop state).
-BANK_FIELDS = ("kp", "ki", "kd", "aw", "e_prev", "deriv", "integ", "offset", "output")
-#: Rows of the period statistics the kernel returns.
-STAT_FIELDS = ("sum_machine", "sum_human", "sum_motor", "peak_motor", "sq_track", "sq_dp", "hit")
+#: Fields of the plant-state record (:class:`rl.chain.PlantState`), attributes of the simulator.
+STATE_FIELDS = PlantState._fields
+#: Fields of a controller bank's loops (:class:`rl.chain.PidLoops`), attributes of the bank.
+BANK_FIELDS = PidLoops._fields
+#: Fields of the period sums the kernel returns (:class:`rl.chain.PeriodSums`).
+STAT_FIELDS = PeriodSums._fields
 ESTIMATOR_FINITE_DIFFERENCE, ESTIMATOR_KALMAN = 0, 1
 
 _DECLARATIONS = (zoh_step_2, friction_gravity_torque_nm, pedal_stops, encoder_reading_rad, delayed_indicator,
                  human_force_noise_step, pressure_reading_n, pid_step, saturate, bumpless_offset, kalman_predict,
                  kalman_correct, finite_difference_update, mmae_step, tracking_penalty, comfort_penalty,
-                 effort_reward)
+                 effort_reward, pedal_step, subject_step, episode_constants, reference_sine, _chain)
 _warned_no_numba = False
 
 
@@ -114,11 +113,6 @@ def supports(estimator: Any) -> bool:
 # ---------------------------------------------------------------------------------------
 # The simulator's arrays as the kernel's blocks
 # ---------------------------------------------------------------------------------------
-def subject_matrix(params: dict[str, np.ndarray]) -> np.ndarray:
-    """The per-episode subject constants as one ``(len(SUBJECT_FIELDS), n)`` array."""
-    return np.ascontiguousarray(np.stack([np.asarray(params[k], dtype=float) for k in SUBJECT_FIELDS]))
-
-
 class ArrayBlock:
     """One ``(k, n)`` array whose rows are attributes of other objects, for the kernel to advance in place.
 
@@ -150,15 +144,42 @@ class ArrayBlock:
         return self.block
 
 
-def bank_constants(bank: ControllerBank) -> np.ndarray:
-    """``[a, c, dt, limit, offset decay]`` of a bank (``limit = inf`` without saturation)."""
-    limit = np.inf if bank.output_limit is None else bank.output_limit
-    return np.array([bank.filter_pole, bank.filter_gain, bank.dt_s, limit, bank.offset_decay])
+def bank_binding(bank: ControllerBank, n: int) -> tuple[ArrayBlock, Any, Any]:
+    """``(loops, gain table, constants)`` of a bank for :class:`rl.chain.Bank`: its loops' attributes
+    (:data:`BANK_FIELDS`) as one block, its sub-controllers' gains and its constants (public accessors)."""
+    table = type(bank.gain_table)(*(np.ascontiguousarray(a, dtype=float) for a in bank.gain_table))
+    return ArrayBlock([(bank, k) for k in BANK_FIELDS], n), table, bank.constants
 
 
-def bank_gains(bank: ControllerBank) -> np.ndarray:
-    """The gains of every sub-controller of a bank, ``(4, N)``: rows ``kp, ki, kd, aw``."""
-    return np.ascontiguousarray(np.stack([bank._kp, bank._ki, bank._kd, bank._aw]))
+class KalmanConstants(NamedTuple):
+    """The pedal-state estimator's constants the kernel reads (of :class:`FiniteDifferenceEstimator`: lever, dt)."""
+
+    lo: float
+    hi: float
+    apply_stops: bool
+    nonlinear: bool
+    coulomb: float
+    gravity: float
+    w_c: float
+    lever: float
+    dt_s: float
+
+
+class EstimatorArrays(NamedTuple):
+    """The pedal-state estimator's arrays as the kernel advances them (placeholders for the finite difference)."""
+
+    kind: int
+    prev: np.ndarray
+    x: np.ndarray
+    age: np.ndarray
+    gains: np.ndarray
+    f: np.ndarray
+    b: np.ndarray
+    h: np.ndarray
+    x_prior: np.ndarray
+    innovation: np.ndarray
+    const: KalmanConstants
+    work: np.ndarray
 
 
 class EstimatorBinding:
@@ -177,44 +198,38 @@ class EstimatorBinding:
             one = np.zeros((1, 1))
             self.kind = ESTIMATOR_FINITE_DIFFERENCE
             self.matrices = (one, one, one)
-            self.const = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, estimator.lever_arm_m, estimator.dt_s])
+            self.const = KalmanConstants(0.0, 0.0, False, False, 0.0, 0.0, 1.0, estimator.lever_arm_m, estimator.dt_s)
             self._unused = (np.zeros((n, 1)), np.zeros(n, dtype=np.int64), np.zeros((1, 1, 1)), np.zeros((n, 1)),
                             np.zeros((n, 1)))
+            self._work = np.zeros((2, 1))
             return
         m = estimator.model
         plant = m.plant
         lo, hi = plant.angle_limits_rad
         self.kind = ESTIMATOR_KALMAN
         self.matrices = tuple(np.ascontiguousarray(a, dtype=float) for a in (m.F, m.B, m.H))
-        self.const = np.array([lo, hi, float(m.config.apply_stops), float(not plant.is_linear),
-                               plant.coulomb_friction_nm, plant.gravity_torque_nm, plant.coulomb_smoothing_rad_s,
-                               m.lever_arm_m, m.dt_s])
+        self.const = KalmanConstants(lo, hi, bool(m.config.apply_stops), not plant.is_linear,
+                                     plant.coulomb_friction_nm, plant.gravity_torque_nm, plant.coulomb_smoothing_rad_s,
+                                     m.lever_arm_m, m.dt_s)
         self._prev = np.zeros(n)
+        self._work = np.zeros((2, max(m.F.shape[0], m.H.shape[0])))
 
-    def args(self, n_updates: int) -> tuple:
-        """``(kind, prev_angle, x, age, gains, F, B, H, x_prior, innovation, constants)`` for a period of
-        ``n_updates`` sensor samples; constants ``[lo, hi, apply_stops, nonlinear, Fc, G, w_c, lever, dt]``."""
+    def args(self, n_updates: int) -> EstimatorArrays:
+        """The arrays for a period of ``n_updates`` sensor samples."""
         est = self.estimator
         if self.kind == ESTIMATOR_FINITE_DIFFERENCE:
             x, age, gains, x_prior, innovation = self._unused
-            return (self.kind, est.prev, x, age, gains, *self.matrices, x_prior, innovation, self.const)
+            return EstimatorArrays(self.kind, est.prev, x, age, gains, *self.matrices, x_prior, innovation, self.const,
+                                   self._work)
         f = est.filter
-        sched = f.schedule
-        if sched.steady_age is None and f._age_hi + n_updates >= len(sched.K):
-            sched.extend(f._age_hi + n_updates)
-        if not f.x_prior.flags.c_contiguous:
-            f.x_prior = np.ascontiguousarray(f.x_prior)
-        return (self.kind, self._prev, f.x, f.age, sched.K, *self.matrices, f.x_prior, f.innovation, self.const)
+        gains = f.gains_for(n_updates)
+        return EstimatorArrays(self.kind, self._prev, f.x, f.age, gains, *self.matrices, f.x_prior, f.innovation,
+                               self.const, self._work)
 
     def done(self, n_updates: int) -> None:
         """The numpy filter's bookkeeping after the kernel advanced it ``n_updates`` cycles."""
         if self.kind == ESTIMATOR_KALMAN:
-            f = self.estimator.filter
-            f._age_lo += n_updates
-            f._age_hi += n_updates
-            last = len(f.schedule.K) - 1
-            lo, hi = min(f._age_lo, last), min(f._age_hi, last)
-            f._rows = lo if lo == hi else np.minimum(f.age, last)
+            self.estimator.filter.advanced(n_updates)
 
 
 class MMAEBinding:
@@ -261,10 +276,9 @@ class MMAEBinding:
 
     def _schedules(self, n_updates: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Gains (M, L, nx, 1), ``1/S`` (M, L) and ``log(2 pi S)`` (M, L), covering the next ``n_updates`` ages."""
+        for f in self.mmae.filters:
+            f.gains_for(n_updates)
         scheds = [f.schedule for f in self.mmae.filters]
-        for f, sched in zip(self.mmae.filters, scheds):
-            if sched.steady_age is None and f._age_hi + n_updates >= len(sched.K):
-                sched.extend(f._age_hi + n_updates)
         lengths = tuple(len(sc.K) for sc in scheds)
         if lengths != self._lengths:
             rows = np.arange(max(lengths))
@@ -293,11 +307,7 @@ class MMAEBinding:
         if self.mmae is None:
             return None
         for f in self.mmae.filters:
-            f._age_lo += n_updates
-            f._age_hi += n_updates
-            last = len(f.schedule.K) - 1
-            lo, hi = min(f._age_lo, last), min(f._age_hi, last)
-            f._rows = lo if lo == hi else np.minimum(f.age, last)
+            f.advanced(n_updates)
         return self.mmae.probabilities.copy()
 
 
@@ -344,6 +354,12 @@ _human_force_noise_step = _jit(human_force_noise_step)
 _pressure_reading = _jit(pressure_reading_n)
 _pid_step = _jit(pid_step)
 _bumpless_offset = _jit(bumpless_offset)
+_jit(reference_sine)
+_jit(episode_constants)
+_jit(pedal_step)
+_jit(subject_step)
+for _step in (_chain.switch_bank, _chain.loop_state, _chain.store_loop):
+    _jit(_step)
 _kalman_predict = _jit(kalman_predict)
 _kalman_correct = _jit(kalman_correct)
 _finite_difference_update = _jit(finite_difference_update)
@@ -363,32 +379,30 @@ def window_reward_terms(position_deg, reference_deg, indicator):
     return tracking_penalty(position_deg, reference_deg), comfort_penalty(position_deg), effort_reward(indicator)
 
 
-def _estimator_update_py(e, angle_meas, motor_mean, dp_meas, kind, prev, xe, age, gains, steady_gain, f, b, h, xp,
-                         innovation, const, bu, z, out):
-    """One sensor-rate estimator update of episode ``e``; writes ``(angle, velocity, human)`` to ``out[:, e]``.
-
-    ``xe``, ``xp``, ``innovation`` are the episode's rows of the filter's ``x``, ``x_prior`` and
-    ``innovation``; ``steady_gain`` the schedule's last row (used from that age on).
-    """
-    if kind == ESTIMATOR_FINITE_DIFFERENCE:
-        out[1, e], out[2, e] = _finite_difference_update(angle_meas, prev[e], dp_meas, const[8], const[7])
+def _estimator_update_py(e, ea, angle_meas, motor_mean, dp_meas, out):
+    """One sensor-rate update of episode ``e``'s pedal-state estimator (``ea``: :class:`EstimatorArrays`); writes
+    ``(angle, velocity, human)`` to ``out[:, e]``."""
+    c = ea.const
+    if ea.kind == ESTIMATOR_FINITE_DIFFERENCE:
+        out[1, e], out[2, e] = _finite_difference_update(angle_meas, ea.prev[e], dp_meas, c.dt_s, c.lever)
         out[0, e] = angle_meas
-        prev[e] = angle_meas
+        ea.prev[e] = angle_meas
         return
+    xe, xp, bu, z = ea.x[e], ea.x_prior[e], ea.work[0, :ea.b.shape[0]], ea.work[1, :ea.h.shape[0]]
     u = motor_mean
-    if const[3] != 0.0:                                 # the estimator's plant has friction / gravity
-        u = u - _friction_gravity(xe[0], xe[1], const[4], const[5], const[6])
-    for i in range(b.shape[0]):
-        bu[i] = b[i, 0] * u
-    _kalman_predict(xe, bu, f, xp)
-    if const[2] != 0.0:                                 # FilterConfig.apply_stops
-        xp[0], xp[1], _ = _pedal_stops(xp[0], xp[1], const[0], const[1])
-    age[e] += 1
+    if c.nonlinear:                                     # the estimator's plant has friction / gravity
+        u = u - _friction_gravity(xe[0], xe[1], c.coulomb, c.gravity, c.w_c)
+    for i in range(ea.b.shape[0]):
+        bu[i] = ea.b[i, 0] * u
+    _kalman_predict(xe, bu, ea.f, xp)
+    if c.apply_stops:                                   # FilterConfig.apply_stops
+        xp[0], xp[1], _ = _pedal_stops(xp[0], xp[1], c.lo, c.hi)
+    ea.age[e] += 1
     z[0] = angle_meas
-    if h.shape[0] > 1:
-        z[1] = dp_meas * const[7]
-    gain = steady_gain if age[e] >= gains.shape[0] - 1 else gains[age[e]]
-    _kalman_correct(xp, z, h, gain, xe, innovation)
+    if ea.h.shape[0] > 1:
+        z[1] = dp_meas * c.lever
+    last = ea.gains.shape[0] - 1
+    _kalman_correct(xp, z, ea.h, ea.gains[min(ea.age[e], last)], xe, ea.innovation[e])
     out[0, e], out[1, e], out[2, e] = xe[0], xe[1], xe[2]
 
 
@@ -426,119 +440,39 @@ def _mmae_update_py(e, dp_meas, mm):
 _mmae_update = _jit(_mmae_update_py)
 
 
-def _switch_py(bank, const, table, index, e):
-    """:meth:`ControllerBank.select` of episode ``e``'s loop in a bank block: to sub-controller ``index[e]``,
-    bumplessly."""
-    j = index[e]
-    kp, ki, kd = table[0, j], table[1, j], table[2, j]
-    if const[4] > 0.0:
-        bank[7, e] = _bumpless_offset(bank[7, e], bank[4, e], bank[6, e], bank[5, e], bank[0, e], bank[1, e],
-                                      bank[2, e], kp, ki, kd)
-    bank[0, e], bank[1, e], bank[2, e], bank[3, e] = kp, ki, kd, table[3, j]
+def estimators_update_py(e, estimators, angle_meas_rad, motor_mean_nm, pressure_difference_n):
+    """:func:`rl.chain.update_estimators` in the kernel: ``estimators`` is ``(EstimatorArrays, MMAEBinding.args(),
+    out (3, n))``; the pedal-state estimator, then the multiple-model one (its indicator: this decision's)."""
+    ea, mm, out = estimators
+    _estimator_update(e, ea, angle_meas_rad, motor_mean_nm, pressure_difference_n, out)
+    if mm[0]:
+        _mmae_update(e, pressure_difference_n, mm)
 
 
-_switch = _jit(_switch_py)
+estimators_update = _jit(estimators_update_py)
+_episode_period = _jit(with_globals(decision_period, {"update_estimators": estimators_update_py}), inline="never")
 
 
-def _run_episode_py(e, steps, dec, dt, ref_rad, nonlinear, s, delay_r, v_before, v_jump, noise, st, step_count,
-                    mb, mc, hb, hc, kind, prev, x, age, gains, f, b, h, x_prior, innovation, ec, mm, est, stats):
-    """One decision period of episode ``e``, in the order of :meth:`BatchedRehabSim._simulate_period_numpy`.
+def _simulate_period(chain, sensor_decimation, estimators, amplitude_rad, frequency_hz):
+    """Every episode's decision period (:func:`rl.chain.decision_period`, compiled, one episode at a time).
 
-    The numeric kernel: the episode's state, gains and constants (``st``, ``mb``, ``hb``, ``s``: rows
-    :data:`STATE_FIELDS`, :data:`BANK_FIELDS`, :data:`BANK_FIELDS`, :data:`SUBJECT_FIELDS`) are held in
-    locals over its ``steps`` servo samples (``ref_rad``: the reference at each) and written back
-    at the end, with the period sums (``stats``, rows :data:`STAT_FIELDS`).
+    ``chain.inputs.reference`` is unused: the reference of each episode is computed here (once for
+    the episodes in step, which share it); ``estimators`` as for :func:`estimators_update_py`.
     """
-    theta, omega, xb0, xb1, hn = st[0, e], st[1, e], st[2, e], st[3, e], st[4, e]
-    dp_true, theta_meas, dp_meas, drift = st[5, e], st[6, e], st[7, e], st[8, e]
-    m_kp, m_ki, m_kd, m_aw, m_ep, m_d, m_i, m_o = (mb[0, e], mb[1, e], mb[2, e], mb[3, e], mb[4, e], mb[5, e],
-                                                   mb[6, e], mb[7, e])
-    h_kp, h_ki, h_kd, h_aw, h_ep, h_d, h_i, h_o = (hb[0, e], hb[1, e], hb[2, e], hb[3, e], hb[4, e], hb[5, e],
-                                                   hb[6, e], hb[7, e])
-    pa00, pa01, pa10, pa11, pb0, pb1 = s[0, e], s[1, e], s[2, e], s[3, e], s[4, e], s[5, e]
-    ha00, ha01, ha10, ha11, hb0, hb1 = s[6, e], s[7, e], s[8, e], s[9, e], s[10, e], s[11, e]
-    hn_a, hn_b, lever, inv_dpmax, tau_max = s[12, e], s[13, e], s[14, e], 1.0 / s[15, e], s[16, e]
-    lo, hi, enc_sd, enc_q, dp_sd = s[17, e], s[18, e], s[19, e], s[20, e], s[21, e]
-    coulomb, gravity, w_c = s[22, e], s[23, e], s[24, e]
-    v0, dv, delay, count = v_before[e], v_jump[e], delay_r[e], step_count[e]
-    xe, xp, inn, steady_gain = x[e], x_prior[e], innovation[e], gains[gains.shape[0] - 1]
-    bu, z = np.empty(b.shape[0]), np.empty(h.shape[0])
-    sum_m = sum_h = sum_motor = sum_sensor_motor = peak = sq_track = sq_dp = 0.0
-    hit_any = False
-    tau_m = tau_hpd = 0.0
-    for k in range(steps // dec):
-        for j in range(k * dec, (k + 1) * dec):
-            ref = ref_rad[j]
-            u_bf = _delayed_indicator(v0, dv, j, delay)
-            h_in = dp_meas * inv_dpmax
-            tau_hpd, h_d, h_i, h_o = _pid_step(h_in, h_ep, h_d, h_i, h_o, h_kp, h_ki, h_kd, h_aw, hc[0], hc[1], hc[2],
-                                               hc[3], hc[4])
-            h_ep = h_in
-            err = ref - theta_meas
-            tau_m, m_d, m_i, m_o = _pid_step(err, m_ep, m_d, m_i, m_o, m_kp, m_ki, m_kd, m_aw, mc[0], mc[1], mc[2],
-                                             mc[3], mc[4])
-            m_ep = err
-            motor = _saturate(tau_m + tau_hpd, tau_max)
-            torque = motor + lever * dp_true
-            if nonlinear:
-                torque = torque - _friction_gravity(theta, omega, coulomb, gravity, w_c)
-            theta, omega = _zoh_step_2(theta, omega, torque, pa00, pa01, pa10, pa11, pb0, pb1)
-            theta, omega, hit = _pedal_stops(theta, omega, lo, hi)
-            hit_any = hit_any or hit
-            xb0, xb1 = _zoh_step_2(xb0, xb1, u_bf, ha00, ha01, ha10, ha11, hb0, hb1)
-            hn = _human_force_noise_step(hn, hn_a, hn_b, noise[j, 2, e])
-            dp_true = xb0 + hn
-            count += 1
-            theta_meas = _encoder_reading(theta, enc_sd, enc_q, noise[j, 0, e])
-            dp_meas = _pressure_reading(dp_true, dp_sd, noise[j, 1, e], drift, count * dt)
-            sum_m += tau_m
-            sum_h += tau_hpd
-            sum_motor += motor
-            sum_sensor_motor += motor
-            peak = max(peak, abs(motor))
-            e_deg = np.rad2deg(ref - theta_meas)
-            sq_track += e_deg * e_deg
-            sq_dp += dp_meas * dp_meas
-        _estimator_update(e, theta_meas, sum_sensor_motor / dec, dp_meas, kind, prev, xe, age, gains, steady_gain,
-                          f, b, h, xp, inn, ec, bu, z, est)
-        sum_sensor_motor = 0.0
-        if mm[0]:                                       # the multiple-model estimator (its indicator: this decision's)
-            _mmae_update(e, dp_meas, mm)
-    st[0, e], st[1, e], st[2, e], st[3, e], st[4, e] = theta, omega, xb0, xb1, hn
-    st[5, e], st[6, e], st[7, e] = dp_true, theta_meas, dp_meas
-    step_count[e] = count
-    mb[4, e], mb[5, e], mb[6, e], mb[7, e], mb[8, e] = m_ep, m_d, m_i, m_o, tau_m
-    hb[4, e], hb[5, e], hb[6, e], hb[7, e], hb[8, e] = h_ep, h_d, h_i, h_o, tau_hpd
-    stats[0, e], stats[1, e], stats[2, e], stats[3, e] = sum_m, sum_h, sum_motor, peak
-    stats[4, e], stats[5, e], stats[6, e] = sq_track, sq_dp, 1.0 if hit_any else 0.0
-
-
-_run_episode = _jit(_run_episode_py, inline="never")
-
-
-def _simulate_period(steps, dec, dt, w_ref, amp, nonlinear, s, delay_r, v_before, v_jump, noise, st, step_count,
-                     mb, mc, m_table, m_index, hb, hc, h_table, h_index, kind, prev, x, age, gains, f, b, h, x_prior,
-                     innovation, ec, mm, est, stats):
-    """Every episode's decision period (``steps`` servo samples, the estimator every ``dec``).
-
-    First each bank block (``mb``, ``hb``) switches to its sub-controllers ``m_index`` / ``h_index``
-    (gain tables ``m_table`` / ``h_table``, :func:`bank_gains`). The blocks ``st``, ``mb``, ``hb``,
-    ``step_count``, the estimator's ``prev``, ``x``, ``age``, ``x_prior``, ``innovation`` and the
-    multiple-model estimator's arrays (``mm``, :meth:`MMAEBinding.args`) are advanced in place;
-    ``est`` (angle, velocity, human torque) and ``stats`` are filled.
-    """
+    inp = chain.inputs
+    steps = inp.noise.shape[0]
     ref_rad = np.empty(steps)
     ref_time0 = np.nan
-    for e in range(s.shape[1]):
-        _switch(mb, mc, m_table, m_index, e)
-        _switch(hb, hc, h_table, h_index, e)
-        time0 = step_count[e] * dt
+    for e in range(inp.step_count.shape[0]):
+        time0 = inp.step_count[e] * inp.dt_s
         if time0 != ref_time0:          # episodes in step share the reference (reset together)
             for j in range(steps):
-                ref_rad[j] = amp * np.sin(w_ref * (time0 + j * dt))
+                ref_rad[j] = reference_sine(time0 + j * inp.dt_s, amplitude_rad, frequency_hz)
             ref_time0 = time0
-        _run_episode(e, steps, dec, dt, ref_rad, nonlinear, s, delay_r, v_before, v_jump, noise, st, step_count,
-                     mb, mc, hb, hc, kind, prev, x, age, gains, f, b, h, x_prior, innovation, ec, mm, est, stats)
+        inputs = PeriodInputs(ref_rad, inp.v_before, inp.v_jump, inp.delay_r, inp.noise, inp.step_count, inp.dt_s,
+                              inp.nonlinear)
+        _episode_period(e, Chain(chain.state, chain.subject, chain.machine, chain.human, inputs, chain.sums),
+                        sensor_decimation, estimators)
 
 
 def _fingerprint() -> str:

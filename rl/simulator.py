@@ -1,353 +1,41 @@
 """Batched simulator of the whole DAMMRL signal chain (SPEC section 1), many episodes at once.
 
-Per 1 kHz servo sample, for every episode (all numpy, vectorised over episodes)::
+Per decision (0.1 s) the two agents act; the decision period that follows is
+:func:`rl.chain.decision_period` (its module doc lists the chain: the 1 kHz servo samples, the
+100 Hz estimator updates), run in numpy over every episode at once or compiled
+(:mod:`rl.kernel`), one episode at a time. All rates are :class:`EnvConfig` fields. The
+observations and the reward come from :class:`rl.decisions.DecisionTracker`.
 
-    theta_ref  = A sin(2 pi f t)
-    u_bf       = v(t - L)                                   indicator, delayed (1 ms resolution)
-    dp         = G_h(u_bf) + h,  h coloured force noise     biofeedback sub-model [N]
-    dp_meas    = dp + pressure noise + drift                 front - back sensors [N]
-    tau_hpd    = PD_j(dp_meas / dp_max)                     human PD bank, j from |v| [N m]
-    theta_meas = quantise(theta + encoder noise)
-    tau_m      = PID_i(theta_ref - theta_meas)              machine PID bank [N m]
-    tau_motor  = sat(tau_m + tau_hpd)                        motor limit
-    J theta'' + b theta' + k theta = tau_motor + r dp        exact ZOH step, then mechanical stops
-
-Every 10 samples (100 Hz) the pedal-state estimator (:mod:`submodels.estimation.observers`) is updated from the
-encoder, the mean motor torque and the measured pressure difference; every 100 samples (0.1 s)
-the two agents observe and act. All rates are :class:`EnvConfig` fields.
-
-The sub-models come from :mod:`submodels` (plant ZOH matrices, biofeedback ZOH matrices and
-delay, controller banks); nothing here retypes their equations beyond the per-sample
-state update ``x <- Ad x + Bd u`` written out element-wise for speed.
-
-Observations (physical units; :data:`HUMAN_OBS_SCALE` / :data:`MACHINE_OBS_SCALE` are typical
-magnitudes for normalisation)::
-
-    human   [p_deg, e_deg, sm_deg, v_prev, tau_m_nm]
-    machine [r_p_deg, p_m_deg, e_deg, omega_deg_s, a_prev, tau_h_nm]
-
-``p`` and ``p_m`` are the estimated pedal angle, ``e = r_p - p``, ``sm`` the comfort term
-(eq. 3) of the recent window, ``v_prev`` the previous indicator, ``tau_m`` the mean machine
-PID torque over the last decision period, ``omega`` the estimated velocity, ``a_prev`` the
-previous machine action, ``tau_h`` the human torque (human PD drive plus the estimated direct
-torque ``r dp``).
+The configuration (:class:`EnvConfig`, :func:`reference_angle_deg`, the observation names) is
+:mod:`rl.env_config`, importable from here as well.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
-from dataclasses import dataclass
-from typing import Any, Mapping, Sequence
+from typing import Sequence
 
 import numpy as np
 
+from rl import chain as _chain
 from rl import kernel as _kernel
-from rl import rewards
-from submodels.biofeedback import (BiofeedbackModel, biofeedback_from_dict, delayed_indicator, human_force_noise_step,
-                                   pressure_reading_n)
-from submodels.controllers import ControllerBank, PIDGains, saturate
+from rl.decisions import DecisionTracker
+from rl.env_config import (_INDICATOR_OF_ACTION, HUMAN_OBS_NAMES, HUMAN_OBS_SCALE, MACHINE_OBS_NAMES,
+                           MACHINE_OBS_SCALE, REST_ACTION, REWARD_POSITION_UNITS, EnvConfig, reference_angle_deg,
+                           reference_angle_rad)
+from submodels.biofeedback import BiofeedbackModel, pressure_reading_n
+from submodels.controllers import ControllerBank, PIDGains
 from submodels.errors import ConfigError
 from submodels.estimation import BatchedMMAE
 from submodels.estimation.observers import DEFAULT_ESTIMATOR, make_estimator
-from submodels.lti import zoh_step_2
-from submodels.plant import encoder_reading_rad, friction_gravity_torque_nm, pedal_stops
-from submodels.settings import INDICATOR_LEVELS, N_INDICATOR_LEVELS, Setting, load_setting
+from submodels.plant import encoder_reading_rad
+from submodels.servo import stacked_constants, subject_constants
+from submodels.settings import N_INDICATOR_LEVELS, Setting, load_setting
 from submodels.subject import SubjectModel
 
-HUMAN_OBS_NAMES = ("p_deg", "e_deg", "sm_deg", "v_prev", "tau_m_nm")
-MACHINE_OBS_NAMES = ("r_p_deg", "p_m_deg", "e_deg", "omega_deg_s", "a_prev", "tau_h_nm")
-HUMAN_OBS_SCALE = np.array([15.0, 5.0, 1.0, 2.0, 10.0])
-MACHINE_OBS_SCALE = np.array([15.0, 15.0, 5.0, 100.0, 1.0, 10.0])
-_INDICATOR_OF_ACTION = np.array(INDICATOR_LEVELS, dtype=float)  # human action i shows INDICATOR_LEVELS[i]
-REST_ACTION = INDICATOR_LEVELS.index(0)  # the human action that shows the rest indicator
-#: Units the rewards may measure pedal positions in (``EnvConfig.reward_position_unit``).
-REWARD_POSITION_UNITS = frozenset({"deg", "rad", "amplitude"})
-
-
-@dataclass(frozen=True)
-class EnvConfig:
-    """Configuration of the simulated exercise (SI units unless the name says otherwise).
-
-    Attributes
-    ----------
-    dt_plant_s : float
-        Plant and sub-controller (servo) sample time [s].
-    dt_sensor_s : float
-        Sensor logging and estimator period [s]; a multiple of ``dt_plant_s``.
-    dt_agent_s : float
-        Agents' decision period [s]; a multiple of ``dt_sensor_s``.
-    episode_s : float
-        Episode length [s]; reaching it is a truncation, not a terminal state.
-    amplitude_deg, frequency_hz : float
-        Reference trajectory ``A sin(2 pi f t)``.
-    reward_window : int
-        ``k``, the number of decision-rate samples the rewards (eqs. 2-4) look back over.
-    indicator_pd_index : tuple of int
-        Human PD used for each indicator value -2..2; -1 means rest (no drive). Default:
-        ``|v| = 2`` -> PD 1 (index 0), ``|v| = 1`` -> PD 2 (index 1), ``v = 0`` rest.
-    derivative_time_constant_s : float
-        First-order filter on every sub-controller's derivative term [s].
-    bumpless_time_constant_s : float
-        Decay of the bumpless-transfer offset after a sub-controller switch [s].
-    human_torque_limit_nm : float
-        Saturation of the human PD drive (per-user strength cap) [N m].
-    pressure_baseline_n : float
-        Resting load on each pressure sensor (only affects logged front/back values) [N].
-    initial_angle_std_deg : float
-        Standard deviation of a random initial pedal angle [deg] (0: start at rest on the reference).
-    estimator : str
-        Pedal-state estimator name (see :mod:`submodels.estimation.observers`); empty for the project default.
-    human_min_hold_s : float or None
-        Minimum time the virtual human keeps an indicator level before it may show another [s];
-        rounded up to whole decision periods. A person follows an indicator only after a visual
-        reaction (0.12-0.3 s) and the rise of their force; the subject model gives that time as
-        ``SubjectModel.biofeedback.response_time_s()`` (dead time plus 10-90 % rise time; 0.39 s,
-        i.e. 4 decisions, for the default subject). ``None`` (default) takes it from the simulated
-        (nominal) subject: :meth:`resolved` fills it in, and a training run stores the resolved
-        number, so the runtime holds each level exactly as long at deployment
-        (:class:`DecisionTracker` is shared with the runtime). 0 lets the indicator change at
-        every decision, as the paper's 0.1 s decision period implies.
-    reward_position_unit : str
-        Unit of the pedal positions in the rewards (eqs. 2-3): ``"deg"`` (default: the paper's
-        Table 3 reports tracking MSEs of 1.46-308.8, which are plausible in deg^2 only), ``"rad"``,
-        or ``"amplitude"`` (divided by ``amplitude_deg``). ``r_m`` scales with the unit squared,
-        ``r_c`` with the unit; the paper does not state it, and it sets the trade-off between the
-        three terms (docs/rl.md, the study of the open decisions).
-    observed_models : tuple of mapping
-        Biofeedback sub-models (``BiofeedbackModel.to_dict()``) whose multiple-model posterior
-        (:class:`submodels.estimation.mmae.BatchedMMAE`) the agents observe, appended to both
-        observation vectors; empty (default): none. Training over a model bank sets it to the
-        bank's members; being part of the configuration, it travels with a run into evaluation,
-        the actors file and the deployment runtime, which computes the same posterior online.
-    trip_penalty : str
-        What a range-of-motion trip costs. ``"remaining"`` (default): the trip step's reward, if
-        negative, is charged once more for every decision left in the episode, as if the failed
-        exercise went on at the failure's cost; without it, rewards that are penalties make an
-        early trip look better than finishing. ``"none"``: eq. (5) only.
-    """
-
-    dt_plant_s: float = 1e-3
-    dt_sensor_s: float = 0.01
-    dt_agent_s: float = 0.1
-    episode_s: float = 30.0
-    amplitude_deg: float = 15.0
-    frequency_hz: float = 0.2
-    reward_window: int = 10
-    indicator_pd_index: tuple[int, ...] = (0, 1, -1, 1, 0)
-    derivative_time_constant_s: float = 0.01
-    bumpless_time_constant_s: float = 0.05
-    human_torque_limit_nm: float = 30.0
-    pressure_baseline_n: float = 20.0
-    initial_angle_std_deg: float = 0.0
-    estimator: str = ""
-    trip_penalty: str = "remaining"
-    human_min_hold_s: float | None = None
-    reward_position_unit: str = "deg"
-    observed_models: tuple[Mapping[str, Any], ...] = ()
-
-    def __post_init__(self) -> None:
-        for name in ("dt_plant_s", "dt_sensor_s", "dt_agent_s", "episode_s", "frequency_hz",
-                     "human_torque_limit_nm"):
-            v = getattr(self, name)
-            if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
-                raise ConfigError(f"must be a finite number > 0, got {v!r}", column=name)
-        for name in ("amplitude_deg", "derivative_time_constant_s", "bumpless_time_constant_s",
-                     "pressure_baseline_n", "initial_angle_std_deg", "human_min_hold_s"):
-            v = getattr(self, name)
-            if v is None and name == "human_min_hold_s":
-                continue
-            if not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
-                raise ConfigError(f"must be a finite number >= 0, got {v!r}", column=name)
-        for ratio_name, num, den in (("dt_sensor_s", self.dt_sensor_s, self.dt_plant_s),
-                                     ("dt_agent_s", self.dt_agent_s, self.dt_sensor_s),
-                                     ("episode_s", self.episode_s, self.dt_agent_s)):
-            r = num / den
-            if abs(r - round(r)) > 1e-9 or round(r) < 1:
-                raise ConfigError(f"must be a whole multiple of the faster period (ratio {r:g})", column=ratio_name)
-        if not isinstance(self.reward_window, int) or self.reward_window < 3:
-            raise ConfigError("must be an integer >= 3 (eq. 3 and eq. 4 need k >= 3)", column="reward_window")
-        if self.trip_penalty not in ("remaining", "none"):
-            raise ConfigError(f"must be 'remaining' or 'none', got {self.trip_penalty!r}", column="trip_penalty")
-        if self.reward_position_unit not in REWARD_POSITION_UNITS:
-            raise ConfigError(f"must be one of {sorted(REWARD_POSITION_UNITS)}, got {self.reward_position_unit!r}",
-                              column="reward_position_unit")
-        if len(self.indicator_pd_index) != N_INDICATOR_LEVELS:
-            raise ConfigError("needs one entry per indicator value -2..2", column="indicator_pd_index")
-
-    @property
-    def sensor_decimation(self) -> int:
-        """Servo samples per sensor sample."""
-        return int(round(self.dt_sensor_s / self.dt_plant_s))
-
-    @property
-    def agent_decimation(self) -> int:
-        """Servo samples per agent decision."""
-        return int(round(self.dt_agent_s / self.dt_plant_s))
-
-    @property
-    def human_hold_decisions(self) -> int:
-        """Decisions an indicator level is held at least (1: free to change at every decision)."""
-        if self.human_min_hold_s is None:
-            raise ConfigError("the hold is the subject's response time: call resolved(subject) first",
-                              column="human_min_hold_s")
-        return max(1, math.ceil(self.human_min_hold_s / self.dt_agent_s - 1e-9))
-
-    def with_response_hold(self, subject: SubjectModel) -> "EnvConfig":
-        """This configuration with the hold set to ``subject``'s response time (see ``human_min_hold_s``)."""
-        return dataclasses.replace(self, human_min_hold_s=subject.biofeedback.response_time_s())
-
-    def resolved(self, subject: SubjectModel) -> "EnvConfig":
-        """This configuration with every subject-derived default filled in from ``subject``."""
-        return self.with_response_hold(subject) if self.human_min_hold_s is None else self
-
-    @property
-    def reward_position_scale(self) -> float:
-        """Factor from degrees to ``reward_position_unit``."""
-        return {"deg": 1.0, "rad": math.pi / 180.0, "amplitude": 1.0 / max(self.amplitude_deg, 1e-12)}[
-            self.reward_position_unit]
-
-    @property
-    def max_agent_steps(self) -> int:
-        """Decisions per episode (the truncation limit)."""
-        return int(round(self.episode_s / self.dt_agent_s))
-
-    def to_dict(self) -> dict[str, Any]:
-        d = dataclasses.asdict(self)
-        d["indicator_pd_index"] = list(self.indicator_pd_index)
-        d["observed_models"] = [dict(m) for m in self.observed_models]
-        return d
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "EnvConfig":
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(data) - names
-        if unknown:
-            raise ConfigError(f"unknown environment option(s) {sorted(unknown)}", column="env_config")
-        data = dict(data)
-        if "indicator_pd_index" in data:
-            data["indicator_pd_index"] = tuple(int(i) for i in data["indicator_pd_index"])
-        if "observed_models" in data:
-            data["observed_models"] = tuple(dict(m) for m in data["observed_models"] or ())
-        return cls(**data)
-
-    def observed_biofeedback(self) -> tuple[BiofeedbackModel, ...]:
-        """The :attr:`observed_models` as biofeedback sub-models (checked)."""
-        return tuple(biofeedback_from_dict(m, where=f"observed_models[{i}]")
-                     for i, m in enumerate(self.observed_models))
-
-
-def reference_angle_deg(time_s: np.ndarray | float, config: EnvConfig) -> np.ndarray:
-    """The exercise trajectory ``A sin(2 pi f t)`` [deg]."""
-    return config.amplitude_deg * np.sin(2.0 * np.pi * config.frequency_hz * np.asarray(time_s))
-
-
-class DecisionTracker:
-    """Decision-rate windows, observations and the shared reward, batched over episodes.
-
-    Shared by the simulator and the deployment runtime, so that both compute the same
-    observation vectors and reward from the same signals.
-
-    Parameters
-    ----------
-    n : int
-        Number of episodes.
-    config : EnvConfig
-    setting : Setting
-        Supplies the reward weights.
-    window_terms : callable, optional
-        ``(r_m, r_c, r_e)`` of eqs. (2)-(4) on the windows: :func:`rl.kernel.window_reward_terms`
-        (default, numpy) or its compiled version :func:`rl.kernel.reward_terms` (the compiled simulator).
-    """
-
-    def __init__(self, n: int, config: EnvConfig, setting: Setting, window_terms: Any = None):
-        self.config = config
-        self.window_terms = window_terms or _kernel.window_reward_terms
-        self.weights = setting.reward
-        k = config.reward_window
-        # the three windows are rows of one block, so that a push shifts them in one copy
-        self._windows = np.zeros((3, n, k))
-        self.position_deg, self.reference_deg, self.indicator = self._windows
-        self.n = n
-        self.hold_decisions = config.human_hold_decisions
-        self.position_scale = config.reward_position_scale
-        self.shown_action = np.full(n, REST_ACTION, dtype=np.int64)
-        self.decisions_shown = np.full(n, self.hold_decisions, dtype=np.int64)
-        self._terms: tuple[np.ndarray, ...] | None = None   # eqs. (2)-(4) of the current windows, once per push
-
-    def reset_envs(self, mask: np.ndarray, position_deg: np.ndarray, reference_deg: np.ndarray) -> None:
-        """Fill the windows of the masked episodes with their initial sample (no motion, rest)."""
-        self.position_deg[mask] = position_deg[mask, None]
-        self.reference_deg[mask] = reference_deg[mask, None]
-        self.indicator[mask] = 0.0
-        self.shown_action[mask] = REST_ACTION
-        self.decisions_shown[mask] = self.hold_decisions
-        self._terms = None
-
-    def shown_human_action(self, requested: np.ndarray) -> np.ndarray:
-        """The human action (indicator level index) that takes effect at this decision.
-
-        The requested level, unless the level on show changed fewer than
-        ``config.human_hold_decisions`` decisions ago: then it stays (the minimum hold of
-        ``EnvConfig.human_min_hold_s``). Call once per decision.
-        """
-        requested = np.asarray(requested, dtype=np.int64)
-        free = self.decisions_shown >= self.hold_decisions
-        shown = np.where(free, requested, self.shown_action)
-        changed = shown != self.shown_action
-        self.decisions_shown = np.where(changed, 1, self.decisions_shown + 1)
-        self.shown_action = shown
-        return shown
-
-    def push(self, position_deg: np.ndarray, reference_deg: np.ndarray, indicator: np.ndarray) -> None:
-        """Append one decision-rate sample (newest last) to every window."""
-        self._windows[:, :, :-1] = self._windows[:, :, 1:]
-        self.position_deg[:, -1] = position_deg
-        self.reference_deg[:, -1] = reference_deg
-        self.indicator[:, -1] = indicator
-        self._terms = None
-
-    def comfort(self) -> np.ndarray:
-        """``r_c`` (eq. 3) of the current position window."""
-        return self._window_terms()[1]
-
-    def _window_terms(self) -> tuple[np.ndarray, ...]:
-        """Eqs. (2)-(4) of the current windows in degrees (computed once per push)."""
-        if self._terms is None:
-            self._terms = self.window_terms(self.position_deg, self.reference_deg, self.indicator)
-        return self._terms
-
-    def reward_terms(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(r_m, r_c, r_e)`` of eqs. (2)-(4) on the current windows, positions in ``reward_position_unit``."""
-        u = self.position_scale
-        r_m, r_c, r_e = self._window_terms()
-        if u != 1.0:   # r_m is a sum of squared positions, r_c a sum of absolute ones
-            r_m, r_c = r_m * (u * u), r_c * u
-        return r_m, r_c, r_e
-
-    def reward(self, speed_deg_s: np.ndarray | float = 0.0) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
-        """Eq. (5) (with the SPEC's signs) and its terms."""
-        r_m, r_c, r_e = self.reward_terms()
-        w = self.weights
-        return rewards.combined_reward(r_m, r_c, r_e, w.tracking, w.comfort, w.effort, speed_deg_s, w.speed), \
-            (r_m, r_c, r_e)
-
-    def observations(self, *, reference_deg: np.ndarray, angle_deg: np.ndarray, velocity_deg_s: np.ndarray,
-                     human_torque_nm: np.ndarray, machine_torque_nm: np.ndarray, prev_indicator: np.ndarray,
-                     prev_machine_action: np.ndarray, probabilities: np.ndarray | None = None
-                     ) -> tuple[np.ndarray, np.ndarray]:
-        """Build ``(obs_human (n, 5 + m), obs_machine (n, 6 + m))`` from estimated signals (see module doc).
-
-        ``probabilities`` (n, m), the multiple-model posterior, ends both vectors where given (m = 0 without).
-        """
-        error = reference_deg - angle_deg
-        # both vectors' entries as the rows of one array (one call), then each vector as a new C-ordered array
-        entries = np.array([angle_deg, error, self.comfort(), prev_indicator, machine_torque_nm,
-                            reference_deg, angle_deg, error, velocity_deg_s, prev_machine_action, human_torque_nm])
-        obs_h, obs_m = entries[:len(HUMAN_OBS_NAMES)].T, entries[len(HUMAN_OBS_NAMES):].T
-        if probabilities is None:
-            return obs_h.copy(), obs_m.copy()
-        return np.concatenate((obs_h, probabilities), axis=1), np.concatenate((obs_m, probabilities), axis=1)
+__all__ = ["BatchedRehabSim", "EnvConfig", "DecisionTracker", "reference_angle_deg", "reference_angle_rad",
+           "HUMAN_OBS_NAMES", "MACHINE_OBS_NAMES", "HUMAN_OBS_SCALE", "MACHINE_OBS_SCALE", "REST_ACTION",
+           "REWARD_POSITION_UNITS"]
 
 
 def _check_actions(actions: np.ndarray, n_actions: int, name: str) -> None:
@@ -363,36 +51,31 @@ def _check_actions(actions: np.ndarray, n_actions: int, name: str) -> None:
 
 
 class _SubjectTable:
-    """Per-subject constants (ZOH matrices, delays, noise) gathered into per-episode arrays."""
+    """Per-subject constants (:func:`submodels.servo.subject_constants`), gathered into per-episode records."""
 
     def __init__(self, subjects: Sequence[SubjectModel], config: EnvConfig):
-        dt = config.dt_plant_s
-        rows = []
-        for s in subjects:
-            ad, bd = s.plant.discrete(dt)
-            bad, bbd, c = s.biofeedback.discrete(dt)
-            if not np.allclose(c, [[1.0, 0.0]]):
-                raise ConfigError("biofeedback models must output their first state", column="biofeedback")
-            nz = s.noise
-            a_h = math.exp(-dt / nz.human_noise_time_constant_s)
-            rows.append(dict(
-                p_a00=ad[0, 0], p_a01=ad[0, 1], p_a10=ad[1, 0], p_a11=ad[1, 1], p_b0=bd[0, 0], p_b1=bd[1, 0],
-                h_a00=bad[0, 0], h_a01=bad[0, 1], h_a10=bad[1, 0], h_a11=bad[1, 1], h_b0=bbd[0, 0], h_b1=bbd[1, 0],
-                delay=s.biofeedback.delay_samples(dt), lever=s.lever_arm_m, dp_max=s.max_pressure_difference_n,
-                lo=s.plant.angle_limits_rad[0], hi=s.plant.angle_limits_rad[1], tau_max=s.plant.torque_limit_nm,
-                enc_sd=nz.encoder_noise_rad, enc_q=nz.encoder_quantum_rad,
-                # front - back white noise: two independent sensors
-                dp_sd=math.sqrt(2.0) * nz.pressure_noise_n, drift_sd=nz.pressure_drift_n_per_s,
-                hn_a=a_h, hn_b=nz.human_noise_n * math.sqrt(1.0 - a_h * a_h),
-                hn_sd=nz.human_noise_n,
-                coulomb=s.plant.coulomb_friction_nm, w_c=s.plant.coulomb_smoothing_rad_s,
-                gravity=s.plant.gravity_torque_nm,
-            ))
-        self.arrays = {k: np.array([r[k] for r in rows]) for k in rows[0]}
+        self.constants = stacked_constants([subject_constants(s, config.dt_plant_s) for s in subjects])
+        #: the constants by field name, one entry per subject
+        self.arrays = self.constants._asdict()
         self.nonlinear = any(not s.plant.is_linear for s in subjects)
 
-    def gather(self, index: np.ndarray) -> dict[str, np.ndarray]:
-        return {k: v[index] for k, v in self.arrays.items()}
+    def gather(self, index: np.ndarray):
+        """The constants of each episode's subject (``index``: subject of each episode): a record of arrays."""
+        return type(self.constants)(*(v[index] for v in self.constants))
+
+
+class _NumpyEstimators:
+    """The simulator's estimators as :func:`rl.chain.update_estimators` calls them on the numpy path."""
+
+    def __init__(self, sim: "BatchedRehabSim", indicator: np.ndarray):
+        self.sim, self.indicator = sim, indicator
+
+    def update(self, angle_meas_rad, motor_mean_nm, pressure_difference_n) -> None:
+        sim = self.sim
+        sim.est_angle, sim.est_velocity, sim.est_human = sim.estimator.update(angle_meas_rad, motor_mean_nm,
+                                                                              pressure_difference_n)
+        if sim.mmae is not None:   # indicator shown over the interval that just ended
+            sim.model_probabilities = sim.mmae.update(self.indicator, pressure_difference_n)
 
 
 class BatchedRehabSim:
@@ -486,18 +169,15 @@ class BatchedRehabSim:
         self.model_probabilities = np.zeros((self.n, len(observed_model_bank or ())))
         #: True when the decision period runs compiled (:mod:`rl.kernel`), False for the numpy loop
         self.compiled = _kernel.use_compiled(kernel) and _kernel.supports(self.estimator)
+        # the records of rl.chain: the simulator's state and the banks' loops as rows of blocks (views)
+        self._state_block = _kernel.ArrayBlock([(self, k) for k in _kernel.STATE_FIELDS], self.n)
+        self._banks = tuple(_kernel.bank_binding(bank, self.n) for bank in (self.machine_bank, self.human_bank))
         if self.compiled:
             self.tracker.window_terms = _kernel.reward_terms
-            self._kernel_state = _kernel.ArrayBlock([(self, k) for k in _kernel.STATE_FIELDS], self.n)
-            self._kernel_banks = tuple((_kernel.ArrayBlock([(bank, k) for k in _kernel.BANK_FIELDS], self.n),
-                                        _kernel.bank_constants(bank), _kernel.bank_gains(bank))
-                                       for bank in (self.machine_bank, self.human_bank))
             self._kernel_estimator = _kernel.EstimatorBinding(self.estimator, self.n)
             self._kernel_mmae = _kernel.MMAEBinding(self.mmae, self.n)
         self._servo_steps = (cfg.agent_decimation, cfg.sensor_decimation)   # per decision, per sensor sample
         self._truncation_step = cfg.max_agent_steps * cfg.agent_decimation   # step_count at the time limit
-        # the reference A sin(w t) as the kernel takes it: w [rad/s], A [rad]
-        self._reference_rad = (2.0 * np.pi * cfg.frequency_hz, np.deg2rad(cfg.amplitude_deg))
         max_delay = int(self._table.arrays["delay"].max())
         self._hist_len = max_delay // cfg.agent_decimation + 2
         self.rng = np.random.default_rng(self.seed)
@@ -562,21 +242,20 @@ class BatchedRehabSim:
             self.subject_index[mask] = self.rng.choice(len(self.subjects), size=m, p=self.subject_weights)
         g = self._table.gather(self.subject_index)
         self.p = g
-        delay_q = g["delay"].astype(np.int64) // self.config.agent_decimation
-        self._delay_r = g["delay"].astype(np.int64) % self.config.agent_decimation
+        delay = g.delay.astype(np.int64)
+        delay_q = delay // self.config.agent_decimation
+        self._delay_r = delay % self.config.agent_decimation
         # flat indices into v_hist of the decisions in force after / before the delay boundary, (2, n) for each
         # position of the newest decision in the ring
         lag, columns = delay_q + np.array([[0], [1]]), self._hist_len
         self._delay_index = self._rows * columns + (np.arange(columns)[:, None, None] + lag) % columns
-        if self.compiled:
-            self._subject_matrix = _kernel.subject_matrix(g)
 
     def _measure(self, noise_enc: np.ndarray, noise_dp: np.ndarray) -> None:
         """Sensor readings of the current state (encoder quantised; pressure with noise and drift)."""
         p = self.p
-        self.theta_meas = encoder_reading_rad(self.theta, p["enc_sd"], p["enc_q"], noise_enc)
+        self.theta_meas = encoder_reading_rad(self.theta, p.enc_sd, p.enc_q, noise_enc)
         t = self.step_count * self.config.dt_plant_s
-        self.dp_meas = pressure_reading_n(self.dp_true, p["dp_sd"], noise_dp, self.drift, t)
+        self.dp_meas = pressure_reading_n(self.dp_true, p.dp_sd, noise_dp, self.drift, t)
 
     def _reset_envs(self, mask: np.ndarray) -> None:
         cfg = self.config
@@ -589,8 +268,8 @@ class BatchedRehabSim:
         self.omega[mask] = 0.0
         self.xb0[mask] = 0.0
         self.xb1[mask] = 0.0
-        self.human_noise[mask] = p["hn_sd"][mask] * self.rng.standard_normal(m)
-        self.drift[mask] = p["drift_sd"][mask] * math.sqrt(2.0) * self.rng.standard_normal(m)
+        self.human_noise[mask] = p.hn_sd[mask] * self.rng.standard_normal(m)
+        self.drift[mask] = p.drift_sd[mask] * math.sqrt(2.0) * self.rng.standard_normal(m)
         self.v_hist[mask] = 0.0
         self.prev_indicator = np.where(mask, 0.0, self.prev_indicator)   # (not in place: info keeps the last one)
         self.prev_machine_action[mask] = 0.0
@@ -690,12 +369,9 @@ class BatchedRehabSim:
         a_h = self.tracker.shown_human_action(requested)    # the level on show (minimum hold)
         indicator = _INDICATOR_OF_ACTION[a_h]
         human_pd = self._pd_for_action[a_h]
-        if self.compiled:           # the kernel switches the banks (the bumpless switch of ControllerBank.select)
-            # copies: resets write into ``active``, and ``a_m`` may be the caller's array
-            self.human_bank.active, self.machine_bank.active = human_pd.copy(), a_m.copy()
-        else:
-            self.human_bank.select(human_pd)
-            self.machine_bank.select(a_m)
+        # the period switches the banks' loops (rl.chain.switch_bank, the bumpless switch of ControllerBank.select);
+        # copies: resets write into ``active``, and ``a_m`` may be the caller's array
+        self.human_bank.active, self.machine_bank.active = human_pd.copy(), a_m.copy()
         self._v_newest = (self._v_newest - 1) % self._hist_len     # the oldest decision's column
         self.v_hist[:, self._v_newest] = indicator
         # the decisions in force after / before the delay boundary
@@ -756,89 +432,37 @@ class BatchedRehabSim:
 
     def _simulate_period(self, v_before: np.ndarray, v_jump: np.ndarray, indicator: np.ndarray,
                          human_pd: np.ndarray, machine_pid: np.ndarray) -> dict[str, np.ndarray]:
-        """Run one decision period at the servo rate (compiled or numpy, see ``kernel``); returns period statistics.
+        """Run one decision period (:func:`rl.chain.decision_period`, compiled or numpy); returns period statistics.
 
-        The banks' sub-controllers ``human_pd`` / ``machine_pid``: selected by the numpy path before
-        this call, switched to by the compiled kernel at the start of the period.
+        The banks' loops switch to sub-controllers ``human_pd`` / ``machine_pid`` at its start.
         """
-        noise = self.rng.standard_normal((self._servo_steps[0], 3, self.n))
-        if self.compiled:
-            return self._simulate_period_compiled(v_before, v_jump, indicator, noise, human_pd, machine_pid)
-        return self._simulate_period_numpy(v_before, v_jump, indicator, noise)
-
-    def _simulate_period_numpy(self, v_before: np.ndarray, v_jump: np.ndarray, indicator: np.ndarray,
-                               noise: np.ndarray) -> dict[str, np.ndarray]:
-        """The decision period in numpy, vectorised over episodes: the reference :mod:`rl.kernel` is tested against."""
         cfg = self.config
-        p = self.p
-        n, steps, dec = self.n, cfg.agent_decimation, cfg.sensor_decimation
-        dt = cfg.dt_plant_s
-        w = 2.0 * np.pi * cfg.frequency_hz
-        amp = np.deg2rad(cfg.amplitude_deg)
-        plant_zoh = (p["p_a00"], p["p_a01"], p["p_a10"], p["p_a11"], p["p_b0"], p["p_b1"])
-        biofeedback_zoh = (p["h_a00"], p["h_a01"], p["h_a10"], p["h_a11"], p["h_b0"], p["h_b1"])
-        inv_dpmax = 1.0 / p["dp_max"]
-        theta, omega, xb0, xb1, hn = self.theta, self.omega, self.xb0, self.xb1, self.human_noise
-        time0 = self.step_count * dt
-        sum_m, sum_h, sum_motor, sum_sensor_motor, sq_track, sq_dp, max_abs_torque = np.zeros((7, n))
-        hit_any = np.zeros(n, dtype=bool)
-        for j in range(steps):
-            t = time0 + j * dt
-            ref = amp * np.sin(w * t)
-            u_bf = delayed_indicator(v_before, v_jump, j, self._delay_r)
-            tau_hpd = self.human_bank.step(self.dp_meas * inv_dpmax)
-            tau_m = self.machine_bank.step(ref - self.theta_meas)
-            motor = saturate(tau_m + tau_hpd, p["tau_max"])
-            torque = motor + p["lever"] * self.dp_true
-            if self._table.nonlinear:
-                torque = torque - friction_gravity_torque_nm(theta, omega, p["coulomb"], p["gravity"], p["w_c"])
-            theta, omega = zoh_step_2(theta, omega, torque, *plant_zoh)
-            theta, omega, hit = pedal_stops(theta, omega, p["lo"], p["hi"])
-            hit_any |= hit
-            xb0, xb1 = zoh_step_2(xb0, xb1, u_bf, *biofeedback_zoh)
-            hn = human_force_noise_step(hn, p["hn_a"], p["hn_b"], noise[j, 2])
-            self.theta, self.omega = theta, omega
-            self.dp_true = xb0 + hn
-            self.step_count += 1
-            self._measure(noise[j, 0], noise[j, 1])
-            sum_m += tau_m
-            sum_h += tau_hpd
-            sum_motor += motor
-            sum_sensor_motor += motor
-            np.maximum(max_abs_torque, np.abs(motor), out=max_abs_torque)
-            e_deg = np.rad2deg(ref - self.theta_meas)
-            sq_track += e_deg * e_deg
-            sq_dp += self.dp_meas * self.dp_meas
-            if (j + 1) % dec == 0:
-                self.est_angle, self.est_velocity, self.est_human = self.estimator.update(
-                    self.theta_meas, sum_sensor_motor / dec, self.dp_meas)
-                sum_sensor_motor = np.zeros(n)
-                if self.mmae is not None:   # indicator shown over the interval that just ended
-                    self.model_probabilities = self.mmae.update(indicator, self.dp_meas)
-        self.xb0, self.xb1, self.human_noise = xb0, xb1, hn
-        return self._period_stats(np.stack([sum_m, sum_h, sum_motor, max_abs_torque, sq_track, sq_dp,
-                                            hit_any.astype(float)]))
-
-    def _simulate_period_compiled(self, v_before: np.ndarray, v_jump: np.ndarray, indicator: np.ndarray,
-                                  noise: np.ndarray, human_pd: np.ndarray, machine_pid: np.ndarray
-                                  ) -> dict[str, np.ndarray]:
-        """The decision period as one call of the compiled kernel (:func:`rl.kernel.simulate_period`)."""
-        n, (steps, dec) = self.n, self._servo_steps
+        (steps, dec), n = self._servo_steps, self.n
+        noise = self.rng.standard_normal((steps, 3, n))
+        sums = np.zeros((len(_kernel.STAT_FIELDS), n))
+        if self.compiled:
+            reference = np.zeros(1)         # the kernel computes each episode's
+        else:
+            samples = self.step_count[None, :] * cfg.dt_plant_s + np.arange(steps)[:, None] * cfg.dt_plant_s
+            reference = reference_angle_rad(samples, cfg)
+        banks = tuple(_chain.Bank(_chain.PidLoops(*block.gather()), table, const, index)
+                      for (block, table, const), index in zip(self._banks, (machine_pid, human_pd)))
+        chain = _chain.Chain(_chain.PlantState(*self._state_block.gather()), self.p, *banks,
+                             _chain.PeriodInputs(reference, v_before, v_jump, self._delay_r, noise, self.step_count,
+                                                 cfg.dt_plant_s, self._table.nonlinear),
+                             _chain.PeriodSums(*sums))
+        if not self.compiled:
+            _chain.decision_period(slice(None), chain, dec, _NumpyEstimators(self, indicator))
+            return self._period_stats(sums)
         updates = steps // dec
-        (machine, machine_const, machine_gains), (human, human_const, human_gains) = self._kernel_banks
         est = np.empty((3, n))
-        stats = np.zeros((len(_kernel.STAT_FIELDS), n))
-        _kernel.simulate_period(steps, dec, self.config.dt_plant_s, *self._reference_rad, self._table.nonlinear,
-                                self._subject_matrix, self._delay_r, v_before, v_jump, noise,
-                                self._kernel_state.gather(), self.step_count, machine.gather(), machine_const,
-                                machine_gains, machine_pid, human.gather(), human_const, human_gains, human_pd,
-                                *self._kernel_estimator.args(updates), self._kernel_mmae.args(indicator, updates),
-                                est, stats)
+        estimators = (self._kernel_estimator.args(updates), self._kernel_mmae.args(indicator, updates), est)
+        _kernel.simulate_period(chain, dec, estimators, np.deg2rad(cfg.amplitude_deg), cfg.frequency_hz)
         self._kernel_estimator.done(updates)
         if self.mmae is not None:
             self.model_probabilities = self._kernel_mmae.done(updates)
         self.est_angle, self.est_velocity, self.est_human = est[0], est[1], est[2]
-        return self._period_stats(stats)
+        return self._period_stats(sums)
 
     def _period_stats(self, sums: np.ndarray) -> dict[str, np.ndarray]:
         """Period means from the sums over its servo samples, rows :data:`rl.kernel.STAT_FIELDS` (and the torque

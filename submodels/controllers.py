@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any, NamedTuple, Sequence
 
 import control as ct
 import numpy as np
@@ -37,26 +37,21 @@ from submodels.errors import ConfigError
 from submodels.io import is_finite_number
 
 
-def saturate(value, limit):
-    """Symmetric saturation ``min(max(value, -limit), limit)``, elementwise (``limit = inf``: none)."""
-    return np.minimum(np.maximum(value, -limit), limit)
+class LoopGains(NamedTuple):
+    """Gains of one loop's active sub-controller: ``kp, ki, kd`` and the anti-windup gain ``aw = 1 / (Ki Tt)``
+    (0 without ``Ki``); floats, or arrays of loops (one field an array over the loops or the bank's sub-controllers)."""
+
+    kp: Any
+    ki: Any
+    kd: Any
+    aw: Any
 
 
-def pid_step(error, e_prev, deriv, integ, offset, kp, ki, kd, aw, filter_pole, filter_gain, dt_s, limit,
-             offset_decay):
-    """One sample of the bank's difference equations (module doc), elementwise.
+class LoopConstants(NamedTuple):
+    """Constants of a bank's difference equations (module doc), shared by all its loops.
 
-    The one declaration of the sub-controller: :meth:`ControllerBank.step` calls it on arrays of
-    loops, the compiled simulator (:mod:`rl.kernel`) on scalars. numpy ufuncs and arithmetic only.
-
-    Parameters
+    Attributes
     ----------
-    error, e_prev : float or ndarray
-        This sample's input ``e[k]`` and the previous one ``e[k-1]``.
-    deriv, integ, offset : float or ndarray
-        State ``d[k-1]``, ``z[k]``, ``o[k]``.
-    kp, ki, kd, aw : float or ndarray
-        Gains of the active sub-controller and its anti-windup gain ``1 / (Ki Tt)`` (0 without ``Ki``).
     filter_pole, filter_gain : float
         ``a`` and ``c`` of the derivative filter.
     dt_s : float
@@ -65,27 +60,79 @@ def pid_step(error, e_prev, deriv, integ, offset, kp, ki, kd, aw, filter_pole, f
         Output saturation (``inf`` for none).
     offset_decay : float
         ``exp(-dt / Tb)`` (0 without bumpless switching).
+    """
+
+    filter_pole: float
+    filter_gain: float
+    dt_s: float
+    limit: float
+    offset_decay: float
+
+
+def saturate(value, limit):
+    """Symmetric saturation ``min(max(value, -limit), limit)``, elementwise (``limit = inf``: none; NaN stays NaN).
+
+    On a float (a Python float, or a scalar in compiled code) comparisons, else numpy ufuncs: one
+    declaration for arrays of loops and the 1 kHz scalar loops.
+    """
+    if isinstance(value, float):
+        return -limit if value < -limit else (limit if value > limit else value)
+    return np.minimum(np.maximum(value, -limit), limit)
+
+
+def pid_step(error, e_prev, deriv, integ, offset, gains, const):
+    """One sample of the bank's difference equations (module doc), elementwise.
+
+    The one declaration of the sub-controller: :meth:`ControllerBank.step` calls it on arrays of
+    loops, the compiled simulator (:mod:`rl.kernel`) and the simulated robot's servo
+    (:class:`workbench.robot.sim.ScalarPidBank`) on scalars. numpy ufuncs and arithmetic only.
+
+    Parameters
+    ----------
+    error, e_prev : float or ndarray
+        This sample's input ``e[k]`` and the previous one ``e[k-1]``.
+    deriv, integ, offset : float or ndarray
+        State ``d[k-1]``, ``z[k]``, ``o[k]``.
+    gains : LoopGains
+        Gains of the active sub-controller (floats or arrays of loops).
+    const : LoopConstants
 
     Returns
     -------
     u, deriv, integ, offset
         Saturated output ``u[k]`` and the state ``d[k]``, ``z[k+1]``, ``o[k+1]``.
     """
-    deriv = deriv * filter_pole + filter_gain * (error - e_prev)     # d = a d + c (e - e_prev)
-    v = kp * error + ki * integ + kd * deriv + offset
-    u = saturate(v, limit)
-    integ = integ + dt_s * (error + aw * (u - v))                    # back-calculation (u = v: plain)
-    return u, deriv, integ, offset * offset_decay
+    deriv = deriv * const.filter_pole + const.filter_gain * (error - e_prev)     # d = a d + c (e - e_prev)
+    v = gains.kp * error + gains.ki * integ + gains.kd * deriv + offset
+    u = saturate(v, const.limit)
+    integ = integ + const.dt_s * (error + gains.aw * (u - v))                  # back-calculation (u = v: plain)
+    return u, deriv, integ, offset * const.offset_decay
 
 
-def bumpless_offset(offset, e_prev, integ, deriv, kp, ki, kd, new_kp, new_ki, new_kd):
-    """Offset after switching a loop's gains ``(kp, ki, kd)`` to ``(new_kp, new_ki, new_kd)``, elementwise.
+def bumpless_offset(offset, e_prev, integ, deriv, gains, new_gains):
+    """Offset after switching a loop's gains ``gains`` to ``new_gains`` (:class:`LoopGains`), elementwise.
 
     It absorbs the jump the switch would cause in the output at the loop's state (bumpless
     transfer; it then decays with ``offset_decay``). One declaration for
-    :meth:`ControllerBank.select` (arrays) and the compiled simulator (:mod:`rl.kernel`, scalars).
+    :meth:`ControllerBank.select` (arrays), the compiled simulator (:mod:`rl.kernel`, scalars) and the
+    simulated robot's servo.
     """
-    return offset + ((kp - new_kp) * e_prev + (ki - new_ki) * integ + (kd - new_kd) * deriv)
+    return offset + ((gains.kp - new_gains.kp) * e_prev + (gains.ki - new_gains.ki) * integ
+                     + (gains.kd - new_gains.kd) * deriv)
+
+
+def anti_windup_gain(ki: float, tracking_time_constant_s: float) -> float:
+    """``1 / (Ki Tt)`` of the back-calculation anti-windup (0 without ``Ki``)."""
+    return 1.0 / (ki * tracking_time_constant_s) if ki > 0 else 0.0
+
+
+def loop_constants(dt_s: float, derivative_time_constant_s: float, output_limit: float | None,
+                   bumpless_time_constant_s: float) -> LoopConstants:
+    """The :class:`LoopConstants` of a bank with these time constants [s] (``output_limit`` None: no saturation)."""
+    tf = float(derivative_time_constant_s)
+    return LoopConstants(tf / (tf + dt_s), 1.0 / (tf + dt_s), float(dt_s),
+                         math.inf if output_limit is None else float(output_limit),
+                         math.exp(-dt_s / bumpless_time_constant_s) if bumpless_time_constant_s > 0 else 0.0)
 
 
 @dataclass(frozen=True)
@@ -176,18 +223,34 @@ class ControllerBank:
         self.output_limit = None if output_limit is None else float(output_limit)
         self.bumpless_time_constant_s = float(bumpless_time_constant_s)
         self.tracking_time_constant_s = float(tracking_time_constant_s)
-        self._kp = np.array([g.kp for g in self.gains])
-        self._ki = np.array([g.ki for g in self.gains])
-        self._kd = np.array([g.kd for g in self.gains])
-        self._aw = np.where(self._ki > 0, 1.0 / (np.where(self._ki > 0, self._ki, 1.0) * tracking_time_constant_s), 0.0)
-        tf = self.derivative_time_constant_s
-        self.filter_pole = tf / (tf + dt_s)
-        self.filter_gain = 1.0 / (tf + dt_s)
-        self.offset_decay = math.exp(-dt_s / bumpless_time_constant_s) if bumpless_time_constant_s > 0 else 0.0
+        ki = np.array([g.ki for g in self.gains])
+        self._table = LoopGains(np.array([g.kp for g in self.gains]), ki, np.array([g.kd for g in self.gains]),
+                                np.array([anti_windup_gain(k, tracking_time_constant_s) for k in ki]))
+        self._constants = loop_constants(dt_s, derivative_time_constant_s, output_limit, bumpless_time_constant_s)
+        self.filter_pole, self.filter_gain = self._constants.filter_pole, self._constants.filter_gain
+        self.offset_decay = self._constants.offset_decay
         self.reset(1)
 
     def __len__(self) -> int:
         return len(self.gains)
+
+    @property
+    def constants(self) -> LoopConstants:
+        """The constants of the difference equations (``limit = inf`` without saturation)."""
+        return self._constants
+
+    @property
+    def gain_table(self) -> LoopGains:
+        """The gains of every sub-controller, each field an array of length ``len(self)`` (read-only views)."""
+        views = [a.view() for a in self._table]
+        for v in views:
+            v.flags.writeable = False
+        return LoopGains(*views)
+
+    @property
+    def active_gains(self) -> LoopGains:
+        """The gains of each loop's active sub-controller, each field an array of shape (n,)."""
+        return LoopGains(self.kp, self.ki, self.kd, self.aw)
 
     # -- state --------------------------------------------------------------------------
     def reset(self, n: int, index: np.ndarray | int = 0) -> None:
@@ -217,10 +280,7 @@ class ControllerBank:
                               f"{index[(index < 0) | (index >= len(self.gains))][:5].tolist()}")
 
     def _load_gains(self) -> None:
-        self.kp = self._kp[self.active]
-        self.ki = self._ki[self.active]
-        self.kd = self._kd[self.active]
-        self.aw = self._aw[self.active]
+        self.kp, self.ki, self.kd, self.aw = (a[self.active] for a in self._table)
 
     def select(self, index: np.ndarray | int) -> None:
         """Switch every loop to sub-controller ``index`` (array of shape (n,) or scalar), bumplessly."""
@@ -230,21 +290,18 @@ class ControllerBank:
         self._check_index(index)
         if (index == self.active).all():
             return
-        kp, ki, kd = self._kp[index], self._ki[index], self._kd[index]
+        new = LoopGains(*(a[index] for a in self._table))
         if self.offset_decay > 0.0:
             # output jump the switch would cause at the current state, absorbed by the offset
-            self.offset[...] = bumpless_offset(self.offset, self.e_prev, self.integ, self.deriv, self.kp, self.ki,
-                                               self.kd, kp, ki, kd)
+            self.offset[...] = bumpless_offset(self.offset, self.e_prev, self.integ, self.deriv, self.active_gains, new)
         self.active = index.copy()
-        self.kp, self.ki, self.kd, self.aw = kp, ki, kd, self._aw[index]
+        self.kp, self.ki, self.kd, self.aw = new
 
     # -- one sample ---------------------------------------------------------------------
     def step(self, error: np.ndarray) -> np.ndarray:
         """Advance one sample with input ``error`` (shape (n,)); returns the (saturated) output (:func:`pid_step`)."""
-        limit = math.inf if self.output_limit is None else self.output_limit
-        u, self.deriv, self.integ, self.offset = pid_step(
-            error, self.e_prev, self.deriv, self.integ, self.offset, self.kp, self.ki, self.kd, self.aw,
-            self.filter_pole, self.filter_gain, self.dt_s, limit, self.offset_decay)
+        u, self.deriv, self.integ, self.offset = pid_step(error, self.e_prev, self.deriv, self.integ, self.offset,
+                                                          self.active_gains, self._constants)
         self.e_prev = error.copy() if isinstance(error, np.ndarray) else np.full(self.n, error)
         self.output = u
         return u

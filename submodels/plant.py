@@ -234,8 +234,8 @@ class PedalParams:
 def pedal_stops(angle_rad, velocity_rad_s, lower_rad, upper_rad):
     """Inelastic mechanical stops, elementwise: clamp the angle and stop any motion into the stop.
 
-    The one declaration of the stops (numpy ufuncs and arithmetic only): :func:`apply_stops`,
-    the numpy simulator and the compiled one (:mod:`rl.kernel`) call it.
+    The one declaration of the stops: :func:`apply_stops`, the numpy simulator, the compiled one
+    (:mod:`rl.kernel`) and the simulated robot call it (numpy ufuncs on arrays, comparisons on floats).
 
     Parameters
     ----------
@@ -253,6 +253,12 @@ def pedal_stops(angle_rad, velocity_rad_s, lower_rad, upper_rad):
     """
     below = angle_rad <= lower_rad
     above = angle_rad >= upper_rad
+    if isinstance(angle_rad, float):           # a Python float or a compiled scalar: no ufuncs (the 1 kHz loops)
+        if below:
+            return lower_rad, (0.0 if velocity_rad_s < 0.0 else velocity_rad_s), True
+        if above:
+            return upper_rad, (0.0 if velocity_rad_s > 0.0 else velocity_rad_s), True
+        return angle_rad, velocity_rad_s, False
     # velocity -> 0 where it points into the stop reached (exactly 0.0, else unchanged)
     velocity_rad_s = (velocity_rad_s - below * np.minimum(velocity_rad_s, 0.0)
                       - above * np.maximum(velocity_rad_s, 0.0))

@@ -262,6 +262,26 @@ class BatchedKalmanFilter:
                        self.innovation.T)                              # y = z - H x, x = x + K y
         return self.x
 
+    def gains_for(self, n_updates: int) -> np.ndarray:
+        """The gain schedule's rows ``K`` (L, nx, nz), covering the next ``n_updates`` cycles of every episode (row
+        ``age`` for a filter of that age, the last row from there on): what code that advances the filter itself (the
+        compiled simulator, :mod:`rl.kernel`) reads; then :meth:`advanced`."""
+        sched = self.schedule
+        if sched.steady_age is None and self._age_hi + n_updates >= len(sched.K):
+            sched.extend(self._age_hi + n_updates)
+        if not self.x_prior.flags.c_contiguous:
+            self.x_prior = np.ascontiguousarray(self.x_prior)
+        return sched.K
+
+    def advanced(self, n_updates: int) -> None:
+        """Account for ``n_updates`` predict/update cycles made on :attr:`x`, :attr:`x_prior`, :attr:`innovation`
+        and :attr:`age` by other code (the ages' bounds and the rows :attr:`log_likelihood` reads)."""
+        self._age_lo += n_updates
+        self._age_hi += n_updates
+        last = len(self.schedule.K) - 1
+        lo, hi = min(self._age_lo, last), min(self._age_hi, last)
+        self._rows = lo if lo == hi else np.minimum(self.age, last)
+
     @property
     def log_likelihood(self) -> np.ndarray:
         """Log-likelihood ``log N(y; 0, S)`` of each episode's last measurement, shape (n,)."""
