@@ -33,7 +33,7 @@ from submodels.subject import SubjectModel
 
 
 class SubjectConstants(NamedTuple):
-    """A subject's constants at one servo sample time: floats, or one array per field over episodes.
+    """A subject's constants at one servo sample time: floats (``delay`` an int), or one array per field over episodes.
 
     Attributes
     ----------
@@ -57,7 +57,7 @@ class SubjectConstants(NamedTuple):
         White noise of the pressure difference ``front - back`` (two sensors: ``sqrt(2)`` times one) [N].
     coulomb, gravity, w_c : float
         Friction ``Fc`` [N m], gravity torque ``G`` [N m], smoothing velocity [rad/s].
-    delay : float
+    delay : int
         The subject's reaction delay [servo samples].
     drift_sd : float
         Standard deviation of one pressure sensor's drift rate [N/s].
@@ -118,13 +118,13 @@ def subject_constants(subject: SubjectModel, dt_s: float) -> SubjectConstants:
         hi=float(hi), enc_sd=float(nz.encoder_noise_rad), enc_q=float(nz.encoder_quantum_rad),
         dp_sd=math.sqrt(2.0) * nz.pressure_noise_n, coulomb=float(plant.coulomb_friction_nm),
         gravity=float(plant.gravity_torque_nm), w_c=float(plant.coulomb_smoothing_rad_s),
-        delay=float(subject.biofeedback.delay_samples(dt_s)), drift_sd=float(nz.pressure_drift_n_per_s),
+        delay=int(subject.biofeedback.delay_samples(dt_s)), drift_sd=float(nz.pressure_drift_n_per_s),
         hn_sd=float(nz.human_noise_n))
 
 
 def stacked_constants(rows: Sequence[SubjectConstants]) -> SubjectConstants:
     """Several subjects' constants as one record of arrays (field ``k``: ``[row.k for row in rows]``)."""
-    return SubjectConstants(*(np.array(column, dtype=float) for column in zip(*rows)))
+    return SubjectConstants(*(np.array(column) for column in zip(*rows)))
 
 
 def reference_sine(time_s, amplitude, frequency_hz):

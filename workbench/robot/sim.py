@@ -14,13 +14,17 @@ the training simulator :class:`rl.simulator.BatchedRehabSim` (see its module doc
     front, back = baseline + max(+-dp, 0) + noise + drift   two load cells [N]
     theta_meas = quantise(theta + encoder noise)
 
-The matrices come from the sub-models (:meth:`submodels.plant.PedalParams.discrete`,
-:meth:`submodels.biofeedback.FOPDT.discrete`). The sub-controllers are :class:`ScalarPidBank`,
-a scalar (per-sample, no numpy) copy of :class:`submodels.controllers.ControllerBank`'s
-difference equations: a robot's firmware has its own implementation of the designed
-controllers, and ``tests/test_robot_sim.py`` checks that it equals the bank to 1e-12 and that
-this whole servo loop reproduces ``BatchedRehabSim`` when noise is off. The scalar form is
-what lets the simulated robot run 20 times faster than real time in pure Python.
+The servo sample is the training simulator's chain run on Python floats (batch size 1): the
+subject's constants are :func:`submodels.servo.subject_constants`, the pedal and the subject
+advance by :func:`submodels.servo.pedal_step` and :func:`submodels.servo.subject_step`, and the
+sub-controllers are :class:`ScalarPidBank`, one loop of
+:class:`submodels.controllers.ControllerBank` on floats through the same
+:func:`~submodels.controllers.pid_step` and :func:`~submodels.controllers.bumpless_offset`
+(every declaration compares floats instead of calling numpy ufuncs, which is what lets the
+simulated robot run far faster than real time in pure Python). What only a robot has is here:
+the command's modes and its reference hold, the patient's torque caps, the two load cells, the
+faults. ``tests/test_robot_sim.py`` checks that the bank equals ``ControllerBank`` to 1e-12 and
+that this whole servo loop reproduces ``BatchedRehabSim`` when noise is off.
 
 Enabling the drive is bumpless (the loops are primed with the present error, so a session
 that starts with the pedal off the reference has no derivative kick); in training the loops
@@ -37,7 +41,9 @@ import random
 from dataclasses import dataclass
 from typing import Sequence
 
-from submodels.controllers import PIDGains
+from submodels.controllers import (LoopGains, PIDGains, anti_windup_gain, bumpless_offset, loop_constants, pid_step,
+                                   saturate)
+from submodels.servo import pedal_step, subject_constants, subject_step
 from submodels.subject import SubjectModel
 
 
@@ -63,12 +69,12 @@ class ScalarPidBank:
             raise ValueError("a controller bank needs at least one sub-controller")
         self.gains = tuple(gains)
         self.dt_s = float(dt_s)
-        tf = float(derivative_time_constant_s)
-        self.filter_pole = tf / (tf + dt_s)
-        self.filter_gain = 1.0 / (tf + dt_s)
+        self.constants = loop_constants(dt_s, derivative_time_constant_s, output_limit, bumpless_time_constant_s)
+        self.filter_pole, self.filter_gain = self.constants.filter_pole, self.constants.filter_gain
         self.output_limit = None if output_limit is None else float(output_limit)
-        self.offset_decay = math.exp(-dt_s / bumpless_time_constant_s) if bumpless_time_constant_s > 0 else 0.0
-        self._aw = tuple(1.0 / (g.ki * tracking_time_constant_s) if g.ki > 0 else 0.0 for g in self.gains)
+        self.offset_decay = self.constants.offset_decay
+        self._gains = tuple(LoopGains(g.kp, g.ki, g.kd, anti_windup_gain(g.ki, tracking_time_constant_s))
+                            for g in self.gains)
         self.reset(0)
 
     def reset(self, index: int = 0) -> None:
@@ -80,8 +86,7 @@ class ScalarPidBank:
         if not 0 <= index < len(self.gains):
             raise IndexError(f"sub-controller index {index} outside 0..{len(self.gains) - 1}")
         self.active = index
-        g = self.gains[index]
-        self.kp, self.ki, self.kd, self.aw = g.kp, g.ki, g.kd, self._aw[index]
+        self.kp, self.ki, self.kd, self.aw = self._active = self._gains[index]
 
     def prime(self, error: float) -> None:
         """Bumpless enable: zero the state and take ``error`` as the previous error (no derivative kick)."""
@@ -92,24 +97,15 @@ class ScalarPidBank:
         """Switch to sub-controller ``index`` bumplessly."""
         if index == self.active:
             return
-        g = self.gains[index]
         if self.offset_decay > 0.0:
-            self.offset += ((self.kp - g.kp) * self.e_prev + (self.ki - g.ki) * self.integ
-                            + (self.kd - g.kd) * self.deriv)
+            self.offset = bumpless_offset(self.offset, self.e_prev, self.integ, self.deriv, self._active,
+                                          self._gains[index])
         self._set(index)
 
     def step(self, error: float) -> float:
-        """Advance one sample; returns the (saturated) output."""
-        self.deriv = self.filter_pole * self.deriv + self.filter_gain * (error - self.e_prev)
-        v = self.kp * error + self.ki * self.integ + self.kd * self.deriv + self.offset
-        lim = self.output_limit
-        if lim is not None:
-            u = -lim if v < -lim else (lim if v > lim else v)
-            self.integ += self.dt_s * (error + self.aw * (u - v))
-        else:
-            u = v
-            self.integ += self.dt_s * error
-        self.offset *= self.offset_decay
+        """Advance one sample; returns the (saturated) output (:func:`submodels.controllers.pid_step`)."""
+        u, self.deriv, self.integ, self.offset = pid_step(error, self.e_prev, self.deriv, self.integ, self.offset,
+                                                          self._active, self.constants)
         self.e_prev = error
         self.output = u
         return u
@@ -200,31 +196,21 @@ class RobotPhysics:
         self.config = config
         self.dt_s = float(dt_s)
         plant = subject.plant
-        ad, bd = plant.discrete(self.dt_s)
-        self._pa = (float(ad[0, 0]), float(ad[0, 1]), float(ad[1, 0]), float(ad[1, 1]), float(bd[0, 0]),
-                    float(bd[1, 0]))
-        had, hbd, c = subject.biofeedback.discrete(self.dt_s)
-        if abs(c[0, 0] - 1.0) > 1e-12 or abs(c[0, 1]) > 1e-12:
-            raise ValueError("biofeedback models must output their first state")
-        self._ha = (float(had[0, 0]), float(had[0, 1]), float(had[1, 0]), float(had[1, 1]), float(hbd[0, 0]),
-                    float(hbd[1, 0]))
-        self.delay = subject.biofeedback.delay_samples(self.dt_s)
-        self.lo, self.hi = plant.angle_limits_rad
+        #: the subject's constants at the servo rate, as the training simulator takes them
+        self.constants = p = subject_constants(subject, self.dt_s)
+        self.delay = p.delay
+        self.lo, self.hi = p.lo, p.hi
         self.ref_lo = self.lo if config.angle_min_rad is None else max(self.lo, config.angle_min_rad)
         self.ref_hi = self.hi if config.angle_max_rad is None else min(self.hi, config.angle_max_rad)
         self.max_hold_s = 0.5     # longest extrapolation of one command's reference [s robot]
         rate = config.reference_rate_limit_rad_s
         self.ref_step = None if rate is None else rate * self.dt_s   # largest reference change per sample [rad]
-        self.tau_max = plant.torque_limit_nm
+        self.tau_max = p.tau_max
         self.nonlinear = not plant.is_linear
-        nz = subject.noise
-        self.enc_q = nz.encoder_quantum_rad
-        self.enc_sd = nz.encoder_noise_rad
-        self.p_sd = nz.pressure_noise_n
-        self.hn_a = math.exp(-self.dt_s / nz.human_noise_time_constant_s)
-        self.hn_b = nz.human_noise_n * math.sqrt(1.0 - self.hn_a * self.hn_a)
-        self.lever = subject.lever_arm_m
-        self.inv_dp_max = 1.0 / subject.max_pressure_difference_n
+        self.enc_q, self.enc_sd = p.enc_q, p.enc_sd
+        self.p_sd = subject.noise.pressure_noise_n      # each load cell's
+        self.lever = p.lever
+        self.inv_dp_max = 1.0 / p.dp_max
         self.rng = random.Random(seed)
         kw = dict(derivative_time_constant_s=config.derivative_time_constant_s,
                   bumpless_time_constant_s=config.bumpless_time_constant_s)
@@ -328,7 +314,7 @@ class RobotPhysics:
             tau_hpd = self.human.step(x_h)
             tau_m = self.machine.step(err)
             raw = tau_m + tau_hpd
-            motor = -self.tau_max if raw < -self.tau_max else (self.tau_max if raw > self.tau_max else raw)
+            motor = saturate(raw, self.tau_max)
         elif cmd.enable:
             tau_hpd = tau_m = 0.0
             raw = motor = cmd.torque_nm
@@ -347,26 +333,12 @@ class RobotPhysics:
                 motor = cfg.torque_min_nm if motor < cfg.torque_min_nm else cfg.torque_max_nm
         if motor != raw:
             self.sat_flag = True
-        torque = motor + self.lever * self.dp_true
-        theta, omega = self.theta, self.omega
-        if self.nonlinear:
-            p = self.subject.plant
-            torque -= p.nonlinear_torque_nm(theta, omega)
-        a00, a01, a10, a11, b0, b1 = self._pa
-        theta, omega = a00 * theta + a01 * omega + b0 * torque, a10 * theta + a11 * omega + b1 * torque
-        if theta <= self.lo:
-            theta = self.lo
-            omega = 0.0 if omega < 0 else omega
+        p = self.constants
+        self.theta, self.omega, hit = pedal_step(self.theta, self.omega, motor, self.dp_true, p, self.nonlinear)
+        if hit:
             self.stop_flag = True
-        elif theta >= self.hi:
-            theta = self.hi
-            omega = 0.0 if omega > 0 else omega
-            self.stop_flag = True
-        self.theta, self.omega = theta, omega
-        h00, h01, h10, h11, hb0, hb1 = self._ha
-        self.xb0, self.xb1 = h00 * self.xb0 + h01 * self.xb1 + hb0 * u_bf, h10 * self.xb0 + h11 * self.xb1 + hb1 * u_bf
-        self.human_noise = self.hn_a * self.human_noise + self.hn_b * self.rng.gauss(0.0, 1.0)
-        self.dp_true = self.xb0 + self.human_noise
+        self.xb0, self.xb1, self.human_noise, self.dp_true = subject_step(self.xb0, self.xb1, self.human_noise, u_bf,
+                                                                          self.rng.gauss(0.0, 1.0), p)
         self.step_count += 1
         self._measure()
         return motor, tau_m, tau_hpd
