@@ -1,23 +1,30 @@
-"""The simulator's decision period compiled with numba from the sub-models' elementwise declarations.
+"""The simulator's decision period compiled with numba: :func:`rl.chain.decision_period` per episode.
 
 :meth:`rl.simulator.BatchedRehabSim._simulate_period` runs one decision period (``agent_decimation``
 servo samples, the 100 Hz estimator updates among them) either in numpy, vectorised over
 episodes (the reference path and test oracle), or here: one compiled call that loops over
-episodes and samples in scalars. Both paths are built from the same declarations, each written
-once with numpy ufuncs and arithmetic so that it runs on arrays and compiles for scalars:
+episodes and runs the same :func:`rl.chain.decision_period` on scalars. The period is composed of
+declarations each written once with numpy ufuncs and arithmetic (or comparisons on floats) so that
+it runs on arrays and compiles for scalars:
 
-* plant: :func:`submodels.lti.zoh_step_2`, :func:`submodels.plant.friction_gravity_torque_nm`,
-  :func:`submodels.plant.pedal_stops`, :func:`submodels.plant.encoder_reading_rad`;
-* biofeedback and subject: :func:`submodels.biofeedback.delayed_indicator`,
-  :func:`submodels.biofeedback.human_force_noise_step`, :func:`submodels.biofeedback.pressure_reading_n`;
+* plant and subject: :func:`submodels.servo.pedal_step` (:func:`submodels.lti.zoh_step_2`,
+  :func:`submodels.plant.friction_gravity_torque_nm`, :func:`submodels.plant.pedal_stops`),
+  :func:`submodels.servo.subject_step` (:func:`submodels.biofeedback.human_force_noise_step`),
+  :func:`submodels.biofeedback.delayed_indicator`, the constants :class:`submodels.servo.SubjectConstants`;
+* sensors: :func:`submodels.plant.encoder_reading_rad`, :func:`submodels.biofeedback.pressure_reading_n`;
 * sub-controllers: :func:`submodels.controllers.pid_step`, :func:`submodels.controllers.saturate`,
-  :func:`submodels.controllers.bumpless_offset` (the banks' switch at the start of the period);
-* estimators: :func:`submodels.estimation.kalman.kalman_predict` / :func:`~submodels.estimation.kalman.kalman_correct`
-  (with the filter's precomputed :class:`~submodels.estimation.kalman.GainSchedule`) and
+  :func:`submodels.controllers.bumpless_offset` (:func:`rl.chain.switch_bank`, at the start of the period);
+* estimators (:func:`estimators_update_py`, in place of :func:`rl.chain.update_estimators`):
+  :func:`submodels.estimation.kalman.kalman_predict` / :func:`~submodels.estimation.kalman.kalman_correct`
+  (with the filter's precomputed :class:`~submodels.estimation.kalman.GainSchedule`,
+  :meth:`~submodels.estimation.kalman.BatchedKalmanFilter.gains_for`) and
   :func:`submodels.estimation.observers.finite_difference_update`;
 * the multiple-model estimator (the simulator's ``observed_model_bank``, at the sensor rate): its
   sub-models' Kalman filters through the same two functions, then
   :func:`submodels.estimation.mmae.mmae_step`.
+
+The records the period takes (:mod:`rl.chain`) hold views of the simulator's and the banks'
+arrays (:class:`ArrayBlock`), so the kernel advances their state in place.
 
 The noise is drawn by the simulator in numpy, per decision, and passed in, so both paths see
 the same draws; they agree to rounding (``tests/test_kernel.py``: 1e-9 over whole episodes).

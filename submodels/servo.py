@@ -132,6 +132,15 @@ def reference_sine(time_s, amplitude, frequency_hz):
     return amplitude * np.sin(2.0 * np.pi * frequency_hz * time_s)
 
 
+def reference_sine_rates(time_s, amplitude, frequency_hz):
+    """The first two time derivatives of :func:`reference_sine`, ``(A w cos(w t), -A w^2 sin(w t))`` with
+    ``w = 2 pi f`` (per second, per second squared); on a number in ``math``, else elementwise."""
+    w = 2.0 * math.pi * frequency_hz
+    if isinstance(time_s, (int, float)):
+        return amplitude * w * math.cos(w * time_s), -amplitude * w ** 2 * math.sin(w * time_s)
+    return amplitude * w * np.cos(w * time_s), -amplitude * w ** 2 * np.sin(w * time_s)
+
+
 def pedal_step(angle_rad, velocity_rad_s, motor_nm, pressure_difference_n, p: SubjectConstants, nonlinear: bool):
     """One servo sample of the pedal under the motor torque and the subject's push, then the stops.
 
@@ -198,4 +207,4 @@ def episode_constants(p: SubjectConstants, e) -> SubjectConstants:
 
 
 __all__ = ["SubjectConstants", "subject_constants", "stacked_constants", "episode_constants", "reference_sine",
-           "pedal_step", "subject_step"]
+           "reference_sine_rates", "pedal_step", "subject_step"]

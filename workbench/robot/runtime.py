@@ -52,6 +52,7 @@ from submodels.errors import ConfigError, InputError
 from submodels.estimation import BatchedMMAE
 from submodels.estimation.observers import DEFAULT_ESTIMATOR, make_estimator
 from submodels.io import jsonable, write_json_atomic
+from submodels.servo import reference_sine_rates
 from submodels.settings import Setting
 from submodels.subject import SubjectModel
 from workbench import __version__
@@ -368,7 +369,6 @@ class DeployRuntime:
         self.indicator_pd_index = tuple(env.indicator_pd_index)
         self.events_path, self.summary_path, self.metadata_path = sidecar_paths(config.log_path)
         self._amp_rad = math.radians(env.amplitude_deg)
-        self._omega = 2.0 * math.pi * env.frequency_hz
         self.notes: list[str] = []
         self._leftover: list = []
         self._signals = _StopSignals()
@@ -912,10 +912,10 @@ class DeployRuntime:
                 self._publish_decision(st, shown, est_vel, t)
         st.last_k, st.last_seq, st.last_time_s = k, frame.seq, t
         st.last_angle_deg = math.degrees(theta)
+        ref_rate, ref_acceleration = reference_sine_rates(t, self._amp_rad, self.env.frequency_hz)
         proposal = CommandProposal(sensor_seq_ack=frame.seq, indicator=st.indicator, machine_index=st.machine_action,
                                    human_index=st.human_index, ref_time_s=t, ref_angle_rad=math.radians(ref_deg),
-                                   ref_velocity_rad_s=self._amp_rad * self._omega * math.cos(self._omega * t),
-                                   ref_acceleration_rad_s2=-self._amp_rad * self._omega ** 2 * math.sin(self._omega * t))
+                                   ref_velocity_rad_s=ref_rate, ref_acceleration_rad_s2=ref_acceleration)
         sent = channel.send(proposal)
         latency = time.perf_counter() - t0
         st.step.append(latency)
