@@ -239,6 +239,29 @@ class EstimatorBinding:
             self.estimator.filter.advanced(n_updates)
 
 
+class MMAEArrays(NamedTuple):
+    """The multiple-model estimator's arrays as the kernel advances them (:meth:`MMAEBinding.args`): per sub-model
+    ``i`` its filter's matrices, gain schedule (padded), and states over episodes."""
+
+    enabled: bool
+    indicator: np.ndarray
+    v_window: np.ndarray
+    f: np.ndarray
+    b_index: np.ndarray
+    b_value: np.ndarray
+    h: np.ndarray
+    gains: np.ndarray
+    s_inv: np.ndarray
+    log_det: np.ndarray
+    x: np.ndarray
+    x_prior: np.ndarray
+    innovation: np.ndarray
+    age: np.ndarray
+    probabilities: np.ndarray
+    work: np.ndarray
+    floor: float
+
+
 class MMAEBinding:
     """The multiple-model estimator's arrays (:class:`submodels.estimation.BatchedMMAE`) as one kernel argument.
 
@@ -298,16 +321,16 @@ class MMAEBinding:
             self._lengths = lengths
         return self._schedule
 
-    def args(self, indicator: np.ndarray, n_updates: int) -> tuple:
-        """``(enabled, indicator, v_window, F, B_index, B_value, H, gains, s_inv, log_det, x, x_prior, innovation,
-        age, probabilities, work, floor)`` for a period of ``n_updates`` sensor samples showing ``indicator``."""
+    def args(self, indicator: np.ndarray, n_updates: int) -> MMAEArrays:
+        """The arrays for a period of ``n_updates`` sensor samples showing ``indicator``."""
         if self.mmae is None:
-            return (False, indicator, *self._fixed, *self._schedule, *self._state, self._fixed[0], self._work, 0.0)
+            return MMAEArrays(False, indicator, *self._fixed, *self._schedule, *self._state, self._fixed[0],
+                              self._work, 0.0)
         m = self.mmae
         if not (m.probabilities.flags.c_contiguous and m.probabilities.dtype == np.float64):
             m.probabilities = np.ascontiguousarray(m.probabilities, dtype=float)
-        return (True, indicator, m.v_window, *self._fixed[1:], *self._schedules(n_updates),
-                *(b.gather() for b in self._blocks), m.probabilities, self._work, m.floor)
+        return MMAEArrays(True, indicator, m.v_window, *self._fixed[1:], *self._schedules(n_updates),
+                          *(b.gather() for b in self._blocks), m.probabilities, self._work, m.floor)
 
     def done(self, n_updates: int) -> np.ndarray | None:
         """The numpy filters' bookkeeping after the kernel advanced them; the posterior probabilities (a copy)."""
@@ -419,12 +442,13 @@ _estimator_update = _jit(_estimator_update_py)
 def _mmae_update_py(e, dp_meas, mm):
     """One sensor sample of the multiple-model estimator for episode ``e`` (:meth:`BatchedMMAE.update`).
 
-    ``mm``: :meth:`MMAEBinding.args`. Each sub-model's filter steps as
+    ``mm``: :class:`MMAEArrays`. Each sub-model's filter steps as
     :meth:`BatchedKalmanFilter.step` (``B u`` over the indicator window, predict, the gain of its
     age, correct); then :func:`mmae_step` on the innovations.
     """
-    (_, indicator, v_window, f, b_index, b_value, h, gains, s_inv, log_det, x, x_prior, innovation, age, prob, work,
-     floor) = mm
+    v_window, f, b_index, b_value, h, gains = mm.v_window, mm.f, mm.b_index, mm.b_value, mm.h, mm.gains
+    x, x_prior, innovation, age, prob, work = mm.x, mm.x_prior, mm.innovation, mm.age, mm.probabilities, mm.work
+    indicator, s_inv, log_det, floor = mm.indicator, mm.s_inv, mm.log_det, mm.floor
     for j in range(v_window.shape[1] - 1, 0, -1):
         v_window[e, j] = v_window[e, j - 1]
     v_window[e, 0] = indicator[e]
@@ -448,11 +472,11 @@ _mmae_update = _jit(_mmae_update_py)
 
 
 def estimators_update_py(e, estimators, angle_meas_rad, motor_mean_nm, pressure_difference_n):
-    """:func:`rl.chain.update_estimators` in the kernel: ``estimators`` is ``(EstimatorArrays, MMAEBinding.args(),
+    """:func:`rl.chain.update_estimators` in the kernel: ``estimators`` is ``(EstimatorArrays, MMAEArrays,
     out (3, n))``; the pedal-state estimator, then the multiple-model one (its indicator: this decision's)."""
     ea, mm, out = estimators
     _estimator_update(e, ea, angle_meas_rad, motor_mean_nm, pressure_difference_n, out)
-    if mm[0]:
+    if mm.enabled:
         _mmae_update(e, pressure_difference_n, mm)
 
 
