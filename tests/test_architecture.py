@@ -98,3 +98,34 @@ def test_no_function_over_80_lines(package):
             if n > MAX_FUNCTION_LINES and f"{rel}::{name}" not in NUMERIC_KERNELS:
                 long.append(f"{rel}:{line} {name} ({n} lines)")
     assert long == []
+
+
+#: The signal chain's modules (docs/architecture.md, "The signal chain"): composed once, in records.
+SIGNAL_CHAIN_MODULES = ("rl/chain.py", "rl/kernel.py", "rl/simulator.py", "rl/env_config.py", "rl/decisions.py",
+                        "submodels/servo.py", "submodels/controllers.py", "workbench/robot/sim.py")
+MAX_PARAMETERS = 12
+MAX_MODULE_LINES = 600
+
+
+def _parameter_counts(path: Path):
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            a = node.args
+            names = [p.arg for p in a.posonlyargs + a.args + a.kwonlyargs]
+            n = len(names) - (names[:1] in (["self"], ["cls"])) + (a.vararg is not None) + (a.kwarg is not None)
+            yield node.name, node.lineno, n
+
+
+def test_parameter_count_counts_self_out():
+    path = ROOT / "tests" / "test_architecture.py"
+    counts = {name: n for name, _, n in _parameter_counts(path)}
+    assert counts["_parameter_counts"] == 1 and counts["test_parameter_count_counts_self_out"] == 0
+
+
+@pytest.mark.parametrize("module", SIGNAL_CHAIN_MODULES)
+def test_signal_chain_modules_are_short_and_take_records(module):
+    path = ROOT / module
+    assert len(path.read_text().splitlines()) <= MAX_MODULE_LINES
+    many = [f"{module}:{line} {name} ({n} parameters)" for name, line, n in _parameter_counts(path)
+            if n > MAX_PARAMETERS]
+    assert many == []

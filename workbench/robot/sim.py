@@ -36,7 +36,6 @@ The pressure split into front and back sensors differs from the simulator's sing
 
 from __future__ import annotations
 
-import math
 import random
 from dataclasses import dataclass
 from typing import Sequence
