@@ -13,8 +13,11 @@ costs nothing and needs no torch; the torch-backed names (:func:`train`, :class:
 
 Modules
 -------
-* :mod:`rl.simulator`: :class:`BatchedRehabSim` (the whole signal chain for many episodes) and :class:`EnvConfig`;
-* :mod:`rl.kernel`: the compiled inner loop of the simulator (numba);
+* :mod:`rl.simulator`: :class:`BatchedRehabSim` (the whole signal chain for many episodes);
+* :mod:`rl.env_config`: :class:`EnvConfig`, the reference trajectory, the observations' names;
+* :mod:`rl.decisions`: :class:`DecisionTracker` (decision-rate windows, observations, reward; shared with deployment);
+* :mod:`rl.chain`: the decision period's servo loop, written once (numpy and compiled);
+* :mod:`rl.kernel`, :mod:`rl.kernel_bindings`: that loop compiled (numba) and the simulator's arrays as its records;
 * :mod:`rl.rewards`: eqs. (1)-(5);
 * :mod:`rl.env`: the PettingZoo ``ParallelEnv`` (:class:`RehabParallelEnv`, :func:`parallel_env`);
 * :mod:`rl.vector_env`: the batched simulator as a gymnasium ``VectorEnv`` (:class:`RehabVectorEnv`);
@@ -31,8 +34,8 @@ from submodels.lazy import lazy_exports
 
 _SOURCES = {
     # the simulator and the environments
-    "EnvConfig": "rl.simulator", "BatchedRehabSim": "rl.simulator", "DecisionTracker": "rl.simulator",
-    "reference_angle_deg": "rl.simulator", "HUMAN_OBS_NAMES": "rl.simulator", "MACHINE_OBS_NAMES": "rl.simulator",
+    "EnvConfig": "rl.env_config", "BatchedRehabSim": "rl.simulator", "DecisionTracker": "rl.decisions",
+    "reference_angle_deg": "rl.env_config", "HUMAN_OBS_NAMES": "rl.env_config", "MACHINE_OBS_NAMES": "rl.env_config",
     "RehabParallelEnv": "rl.env", "parallel_env": "rl.env",
     "RehabVectorEnv": "rl.vector_env",
     "JointRehabEnv": "rl.sb3_wrapper",
