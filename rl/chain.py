@@ -182,28 +182,29 @@ def decision_period(e, chain: Chain, sensor_decimation: int, estimators) -> None
     s_m, s_h, s_motor, peak = sums.sum_machine[e], sums.sum_human[e], sums.sum_motor[e], sums.peak_motor[e]
     sq_track, sq_dp, hit_any = sums.sq_track[e], sums.sq_dp[e], sums.hit[e]
     tau_m = tau_hpd = sensor_motor = 0.0
-    for j in range(inp.noise.shape[0]):
-        ref = inp.reference[j]
-        h_in = dp_meas * inv_dpmax
-        tau_hpd, h_d, h_i, h_o = pid_step(h_in, h_ep, h_d, h_i, h_o, hg, hc)
-        h_ep = h_in
-        err = ref - theta_meas
-        tau_m, m_d, m_i, m_o = pid_step(err, m_ep, m_d, m_i, m_o, mg, mc)
-        m_ep = err
-        motor = saturate(tau_m + tau_hpd, tau_max)
-        theta, omega, hit = pedal_step(theta, omega, motor, dp_true, p, inp.nonlinear)
-        hit_any = np.maximum(hit_any, 1.0 * hit)
-        xb0, xb1, hn, dp_true = subject_step(xb0, xb1, hn, delayed_indicator(v0, dv, j, delay), inp.noise[j, 2, e], p)
-        count = count + 1
-        theta_meas = encoder_reading_rad(theta, p.enc_sd, p.enc_q, inp.noise[j, 0, e])
-        dp_meas = pressure_reading_n(dp_true, p.dp_sd, inp.noise[j, 1, e], drift, count * inp.dt_s)
-        s_m, s_h, s_motor, sensor_motor = s_m + tau_m, s_h + tau_hpd, s_motor + motor, sensor_motor + motor
-        peak = np.maximum(peak, np.abs(motor))
-        e_deg = np.rad2deg(ref - theta_meas)
-        sq_track, sq_dp = sq_track + e_deg * e_deg, sq_dp + dp_meas * dp_meas
-        if (j + 1) % sensor_decimation == 0:
-            update_estimators(e, estimators, theta_meas, sensor_motor / sensor_decimation, dp_meas)
-            sensor_motor = 0.0
+    for k in range(inp.noise.shape[0] // sensor_decimation):
+        for j in range(k * sensor_decimation, (k + 1) * sensor_decimation):
+            ref = inp.reference[j]
+            h_in = dp_meas * inv_dpmax
+            tau_hpd, h_d, h_i, h_o = pid_step(h_in, h_ep, h_d, h_i, h_o, hg, hc)
+            h_ep = h_in
+            err = ref - theta_meas
+            tau_m, m_d, m_i, m_o = pid_step(err, m_ep, m_d, m_i, m_o, mg, mc)
+            m_ep = err
+            motor = saturate(tau_m + tau_hpd, tau_max)
+            theta, omega, hit = pedal_step(theta, omega, motor, dp_true, p, inp.nonlinear)
+            hit_any = np.maximum(hit_any, 1.0 * hit)
+            u_bf = delayed_indicator(v0, dv, j, delay)
+            xb0, xb1, hn, dp_true = subject_step(xb0, xb1, hn, u_bf, inp.noise[j, 2, e], p)
+            count = count + 1
+            theta_meas = encoder_reading_rad(theta, p.enc_sd, p.enc_q, inp.noise[j, 0, e])
+            dp_meas = pressure_reading_n(dp_true, p.dp_sd, inp.noise[j, 1, e], drift, count * inp.dt_s)
+            s_m, s_h, s_motor, sensor_motor = s_m + tau_m, s_h + tau_hpd, s_motor + motor, sensor_motor + motor
+            peak = np.maximum(peak, np.abs(motor))
+            e_deg = np.rad2deg(ref - theta_meas)
+            sq_track, sq_dp = sq_track + e_deg * e_deg, sq_dp + dp_meas * dp_meas
+        update_estimators(e, estimators, theta_meas, sensor_motor / sensor_decimation, dp_meas)
+        sensor_motor = 0.0
     st.theta[e], st.omega[e], st.xb0[e], st.xb1[e], st.human_noise[e] = theta, omega, xb0, xb1, hn
     st.dp_true[e], st.theta_meas[e], st.dp_meas[e] = dp_true, theta_meas, dp_meas
     inp.step_count[e] = count

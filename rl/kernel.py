@@ -52,20 +52,20 @@ import numpy as np
 
 from rl import chain as _chain
 from rl import kernel_bindings as _bindings
-from rl.chain import Chain, PeriodInputs, decision_period
+from rl.chain import Bank, Chain, PeriodInputs, PeriodSums, PidLoops, PlantState, decision_period
 from rl.kernel_bindings import (BANK_FIELDS, ESTIMATOR_FINITE_DIFFERENCE, ESTIMATOR_KALMAN, STAT_FIELDS,  # noqa: F401
                                 STATE_FIELDS, ArrayBlock, EstimatorArrays, EstimatorBinding, KalmanConstants,
                                 MMAEArrays, MMAEBinding, bank_binding)
 from rl.rewards import comfort_penalty, effort_reward, tracking_penalty
 from submodels.biofeedback import delayed_indicator, human_force_noise_step, pressure_reading_n
-from submodels.controllers import bumpless_offset, pid_step, saturate
+from submodels.controllers import LoopConstants, LoopGains, bumpless_offset, pid_step, saturate
 from submodels.errors import ConfigError
 from submodels.estimation.kalman import KalmanEstimator, kalman_correct, kalman_predict
 from submodels.estimation.mmae import mmae_step
 from submodels.estimation.observers import FiniteDifferenceEstimator, finite_difference_update
 from submodels.lti import zoh_step_2
 from submodels.plant import encoder_reading_rad, friction_gravity_torque_nm, pedal_stops
-from submodels.servo import episode_constants, pedal_step, reference_sine, subject_step
+from submodels.servo import SubjectConstants, episode_constants, pedal_step, reference_sine, subject_step
 
 try:
     import numba
@@ -257,12 +257,27 @@ estimators_update = _jit(estimators_update_py)
 _episode_period = _jit(with_globals(decision_period, {"update_estimators": estimators_update_py}), inline="never")
 
 
-def _simulate_period(chain, sensor_decimation, estimators, amplitude_rad, frequency_hz):
+def _records_py(plain_chain, plain_estimators):
+    """The :class:`rl.chain.Chain` and the estimators' records from the plain tuples :func:`simulate_period` passes
+    (numba types plain tuples of arrays at a call far faster than named ones)."""
+    st, subject, m, h, inp, sums = plain_chain
+    chain = Chain(PlantState(*st), SubjectConstants(*subject),
+                  Bank(PidLoops(*m[0]), LoopGains(*m[1]), LoopConstants(*m[2]), m[3]),
+                  Bank(PidLoops(*h[0]), LoopGains(*h[1]), LoopConstants(*h[2]), h[3]), PeriodInputs(*inp), PeriodSums(*sums))
+    ea, mm, out = plain_estimators
+    return chain, (EstimatorArrays(*ea[:10], KalmanConstants(*ea[10]), ea[11]), MMAEArrays(*mm), out)
+
+
+_records = _jit(_records_py)
+
+
+def _simulate_period(plain_chain, sensor_decimation, plain_estimators, amplitude_rad, frequency_hz):
     """Every episode's decision period (:func:`rl.chain.decision_period`, compiled, one episode at a time).
 
     ``chain.inputs.reference`` is unused: the reference of each episode is computed here (once for
-    the episodes in step, which share it); ``estimators`` as for :func:`estimators_update_py`.
+    the episodes in step, which share it); the estimators as for :func:`estimators_update_py`.
     """
+    chain, estimators = _records(plain_chain, plain_estimators)
     inp = chain.inputs
     steps = inp.noise.shape[0]
     ref_rad = np.empty(steps)
@@ -366,9 +381,28 @@ _prune_cache(_simulate, _simulate_period.__name__)
 _prune_cache(_rewards, window_reward_terms.__name__)
 
 
-def simulate_period(*args) -> None:
-    """Run the compiled decision period (arguments of :func:`_simulate_period`), compiling on first use."""
-    _simulate(*args)
+def simulate_period(chain: Chain, sensor_decimation: int, estimators: tuple, amplitude_rad: float,
+                    frequency_hz: float) -> None:
+    """Run the compiled decision period of every episode (:func:`rl.chain.decision_period`), compiling on first use.
+
+    Parameters
+    ----------
+    chain : rl.chain.Chain
+        The records, advanced in place (``chain.inputs.reference`` unused: computed per episode).
+    sensor_decimation : int
+        Servo samples per estimator update.
+    estimators : tuple
+        ``(EstimatorArrays, MMAEArrays, out (3, n))``: the estimators' arrays, advanced in place, and the
+        estimated angle, velocity and human torque after the period.
+    amplitude_rad, frequency_hz : float
+        The reference :func:`submodels.servo.reference_sine`.
+    """
+    st, subject, m, h, inp, sums = chain
+    ea, mm, out = estimators
+    plain_chain = (tuple(st), tuple(subject), (tuple(m.loops), tuple(m.table), tuple(m.const), m.index),
+                   (tuple(h.loops), tuple(h.table), tuple(h.const), h.index), tuple(inp), tuple(sums))
+    plain_estimators = ((*ea[:10], tuple(ea.const), ea.work), tuple(mm), out)
+    _simulate(plain_chain, sensor_decimation, plain_estimators, amplitude_rad, frequency_hz)
 
 
 def reward_terms(position_deg: np.ndarray, reference_deg: np.ndarray, indicator: np.ndarray

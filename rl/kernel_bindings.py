@@ -48,6 +48,11 @@ class ArrayBlock:
         self.block = np.zeros((len(self.slots), n) + tuple(trailing), dtype=dtype)
         self._views = tuple(self.block[i] for i in range(len(self.slots)))
 
+    @property
+    def views(self) -> tuple[np.ndarray, ...]:
+        """The rows, one per slot (what the attributes are after :meth:`gather`)."""
+        return self._views
+
     def gather(self) -> np.ndarray:
         for (owner, name), view in zip(self.slots, self._views):
             current = getattr(owner, name)

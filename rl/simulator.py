@@ -172,6 +172,8 @@ class BatchedRehabSim:
         # the records of rl.chain: the simulator's state and the banks' loops as rows of blocks (views)
         self._state_block = _kernel.ArrayBlock([(self, k) for k in _kernel.STATE_FIELDS], self.n)
         self._banks = tuple(_kernel.bank_binding(bank, self.n) for bank in (self.machine_bank, self.human_bank))
+        self._records = (_chain.PlantState(*self._state_block.views),
+                         *(_chain.PidLoops(*block.views) for block, _, _ in self._banks))
         if self.compiled:
             self.tracker.window_terms = _kernel.reward_terms
             self._kernel_estimator = _kernel.EstimatorBinding(self.estimator, self.n)
@@ -445,9 +447,13 @@ class BatchedRehabSim:
         else:
             samples = self.step_count[None, :] * cfg.dt_plant_s + np.arange(steps)[:, None] * cfg.dt_plant_s
             reference = reference_angle_rad(samples, cfg)
-        banks = tuple(_chain.Bank(_chain.PidLoops(*block.gather()), table, const, index)
-                      for (block, table, const), index in zip(self._banks, (machine_pid, human_pd)))
-        chain = _chain.Chain(_chain.PlantState(*self._state_block.gather()), self.p, *banks,
+        for block in (self._state_block, self._banks[0][0], self._banks[1][0]):
+            block.gather()
+        state, machine_loops, human_loops = self._records
+        (_, m_table, m_const), (_, h_table, h_const) = self._banks
+        banks = (_chain.Bank(machine_loops, m_table, m_const, machine_pid),
+                 _chain.Bank(human_loops, h_table, h_const, human_pd))
+        chain = _chain.Chain(state, self.p, *banks,
                              _chain.PeriodInputs(reference, v_before, v_jump, self._delay_r, noise, self.step_count,
                                                  cfg.dt_plant_s, self._table.nonlinear),
                              _chain.PeriodSums(*sums))
