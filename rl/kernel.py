@@ -254,7 +254,7 @@ def estimators_update_py(e, estimators, angle_meas_rad, motor_mean_nm, pressure_
 
 
 estimators_update = _jit(estimators_update_py)
-_episode_period = _jit(with_globals(decision_period, {"update_estimators": estimators_update_py}), inline="never")
+_episode_period = _jit(with_globals(decision_period, {"update_estimators": estimators_update_py}))
 
 
 def _records_py(plain_chain, plain_estimators):
