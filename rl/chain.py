@@ -25,8 +25,8 @@ replaces by its compiled counterpart (:func:`rl.kernel.estimators_update`).
 To add a sub-model to the chain: declare its per-sample step elementwise in :mod:`submodels`
 (numpy ufuncs and arithmetic, or comparisons on floats), give its state fields to
 :class:`PlantState` (and its constants to :class:`~submodels.servo.SubjectConstants`), call the step
-in :func:`decision_period`, and add the step to ``rl.kernel._DECLARATIONS`` (the compiled
-cache's fingerprint).
+in :func:`decision_period`, and add the step to ``rl.kernel._DECLARATIONS`` after the declarations it
+calls (compiled in that order; their source names the compiled cache).
 """
 
 from __future__ import annotations

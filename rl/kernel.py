@@ -77,10 +77,14 @@ KERNEL_ENV = "DAMMRL_SIM_KERNEL"
 KERNEL_CHOICES = ("auto", "compiled", "numpy")
 
 
-_DECLARATIONS = (zoh_step_2, friction_gravity_torque_nm, pedal_stops, encoder_reading_rad, delayed_indicator,
-                 human_force_noise_step, pressure_reading_n, pid_step, saturate, bumpless_offset, kalman_predict,
-                 kalman_correct, finite_difference_update, mmae_step, tracking_penalty, comfort_penalty,
-                 effort_reward, pedal_step, subject_step, episode_constants, reference_sine, _chain, _bindings)
+#: The declarations the compiled period calls, each after the ones it calls (compiled in this order, each with those
+#: bound to their compiled versions); their source, with :mod:`rl.chain`'s and :mod:`rl.kernel_bindings`', names the
+#: on-disk cache entry.
+_DECLARATIONS = (saturate, zoh_step_2, friction_gravity_torque_nm, pedal_stops, encoder_reading_rad, delayed_indicator,
+                 human_force_noise_step, pressure_reading_n, pid_step, bumpless_offset, reference_sine,
+                 episode_constants, pedal_step, subject_step, kalman_predict, kalman_correct, finite_difference_update,
+                 mmae_step, tracking_penalty, comfort_penalty, effort_reward, _chain.switch_bank, _chain.loop_state,
+                 _chain.store_loop)
 _warned_no_numba = False
 
 
@@ -147,29 +151,8 @@ def _jit(func, inline: str = "always"):
     return _JITTED[func]
 
 
-_saturate = _jit(saturate)
-_zoh_step_2 = _jit(zoh_step_2)
-_friction_gravity = _jit(friction_gravity_torque_nm)
-_pedal_stops = _jit(pedal_stops)
-_encoder_reading = _jit(encoder_reading_rad)
-_delayed_indicator = _jit(delayed_indicator)
-_human_force_noise_step = _jit(human_force_noise_step)
-_pressure_reading = _jit(pressure_reading_n)
-_pid_step = _jit(pid_step)
-_bumpless_offset = _jit(bumpless_offset)
-_jit(reference_sine)
-_jit(episode_constants)
-_jit(pedal_step)
-_jit(subject_step)
-for _step in (_chain.switch_bank, _chain.loop_state, _chain.store_loop):
-    _jit(_step)
-_kalman_predict = _jit(kalman_predict)
-_kalman_correct = _jit(kalman_correct)
-_finite_difference_update = _jit(finite_difference_update)
-_mmae_step = _jit(mmae_step)
-_tracking_penalty = _jit(tracking_penalty)
-_comfort_penalty = _jit(comfort_penalty)
-_effort_reward = _jit(effort_reward)
+for _declaration in _DECLARATIONS:
+    _jit(_declaration)
 
 
 def window_reward_terms(position_deg, reference_deg, indicator):
@@ -187,25 +170,25 @@ def _estimator_update_py(e, ea, angle_meas, motor_mean, dp_meas, out):
     ``(angle, velocity, human)`` to ``out[:, e]``."""
     c = ea.const
     if ea.kind == ESTIMATOR_FINITE_DIFFERENCE:
-        out[1, e], out[2, e] = _finite_difference_update(angle_meas, ea.prev[e], dp_meas, c.dt_s, c.lever)
+        out[1, e], out[2, e] = finite_difference_update(angle_meas, ea.prev[e], dp_meas, c.dt_s, c.lever)
         out[0, e] = angle_meas
         ea.prev[e] = angle_meas
         return
     xe, xp, bu, z = ea.x[e], ea.x_prior[e], ea.work[0, :ea.b.shape[0]], ea.work[1, :ea.h.shape[0]]
     u = motor_mean
     if c.nonlinear:                                     # the estimator's plant has friction / gravity
-        u = u - _friction_gravity(xe[0], xe[1], c.coulomb, c.gravity, c.w_c)
+        u = u - friction_gravity_torque_nm(xe[0], xe[1], c.coulomb, c.gravity, c.w_c)
     for i in range(ea.b.shape[0]):
         bu[i] = ea.b[i, 0] * u
-    _kalman_predict(xe, bu, ea.f, xp)
+    kalman_predict(xe, bu, ea.f, xp)
     if c.apply_stops:                                   # FilterConfig.apply_stops
-        xp[0], xp[1], _ = _pedal_stops(xp[0], xp[1], c.lo, c.hi)
+        xp[0], xp[1], _ = pedal_stops(xp[0], xp[1], c.lo, c.hi)
     ea.age[e] += 1
     z[0] = angle_meas
     if ea.h.shape[0] > 1:
         z[1] = dp_meas * c.lever
     last = ea.gains.shape[0] - 1
-    _kalman_correct(xp, z, ea.h, ea.gains[min(ea.age[e], last)], xe, ea.innovation[e])
+    kalman_correct(xp, z, ea.h, ea.gains[min(ea.age[e], last)], xe, ea.innovation[e])
     out[0, e], out[1, e], out[2, e] = xe[0], xe[1], xe[2]
 
 
@@ -233,12 +216,12 @@ def _mmae_update_py(e, dp_meas, mm):
             bu[r] = 0.0
         for q in range(b_value.shape[1]):                       # B u: B's nonzero entries, in row order
             bu[b_index[i, q, 0]] += b_value[i, q] * v_window[e, b_index[i, q, 1]]
-        _kalman_predict(x[i, e], bu, f[i], x_prior[i, e])
+        kalman_predict(x[i, e], bu, f[i], x_prior[i, e])
         age[i, e] += 1
         row = min(age[i, e], last)
-        _kalman_correct(x_prior[i, e], z, h[i], gains[i, row], x[i, e], innovation[i, e])
+        kalman_correct(x_prior[i, e], z, h[i], gains[i, row], x[i, e], innovation[i, e])
         work[2, i], work[3, i], work[4, i] = innovation[i, e, 0], s_inv[i, row], log_det[i, row]
-    _mmae_step(prob[e], work[2], work[3], work[4], floor, prob[e])
+    mmae_step(prob[e], work[2], work[3], work[4], floor, prob[e])
 
 
 _mmae_update = _jit(_mmae_update_py)
@@ -263,7 +246,8 @@ def _records_py(plain_chain, plain_estimators):
     st, subject, m, h, inp, sums = plain_chain
     chain = Chain(PlantState(*st), SubjectConstants(*subject),
                   Bank(PidLoops(*m[0]), LoopGains(*m[1]), LoopConstants(*m[2]), m[3]),
-                  Bank(PidLoops(*h[0]), LoopGains(*h[1]), LoopConstants(*h[2]), h[3]), PeriodInputs(*inp), PeriodSums(*sums))
+                  Bank(PidLoops(*h[0]), LoopGains(*h[1]), LoopConstants(*h[2]), h[3]), PeriodInputs(*inp),
+                  PeriodSums(*sums))
     ea, mm, out = plain_estimators
     return chain, (EstimatorArrays(*ea[:10], KalmanConstants(*ea[10]), ea[11]), MMAEArrays(*mm), out)
 
@@ -297,8 +281,8 @@ def _simulate_period(plain_chain, sensor_decimation, plain_estimators, amplitude
 def _fingerprint() -> str:
     """Hash of this module's and every declaration's source (names the on-disk cache entry)."""
     digest = hashlib.sha256(inspect.getsource(sys.modules[__name__]).encode())
-    for func in _DECLARATIONS:
-        digest.update(inspect.getsource(func).encode())
+    for source in (*_DECLARATIONS, _chain, _bindings):
+        digest.update(inspect.getsource(source).encode())
     return digest.hexdigest()[:16]
 
 
