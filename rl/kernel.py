@@ -1,23 +1,30 @@
-"""The simulator's decision period compiled with numba from the sub-models' elementwise declarations.
+"""The simulator's decision period compiled with numba: :func:`rl.chain.decision_period` per episode.
 
 :meth:`rl.simulator.BatchedRehabSim._simulate_period` runs one decision period (``agent_decimation``
 servo samples, the 100 Hz estimator updates among them) either in numpy, vectorised over
 episodes (the reference path and test oracle), or here: one compiled call that loops over
-episodes and samples in scalars. Both paths are built from the same declarations, each written
-once with numpy ufuncs and arithmetic so that it runs on arrays and compiles for scalars:
+episodes and runs the same :func:`rl.chain.decision_period` on scalars. The period is composed of
+declarations each written once with numpy ufuncs and arithmetic (or comparisons on floats) so that
+it runs on arrays and compiles for scalars:
 
-* plant: :func:`submodels.lti.zoh_step_2`, :func:`submodels.plant.friction_gravity_torque_nm`,
-  :func:`submodels.plant.pedal_stops`, :func:`submodels.plant.encoder_reading_rad`;
-* biofeedback and subject: :func:`submodels.biofeedback.delayed_indicator`,
-  :func:`submodels.biofeedback.human_force_noise_step`, :func:`submodels.biofeedback.pressure_reading_n`;
+* plant and subject: :func:`submodels.servo.pedal_step` (:func:`submodels.lti.zoh_step_2`,
+  :func:`submodels.plant.friction_gravity_torque_nm`, :func:`submodels.plant.pedal_stops`),
+  :func:`submodels.servo.subject_step` (:func:`submodels.biofeedback.human_force_noise_step`),
+  :func:`submodels.biofeedback.delayed_indicator`, the constants :class:`submodels.servo.SubjectConstants`;
+* sensors: :func:`submodels.plant.encoder_reading_rad`, :func:`submodels.biofeedback.pressure_reading_n`;
 * sub-controllers: :func:`submodels.controllers.pid_step`, :func:`submodels.controllers.saturate`,
-  :func:`submodels.controllers.bumpless_offset` (the banks' switch at the start of the period);
-* estimators: :func:`submodels.estimation.kalman.kalman_predict` / :func:`~submodels.estimation.kalman.kalman_correct`
-  (with the filter's precomputed :class:`~submodels.estimation.kalman.GainSchedule`) and
+  :func:`submodels.controllers.bumpless_offset` (:func:`rl.chain.switch_bank`, at the start of the period);
+* estimators (:func:`estimators_update_py`, in place of :func:`rl.chain.update_estimators`):
+  :func:`submodels.estimation.kalman.kalman_predict` / :func:`~submodels.estimation.kalman.kalman_correct`
+  (with the filter's precomputed :class:`~submodels.estimation.kalman.GainSchedule`,
+  :meth:`~submodels.estimation.kalman.BatchedKalmanFilter.gains_for`) and
   :func:`submodels.estimation.observers.finite_difference_update`;
 * the multiple-model estimator (the simulator's ``observed_model_bank``, at the sensor rate): its
   sub-models' Kalman filters through the same two functions, then
   :func:`submodels.estimation.mmae.mmae_step`.
+
+The records the period takes (:mod:`rl.chain`) hold views of the simulator's and the banks'
+arrays (:class:`ArrayBlock`), so the kernel advances their state in place.
 
 The noise is drawn by the simulator in numpy, per decision, and passed in, so both paths see
 the same draws; they agree to rounding (``tests/test_kernel.py``: 1e-9 over whole episodes).
@@ -43,15 +50,22 @@ from typing import Any
 
 import numpy as np
 
+from rl import chain as _chain
+from rl import kernel_bindings as _bindings
+from rl.chain import Bank, Chain, PeriodInputs, PeriodSums, PidLoops, PlantState, decision_period
+from rl.kernel_bindings import (BANK_FIELDS, ESTIMATOR_FINITE_DIFFERENCE, ESTIMATOR_KALMAN, STAT_FIELDS,  # noqa: F401
+                                STATE_FIELDS, ArrayBlock, EstimatorArrays, EstimatorBinding, KalmanConstants,
+                                MMAEArrays, MMAEBinding, bank_binding)
 from rl.rewards import comfort_penalty, effort_reward, tracking_penalty
 from submodels.biofeedback import delayed_indicator, human_force_noise_step, pressure_reading_n
-from submodels.controllers import ControllerBank, bumpless_offset, pid_step, saturate
+from submodels.controllers import LoopConstants, LoopGains, bumpless_offset, pid_step, saturate
 from submodels.errors import ConfigError
 from submodels.estimation.kalman import KalmanEstimator, kalman_correct, kalman_predict
 from submodels.estimation.mmae import mmae_step
 from submodels.estimation.observers import FiniteDifferenceEstimator, finite_difference_update
 from submodels.lti import zoh_step_2
 from submodels.plant import encoder_reading_rad, friction_gravity_torque_nm, pedal_stops
+from submodels.servo import SubjectConstants, episode_constants, pedal_step, reference_sine, subject_step
 
 try:
     import numba
@@ -62,22 +76,15 @@ except ImportError:  # pragma: no cover - exercised by forcing the numpy path
 KERNEL_ENV = "DAMMRL_SIM_KERNEL"
 KERNEL_CHOICES = ("auto", "compiled", "numpy")
 
-#: Rows of the per-episode subject matrix (keys of the simulator's subject table).
-SUBJECT_FIELDS = ("p_a00", "p_a01", "p_a10", "p_a11", "p_b0", "p_b1", "h_a00", "h_a01", "h_a10", "h_a11",
-                  "h_b0", "h_b1", "hn_a", "hn_b", "lever", "dp_max", "tau_max", "lo", "hi", "enc_sd", "enc_q",
-                  "dp_sd", "coulomb", "gravity", "w_c")
-#: Rows of the plant-state block.
-STATE_FIELDS = ("theta", "omega", "xb0", "xb1", "human_noise", "dp_true", "theta_meas", "dp_meas", "drift")
-#: Rows of a controller bank's block (gains of the active sub-controller, then the loop state).
-BANK_FIELDS = ("kp", "ki", "kd", "aw", "e_prev", "deriv", "integ", "offset", "output")
-#: Rows of the period statistics the kernel returns.
-STAT_FIELDS = ("sum_machine", "sum_human", "sum_motor", "peak_motor", "sq_track", "sq_dp", "hit")
-ESTIMATOR_FINITE_DIFFERENCE, ESTIMATOR_KALMAN = 0, 1
 
-_DECLARATIONS = (zoh_step_2, friction_gravity_torque_nm, pedal_stops, encoder_reading_rad, delayed_indicator,
-                 human_force_noise_step, pressure_reading_n, pid_step, saturate, bumpless_offset, kalman_predict,
-                 kalman_correct, finite_difference_update, mmae_step, tracking_penalty, comfort_penalty,
-                 effort_reward)
+#: The declarations the compiled period calls, each after the ones it calls (compiled in this order, each with those
+#: bound to their compiled versions); their source, with :mod:`rl.chain`'s and :mod:`rl.kernel_bindings`', names the
+#: on-disk cache entry.
+_DECLARATIONS = (saturate, zoh_step_2, friction_gravity_torque_nm, pedal_stops, encoder_reading_rad, delayed_indicator,
+                 human_force_noise_step, pressure_reading_n, pid_step, bumpless_offset, reference_sine,
+                 episode_constants, pedal_step, subject_step, kalman_predict, kalman_correct, finite_difference_update,
+                 mmae_step, tracking_penalty, comfort_penalty, effort_reward, _chain.switch_bank, _chain.loop_state,
+                 _chain.store_loop)
 _warned_no_numba = False
 
 
@@ -109,196 +116,6 @@ def use_compiled(choice: str | None = None) -> bool:
 def supports(estimator: Any) -> bool:
     """True when the kernel covers this pedal-state estimator (the multiple-model one it always covers)."""
     return isinstance(estimator, (KalmanEstimator, FiniteDifferenceEstimator))
-
-
-# ---------------------------------------------------------------------------------------
-# The simulator's arrays as the kernel's blocks
-# ---------------------------------------------------------------------------------------
-def subject_matrix(params: dict[str, np.ndarray]) -> np.ndarray:
-    """The per-episode subject constants as one ``(len(SUBJECT_FIELDS), n)`` array."""
-    return np.ascontiguousarray(np.stack([np.asarray(params[k], dtype=float) for k in SUBJECT_FIELDS]))
-
-
-class ArrayBlock:
-    """One ``(k, n)`` array whose rows are attributes of other objects, for the kernel to advance in place.
-
-    :meth:`gather` makes each attribute a view of its row (copying in the values of an attribute
-    that numpy code has rebound since), so the kernel's in-place updates are the objects' new
-    state without copying back, and numpy code that updates the attributes in place (resets,
-    bumpless switching) updates the block.
-
-    Parameters
-    ----------
-    slots : sequence of (object, str)
-        The owner and attribute name of each row; each attribute an array of shape ``(n,) + trailing``.
-    n : int
-    trailing : tuple of int
-    dtype : numpy dtype
-    """
-
-    def __init__(self, slots, n: int, trailing: tuple[int, ...] = (), dtype: Any = float):
-        self.slots = tuple(slots)
-        self.block = np.zeros((len(self.slots), n) + tuple(trailing), dtype=dtype)
-        self._views = tuple(self.block[i] for i in range(len(self.slots)))
-
-    def gather(self) -> np.ndarray:
-        for (owner, name), view in zip(self.slots, self._views):
-            current = getattr(owner, name)
-            if current is not view:
-                view[...] = current
-                setattr(owner, name, view)
-        return self.block
-
-
-def bank_constants(bank: ControllerBank) -> np.ndarray:
-    """``[a, c, dt, limit, offset decay]`` of a bank (``limit = inf`` without saturation)."""
-    limit = np.inf if bank.output_limit is None else bank.output_limit
-    return np.array([bank.filter_pole, bank.filter_gain, bank.dt_s, limit, bank.offset_decay])
-
-
-def bank_gains(bank: ControllerBank) -> np.ndarray:
-    """The gains of every sub-controller of a bank, ``(4, N)``: rows ``kp, ki, kd, aw``."""
-    return np.ascontiguousarray(np.stack([bank._kp, bank._ki, bank._kd, bank._aw]))
-
-
-class EstimatorBinding:
-    """The pedal-state estimator's arrays as kernel arguments, advanced in place.
-
-    Parameters
-    ----------
-    estimator : KalmanEstimator or FiniteDifferenceEstimator
-    n : int
-        Number of episodes.
-    """
-
-    def __init__(self, estimator: Any, n: int):
-        self.estimator = estimator
-        if isinstance(estimator, FiniteDifferenceEstimator):
-            one = np.zeros((1, 1))
-            self.kind = ESTIMATOR_FINITE_DIFFERENCE
-            self.matrices = (one, one, one)
-            self.const = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, estimator.lever_arm_m, estimator.dt_s])
-            self._unused = (np.zeros((n, 1)), np.zeros(n, dtype=np.int64), np.zeros((1, 1, 1)), np.zeros((n, 1)),
-                            np.zeros((n, 1)))
-            return
-        m = estimator.model
-        plant = m.plant
-        lo, hi = plant.angle_limits_rad
-        self.kind = ESTIMATOR_KALMAN
-        self.matrices = tuple(np.ascontiguousarray(a, dtype=float) for a in (m.F, m.B, m.H))
-        self.const = np.array([lo, hi, float(m.config.apply_stops), float(not plant.is_linear),
-                               plant.coulomb_friction_nm, plant.gravity_torque_nm, plant.coulomb_smoothing_rad_s,
-                               m.lever_arm_m, m.dt_s])
-        self._prev = np.zeros(n)
-
-    def args(self, n_updates: int) -> tuple:
-        """``(kind, prev_angle, x, age, gains, F, B, H, x_prior, innovation, constants)`` for a period of
-        ``n_updates`` sensor samples; constants ``[lo, hi, apply_stops, nonlinear, Fc, G, w_c, lever, dt]``."""
-        est = self.estimator
-        if self.kind == ESTIMATOR_FINITE_DIFFERENCE:
-            x, age, gains, x_prior, innovation = self._unused
-            return (self.kind, est.prev, x, age, gains, *self.matrices, x_prior, innovation, self.const)
-        f = est.filter
-        sched = f.schedule
-        if sched.steady_age is None and f._age_hi + n_updates >= len(sched.K):
-            sched.extend(f._age_hi + n_updates)
-        if not f.x_prior.flags.c_contiguous:
-            f.x_prior = np.ascontiguousarray(f.x_prior)
-        return (self.kind, self._prev, f.x, f.age, sched.K, *self.matrices, f.x_prior, f.innovation, self.const)
-
-    def done(self, n_updates: int) -> None:
-        """The numpy filter's bookkeeping after the kernel advanced it ``n_updates`` cycles."""
-        if self.kind == ESTIMATOR_KALMAN:
-            f = self.estimator.filter
-            f._age_lo += n_updates
-            f._age_hi += n_updates
-            last = len(f.schedule.K) - 1
-            lo, hi = min(f._age_lo, last), min(f._age_hi, last)
-            f._rows = lo if lo == hi else np.minimum(f.age, last)
-
-
-class MMAEBinding:
-    """The multiple-model estimator's arrays (:class:`submodels.estimation.BatchedMMAE`) as one kernel argument.
-
-    Its filters' states, prior states, innovations and ages are blocks over the bank (views, as
-    :class:`ArrayBlock`); their gain schedules are padded to one length with each one's last row
-    (the row the numpy filter uses from that age on). Without an estimator (``mmae`` None) the
-    argument is a placeholder of the same types that the kernel does not touch.
-
-    Parameters
-    ----------
-    mmae : BatchedMMAE or None
-    n : int
-        Number of episodes.
-    """
-
-    def __init__(self, mmae: Any, n: int):
-        self.mmae = mmae
-        if mmae is None:
-            self._blocks = ()
-            self._fixed = (np.zeros((n, 1)), np.zeros((1, 1, 1)), np.zeros((1, 1, 2), dtype=np.int64),
-                           np.zeros((1, 1)), np.zeros((1, 1, 1)))
-            self._schedule = (np.zeros((1, 1, 1, 1)), np.zeros((1, 1)), np.zeros((1, 1)))
-            self._state = (np.zeros((1, n, 1)), np.zeros((1, n, 1)), np.zeros((1, n, 1)),
-                           np.zeros((1, n), dtype=np.int64))
-            self._work = np.zeros((5, 1))
-            return
-        filters = mmae.filters
-        nx = filters[0].model.dim_x
-        self._blocks = tuple(ArrayBlock([(f, name) for f in filters], n, shape, dtype) for name, shape, dtype in
-                             (("x", (nx,), float), ("x_prior", (nx,), float), ("innovation", (1,), float),
-                              ("age", (), np.int64)))
-        stacked = {k: np.ascontiguousarray(np.stack([getattr(f.model, k) for f in filters]), float) for k in "FBH"}
-        # B u over the indicator window: B's nonzero entries (each sub-model's delayed ZOH columns), row by row
-        nonzero = [np.argwhere(b != 0.0) for b in stacked["B"]]
-        width = max(1, max(len(ij) for ij in nonzero))
-        b_index, b_value = np.zeros((len(filters), width, 2), dtype=np.int64), np.zeros((len(filters), width))
-        for i, ij in enumerate(nonzero):          # padding: 0 x v[0] added to row 0, which changes nothing
-            b_index[i, :len(ij)], b_value[i, :len(ij)] = ij, stacked["B"][i][tuple(ij.T)]
-        self._fixed = (None, stacked["F"], b_index, b_value, stacked["H"])
-        self._lengths: tuple[int, ...] = ()
-        self._work = np.zeros((5, max(nx, len(filters))))
-
-    def _schedules(self, n_updates: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Gains (M, L, nx, 1), ``1/S`` (M, L) and ``log(2 pi S)`` (M, L), covering the next ``n_updates`` ages."""
-        scheds = [f.schedule for f in self.mmae.filters]
-        for f, sched in zip(self.mmae.filters, scheds):
-            if sched.steady_age is None and f._age_hi + n_updates >= len(sched.K):
-                sched.extend(f._age_hi + n_updates)
-        lengths = tuple(len(sc.K) for sc in scheds)
-        if lengths != self._lengths:
-            rows = np.arange(max(lengths))
-
-            def padded(table_of):
-                return np.ascontiguousarray(np.stack([table_of(sc)[np.minimum(rows, len(sc.K) - 1)] for sc in scheds]))
-
-            self._schedule = (padded(lambda sc: sc.K), padded(lambda sc: sc.S_inv[:, 0, 0]),
-                              padded(lambda sc: sc.log_det_2pi_S))
-            self._lengths = lengths
-        return self._schedule
-
-    def args(self, indicator: np.ndarray, n_updates: int) -> tuple:
-        """``(enabled, indicator, v_window, F, B_index, B_value, H, gains, s_inv, log_det, x, x_prior, innovation,
-        age, probabilities, work, floor)`` for a period of ``n_updates`` sensor samples showing ``indicator``."""
-        if self.mmae is None:
-            return (False, indicator, *self._fixed, *self._schedule, *self._state, self._fixed[0], self._work, 0.0)
-        m = self.mmae
-        if not (m.probabilities.flags.c_contiguous and m.probabilities.dtype == np.float64):
-            m.probabilities = np.ascontiguousarray(m.probabilities, dtype=float)
-        return (True, indicator, m.v_window, *self._fixed[1:], *self._schedules(n_updates),
-                *(b.gather() for b in self._blocks), m.probabilities, self._work, m.floor)
-
-    def done(self, n_updates: int) -> np.ndarray | None:
-        """The numpy filters' bookkeeping after the kernel advanced them; the posterior probabilities (a copy)."""
-        if self.mmae is None:
-            return None
-        for f in self.mmae.filters:
-            f._age_lo += n_updates
-            f._age_hi += n_updates
-            last = len(f.schedule.K) - 1
-            lo, hi = min(f._age_lo, last), min(f._age_hi, last)
-            f._rows = lo if lo == hi else np.minimum(f.age, last)
-        return self.mmae.probabilities.copy()
 
 
 # ---------------------------------------------------------------------------------------
@@ -334,23 +151,8 @@ def _jit(func, inline: str = "always"):
     return _JITTED[func]
 
 
-_saturate = _jit(saturate)
-_zoh_step_2 = _jit(zoh_step_2)
-_friction_gravity = _jit(friction_gravity_torque_nm)
-_pedal_stops = _jit(pedal_stops)
-_encoder_reading = _jit(encoder_reading_rad)
-_delayed_indicator = _jit(delayed_indicator)
-_human_force_noise_step = _jit(human_force_noise_step)
-_pressure_reading = _jit(pressure_reading_n)
-_pid_step = _jit(pid_step)
-_bumpless_offset = _jit(bumpless_offset)
-_kalman_predict = _jit(kalman_predict)
-_kalman_correct = _jit(kalman_correct)
-_finite_difference_update = _jit(finite_difference_update)
-_mmae_step = _jit(mmae_step)
-_tracking_penalty = _jit(tracking_penalty)
-_comfort_penalty = _jit(comfort_penalty)
-_effort_reward = _jit(effort_reward)
+for _declaration in _DECLARATIONS:
+    _jit(_declaration)
 
 
 def window_reward_terms(position_deg, reference_deg, indicator):
@@ -363,32 +165,30 @@ def window_reward_terms(position_deg, reference_deg, indicator):
     return tracking_penalty(position_deg, reference_deg), comfort_penalty(position_deg), effort_reward(indicator)
 
 
-def _estimator_update_py(e, angle_meas, motor_mean, dp_meas, kind, prev, xe, age, gains, steady_gain, f, b, h, xp,
-                         innovation, const, bu, z, out):
-    """One sensor-rate estimator update of episode ``e``; writes ``(angle, velocity, human)`` to ``out[:, e]``.
-
-    ``xe``, ``xp``, ``innovation`` are the episode's rows of the filter's ``x``, ``x_prior`` and
-    ``innovation``; ``steady_gain`` the schedule's last row (used from that age on).
-    """
-    if kind == ESTIMATOR_FINITE_DIFFERENCE:
-        out[1, e], out[2, e] = _finite_difference_update(angle_meas, prev[e], dp_meas, const[8], const[7])
+def _estimator_update_py(e, ea, angle_meas, motor_mean, dp_meas, out):
+    """One sensor-rate update of episode ``e``'s pedal-state estimator (``ea``: :class:`EstimatorArrays`); writes
+    ``(angle, velocity, human)`` to ``out[:, e]``."""
+    c = ea.const
+    if ea.kind == ESTIMATOR_FINITE_DIFFERENCE:
+        out[1, e], out[2, e] = finite_difference_update(angle_meas, ea.prev[e], dp_meas, c.dt_s, c.lever)
         out[0, e] = angle_meas
-        prev[e] = angle_meas
+        ea.prev[e] = angle_meas
         return
+    xe, xp, bu, z = ea.x[e], ea.x_prior[e], ea.work[0, :ea.b.shape[0]], ea.work[1, :ea.h.shape[0]]
     u = motor_mean
-    if const[3] != 0.0:                                 # the estimator's plant has friction / gravity
-        u = u - _friction_gravity(xe[0], xe[1], const[4], const[5], const[6])
-    for i in range(b.shape[0]):
-        bu[i] = b[i, 0] * u
-    _kalman_predict(xe, bu, f, xp)
-    if const[2] != 0.0:                                 # FilterConfig.apply_stops
-        xp[0], xp[1], _ = _pedal_stops(xp[0], xp[1], const[0], const[1])
-    age[e] += 1
+    if c.nonlinear:                                     # the estimator's plant has friction / gravity
+        u = u - friction_gravity_torque_nm(xe[0], xe[1], c.coulomb, c.gravity, c.w_c)
+    for i in range(ea.b.shape[0]):
+        bu[i] = ea.b[i, 0] * u
+    kalman_predict(xe, bu, ea.f, xp)
+    if c.apply_stops:                                   # FilterConfig.apply_stops
+        xp[0], xp[1], _ = pedal_stops(xp[0], xp[1], c.lo, c.hi)
+    ea.age[e] += 1
     z[0] = angle_meas
-    if h.shape[0] > 1:
-        z[1] = dp_meas * const[7]
-    gain = steady_gain if age[e] >= gains.shape[0] - 1 else gains[age[e]]
-    _kalman_correct(xp, z, h, gain, xe, innovation)
+    if ea.h.shape[0] > 1:
+        z[1] = dp_meas * c.lever
+    last = ea.gains.shape[0] - 1
+    kalman_correct(xp, z, ea.h, ea.gains[min(ea.age[e], last)], xe, ea.innovation[e])
     out[0, e], out[1, e], out[2, e] = xe[0], xe[1], xe[2]
 
 
@@ -398,12 +198,13 @@ _estimator_update = _jit(_estimator_update_py)
 def _mmae_update_py(e, dp_meas, mm):
     """One sensor sample of the multiple-model estimator for episode ``e`` (:meth:`BatchedMMAE.update`).
 
-    ``mm``: :meth:`MMAEBinding.args`. Each sub-model's filter steps as
+    ``mm``: :class:`MMAEArrays`. Each sub-model's filter steps as
     :meth:`BatchedKalmanFilter.step` (``B u`` over the indicator window, predict, the gain of its
     age, correct); then :func:`mmae_step` on the innovations.
     """
-    (_, indicator, v_window, f, b_index, b_value, h, gains, s_inv, log_det, x, x_prior, innovation, age, prob, work,
-     floor) = mm
+    v_window, f, b_index, b_value, h, gains = mm.v_window, mm.f, mm.b_index, mm.b_value, mm.h, mm.gains
+    x, x_prior, innovation, age, prob, work = mm.x, mm.x_prior, mm.innovation, mm.age, mm.probabilities, mm.work
+    indicator, s_inv, log_det, floor = mm.indicator, mm.s_inv, mm.log_det, mm.floor
     for j in range(v_window.shape[1] - 1, 0, -1):
         v_window[e, j] = v_window[e, j - 1]
     v_window[e, 0] = indicator[e]
@@ -415,137 +216,73 @@ def _mmae_update_py(e, dp_meas, mm):
             bu[r] = 0.0
         for q in range(b_value.shape[1]):                       # B u: B's nonzero entries, in row order
             bu[b_index[i, q, 0]] += b_value[i, q] * v_window[e, b_index[i, q, 1]]
-        _kalman_predict(x[i, e], bu, f[i], x_prior[i, e])
+        kalman_predict(x[i, e], bu, f[i], x_prior[i, e])
         age[i, e] += 1
         row = min(age[i, e], last)
-        _kalman_correct(x_prior[i, e], z, h[i], gains[i, row], x[i, e], innovation[i, e])
+        kalman_correct(x_prior[i, e], z, h[i], gains[i, row], x[i, e], innovation[i, e])
         work[2, i], work[3, i], work[4, i] = innovation[i, e, 0], s_inv[i, row], log_det[i, row]
-    _mmae_step(prob[e], work[2], work[3], work[4], floor, prob[e])
+    mmae_step(prob[e], work[2], work[3], work[4], floor, prob[e])
 
 
 _mmae_update = _jit(_mmae_update_py)
 
 
-def _switch_py(bank, const, table, index, e):
-    """:meth:`ControllerBank.select` of episode ``e``'s loop in a bank block: to sub-controller ``index[e]``,
-    bumplessly."""
-    j = index[e]
-    kp, ki, kd = table[0, j], table[1, j], table[2, j]
-    if const[4] > 0.0:
-        bank[7, e] = _bumpless_offset(bank[7, e], bank[4, e], bank[6, e], bank[5, e], bank[0, e], bank[1, e],
-                                      bank[2, e], kp, ki, kd)
-    bank[0, e], bank[1, e], bank[2, e], bank[3, e] = kp, ki, kd, table[3, j]
+def estimators_update_py(e, estimators, angle_meas_rad, motor_mean_nm, pressure_difference_n):
+    """:func:`rl.chain.update_estimators` in the kernel: ``estimators`` is ``(EstimatorArrays, MMAEArrays,
+    out (3, n))``; the pedal-state estimator, then the multiple-model one (its indicator: this decision's)."""
+    ea, mm, out = estimators
+    _estimator_update(e, ea, angle_meas_rad, motor_mean_nm, pressure_difference_n, out)
+    if mm.enabled:
+        _mmae_update(e, pressure_difference_n, mm)
 
 
-_switch = _jit(_switch_py)
+estimators_update = _jit(estimators_update_py)
+_episode_period = _jit(with_globals(decision_period, {"update_estimators": estimators_update_py}))
 
 
-def _run_episode_py(e, steps, dec, dt, ref_rad, nonlinear, s, delay_r, v_before, v_jump, noise, st, step_count,
-                    mb, mc, hb, hc, kind, prev, x, age, gains, f, b, h, x_prior, innovation, ec, mm, est, stats):
-    """One decision period of episode ``e``, in the order of :meth:`BatchedRehabSim._simulate_period_numpy`.
+def _records_py(plain_chain, plain_estimators):
+    """The :class:`rl.chain.Chain` and the estimators' records from the plain tuples :func:`simulate_period` passes
+    (numba types plain tuples of arrays at a call far faster than named ones)."""
+    st, subject, m, h, inp, sums = plain_chain
+    chain = Chain(PlantState(*st), SubjectConstants(*subject),
+                  Bank(PidLoops(*m[0]), LoopGains(*m[1]), LoopConstants(*m[2]), m[3]),
+                  Bank(PidLoops(*h[0]), LoopGains(*h[1]), LoopConstants(*h[2]), h[3]), PeriodInputs(*inp),
+                  PeriodSums(*sums))
+    ea, mm, out = plain_estimators
+    return chain, (EstimatorArrays(*ea[:10], KalmanConstants(*ea[10]), ea[11]), MMAEArrays(*mm), out)
 
-    The numeric kernel: the episode's state, gains and constants (``st``, ``mb``, ``hb``, ``s``: rows
-    :data:`STATE_FIELDS`, :data:`BANK_FIELDS`, :data:`BANK_FIELDS`, :data:`SUBJECT_FIELDS`) are held in
-    locals over its ``steps`` servo samples (``ref_rad``: the reference at each) and written back
-    at the end, with the period sums (``stats``, rows :data:`STAT_FIELDS`).
+
+_records = _jit(_records_py)
+
+
+def _simulate_period(plain_chain, sensor_decimation, plain_estimators, amplitude_rad, frequency_hz):
+    """Every episode's decision period (:func:`rl.chain.decision_period`, compiled, one episode at a time).
+
+    ``chain.inputs.reference`` is unused: the reference of each episode is computed here (once for
+    the episodes in step, which share it); the estimators as for :func:`estimators_update_py`.
     """
-    theta, omega, xb0, xb1, hn = st[0, e], st[1, e], st[2, e], st[3, e], st[4, e]
-    dp_true, theta_meas, dp_meas, drift = st[5, e], st[6, e], st[7, e], st[8, e]
-    m_kp, m_ki, m_kd, m_aw, m_ep, m_d, m_i, m_o = (mb[0, e], mb[1, e], mb[2, e], mb[3, e], mb[4, e], mb[5, e],
-                                                   mb[6, e], mb[7, e])
-    h_kp, h_ki, h_kd, h_aw, h_ep, h_d, h_i, h_o = (hb[0, e], hb[1, e], hb[2, e], hb[3, e], hb[4, e], hb[5, e],
-                                                   hb[6, e], hb[7, e])
-    pa00, pa01, pa10, pa11, pb0, pb1 = s[0, e], s[1, e], s[2, e], s[3, e], s[4, e], s[5, e]
-    ha00, ha01, ha10, ha11, hb0, hb1 = s[6, e], s[7, e], s[8, e], s[9, e], s[10, e], s[11, e]
-    hn_a, hn_b, lever, inv_dpmax, tau_max = s[12, e], s[13, e], s[14, e], 1.0 / s[15, e], s[16, e]
-    lo, hi, enc_sd, enc_q, dp_sd = s[17, e], s[18, e], s[19, e], s[20, e], s[21, e]
-    coulomb, gravity, w_c = s[22, e], s[23, e], s[24, e]
-    v0, dv, delay, count = v_before[e], v_jump[e], delay_r[e], step_count[e]
-    xe, xp, inn, steady_gain = x[e], x_prior[e], innovation[e], gains[gains.shape[0] - 1]
-    bu, z = np.empty(b.shape[0]), np.empty(h.shape[0])
-    sum_m = sum_h = sum_motor = sum_sensor_motor = peak = sq_track = sq_dp = 0.0
-    hit_any = False
-    tau_m = tau_hpd = 0.0
-    for k in range(steps // dec):
-        for j in range(k * dec, (k + 1) * dec):
-            ref = ref_rad[j]
-            u_bf = _delayed_indicator(v0, dv, j, delay)
-            h_in = dp_meas * inv_dpmax
-            tau_hpd, h_d, h_i, h_o = _pid_step(h_in, h_ep, h_d, h_i, h_o, h_kp, h_ki, h_kd, h_aw, hc[0], hc[1], hc[2],
-                                               hc[3], hc[4])
-            h_ep = h_in
-            err = ref - theta_meas
-            tau_m, m_d, m_i, m_o = _pid_step(err, m_ep, m_d, m_i, m_o, m_kp, m_ki, m_kd, m_aw, mc[0], mc[1], mc[2],
-                                             mc[3], mc[4])
-            m_ep = err
-            motor = _saturate(tau_m + tau_hpd, tau_max)
-            torque = motor + lever * dp_true
-            if nonlinear:
-                torque = torque - _friction_gravity(theta, omega, coulomb, gravity, w_c)
-            theta, omega = _zoh_step_2(theta, omega, torque, pa00, pa01, pa10, pa11, pb0, pb1)
-            theta, omega, hit = _pedal_stops(theta, omega, lo, hi)
-            hit_any = hit_any or hit
-            xb0, xb1 = _zoh_step_2(xb0, xb1, u_bf, ha00, ha01, ha10, ha11, hb0, hb1)
-            hn = _human_force_noise_step(hn, hn_a, hn_b, noise[j, 2, e])
-            dp_true = xb0 + hn
-            count += 1
-            theta_meas = _encoder_reading(theta, enc_sd, enc_q, noise[j, 0, e])
-            dp_meas = _pressure_reading(dp_true, dp_sd, noise[j, 1, e], drift, count * dt)
-            sum_m += tau_m
-            sum_h += tau_hpd
-            sum_motor += motor
-            sum_sensor_motor += motor
-            peak = max(peak, abs(motor))
-            e_deg = np.rad2deg(ref - theta_meas)
-            sq_track += e_deg * e_deg
-            sq_dp += dp_meas * dp_meas
-        _estimator_update(e, theta_meas, sum_sensor_motor / dec, dp_meas, kind, prev, xe, age, gains, steady_gain,
-                          f, b, h, xp, inn, ec, bu, z, est)
-        sum_sensor_motor = 0.0
-        if mm[0]:                                       # the multiple-model estimator (its indicator: this decision's)
-            _mmae_update(e, dp_meas, mm)
-    st[0, e], st[1, e], st[2, e], st[3, e], st[4, e] = theta, omega, xb0, xb1, hn
-    st[5, e], st[6, e], st[7, e] = dp_true, theta_meas, dp_meas
-    step_count[e] = count
-    mb[4, e], mb[5, e], mb[6, e], mb[7, e], mb[8, e] = m_ep, m_d, m_i, m_o, tau_m
-    hb[4, e], hb[5, e], hb[6, e], hb[7, e], hb[8, e] = h_ep, h_d, h_i, h_o, tau_hpd
-    stats[0, e], stats[1, e], stats[2, e], stats[3, e] = sum_m, sum_h, sum_motor, peak
-    stats[4, e], stats[5, e], stats[6, e] = sq_track, sq_dp, 1.0 if hit_any else 0.0
-
-
-_run_episode = _jit(_run_episode_py, inline="never")
-
-
-def _simulate_period(steps, dec, dt, w_ref, amp, nonlinear, s, delay_r, v_before, v_jump, noise, st, step_count,
-                     mb, mc, m_table, m_index, hb, hc, h_table, h_index, kind, prev, x, age, gains, f, b, h, x_prior,
-                     innovation, ec, mm, est, stats):
-    """Every episode's decision period (``steps`` servo samples, the estimator every ``dec``).
-
-    First each bank block (``mb``, ``hb``) switches to its sub-controllers ``m_index`` / ``h_index``
-    (gain tables ``m_table`` / ``h_table``, :func:`bank_gains`). The blocks ``st``, ``mb``, ``hb``,
-    ``step_count``, the estimator's ``prev``, ``x``, ``age``, ``x_prior``, ``innovation`` and the
-    multiple-model estimator's arrays (``mm``, :meth:`MMAEBinding.args`) are advanced in place;
-    ``est`` (angle, velocity, human torque) and ``stats`` are filled.
-    """
+    chain, estimators = _records(plain_chain, plain_estimators)
+    inp = chain.inputs
+    steps = inp.noise.shape[0]
     ref_rad = np.empty(steps)
     ref_time0 = np.nan
-    for e in range(s.shape[1]):
-        _switch(mb, mc, m_table, m_index, e)
-        _switch(hb, hc, h_table, h_index, e)
-        time0 = step_count[e] * dt
+    for e in range(inp.step_count.shape[0]):
+        time0 = inp.step_count[e] * inp.dt_s
         if time0 != ref_time0:          # episodes in step share the reference (reset together)
             for j in range(steps):
-                ref_rad[j] = amp * np.sin(w_ref * (time0 + j * dt))
+                ref_rad[j] = reference_sine(time0 + j * inp.dt_s, amplitude_rad, frequency_hz)
             ref_time0 = time0
-        _run_episode(e, steps, dec, dt, ref_rad, nonlinear, s, delay_r, v_before, v_jump, noise, st, step_count,
-                     mb, mc, hb, hc, kind, prev, x, age, gains, f, b, h, x_prior, innovation, ec, mm, est, stats)
+        inputs = PeriodInputs(ref_rad, inp.v_before, inp.v_jump, inp.delay_r, inp.noise, inp.step_count, inp.dt_s,
+                              inp.nonlinear)
+        _episode_period(e, Chain(chain.state, chain.subject, chain.machine, chain.human, inputs, chain.sums),
+                        sensor_decimation, estimators)
 
 
 def _fingerprint() -> str:
     """Hash of this module's and every declaration's source (names the on-disk cache entry)."""
     digest = hashlib.sha256(inspect.getsource(sys.modules[__name__]).encode())
-    for func in _DECLARATIONS:
-        digest.update(inspect.getsource(func).encode())
+    for source in (*_DECLARATIONS, _chain, _bindings):
+        digest.update(inspect.getsource(source).encode())
     return digest.hexdigest()[:16]
 
 
@@ -628,9 +365,28 @@ _prune_cache(_simulate, _simulate_period.__name__)
 _prune_cache(_rewards, window_reward_terms.__name__)
 
 
-def simulate_period(*args) -> None:
-    """Run the compiled decision period (arguments of :func:`_simulate_period`), compiling on first use."""
-    _simulate(*args)
+def simulate_period(chain: Chain, sensor_decimation: int, estimators: tuple, amplitude_rad: float,
+                    frequency_hz: float) -> None:
+    """Run the compiled decision period of every episode (:func:`rl.chain.decision_period`), compiling on first use.
+
+    Parameters
+    ----------
+    chain : rl.chain.Chain
+        The records, advanced in place (``chain.inputs.reference`` unused: computed per episode).
+    sensor_decimation : int
+        Servo samples per estimator update.
+    estimators : tuple
+        ``(EstimatorArrays, MMAEArrays, out (3, n))``: the estimators' arrays, advanced in place, and the
+        estimated angle, velocity and human torque after the period.
+    amplitude_rad, frequency_hz : float
+        The reference :func:`submodels.servo.reference_sine`.
+    """
+    st, subject, m, h, inp, sums = chain
+    ea, mm, out = estimators
+    plain_chain = (tuple(st), tuple(subject), (tuple(m.loops), tuple(m.table), tuple(m.const), m.index),
+                   (tuple(h.loops), tuple(h.table), tuple(h.const), h.index), tuple(inp), tuple(sums))
+    plain_estimators = ((*ea[:10], tuple(ea.const), ea.work), tuple(mm), out)
+    _simulate(plain_chain, sensor_decimation, plain_estimators, amplitude_rad, frequency_hz)
 
 
 def reward_terms(position_deg: np.ndarray, reference_deg: np.ndarray, indicator: np.ndarray

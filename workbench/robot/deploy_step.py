@@ -13,6 +13,7 @@ import time
 import numpy as np
 
 from rl.simulator import reference_angle_deg
+from submodels.servo import reference_sine_rates
 from submodels.settings import INDICATOR_LEVELS
 from workbench.robot import operator as op
 from workbench.robot import protocol as proto
@@ -70,12 +71,11 @@ class _SampleStep:
                 self._publish_decision(st, shown, est_vel, t)
         st.last_k, st.last_seq, st.last_time_s = k, frame.seq, t
         st.last_angle_deg = math.degrees(theta)
-        ts = t_session
+        ref_rate, ref_acceleration = reference_sine_rates(t_session, self._amp_rad, self.env.frequency_hz)
         proposal = op.hold_proposal(self.pause, frame.seq, t, st.machine_action) if paused else CommandProposal(
             sensor_seq_ack=frame.seq, indicator=st.indicator, machine_index=st.machine_action,
             human_index=st.human_index, ref_time_s=t, ref_angle_rad=math.radians(ref_deg),
-            ref_velocity_rad_s=self._amp_rad * self._omega * math.cos(self._omega * ts),
-            ref_acceleration_rad_s2=-self._amp_rad * self._omega ** 2 * math.sin(self._omega * ts))
+            ref_velocity_rad_s=ref_rate, ref_acceleration_rad_s2=ref_acceleration)
         sent = channel.send(proposal)
         latency = time.perf_counter() - t0
         st.step.append(latency)

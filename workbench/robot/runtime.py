@@ -241,7 +241,6 @@ class DeployRuntime(_SessionLoop, _SampleStep):
         self.indicator_pd_index = tuple(env.indicator_pd_index)
         self.events_path, self.summary_path, self.metadata_path = sidecar_paths(config.log_path)
         self._amp_rad = math.radians(env.amplitude_deg)
-        self._omega = 2.0 * math.pi * env.frequency_hz
         self.notes: list[str] = []
         self._leftover: list = []
         self._signals = _StopSignals()
