@@ -35,7 +35,7 @@ def bank_policy(tmp: Path, subject: str, setting: int, clusters: int, steps: int
     """Train the stored policy over a bank of every other bundled subject's identified model."""
     from identification import identify
     from identification.bank import build_bank
-    from rl import train
+    from rl import TrainOptions, train
     from rl.ppo_config import PPOConfig
     from workbench.pipeline import bundled_data_dir, bundled_recordings
 
@@ -46,8 +46,8 @@ def bank_policy(tmp: Path, subject: str, setting: int, clusters: int, steps: int
     bank_path = bank.save(tmp / "MODELBANK.json")
     t1 = time.perf_counter()
     out = tmp / "bank-policy"
-    train(setting, out, model_bank=bank_path, config=PPOConfig(total_steps=steps), progress=False,
-          log=lambda _s: None)
+    train(setting, out, model_bank=bank_path, config=PPOConfig(total_steps=steps),
+          options=TrainOptions(progress=False, log=lambda _s: None))
     return out, {"subjects": others, "identify_s": t1 - t0, "train_s": time.perf_counter() - t1, "steps": steps}
 
 

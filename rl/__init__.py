@@ -45,7 +45,7 @@ _SOURCES = {
     "tracking_penalty": "rl.rewards", "comfort_penalty": "rl.rewards", "effort_reward": "rl.rewards",
     "machine_reward": "rl.rewards", "combined_reward": "rl.rewards",
     # training
-    "PPOConfig": "rl.ppo_config", "DualAgentPPO": "rl.ppo", "train": "rl.training",
+    "PPOConfig": "rl.ppo_config", "DualAgentPPO": "rl.ppo", "train": "rl.training", "TrainOptions": "rl.training",
     "TrainingRun": "rl.runs", "MetricsLog": "rl.runs", "load_trainer": "rl.runs", "read_metrics": "rl.runs",
     # policies, rollouts, evaluation
     "NumpyActor": "rl.numpy_policy", "ActorsFile": "rl.numpy_policy",

@@ -140,7 +140,7 @@ def _subject(model: Any) -> SubjectModel | None:
 
 
 def _train(part: TrainPart, run_dir: Path) -> None:
-    from rl.training import train   # torch: only a worker that trains imports it
+    from rl.training import TrainOptions, train   # torch: only a worker that trains imports it
 
     setting = part.setting
     if isinstance(setting, int) and part.settings_path is not None:
@@ -158,7 +158,7 @@ def _train(part: TrainPart, run_dir: Path) -> None:
     train(setting, run_dir, model=_subject(part.model), bank=part.bank, config=None if resume else config,
           model_bank=None if resume else bank_models,
           seed=seed, env_config=EnvConfig.from_dict(dict(part.env)), resume=resume, init_from=part.init_from,
-          progress=part.progress, log=lambda _s: None)
+          options=TrainOptions(progress=part.progress, log=lambda _s: None))
 
 
 def _evaluate(part: EvaluatePart, run_dir: Path) -> dict[str, Any]:

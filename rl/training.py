@@ -288,12 +288,44 @@ def _run_updates(ppo: DualAgentPPO, env: SimEnv, run: TrainingRun, out: Path, *,
         bar.close()
 
 
+@dataclass(frozen=True)
+class TrainOptions:
+    """How :func:`train` draws a bank's episodes, checkpoints, stops and reports.
+
+    Attributes
+    ----------
+    observe_bank : bool
+        With ``model_bank``: the agents observe the MMAE posterior over the bank
+        (``EnvConfig.observed_models``).
+    perturb : int
+        With ``model_bank``: also this many perturbations of each member within its cluster's
+        spread (:func:`submodels.model_bank.perturbed_population`, seeded by the run's seed).
+    checkpoint_every : int
+        Write ``checkpoint.pt`` and ``run.json`` every this many updates (and at the end).
+    max_updates : int, optional
+        Stop after this many updates in this call (checkpointed, status ``"running"``); a
+        later ``resume=True`` call carries on. None: train to ``config.total_steps``.
+    progress : bool
+        Show a tqdm progress bar on stderr.
+    log : callable, optional
+        ``log(str)`` for one-line notes (default: the ``rl.training`` logger, level INFO).
+    tensorboard : path, optional
+        Also write the metrics to this TensorBoard log directory (the ``[tensorboard]`` extra).
+    """
+
+    observe_bank: bool = True
+    perturb: int = 0
+    checkpoint_every: int = 5
+    max_updates: int | None = None
+    progress: bool = True
+    log: Callable[[str], None] | None = None
+    tensorboard: str | Path | None = None
+
+
 def train(setting: int | Setting | None = None, out: str | Path = "run", *, model: str | Path | SubjectModel | None = None,
-          bank: str | Path | None = None, config: PPOConfig | None = None, seed: int = 0,
+          bank: str | Path | None = None, model_bank: Any = None, config: PPOConfig | None = None, seed: int = 0,
           env_config: EnvConfig | None = None, resume: bool = False, init_from: str | Path | None = None,
-          checkpoint_every: int = 5, max_updates: int | None = None, progress: bool = True,
-          log=None, tensorboard: str | Path | None = None, model_bank: Any = None,
-          observe_bank: bool = True, perturb: int = 0) -> TrainingRun:
+          options: TrainOptions | None = None) -> TrainingRun:
     """Train both agents on one setting and write the run directory ``out``.
 
     Parameters
@@ -319,23 +351,11 @@ def train(setting: int | Setting | None = None, out: str | Path = "run", *, mode
         normalisers, optimiser states, update/step counters and torch RNG state. Setting,
         subject, environment and ``config`` default to the previous run's; ``config.total_steps``
         is trained on top of the previous run's steps. The action spaces must match.
-    checkpoint_every : int
-        Write ``checkpoint.pt`` and ``run.json`` every this many updates (and at the end).
-    max_updates : int, optional
-        Stop after this many updates in this call (checkpointed, status ``"running"``); a
-        later ``resume=True`` call carries on. None: train to ``config.total_steps``.
-    progress : bool
-        Show a tqdm progress bar on stderr.
-    log : callable, optional
-        ``log(str)`` for one-line notes (default: the ``rl.train`` logger, level INFO).
-    tensorboard : path, optional
-        Also write the metrics to this TensorBoard log directory (the ``[tensorboard]`` extra).
     model_bank : path or (models, weights), optional
         Train over a bank (``MODELBANK.json``) instead of ``model``: each episode draws its subject
-        with the cluster weights. With ``observe_bank`` the agents observe the MMAE posterior over
-        it (``EnvConfig.observed_models``); ``perturb``: also this many perturbations of each member
-        within its cluster's spread (:func:`submodels.model_bank.perturbed_population`, seeded by ``seed``).
-    observe_bank : bool, perturb : int
+        with the cluster weights (``options.observe_bank``, ``options.perturb``).
+    options : TrainOptions, optional
+        Checkpoints, a stop after some updates, progress bar, notes, TensorBoard, the bank's draws.
 
     Returns
     -------
@@ -350,9 +370,10 @@ def train(setting: int | Setting | None = None, out: str | Path = "run", *, mode
         previous checkpoint stays, so ``resume=True`` carries on once there is space.
     """
     out = Path(out)
-    note = log or _LOG.info
+    opt = options or TrainOptions()
+    note = opt.log or _LOG.info
     with lock_directory(out, what="training run"):    # one writer per run directory
-        if checkpoint_every < 1:
+        if opt.checkpoint_every < 1:
             raise ConfigError("must be >= 1", column="checkpoint_every")
         if resume:
             start = _resumed_start(out, config)
@@ -362,9 +383,10 @@ def train(setting: int | Setting | None = None, out: str | Path = "run", *, mode
         elif init_from is not None:
             start = _warm_start(out, init_from, setting, model, bank, config, seed, env_config)
         else:
-            start = _fresh_start(out, setting, model, bank, config, seed, env_config, model_bank, observe_bank, perturb)
-        return _train_from(start, out, resume=resume, note=note, max_updates=max_updates,
-                           checkpoint_every=checkpoint_every, progress=progress, tensorboard=tensorboard)
+            start = _fresh_start(out, setting, model, bank, config, seed, env_config, model_bank, opt.observe_bank,
+                                 opt.perturb)
+        return _train_from(start, out, resume=resume, note=note, max_updates=opt.max_updates,
+                           checkpoint_every=opt.checkpoint_every, progress=opt.progress, tensorboard=opt.tensorboard)
 
 
 def _train_from(start: _Start, out: Path, *, resume: bool, note: Callable[[str], None], max_updates: int | None,
@@ -395,5 +417,5 @@ def _complete(ppo: DualAgentPPO, start: _Start, out: Path, wall_time_s: float) -
     start.run.save()
 
 
-__all__ = ["SimEnv", "train", "make_env", "load_population", "with_population", "resolve_setting", "load_subject",
+__all__ = ["SimEnv", "TrainOptions", "train", "make_env", "load_population", "with_population", "resolve_setting", "load_subject",
            "rollout_seed", "build_trainer"]

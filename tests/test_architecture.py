@@ -109,7 +109,7 @@ SIZED_PACKAGES = ("rl", "workbench/robot")
 MAX_PARAMETERS = 12
 #: Functions allowed more parameters: the compiled kernels' entry points, whose arguments are the
 #: arrays numba receives (``module::function``).
-KERNEL_ENTRY_POINTS: frozenset[str] = frozenset()
+KERNEL_ENTRY_POINTS: frozenset[str] = frozenset({"rl/mlp_kernels.py::_ppo_gradients"})
 
 
 def _parameter_count(node: ast.FunctionDef | ast.AsyncFunctionDef) -> int:

@@ -66,12 +66,13 @@ def without_torch(*args: str, cwd: Path, timeout: float = 300) -> subprocess.Com
 @pytest.fixture(scope="module")
 def trained_run(tmp_path_factory):
     """A tiny trained run (torch, in this process), its actors exported by training as ``actors.json``."""
-    from rl.training import train
+    from rl.training import TrainOptions, train
 
     out = tmp_path_factory.mktemp("core") / "run"
     config = PPOConfig(total_steps=2 * 30, num_envs=2, num_steps=30, num_minibatches=2, update_epochs=1,
                        hidden_units=8)
-    train(4, out, config=config, env_config=EnvConfig(episode_s=3.0), progress=False, log=lambda _s: None)
+    train(4, out, config=config, env_config=EnvConfig(episode_s=3.0),
+          options=TrainOptions(progress=False, log=lambda _s: None))
     return out
 
 

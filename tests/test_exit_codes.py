@@ -110,14 +110,15 @@ def test_a_bad_input_line_goes_to_the_log_file_too(tmp_path, capsys):
 
 
 def test_rl_notes_go_through_logging(tmp_path, capsys):
-    """``rl.train``'s notes (no ``log`` given) reach the CLI's stderr and log file through the ``rl`` logger."""
+    """``rl.training``'s notes (no ``log`` given) reach the CLI's stderr and log file through the ``rl`` logger."""
     from rl.ppo_config import PPOConfig
     from rl.simulator import EnvConfig
-    from rl.train import train
+    from rl.training import TrainOptions, train
 
     run = tmp_path / "run"
     train(4, run, config=PPOConfig(total_steps=120, num_envs=4, num_steps=30, num_minibatches=2, update_epochs=1,
-                                   hidden_units=8), env_config=EnvConfig(episode_s=3.0), progress=False)
+                                   hidden_units=8), env_config=EnvConfig(episode_s=3.0),
+                                       options=TrainOptions(progress=False))
     log = tmp_path / "wb.jsonl"
     code = main(["--log-file", str(log), "evaluate", str(run), "--episodes", "1"])
     assert code == exit_codes.OK
@@ -125,10 +126,11 @@ def test_rl_notes_go_through_logging(tmp_path, capsys):
 
     _options.configure_output(0)
     _options.configure_log_file(log)
-    train(4, run, resume=True, progress=False)                            # the run is complete: one note
+    train(4, run, resume=True,
+          options=TrainOptions(progress=False))                            # the run is complete: one note
     assert f"{run}: run already complete (1 updates)" in capsys.readouterr().err
     rows = [json.loads(ln) for ln in log.read_text().splitlines()]
-    assert rows[-1]["logger"] == "rl.train" and rows[-1]["message"] == f"{run}: run already complete (1 updates)"
+    assert rows[-1]["logger"] == "rl.training" and rows[-1]["message"] == f"{run}: run already complete (1 updates)"
     _options.configure_log_file(None)
 
 

@@ -196,11 +196,12 @@ def test_readers_need_no_lock(tmp_path):
     """``report`` of loose files reads a run directory while a writer holds it."""
     from rl.ppo_config import PPOConfig
     from rl.simulator import EnvConfig
-    from rl.train import train
+    from rl.training import TrainOptions, train
 
     run = tmp_path / "run"
     train(4, run, config=PPOConfig(total_steps=120, num_envs=4, num_steps=30, num_minibatches=2, update_epochs=1,
-                                   hidden_units=8), env_config=EnvConfig(episode_s=3.0), progress=False)
+                                   hidden_units=8), env_config=EnvConfig(episode_s=3.0),
+                                       options=TrainOptions(progress=False))
     with lock_directory(run, what="training run"):
         assert main(["report", "--run", str(run), "--out", str(tmp_path / "rep")]) == exit_codes.OK
     assert (tmp_path / "rep" / "report.html").is_file()

@@ -106,10 +106,10 @@ def _actors_file(tmp_path, cfg: EnvConfig):
 @pytest.mark.slow
 def test_train_over_a_bank_end_to_end(tmp_path):
     from rl.evaluate import evaluate_run
-    from rl.training import train
+    from rl.training import TrainOptions, train
 
     run = train(4, tmp_path / "run", model_bank=([WEAK, STRONG], [3, 1]), config=TINY,
-                env_config=EnvConfig(episode_s=3.0), progress=False, log=lambda s: None)
+                env_config=EnvConfig(episode_s=3.0), options=TrainOptions(progress=False, log=lambda s: None))
     loaded = TrainingRun.load(tmp_path / "run")
     models, weights = loaded.population_obj()
     assert [m.subject for m in models] == ["weak", "strong"] and weights.tolist() == [0.75, 0.25]
@@ -121,8 +121,8 @@ def test_train_over_a_bank_end_to_end(tmp_path):
     assert math.isfinite(ev.value) and ev.behaviour["rest_fraction"] is not None
     DeployRuntime(actors, DeployConfig("tcp://127.0.0.1:1", 1.0, tmp_path / "s.csv"), subject=WEAK)  # dims accepted
     with pytest.raises(Exception, match="not both"):
-        train(4, tmp_path / "run2", model=WEAK, model_bank=([WEAK], [1]), config=TINY, progress=False,
-              log=lambda s: None)
+        train(4, tmp_path / "run2", model=WEAK, model_bank=([WEAK], [1]), config=TINY,
+              options=TrainOptions(progress=False, log=lambda s: None))
 
 
 def test_a_hand_written_actors_file_with_a_bad_observed_model_is_refused(tmp_path):
@@ -199,14 +199,14 @@ def test_a_bank_file_carries_each_clusters_spread(tmp_path):
 
 
 def test_training_over_a_perturbed_bank_records_its_population_and_observes_the_members(tmp_path):
-    from rl.training import train
+    from rl.training import TrainOptions, train
     from identification.bank import build_bank
 
     subjects = _three_weak_one_strong()
     path = build_bank(subjects, 2, seed=0).save(tmp_path / "bank.json")
     tiny = PPOConfig(total_steps=4 * 10, num_envs=4, num_steps=10, num_minibatches=1, update_epochs=1, hidden_units=8)
-    train(4, tmp_path / "run", model_bank=path, perturb=3, config=tiny, env_config=EnvConfig(episode_s=1.0),
-          progress=False, log=lambda s: None)
+    train(4, tmp_path / "run", model_bank=path, config=tiny, env_config=EnvConfig(episode_s=1.0),
+          options=TrainOptions(perturb=3, progress=False, log=lambda s: None))
     run = TrainingRun.load(tmp_path / "run")
     models, weights = run.population_obj()
     assert len(models) == 2 + 3 and run.population["perturb"]["per_member"] == 3

@@ -28,10 +28,10 @@ FINETUNE_STEPS = 3 * 4 * 30
 
 @pytest.fixture(scope="module")
 def bank_policy(tmp_path_factory):
-    from rl import train
+    from rl import TrainOptions, train
 
     out = tmp_path_factory.mktemp("bank") / "run"
-    train(4, out, model_bank=BANK, config=TINY, progress=False, log=lambda _s: None)
+    train(4, out, model_bank=BANK, config=TINY, options=TrainOptions(progress=False, log=lambda _s: None))
     return out
 
 

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from identification.identify import identify
+from identification.subject_fit import identify
 from identification.recording import load_recording
 from identification.synthetic import SUBJECTS, subject_by_name
 from robot_helpers import RobotSimProcess, command_main  # tests dir on sys.path

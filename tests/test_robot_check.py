@@ -130,18 +130,20 @@ def test_a_robot_that_goes_away_fails_the_remaining_checks_without_a_crash():
 class _LooseTorque(RobotSimServer):
     """Accepts a CONFIGURE loosening its torque limits (quietly clamps them)."""
 
-    def _parse_configure(self, body):
+    def _parse_configure(self, msg):
         lim = self.limits
-        body = {**body, "torque_max_nm": min(body.get("torque_max_nm", 0.0), lim.torque_max_nm),
-                "torque_min_nm": max(body.get("torque_min_nm", 0.0), lim.torque_min_nm)}
-        return super()._parse_configure(body)
+        tmax, tmin = (lim.torque_max_nm if msg.torque_max_nm is None else msg.torque_max_nm,
+                      lim.torque_min_nm if msg.torque_min_nm is None else msg.torque_min_nm)
+        msg = dataclasses.replace(msg, torque_max_nm=min(tmax, lim.torque_max_nm),
+                                  torque_min_nm=max(tmin, lim.torque_min_nm))
+        return super()._parse_configure(msg)
 
 
 class _NoWatchdog(RobotSimServer):
     """Ignores its command watchdog."""
 
-    def _parse_configure(self, body):
-        cfg, extra = super()._parse_configure(body)
+    def _parse_configure(self, msg):
+        cfg, extra = super()._parse_configure(msg)
         return cfg, {**extra, "link_timeout_s": 1e9}
 
 

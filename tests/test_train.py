@@ -14,7 +14,7 @@ from rl.simulator import BatchedRehabSim, EnvConfig
 from rl.evaluate import baseline_policies, compare_policies, fixed_policy, run_episodes
 from rl.numpy_policy import ActorsFile
 from rl.ppo import PPOConfig
-from rl.training import train
+from rl.training import TrainOptions, train
 from rl.runs import TrainingRun, load_checkpoint, load_trainer, read_metrics
 from submodels.settings import load_setting
 from workbench import cli
@@ -32,7 +32,8 @@ def tiny_config(updates: int = 4) -> PPOConfig:
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("run")
-    run = train(4, out, config=tiny_config(), seed=3, env_config=SHORT, progress=False, checkpoint_every=2)
+    run = train(4, out, config=tiny_config(), seed=3, env_config=SHORT,
+                options=TrainOptions(progress=False, checkpoint_every=2))
     return out, run
 
 
@@ -82,11 +83,12 @@ def test_actors_json_is_the_trained_policy(tiny_run):
 def test_resume_is_identical_to_an_uninterrupted_run(tiny_run, tmp_path):
     out, _ = tiny_run
     part = tmp_path / "part"
-    first = train(4, part, config=tiny_config(), seed=3, env_config=SHORT, progress=False, max_updates=2)
+    first = train(4, part, config=tiny_config(), seed=3, env_config=SHORT,
+                  options=TrainOptions(progress=False, max_updates=2))
     assert first.status == "running" and first.updates == 2 and not (part / "actors.json").exists()
     with open(part / "metrics.jsonl", "a") as fh:          # a line written after the checkpoint, then a crash
         fh.write(json.dumps({"update": 3, "torn": True}) + "\n")
-    done = train(None, part, resume=True, progress=False, log=lambda s: None)
+    done = train(None, part, resume=True, options=TrainOptions(progress=False, log=lambda s: None))
     assert done.status == "complete" and done.updates == 4
     assert [r["update"] for r in read_metrics(part / "metrics.jsonl")] == [1, 2, 3, 4]
     assert not any(r.get("torn") for r in read_metrics(part / "metrics.jsonl"))
@@ -104,7 +106,8 @@ def test_warm_start_loads_the_previous_trainer_exactly(tiny_run, tmp_path, monke
     out, _ = tiny_run
     seen = {}
     monkeypatch.setattr(train_module, "_run_updates", lambda ppo, *a, **k: seen.setdefault("state", ppo.state_dict()))
-    run = train(2, tmp_path / "warm", config=tiny_config(2), seed=3, env_config=SHORT, init_from=out, progress=False)
+    run = train(2, tmp_path / "warm", config=tiny_config(2), seed=3, env_config=SHORT, init_from=out,
+                options=TrainOptions(progress=False))
     prev = load_checkpoint(out / "checkpoint.pt")
     state = seen["state"]
     assert run.status == "running" and state["update_index"] == prev["update_index"] == 4
@@ -120,7 +123,7 @@ def test_warm_start_loads_the_previous_trainer_exactly(tiny_run, tmp_path, monke
 def test_warm_start_continues_the_counters_on_the_new_setting(tiny_run, tmp_path):
     out, prev = tiny_run
     run = train(2, tmp_path / "warm", config=tiny_config(2), seed=3, env_config=SHORT, init_from=out,
-                progress=False)
+                options=TrainOptions(progress=False))
     assert run.status == "complete" and run.updates == 6 and run.setting["number"] == 2
     assert run.config.total_steps == prev.global_step + tiny_config(2).total_steps
     assert "warm start from" in run.subject_source
@@ -130,25 +133,25 @@ def test_warm_start_continues_the_counters_on_the_new_setting(tiny_run, tmp_path
             "human_pd": [{"gains": [10, 0.1]}, {"gains": [5, 0.05]}]}
     (tmp_path / "bank.json").write_text(json.dumps(bank))
     with pytest.raises(ConfigError, match="3 PIDs, the previous policy 2 actions"):
-        train(4, tmp_path / "w2", bank=tmp_path / "bank.json", init_from=out, progress=False)
+        train(4, tmp_path / "w2", bank=tmp_path / "bank.json", init_from=out, options=TrainOptions(progress=False))
     with pytest.raises(InputError, match="run.json"):
-        train(4, tmp_path / "w3", init_from=tmp_path / "nothing", progress=False)
+        train(4, tmp_path / "w3", init_from=tmp_path / "nothing", options=TrainOptions(progress=False))
 
 
 def test_training_errors_name_the_input(tiny_run, tmp_path):
     out, _ = tiny_run
     with pytest.raises(InputError, match="resume"):
-        train(4, out, config=tiny_config(), env_config=SHORT, progress=False)
+        train(4, out, config=tiny_config(), env_config=SHORT, options=TrainOptions(progress=False))
     with pytest.raises(InputError, match="run.json"):
-        train(None, tmp_path / "nothing", resume=True, progress=False)
+        train(None, tmp_path / "nothing", resume=True, options=TrainOptions(progress=False))
     with pytest.raises(InputError, match="--setting N"):
-        train(None, tmp_path / "x", progress=False)
+        train(None, tmp_path / "x", options=TrainOptions(progress=False))
     with pytest.raises(InputError, match="missing_bank.json"):
-        train(None, tmp_path / "y", bank=tmp_path / "missing_bank.json", progress=False)
+        train(None, tmp_path / "y", bank=tmp_path / "missing_bank.json", options=TrainOptions(progress=False))
     bad = tmp_path / "model.json"
     bad.write_text('{"schema": "something/else"}')
     with pytest.raises(InputError, match="model.json"):
-        train(4, tmp_path / "z", model=bad, progress=False)
+        train(4, tmp_path / "z", model=bad, options=TrainOptions(progress=False))
     with pytest.raises(InputError, match="checkpoint"):
         load_checkpoint(tmp_path / "none.pt")
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
@@ -162,7 +165,7 @@ def test_bank_file_supplies_the_sub_controllers(tmp_path):
             "human_pd": [{"gains": [10, 0.1]}, {"gains": [5, 0.05]}]}
     (tmp_path / "bank.json").write_text(json.dumps(bank))
     run = train(4, tmp_path / "run", bank=tmp_path / "bank.json", config=tiny_config(1), env_config=SHORT,
-                progress=False)
+                options=TrainOptions(progress=False))
     assert run.setting["machine_pid"] == [[20, 2, 20], [10, 1, 10], [5, 0.5, 5]]
     assert run.setting["reward"]["effort"] == 5          # setting 4's reward weights
     assert ActorsFile.load(tmp_path / "run" / "actors.json").actors["machine"].n_actions == 3

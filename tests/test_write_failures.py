@@ -151,12 +151,14 @@ def _tiny():
 
 
 def test_train_on_a_full_disk_fails_named_and_resumes_once_there_is_space(tmp_path):
-    from rl.train import train
+    from rl.training import TrainOptions, train
 
     cfg, env = _tiny()
-    whole = train(4, tmp_path / "whole", config=cfg, env_config=env, seed=2, progress=False, checkpoint_every=1)
+    whole = train(4, tmp_path / "whole", config=cfg, env_config=env, seed=2,
+                  options=TrainOptions(progress=False, checkpoint_every=1))
     run = tmp_path / "R"
-    train(4, run, config=cfg, env_config=env, seed=2, progress=False, checkpoint_every=1, max_updates=1)
+    train(4, run, config=cfg, env_config=env, seed=2,
+          options=TrainOptions(progress=False, checkpoint_every=1, max_updates=1))
     checkpoint = (run / "checkpoint.pt").read_bytes()
     run_json = (run / "run.json").read_text()
     failed = workbench("train", "--resume", "--out", str(run), "--checkpoint-every", "1", "--no-progress",
@@ -186,11 +188,11 @@ def test_identify_on_a_full_disk_writes_nothing_and_succeeds_once_there_is_space
 
 
 def test_report_on_a_full_disk_leaves_no_report_and_succeeds_once_there_is_space(tmp_path):
-    from rl.train import train
+    from rl.training import TrainOptions, train
 
     cfg, env = _tiny()
     run = tmp_path / "run"
-    train(4, run, config=cfg, env_config=env, progress=False)
+    train(4, run, config=cfg, env_config=env, options=TrainOptions(progress=False))
     out = tmp_path / "report"
     failed = workbench("report", "--run", str(run), "--out", str(out), limit_bytes=20_000)
     assert failed.returncode == exit_codes.WRITE_FAILED, failed.stderr

@@ -119,7 +119,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 @_options.locks_output()
 def run(args: argparse.Namespace) -> int:
-    from rl.training import train
+    from rl.training import TrainOptions, train
 
     if args.setting is None and args.bank is None and not args.resume:
         raise InputError("give --setting N (paper setting 1-8) or --controllers CONTROLLERS.json", column="--setting")
@@ -138,10 +138,11 @@ def run(args: argparse.Namespace) -> int:
     env_config = env_config_from_args(args.env)
     with _run_directory(args, model, to_workspace) as st:
         result = train(args.setting, st.path, model=model, bank=args.bank, config=config, seed=args.seed,
-                       env_config=env_config, resume=args.resume, checkpoint_every=args.checkpoint_every,
-                       progress=_options.progress_enabled(args), log=_options.say(args),
-                       tensorboard=args.tensorboard, model_bank=args.model_bank,
-                       observe_bank=args.observe_bank, perturb=args.perturb)
+                       env_config=env_config, resume=args.resume, model_bank=args.model_bank,
+                       options=TrainOptions(checkpoint_every=args.checkpoint_every,
+                                            progress=_options.progress_enabled(args), log=_options.say(args),
+                                            tensorboard=args.tensorboard, observe_bank=args.observe_bank,
+                                            perturb=args.perturb))
     out = st.final_path
     ret = "-" if result.final_return is None else f"{result.final_return:.6g}"
     print(f"{out}: {result.status}, {result.updates} updates, {result.global_step} steps in "
