@@ -1,6 +1,7 @@
 """``workbench robot-check``: it passes against robot-sim (with and without a session key) and fails,
 naming the check, against robot ends with one rule broken each (subclasses of the Python robot-sim)."""
 
+import dataclasses
 import math
 import os
 import signal
@@ -24,7 +25,7 @@ KEY = b"robot-check test key, 32 bytes!!"
 MARGIN_S = 1.0
 
 
-def make_server(cls=RobotSimServer, *, key=None, **kw) -> RobotSimServer:
+def make_server(cls=RobotSimServer, *, key=None, max_ack_lag_s=2.0, **kw) -> RobotSimServer:
     """The robot end under test (the one place where the tests construct a server).
 
     The acknowledgement-lag limit is 2 s, so that with the 1 s margin a robot whose heartbeats
@@ -34,7 +35,7 @@ def make_server(cls=RobotSimServer, *, key=None, **kw) -> RobotSimServer:
     from workbench.robot.server import RobotLimits, RobotSimOptions
 
     options = RobotSimOptions(**{"speed": 1.0, "sessions": None, **kw})
-    return cls(limits=RobotLimits.for_plant(PedalParams(), max_ack_lag_s=2.0), options=options, key=key)
+    return cls(limits=RobotLimits.for_plant(PedalParams(), max_ack_lag_s=max_ack_lag_s), options=options, key=key)
 
 
 def check(srv, *only, key=None, mode="bench", reset=True, **kw):

@@ -268,7 +268,7 @@ def test_robot_limits_file_errors_are_clean():
 
 
 def test_configure_sets_the_servos_dp_max_and_tracking_constant():
-    srv = robot_server_cls()
+    srv = RobotSimServer()
     cfg, _ = srv._parse_configure(proto.Configure.from_dict({**BANKS, "dp_max_n": 25.0,
                                                              "tracking_time_constant_s": 0.02}))
     assert (cfg.dp_max_n, cfg.tracking_time_constant_s) == (25.0, 0.02)
