@@ -9,19 +9,26 @@ simulation, the Kalman filter and the RL environment.
 * :mod:`submodels.recording_file`: the one reader of the recording and session formats.
 * :mod:`submodels.estimation`: the Kalman filter, RTS smoother and multiple-model estimation.
 * :mod:`submodels.errors`, :mod:`submodels.io`: the errors that name the bad input, atomic file output.
-* :mod:`submodels.lazy`: the lazily imported exports of the packages above this one.
+* :mod:`submodels.lazy`: the lazily imported exports of this package and the packages above it.
+
+Each name of ``__all__`` is imported from its module on first use, so ``import submodels`` (and
+so every ``workbench`` command) pays for neither CasADi nor python-control.
 """
 
-from submodels.biofeedback import FOPDT, SOPDT, BiofeedbackModel, biofeedback_from_dict
-from submodels.controllers import ControllerBank, PIDGains
-from submodels.errors import ConfigError, InputError
-from submodels.plant import PedalParams
-from submodels.recording_file import read_table
-from submodels.settings import RewardWeights, Setting, load_controller_bank, load_setting, load_settings
-from submodels.subject import SensorNoise, SubjectModel
+from submodels.lazy import lazy_exports
 
-__all__ = [
-    "FOPDT", "SOPDT", "BiofeedbackModel", "biofeedback_from_dict", "ControllerBank", "PIDGains",
-    "PedalParams", "RewardWeights", "Setting", "load_setting", "load_settings", "load_controller_bank",
-    "SensorNoise", "SubjectModel", "InputError", "ConfigError", "read_table",
-]
+_SOURCES = {
+    "FOPDT": "submodels.biofeedback", "SOPDT": "submodels.biofeedback",
+    "BiofeedbackModel": "submodels.biofeedback", "biofeedback_from_dict": "submodels.biofeedback",
+    "ControllerBank": "submodels.controllers", "PIDGains": "submodels.controllers",
+    "PedalParams": "submodels.plant", "RewardWeights": "submodels.settings",
+    "Setting": "submodels.settings", "load_setting": "submodels.settings",
+    "load_settings": "submodels.settings", "load_controller_bank": "submodels.settings",
+    "SensorNoise": "submodels.subject", "SubjectModel": "submodels.subject",
+    "InputError": "submodels.errors", "ConfigError": "submodels.errors",
+    "read_table": "submodels.recording_file",
+}
+
+__all__ = list(_SOURCES)
+
+lazy_exports(__name__, _SOURCES)

@@ -30,7 +30,6 @@ import math
 from dataclasses import dataclass
 from typing import Any, Sequence
 
-import control as ct
 import numpy as np
 
 from submodels.errors import ConfigError
@@ -256,6 +255,7 @@ class ControllerBank:
         ``C(z) = Kp + Ki dt / (z - 1) + Kd c (z - 1) / (z - a)``, equal to :meth:`step` without
         saturation and switching.
         """
+        import control as ct        # python-control costs a second's import: only the analysis needs it
 
         g = self.gains[i]
         dt, a, c = self.dt_s, self.filter_pole, self.filter_gain

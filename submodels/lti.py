@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-import scipy.linalg
 
 
 def zoh_discretize(a: np.ndarray, b: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
@@ -32,6 +31,8 @@ def zoh_discretize(a: np.ndarray, b: np.ndarray, dt_s: float) -> tuple[np.ndarra
     aug = np.zeros((n + m, n + m))
     aug[:n, :n] = a * dt_s
     aug[:n, n:] = b * dt_s
+    import scipy.linalg         # a tenth of a second's import, paid by the first discretisation
+
     e = scipy.linalg.expm(aug)
     return e[:n, :n], e[:n, n:]
 

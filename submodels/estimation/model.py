@@ -8,7 +8,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
 
 from submodels.errors import ConfigError
 from submodels.estimation.discretize import discretize_process_noise
@@ -138,6 +137,7 @@ class LinearGaussianModel:
 
     def filterpy(self, x0: np.ndarray):
         """A :class:`filterpy.kalman.KalmanFilter` with this model, at ``x0`` with covariance ``P0``."""
+        from filterpy.kalman import KalmanFilter      # filterpy imports scipy.stats (half a second)
 
         kf = KalmanFilter(dim_x=self.dim_x, dim_z=self.dim_z, dim_u=self.dim_u)
         kf.F, kf.B, kf.H = self.F.copy(), self.B.copy(), self.H.copy()

@@ -7,7 +7,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import minimize_scalar
 
 from submodels.errors import InputError
 from submodels.estimation.kalman import BatchedKalmanFilter
@@ -143,6 +142,7 @@ def fit_human_torque_intensity(subject: SubjectModel, dt_s: float, angle_meas_ra
     Maximises the filter's innovation log-likelihood ``sum_k log N(y_k; 0, S_k)`` over
     ``log q_tau`` (bounded scalar search). Uses the same series conventions as :func:`filter_log`.
     """
+    from scipy.optimize import minimize_scalar     # scipy.optimize: a sixth of a second's import
 
     cfg = config or FilterConfig()
 
