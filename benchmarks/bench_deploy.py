@@ -277,9 +277,10 @@ def step_pass(actors, frames: list[proto.SensorFrame], log_path: Path, lsl: str 
         return total, st2.step, None
     if consumer is not None:
         consumer.send_signal(signal.SIGCONT)
-    info = {"samples_pushed": sum(rt2.streams.pushed.values()), "push": latency_stats(push_times),
-            "samples_received_by_consumer": None}
+    streams = rt2.streams
     rt2._close_streams()                              # the consumer sees the outlets go, and reports
+    info = {"samples_pushed": sum(streams.pushed.values()), "samples_dropped": sum(streams.dropped.values()),
+            "push": latency_stats(push_times), "samples_received_by_consumer": None}
     if consumer is not None:
         info["samples_received_by_consumer"] = int(consumer.communicate(timeout=60)[0].split()[-1])
     return total, st2.step, info

@@ -21,10 +21,17 @@ the microsecond, the precision the CSV prints, so the two are equal, not merely 
 
 Channel labels, units and types are in each stream's ``desc/channels`` as the XDF meta-data
 conventions lay out; ``desc/acquisition`` names the program, ``desc/session`` the subject,
-setting, run and session file. Outlets use LSL's default asynchronous transport: a push copies
-the sample into each consumer's queue (6 minutes of data, the oldest dropped first) and returns,
-so a slow or absent consumer is never waited for (``benchmarks/bench_deploy.py`` measures the
-step with no consumer, a reading one and a stopped one).
+setting, run and session file.
+
+A push never waits in the caller: it puts the sample into a bounded queue (:class:`OutletPublisher`,
+:data:`QUEUE_SAMPLES` samples, about half a minute of a session's streams) and returns; one thread per
+set of outlets takes the samples out and pushes them to liblsl, whose asynchronous transport copies
+each into every consumer's queue (6 minutes of data, the oldest dropped first). Should liblsl stall
+(a stalled consumer, a lost CPU), the queue fills and later samples are dropped, counted per stream
+(``dropped``, with the runs of consecutive drops in ``drop_runs``) and never waited for: the
+deployment writes them to its event log (``lsl_dropped``) and its notes. ``benchmarks/bench_deploy.py``
+measures the step with no consumer, a reading one and a stopped one, ``benchmarks/bench_soak.py`` a
+consumer that stalls for 10 s in a 30-minute session.
 
 pylsl is the optional extra ``[lsl]`` and is imported on first use (:func:`import_pylsl`); the
 network configuration is liblsl's own (``LSLAPICFG``, ``lsl_api.cfg``; see ``docs/lab.md``).
@@ -33,6 +40,8 @@ network configuration is liblsl's own (``LSLAPICFG``, ``lsl_api.cfg``; see ``doc
 from __future__ import annotations
 
 import json
+import queue
+import threading
 import time
 from dataclasses import dataclass
 from typing import Any, Mapping, Sequence
@@ -155,20 +164,143 @@ def stream_info(pylsl: Any, name: str, content_type: str, channels: Sequence[Cha
     return info
 
 
-class _Outlets:
-    """Named outlets sharing one clock, a consumer wait and a closing grace period."""
+#: Capacity of an :class:`OutletPublisher`'s queue [samples]: 30 s of a session's streams (110 samples/s).
+QUEUE_SAMPLES = 3300
 
-    def __init__(self) -> None:
+
+class OutletPublisher:
+    """Pushes samples to their outlets from its own thread; :meth:`put` never waits.
+
+    Parameters
+    ----------
+    capacity : int, default :data:`QUEUE_SAMPLES`
+        Samples the queue holds; a sample put while it is full is dropped and counted.
+
+    Attributes
+    ----------
+    pushed : dict of str to int
+        Samples handed to each outlet (by name), counted by the publishing thread.
+    dropped : dict of str to int
+        Samples dropped per outlet: the queue was full, or the publisher had closed.
+    drop_runs : list of dict
+        Each run of consecutive drops: ``stream``, ``first_time_s`` and ``last_time_s`` (the samples'
+        time stamps) and ``samples``; at most :attr:`MAX_RUNS` runs are kept (``dropped`` counts all).
+    errors : list of str
+        Exceptions of the outlets' pushes (the first :attr:`MAX_RUNS`), as ``"Type: message"``.
+    """
+
+    MAX_RUNS = 100
+
+    def __init__(self, capacity: int = QUEUE_SAMPLES):
+        if capacity < 1:
+            raise ValueError(f"capacity must be at least 1, not {capacity}")
+        self._queue: queue.Queue = queue.Queue(maxsize=capacity)
+        self.pushed: dict[str, int] = {}
+        self.dropped: dict[str, int] = {}
+        self.drop_runs: list[dict[str, Any]] = []
+        self.errors: list[str] = []
+        self._in_run: set[str] = set()
+        self._closed = False
+        self._thread = threading.Thread(target=self._publish, name="lsl-publisher", daemon=True)
+        self._thread.start()
+
+    def put(self, outlet: Any, name: str, values: Sequence[Any], time_s: float) -> bool:
+        """Queue ``values`` stamped ``time_s`` for ``outlet.push_sample``; False (counted) if dropped."""
+        if not self._closed:
+            try:
+                self._queue.put_nowait((outlet, name, values, time_s))
+                self._in_run.discard(name)
+                return True
+            except queue.Full:
+                pass
+        self._drop(name, time_s)
+        return False
+
+    def _drop(self, name: str, time_s: float) -> None:
+        self.dropped[name] = self.dropped.get(name, 0) + 1
+        if name in self._in_run:
+            run = next(r for r in reversed(self.drop_runs) if r["stream"] == name)
+            run["last_time_s"] = time_s
+            run["samples"] += 1
+        elif len(self.drop_runs) < self.MAX_RUNS:
+            self._in_run.add(name)
+            self.drop_runs.append({"stream": name, "first_time_s": time_s, "last_time_s": time_s, "samples": 1})
+
+    def _publish(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is None:
+                return
+            outlet, name, values, time_s = item
+            try:
+                outlet.push_sample(values, time_s)
+            except Exception as exc:        # an outlet's failure is reported, never raised into the session
+                if len(self.errors) < self.MAX_RUNS:
+                    self.errors.append(f"{name}: {type(exc).__name__}: {exc}")
+                continue
+            self.pushed[name] = self.pushed.get(name, 0) + 1
+
+    def close(self, timeout_s: float = 2.0) -> bool:
+        """Publish what is queued (waiting up to ``timeout_s`` [s wall]), then stop; True if it all went out.
+
+        Samples still queued when the time is up (an outlet that does not return) are counted as dropped.
+        """
+        self._closed = True
+        deadline = time.monotonic() + timeout_s
+        try:
+            self._queue.put(None, timeout=timeout_s)
+        except queue.Full:
+            pass
+        self._thread.join(max(0.0, deadline - time.monotonic()))
+        if not self._thread.is_alive():
+            return True
+        while True:                             # the thread is stuck in a push: what is left is lost
+            try:
+                item = self._queue.get_nowait()
+            except queue.Empty:
+                return False
+            if item is not None:
+                self._drop(item[1], item[3])
+
+
+class _Outlets:
+    """Named outlets sharing one clock, a consumer wait, one publishing thread and a closing grace period."""
+
+    def __init__(self, capacity: int = QUEUE_SAMPLES) -> None:
         self._pylsl = import_pylsl()
         #: LSL's clock (:func:`pylsl.local_clock`) [s].
         self.clock = self._pylsl.local_clock
         self._outlets: dict[str, Any] = {}
+        self._publisher = OutletPublisher(capacity)
 
     def _open(self, name: str, content_type: str, channels: Sequence[Channel], rate_hz: float, fmt: str,
               source_id: str, program: str, session: Mapping[str, Any]) -> None:
         info = stream_info(self._pylsl, name, content_type, channels, rate_hz, fmt, source_id, program=program,
                            session=session)
         self._outlets[name] = self._pylsl.StreamOutlet(info)
+
+    def _push(self, name: str, values: Sequence[Any], time_s: float) -> None:
+        self._publisher.put(self._outlets[name], name, values, time_s)
+
+    @property
+    def pushed(self) -> dict[str, int]:
+        """Samples handed to liblsl so far, per stream name."""
+        return {name: self._publisher.pushed.get(name, 0) for name in self._outlets}
+
+    @property
+    def dropped(self) -> dict[str, int]:
+        """Samples dropped so far (the publishing queue was full), per stream name."""
+        return {name: self._publisher.dropped.get(name, 0) for name in self._outlets}
+
+    @property
+    def drop_runs(self) -> list[dict[str, Any]]:
+        """The runs of consecutive drops (:attr:`OutletPublisher.drop_runs`)."""
+        return [dict(r) for r in self._publisher.drop_runs]
+
+    @property
+    def errors(self) -> list[str]:
+        """The outlets' push failures (:attr:`OutletPublisher.errors`)."""
+        return list(self._publisher.errors)
 
     def wait_for_consumers(self, timeout_s: float) -> bool:
         """Wait up to ``timeout_s`` [s wall] until every outlet has a consumer; True if they all have."""
@@ -183,7 +315,9 @@ class _Outlets:
         return any(o.have_consumers() for o in self._outlets.values())
 
     def close(self, linger_s: float = 0.5) -> None:
-        """Destroy the outlets; with consumers connected, first ``linger_s`` [s wall] for the last samples to go out."""
+        """Publish what is queued, then destroy the outlets; with consumers connected, first ``linger_s``
+        [s wall] for the last samples to go out."""
+        self._publisher.close()
         if self._outlets and linger_s > 0 and self.have_consumers():
             time.sleep(linger_s)
         self._outlets.clear()         # the only references: pylsl destroys each outlet now
@@ -223,24 +357,18 @@ class SessionStreams(_Outlets):
         self._open(DECISIONS_STREAM, "Control", decision_channels(position_unit), decision_rate_hz, "double64",
                    f"{src}:decisions", program, meta)
         self._open(MARKERS_STREAM, "Markers", MARKER_CHANNELS, 0.0, "string", f"{src}:markers", program, meta)
-        #: Samples pushed so far, per stream name.
-        self.pushed = dict.fromkeys(self._outlets, 0)
 
     def push_pedal(self, values: Sequence[float], time_s: float) -> None:
         """One ``dammrl-pedal`` sample (:data:`PEDAL_CHANNELS` order) stamped ``time_s`` (LSL clock)."""
-        self._outlets[PEDAL_STREAM].push_sample(values, time_s)
-        self.pushed[PEDAL_STREAM] += 1
+        self._push(PEDAL_STREAM, values, time_s)
 
     def push_decision(self, values: Sequence[float], time_s: float) -> None:
         """One ``dammrl-decisions`` sample (:data:`DECISION_CHANNELS` order) stamped ``time_s`` (LSL clock)."""
-        self._outlets[DECISIONS_STREAM].push_sample(values, time_s)
-        self.pushed[DECISIONS_STREAM] += 1
+        self._push(DECISIONS_STREAM, values, time_s)
 
     def marker(self, event: str, time_s: float | None = None, **fields: Any) -> None:
         """One ``dammrl-markers`` sample (:func:`marker_text`) stamped ``time_s`` (default: now)."""
-        self._outlets[MARKERS_STREAM].push_sample([marker_text(event, **fields)],
-                                                  self.clock() if time_s is None else time_s)
-        self.pushed[MARKERS_STREAM] += 1
+        self._push(MARKERS_STREAM, [marker_text(event, **fields)], self.clock() if time_s is None else time_s)
 
 
 class MarkerStream(_Outlets):
@@ -263,8 +391,7 @@ class MarkerStream(_Outlets):
 
     def marker(self, event: str, time_s: float | None = None, **fields: Any) -> None:
         """One marker (:func:`marker_text`) stamped ``time_s`` (default: now)."""
-        self._outlets[MARKERS_STREAM].push_sample([marker_text(event, **fields)],
-                                                  self.clock() if time_s is None else time_s)
+        self._push(MARKERS_STREAM, [marker_text(event, **fields)], self.clock() if time_s is None else time_s)
 
 
 class SimTruthStream(_Outlets):
@@ -289,10 +416,10 @@ class SimTruthStream(_Outlets):
 
     def push(self, values: Sequence[float]) -> None:
         """One sample (:data:`SIM_TRUTH_CHANNELS` order), stamped now (the moment its frame is sent)."""
-        self._outlets[SIM_TRUTH_STREAM].push_sample(values, round(self.clock(), 6))
+        self._push(SIM_TRUTH_STREAM, values, round(self.clock(), 6))
 
 
 __all__ = ["PEDAL_STREAM", "DECISIONS_STREAM", "MARKERS_STREAM", "SIM_TRUTH_STREAM", "Channel", "PEDAL_CHANNELS",
-           "DECISION_CHANNELS", "SIM_TRUTH_CHANNELS", "MARKER_CHANNELS", "decision_channels", "import_pylsl",
-           "marker_text", "stream_info",
+           "DECISION_CHANNELS", "SIM_TRUTH_CHANNELS", "MARKER_CHANNELS", "QUEUE_SAMPLES", "decision_channels",
+           "import_pylsl", "marker_text", "stream_info", "OutletPublisher",
            "SessionStreams", "MarkerStream", "SimTruthStream"]

@@ -540,9 +540,12 @@ class DeployRuntime:
 
     def _close_streams(self) -> None:
         if self.streams is not None:
+            self.streams.close()
             self.notes.append("LSL: published " + ", ".join(f"{n} samples on {name}"
                                                            for name, n in self.streams.pushed.items()))
-            self.streams.close()
+            if any(self.streams.dropped.values()) or self.streams.errors:
+                self.notes.append(f"LSL: dropped {self.streams.dropped} (publishing queue full or closed); "
+                                  f"push errors {self.streams.errors[:3]}")
             self.streams = None
 
     def _marker(self, event: str, time_s: float | None = None, **fields: Any) -> None:
@@ -669,6 +672,8 @@ class DeployRuntime:
                 self._marker("later_trip", check=later.check, cause=later.cause)
         result = self._result(io, st, trip, confirmed, wall_end - wall_start)
         self._marker("session_end", outcome=result.outcome, rows=result.rows, exit_code=result.exit_code)
+        if self.streams is not None and any(self.streams.dropped.values()):
+            self._stop_path_event(events, "lsl_dropped", samples=self.streams.dropped, runs=self.streams.drop_runs)
         self._stop_path_event(events, "session_end", outcome=result.outcome, rows=result.rows,
                               exit_code=result.exit_code)
         try:
