@@ -53,7 +53,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from workbench.benchmarking import machine, pin_one_core
+from workbench.benchmarking import consumer_count, machine, pin_one_core, session_source_ids, start_lsl_consumer
 
 pin_one_core()
 # Lab Streaming Layer on loopback only, before anything imports pylsl
@@ -178,34 +178,8 @@ def bench(estimator: str, frames: list[proto.SensorFrame], tmp: Path) -> dict:
             "sustainable_rate_hz": 1e6 / step["mean_us"], "rate_at_p99_hz": 1e6 / step["p99_us"]}
 
 
-#: A consumer of the session's streams in a child process: resolves them by source id, pulls until
-#: the outlets close, then prints how many samples it received.
-CONSUMER = """
-import os, sys, pylsl
-others = sorted(os.sched_getaffinity(0) ^ set(range(os.cpu_count())))
-if others:
-    os.sched_setaffinity(0, others)           # not the benchmark's core (it would compete for it)
-inlets = []
-for sid in sys.argv[1:]:
-    found = pylsl.resolve_bypred(f"source_id='{sid}'", 1, 20.0)
-    inlets.append(pylsl.StreamInlet(found[0], max_buflen=360, recover=False))
-    inlets[-1].open_stream(20.0)
-print("ready", flush=True)
-n = 0
-while inlets:
-    for inlet in list(inlets):
-        try:
-            n += len(inlet.pull_chunk(timeout=0.005)[1])
-        except pylsl.util.LostError:
-            inlets.remove(inlet)
-print(n, flush=True)
-"""
-
-
 def _attach_consumer(rt: DeployRuntime) -> subprocess.Popen:
-    name = rt.config.log_path.name
-    ids = [f"dammrl-deploy:{name}:{kind}" for kind in ("pedal", "decisions", "markers")]
-    proc = subprocess.Popen([sys.executable, "-c", CONSUMER, *ids], stdout=subprocess.PIPE, text=True)
+    proc = start_lsl_consumer(session_source_ids(rt.config.log_path.name))
     if proc.stdout.readline().strip() != "ready" or not rt.streams.wait_for_consumers(20.0):
         proc.kill()
         raise RuntimeError("the LSL consumer did not attach")
@@ -282,7 +256,7 @@ def step_pass(actors, frames: list[proto.SensorFrame], log_path: Path, lsl: str 
     info = {"samples_pushed": sum(streams.pushed.values()), "samples_dropped": sum(streams.dropped.values()),
             "push": latency_stats(push_times), "samples_received_by_consumer": None}
     if consumer is not None:
-        info["samples_received_by_consumer"] = int(consumer.communicate(timeout=60)[0].split()[-1])
+        info["samples_received_by_consumer"] = consumer_count(consumer)
     return total, st2.step, info
 
 

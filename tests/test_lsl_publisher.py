@@ -93,3 +93,31 @@ def test_a_failing_outlet_is_reported_not_raised():
 def test_capacity_must_be_positive():
     with pytest.raises(ValueError, match="capacity"):
         OutletPublisher(0)
+
+
+def test_session_streams_count_through_a_stalled_outlet_and_after_close():
+    """The deployment's outlets (real pylsl) behind a blocked one: pushes return, drops are counted per stream."""
+    import os
+    import uuid
+
+    from lsl_fixtures import LSL_API_CFG
+
+    assert os.environ["LSLAPICFG"] == str(LSL_API_CFG)      # loopback only, before pylsl is imported
+    pytest.importorskip("pylsl")
+    from workbench.robot import lsl as wlsl
+
+    streams = wlsl.SessionStreams(subject="s", setting=1, run="r", session_file=f"p-{uuid.uuid4().hex}.csv",
+                                  sensor_rate_hz=100.0, decision_rate_hz=10.0, capacity=4)
+    blocked = BlockingOutlet()
+    streams._outlets[wlsl.PEDAL_STREAM] = blocked
+    streams.push_pedal([0.0] * len(wlsl.PEDAL_CHANNELS), 0.0)
+    assert blocked.entered.wait(DEADLINE_S)
+    for k in range(1, 11):
+        streams.push_pedal([float(k)] * len(wlsl.PEDAL_CHANNELS), 0.01 * k)
+    streams.marker("session_end", 0.2)               # queued behind the blocked pedal samples: dropped too
+    assert streams.dropped == {wlsl.PEDAL_STREAM: 6, wlsl.DECISIONS_STREAM: 0, wlsl.MARKERS_STREAM: 1}
+    blocked.release.set()
+    streams.close(linger_s=0.0)
+    assert streams.pushed == {wlsl.PEDAL_STREAM: 5, wlsl.DECISIONS_STREAM: 0, wlsl.MARKERS_STREAM: 0}
+    assert [t for _, t in blocked.samples] == [0.0, 0.01, 0.02, 0.03, 0.04]
+    assert [r["stream"] for r in streams.drop_runs] == [wlsl.PEDAL_STREAM, wlsl.MARKERS_STREAM]

@@ -271,6 +271,7 @@ class _Outlets:
         #: LSL's clock (:func:`pylsl.local_clock`) [s].
         self.clock = self._pylsl.local_clock
         self._outlets: dict[str, Any] = {}
+        self._names: list[str] = []           # every stream opened (the counts outlive the outlets)
         self._publisher = OutletPublisher(capacity)
 
     def _open(self, name: str, content_type: str, channels: Sequence[Channel], rate_hz: float, fmt: str,
@@ -278,6 +279,7 @@ class _Outlets:
         info = stream_info(self._pylsl, name, content_type, channels, rate_hz, fmt, source_id, program=program,
                            session=session)
         self._outlets[name] = self._pylsl.StreamOutlet(info)
+        self._names.append(name)
 
     def _push(self, name: str, values: Sequence[Any], time_s: float) -> None:
         self._publisher.put(self._outlets[name], name, values, time_s)
@@ -285,12 +287,12 @@ class _Outlets:
     @property
     def pushed(self) -> dict[str, int]:
         """Samples handed to liblsl so far, per stream name."""
-        return {name: self._publisher.pushed.get(name, 0) for name in self._outlets}
+        return {name: self._publisher.pushed.get(name, 0) for name in self._names}
 
     @property
     def dropped(self) -> dict[str, int]:
         """Samples dropped so far (the publishing queue was full), per stream name."""
-        return {name: self._publisher.dropped.get(name, 0) for name in self._outlets}
+        return {name: self._publisher.dropped.get(name, 0) for name in self._names}
 
     @property
     def drop_runs(self) -> list[dict[str, Any]]:
@@ -339,6 +341,8 @@ class SessionStreams(_Outlets):
         Nominal rates in robot time [Hz].
     position_unit : str, default "deg"
         The unit of pedal positions in the rewards (``EnvConfig.reward_position_unit``).
+    capacity : int, default :data:`QUEUE_SAMPLES`
+        The publishing queue's size [samples] (:class:`OutletPublisher`).
 
     Raises
     ------
@@ -347,8 +351,8 @@ class SessionStreams(_Outlets):
     """
 
     def __init__(self, *, subject: str, setting: Any, run: str, session_file: str, sensor_rate_hz: float,
-                 decision_rate_hz: float, position_unit: str = "deg"):
-        super().__init__()
+                 decision_rate_hz: float, position_unit: str = "deg", capacity: int = QUEUE_SAMPLES):
+        super().__init__(capacity)
         meta = {"subject": subject, "setting": setting, "run": run, "session_file": session_file}
         src = f"dammrl-deploy:{session_file}"
         program = "workbench deploy"
