@@ -72,7 +72,7 @@ for i in $(seq 1 "$PASSES"); do
     secs=$((SECONDS - t0))
     failures=$(grep -E '^(FAILED|ERROR) ' "$log" | sed -E 's/ - .*//' || true)
     n=$(printf '%s' "$failures" | grep -c . || true)
-    echo "pass $i: exit $code in ${secs} s, $n failing" | tee -a "$SUMMARY"
+    echo "pass $i: exit $code in ${secs} s, $n failing" >> "$SUMMARY"; echo "flake-hunt: pass $i: exit $code in ${secs} s" >&2
     [ -n "$failures" ] && printf '%s\n' "$failures" | sed 's/^/    /' >> "$SUMMARY"
     [ "$code" = 0 ] && green=$((green + 1))
     tail -n 1 "$log" | sed 's/^/    /' >> "$SUMMARY"

@@ -7,9 +7,10 @@ controller at a time, and speaks the protocol of
 robot time while it runs :class:`workbench.robot.sim.RobotPhysics` at 1 kHz, paced at
 ``speed`` times real time.
 
-Faster than real time the simulated clock is *elastic* by default: it never runs more than
-one sample ahead of the controller's acknowledgements (see ``elastic``), so a 20x session
-keeps the latency, in robot time, of a real-time one. At ``speed = 1`` it never waits.
+Faster than real time the simulated clock is *elastic* by default: from the stream's first
+sample on, it never runs more than one sample ahead of the controller's acknowledgements (see
+``elastic``), so a 20x session keeps the latency, in robot time, of a real-time one. At
+``speed = 1`` it never waits.
 
 Commands take effect at the servo sample after they arrive (their arrival is mapped from the
 wall clock to robot time), as on a real servo that polls its network buffer every sample.
@@ -865,11 +866,13 @@ class _ServoLoop:
     def _follow_controller(self) -> bool:
         """Faster than real time: never run more than max_lead ahead of the controller; True on BYE."""
         st, sess = self.st, self.sess
-        if not (self.elastic and st.stop_cause is None and st.last_ack is not None and not sess.faults_injected):
+        if not (self.elastic and st.stop_cause is None and not sess.faults_injected):
             return False
         t_k = st.k * self.period_s
         waited = False
-        while st.k - st.sample_seqs.get(st.last_ack, st.k) > self.server.max_lead_samples and st.stop_cause is None:
+        # before the first acknowledgement the lead is over "sample -1": the stream's start waits too
+        while (st.k - (-1 if st.last_ack is None else st.sample_seqs.get(st.last_ack, st.k))
+               > self.server.max_lead_samples and st.stop_cause is None):
             if proto.now_s() - st.last_rx_s > self.link_timeout_s:
                 break                                   # the watchdog trips
             waited = True
