@@ -280,7 +280,8 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--minutes", type=int, default=30, help="session length in robot minutes (default 30)")
     ap.add_argument("--speed", type=float, default=4.0, help="robot time per wall time (default 4; 1 = real time)")
-    ap.add_argument("--stall", type=float, default=10.0, help="the recorder's stall in the middle [s wall] (default 10)")
+    ap.add_argument("--stall", type=float, default=10.0,
+                    help="the recorder's stall in the middle [s wall] (default 10)")
     ap.add_argument("--out", help="also write the JSON here")
     args = ap.parse_args(argv)
     if args.minutes < 2:

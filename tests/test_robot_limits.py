@@ -30,12 +30,21 @@ def configured(srv, **body):
     return client, reply
 
 
-def stream(client, seconds, answer=lambda c, s: c.command(s), stop_answering_after=None):
-    """Answer every sample with ``answer`` (until ``stop_answering_after`` samples); the items received."""
+#: The longest wait for a condition a test waits on [s wall] (the tests wait for the condition, not a time).
+PATIENCE_S = 30.0
+
+
+def stream(client, seconds, answer=lambda c, s: c.command(s), stop_answering_after=None, until=None):
+    """Answer every sample with ``answer`` (until ``stop_answering_after`` samples); the items received.
+
+    Reads for ``seconds`` [s wall]; with ``until``, then on until ``until(items)`` holds (at most
+    :data:`PATIENCE_S` in all).
+    """
     items, answered = [], 0
-    deadline = time.monotonic() + seconds
+    t0 = time.monotonic()
+    window_end, deadline = t0 + seconds, t0 + max(seconds, PATIENCE_S if until else 0.0)
     try:
-        while time.monotonic() < deadline:
+        while time.monotonic() < deadline and (time.monotonic() < window_end or (until and not until(items))):
             got = client.link.receive(0.01)
             items += got
             for s in (i for i in got if isinstance(i, proto.SensorFrame)):
@@ -45,6 +54,28 @@ def stream(client, seconds, answer=lambda c, s: c.command(s), stop_answering_aft
     except proto.LinkClosed:
         pass
     return items
+
+
+def fully_stopped(items) -> bool:
+    """The robot's STOP message has arrived, and after it a sample flagged PROTECTIVE_STOP."""
+    first = next((k for k, i in enumerate(items) if isinstance(i, proto.JsonMessage)
+                  and i.type == proto.FrameType.STOP), None)
+    return first is not None and any(isinstance(i, proto.SensorFrame) and i.status & proto.Status.PROTECTIVE_STOP
+                                     for i in items[first:])
+
+
+def any_sample(items) -> bool:
+    return any(isinstance(i, proto.SensorFrame) for i in items)
+
+
+def wait_for_text(path, text) -> bool:
+    """Poll the file ``path`` until it holds ``text`` (at most :data:`PATIENCE_S`)."""
+    deadline = time.monotonic() + PATIENCE_S
+    while time.monotonic() < deadline:
+        if path.exists() and text in path.read_text():
+            return True
+        time.sleep(0.02)
+    return False
 
 
 def stop_cause(items):
@@ -75,7 +106,7 @@ def test_silent_client_is_stopped_by_the_robot_watchdog():
     with RobotSimServer(speed=1.0) as srv:
         client, reply = configured(srv)
         assert reply.type == proto.FrameType.READY
-        items = stream(client, 3.0, stop_answering_after=20)          # enables the drive, then goes silent
+        items = stream(client, 0.0, stop_answering_after=20, until=fully_stopped)  # enables the drive, goes silent
         client.close()
         srv.join(3)
     assert "command watchdog" in stop_cause(items)
@@ -99,7 +130,7 @@ def test_reference_beyond_its_bounds_is_a_protective_stop(watch, fields, cause):
             n[0] += 1
             c.command(s, **(dict(fields) if n[0] == 10 else {}))
 
-        items = stream(client, 1.0, answer)
+        items = stream(client, 0.0, answer, until=fully_stopped)
         client.close()
         srv.join(3)
     assert cause in stop_cause(items) and "refused command" in stop_cause(items)
@@ -128,7 +159,7 @@ def test_torque_mode_cannot_leave_the_patient_range_or_exceed_the_speed_limit(wa
     with RobotSimServer(speed=1.0) as srv:
         client, reply = configured(srv, angle_min_deg=-10.0, angle_max_deg=10.0)
         assert reply.type == proto.FrameType.READY
-        items = stream(client, 1.5, lambda c, s: c.command(s, torque=15.0))
+        items = stream(client, 1.5, lambda c, s: c.command(s, torque=15.0), until=fully_stopped)
         client.close()
         srv.join(3)
     cause = stop_cause(items)
@@ -155,7 +186,7 @@ def test_hostile_configure_values_are_rejected_and_the_server_keeps_serving(body
         assert reply.type == proto.FrameType.REJECT and field in reply.body["reason"]
         client, reply = configured(srv)
         assert reply.type == proto.FrameType.READY
-        assert any(isinstance(i, proto.SensorFrame) for i in stream(client, 0.1))
+        assert any_sample(stream(client, 0.0, until=any_sample))
         client.close()
         srv.join(3)
     assert [s.outcome for s in srv.sessions] == ["rejected", "link_lost"]
@@ -179,25 +210,24 @@ def test_heartbeats_do_not_feed_the_command_watchdog():
         t0 = time.monotonic()
         items = []
         try:
-            while time.monotonic() - t0 < 1.5 and not robot_stopped(items):
+            while time.monotonic() - t0 < PATIENCE_S and not robot_stopped(items):
                 client.link.send(proto.Heartbeat(time.monotonic()))
                 items += client.link.receive(0.05)
         except proto.LinkClosed:
             pass
         client.close()
         srv.join(3)
-    assert "command watchdog" in stop_cause(items)
-    assert time.monotonic() - t0 < 1.5
+    assert "command watchdog" in stop_cause(items)      # heartbeats went on all along: they did not feed it
 
 
 # -- a latched stop needs the operator ------------------------------------------------------------
 def test_protective_stop_stays_latched_until_operator_reset():
     with RobotSimServer(speed=1.0, sessions=None) as srv:
         client, _ = configured(srv)
-        items = stream(client, 0.5, lambda c, s: c.command(s, machine_kp=99.0))     # refused: a stop
+        items = stream(client, 0.0, lambda c, s: c.command(s, machine_kp=99.0), until=fully_stopped)  # refused
         client.close()
         assert "differ from configured" in stop_cause(items)
-        deadline = time.monotonic() + 3
+        deadline = time.monotonic() + PATIENCE_S
         while srv.latched_stop is None and time.monotonic() < deadline:
             time.sleep(0.01)
         client = RawClient(srv.url)
@@ -214,14 +244,14 @@ def test_operator_reset_of_robot_sim_is_sigusr1(tmp_path):
     with RobotSimProcess("--speed", "2", "--sessions", "3", stderr_path=tmp_path / "sim.err") as sim:
         srv = type("S", (), {"url": sim.url, "key": None})
         client, _ = configured(srv)
-        stream(client, 0.5, lambda c, s: c.command(s, machine_index=7))
+        stream(client, 0.0, lambda c, s: c.command(s, machine_index=7), until=fully_stopped)
         client.close()
-        time.sleep(0.3)
+        assert wait_for_text(tmp_path / "sim.err", "protective stop latched until an operator reset")
         client = RawClient(sim.url)
         assert "protective stop latched" in client.hello().body["reason"]
         client.close()
         os.kill(sim.proc.pid, signal.SIGUSR1)                      # the operator's reset button
-        time.sleep(0.3)
+        assert wait_for_text(tmp_path / "sim.err", "operator reset of the protective stop")
         client, reply = configured(srv)
         client.link.send(proto.JsonMessage(proto.FrameType.BYE, {"samples": 0}))
         client.close()

@@ -46,7 +46,7 @@ def test_package_import_loads_no_heavy_library(package):
 
 
 def test_every_help_loads_no_heavy_library():
-    """``workbench --help`` and each ``COMMAND --help`` in turn, as ``main`` builds them; the first to load one is named."""
+    """``workbench --help`` and each ``COMMAND --help`` in turn, as ``main`` builds them; names the first to load one."""
     commands = [name for name, _ in _command_modules()]
     assert "deploy" in commands and "train" in commands
     code = """
