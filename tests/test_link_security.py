@@ -49,10 +49,14 @@ def keyed_session(srv, key=KEY):
     return client
 
 
+#: The longest wait for a condition a test waits on [s wall] (the tests wait for the condition, not a time).
+PATIENCE_S = 30.0
+
+
 def answer_until(client, n, items, extra=None):
     """Answer samples with commands until ``n`` were sent (``extra(sample)`` then runs once); the bytes sent."""
     sent = []
-    deadline = time.monotonic() + 3
+    deadline = time.monotonic() + PATIENCE_S
     while len(sent) < n and time.monotonic() < deadline:
         got = client.link.receive(0.02)
         items += got
@@ -64,10 +68,12 @@ def answer_until(client, n, items, extra=None):
     return sent
 
 
-def collect(client, seconds, items):
-    deadline = time.monotonic() + seconds
+def collect(client, seconds, items, until=None):
+    """Add what ``client`` receives for ``seconds`` [s wall] to ``items``; with ``until``, until ``until(items)``
+    holds instead (at most :data:`PATIENCE_S`)."""
+    deadline = time.monotonic() + (seconds if until is None else PATIENCE_S)
     try:
-        while time.monotonic() < deadline:
+        while time.monotonic() < deadline and not (until is not None and until(items)):
             items += client.link.receive(0.02)
     except proto.LinkClosed:
         pass
@@ -134,7 +140,7 @@ def test_forged_command_mid_session_stops_the_robot():
             client.link.send_bytes(proto.encode(frame, client.link.next_seq(), auth=forger))
 
         answer_until(client, 10, items, forge)
-        collect(client, 0.5, items)
+        collect(client, 0, items, until=stop_of)
         client.close()
     assert "authentication failed" in stop_of(items)
     assert all(not s.status & proto.Status.DRIVE_ENABLED or s.motor_torque_nm < 20.0 for s in items
@@ -148,7 +154,7 @@ def test_replayed_frame_within_a_session_is_rejected():
         items = []
         sent = answer_until(client, 10, items)
         client.link.send_bytes(sent[3])                       # a captured frame, byte for byte
-        collect(client, 0.5, items)
+        collect(client, 0, items, until=stop_of)
         client.close()
     assert "out of order" in stop_of(items)
 
@@ -158,7 +164,7 @@ def test_frame_captured_in_another_session_is_rejected():
         client = keyed_session(srv)
         captured = answer_until(client, 5, [])
         client.close()
-        deadline = time.monotonic() + 3
+        deadline = time.monotonic() + PATIENCE_S
         while srv.latched_stop is None and time.monotonic() < deadline:
             time.sleep(0.01)
         srv.operator_reset()
@@ -166,7 +172,7 @@ def test_frame_captured_in_another_session_is_rejected():
         items = []
         collect(client, 0.05, items)
         client.link.send_bytes(captured[0])                    # seq 2 of the first session
-        collect(client, 0.5, items)
+        collect(client, 0, items, until=stop_of)
         client.close()
     assert "authentication failed" in stop_of(items)
 

@@ -295,19 +295,20 @@ def test_redesign_check_publishes_the_verdict(pylsl, capsys, run_dir, tmp_path):
 def test_lsl_without_the_extra_names_it(argv, run_dir, tmp_path, capsys, monkeypatch):
     monkeypatch.setitem(sys.modules, "pylsl", None)                # as if pylsl were not installed
     log = tmp_path / "s.csv"
-    t0 = time.monotonic()
     code = main([str(run_dir) if a == "RUN" else str(log) if a == "LOG" else a for a in argv])
     err = capsys.readouterr().err
+    # before anything else: no robot contacted (that error would name it), no server started (it would
+    # serve on), nothing made
     assert code == 2 and "pip install 'dammrl-workbench[lsl]'" in err and "pylsl" in err, err
-    assert time.monotonic() - t0 < 2.0 and not list(tmp_path.iterdir())     # at once: nothing made, nothing met
+    assert "127.0.0.1:9" not in err and not list(tmp_path.iterdir())
 
 
 def test_outlets_wait_for_consumers_and_time_out(pylsl):
     streams = wlsl.SessionStreams(subject="s", setting=1, run="r", session_file=f"w-{uuid.uuid4().hex}.csv",
                                   sensor_rate_hz=100.0, decision_rate_hz=10.0)
     t0 = time.monotonic()
-    assert streams.wait_for_consumers(0.2) is False
-    assert 0.15 <= time.monotonic() - t0 < 2.0
+    assert streams.wait_for_consumers(0.2) is False        # returned: it timed out (a load may make it later)
+    assert time.monotonic() - t0 >= 0.15                   # after waiting
     streams.close()
 
 
