@@ -19,7 +19,11 @@ Reported:
     file descriptors at the minute's end (sampled every second of wall time).
 ``rss_growth_mb``, ``fd_growth``
     the last minute's end against the first minute's end (the first minute includes the warm-up of
-    caches and allocators).
+    caches and allocators); a session that tripped is measured up to its last minute with samples,
+    and ``outcome``, ``trip`` and ``notes`` say why it ended.
+``effective_speed``
+    robot time per wall time achieved: the simulated robot waits for a controller that lags (its
+    elastic clock), so on a busy machine the session runs slower than ``--speed``.
 ``p99_last_over_first``
     the step p99 of the last minute over the first's.
 ``stall``
@@ -31,12 +35,17 @@ Reported:
 
 ``acceptance`` holds the issue's criteria (RSS growth < 20 MB, no fd growth, last-minute p99 within
 1.5x of the first's, every row logged, the stall costing the step no more than 1 ms at p99).
-A nightly real-time run: ``python benchmarks/bench_soak.py --speed 1 --out soak-nightly.json``.
+The wall-clock watchdogs of both ends (the controller's link watchdog, the robot's command watchdog)
+are ``--watchdog`` seconds, default 1: on a shared, loaded machine the 0.25 s of the hardware default
+measures the scheduler and ends the session with a protective stop, which is not what this measures
+(``tests/test_deploy.py`` checks the 0.25 s watchdog). A nightly real-time run, on a quiet machine with
+the hardware default: ``python benchmarks/bench_soak.py --speed 1 --watchdog 0.25 --out soak-nightly.json``.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import signal
@@ -64,6 +73,7 @@ from workbench.benchmarking import (  # noqa: E402
     start_lsl_consumer,
 )
 from workbench.robot.runtime import DeployConfig, DeployRuntime, load_actors  # noqa: E402
+from workbench.robot.safety import SafetyLimits  # noqa: E402
 from workbench.robot.session_log import read_session_log, sidecar_paths  # noqa: E402
 
 SENSOR_RATE_HZ = 100.0
@@ -209,15 +219,17 @@ def stall_figures(rec: Recorder, marks: dict) -> dict:
             "p99_minus_before_us": None if p_during is None or p_before is None else p_during - p_before}
 
 
-def soak(tmp: Path, minutes: int, speed: float, stall_s: float) -> dict:
+def soak(tmp: Path, minutes: int, speed: float, stall_s: float, watchdog_s: float) -> dict:
     duration_s = 60.0 * minutes
     actors, actors_path = load_actors(coach_actors_file(tmp / "actors.json", setting=SETTING))
     log_path = tmp / "soak.csv"
     hmi_port = free_port()
     rec = Recorder(int(duration_s * SENSOR_RATE_HZ) + 1000)
-    with RobotSimProcess("--speed", f"{speed:g}", "--sessions", "1", via_cli=True, timeout_s=120.0) as sim:
-        rt = DeployRuntime(actors, DeployConfig(sim.url, duration_s, log_path, hmi_port=hmi_port, lsl=True,
-                                                lsl_wait_s=30.0), actors_path=str(actors_path))
+    limits = dataclasses.replace(SafetyLimits(), link_timeout_s=watchdog_s)
+    with RobotSimProcess("--speed", f"{speed:g}", "--sessions", "1", "--link-timeout", f"{watchdog_s:g}",
+                         via_cli=True, timeout_s=120.0) as sim:
+        rt = DeployRuntime(actors, DeployConfig(sim.url, duration_s, log_path, limits=limits, hmi_port=hmi_port,
+                                                lsl=True, lsl_wait_s=30.0), actors_path=str(actors_path))
         rec.wrap(rt)
         pushed_dropped: list = [{}, {}]
         close_streams = rt._close_streams
@@ -256,7 +268,8 @@ def soak(tmp: Path, minutes: int, speed: float, stall_s: float) -> dict:
     pushed_note = [n for n in result.notes if n.startswith("LSL:")]
     robot_t = np.asarray(log.data["time_s"])
     minutes_out = per_minute(rec, log, usage.samples, minutes)
-    first, last = minutes_out[0], minutes_out[-1]
+    ran = [m for m in minutes_out if m["samples"]]            # a session that tripped ends early
+    first, last = ran[0], ran[-1]
     stall = stall_figures(rec, marks)
     stall.update(lsl=streams_info, lsl_dropped_events=drop_events, notes=pushed_note)
     gaps = np.abs(np.diff(robot_t) - 1.0 / SENSOR_RATE_HZ) > 1e-6
@@ -265,12 +278,15 @@ def soak(tmp: Path, minutes: int, speed: float, stall_s: float) -> dict:
     rss_growth = last["rss_mb"] - first["rss_mb"]
     fd_growth = last["open_fds"] - first["open_fds"]
     ratio = last["step_p99_us"] / first["step_p99_us"]
-    acceptance = {"rss_growth_below_20_mb": rss_growth < 20.0, "no_fd_growth": fd_growth <= 0,
+    acceptance = {"session_finished": result.outcome == "finished" and last["minute"] == minutes,
+                  "rss_growth_below_20_mb": rss_growth < 20.0, "no_fd_growth": fd_growth <= 0,
                   "p99_last_within_1_5x_first": ratio <= 1.5,
                   "every_row_logged": rows["logged"] == rows["expected"] and rows["time_gaps"] == 0,
                   "stall_costs_at_most_1_ms_p99": bool(stall.get("happened"))
                   and stall["p99_minus_before_us"] <= 1000.0}
-    return {"outcome": result.outcome, "exit_code": result.exit_code, "wall_s": wall_s,
+    return {"outcome": result.outcome, "exit_code": result.exit_code,
+            "trip": None if result.trip is None else result.trip.to_dict(), "notes": result.notes,
+            "robot_minutes_run": last["minute"], "wall_s": wall_s, "effective_speed": rows["logged"] / 100.0 / wall_s,
             "rss_growth_mb": rss_growth, "fd_growth": fd_growth, "p99_last_over_first": ratio,
             "rows": rows, "stall": stall, "hmi_client": hmi_counts, "per_minute": minutes_out,
             "acceptance": acceptance, "accepted": all(acceptance.values())}
@@ -282,13 +298,16 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--speed", type=float, default=4.0, help="robot time per wall time (default 4; 1 = real time)")
     ap.add_argument("--stall", type=float, default=10.0,
                     help="the recorder's stall in the middle [s wall] (default 10)")
+    ap.add_argument("--watchdog", type=float, default=1.0,
+                    help="the wall-clock watchdog of both ends [s] (default 1; the hardware default is 0.25)")
     ap.add_argument("--out", help="also write the JSON here")
     args = ap.parse_args(argv)
     if args.minutes < 2:
         ap.error("--minutes must be at least 2 (the first minute is compared with the last)")
     with tempfile.TemporaryDirectory() as d:
-        out = soak(Path(d), args.minutes, args.speed, args.stall)
-    emit({"benchmark": "bench_soak", "minutes": args.minutes, "speed": args.speed, "stall_s": args.stall, **out,
+        out = soak(Path(d), args.minutes, args.speed, args.stall, args.watchdog)
+    emit({"benchmark": "bench_soak", "minutes": args.minutes, "speed": args.speed, "stall_s": args.stall,
+          "watchdog_s": args.watchdog, **out,
           "machine": machine()}, args.out)
 
 

@@ -211,7 +211,9 @@ def test_failed_fsync_is_a_protective_stop(run_dir, tmp_path, monkeypatch):
     assert robot.stop_cause and robot.disabled_after_enable
     assert strict_summary(log)["exit_code"] == 3
     s = read_session_log(log)
-    assert 100 <= s.n_rows < 200 and not s.truncated
+    # the failure is raised at the first block after the helper thread reported it, or at the close
+    # (a thread the load delays past the last block): 100 rows at least, never a torn file
+    assert 100 <= s.n_rows <= 200 and not s.truncated
 
 
 def test_non_finite_values_never_reach_the_summary(run_dir, tmp_path):
