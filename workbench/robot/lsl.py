@@ -186,7 +186,7 @@ class OutletPublisher:
         Each run of consecutive drops: ``stream``, ``first_time_s`` and ``last_time_s`` (the samples'
         time stamps) and ``samples``; at most :attr:`MAX_RUNS` runs are kept (``dropped`` counts all).
     errors : list of str
-        Exceptions of the outlets' pushes (the first :attr:`MAX_RUNS`), as ``"Type: message"``.
+        Exceptions of the outlets' pushes (the first :attr:`MAX_RUNS`), as ``"stream: Type: message"``.
     """
 
     MAX_RUNS = 100
