@@ -137,9 +137,10 @@ class Recorder:
     """Per-sample step times and robot times, preallocated (the recording itself must not grow the process)."""
 
     def __init__(self, n: int):
-        self.step_s = np.zeros(n)
-        self.robot_s = np.zeros(n)
-        self.wall_s = np.zeros(n)
+        # filled now: np.zeros' pages would be mapped on first write, and count as the session's growth
+        self.step_s = np.full(n, np.nan)
+        self.robot_s = np.full(n, np.nan)
+        self.wall_s = np.full(n, np.nan)
         self.n = 0
 
     def wrap(self, rt: DeployRuntime) -> None:

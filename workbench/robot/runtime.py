@@ -33,6 +33,7 @@ import socket
 import threading
 import time
 import traceback
+from array import array
 from collections import deque
 from dataclasses import dataclass, field
 from datetime import datetime, timedelta, timezone
@@ -1012,10 +1013,11 @@ class _SessionState:
     queued_samples: int = 0
     rejected: int = 0
     gaps: int = 0
-    step: list = field(default_factory=list)
-    decision_step: list = field(default_factory=list)
-    arrivals: list = field(default_factory=list)
-    rtt: list = field(default_factory=list)
+    # per-sample times as packed doubles (8 bytes a sample, not a list's 32: a 40-minute session holds 240,000)
+    step: array = field(default_factory=lambda: array("d"))
+    decision_step: array = field(default_factory=lambda: array("d"))
+    arrivals: array = field(default_factory=lambda: array("d"))
+    rtt: array = field(default_factory=lambda: array("d"))
     fault_traceback: str | None = None
     lsl_time_s: float = 0.0                    # receive time of the sample in hand (the lsl_time_s column) [s]
     first_lsl_time_s: float | None = None      # ... of the session's first sample, and its robot time [s]
