@@ -16,7 +16,8 @@ Reported:
     for every minute of robot time: the step's p50/p99 (the runtime's whole per-sample path, the
     sample's decoding excepted: :meth:`DeployRuntime._on_sample` with the log row and the LSL
     pushes), the runtime's own ``step_latency_us`` column's p50/p99, the process's RSS and open
-    file descriptors at the minute's end (sampled every second of wall time).
+    file descriptors at the minute's end (sampled every second of wall time while the session runs,
+    not after its last sample, when the outlets and the HMI close).
 ``rss_growth_mb``, ``fd_growth``
     the last minute's end against the first minute's end (the first minute includes the warm-up of
     caches and allocators); a session that tripped is measured up to its last minute with samples,
@@ -195,10 +196,11 @@ def per_minute(rec: Recorder, log, usage: list[tuple[float, float, int]], minute
     logged = np.asarray(log.data["step_latency_us"]) * 1e-6
     logged_t = np.asarray(log.data["time_s"])
     out = []
+    running = [u for u in usage if len(robot) and u[0] < robot[-1]]    # not the teardown after the last sample
     for m in range(minutes):
         sel = (robot >= 60 * m) & (robot < 60 * (m + 1))
         lsel = (logged_t >= 60 * m) & (logged_t < 60 * (m + 1))
-        at_end = [u for u in usage if u[0] < 60 * (m + 1)]
+        at_end = [u for u in running if u[0] < 60 * (m + 1)]
         rss, fds = (at_end[-1][1], at_end[-1][2]) if at_end else (None, None)
         out.append({"minute": m + 1, "samples": int(sel.sum()), "step_p50_us": pct(step[sel], 50),
                     "step_p99_us": pct(step[sel], 99), "runtime_step_p50_us": pct(logged[lsel], 50),
