@@ -133,6 +133,8 @@ class _SessionLoop:
                 self._marker("later_trip", check=later.check, cause=later.cause)
         result = self._result(io, st, trip, confirmed, wall_end - wall_start)
         self._marker("session_end", outcome=result.outcome, rows=result.rows, exit_code=result.exit_code)
+        if self.streams is not None and any(self.streams.dropped.values()):
+            self._stop_path_event(events, "lsl_dropped", samples=self.streams.dropped, runs=self.streams.drop_runs)
         self._stop_path_event(events, "session_end", outcome=result.outcome, rows=result.rows,
                               exit_code=result.exit_code)
         try:

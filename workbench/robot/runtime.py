@@ -430,9 +430,12 @@ class DeployRuntime(_SessionLoop, _SampleStep):
 
     def _close_streams(self) -> None:
         if self.streams is not None:
+            self.streams.close()
             self.notes.append("LSL: published " + ", ".join(f"{n} samples on {name}"
                                                            for name, n in self.streams.pushed.items()))
-            self.streams.close()
+            if any(self.streams.dropped.values()) or self.streams.errors:
+                self.notes.append(f"LSL: dropped {self.streams.dropped} (publishing queue full or closed); "
+                                  f"push errors {self.streams.errors[:3]}")
             self.streams = None
 
     def _marker(self, event: str, time_s: float | None = None, **fields: Any) -> None:

@@ -7,9 +7,10 @@ controller at a time, and speaks the protocol of
 robot time while it runs :class:`workbench.robot.sim.RobotPhysics` at 1 kHz, paced at
 ``speed`` times real time.
 
-Faster than real time the simulated clock is *elastic* by default: it never runs more than
-one sample ahead of the controller's acknowledgements (see ``elastic``), so a 20x session
-keeps the latency, in robot time, of a real-time one. At ``speed = 1`` it never waits.
+Faster than real time the simulated clock is *elastic* by default: from the stream's first
+sample on, it never runs more than one sample ahead of the controller's acknowledgements (see
+``elastic``), so a 20x session keeps the latency, in robot time, of a real-time one. At
+``speed = 1`` it never waits.
 
 Commands take effect at the servo sample after they arrive (their arrival is mapped from the
 wall clock to robot time), as on a real servo that polls its network buffer every sample.

@@ -231,11 +231,13 @@ class _ServoLoop:
     def _follow_controller(self) -> bool:
         """Faster than real time: never run more than max_lead ahead of the controller; True on BYE."""
         st, sess = self.st, self.sess
-        if not (self.elastic and st.stop_cause is None and st.last_ack is not None and not sess.faults_injected):
+        if not (self.elastic and st.stop_cause is None and not sess.faults_injected):
             return False
         t_k = st.k * self.period_s
         waited = False
-        while st.k - st.sample_seqs.get(st.last_ack, st.k) > self.server.max_lead_samples and st.stop_cause is None:
+        # before the first acknowledgement the lead is over "sample -1": the stream's start waits too
+        while (st.k - (-1 if st.last_ack is None else st.sample_seqs.get(st.last_ack, st.k))
+               > self.server.max_lead_samples and st.stop_cause is None):
             if proto.now_s() - st.last_rx_s > self.link_timeout_s:
                 break                                   # the watchdog trips
             waited = True
