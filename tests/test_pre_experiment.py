@@ -192,15 +192,15 @@ def test_whole_chain_from_the_robot_back_to_the_robot_in_one_workspace(tmp_path,
     assert summary["exit_code"] == code
     code = main(["redesign", str(session), *ws_args, "--steps", "2048", "--episodes", "1"])
     captured = capsys.readouterr()
-    if summary["rows"] >= 600:                                     # enough of a session to re-identify from
-        assert code in (0, 1), captured.err                        # 1: the tiny retraining misses the spec
+    if code in (exit_codes.OK, exit_codes.CHECK_FAILED):           # 1: the tiny retraining misses the spec
         report = Path(captured.out.strip().splitlines()[-1])
         assert report.is_file() and report.parent.parent == ws.dir / "reports"
     else:
         # the untrained policy tripped the robot within seconds (the designed bank's stiffest PID, taken
         # after the gentler ones had integrated an error): the check runs, the re-identification refuses
-        assert code in (exit_codes.USAGE, exit_codes.BAD_INPUT)
+        assert code == exit_codes.BAD_INPUT, captured.err
         assert "FAILS the specification" in captured.err and "too short to fit" in captured.err
+        assert summary["outcome"] == "protective_stop"
     assert ws.verify() == []
 
 

@@ -115,6 +115,7 @@ class PreExperiment:
     _await = DeployRuntime._await
     _handshake = DeployRuntime._handshake
     _configure = DeployRuntime._configure
+    configure_message = DeployRuntime.configure_message
     _confirm_disabled = DeployRuntime._confirm_disabled
     _check_outputs_free = DeployRuntime._check_outputs_free
     _drain_until_bye = DeployRuntime._drain_until_bye
@@ -149,7 +150,7 @@ class PreExperiment:
         self.start_time_utc: str | None = None
         self.start_utc: str | None = None
         self.start_lsl_time_s: float | None = None
-        self.welcome: dict[str, Any] = {}
+        self.welcome: proto.Welcome | None = None
         #: Called with what the operator needs to know at the start (the command prints it).
         self.announce: Callable[[str], None] = lambda message: None
 
@@ -269,14 +270,14 @@ class PreExperiment:
                 link = self._connect()
                 try:
                     self.welcome = self._handshake(link)
-                    self.torque_mode = "torque" in (self.welcome.get("modes") or [])
+                    self.torque_mode = "torque" in (self.welcome.modes or ())
                     log = SessionLogWriter(cfg.log_path, PRE_EXPERIMENT_COLUMNS, block_rows=cfg.block_rows,
                                            fsync_every_blocks=cfg.fsync_every_blocks, overwrite=cfg.overwrite)
                     events = EventLog(self.events_path, overwrite=cfg.overwrite, clock=self.clock)
                     try:
                         self.start_utc = _iso_utc(datetime.now(timezone.utc))
                         self.start_lsl_time_s = round(self.lsl_clock(), 6)
-                        events.write("session_start", sync=True, robot=cfg.robot_url, welcome=self.welcome,
+                        events.write("session_start", sync=True, robot=cfg.robot_url, welcome=self.welcome.to_dict(),
                                      limits=cfg.limits.to_dict(), subject=self.subject_id, plan=repr(self.plan),
                                      torque_mode=self.torque_mode)
                         self._configure(link, self.welcome)
@@ -472,7 +473,7 @@ class PreExperiment:
             "calibration": {"lever_arm_m": self.subject.lever_arm_m},
             "notes": "Procedure Step 0 recorded on the robot (workbench pre-experiment)"
                      + ("" if trip is None else f"; interrupted: {trip.cause}"),
-            "session": {"robot": self.config.robot_url, "robot_name": self.welcome.get("robot"),
+            "session": {"robot": self.config.robot_url, "robot_name": None if self.welcome is None else self.welcome.robot,
                         "start_utc": self.start_utc, "start_lsl_time_s": self.start_lsl_time_s,
                         "lsl": self.config.lsl, "events": self.events_path.name},
             "extra": {"pre_experiment": {
