@@ -297,3 +297,29 @@ def test_the_robots_stop_validates_against_its_schema(sent_bodies):
 def test_each_message_declares_every_attribute_as_a_field(message):
     assert [f.name for f in dataclasses.fields(message)] == [f.name for f in message.FIELDS]
     assert list(SCHEMAS[message.TYPE]["properties"]) == [f.name for f in message.FIELDS]
+
+
+@pytest.mark.parametrize("key", [None, b"k" * 32], ids=["plain", "keyed"])
+def test_every_message_a_robot_end_sends_validates_against_its_schema(robot_server_cls, monkeypatch, tmp_path, key):
+    """What each robot end (the Python reference and the C++ end) sends in a deploy session, as received."""
+    received = []
+    original = proto.Link.receive
+
+    def recording(self, timeout_s):
+        items = original(self, timeout_s)
+        received.extend((i.type, dict(i.body)) for i in items if isinstance(i, proto.JsonMessage))
+        return items
+
+    monkeypatch.setattr(proto.Link, "receive", recording)
+    run = tmp_path / "run"
+    run.mkdir()
+    coach_actors_file(run / "actors.json", setting=3)
+    actors, path = load_actors(run)
+    with robot_server_cls(options=RobotSimOptions(speed=5.0), key=key) as srv:
+        result = DeployRuntime(actors, DeployConfig(srv.url, 0.5, tmp_path / "s.csv", session_key=key),
+                               actors_path=str(path)).run()
+        srv.join(5)
+    assert result.exit_code == 0, result.report()
+    assert {t for t, _ in received} >= {proto.FrameType.WELCOME, proto.FrameType.READY, proto.FrameType.BYE}
+    for ftype, body in received:
+        validator(ftype).validate(body)
