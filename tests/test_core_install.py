@@ -132,7 +132,7 @@ def test_train_names_the_extra_without_torch(tmp_path):
 
 
 #: The names of ``rl`` that need torch when used (``[train]``); every other export works without it.
-TORCH_BACKED = {"DualAgentPPO", "train", "export_run", "export_actors", "export_onnx"}
+TORCH_BACKED = {"DualAgentPPO", "train", "TrainOptions", "export_run", "export_actors", "export_onnx"}
 
 
 def test_package_exports_without_torch(tmp_path):
