@@ -10,6 +10,7 @@ child process (``tests/robot_helpers.RobotSimProcess``).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import threading
 import time
@@ -227,7 +228,7 @@ def test_robot_end_without_torque_mode_gets_a_position_mode_excitation(tmp_path)
 
     class SelectionOnly(PreExperiment):
         def _handshake(self, link):
-            return {**super()._handshake(link), "modes": ["selection"]}
+            return dataclasses.replace(super()._handshake(link), modes=("selection",))
 
     truth = _simulated("subject01")
     model = truth.save(tmp_path / "truth.json")
