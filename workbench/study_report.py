@@ -18,6 +18,7 @@ subject's sessions side by side (the paper's Figures 9-10 analogue).
 from __future__ import annotations
 
 import io
+import math
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -326,8 +327,12 @@ def plot_learning_curves(curves: Mapping[str, Sequence[Mapping[str, Any]]]) -> A
     axes[0].set_ylim(-0.02, 1.02)
     axes[1].set_ylabel("worst-cell tracking MSE [deg²]")
     axes[1].set_yscale("log")
+    largest = max([pt["decisions_per_subject"] for pts in curves.values() for pt in pts] + [1_000])
+    ticks = [0] + [10 ** k for k in range(3, int(math.log10(largest)) + 2)]
     for ax in axes:
-        ax.set_xscale("symlog", linthresh=1_000)
+        ax.set_xscale("symlog", linthresh=1_000, linscale=0.5)
+        ax.set_xlim(-150, largest * 2.0)
+        ax.set_xticks(ticks, ["0"] + [f"1e{k}" for k in range(3, 3 + len(ticks) - 1)])
         ax.set_xlabel("training decisions per new subject")
     axes[0].legend(fontsize=7, loc="lower right")
     fig.suptitle("What a new subject costs: the strategies' learning curves", fontsize=10)
