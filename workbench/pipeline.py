@@ -70,7 +70,7 @@ class TrainSpec:
         Paper setting number (with ``bank``: its reward weights and number are used), or a
         ready :class:`submodels.settings.Setting` (without ``bank``).
     bank : str or None
-        ``BANK.json`` path.
+        ``CONTROLLERS.json`` path.
     extra_inputs : tuple of str
         Further files the run depends on (recorded in the manifest).
     """

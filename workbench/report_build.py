@@ -3,7 +3,7 @@
 The one owner of report assembly: ``workbench report``, the pipeline's report step and the
 workbench's other reports build their sections here. The sections come from :mod:`workbench.report_sections`; the
 result files are the JSON forms of the result objects: ``MODEL.json`` (``dammrl.submodels/1``),
-``BANK.json`` (``dammrl.controller-bank/1``), run directories (``dammrl.run/1``, metrics,
+``CONTROLLERS.json`` (``dammrl.controller-bank/1``), run directories (``dammrl.run/1``, metrics,
 ``evaluation.json``, ``trace.json``), ``tables.json`` (``dammrl.tables/1`` from ``workbench
 reproduce``) and ``sweep.json`` (``dammrl.sweep/1``).
 """

@@ -1,6 +1,6 @@
 """Report sections built from the JSON forms of the workflows' result objects.
 
-Each builder takes what a result object serialises to (a subject model file, a ``BANK.json``,
+Each builder takes what a result object serialises to (a subject model file, a ``CONTROLLERS.json``,
 a training run's metrics lines, evaluation rows, session traces, specification checks) and
 returns a :class:`workbench.report.Section`. No builder computes science of its own beyond
 arranging numbers and drawing them; the one exception is the measured-versus-simulated
@@ -176,7 +176,7 @@ _HUMAN_COLS = ("indicator_level", "static_torque_nm", "peak_torque_nm", "bandwid
 
 
 def bank_section(bank: Mapping[str, Any], *, section_id: str = "bank", title: str = "Controller bank") -> Section:
-    """Designed bank (``BANK.json``, ``dammrl.controller-bank/1``): gains, metrics, constraints, presets."""
+    """Designed bank (``CONTROLLERS.json``, ``dammrl.controller-bank/1``): gains, metrics, constraints, presets."""
     rows = []
     for i, m in enumerate(bank.get("machine_pid", []) or []):
         g, met = m.get("gains", {}), m.get("metrics", {}) or {}
