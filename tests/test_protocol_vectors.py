@@ -246,16 +246,22 @@ def sent_bodies(monkeypatch):
     return sent
 
 
-@pytest.mark.parametrize("key", [None, b"k" * 32], ids=["plain", "keyed"])
-def test_every_message_of_a_deploy_session_validates_against_its_schema(sent_bodies, tmp_path, key):
+def deploy_session(server_cls, tmp_path, key):
+    """A 0.5 s deploy session of a coach's actors against a robot end of ``server_cls``; its result."""
     run = tmp_path / "run"
     run.mkdir()
     coach_actors_file(run / "actors.json", setting=3)
     actors, path = load_actors(run)
-    with RobotSimServer(options=RobotSimOptions(speed=5.0), key=key) as srv:
+    with server_cls(options=RobotSimOptions(speed=5.0), key=key) as srv:
         result = DeployRuntime(actors, DeployConfig(srv.url, 0.5, tmp_path / "s.csv", session_key=key),
                                actors_path=str(path)).run()
         srv.join(5)
+    return result
+
+
+@pytest.mark.parametrize("key", [None, b"k" * 32], ids=["plain", "keyed"])
+def test_every_message_of_a_deploy_session_validates_against_its_schema(sent_bodies, tmp_path, key):
+    result = deploy_session(RobotSimServer, tmp_path, key)
     assert result.exit_code == 0, result.report()
     types = [t for t, _ in sent_bodies]
     assert {proto.FrameType.HELLO, proto.FrameType.WELCOME, proto.FrameType.CONFIGURE, proto.FrameType.READY,
@@ -311,14 +317,7 @@ def test_every_message_a_robot_end_sends_validates_against_its_schema(robot_serv
         return items
 
     monkeypatch.setattr(proto.Link, "receive", recording)
-    run = tmp_path / "run"
-    run.mkdir()
-    coach_actors_file(run / "actors.json", setting=3)
-    actors, path = load_actors(run)
-    with robot_server_cls(options=RobotSimOptions(speed=5.0), key=key) as srv:
-        result = DeployRuntime(actors, DeployConfig(srv.url, 0.5, tmp_path / "s.csv", session_key=key),
-                               actors_path=str(path)).run()
-        srv.join(5)
+    result = deploy_session(robot_server_cls, tmp_path, key)
     assert result.exit_code == 0, result.report()
     assert {t for t, _ in received} >= {proto.FrameType.WELCOME, proto.FrameType.READY, proto.FrameType.BYE}
     for ftype, body in received:
