@@ -60,3 +60,13 @@ def robot_server_cls(request):
 
     robot_end_args(request.param)
     return robot_server(request.param)
+
+
+@pytest.fixture(scope="module")
+def coach_run_dir(tmp_path_factory):
+    """A run directory holding only a coach's ``actors.json`` (setting 3): what ``deploy`` needs of a run."""
+    from robot_helpers import coach_actors_file
+
+    d = tmp_path_factory.mktemp("run")
+    coach_actors_file(d / "actors.json", setting=3)
+    return d

@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 
 from fuzz_link import ControllerCase, deploy_against_fake
-from robot_helpers import RobotSimProcess, coach_actors_file
+from robot_helpers import RobotSimProcess
 from submodels.estimation import observers as estimators
 from workbench.robot import runtime as runtime_mod
 from workbench.robot import session_log
@@ -26,13 +26,6 @@ from workbench.robot.session_log import SessionLogWriter, read_events, read_sess
 
 pytestmark = pytest.mark.timeout(90)
 HELPERS = Path(__file__).resolve().parent / "robot_helpers.py"
-
-
-@pytest.fixture(scope="module")
-def run_dir(tmp_path_factory):
-    d = tmp_path_factory.mktemp("run")
-    coach_actors_file(d / "actors.json", setting=3)
-    return d
 
 
 def wait_for(predicate, timeout_s: float) -> bool:
@@ -66,10 +59,10 @@ def trip_events(log):
 # -- issue table, row 5: SIGTERM (and SIGINT) --------------------------------------------------------
 @pytest.mark.parametrize("sig, cause", [(signal.SIGTERM, "terminated by SIGTERM"),
                                         (signal.SIGINT, "interrupted by the operator (Ctrl-C)")])
-def test_signal_is_a_protective_stop(run_dir, tmp_path, sig, cause, robot_end):
+def test_signal_is_a_protective_stop(coach_run_dir, tmp_path, sig, cause, robot_end):
     log, err = tmp_path / "s.csv", tmp_path / "sim.err"
     with RobotSimProcess(*robot_end, "--speed", "2", "--sessions", "1", stderr_path=err) as sim:
-        proc = subprocess.Popen([sys.executable, str(HELPERS), "deploy", str(run_dir), "--robot", sim.url, "--log",
+        proc = subprocess.Popen([sys.executable, str(HELPERS), "deploy", str(coach_run_dir), "--robot", sim.url, "--log",
                                  str(log), "--duration", "30"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                 text=True)
         assert wait_for(lambda: logged_rows(log) > 60, timeout_s=60), f"no 60 rows in {log}"
@@ -89,18 +82,18 @@ def test_signal_is_a_protective_stop(run_dir, tmp_path, sig, cause, robot_end):
 
 
 # -- row 6: a HEARTBEAT reply with time_s = NaN -------------------------------------------------------
-def test_heartbeat_reply_with_nan_time_is_rejected_and_the_session_continues(run_dir, tmp_path):
+def test_heartbeat_reply_with_nan_time_is_rejected_and_the_session_continues(coach_run_dir, tmp_path):
     log = tmp_path / "s.csv"
-    result, robot = deploy_against_fake(run_dir / "actors.json", log, ControllerCase("heartbeat", 1, 20, False), 80)
+    result, robot = deploy_against_fake(coach_run_dir / "actors.json", log, ControllerCase("heartbeat", 1, 20, False), 80)
     assert result.exit_code == 0 and result.rows == 80 and result.rejected_frames == 1
     rejected = [e for e in read_events(sidecar_paths(log).events) if e["event"] == "rejected"]
     assert "HEARTBEAT field 'time_s' is not finite (nan)" in rejected[0]["reason"]
     assert strict_summary(log)["outcome"] == "finished"
 
 
-def test_repeated_invalid_heartbeat_replies_stop_cleanly(run_dir, tmp_path):
+def test_repeated_invalid_heartbeat_replies_stop_cleanly(coach_run_dir, tmp_path):
     log = tmp_path / "s.csv"
-    result, robot = deploy_against_fake(run_dir / "actors.json", log, ControllerCase("heartbeat", 3, 20, True), 80)
+    result, robot = deploy_against_fake(coach_run_dir / "actors.json", log, ControllerCase("heartbeat", 3, 20, True), 80)
     assert result.exit_code == 3 and result.trip.check == "rejected_frames"
     assert "not a request of this controller" in json.dumps(read_events(sidecar_paths(log).events))
     assert strict_summary(log)["exit_code"] == 3 and robot.stop_cause and robot.disabled_after_enable
@@ -109,16 +102,16 @@ def test_repeated_invalid_heartbeat_replies_stop_cleanly(run_dir, tmp_path):
 # -- the robot's echo of the commands ------------------------------------------------------------------
 @pytest.mark.parametrize("fault, match", [("echo_seq", "which this controller did not send"),
                                           ("echo_indicator", "the robot displays indicator")])
-def test_wrong_echo_of_the_commands_is_a_protective_stop(run_dir, tmp_path, fault, match):
+def test_wrong_echo_of_the_commands_is_a_protective_stop(coach_run_dir, tmp_path, fault, match):
     log = tmp_path / "s.csv"
-    result, robot = deploy_against_fake(run_dir / "actors.json", log, ControllerCase(fault, 2 ** 21, 30, True), 80)
+    result, robot = deploy_against_fake(coach_run_dir / "actors.json", log, ControllerCase(fault, 2 ** 21, 30, True), 80)
     assert result.exit_code == 3 and result.trip.check == "echo" and match in result.trip.cause
     assert robot.stop_cause and match in robot.stop_cause and robot.disabled_after_enable
     assert read_session_log(log).n_rows >= 30
 
 
 # -- an exception of the controller's own, a full disk, a failed fsync ------------------------------------
-def test_estimator_exception_is_a_protective_stop(run_dir, tmp_path, monkeypatch):
+def test_estimator_exception_is_a_protective_stop(coach_run_dir, tmp_path, monkeypatch):
     class Broken:
         def __init__(self, inner):
             self.inner, self.n = inner, 0
@@ -135,7 +128,7 @@ def test_estimator_exception_is_a_protective_stop(run_dir, tmp_path, monkeypatch
     real = estimators.make_estimator
     monkeypatch.setattr(runtime_mod, "make_estimator", lambda *a, **k: Broken(real(*a, **k)))
     log = tmp_path / "s.csv"
-    result, robot = deploy_against_fake(run_dir / "actors.json", log, ControllerCase("none", None, 10, False), 80)
+    result, robot = deploy_against_fake(coach_run_dir / "actors.json", log, ControllerCase("none", None, 10, False), 80)
     assert result.exit_code == 3 and result.trip.check == "controller_fault"
     assert "RuntimeError: estimator diverged" in result.trip.cause and "estimator diverged" in robot.stop_cause
     events = read_events(sidecar_paths(log).events)
@@ -161,7 +154,7 @@ class FullDisk:
         return getattr(self._fh, name)
 
 
-def test_full_disk_is_a_protective_stop(run_dir, tmp_path, monkeypatch):
+def test_full_disk_is_a_protective_stop(coach_run_dir, tmp_path, monkeypatch):
     class Writer(SessionLogWriter):
         def __init__(self, *a, **k):
             super().__init__(*a, **k)
@@ -169,7 +162,7 @@ def test_full_disk_is_a_protective_stop(run_dir, tmp_path, monkeypatch):
 
     monkeypatch.setattr(runtime_mod, "SessionLogWriter", Writer)
     log = tmp_path / "s.csv"
-    result, robot = deploy_against_fake(run_dir / "actors.json", log, ControllerCase("none", None, 10, False), 80)
+    result, robot = deploy_against_fake(coach_run_dir / "actors.json", log, ControllerCase("none", None, 10, False), 80)
     assert result.exit_code == 3 and result.trip.check == "log" and "No space left on device" in result.trip.cause
     assert robot.stop_cause and robot.disabled_after_enable
     assert strict_summary(log)["trip"]["check"] == "log" and len(trip_events(log)) == 1
@@ -196,7 +189,7 @@ def test_failed_fsync_is_raised_on_the_next_block(tmp_path, monkeypatch):
     assert w.closed
 
 
-def test_failed_fsync_is_a_protective_stop(run_dir, tmp_path, monkeypatch):
+def test_failed_fsync_is_a_protective_stop(coach_run_dir, tmp_path, monkeypatch):
     calls = []
 
     def fsync(self):
@@ -206,7 +199,7 @@ def test_failed_fsync_is_a_protective_stop(run_dir, tmp_path, monkeypatch):
 
     monkeypatch.setattr(session_log.SessionLogWriter, "_fsync", fsync)
     log = tmp_path / "s.csv"
-    result, robot = deploy_against_fake(run_dir / "actors.json", log, ControllerCase("none", None, 10, False), 200)
+    result, robot = deploy_against_fake(coach_run_dir / "actors.json", log, ControllerCase("none", None, 10, False), 200)
     assert result.exit_code == 3 and result.trip.check == "log" and "fsync" in result.trip.cause
     assert robot.stop_cause and robot.disabled_after_enable
     assert strict_summary(log)["exit_code"] == 3
@@ -216,9 +209,9 @@ def test_failed_fsync_is_a_protective_stop(run_dir, tmp_path, monkeypatch):
     assert 100 <= s.n_rows <= 200 and not s.truncated
 
 
-def test_non_finite_values_never_reach_the_summary(run_dir, tmp_path):
+def test_non_finite_values_never_reach_the_summary(coach_run_dir, tmp_path):
     log = tmp_path / "s.csv"
-    result, _ = deploy_against_fake(run_dir / "actors.json", log,
+    result, _ = deploy_against_fake(coach_run_dir / "actors.json", log,
                                     ControllerCase("nonfinite", ("time_s", math.nan), 20, True), 60)
     assert result.exit_code == 3 and result.trip.check == "non_finite"
     strict_summary(log)

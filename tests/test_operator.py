@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 from rl.simulator import EnvConfig, reference_angle_deg
-from robot_helpers import RobotSimProcess, coach_actors_file  # tests dir on sys.path
+from robot_helpers import RobotSimProcess  # tests dir on sys.path
 from workbench.robot.operator import OperatorControls, PauseClock
 from workbench.robot.runtime import DeployConfig, DeployRuntime, load_actors
 from workbench.robot.server import RobotSimOptions, RobotSimServer
@@ -31,13 +31,6 @@ from workbench.robot.session_log import read_events, read_session_log, sidecar_p
 
 pytestmark = pytest.mark.timeout(120)
 HELPERS = Path(__file__).resolve().parent / "robot_helpers.py"
-
-
-@pytest.fixture(scope="module")
-def run_dir(tmp_path_factory):
-    d = tmp_path_factory.mktemp("run")
-    coach_actors_file(d / "actors.json", setting=3)
-    return d
 
 
 def wait_for(condition, what: str, timeout_s: float = 30.0):
@@ -75,10 +68,10 @@ def check_pause(log: Path, summary: dict) -> None:
                                                                EnvConfig()), atol=1e-6)
 
 
-def test_terminal_pause_resume_and_orderly_end(run_dir, tmp_path):
+def test_terminal_pause_resume_and_orderly_end(coach_run_dir, tmp_path):
     log, err = tmp_path / "s.csv", tmp_path / "sim.err"
     with RobotSimProcess("--speed", "4", "--sessions", "2", stderr_path=err) as sim:
-        proc = subprocess.Popen([sys.executable, str(HELPERS), "deploy", str(run_dir), "--robot", sim.url, "--log",
+        proc = subprocess.Popen([sys.executable, str(HELPERS), "deploy", str(coach_run_dir), "--robot", sim.url, "--log",
                                  str(log), "--duration", "30"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                 text=True)
         try:
@@ -106,7 +99,7 @@ def test_terminal_pause_resume_and_orderly_end(run_dir, tmp_path):
         check_pause(log, summary)
         # the robot saw an orderly BYE: nothing latched, the next session is accepted and runs to its end
         log2 = tmp_path / "s2.csv"
-        again = subprocess.run([sys.executable, str(HELPERS), "deploy", str(run_dir), "--robot", sim.url, "--log",
+        again = subprocess.run([sys.executable, str(HELPERS), "deploy", str(coach_run_dir), "--robot", sim.url, "--log",
                                 str(log2), "--duration", "1"], capture_output=True, text=True, timeout=60)
         assert again.returncode == 0, again.stdout + again.stderr
         assert "session finished: 100 samples" in again.stdout
@@ -128,8 +121,8 @@ def _state(base: str) -> dict:
         return json.loads(r.read()) or {}
 
 
-def test_operator_page_needs_the_token(run_dir, tmp_path):
-    actors, path = load_actors(run_dir)
+def test_operator_page_needs_the_token(coach_run_dir, tmp_path):
+    actors, path = load_actors(coach_run_dir)
     log = tmp_path / "s.csv"
     with RobotSimServer(options=RobotSimOptions(speed=4.0, sessions=2, seed=1)) as server:
         runtime = DeployRuntime(actors, DeployConfig(server.url, 30.0, log, hmi_port=0), actors_path=str(path))
