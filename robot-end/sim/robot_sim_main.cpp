@@ -299,6 +299,7 @@ void run_session(RobotEnd& end, const Options& o, const sim::Subject& subject, C
             std::fflush(stderr);
             double number = f.arg.empty() ? 0.0 : std::strtod(f.arg.c_str(), nullptr);
             LinkFaultRequest req;
+            req.before_k = k;                          // sample k is published by the servo() below
             if (f.kind == "stall") {
                 req.kind = LinkFault::Stall;
                 req.number = f.arg.empty() ? 2.0 : number;

@@ -499,50 +499,46 @@ struct RobotEnd::Session {
         return false;
     }
 
-    // Apply queued link faults (before the next sample goes out); true when one ended the session.
-    bool apply_faults() {
-        while (const LinkFaultRequest* f = end.faults_.front()) {
-            LinkFaultRequest req = *f;
-            end.faults_.pop();
-            switch (req.kind) {
-                case LinkFault::Malformed: malformed_left = static_cast<int>(req.number); break;
-                case LinkFault::Garbage: {
-                    static const char g[] = "\x00\x13garbage-bytes\xff\xfe";
-                    send_bytes(std::vector<uint8_t>(g, g + sizeof g - 1));
-                    break;
-                }
-                case LinkFault::Oversized: {
-                    std::vector<uint8_t> b = {'D', 'M', 1, proto::SENSOR, 0xEA, 0x60};
-                    uint32_t s = next_seq();
-                    for (int sh = 24; sh >= 0; sh -= 8) b.push_back(uint8_t(s >> sh));
-                    unsigned char junk[64];
-                    RAND_bytes(junk, sizeof junk);
-                    b.insert(b.end(), junk, junk + sizeof junk);
-                    send_bytes(b);
-                    break;
-                }
-                case LinkFault::Nan: nan_field = req.field; break;
-                case LinkFault::OutOfOrder: {
-                    size_t n = static_cast<size_t>(req.number);
-                    if (recent.size() >= 2) {
-                        size_t last = recent.size() - 1;                 // recent[-n-1:-1][:n]
-                        size_t first = last >= n ? last - n : 0;
-                        for (size_t i = first; i < last; ++i) send_bytes(recent[i]);
-                    }
-                    break;
-                }
-                case LinkFault::Freeze: frozen = true; frozen_front = NAN; break;
-                case LinkFault::Disconnect: {
-                    linger l{1, 0};
-                    ::setsockopt(fd, SOL_SOCKET, SO_LINGER, &l, sizeof l);
-                    rep.outcome = "protective_stop";
-                    rep.stop_cause = "fault injection: connection reset";
-                    return true;
-                }
-                case LinkFault::Stall:
-                    std::this_thread::sleep_for(std::chrono::duration<double>(req.number));
-                    break;
+    // Put one injected link fault on the link; true when it ended the session.
+    bool apply_fault(const LinkFaultRequest& req) {
+        switch (req.kind) {
+            case LinkFault::Malformed: malformed_left = static_cast<int>(req.number); break;
+            case LinkFault::Garbage: {
+                static const char g[] = "\x00\x13garbage-bytes\xff\xfe";
+                send_bytes(std::vector<uint8_t>(g, g + sizeof g - 1));
+                break;
             }
+            case LinkFault::Oversized: {
+                std::vector<uint8_t> b = {'D', 'M', 1, proto::SENSOR, 0xEA, 0x60};
+                uint32_t s = next_seq();
+                for (int sh = 24; sh >= 0; sh -= 8) b.push_back(uint8_t(s >> sh));
+                unsigned char junk[64];
+                RAND_bytes(junk, sizeof junk);
+                b.insert(b.end(), junk, junk + sizeof junk);
+                send_bytes(b);
+                break;
+            }
+            case LinkFault::Nan: nan_field = req.field; break;
+            case LinkFault::OutOfOrder: {
+                size_t n = static_cast<size_t>(req.number);
+                if (recent.size() >= 2) {
+                    size_t last = recent.size() - 1;                 // recent[-n-1:-1][:n]
+                    size_t first = last >= n ? last - n : 0;
+                    for (size_t i = first; i < last; ++i) send_bytes(recent[i]);
+                }
+                break;
+            }
+            case LinkFault::Freeze: frozen = true; frozen_front = NAN; break;
+            case LinkFault::Disconnect: {
+                linger l{1, 0};
+                ::setsockopt(fd, SOL_SOCKET, SO_LINGER, &l, sizeof l);
+                rep.outcome = "protective_stop";
+                rep.stop_cause = "fault injection: connection reset";
+                return true;
+            }
+            case LinkFault::Stall:
+                std::this_thread::sleep_for(std::chrono::duration<double>(req.number));
+                break;
         }
         return false;
     }
@@ -609,8 +605,15 @@ struct RobotEnd::Session {
             auto items = receive(0.002);
             if (take(items)) return;
             for (;;) {
-                if (apply_faults()) return;
+                // In sample order: the simulated robot queues a fault after it published the samples
+                // before it, so a sample not yet in the ring comes after every queued fault.
                 const SampleRecord* r = end.samples_.front();
+                if (const LinkFaultRequest* f = end.faults_.front(); f && (!r || f->before_k <= r->k)) {
+                    LinkFaultRequest req = *f;
+                    end.faults_.pop();
+                    if (apply_fault(req)) return;
+                    continue;
+                }
                 if (!r) break;
                 SampleRecord rec = *r;
                 end.samples_.pop();

@@ -84,6 +84,7 @@ struct LinkFaultRequest {
     LinkFault kind = LinkFault::Garbage;
     double number = 0;     // count or seconds
     int field = 1;         // Nan: index of the SENSOR field (0 time_s .. 6 human_pd_torque_nm)
+    int64_t before_k = 0;  // the fault goes on the link after every sample k < before_k and before the others
 };
 
 struct SessionReport {
