@@ -78,7 +78,7 @@ mkdir -p "$WORK/core"
     "$WB" deploy "$WORK/exported/actors.json" --robot "$url" --duration 2 --watchdog 2.0 --log session.csv > deploy.out
     wait "$sim"
     grep -q "session finished: 200 samples" deploy.out || fail "deploy: $(cat deploy.out)"
-    "$WB" report --run "$WORK/run" --model model.json --bank controllers.json --out report > /dev/null
+    "$WB" report --run "$WORK/run" --model model.json --controllers controllers.json --out report > /dev/null
     [ -f report/report.html ] || fail "report wrote no report.html"
     "$VPY" -c 'import sys; import rl, identification, workbench; assert "torch" not in sys.modules'
 )

@@ -103,7 +103,7 @@ def test_identify_train_deploy_redesign_in_one_subject_workspace(tmp_path, capsy
     reidentified = SubjectModel.load(ws.latest("models", "model", ".json"))
     assert ws.latest("models", "model", ".json").name == "model-v002.json"
     assert reidentified.biofeedback.gain_n == pytest.approx(truth.biofeedback.gain_n, rel=0.1)
-    assert ws.latest("banks", "bank", ".json").name == "bank-v001.json"
+    assert ws.latest("controllers", "controllers", ".json").name == "controllers-v001.json"
     retrained = ws.latest("runs", "run-redesign", "")
     assert retrained.name == "run-redesign-v001"
     assert ws.relative(run) in {i["path"] for i in ws.artifact(retrained).inputs}      # warm start from the run

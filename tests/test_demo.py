@@ -73,9 +73,9 @@ def test_demo_runs_end_to_end_and_writes_a_complete_report():
     ws = SubjectWorkspace(demo["root"], "subject01", create=False)
     assert ws.verify() == []
     kinds = {a.kind for a in ws.artifacts()}
-    assert kinds == {"recordings", "models", "banks", "runs", "reports"}
+    assert kinds == {"recordings", "models", "controllers", "runs", "reports"}
     report_art = ws.artifact(rdir)
-    assert {i["path"].split("/")[0] for i in report_art.inputs} == {"models", "banks", "runs"}
+    assert {i["path"].split("/")[0] for i in report_art.inputs} == {"models", "controllers", "runs"}
     assert all(len(i["sha256"]) == 64 for i in report_art.inputs)
     data = json.loads((rdir / "report.json").read_text())
     assert [s["id"] for s in data["sections"]][:2] == ["identification", "bank"]

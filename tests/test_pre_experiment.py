@@ -173,7 +173,7 @@ def test_whole_chain_from_the_robot_back_to_the_robot_in_one_workspace(tmp_path,
     assert model.name == "model-v001.json"
     assert [i["path"] for i in ws.artifact(model).inputs] == ["recordings/rec-v001.csv"]
     assert main(["design", *ws_args, "-q"]) == 0
-    bank = ws.latest("banks", "bank", ".json")
+    bank = ws.latest("controllers", "controllers", ".json")
     assert bank is not None
     assert main(["train", "--controllers", str(bank), *ws_args, *TINY]) == 0
     run = ws.latest("runs", None, "")

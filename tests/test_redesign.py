@@ -11,6 +11,7 @@ and written with the robot's session-log writer.
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -93,7 +94,8 @@ def test_session_file_with_bad_rows_is_a_clear_error(tmp_path):
 def test_strong_subject_session_fails_and_the_redesign_meets_the_spec(tmp_path):
     demo = run_demo_once()
     assert demo["code"] == 0, demo["stderr"]
-    root = demo["root"]
+    root = tmp_path / "demo"                   # a copy: the demo's own workspace stays as test_demo checks it
+    shutil.copytree(demo["root"], root)
     ws = SubjectWorkspace(root, "subject01", create=False)
     run = ws.latest("runs", "run-s4")
     strong = truth_model("subject13")
@@ -134,7 +136,7 @@ def test_strong_subject_session_fails_and_the_redesign_meets_the_spec(tmp_path):
     assert new.max_pressure_difference_n > 50.0 and new.plant == SubjectModel.load(
         ws.dir / ws.artifact(run).inputs[0]["path"]).plant
     # every artifact is a new version beside the old ones, with its inputs recorded
-    assert res.model.name == "model-v002.json" and res.bank.name == "bank-v002.json"
+    assert res.model.name == "model-v002.json" and res.bank.name == "controllers-v002.json"
     assert res.run.name == "run-redesign-v001" and res.session.name == "session-v001.csv"
     assert (res.session.parent / "session-v001.events.jsonl").is_file()
     assert {i["path"] for i in ws.artifact(res.run).inputs} >= {ws.relative(run), ws.relative(res.bank),

@@ -193,7 +193,7 @@ def test_two_subject_study_end_to_end_and_resumed(tmp_path):
         if r["policy"] == SINGLE:
             assert run.subject["subject"] == "subject01" and not run.env_config["observed_models"]
         else:
-            bank = read_json(out / "banks" / f"fold{r['fold']}.json")
+            bank = read_json(out / "modelbanks" / f"fold{r['fold']}.json")
             assert all(r["subject"] not in e["members"] for e in bank["entries"])
             assert {m["subject"] for m in run.population["models"]} == {"subject01", "subject13"} - {r["subject"]}
             assert len(run.env_config["observed_models"]) == len(bank["entries"])
@@ -259,7 +259,7 @@ def test_own_and_fine_tuned_strategies_train_for_each_held_out_subject(tmp_path)
             assert run.global_step == r["per_subject_steps"] and not run.env_config["observed_models"]
         else:
             bank_run = TrainingRun.load(plan.out / "runs" / f"fold{r['fold']}" / "seed0" / "s4")
-            bank = read_json(out_bank := plan.out / "banks" / f"fold{r['fold']}.json")
+            bank = read_json(out_bank := plan.out / "modelbanks" / f"fold{r['fold']}.json")
             assert all(r["subject"] not in e["members"] for e in bank["entries"]), out_bank
             # warm-started from the bank policy (through the curve's earlier point): its decisions on top
             assert run.global_step == bank_run.global_step + r["per_subject_steps"]

@@ -60,10 +60,10 @@ def test_new_versions_sit_beside_old_ones_with_provenance(ws, tmp_path):
 
 def test_failed_writer_commits_nothing(ws):
     with pytest.raises(RuntimeError):
-        with ws.new_artifact("banks", "bank", ".json") as st:
+        with ws.new_artifact("controllers", "controllers", ".json") as st:
             st.path.write_text("{half")
             raise RuntimeError("writer crashed")
-    assert ws.artifacts() == [] and list((ws.dir / "banks").iterdir()) == []
+    assert ws.artifacts() == [] and list((ws.dir / "controllers").iterdir()) == []
     assert list((ws.dir / ".staging").iterdir()) == []
 
 

@@ -9,7 +9,7 @@ step       does                                                                a
 =========  ==================================================================  =============================
 import     copies the recordings (and their metadata sidecars) in              ``recordings/rec-vNNN.csv.gz``
 identify   :func:`identification.subject_fit.identify` (CasADi fits)             ``models/model-vNNN.json`` (+ ``.png``)
-design     :func:`identification.design.design_bank` on the identified model  ``banks/bank-vNNN.json``
+design     :func:`identification.design.design_bank` on the identified model  ``controllers/controllers-vNNN.json``
 train      :func:`rl.jobs.run_jobs`: :func:`rl.training.train` per setting       ``runs/run-<label>-vNNN/``
 evaluate   :func:`rl.evaluate.evaluate_run` + a greedy trace (same job)        inside the run directory
 report     :mod:`workbench.report_sections` from the artifacts above           ``reports/report-vNNN/``
@@ -64,7 +64,7 @@ class TrainSpec:
     Attributes
     ----------
     label : str
-        ``"s2"`` for paper setting 2, ``"bank"`` for the designed bank (run directory stem
+        ``"s2"`` for paper setting 2, ``"controllers"`` for the designed controller bank (run directory stem
         ``run-<label>``).
     setting : int, Setting or None
         Paper setting number (with ``bank``: its reward weights and number are used), or a
@@ -165,7 +165,7 @@ def identify_step(ws: SubjectWorkspace, recordings: Sequence[Path], *, command: 
 
 def design_step(ws: SubjectWorkspace, model_path: Path, *, reward_setting: int | None = None,
                 reward: Any = None, options: Mapping[str, Any] | None = None, command: str = "design") -> Path:
-    """Design both banks on the identified model; commits ``banks/bank-vNNN.json``.
+    """Design both banks on the identified model; commits ``controllers/controllers-vNNN.json``.
 
     The bank trains under ``reward`` (:class:`submodels.settings.RewardWeights`) or the reward
     of paper setting ``reward_setting``. ``options`` are
@@ -185,7 +185,7 @@ def design_step(ws: SubjectWorkspace, model_path: Path, *, reward_setting: int |
     except TypeError as exc:
         raise ConfigError(f"unknown bank design option: {exc}", column="design") from None
     design = design_bank(model, design=spec, reward=reward, source=ws.relative(model_path))
-    with ws.new_artifact("banks", "bank", ".json", inputs=[model_path], command=command,
+    with ws.new_artifact("controllers", "controllers", ".json", inputs=[model_path], command=command,
                          parameters={"reward_setting": reward_setting, "design": spec.to_dict(),
                                      "reward": None if reward is None else dataclasses.asdict(reward)}) as st:
         design.save(st.path)
@@ -280,7 +280,7 @@ def run_pipeline(root: str | Path, cfg: PipelineConfig, *, progress: Callable[[s
     _say(progress, f"    -> {bank}")
     specs = [TrainSpec(f"s{s}", setting=s) for s in cfg.settings]
     if cfg.train_bank:
-        specs.insert(0, TrainSpec("bank", setting=cfg.bank_reward_setting, bank=str(bank)))
+        specs.insert(0, TrainSpec("controllers", setting=cfg.bank_reward_setting, bank=str(bank)))
     t = step(4, f"train and evaluate {len(specs)} run(s): {', '.join(s.label for s in specs)}")
     runs = train_step(ws, specs, model, TrainBudget(cfg.steps, cfg.seed, cfg.eval_episodes, cfg.env, cfg.ppo),
                       workers=cfg.workers, command=command, progress=progress,

@@ -340,7 +340,7 @@ def _previous_policy(ws: SubjectWorkspace, run: str | Path | None, model: str | 
             path = ws.dir / inp["path"]
             if inp["path"].startswith("models/") and model_path is None:
                 model_path = path
-            elif inp["path"].startswith("banks/") and bank_path is None:
+            elif inp["path"].startswith("controllers/") and bank_path is None:
                 bank_path = path
     except InputError:  # a run that is not a workspace artifact: its own record is all there is
         pass

@@ -224,7 +224,7 @@ def build_report(ws: SubjectWorkspace, *, model: Path | None, bank: Path | None,
 
 
 def _newest_runs(ws: Any) -> dict[str, Path]:
-    """The newest version of each run stem (``run-bank``, ``run-s2``, ...)."""
+    """The newest version of each run stem (``run-controllers``, ``run-s2``, ...)."""
     newest: dict[str, tuple[int, Path]] = {}
     for a in ws.artifacts("runs"):
         m = re.match(r"^run-(.+)-v(\d+)$", Path(a.path).name)
@@ -242,7 +242,7 @@ def workspace_report(root: str | Path, subject: str, *, model: str | None = None
 
     ws = SubjectWorkspace(root, subject, create=False)
     model_p = Path(model) if model else ws.latest("models", "model", ".json")
-    bank_p = Path(bank) if bank else ws.latest("banks", "bank", ".json")
+    bank_p = Path(bank) if bank else ws.latest("controllers", "controllers", ".json")
     run_map = {run_label(r): Path(r) for r in runs} if runs else _newest_runs(ws)
     if model_p is None and bank_p is None and not run_map:
         raise InputError("the subject's workspace has no model, bank or run yet", path=ws.dir)

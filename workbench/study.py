@@ -14,7 +14,7 @@ what Step 3 (redesign) is for. :func:`run_study` runs that protocol on any set o
    folds; K = the number of subjects (the default) is leave-one-out. Fold k's model bank
    (:func:`fold_bank`, :func:`identification.bank.build_bank`) clusters the identified models of
    every subject *outside* fold k, so no subject is ever tested on a bank that contains it
-   (``OUT/banks/fold<k>.json``).
+   (``OUT/modelbanks/fold<k>.json``).
 3. **Training** (:func:`rl.jobs.run_jobs`; resumable run directories): per setting and seed,
    the *single-model* policy on the reference subject's identified model (the paper's subject 1;
    ``OUT/runs/single/seed<S>/s<N>/``, one policy tested on every subject) and, per fold, the
@@ -472,11 +472,11 @@ def identify_stage(plan: StudyPlan, progress: StudyProgress) -> dict[str, Subjec
 
 
 def bank_stage(plan: StudyPlan, models: Mapping[str, SubjectModel]) -> list[dict[str, Any]]:
-    """Every fold's bank (``OUT/banks/fold<k>.json``) of the subjects outside it."""
+    """Every fold's model bank (``OUT/modelbanks/fold<k>.json``) of the subjects outside it."""
     banks = []
     for k, tested in enumerate(plan.folds):
         bank = fold_bank(models, tested, clusters=plan.budget.clusters, seed=0)
-        path = bank.save(plan.out / "banks" / f"fold{k}.json")
+        path = bank.save(plan.out / "modelbanks" / f"fold{k}.json")
         banks.append({"fold": k, "tested": list(tested), "bank": str(path), "members": bank.members,
                       "representatives": bank.representatives, "weights": [float(w) for w in bank.weights],
                       "gains_n": [float(m.biofeedback.gain_n) for m in bank.models]})

@@ -6,7 +6,7 @@ Layout (``ROOT`` is the workspace root, e.g. ``./demo-out``)::
         manifest.json            provenance of every artifact (schema ``dammrl.workspace/1``)
         recordings/              pre-experiment recordings (copied in, never edited)
         models/                  identified subject models   (model-v001.json, model-v002.json, ...)
-        banks/                   designed controller banks   (bank-v001.json, ...)
+        controllers/             designed controller banks   (controllers-v001.json, ...)
         runs/                    training runs               (run-v001/, ...)
         sessions/                robot session logs          (session-v001.csv, ...)
         reports/                 generated reports           (report-v001/, ...)
@@ -53,7 +53,7 @@ from submodels.locking import lock_directory
 
 MANIFEST_SCHEMA = "dammrl.workspace/1"
 #: The artifact kinds, one sub-directory each.
-KINDS: tuple[str, ...] = ("recordings", "models", "banks", "runs", "sessions", "reports", "estimates", "evaluations",
+KINDS: tuple[str, ...] = ("recordings", "models", "controllers", "runs", "sessions", "reports", "estimates", "evaluations",
                           "exports")
 #: Distributions whose versions every manifest entry records (absent ones are skipped).
 TRACKED_PACKAGES: tuple[str, ...] = ("dammrl-workbench", "numpy", "scipy", "casadi", "control", "filterpy",

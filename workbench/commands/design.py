@@ -2,7 +2,7 @@
 
 Writes ``CONTROLLERS.json`` (schema ``dammrl.controller-bank/1``): each controller's gains and metrics,
 the constraints and whether each member meets them (checked by simulation), and the paper's
-presets evaluated with the same metrics. ``workbench train --bank CONTROLLERS.json`` and the
+presets evaluated with the same metrics. ``workbench train --controllers CONTROLLERS.json`` and the
 environment accept it in place of a preset (:func:`identification.design.load_controller_bank`).
 """
 
@@ -39,7 +39,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--keep-failed", action="store_true",
                         help="write the bank even when a member misses its constraints (exit code 1 either way)")
     _options.add_workspace(parser, workspace_help="read the subject's newest model and write the bank into its "
-                           "workspace as banks/bank-vNNN.json")
+                           "workspace as controllers/controllers-vNNN.json")
 
 
 @_options.locks_output()
@@ -83,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
         return exit_codes.CHECK_FAILED
     if to_workspace:
         ws = _options.workspace(args, create=True)
-        with ws.new_artifact("banks", "bank", ".json", inputs=[model_path], command="workbench design",
+        with ws.new_artifact("controllers", "controllers", ".json", inputs=[model_path], command="workbench design",
                              parameters={"design": spec.to_dict(), "reward_setting": args.reward_setting}) as st:
             bank.save(st.path)
         out = st.final_path

@@ -6,7 +6,7 @@ Two sources:
   newest run of each kind (or the ``--run`` directories given); the report is committed to
   ``subjects/ID/reports/report-vNNN/``;
 * loose result files (``--tables tables.json`` from ``workbench reproduce``, ``--sweep
-  sweep.json`` from ``workbench sweep``, ``--model``, ``--bank``, ``--run``) into ``--out DIR``.
+  sweep.json`` from ``workbench sweep``, ``--model``, ``--controllers``, ``--run``) into ``--out DIR``.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     _options.add_workspace(parser, workspace_help="report the subject's newest artefacts and commit the report to "
                            "its workspace as reports/report-vNNN/")
     parser.add_argument("--model", metavar="MODEL.json", help="subject model (default: the workspace's newest)")
-    parser.add_argument("--bank", metavar="CONTROLLERS.json", help="controller bank (default: the workspace's newest)")
+    parser.add_argument("--controllers", dest="bank", metavar="CONTROLLERS.json", help="controller bank (default: the workspace's newest)")
     parser.add_argument("--run", action="append", default=[], metavar="RUN",
                         help="training run directory (repeatable; default: the newest run of each kind)")
     parser.add_argument("--tables", metavar="tables.json", help="reproduced tables (workbench reproduce)")
@@ -48,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.out:
         raise InputError("give --workspace ROOT --subject ID, or --out DIR with result files", column="--out")
     if not any((args.model, args.bank, args.run, args.tables, args.sweep)):
-        raise InputError("nothing to report: give --tables, --sweep, --model, --bank or --run", column="--out")
+        raise InputError("nothing to report: give --tables, --sweep, --model, --controllers or --run", column="--out")
     paths = build_files_report(Path(args.out), model=args.model, bank=args.bank, runs=args.run,
                                tables=args.tables, sweep=args.sweep, title=args.title)
     print(paths["html"])

@@ -19,7 +19,7 @@ HELP = ("identify every subject, train settings on subject 1, over leave-one-out
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, metavar="DIR",
-                        help="output directory (models/, banks/, runs/, sessions/, tests/, redesign/, the report); "
+                        help="output directory (models/, modelbanks/, runs/, sessions/, tests/, redesign/, the report); "
                              "running again with the same arguments resumes")
     parser.add_argument("--data", default=None, metavar="DIR",
                         help="directory of recordings, grouped by subject (default: the bundled 13-subject study)")

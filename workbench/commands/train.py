@@ -97,9 +97,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--perturb", type=int, default=0, metavar="N",
                         help="with --model-bank, also train on N perturbations of each bank member within its "
                              "cluster's spread (gain, delay, rise time; seeded by --seed; default 0)")
-    parser.add_argument("--controllers", "--bank", dest="bank", default=None, metavar="CONTROLLERS.json",
+    parser.add_argument("--controllers", dest="bank", default=None, metavar="CONTROLLERS.json",
                         help="designed sub-controller banks (dammrl.controller-bank/1, from workbench design) instead "
-                             "of the paper's; --bank is the old name of this option, still accepted")
+                             "of the paper's")
     parser.add_argument("--seed", type=int, default=0, help="seed of torch and of every rollout (default 0)")
     parser.add_argument("--out", default=None, metavar="RUN",
                         help="run directory to write, or --workspace DIR --subject ID")
@@ -113,7 +113,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(the [tensorboard] extra)")
     _options.add_progress(parser, "a progress bar")
     _options.add_workspace(parser, workspace_help="train on the subject's newest model (unless --model) and commit "
-                           "the run to its workspace as runs/run-sN-vNNN/ (run-bank-vNNN/ with --controllers)")
+                           "the run to its workspace as runs/run-sN-vNNN/ (run-controllers-vNNN/ with --controllers)")
     add_ppo_arguments(parser)
 
 
@@ -157,7 +157,7 @@ def _run_directory(args: argparse.Namespace, model: str | None, to_workspace: bo
         yield types.SimpleNamespace(path=args.out, final_path=args.out)
         return
     ws = _options.workspace(args, create=True)
-    label = "bank" if args.bank else f"s{args.setting}"
+    label = "controllers" if args.bank else f"s{args.setting}"
     inputs = [p for p in (model, args.bank, args.model_bank) if p is not None]
     params = {"setting": args.setting, "bank": args.bank, "model": model, "model_bank": args.model_bank,
               "observe_bank": args.observe_bank, "perturb": args.perturb, "env": args.env or [],
