@@ -56,22 +56,22 @@ def own_policy(tmp: Path, subject: str, setting: int, steps: int, seed: int) -> 
     from workbench import pipeline
     from workbench.redesign_loop import check_simulated, simulate_step
     from workbench.session_spec import SessionSpec
-    from submodels.subject import SubjectModel
+    from submodels.subject import ModelFile
     from workbench.workspace import SubjectWorkspace, import_recordings
 
     stages = {}
     t = time.perf_counter()
     ws = SubjectWorkspace(tmp / "own", subject)
     recs = import_recordings(ws, pipeline.bundled_recordings(subject), command="bench")
-    model_path = pipeline.identify_step(ws, recs, command="bench")
+    model = ModelFile.read(pipeline.identify_step(ws, recs, command="bench"))
     stages["import+identify"] = time.perf_counter() - t
     t = time.perf_counter()
-    run = pipeline.train_step(ws, [pipeline.TrainSpec("own", setting=setting)], model_path,
+    run = pipeline.train_step(ws, [pipeline.TrainSpec("own", setting=setting)], model,
                               pipeline.TrainBudget(steps, seed, 4), workers=1, command="bench")["own"]
     stages["train"] = time.perf_counter() - t
     t = time.perf_counter()
-    sim = simulate_step(ws, run, SubjectModel.load(model_path), model_path, seed, "bench")
-    check = check_simulated(sim, SessionSpec.load(), SubjectModel.load(model_path), None, sim.name)
+    sim = simulate_step(ws, run, model, seed, "bench")
+    check = check_simulated(sim, SessionSpec.load(), model.model, None, sim.name)
     stages["check"] = time.perf_counter() - t
     return {"stages_s": stages, "wall_s": sum(stages.values()), "passed": check.passed, "steps": steps,
             "failures": check.failures}

@@ -24,7 +24,7 @@ _SOURCES = {
     "PedalParams": "submodels.plant", "RewardWeights": "submodels.settings",
     "Setting": "submodels.settings", "load_setting": "submodels.settings",
     "load_settings": "submodels.settings", "load_controller_bank": "submodels.settings",
-    "SensorNoise": "submodels.subject", "SubjectModel": "submodels.subject",
+    "SensorNoise": "submodels.subject", "SubjectModel": "submodels.subject", "ModelFile": "submodels.subject",
     "InputError": "submodels.errors", "ConfigError": "submodels.errors",
     "read_table": "submodels.recording_file",
 }

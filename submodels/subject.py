@@ -177,3 +177,28 @@ class SubjectModel:
         """Read and validate a model file."""
 
         return cls.from_dict(read_json(path), where=str(path))
+
+
+@dataclass(frozen=True)
+class ModelFile:
+    """A subject model file read and decoded once, for a command that uses it in several steps.
+
+    Attributes
+    ----------
+    path : Path
+        The file (provenance: the steps that use the model name it as their input).
+    document : mapping
+        Its JSON document as written, with what only a report shows (parameter std, fit statistics).
+    model : SubjectModel
+        The decoded, validated model.
+    """
+
+    path: Path
+    document: Mapping[str, Any]
+    model: SubjectModel
+
+    @classmethod
+    def read(cls, path: str | Path) -> "ModelFile":
+        """Read and validate ``path`` (:meth:`SubjectModel.from_dict`'s errors name it)."""
+        data = read_json(path)
+        return cls(Path(path), data, SubjectModel.from_dict(data, where=str(path)))

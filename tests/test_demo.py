@@ -11,10 +11,12 @@ import json
 import re
 import tempfile
 from pathlib import Path
+from unittest import mock
 
 import pytest
 
 from test_report import decode_report_images  # noqa: E402  (tests dir on sys.path)
+from submodels.subject import SubjectModel
 from workbench.cli import main
 from workbench.workspace import SubjectWorkspace
 from workbench import exit_codes
@@ -28,16 +30,28 @@ _CACHE: dict[str, object] = {}
 
 
 def run_demo_once(capsys=None) -> dict[str, object]:
-    """Run the demo once per test session into a temporary root; returns root, report path, output."""
+    """Run the demo once per test session into a temporary root; returns root, report path, output.
+
+    ``decoded``: where each subject model the demo decoded came from (the ``where`` of every
+    :meth:`SubjectModel.from_dict` call in this process).
+    """
     if "root" not in _CACHE:
         root = Path(tempfile.mkdtemp(prefix="demo-test-"))
         import contextlib
         import io
 
+        decoded: list[str] = []
+        from_dict = SubjectModel.from_dict.__func__
+
+        def counting(cls, data, *, where=None):
+            decoded.append(str(where))
+            return from_dict(cls, data, where=where)
+
         out, err = io.StringIO(), io.StringIO()
-        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err), \
+                mock.patch.object(SubjectModel, "from_dict", classmethod(counting)):
             code = main(["demo", "--out", str(root), *DEMO_ARGS])
-        _CACHE.update(root=root, code=code, stdout=out.getvalue(), stderr=err.getvalue())
+        _CACHE.update(root=root, code=code, stdout=out.getvalue(), stderr=err.getvalue(), decoded=decoded)
     return _CACHE
 
 
@@ -79,6 +93,9 @@ def test_demo_runs_end_to_end_and_writes_a_complete_report():
     assert all(len(i["sha256"]) == 64 for i in report_art.inputs)
     data = json.loads((rdir / "report.json").read_text())
     assert [s["id"] for s in data["sections"]][:2] == ["identification", "bank"]
+    # the identified model file is decoded once for the whole command (design, training, trace, report)
+    model_file = str(ws.latest("models", "model", ".json"))
+    assert demo["decoded"].count(model_file) == 1, demo["decoded"]
 
 
 @pytest.mark.slow

@@ -9,7 +9,7 @@ import pytest
 from submodels import PedalParams
 from submodels.errors import InputError
 from submodels.io import read_mapping
-from submodels.subject import SubjectModel
+from submodels.subject import ModelFile, SubjectModel
 from workbench import pipeline, sweep
 from workbench.commands import deploy, robot_check, robot_sim
 from workbench.commands import sweep as sweep_command
@@ -110,7 +110,7 @@ def test_the_pipeline_trains_on_as_many_workers_as_asked(tmp_path, monkeypatch):
 
     monkeypatch.setattr(pipeline, "run_jobs", fake_run_jobs)
     ws = SubjectWorkspace(tmp_path, "s1", create=True)
-    model = SubjectModel().save(tmp_path / "model.json")
+    model = ModelFile.read(SubjectModel().save(tmp_path / "model.json"))
     specs = [pipeline.TrainSpec(f"s{i}", i) for i in (1, 2, 3, 4)]
     lines = []
     for asked, started in ((3, 3), (8, 4)):                 # one worker per run at most

@@ -32,7 +32,7 @@ from typing import Any, Callable, Sequence
 from rl.runs import ACTORS, TrainingRun
 from submodels.errors import InputError
 from submodels.io import write_json_atomic
-from submodels.subject import SubjectModel
+from submodels.subject import ModelFile
 from workbench import pipeline
 from workbench.redesign_loop import RetrainOptions, check_simulated, redesign, simulate_step
 from workbench.session_spec import SessionSpec, SpecCheck
@@ -146,28 +146,27 @@ def new_patient(recordings: Sequence[str | Path], *, root: str | Path, subject: 
         return out
 
     recs = timed("import", lambda: import_recordings(ws, recordings, command=COMMAND))
-    model_path = timed("identify", lambda: pipeline.identify_step(ws, recs, command=COMMAND))
-    model = SubjectModel.load(model_path)
+    model = ModelFile.read(timed("identify", lambda: pipeline.identify_step(ws, recs, command=COMMAND)))
     runs = timed("fine-tune", lambda: pipeline.train_step(
-        ws, [pipeline.TrainSpec("finetune", extra_inputs=(str(policy),))], model_path,
+        ws, [pipeline.TrainSpec("finetune", extra_inputs=(str(policy),))], model,
         pipeline.TrainBudget(opt.steps, stored.seed, opt.eval_episodes, env=stored.env_config), workers=1,
         init_from={"finetune": Path(policy)}, command=COMMAND), steps=opt.steps)
     run = runs["finetune"]
-    sim = timed("check", lambda: simulate_step(ws, run, model, model_path, opt.seed, COMMAND))
-    check = check_simulated(sim, spec, model, None, sim.name)
+    sim = timed("check", lambda: simulate_step(ws, run, model, opt.seed, COMMAND))
+    check = check_simulated(sim, spec, model.model, None, sim.name)
     stages[-1]["passed"] = check.passed
     for k in range(opt.max_redesigns):
         if check.passed:
             break
         res = timed(f"redesign {k + 1}", lambda: redesign(
-            sim, root=root, subject=subject, spec=spec, run=run, model=model_path,
+            sim, root=root, subject=subject, spec=spec, run=run, model=model,
             options=RetrainOptions(steps=opt.redesign_steps, seed=opt.seed, eval_episodes=opt.eval_episodes),
             progress=lambda s: say("  " + s), command=COMMAND))
         if res.after is None or res.run is None:
             break
         run, sim, check = res.run, res.simulated_session, res.after
         stages[-1]["passed"] = check.passed
-    result = NewPatientResult(model_path, run, check, stages)
+    result = NewPatientResult(model.path, run, check, stages)
     result.summary = _write_summary(ws, result, policy, opt)
     return result
 

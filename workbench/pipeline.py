@@ -37,9 +37,9 @@ from identification.subject_fit import identify
 from rl.jobs import EvaluatePart, Job, TracePart, TrainPart, run_jobs
 from rl.runs import TRACE_JSON
 from submodels.errors import ConfigError, InputError
-from submodels.io import read_json, write_json_atomic
+from submodels.io import write_json_atomic
 from submodels.settings import load_setting
-from submodels.subject import SubjectModel
+from submodels.subject import ModelFile
 from workbench.report_build import report_step
 from workbench.report_traces import trace_from_record
 from workbench.workspace import SubjectWorkspace, commit_model, import_recordings
@@ -163,7 +163,7 @@ def identify_step(ws: SubjectWorkspace, recordings: Sequence[Path], *, command: 
     return commit_model(ws, result, recordings, parameters={"structures": ["fopdt", "sopdt"]}, command=command)
 
 
-def design_step(ws: SubjectWorkspace, model_path: Path, *, reward_setting: int | None = None,
+def design_step(ws: SubjectWorkspace, model: ModelFile, *, reward_setting: int | None = None,
                 reward: Any = None, options: Mapping[str, Any] | None = None, command: str = "design") -> Path:
     """Design both banks on the identified model; commits ``controllers/controllers-vNNN.json``.
 
@@ -172,7 +172,6 @@ def design_step(ws: SubjectWorkspace, model_path: Path, *, reward_setting: int |
     :class:`identification.design.DesignSpec` fields (e.g. ``bank_size``).
     """
 
-    model = SubjectModel.load(model_path)
     if reward is None and reward_setting is not None:
         reward = load_setting(reward_setting).reward
     opts = dict(options or {})
@@ -184,8 +183,8 @@ def design_step(ws: SubjectWorkspace, model_path: Path, *, reward_setting: int |
         spec = DesignSpec(**opts)
     except TypeError as exc:
         raise ConfigError(f"unknown bank design option: {exc}", column="design") from None
-    design = design_bank(model, design=spec, reward=reward, source=ws.relative(model_path))
-    with ws.new_artifact("controllers", "controllers", ".json", inputs=[model_path], command=command,
+    design = design_bank(model.model, design=spec, reward=reward, source=ws.relative(model.path))
+    with ws.new_artifact("controllers", "controllers", ".json", inputs=[model.path], command=command,
                          parameters={"reward_setting": reward_setting, "design": spec.to_dict(),
                                      "reward": None if reward is None else dataclasses.asdict(reward)}) as st:
         design.save(st.path)
@@ -214,7 +213,7 @@ class TrainBudget:
     ppo: Mapping[str, Any] | None = None
 
 
-def train_step(ws: SubjectWorkspace, specs: Sequence[TrainSpec], model_path: Path, budget: TrainBudget, *,
+def train_step(ws: SubjectWorkspace, specs: Sequence[TrainSpec], model: ModelFile, budget: TrainBudget, *,
                workers: int = 2, init_from: Mapping[str, Path] | None = None, command: str = "train",
                progress: Callable[[str], None] | None = None, progress_bars: bool = False) -> dict[str, Path]:
     """Train, evaluate and trace every spec in parallel; commits ``runs/run-<label>-vNNN/`` each.
@@ -225,12 +224,11 @@ def train_step(ws: SubjectWorkspace, specs: Sequence[TrainSpec], model_path: Pat
     """
 
     steps, seed, eval_episodes, env, ppo = budget.steps, budget.seed, budget.eval_episodes, budget.env, budget.ppo
-    model = SubjectModel.load(model_path).to_dict()
     with contextlib.ExitStack() as stack:
         staged = {}
         jobs = []
         for sp in specs:
-            inputs = [model_path] + ([Path(sp.bank)] if sp.bank else []) + [Path(p) for p in sp.extra_inputs]
+            inputs = [model.path] + ([Path(sp.bank)] if sp.bank else []) + [Path(p) for p in sp.extra_inputs]
             prev = (init_from or {}).get(sp.label)
             if prev is not None:
                 inputs.append(Path(prev))
@@ -242,9 +240,9 @@ def train_step(ws: SubjectWorkspace, specs: Sequence[TrainSpec], model_path: Pat
                             "init_from": None if prev is None else ws.relative(prev)}))
             staged[sp.label] = st
             jobs.append(Job(sp.label, str(st.path), train=TrainPart(
-                setting=sp.setting, bank=sp.bank, model=model, steps=steps, seed=seed, env=dict(env or {}),
+                setting=sp.setting, bank=sp.bank, model=model.model, steps=steps, seed=seed, env=dict(env or {}),
                 ppo=dict(ppo or {}), init_from=None if prev is None else str(prev), progress=progress_bars),
-                evaluate=EvaluatePart(episodes=eval_episodes), trace=TracePart(seed=seed, model=model)))
+                evaluate=EvaluatePart(episodes=eval_episodes), trace=TracePart(seed=seed, model=model.model)))
         n_workers = max(1, min(int(workers), len(jobs)))           # run_jobs starts no more than one per job
         _say(progress, f"  {len(jobs)} run(s) of {steps} steps each, {n_workers} worker(s)")
         results = run_jobs(jobs, workers=n_workers,
@@ -271,9 +269,9 @@ def run_pipeline(root: str | Path, cfg: PipelineConfig, *, progress: Callable[[s
     recs = import_recordings(ws, cfg.recordings, command=command)
     timings["import"] = time.perf_counter() - t
     t = step(2, "identify the biofeedback and plant sub-models (CasADi)")
-    model = identify_step(ws, recs, command=command, progress=progress)
+    model = ModelFile.read(identify_step(ws, recs, command=command, progress=progress))
     timings["identify"] = time.perf_counter() - t
-    _say(progress, f"    -> {model}")
+    _say(progress, f"    -> {model.path}")
     t = step(3, "design the machine PID and human PD banks")
     bank = design_step(ws, model, reward_setting=cfg.bank_reward_setting, options=cfg.design, command=command)
     timings["design"] = time.perf_counter() - t
@@ -292,7 +290,7 @@ def run_pipeline(root: str | Path, cfg: PipelineConfig, *, progress: Callable[[s
             f"convergence), seed {cfg.seed}, {cfg.eval_episodes} greedy evaluation episodes.")
     report = report_step(ws, model=model, bank=bank, runs=runs, command=command, budget_note=note)
     timings["report"] = time.perf_counter() - t
-    return PipelineResult(ws, recs, model, bank, runs, report, timings)
+    return PipelineResult(ws, recs, model.path, bank, runs, report, timings)
 
 
 def bundled_data_dir() -> Path:

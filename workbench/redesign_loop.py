@@ -35,7 +35,7 @@ from rl.simulator import reference_angle_deg
 from submodels.errors import InputError
 from submodels.io import read_json
 from submodels.settings import Setting, load_controller_bank
-from submodels.subject import SubjectModel
+from submodels.subject import ModelFile, SubjectModel
 from workbench import pipeline
 from workbench.report import Report, Section, Table
 from workbench.report_sections import (
@@ -214,7 +214,7 @@ class RetrainOptions:
 
 
 def redesign(session_csv: str | Path, *, root: str | Path, subject: str, spec: SessionSpec | None = None,
-             run: str | Path | None = None, model: str | Path | None = None,
+             run: str | Path | None = None, model: str | Path | ModelFile | None = None,
              options: RetrainOptions | None = None, progress: Callable[[str], None] | None = None,
              command: str = "workbench redesign", markers: Callable[..., None] | None = None) -> RedesignResult:
     """Procedure Step 3 on one session (see the module docstring).
@@ -231,7 +231,8 @@ def redesign(session_csv: str | Path, *, root: str | Path, subject: str, spec: S
         Default: the packaged ``default.toml``.
     run, model : path, optional
         The training run whose policies ran the session (default: the subject's newest run), and the subject's
-        model whose plant and calibration are kept (default: the model that run was trained on).
+        model whose plant and calibration are kept (default: the model that run was trained on; a
+        :class:`submodels.subject.ModelFile` the caller already read is not read again).
     options : RetrainOptions, optional
         The retraining budget, seed and design overrides (default: ``RetrainOptions()``).
     progress : callable, optional
@@ -259,31 +260,31 @@ def redesign(session_csv: str | Path, *, root: str | Path, subject: str, spec: S
                                   inputs=[sess, prev.run_dir], command=command, spec=spec)
         return RedesignResult(before=before, after=None, session=sess, report=report, previous=prev.record(ws))
     say("re-identifying the biofeedback sub-model from the session")
-    new_model, model_path = _reidentify_step(ws, sess, prev, command, say)
+    new = _reidentify_step(ws, sess, prev, command, say)
     say("redesigning the sub-controller banks")
-    bank_path, retrain_setting = _redesign_banks(ws, model_path, prev, opt.design_options,
+    bank_path, retrain_setting = _redesign_banks(ws, new, prev, opt.design_options,
                                                  opt.keep_machine_bank, command)
     say(f"retraining from {ws.relative(prev.run_dir)} ({opt.steps} steps)")
     runs = pipeline.train_step(ws, [pipeline.TrainSpec("redesign", setting=retrain_setting, bank=None,
-                                                         extra_inputs=(str(bank_path),))], model_path,
+                                                         extra_inputs=(str(bank_path),))], new,
                                pipeline.TrainBudget(opt.steps, opt.seed, opt.eval_episodes, prev.run.env_config,
                                                     opt.ppo),
                                workers=1, init_from={"redesign": prev.run_dir}, command=command, progress=progress)
     new_run = runs["redesign"]
     say("simulating the new design on the re-identified model")
-    sim_sess = simulate_step(ws, new_run, new_model, model_path, opt.seed, command)
-    after = check_simulated(sim_sess, spec, new_model, markers, Path(session_csv).name)
+    sim_sess = simulate_step(ws, new_run, new, opt.seed, command)
+    after = check_simulated(sim_sess, spec, new.model, markers, Path(session_csv).name)
     say("new design in simulation: " + ("meets the specification" if after.passed else
                                         "still FAILS: " + "; ".join(after.failures)))
     after_trace = SessionTrace.from_session_log(sim_sess, subject=subject, setting="redesigned",
                                                 expected_duration_s=after.evaluation.planned_duration_s,
                                                 source="simulation on the re-identified model")
     report = _redesign_report(ws, checks={"before": before.to_dict(), "after": after.to_dict()},
-                              traces=[before_trace, after_trace], inputs=[sess, model_path, bank_path, new_run,
+                              traces=[before_trace, after_trace], inputs=[sess, new.path, bank_path, new_run,
                                                                           sim_sess],
-                              command=command, spec=spec, models=(prev.model, new_model),
+                              command=command, spec=spec, models=(prev.model, new.model),
                               extra=_bank_sections(ws, prev, bank_path, opt.keep_machine_bank), run=new_run)
-    return RedesignResult(before=before, after=after, session=sess, report=report, model=model_path,
+    return RedesignResult(before=before, after=after, session=sess, report=report, model=new.path,
                           bank=bank_path, run=new_run, simulated_session=sim_sess, previous=prev.record(ws))
 
 
@@ -324,7 +325,8 @@ class _PreviousPolicy:
                 "bank": None if self.bank_path is None else ws.relative(self.bank_path)}
 
 
-def _previous_policy(ws: SubjectWorkspace, run: str | Path | None, model: str | Path | None = None) -> _PreviousPolicy:
+def _previous_policy(ws: SubjectWorkspace, run: str | Path | None,
+                     model: str | Path | ModelFile | None = None) -> _PreviousPolicy:
     """The run (default: the subject's newest), and its model and bank files from its manifest inputs.
 
     ``model``: the subject's own model instead of the run's (a policy trained on another subject's model).
@@ -345,7 +347,8 @@ def _previous_policy(ws: SubjectWorkspace, run: str | Path | None, model: str | 
     except InputError:  # a run that is not a workspace artifact: its own record is all there is
         pass
     if model is not None:
-        return _PreviousPolicy(run_dir, prev, prev.setting_obj(), SubjectModel.load(model), Path(model), bank_path)
+        own = model if isinstance(model, ModelFile) else ModelFile.read(model)
+        return _PreviousPolicy(run_dir, prev, prev.setting_obj(), own.model, own.path, bank_path)
     return _PreviousPolicy(run_dir, prev, prev.setting_obj(), prev.subject_obj(), model_path, bank_path)
 
 
@@ -365,7 +368,7 @@ def _import_session(ws: SubjectWorkspace, session_csv: Path, spec: SessionSpec, 
 
 
 def _reidentify_step(ws: SubjectWorkspace, sess: Path, prev: _PreviousPolicy, command: str,
-                     say: Callable[[str], None]) -> tuple[SubjectModel, Path]:
+                     say: Callable[[str], None]) -> ModelFile:
     """Step 1: the biofeedback sub-model re-fitted on the session, committed to ``models/``."""
     new_model, _ = reidentify_biofeedback(sess, prev.model, subject=ws.subject)
     inputs = [sess] + ([prev.model_path] if prev.model_path else [])
@@ -374,10 +377,10 @@ def _reidentify_step(ws: SubjectWorkspace, sess: Path, prev: _PreviousPolicy, co
         new_model.save(st.path)
     say(f"    {prev.model.biofeedback.to_dict()['params']} -> {new_model.biofeedback.to_dict()['params']}; "
         f"dp_max {prev.model.max_pressure_difference_n:g} -> {new_model.max_pressure_difference_n:g} N")
-    return new_model, st.final_path
+    return ModelFile(st.final_path, new_model.to_dict(), new_model)      # the document it saved
 
 
-def _redesign_banks(ws: SubjectWorkspace, model_path: Path, prev: _PreviousPolicy,
+def _redesign_banks(ws: SubjectWorkspace, model: ModelFile, prev: _PreviousPolicy,
                     design_options: Mapping[str, Any] | None, keep_machine_bank: bool,
                     command: str) -> tuple[Path, Setting]:
     """Step 2: both banks designed on the re-identified model (the previous banks' sizes and reward).
@@ -390,7 +393,7 @@ def _redesign_banks(ws: SubjectWorkspace, model_path: Path, prev: _PreviousPolic
     opts = dict(design_options or {})
     opts["bank_size"] = len(prev_setting.machine_pid)
     opts["human_levels"] = list(opts.get("human_levels", [2, 1]))[: len(prev_setting.human_pd)]
-    bank_path = pipeline.design_step(ws, model_path, reward=prev_setting.reward, options=opts, command=command)
+    bank_path = pipeline.design_step(ws, model, reward=prev_setting.reward, options=opts, command=command)
     designed = load_controller_bank(bank_path)
     if keep_machine_bank:
         return bank_path, dataclasses.replace(
@@ -400,13 +403,12 @@ def _redesign_banks(ws: SubjectWorkspace, model_path: Path, prev: _PreviousPolic
     return bank_path, dataclasses.replace(designed, number=prev_setting.number, reward=prev_setting.reward)
 
 
-def simulate_step(ws: SubjectWorkspace, new_run: Path, new_model: SubjectModel, model_path: Path, seed: int,
-                   command: str) -> Path:
+def simulate_step(ws: SubjectWorkspace, new_run: Path, model: ModelFile, seed: int, command: str) -> Path:
     """Step 4: the retrained policy simulated on the re-identified model as a session log."""
-    with ws.new_artifact("sessions", "simulated", ".csv", inputs=[new_run / "actors.json", model_path], seed=seed,
+    with ws.new_artifact("sessions", "simulated", ".csv", inputs=[new_run / "actors.json", model.path], seed=seed,
                          command=command, parameters={"source": "simulation"}) as st:
         st.path.unlink(missing_ok=True)
-        simulate_session(new_run / "actors.json", new_model, st.path, seed=seed)
+        simulate_session(new_run / "actors.json", model.model, st.path, seed=seed)
         ev_side = sidecar_paths(st.path)[0]
         st.companions[".events.jsonl"] = ev_side
     Path(ev_side).unlink(missing_ok=True)

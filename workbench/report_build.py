@@ -22,6 +22,7 @@ from rl.runs import EVALUATION_JSON, METRICS, TRACE_JSON, TrainingRun, read_metr
 from submodels.errors import InputError
 from submodels.io import read_json, require_schema
 from submodels.settings import load_settings
+from submodels.subject import ModelFile
 from workbench.report import Figure, Report, Section, Table
 from workbench.report_sections import (
     bank_section,
@@ -86,7 +87,7 @@ def _file_sections(model: str | None, bank: str | None, runs: Sequence[str], tab
 
     sections: list[Any] = []
     if model:
-        sections.append(identification_section(read_json(model), model_label=str(model)))
+        sections.append(identification_section(ModelFile.read(model).document, model_label=str(model)))
     if bank:
         sections.append(bank_section(read_json(bank)))
     if runs:
@@ -173,44 +174,43 @@ def build_files_report(out: Path, *, model: str | None = None, bank: str | None 
     return Report(title or "DAMMRL workbench report", tuple(sections), meta={"inputs": arts}).write(out)
 
 
-def report_step(ws: SubjectWorkspace, *, model: Path | None, bank: Path | None, runs: Mapping[str, Path],
+def report_step(ws: SubjectWorkspace, *, model: ModelFile | None, bank: Path | None, runs: Mapping[str, Path],
                 title: str | None = None, command: str = "report", extra_sections: Sequence[Any] = (),
                 budget_note: str = "") -> Path:
     """Render the report from the artifacts; commits ``reports/report-vNNN/``."""
     report = build_report(ws, model=model, bank=bank, runs=runs, title=title, extra_sections=extra_sections,
                           budget_note=budget_note)
-    inputs = [p for p in [model, bank, *runs.values()] if p is not None]
+    inputs = [p for p in [model and model.path, bank, *runs.values()] if p is not None]
     with ws.new_artifact("reports", "report", directory=True, inputs=inputs, command=command,
                          parameters={"runs": sorted(runs)}) as st:
         report.write(st.path)
     return st.final_path
 
 
-def build_report(ws: SubjectWorkspace, *, model: Path | None, bank: Path | None, runs: Mapping[str, Path],
+def build_report(ws: SubjectWorkspace, *, model: ModelFile | None, bank: Path | None, runs: Mapping[str, Path],
                  title: str | None = None, extra_sections: Sequence[Any] = (), budget_note: str = "") -> Report:
     """The :class:`workbench.report.Report` of a subject's artifacts (nothing is written)."""
 
     sections = []
     if model is not None:
-        mdata = read_json(model)
-        png = model.with_suffix(".png")
-        sec = identification_section(mdata, model_label=ws.relative(model))
+        png = model.path.with_suffix(".png")
+        sec = identification_section(model.document, model_label=ws.relative(model.path))
         if png.is_file():
             sec = dataclasses.replace(sec, figures=(Figure("identification-fits", "Measured vs simulated",
                                                            png.read_bytes(), "the identification result's own "
                                                            "plot: every experiment, validation part shaded"),))
         else:  # replay on the recordings it was identified from (a re-identified model has a session instead)
-            recs = [ws.dir / i["path"] for i in ws.artifact(model).inputs if i["path"].startswith("recordings/")
-                    and not i["path"].endswith(".json")]
-            sec = identification_section(mdata, fit_replays(mdata, recs) if recs else (),
-                                         model_label=ws.relative(model))
+            recs = [ws.dir / i["path"] for i in ws.artifact(model.path).inputs
+                    if i["path"].startswith("recordings/") and not i["path"].endswith(".json")]
+            sec = identification_section(model.document, fit_replays(model.model, recs) if recs else (),
+                                         model_label=ws.relative(model.path))
         sections.append(sec)
     if bank is not None:
         sections.append(bank_section(read_json(bank)))
     sections.extend(run_sections(runs, subject=ws.subject, budget_note=budget_note,
                                  metric_label=lambda label, rd: f"{label} ({ws.relative(rd)})"))
     sections.extend(extra_sections)
-    used = [p for p in [model, bank, *runs.values()] if p is not None]
+    used = [p for p in [model and model.path, bank, *runs.values()] if p is not None]
     arts = [ws.artifact(p).to_dict() for p in used]
     for p in used:
         for inp in ws.artifact(p).inputs:
@@ -242,12 +242,13 @@ def workspace_report(root: str | Path, subject: str, *, model: str | None = None
 
     ws = SubjectWorkspace(root, subject, create=False)
     model_p = Path(model) if model else ws.latest("models", "model", ".json")
+    model_f = None if model_p is None else ModelFile.read(model_p)
     bank_p = Path(bank) if bank else ws.latest("controllers", "controllers", ".json")
     run_map = {run_label(r): Path(r) for r in runs} if runs else _newest_runs(ws)
     if model_p is None and bank_p is None and not run_map:
         raise InputError("the subject's workspace has no model, bank or run yet", path=ws.dir)
     extra = _file_sections(None, None, (), tables, sweep)
-    return report_step(ws, model=model_p, bank=bank_p, runs=run_map, title=title, command="workbench report",
+    return report_step(ws, model=model_f, bank=bank_p, runs=run_map, title=title, command="workbench report",
                        extra_sections=extra)
 
 

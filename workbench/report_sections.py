@@ -52,7 +52,7 @@ def provenance_section(artifacts: Sequence[Mapping[str, Any]], *, versions: Mapp
 # ---------------------------------------------------------------------------------------------
 # Identification
 # ---------------------------------------------------------------------------------------------
-def fit_replays(model: Mapping[str, Any], recordings: Sequence[str | Path], *,
+def fit_replays(model: SubjectModel, recordings: Sequence[str | Path], *,
                 max_segments: int = 4) -> list[dict[str, Any]]:
     """Replay an identified model on its recordings' segments: measured vs simulated signals.
 
@@ -67,7 +67,6 @@ def fit_replays(model: Mapping[str, Any], recordings: Sequence[str | Path], *,
         ``{"kind", "title", "time_s", "measured", "simulated", "ylabel", "fit_percent"}``.
     """
 
-    sm = SubjectModel.from_dict(model, where="model")
     out: list[dict[str, Any]] = []
     counts = {"biofeedback": 0, "plant": 0}
     for path in recordings:
@@ -80,12 +79,12 @@ def fit_replays(model: Mapping[str, Any], recordings: Sequence[str | Path], *,
             t = rec.time_s[sl]
             if seg.kind == "biofeedback":
                 meas = rec.pressure_difference_n[sl]
-                sim = sm.biofeedback.simulate(rec.indicator[sl], dt) + meas[0]
+                sim = model.biofeedback.simulate(rec.indicator[sl], dt) + meas[0]
                 ylabel = "dp [N]"
             else:
                 ang = rec.angle_rad[sl]
                 x0 = (float(ang[0]), float((ang[1] - ang[0]) / dt))
-                x = sm.plant.simulate(rec.motor_torque_nm[sl], dt, x0=x0)
+                x = model.plant.simulate(rec.motor_torque_nm[sl], dt, x0=x0)
                 meas, sim = np.degrees(ang), np.degrees(x[:-1, 0])
                 ylabel = "angle [deg]"
             err = np.linalg.norm(meas - sim)
