@@ -80,6 +80,10 @@ class TrainPart:
         Train over a model bank instead of ``model``: a ``MODELBANK.json`` path or ``{"models":
         [model mappings], "weights": [...]}`` (:func:`rl.training.train`'s ``model_bank``); the agents
         observe the MMAE posterior over it.
+    member_weights : str
+        With ``model_bank``: the members' shares of the episodes (:class:`rl.training.TrainOptions`).
+    perturb : int
+        With ``model_bank``: perturbed copies per member (:class:`rl.training.TrainOptions`).
     """
 
     setting: Any = None
@@ -94,6 +98,8 @@ class TrainPart:
     resume: bool = False
     progress: bool = False
     model_bank: Any = None
+    member_weights: str = "cluster"
+    perturb: int = 0
 
 
 @dataclass(frozen=True)
@@ -158,7 +164,8 @@ def _train(part: TrainPart, run_dir: Path) -> None:
     train(setting, run_dir, model=_subject(part.model), bank=part.bank, config=None if resume else config,
           model_bank=None if resume else bank_models,
           seed=seed, env_config=EnvConfig.from_dict(dict(part.env)), resume=resume, init_from=part.init_from,
-          options=TrainOptions(progress=part.progress, log=lambda _s: None))
+          options=TrainOptions(progress=part.progress, log=lambda _s: None, member_weights=part.member_weights,
+                               perturb=part.perturb))
 
 
 def _evaluate(part: EvaluatePart, run_dir: Path) -> dict[str, Any]:

@@ -42,7 +42,7 @@ from rl.simulator import BatchedRehabSim, EnvConfig
 from submodels.errors import ConfigError, InputError
 from submodels.io import atomic_path
 from submodels.locking import lock_directory
-from submodels.model_bank import FEATURES, perturbed_population, read_model_bank
+from submodels.model_bank import FEATURES, member_shares, perturbed_population, read_model_bank
 from submodels.settings import Setting, load_controller_bank, load_setting
 from submodels.subject import SubjectModel
 
@@ -177,7 +177,8 @@ def _new_run(out: Path, set_obj: Setting, subject: SubjectModel, source: str, ba
 
 def _fresh_start(out: Path, setting: int | Setting | None, model: str | Path | SubjectModel | None,
                  bank: str | Path | None, config: PPOConfig | None, seed: int, env_config: EnvConfig | None,
-                 model_bank: Any = None, observe_bank: bool = True, perturb: int = 0) -> _Start:
+                 model_bank: Any = None, observe_bank: bool = True, perturb: int = 0,
+                 member_weights: str = "cluster") -> _Start:
     set_obj = resolve_setting(setting, bank)
     population = None
     if model_bank is not None:
@@ -185,9 +186,9 @@ def _fresh_start(out: Path, setting: int | Setting | None, model: str | Path | S
             raise ConfigError("give a subject model or a model bank, not both", column="model_bank")
         models, weights, source, spreads = load_population(model_bank)
         subject = models[0]
-        drawn, drawn_w = perturbed_population(models, weights, spreads, perturb, seed)
+        drawn, drawn_w = perturbed_population(models, member_shares(weights, member_weights), spreads, perturb, seed)
         population = {"models": [m.to_dict() for m in drawn], "weights": drawn_w.tolist(), "source": source,
-                      "bank_size": len(models), "perturb": {"per_member": int(perturb), "seed": int(seed),
+                      "bank_size": len(models), "member_weights": member_weights, "perturb": {"per_member": int(perturb), "seed": int(seed),
                                                              "spreads": spreads.tolist(), "features": list(FEATURES)}}
         source = f"model bank {source}"
     else:
@@ -297,6 +298,10 @@ class TrainOptions:
     observe_bank : bool
         With ``model_bank``: the agents observe the MMAE posterior over the bank
         (``EnvConfig.observed_models``).
+    member_weights : {"cluster", "uniform"}
+        With ``model_bank``: each member's share of the training episodes, its cluster's weight
+        (the share of subjects it represents) or an equal share
+        (:func:`submodels.model_bank.member_shares`).
     perturb : int
         With ``model_bank``: also this many perturbations of each member within its cluster's
         spread (:func:`submodels.model_bank.perturbed_population`, seeded by the run's seed).
@@ -314,6 +319,7 @@ class TrainOptions:
     """
 
     observe_bank: bool = True
+    member_weights: str = "cluster"
     perturb: int = 0
     checkpoint_every: int = 5
     max_updates: int | None = None
@@ -384,7 +390,7 @@ def train(setting: int | Setting | None = None, out: str | Path = "run", *, mode
             start = _warm_start(out, init_from, setting, model, bank, config, seed, env_config)
         else:
             start = _fresh_start(out, setting, model, bank, config, seed, env_config, model_bank, opt.observe_bank,
-                                 opt.perturb)
+                                 opt.perturb, opt.member_weights)
         return _train_from(start, out, resume=resume, note=note, max_updates=opt.max_updates,
                            checkpoint_every=opt.checkpoint_every, progress=opt.progress, tensorboard=opt.tensorboard)
 

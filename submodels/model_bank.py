@@ -73,6 +73,24 @@ def read_model_bank(path: str | Path) -> tuple[tuple[SubjectModel, ...], np.ndar
     return tuple(models), weights, np.array(spreads, dtype=float)
 
 
+#: How a model bank's members share the training episodes (:func:`member_shares`).
+MEMBER_WEIGHTS = ("cluster", "uniform")
+
+
+def member_shares(weights: np.ndarray, rule: str) -> np.ndarray:
+    """Each bank member's share of the training episodes under ``rule`` (:data:`MEMBER_WEIGHTS`).
+
+    ``"cluster"``: the bank's weights (each representative's share of the subjects it was
+    clustered from); ``"uniform"``: one share each, so a representative of few subjects (often
+    the extreme ones) is trained on as often as the common one.
+    """
+    if rule not in MEMBER_WEIGHTS:
+        raise InputError(f"unknown member weighting {rule!r} (expected one of {list(MEMBER_WEIGHTS)})",
+                          column="member_weights")
+    w = np.asarray(weights, dtype=float)
+    return w / w.sum() if rule == "cluster" else np.full(w.shape, 1.0 / w.size)
+
+
 def perturbed_population(models: Sequence[SubjectModel], weights: Sequence[float], spreads: np.ndarray,
                          per_member: int, seed: int = 0) -> tuple[tuple[SubjectModel, ...], np.ndarray]:
     """Each bank member and ``per_member`` perturbations of it within its spread, sharing its weight.
@@ -116,4 +134,5 @@ def perturbed_population(models: Sequence[SubjectModel], weights: Sequence[float
     return tuple(out), w / w.sum()
 
 
-__all__ = ["BANK_SCHEMA", "FEATURES", "load_model_bank", "read_model_bank", "perturbed_population"]
+__all__ = ["BANK_SCHEMA", "FEATURES", "MEMBER_WEIGHTS", "load_model_bank", "read_model_bank", "member_shares",
+           "perturbed_population"]

@@ -220,3 +220,45 @@ def test_perturb_without_a_model_bank_is_refused_by_name(tmp_path, capsys):
 
     assert main(["train", "--setting", "4", "--perturb", "2", "--out", str(tmp_path / "run")]) == exit_codes.BAD_INPUT
     assert "--perturb" in capsys.readouterr().err and not (tmp_path / "run").exists()
+
+
+def test_member_shares_are_the_cluster_weights_or_equal_shares():
+    from submodels.model_bank import member_shares
+
+    np.testing.assert_allclose(member_shares(np.array([3.0, 1.0]), "cluster"), [0.75, 0.25])
+    np.testing.assert_allclose(member_shares(np.array([0.6, 0.3, 0.1]), "uniform"), [1 / 3] * 3)
+    with pytest.raises(InputError, match="unknown member weighting 'rank'") as err:
+        member_shares(np.array([1.0]), "rank")
+    assert err.value.column == "member_weights"
+
+
+def test_uniform_member_weights_give_every_member_an_equal_share_of_the_episodes(tmp_path):
+    from rl.training import TrainOptions, train
+    from identification.bank import build_bank
+
+    path = build_bank(_three_weak_one_strong(), 2, seed=0).save(tmp_path / "bank.json")   # weights 3/4, 1/4
+    tiny = PPOConfig(total_steps=4 * 10, num_envs=4, num_steps=10, num_minibatches=1, update_epochs=1, hidden_units=8)
+    train(4, tmp_path / "run", model_bank=path, config=tiny, env_config=EnvConfig(episode_s=1.0),
+          options=TrainOptions(member_weights="uniform", perturb=1, progress=False, log=lambda s: None))
+    run = TrainingRun.load(tmp_path / "run")
+    models, weights = run.population_obj()
+    # an equal half each (the cluster weights are 3/4 and 1/4); the weak cluster's member shares its half
+    # with its copy, the strong one (a cluster of one, spread 0) has none
+    assert [m.subject for m in models] == ["s3", "s1", "s1~1"]
+    np.testing.assert_allclose(weights, [0.5, 0.25, 0.25])
+    assert run.population["member_weights"] == "uniform"
+
+
+def test_member_weights_without_a_model_bank_or_unknown_are_refused_by_name(tmp_path, capsys):
+    from workbench.cli import main
+
+    out = tmp_path / "run"
+    assert main(["train", "--setting", "4", "--member-weights", "uniform", "--out", str(out)]) == exit_codes.BAD_INPUT
+    assert "--member-weights" in capsys.readouterr().err and not out.exists()
+    bank = tmp_path / "bank.json"
+    from identification.bank import build_bank
+
+    build_bank(_three_weak_one_strong(), 2, seed=0).save(bank)
+    assert main(["train", "--setting", "4", "--model-bank", str(bank), "--member-weights", "rank",
+                 "--out", str(out)]) == exit_codes.BAD_INPUT
+    assert "unknown member weighting 'rank'" in capsys.readouterr().err and not out.exists()

@@ -73,6 +73,12 @@ def test_plan_checks_its_arguments():
         study.plan_study("out", recs, budget=study.StudyBudget.quick(), reference="nobody")
     with pytest.raises(InputError, match=r"unknown setting\(s\) \[9\]"):
         study.plan_study("out", recs, budget=study.StudyBudget.quick(), settings=(2, 9))
+    assert plan.bank_training == {"member_weights": "cluster", "perturb": 0}
+    with pytest.raises(InputError, match="unknown member weighting 'rank'") as err:
+        study.plan_study("out", recs, budget=study.StudyBudget.quick(), bank_training={"member_weights": "rank"})
+    assert err.value.column == "--member-weights"
+    with pytest.raises(InputError, match=r"unknown bank training option\(s\) \['temperature'\]"):
+        study.plan_study("out", recs, budget=study.StudyBudget.quick(), bank_training={"temperature": 2})
 
 
 def test_bundled_subjects_are_grouped_by_their_sidecars():
@@ -164,7 +170,8 @@ def test_two_subject_study_end_to_end_and_resumed(tmp_path):
     recs = {s: tuple(str(p) for p in pipeline.bundled_recordings(s)) for s in ("subject01", "subject13")}
     budget = study.StudyBudget(steps=400, seeds=1, folds=None, episodes=2, redesign_steps=200, max_redesigns=1)
     plan = study.plan_study(tmp_path / "out", recs, budget=budget, settings=(2, 6), env={"episode_s": 5.0},
-                            ppo=TINY_PPO, workers=1, strategies=("single", "bank"))
+                            ppo=TINY_PPO, workers=1, strategies=("single", "bank"),
+                            bank_training={"member_weights": "uniform"})
     seen = []
 
     class Count(study.StudyProgress):
@@ -197,6 +204,7 @@ def test_two_subject_study_end_to_end_and_resumed(tmp_path):
             assert all(r["subject"] not in e["members"] for e in bank["entries"])
             assert {m["subject"] for m in run.population["models"]} == {"subject01", "subject13"} - {r["subject"]}
             assert len(run.env_config["observed_models"]) == len(bank["entries"])
+            assert run.population["member_weights"] == "uniform"
     best = study.best_strategy(rows)
     failing = [r for r in rows if r["policy"] == best and not r["spec_passed"]]
     failing.sort(key=lambda r: (-r["gain_n"], r["setting"]))
@@ -214,6 +222,7 @@ def test_two_subject_study_end_to_end_and_resumed(tmp_path):
     with open(paths["csv"], newline="") as fh:
         table = list(csv.DictReader(fh))
     assert len(table) == 8 and {t["policy"] for t in table} == {SINGLE, MULTIPLE}
+    assert "The bank policy's episodes: an equal share per member." in paths["md"].read_text()
     saved = read_json(paths["json"])
     assert [o["id"] for o in saved["observations"]] == ["a", "a", "b", "b", "c"]
     assert saved["observations"][-1]["values"]["subject"] == "subject13"   # the largest identified gain

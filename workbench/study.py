@@ -63,6 +63,7 @@ from rl.runs import TrainingRun
 from rl.reproduction import FULL_STEPS
 from rl.tables import RULES, Estimate, decide, effort_and_comfort
 from submodels.errors import InputError
+from submodels.model_bank import MEMBER_WEIGHTS
 from submodels.io import jsonable, read_json, write_json_atomic
 from submodels.recording_file import base_name
 from submodels.settings import load_settings
@@ -193,6 +194,7 @@ class StudyPlan:
     backend: str = "local"
     rule: str = "seeds"
     strategies: tuple[str, ...] = POLICIES
+    bank_training: Mapping[str, Any] = field(default_factory=dict)
 
     @property
     def subjects(self) -> list[str]:
@@ -267,13 +269,16 @@ def plan_study(out: str | Path, recordings: Mapping[str, Sequence[str]], *, budg
                settings: Sequence[int] = DEFAULT_SETTINGS, reference: str | None = None,
                spec: SessionSpec | None = None, env: Mapping[str, Any] | None = None,
                ppo: Mapping[str, Any] | None = None, workers: int = 2, backend: str = "local",
-               rule: str = "seeds", strategies: Sequence[str] = tuple(STRATEGIES)) -> StudyPlan:
+               rule: str = "seeds", strategies: Sequence[str] = tuple(STRATEGIES),
+               bank_training: Mapping[str, Any] | None = None) -> StudyPlan:
     """Check the study's arguments and fix its plan (nothing is run).
 
     ``reference`` is the subject whose identified model trains the single-model policy
     (default: ``subject01`` when present, else the first subject in name order). More folds
     than subjects (``--quick``'s 3 on a two-subject study) is leave-one-out. ``strategies``:
-    names of :data:`STRATEGIES` (``single``, ``bank``, ``own``, ``finetune``).
+    names of :data:`STRATEGIES` (``single``, ``bank``, ``own``, ``finetune``). ``bank_training``: how the
+    fold's bank policy draws its episodes, ``member_weights`` and ``perturb`` of
+    :class:`rl.training.TrainOptions` (default: cluster weights, no perturbation).
     """
     recs = {str(k): tuple(str(p) for p in v) for k, v in recordings.items()}
     names = sorted(recs)
@@ -292,10 +297,19 @@ def plan_study(out: str | Path, recordings: Mapping[str, Sequence[str]], *, budg
     if unknown or not strategies:
         raise InputError(f"unknown strategy {unknown} (known: {', '.join(STRATEGIES)})", column="--strategies")
     chosen = tuple(p for k, p in STRATEGIES.items() if k in set(strategies))
+    bank_opts = {"member_weights": "cluster", "perturb": 0, **dict(bank_training or {})}
+    if set(bank_opts) != {"member_weights", "perturb"}:
+        raise InputError(f"unknown bank training option(s) {sorted(set(bank_opts) - {'member_weights', 'perturb'})}",
+                         column="bank_training")
+    if bank_opts["member_weights"] not in MEMBER_WEIGHTS:
+        raise InputError(f"unknown member weighting {bank_opts['member_weights']!r} (known: "
+                         f"{', '.join(MEMBER_WEIGHTS)})", column="--member-weights")
+    if int(bank_opts["perturb"]) < 0:
+        raise InputError("must be >= 0", column="--perturb")
     folds = make_folds(names, budget.folds if budget.folds is None else min(budget.folds, len(names)))
     return StudyPlan(Path(out), recs, ref, tuple(sorted(set(int(n) for n in settings))), budget, tuple(folds),
                      spec or SessionSpec.load(), dict(env or {}), dict(ppo or {}), max(1, int(workers)), backend,
-                     rule, chosen)
+                     rule, chosen, bank_opts)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -554,7 +568,8 @@ def train_stage(plan: StudyPlan, models: Mapping[str, SubjectModel], banks: Sequ
                     TrainPart, setting=n, model=ref, steps=plan.budget.steps, seed=seed, **common)))
             if MULTIPLE in plan.strategies or FINETUNE in plan.strategies:
                 at(0).extend((PolicyKey(MULTIPLE, b["fold"], seed, n), functools.partial(
-                    TrainPart, setting=n, model_bank=b["bank"], steps=plan.budget.steps, seed=seed, **common))
+                    TrainPart, setting=n, model_bank=b["bank"], steps=plan.budget.steps, seed=seed,
+                    **plan.bank_training, **common))
                     for b in banks)
             for policy in (OWN, FINETUNE):
                 if policy not in plan.strategies:
@@ -681,7 +696,7 @@ def run_study(plan: StudyPlan, *, progress: StudyProgress | None = None,
                              "max_pressure_difference_n": models[s].max_pressure_difference_n}
                          for s in plan.subjects},
             "reference": plan.reference, "settings": list(plan.settings), "seeds": plan.seeds,
-            "strategies": list(plan.strategies),
+            "strategies": list(plan.strategies), "bank_training": dict(plan.bank_training),
             "per_subject_steps": {p: plan.budget.per_subject_steps(p) for p in plan.strategies},
             "budget": plan.budget.to_dict(), "spec": plan.spec.to_dict(), "env": dict(plan.env),
             "ppo": dict(plan.ppo), "workers": plan.workers, "backend": plan.backend, "rule": plan.rule,

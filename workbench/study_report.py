@@ -155,7 +155,15 @@ def strategies_table(study: Mapping[str, Any], comp: Mapping[str, Any],
         "subject's model. Decisions per new subject: the training a new subject costs (0 for a policy trained "
         "once, whose cost is amortised over the subjects it serves). Budget from its curve: the smallest tested "
         "budget whose mean pass rate is within one cell of its curve's best (where the curve stops improving). "
-        "Interval: 95 % Student-t over seeds."))
+        "Interval: 95 % Student-t over seeds." + _bank_training_note(study)))
+
+
+def _bank_training_note(study: Mapping[str, Any]) -> str:
+    """How the bank policy drew its training episodes (``study["bank_training"]``; absent: the defaults)."""
+    bt = {"member_weights": "cluster", "perturb": 0, **dict(study.get("bank_training") or {})}
+    shares = "each member's cluster weight" if bt["member_weights"] == "cluster" else "an equal share per member"
+    extra = f", and {bt['perturb']} perturbed copies of each member within its cluster's spread" if bt["perturb"] else ""
+    return f" The bank policy's episodes: {shares}{extra}."
 
 
 def redesign_table(redesigns: Sequence[Mapping[str, Any]]) -> Table:

@@ -54,6 +54,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the policies for a new subject to test: single (trained on the reference subject), "
                              "bank (the fold's bank policy, zero-shot), own (trained on the held-out subject's "
                              "model), finetune (the fold's bank policy fine-tuned on it); default all four")
+    parser.add_argument("--member-weights", default="cluster", metavar="RULE",
+                        help="each bank member's share of the bank policy's training episodes: cluster (its "
+                             "cluster's weight, default) or uniform (an equal share)")
+    parser.add_argument("--perturb", type=int, default=0, metavar="N",
+                        help="the bank policy also trains on N perturbations of each member within its cluster's "
+                             "spread (default 0)")
     parser.add_argument("--own-steps", type=int, default=None, metavar="N",
                         help="training decisions of each own-model policy, per subject (default: --steps)")
     parser.add_argument("--finetune-steps", type=int, default=None, metavar="N",
@@ -113,7 +119,8 @@ def run(args: argparse.Namespace) -> int:
     plan = study.plan_study(args.out, recordings, budget=_budget(args), settings=settings, reference=args.reference,
                             spec=SessionSpec.load(args.spec), env=env, workers=_options.workers(args),
                             backend=args.backend,
-                            strategies=[k.strip() for k in args.strategies.split(",") if k.strip()])
+                            strategies=[k.strip() for k in args.strategies.split(",") if k.strip()],
+                            bank_training={"member_weights": args.member_weights, "perturb": args.perturb})
     say = _options.say(args, prefix="study: ")
     bar = _Bar(_options.progress_enabled(args), _options.detail(args))
     try:

@@ -97,6 +97,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--perturb", type=int, default=0, metavar="N",
                         help="with --model-bank, also train on N perturbations of each bank member within its "
                              "cluster's spread (gain, delay, rise time; seeded by --seed; default 0)")
+    parser.add_argument("--member-weights", default="cluster", metavar="RULE",
+                        help="with --model-bank, each member's share of the episodes: cluster (its cluster's "
+                             "weight, default) or uniform (an equal share)")
     parser.add_argument("--controllers", dest="bank", default=None, metavar="CONTROLLERS.json",
                         help="designed sub-controller banks (dammrl.controller-bank/1, from workbench design) instead "
                              "of the paper's")
@@ -120,6 +123,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 @_options.locks_output()
 def run(args: argparse.Namespace) -> int:
     from rl.training import TrainOptions, train
+    from submodels.model_bank import MEMBER_WEIGHTS
 
     if args.setting is None and args.bank is None and not args.resume:
         raise InputError("give --setting N (paper setting 1-8) or --controllers CONTROLLERS.json", column="--setting")
@@ -133,6 +137,11 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("give --model or --model-bank, not both", column="--model-bank")
     if args.perturb and not args.model_bank:
         raise InputError("--perturb perturbs the members of a --model-bank; give one", column="--perturb")
+    if args.member_weights != "cluster" and not args.model_bank:
+        raise InputError("--member-weights weighs the members of a --model-bank; give one", column="--member-weights")
+    if args.member_weights not in MEMBER_WEIGHTS:
+        raise InputError(f"unknown member weighting {args.member_weights!r} (known: {', '.join(MEMBER_WEIGHTS)})",
+                         column="--member-weights")
     # on --resume the run's own configuration is used unless options are given (then they must agree)
     config = None if args.resume and not ppo_overrides_given(args) else ppo_config_from_args(args)
     env_config = env_config_from_args(args.env)
@@ -142,7 +151,7 @@ def run(args: argparse.Namespace) -> int:
                        options=TrainOptions(checkpoint_every=args.checkpoint_every,
                                             progress=_options.progress_enabled(args), log=_options.say(args),
                                             tensorboard=args.tensorboard, observe_bank=args.observe_bank,
-                                            perturb=args.perturb))
+                                            perturb=args.perturb, member_weights=args.member_weights))
     out = st.final_path
     ret = "-" if result.final_return is None else f"{result.final_return:.6g}"
     print(f"{out}: {result.status}, {result.updates} updates, {result.global_step} steps in "
@@ -160,7 +169,8 @@ def _run_directory(args: argparse.Namespace, model: str | None, to_workspace: bo
     label = "controllers" if args.bank else f"s{args.setting}"
     inputs = [p for p in (model, args.bank, args.model_bank) if p is not None]
     params = {"setting": args.setting, "bank": args.bank, "model": model, "model_bank": args.model_bank,
-              "observe_bank": args.observe_bank, "perturb": args.perturb, "env": args.env or [],
+              "observe_bank": args.observe_bank, "perturb": args.perturb,
+              "member_weights": args.member_weights, "env": args.env or [],
               "ppo": {f.name: getattr(args, f"ppo_{f.name}") for f, _, _ in _ppo_fields()
                       if getattr(args, f"ppo_{f.name}", None) is not None}}
     with ws.new_artifact("runs", f"run-{label}", directory=True, inputs=inputs, parameters=params, seed=args.seed,
