@@ -111,7 +111,7 @@ def main() -> None:
     load_before = list(os.getloadavg())
     first = first_call_s()
     rows = [bench_size(n, bank) for n in args.episodes]
-    at32 = next((r for r in rows if r["episodes"] == 32), rows[0])
+    at32 = next((r for r in rows if r["episodes"] == 32), None)      # the target's size, when measured
     out = {
         "benchmark": "bench_env",
         "setting": SETTING,
@@ -120,12 +120,12 @@ def main() -> None:
         "first_call_s": first,
         "batched_core": rows,
         "pettingzoo_env": bench_pettingzoo(200),
-        "ratio_at_32": at32["ratio"],
-        "ratio_cpu_at_32": at32["ratio_cpu"],
-        "compiled_inner_steps_per_s_at_32": at32["compiled"]["inner_steps_per_s"],
+        "ratio_at_32": None if at32 is None else at32["ratio"],
+        "ratio_cpu_at_32": None if at32 is None else at32["ratio_cpu"],
+        "compiled_inner_steps_per_s_at_32": None if at32 is None else at32["compiled"]["inner_steps_per_s"],
         "targets": {"ratio_at_32": TARGET_RATIO_AT_32, "inner_steps_per_s_at_32": TARGET_INNER_STEPS_PER_S_AT_32},
-        "meets_target": bool(at32["ratio"] >= TARGET_RATIO_AT_32
-                             and at32["compiled"]["inner_steps_per_s"] >= TARGET_INNER_STEPS_PER_S_AT_32),
+        "meets_target": None if at32 is None else bool(at32["ratio"] >= TARGET_RATIO_AT_32 and
+                                                       at32["compiled"]["inner_steps_per_s"] >= TARGET_INNER_STEPS_PER_S_AT_32),
         "load_after": list(os.getloadavg()),
         "machine": machine(),
     }
