@@ -19,6 +19,7 @@ Usage: ``python benchmarks/bench_bank_methods.py [--settings 2 6] [--seeds 1] [-
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import tempfile
 import time
@@ -75,8 +76,9 @@ def main() -> None:
         for i, bt in enumerate(variants):
             name = f"{bt['member_weights']}-p{bt['perturb']}"
             strategies = ("single", "bank") if i == 0 else ("bank",)      # the peer once: it does not vary
-            plan = study.plan_study(root / name, recordings, budget=budget, settings=args.settings, env=env,
-                                    workers=args.workers, strategies=strategies, bank_training=bt)
+            plan = dataclasses.replace(study.plan_study(root / name, recordings, budget=budget, settings=args.settings,
+                                                        env=env, workers=args.workers, strategies=strategies),
+                                       bank_training=bt)
             t0 = time.perf_counter()
             record = study.run_study(plan)
             wall = time.perf_counter() - t0

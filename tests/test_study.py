@@ -4,6 +4,7 @@ subjects on hand-made tables, and a two-subject study end to end with tiny budge
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 import os
 
@@ -75,10 +76,13 @@ def test_plan_checks_its_arguments():
         study.plan_study("out", recs, budget=study.StudyBudget.quick(), settings=(2, 9))
     assert plan.bank_training == {"member_weights": "cluster", "perturb": 0}
     with pytest.raises(InputError, match="unknown member weighting 'rank'") as err:
-        study.plan_study("out", recs, budget=study.StudyBudget.quick(), bank_training={"member_weights": "rank"})
+        dataclasses.replace(plan, bank_training={"member_weights": "rank"})
     assert err.value.column == "--member-weights"
     with pytest.raises(InputError, match=r"unknown bank training option\(s\) \['temperature'\]"):
-        study.plan_study("out", recs, budget=study.StudyBudget.quick(), bank_training={"temperature": 2})
+        dataclasses.replace(plan, bank_training={"temperature": 2})
+    with pytest.raises(InputError, match="whole number >= 0") as err:
+        dataclasses.replace(plan, bank_training={"perturb": -1})
+    assert err.value.column == "--perturb"
 
 
 def test_bundled_subjects_are_grouped_by_their_sidecars():
@@ -170,8 +174,8 @@ def test_two_subject_study_end_to_end_and_resumed(tmp_path):
     recs = {s: tuple(str(p) for p in pipeline.bundled_recordings(s)) for s in ("subject01", "subject13")}
     budget = study.StudyBudget(steps=400, seeds=1, folds=None, episodes=2, redesign_steps=200, max_redesigns=1)
     plan = study.plan_study(tmp_path / "out", recs, budget=budget, settings=(2, 6), env={"episode_s": 5.0},
-                            ppo=TINY_PPO, workers=1, strategies=("single", "bank"),
-                            bank_training={"member_weights": "uniform"})
+                            ppo=TINY_PPO, workers=1, strategies=("single", "bank"))
+    plan = dataclasses.replace(plan, bank_training={"member_weights": "uniform"})
     seen = []
 
     class Count(study.StudyProgress):

@@ -179,7 +179,11 @@ class StudyProgress:
 
 @dataclass(frozen=True)
 class StudyPlan:
-    """Everything :func:`run_study` does, fixed before any work (checked arguments)."""
+    """Everything :func:`run_study` does, fixed before any work (checked arguments).
+
+    ``bank_training``: how the fold's bank policy draws its episodes, ``member_weights`` and ``perturb``
+    of :class:`rl.training.TrainOptions` (missing keys: cluster weights, no perturbation).
+    """
 
     out: Path
     recordings: Mapping[str, tuple[str, ...]]
@@ -195,6 +199,18 @@ class StudyPlan:
     rule: str = "seeds"
     strategies: tuple[str, ...] = POLICIES
     bank_training: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        opts = {"member_weights": "cluster", "perturb": 0, **dict(self.bank_training)}
+        if set(opts) != {"member_weights", "perturb"}:
+            raise InputError(f"unknown bank training option(s) {sorted(set(opts) - {'member_weights', 'perturb'})}",
+                             column="bank_training")
+        if opts["member_weights"] not in MEMBER_WEIGHTS:
+            raise InputError(f"unknown member weighting {opts['member_weights']!r} (known: "
+                             f"{', '.join(MEMBER_WEIGHTS)})", column="--member-weights")
+        if not isinstance(opts["perturb"], int) or opts["perturb"] < 0:
+            raise InputError(f"must be a whole number >= 0, got {opts['perturb']!r}", column="--perturb")
+        object.__setattr__(self, "bank_training", opts)      # frozen: the checked, completed options
 
     @property
     def subjects(self) -> list[str]:
@@ -269,16 +285,14 @@ def plan_study(out: str | Path, recordings: Mapping[str, Sequence[str]], *, budg
                settings: Sequence[int] = DEFAULT_SETTINGS, reference: str | None = None,
                spec: SessionSpec | None = None, env: Mapping[str, Any] | None = None,
                ppo: Mapping[str, Any] | None = None, workers: int = 2, backend: str = "local",
-               rule: str = "seeds", strategies: Sequence[str] = tuple(STRATEGIES),
-               bank_training: Mapping[str, Any] | None = None) -> StudyPlan:
+               rule: str = "seeds", strategies: Sequence[str] = tuple(STRATEGIES)) -> StudyPlan:
     """Check the study's arguments and fix its plan (nothing is run).
 
     ``reference`` is the subject whose identified model trains the single-model policy
     (default: ``subject01`` when present, else the first subject in name order). More folds
     than subjects (``--quick``'s 3 on a two-subject study) is leave-one-out. ``strategies``:
-    names of :data:`STRATEGIES` (``single``, ``bank``, ``own``, ``finetune``). ``bank_training``: how the
-    fold's bank policy draws its episodes, ``member_weights`` and ``perturb`` of
-    :class:`rl.training.TrainOptions` (default: cluster weights, no perturbation).
+    names of :data:`STRATEGIES` (``single``, ``bank``, ``own``, ``finetune``). The bank policy's training
+    (:attr:`StudyPlan.bank_training`) is the default; ``dataclasses.replace(plan, bank_training=...)`` sets it.
     """
     recs = {str(k): tuple(str(p) for p in v) for k, v in recordings.items()}
     names = sorted(recs)
@@ -297,19 +311,10 @@ def plan_study(out: str | Path, recordings: Mapping[str, Sequence[str]], *, budg
     if unknown or not strategies:
         raise InputError(f"unknown strategy {unknown} (known: {', '.join(STRATEGIES)})", column="--strategies")
     chosen = tuple(p for k, p in STRATEGIES.items() if k in set(strategies))
-    bank_opts = {"member_weights": "cluster", "perturb": 0, **dict(bank_training or {})}
-    if set(bank_opts) != {"member_weights", "perturb"}:
-        raise InputError(f"unknown bank training option(s) {sorted(set(bank_opts) - {'member_weights', 'perturb'})}",
-                         column="bank_training")
-    if bank_opts["member_weights"] not in MEMBER_WEIGHTS:
-        raise InputError(f"unknown member weighting {bank_opts['member_weights']!r} (known: "
-                         f"{', '.join(MEMBER_WEIGHTS)})", column="--member-weights")
-    if int(bank_opts["perturb"]) < 0:
-        raise InputError("must be >= 0", column="--perturb")
     folds = make_folds(names, budget.folds if budget.folds is None else min(budget.folds, len(names)))
     return StudyPlan(Path(out), recs, ref, tuple(sorted(set(int(n) for n in settings))), budget, tuple(folds),
                      spec or SessionSpec.load(), dict(env or {}), dict(ppo or {}), max(1, int(workers)), backend,
-                     rule, chosen, bank_opts)
+                     rule, chosen)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -119,8 +119,8 @@ def run(args: argparse.Namespace) -> int:
     plan = study.plan_study(args.out, recordings, budget=_budget(args), settings=settings, reference=args.reference,
                             spec=SessionSpec.load(args.spec), env=env, workers=_options.workers(args),
                             backend=args.backend,
-                            strategies=[k.strip() for k in args.strategies.split(",") if k.strip()],
-                            bank_training={"member_weights": args.member_weights, "perturb": args.perturb})
+                            strategies=[k.strip() for k in args.strategies.split(",") if k.strip()])
+    plan = dataclasses.replace(plan, bank_training={"member_weights": args.member_weights, "perturb": args.perturb})
     say = _options.say(args, prefix="study: ")
     bar = _Bar(_options.progress_enabled(args), _options.detail(args))
     try:
