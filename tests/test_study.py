@@ -4,6 +4,7 @@ subjects on hand-made tables, and a two-subject study end to end with tiny budge
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 import os
 
@@ -73,6 +74,15 @@ def test_plan_checks_its_arguments():
         study.plan_study("out", recs, budget=study.StudyBudget.quick(), reference="nobody")
     with pytest.raises(InputError, match=r"unknown setting\(s\) \[9\]"):
         study.plan_study("out", recs, budget=study.StudyBudget.quick(), settings=(2, 9))
+    assert plan.bank_training == {"member_weights": "cluster", "perturb": 0}
+    with pytest.raises(InputError, match="unknown member weighting 'rank'") as err:
+        dataclasses.replace(plan, bank_training={"member_weights": "rank"})
+    assert err.value.column == "--member-weights"
+    with pytest.raises(InputError, match=r"unknown bank training option\(s\) \['temperature'\]"):
+        dataclasses.replace(plan, bank_training={"temperature": 2})
+    with pytest.raises(InputError, match="whole number >= 0") as err:
+        dataclasses.replace(plan, bank_training={"perturb": -1})
+    assert err.value.column == "--perturb"
 
 
 def test_bundled_subjects_are_grouped_by_their_sidecars():
@@ -165,6 +175,7 @@ def test_two_subject_study_end_to_end_and_resumed(tmp_path):
     budget = study.StudyBudget(steps=400, seeds=1, folds=None, episodes=2, redesign_steps=200, max_redesigns=1)
     plan = study.plan_study(tmp_path / "out", recs, budget=budget, settings=(2, 6), env={"episode_s": 5.0},
                             ppo=TINY_PPO, workers=1, strategies=("single", "bank"))
+    plan = dataclasses.replace(plan, bank_training={"member_weights": "uniform"})
     seen = []
 
     class Count(study.StudyProgress):
@@ -193,10 +204,11 @@ def test_two_subject_study_end_to_end_and_resumed(tmp_path):
         if r["policy"] == SINGLE:
             assert run.subject["subject"] == "subject01" and not run.env_config["observed_models"]
         else:
-            bank = read_json(out / "banks" / f"fold{r['fold']}.json")
+            bank = read_json(out / "modelbanks" / f"fold{r['fold']}.json")
             assert all(r["subject"] not in e["members"] for e in bank["entries"])
             assert {m["subject"] for m in run.population["models"]} == {"subject01", "subject13"} - {r["subject"]}
             assert len(run.env_config["observed_models"]) == len(bank["entries"])
+            assert run.population["member_weights"] == "uniform"
     best = study.best_strategy(rows)
     failing = [r for r in rows if r["policy"] == best and not r["spec_passed"]]
     failing.sort(key=lambda r: (-r["gain_n"], r["setting"]))
@@ -214,6 +226,7 @@ def test_two_subject_study_end_to_end_and_resumed(tmp_path):
     with open(paths["csv"], newline="") as fh:
         table = list(csv.DictReader(fh))
     assert len(table) == 8 and {t["policy"] for t in table} == {SINGLE, MULTIPLE}
+    assert "The bank policy's episodes: an equal share per member." in paths["md"].read_text()
     saved = read_json(paths["json"])
     assert [o["id"] for o in saved["observations"]] == ["a", "a", "b", "b", "c"]
     assert saved["observations"][-1]["values"]["subject"] == "subject13"   # the largest identified gain
@@ -259,7 +272,7 @@ def test_own_and_fine_tuned_strategies_train_for_each_held_out_subject(tmp_path)
             assert run.global_step == r["per_subject_steps"] and not run.env_config["observed_models"]
         else:
             bank_run = TrainingRun.load(plan.out / "runs" / f"fold{r['fold']}" / "seed0" / "s4")
-            bank = read_json(out_bank := plan.out / "banks" / f"fold{r['fold']}.json")
+            bank = read_json(out_bank := plan.out / "modelbanks" / f"fold{r['fold']}.json")
             assert all(r["subject"] not in e["members"] for e in bank["entries"]), out_bank
             # warm-started from the bank policy (through the curve's earlier point): its decisions on top
             assert run.global_step == bank_run.global_step + r["per_subject_steps"]

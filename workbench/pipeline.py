@@ -9,7 +9,7 @@ step       does                                                                a
 =========  ==================================================================  =============================
 import     copies the recordings (and their metadata sidecars) in              ``recordings/rec-vNNN.csv.gz``
 identify   :func:`identification.subject_fit.identify` (CasADi fits)             ``models/model-vNNN.json`` (+ ``.png``)
-design     :func:`identification.design.design_bank` on the identified model  ``banks/bank-vNNN.json``
+design     :func:`identification.design.design_bank` on the identified model  ``controllers/controllers-vNNN.json``
 train      :func:`rl.jobs.run_jobs`: :func:`rl.training.train` per setting       ``runs/run-<label>-vNNN/``
 evaluate   :func:`rl.evaluate.evaluate_run` + a greedy trace (same job)        inside the run directory
 report     :mod:`workbench.report_sections` from the artifacts above           ``reports/report-vNNN/``
@@ -37,9 +37,9 @@ from identification.subject_fit import identify
 from rl.jobs import EvaluatePart, Job, TracePart, TrainPart, run_jobs
 from rl.runs import TRACE_JSON
 from submodels.errors import ConfigError, InputError
-from submodels.io import read_json, write_json_atomic
+from submodels.io import write_json_atomic
 from submodels.settings import load_setting
-from submodels.subject import SubjectModel
+from submodels.subject import ModelFile
 from workbench.report_build import report_step
 from workbench.report_traces import trace_from_record
 from workbench.workspace import SubjectWorkspace, commit_model, import_recordings
@@ -64,7 +64,7 @@ class TrainSpec:
     Attributes
     ----------
     label : str
-        ``"s2"`` for paper setting 2, ``"bank"`` for the designed bank (run directory stem
+        ``"s2"`` for paper setting 2, ``"controllers"`` for the designed controller bank (run directory stem
         ``run-<label>``).
     setting : int, Setting or None
         Paper setting number (with ``bank``: its reward weights and number are used), or a
@@ -163,16 +163,15 @@ def identify_step(ws: SubjectWorkspace, recordings: Sequence[Path], *, command: 
     return commit_model(ws, result, recordings, parameters={"structures": ["fopdt", "sopdt"]}, command=command)
 
 
-def design_step(ws: SubjectWorkspace, model_path: Path, *, reward_setting: int | None = None,
+def design_step(ws: SubjectWorkspace, model: ModelFile, *, reward_setting: int | None = None,
                 reward: Any = None, options: Mapping[str, Any] | None = None, command: str = "design") -> Path:
-    """Design both banks on the identified model; commits ``banks/bank-vNNN.json``.
+    """Design both banks on the identified model; commits ``controllers/controllers-vNNN.json``.
 
     The bank trains under ``reward`` (:class:`submodels.settings.RewardWeights`) or the reward
     of paper setting ``reward_setting``. ``options`` are
     :class:`identification.design.DesignSpec` fields (e.g. ``bank_size``).
     """
 
-    model = SubjectModel.load(model_path)
     if reward is None and reward_setting is not None:
         reward = load_setting(reward_setting).reward
     opts = dict(options or {})
@@ -184,8 +183,8 @@ def design_step(ws: SubjectWorkspace, model_path: Path, *, reward_setting: int |
         spec = DesignSpec(**opts)
     except TypeError as exc:
         raise ConfigError(f"unknown bank design option: {exc}", column="design") from None
-    design = design_bank(model, design=spec, reward=reward, source=ws.relative(model_path))
-    with ws.new_artifact("banks", "bank", ".json", inputs=[model_path], command=command,
+    design = design_bank(model.model, design=spec, reward=reward, source=ws.relative(model.path))
+    with ws.new_artifact("controllers", "controllers", ".json", inputs=[model.path], command=command,
                          parameters={"reward_setting": reward_setting, "design": spec.to_dict(),
                                      "reward": None if reward is None else dataclasses.asdict(reward)}) as st:
         design.save(st.path)
@@ -214,7 +213,7 @@ class TrainBudget:
     ppo: Mapping[str, Any] | None = None
 
 
-def train_step(ws: SubjectWorkspace, specs: Sequence[TrainSpec], model_path: Path, budget: TrainBudget, *,
+def train_step(ws: SubjectWorkspace, specs: Sequence[TrainSpec], model: ModelFile, budget: TrainBudget, *,
                workers: int = 2, init_from: Mapping[str, Path] | None = None, command: str = "train",
                progress: Callable[[str], None] | None = None, progress_bars: bool = False) -> dict[str, Path]:
     """Train, evaluate and trace every spec in parallel; commits ``runs/run-<label>-vNNN/`` each.
@@ -225,12 +224,11 @@ def train_step(ws: SubjectWorkspace, specs: Sequence[TrainSpec], model_path: Pat
     """
 
     steps, seed, eval_episodes, env, ppo = budget.steps, budget.seed, budget.eval_episodes, budget.env, budget.ppo
-    model = SubjectModel.load(model_path).to_dict()
     with contextlib.ExitStack() as stack:
         staged = {}
         jobs = []
         for sp in specs:
-            inputs = [model_path] + ([Path(sp.bank)] if sp.bank else []) + [Path(p) for p in sp.extra_inputs]
+            inputs = [model.path] + ([Path(sp.bank)] if sp.bank else []) + [Path(p) for p in sp.extra_inputs]
             prev = (init_from or {}).get(sp.label)
             if prev is not None:
                 inputs.append(Path(prev))
@@ -242,9 +240,9 @@ def train_step(ws: SubjectWorkspace, specs: Sequence[TrainSpec], model_path: Pat
                             "init_from": None if prev is None else ws.relative(prev)}))
             staged[sp.label] = st
             jobs.append(Job(sp.label, str(st.path), train=TrainPart(
-                setting=sp.setting, bank=sp.bank, model=model, steps=steps, seed=seed, env=dict(env or {}),
+                setting=sp.setting, bank=sp.bank, model=model.model, steps=steps, seed=seed, env=dict(env or {}),
                 ppo=dict(ppo or {}), init_from=None if prev is None else str(prev), progress=progress_bars),
-                evaluate=EvaluatePart(episodes=eval_episodes), trace=TracePart(seed=seed, model=model)))
+                evaluate=EvaluatePart(episodes=eval_episodes), trace=TracePart(seed=seed, model=model.model)))
         n_workers = max(1, min(int(workers), len(jobs)))           # run_jobs starts no more than one per job
         _say(progress, f"  {len(jobs)} run(s) of {steps} steps each, {n_workers} worker(s)")
         results = run_jobs(jobs, workers=n_workers,
@@ -271,16 +269,16 @@ def run_pipeline(root: str | Path, cfg: PipelineConfig, *, progress: Callable[[s
     recs = import_recordings(ws, cfg.recordings, command=command)
     timings["import"] = time.perf_counter() - t
     t = step(2, "identify the biofeedback and plant sub-models (CasADi)")
-    model = identify_step(ws, recs, command=command, progress=progress)
+    model = ModelFile.read(identify_step(ws, recs, command=command, progress=progress))
     timings["identify"] = time.perf_counter() - t
-    _say(progress, f"    -> {model}")
+    _say(progress, f"    -> {model.path}")
     t = step(3, "design the machine PID and human PD banks")
     bank = design_step(ws, model, reward_setting=cfg.bank_reward_setting, options=cfg.design, command=command)
     timings["design"] = time.perf_counter() - t
     _say(progress, f"    -> {bank}")
     specs = [TrainSpec(f"s{s}", setting=s) for s in cfg.settings]
     if cfg.train_bank:
-        specs.insert(0, TrainSpec("bank", setting=cfg.bank_reward_setting, bank=str(bank)))
+        specs.insert(0, TrainSpec("controllers", setting=cfg.bank_reward_setting, bank=str(bank)))
     t = step(4, f"train and evaluate {len(specs)} run(s): {', '.join(s.label for s in specs)}")
     runs = train_step(ws, specs, model, TrainBudget(cfg.steps, cfg.seed, cfg.eval_episodes, cfg.env, cfg.ppo),
                       workers=cfg.workers, command=command, progress=progress,
@@ -292,7 +290,7 @@ def run_pipeline(root: str | Path, cfg: PipelineConfig, *, progress: Callable[[s
             f"convergence), seed {cfg.seed}, {cfg.eval_episodes} greedy evaluation episodes.")
     report = report_step(ws, model=model, bank=bank, runs=runs, command=command, budget_note=note)
     timings["report"] = time.perf_counter() - t
-    return PipelineResult(ws, recs, model, bank, runs, report, timings)
+    return PipelineResult(ws, recs, model.path, bank, runs, report, timings)
 
 
 def bundled_data_dir() -> Path:

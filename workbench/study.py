@@ -14,7 +14,7 @@ what Step 3 (redesign) is for. :func:`run_study` runs that protocol on any set o
    folds; K = the number of subjects (the default) is leave-one-out. Fold k's model bank
    (:func:`fold_bank`, :func:`identification.bank.build_bank`) clusters the identified models of
    every subject *outside* fold k, so no subject is ever tested on a bank that contains it
-   (``OUT/banks/fold<k>.json``).
+   (``OUT/modelbanks/fold<k>.json``).
 3. **Training** (:func:`rl.jobs.run_jobs`; resumable run directories): per setting and seed,
    the *single-model* policy on the reference subject's identified model (the paper's subject 1;
    ``OUT/runs/single/seed<S>/s<N>/``, one policy tested on every subject) and, per fold, the
@@ -63,6 +63,7 @@ from rl.runs import TrainingRun
 from rl.reproduction import FULL_STEPS
 from rl.tables import RULES, Estimate, decide, effort_and_comfort
 from submodels.errors import InputError
+from submodels.model_bank import MEMBER_WEIGHTS
 from submodels.io import jsonable, read_json, write_json_atomic
 from submodels.recording_file import base_name
 from submodels.settings import load_settings
@@ -178,7 +179,11 @@ class StudyProgress:
 
 @dataclass(frozen=True)
 class StudyPlan:
-    """Everything :func:`run_study` does, fixed before any work (checked arguments)."""
+    """Everything :func:`run_study` does, fixed before any work (checked arguments).
+
+    ``bank_training``: how the fold's bank policy draws its episodes, ``member_weights`` and ``perturb``
+    of :class:`rl.training.TrainOptions` (missing keys: cluster weights, no perturbation).
+    """
 
     out: Path
     recordings: Mapping[str, tuple[str, ...]]
@@ -193,6 +198,19 @@ class StudyPlan:
     backend: str = "local"
     rule: str = "seeds"
     strategies: tuple[str, ...] = POLICIES
+    bank_training: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        opts = {"member_weights": "cluster", "perturb": 0, **dict(self.bank_training)}
+        if set(opts) != {"member_weights", "perturb"}:
+            raise InputError(f"unknown bank training option(s) {sorted(set(opts) - {'member_weights', 'perturb'})}",
+                             column="bank_training")
+        if opts["member_weights"] not in MEMBER_WEIGHTS:
+            raise InputError(f"unknown member weighting {opts['member_weights']!r} (known: "
+                             f"{', '.join(MEMBER_WEIGHTS)})", column="--member-weights")
+        if not isinstance(opts["perturb"], int) or opts["perturb"] < 0:
+            raise InputError(f"must be a whole number >= 0, got {opts['perturb']!r}", column="--perturb")
+        object.__setattr__(self, "bank_training", opts)      # frozen: the checked, completed options
 
     @property
     def subjects(self) -> list[str]:
@@ -273,7 +291,8 @@ def plan_study(out: str | Path, recordings: Mapping[str, Sequence[str]], *, budg
     ``reference`` is the subject whose identified model trains the single-model policy
     (default: ``subject01`` when present, else the first subject in name order). More folds
     than subjects (``--quick``'s 3 on a two-subject study) is leave-one-out. ``strategies``:
-    names of :data:`STRATEGIES` (``single``, ``bank``, ``own``, ``finetune``).
+    names of :data:`STRATEGIES` (``single``, ``bank``, ``own``, ``finetune``). The bank policy's training
+    (:attr:`StudyPlan.bank_training`) is the default; ``dataclasses.replace(plan, bank_training=...)`` sets it.
     """
     recs = {str(k): tuple(str(p) for p in v) for k, v in recordings.items()}
     names = sorted(recs)
@@ -472,11 +491,11 @@ def identify_stage(plan: StudyPlan, progress: StudyProgress) -> dict[str, Subjec
 
 
 def bank_stage(plan: StudyPlan, models: Mapping[str, SubjectModel]) -> list[dict[str, Any]]:
-    """Every fold's bank (``OUT/banks/fold<k>.json``) of the subjects outside it."""
+    """Every fold's model bank (``OUT/modelbanks/fold<k>.json``) of the subjects outside it."""
     banks = []
     for k, tested in enumerate(plan.folds):
         bank = fold_bank(models, tested, clusters=plan.budget.clusters, seed=0)
-        path = bank.save(plan.out / "banks" / f"fold{k}.json")
+        path = bank.save(plan.out / "modelbanks" / f"fold{k}.json")
         banks.append({"fold": k, "tested": list(tested), "bank": str(path), "members": bank.members,
                       "representatives": bank.representatives, "weights": [float(w) for w in bank.weights],
                       "gains_n": [float(m.biofeedback.gain_n) for m in bank.models]})
@@ -554,7 +573,8 @@ def train_stage(plan: StudyPlan, models: Mapping[str, SubjectModel], banks: Sequ
                     TrainPart, setting=n, model=ref, steps=plan.budget.steps, seed=seed, **common)))
             if MULTIPLE in plan.strategies or FINETUNE in plan.strategies:
                 at(0).extend((PolicyKey(MULTIPLE, b["fold"], seed, n), functools.partial(
-                    TrainPart, setting=n, model_bank=b["bank"], steps=plan.budget.steps, seed=seed, **common))
+                    TrainPart, setting=n, model_bank=b["bank"], steps=plan.budget.steps, seed=seed,
+                    **plan.bank_training, **common))
                     for b in banks)
             for policy in (OWN, FINETUNE):
                 if policy not in plan.strategies:
@@ -681,7 +701,7 @@ def run_study(plan: StudyPlan, *, progress: StudyProgress | None = None,
                              "max_pressure_difference_n": models[s].max_pressure_difference_n}
                          for s in plan.subjects},
             "reference": plan.reference, "settings": list(plan.settings), "seeds": plan.seeds,
-            "strategies": list(plan.strategies),
+            "strategies": list(plan.strategies), "bank_training": dict(plan.bank_training),
             "per_subject_steps": {p: plan.budget.per_subject_steps(p) for p in plan.strategies},
             "budget": plan.budget.to_dict(), "spec": plan.spec.to_dict(), "env": dict(plan.env),
             "ppo": dict(plan.ppo), "workers": plan.workers, "backend": plan.backend, "rule": plan.rule,
