@@ -25,6 +25,9 @@ export OMP_NUM_THREADS=1 PIP_DISABLE_PIP_VERSION_CHECK=1
 # compiled on first import and kept (so this script's environment writes bytecode)
 PIP_QUIET=(--quiet --no-input --no-compile)
 unset PYTHONDONTWRITEBYTECODE
+# the fresh venvs must see only what is installed into them: a PYTHONPATH holding the checkout (and its
+# .egg-info) makes pip take the wheel's distribution as installed and skip it
+unset PYTHONPATH
 t0=$SECONDS
 step_start=$SECONDS
 
