@@ -188,8 +188,9 @@ def _fresh_start(out: Path, setting: int | Setting | None, model: str | Path | S
         subject = models[0]
         drawn, drawn_w = perturbed_population(models, member_shares(weights, member_weights), spreads, perturb, seed)
         population = {"models": [m.to_dict() for m in drawn], "weights": drawn_w.tolist(), "source": source,
-                      "bank_size": len(models), "member_weights": member_weights, "perturb": {"per_member": int(perturb), "seed": int(seed),
-                                                             "spreads": spreads.tolist(), "features": list(FEATURES)}}
+                      "bank_size": len(models), "member_weights": member_weights,
+                      "perturb": {"per_member": int(perturb), "seed": int(seed), "spreads": spreads.tolist(),
+                                  "features": list(FEATURES)}}
         source = f"model bank {source}"
     else:
         subject = load_subject(model)
