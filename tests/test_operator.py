@@ -26,7 +26,9 @@ from rl.simulator import EnvConfig, reference_angle_deg
 from robot_helpers import RobotSimProcess  # tests dir on sys.path
 from workbench.robot.operator import OperatorControls, PauseClock
 from workbench.robot.runtime import DeployConfig, DeployRuntime, load_actors
-from workbench.robot.server import RobotSimOptions, RobotSimServer
+from submodels.plant import PedalParams
+from workbench.robot.safety import SafetyLimits
+from workbench.robot.server import RobotLimits, RobotSimOptions, RobotSimServer
 from workbench.robot.session_log import read_events, read_session_log, sidecar_paths
 
 pytestmark = pytest.mark.timeout(120)
@@ -124,8 +126,14 @@ def _state(base: str) -> dict:
 def test_operator_page_needs_the_token(coach_run_dir, tmp_path):
     actors, path = load_actors(coach_run_dir)
     log = tmp_path / "s.csv"
-    with RobotSimServer(options=RobotSimOptions(speed=4.0, sessions=2, seed=1)) as server:
-        runtime = DeployRuntime(actors, DeployConfig(server.url, 30.0, log, hmi_port=0), actors_path=str(path))
+    # both ends' watchdogs and the backlog limit at 1 s, as in the fault tests of test_deploy: this test is about
+    # the operator's page, and with the HMI and the operator's requests beside a 4x session on a loaded
+    # machine a 0.25 s watchdog measures the scheduler
+    robot = RobotLimits.for_plant(PedalParams(), link_timeout_s=1.0)
+    patient = SafetyLimits(link_timeout_s=1.0, max_backlog_s=1.0)
+    with RobotSimServer(limits=robot, options=RobotSimOptions(speed=4.0, sessions=2, seed=1)) as server:
+        runtime = DeployRuntime(actors, DeployConfig(server.url, 30.0, log, limits=patient, hmi_port=0),
+                                actors_path=str(path))
         urls: list[str] = []
         runtime.announce = lambda message: urls.extend(w for w in message.split() if "/operator#token=" in w)
         answers: dict[str, object] = {}
@@ -154,7 +162,8 @@ def test_operator_page_needs_the_token(coach_run_dir, tmp_path):
         result = runtime.run()
         helper.join(10)
         assert answers == {"no token": 403, "wrong token": 403, "still running": "running", "page": (200, True),
-                           "pause": 200, "paused indicator": 0, "resume": 200, "bad action": 404, "end": 200}
+                           "pause": 200, "paused indicator": 0, "resume": 200, "bad action": 404, "end": 200}, \
+            (result.outcome, result.trip)
         assert result.exit_code == 0 and result.outcome == "ended_by_operator" and result.trip is None
         assert result.operator["ended_by"].startswith("hmi ")
         summary = json.loads(sidecar_paths(log).summary.read_text())
