@@ -77,6 +77,14 @@ def read_model_bank(path: str | Path) -> tuple[tuple[SubjectModel, ...], np.ndar
 MEMBER_WEIGHTS = ("cluster", "uniform")
 
 
+def check_member_weights(rule: str, column: str = "member_weights") -> str:
+    """``rule`` if it is one of :data:`MEMBER_WEIGHTS`, else an InputError naming ``column``."""
+    if rule not in MEMBER_WEIGHTS:
+        raise InputError(f"unknown member weighting {rule!r} (expected one of {list(MEMBER_WEIGHTS)})",
+                         column=column)
+    return rule
+
+
 def member_shares(weights: np.ndarray, rule: str) -> np.ndarray:
     """Each bank member's share of the training episodes under ``rule`` (:data:`MEMBER_WEIGHTS`).
 
@@ -84,9 +92,7 @@ def member_shares(weights: np.ndarray, rule: str) -> np.ndarray:
     clustered from); ``"uniform"``: one share each, so a representative of few subjects (often
     the extreme ones) is trained on as often as the common one.
     """
-    if rule not in MEMBER_WEIGHTS:
-        raise InputError(f"unknown member weighting {rule!r} (expected one of {list(MEMBER_WEIGHTS)})",
-                          column="member_weights")
+    check_member_weights(rule)
     w = np.asarray(weights, dtype=float)
     return w / w.sum() if rule == "cluster" else np.full(w.shape, 1.0 / w.size)
 
@@ -135,4 +141,4 @@ def perturbed_population(models: Sequence[SubjectModel], weights: Sequence[float
 
 
 __all__ = ["BANK_SCHEMA", "FEATURES", "MEMBER_WEIGHTS", "load_model_bank", "read_model_bank", "member_shares",
-           "perturbed_population"]
+           "check_member_weights", "perturbed_population"]

@@ -63,7 +63,7 @@ from rl.runs import TrainingRun
 from rl.reproduction import FULL_STEPS
 from rl.tables import RULES, Estimate, decide, effort_and_comfort
 from submodels.errors import InputError
-from submodels.model_bank import MEMBER_WEIGHTS
+from submodels.model_bank import check_member_weights
 from submodels.io import jsonable, read_json, write_json_atomic
 from submodels.recording_file import base_name
 from submodels.settings import load_settings
@@ -205,9 +205,7 @@ class StudyPlan:
         if set(opts) != {"member_weights", "perturb"}:
             raise InputError(f"unknown bank training option(s) {sorted(set(opts) - {'member_weights', 'perturb'})}",
                              column="bank_training")
-        if opts["member_weights"] not in MEMBER_WEIGHTS:
-            raise InputError(f"unknown member weighting {opts['member_weights']!r} (known: "
-                             f"{', '.join(MEMBER_WEIGHTS)})", column="--member-weights")
+        check_member_weights(opts["member_weights"], column="--member-weights")
         if not isinstance(opts["perturb"], int) or opts["perturb"] < 0:
             raise InputError(f"must be a whole number >= 0, got {opts['perturb']!r}", column="--perturb")
         object.__setattr__(self, "bank_training", opts)      # frozen: the checked, completed options

@@ -123,7 +123,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 @_options.locks_output()
 def run(args: argparse.Namespace) -> int:
     from rl.training import TrainOptions, train
-    from submodels.model_bank import MEMBER_WEIGHTS
+    from submodels.model_bank import check_member_weights
 
     if args.setting is None and args.bank is None and not args.resume:
         raise InputError("give --setting N (paper setting 1-8) or --controllers CONTROLLERS.json", column="--setting")
@@ -139,9 +139,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("--perturb perturbs the members of a --model-bank; give one", column="--perturb")
     if args.member_weights != "cluster" and not args.model_bank:
         raise InputError("--member-weights weighs the members of a --model-bank; give one", column="--member-weights")
-    if args.member_weights not in MEMBER_WEIGHTS:
-        raise InputError(f"unknown member weighting {args.member_weights!r} (known: {', '.join(MEMBER_WEIGHTS)})",
-                         column="--member-weights")
+    check_member_weights(args.member_weights, column="--member-weights")
     # on --resume the run's own configuration is used unless options are given (then they must agree)
     config = None if args.resume and not ppo_overrides_given(args) else ppo_config_from_args(args)
     env_config = env_config_from_args(args.env)
