@@ -74,7 +74,7 @@ def test_plan_checks_its_arguments():
         study.plan_study("out", recs, budget=study.StudyBudget.quick(), reference="nobody")
     with pytest.raises(InputError, match=r"unknown setting\(s\) \[9\]"):
         study.plan_study("out", recs, budget=study.StudyBudget.quick(), settings=(2, 9))
-    assert plan.bank_training == {"member_weights": "cluster", "perturb": 0}
+    assert plan.bank_training == {"member_weights": "uniform", "perturb": 2} == dict(study.BANK_TRAINING)
     with pytest.raises(InputError, match="unknown member weighting 'rank'") as err:
         dataclasses.replace(plan, bank_training={"member_weights": "rank"})
     assert err.value.column == "--member-weights"
@@ -175,7 +175,7 @@ def test_two_subject_study_end_to_end_and_resumed(tmp_path):
     budget = study.StudyBudget(steps=400, seeds=1, folds=None, episodes=2, redesign_steps=200, max_redesigns=1)
     plan = study.plan_study(tmp_path / "out", recs, budget=budget, settings=(2, 6), env={"episode_s": 5.0},
                             ppo=TINY_PPO, workers=1, strategies=("single", "bank"))
-    plan = dataclasses.replace(plan, bank_training={"member_weights": "uniform"})
+    plan = dataclasses.replace(plan, bank_training={"member_weights": "uniform", "perturb": 0})
     seen = []
 
     class Count(study.StudyProgress):

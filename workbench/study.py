@@ -51,6 +51,7 @@ import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import MappingProxyType
 from typing import Any, Callable, Mapping, NamedTuple, Sequence
 
 import numpy as np
@@ -177,12 +178,18 @@ class StudyProgress:
         """Job ``label`` finished."""
 
 
+#: How a fold's bank policy draws its training episodes by default: an equal share per bank member and two
+#: perturbed copies of each within its cluster's spread (the ablation in docs/study.md measured it against
+#: cluster weights without copies).
+BANK_TRAINING: Mapping[str, Any] = MappingProxyType({"member_weights": "uniform", "perturb": 2})
+
+
 @dataclass(frozen=True)
 class StudyPlan:
     """Everything :func:`run_study` does, fixed before any work (checked arguments).
 
     ``bank_training``: how the fold's bank policy draws its episodes, ``member_weights`` and ``perturb``
-    of :class:`rl.training.TrainOptions` (missing keys: cluster weights, no perturbation).
+    of :class:`rl.training.TrainOptions` (missing keys: :data:`BANK_TRAINING`).
     """
 
     out: Path
@@ -201,7 +208,7 @@ class StudyPlan:
     bank_training: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        opts = {"member_weights": "cluster", "perturb": 0, **dict(self.bank_training)}
+        opts = {**BANK_TRAINING, **dict(self.bank_training)}
         if set(opts) != {"member_weights", "perturb"}:
             raise InputError(f"unknown bank training option(s) {sorted(set(opts) - {'member_weights', 'perturb'})}",
                              column="bank_training")

@@ -54,12 +54,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the policies for a new subject to test: single (trained on the reference subject), "
                              "bank (the fold's bank policy, zero-shot), own (trained on the held-out subject's "
                              "model), finetune (the fold's bank policy fine-tuned on it); default all four")
-    parser.add_argument("--member-weights", default="cluster", metavar="RULE",
+    parser.add_argument("--member-weights", default=None, metavar="RULE",
                         help="each bank member's share of the bank policy's training episodes: cluster (its "
-                             "cluster's weight, default) or uniform (an equal share)")
-    parser.add_argument("--perturb", type=int, default=0, metavar="N",
+                             "cluster's weight) or uniform (an equal share; default, workbench.study.BANK_TRAINING)")
+    parser.add_argument("--perturb", type=int, default=None, metavar="N",
                         help="the bank policy also trains on N perturbations of each member within its cluster's "
-                             "spread (default 0)")
+                             "spread (default 2, workbench.study.BANK_TRAINING)")
     parser.add_argument("--own-steps", type=int, default=None, metavar="N",
                         help="training decisions of each own-model policy, per subject (default: --steps)")
     parser.add_argument("--finetune-steps", type=int, default=None, metavar="N",
@@ -120,7 +120,8 @@ def run(args: argparse.Namespace) -> int:
                             spec=SessionSpec.load(args.spec), env=env, workers=_options.workers(args),
                             backend=args.backend,
                             strategies=[k.strip() for k in args.strategies.split(",") if k.strip()])
-    plan = dataclasses.replace(plan, bank_training={"member_weights": args.member_weights, "perturb": args.perturb})
+    chosen = {"member_weights": args.member_weights, "perturb": args.perturb}
+    plan = dataclasses.replace(plan, bank_training={k: v for k, v in chosen.items() if v is not None})
     say = _options.say(args, prefix="study: ")
     bar = _Bar(_options.progress_enabled(args), _options.detail(args))
     try:
