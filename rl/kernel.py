@@ -240,14 +240,34 @@ estimators_update = _jit(estimators_update_py)
 _episode_period = _jit(with_globals(decision_period, {"update_estimators": estimators_update_py}))
 
 
+def _rows_record(record_type):
+    """``rows(block) -> record_type(block[0], block[1], ...)``: the record whose fields are the rows of a
+    ``(len(fields), n)`` block, in the fields' order (compiled: a record of views). Generated from the field list, so
+    the order is the record's own; its source enters :func:`_fingerprint`."""
+    source = (f"def rows_{record_type.__name__}(block):\n"
+              f"    return record_type({', '.join(f'block[{i}]' for i in range(len(record_type._fields)))})\n")
+    namespace = {"record_type": record_type}
+    exec(compile(source, f"<rl.kernel rows of {record_type.__name__}>", "exec"), namespace)
+    rows = namespace[f"rows_{record_type.__name__}"]
+    rows.source = source
+    return _jit(rows)
+
+
+#: The records the plain chain passes as one block each (:func:`plain_chain`), and their row constructors.
+_BLOCK_RECORDS = (PlantState, SubjectConstants, PidLoops, PeriodSums)
+_ROWS = {record_type: _rows_record(record_type) for record_type in _BLOCK_RECORDS}
+_plant_rows, _subject_rows, _loop_rows, _sums_rows = (_ROWS[t] for t in _BLOCK_RECORDS)
+
+
 def _records_py(plain_chain, plain_estimators):
     """The :class:`rl.chain.Chain` and the estimators' records from the plain tuples :func:`simulate_period` passes
-    (numba types plain tuples of arrays at a call far faster than named ones)."""
+    (:func:`plain_chain`: a block per record of :data:`_BLOCK_RECORDS`; numba types a few arrays at a call far
+    faster than many, and plain tuples far faster than named ones)."""
     st, subject, m, h, inp, sums = plain_chain
-    chain = Chain(PlantState(*st), SubjectConstants(*subject),
-                  Bank(PidLoops(*m[0]), LoopGains(*m[1]), LoopConstants(*m[2]), m[3]),
-                  Bank(PidLoops(*h[0]), LoopGains(*h[1]), LoopConstants(*h[2]), h[3]), PeriodInputs(*inp),
-                  PeriodSums(*sums))
+    chain = Chain(_plant_rows(st), _subject_rows(subject),
+                  Bank(_loop_rows(m[0]), LoopGains(*m[1]), LoopConstants(*m[2]), m[3]),
+                  Bank(_loop_rows(h[0]), LoopGains(*h[1]), LoopConstants(*h[2]), h[3]), PeriodInputs(*inp),
+                  _sums_rows(sums))
     ea, mm, out = plain_estimators
     return chain, (EstimatorArrays(*ea[:10], KalmanConstants(*ea[10]), ea[11]), MMAEArrays(*mm), out)
 
@@ -283,6 +303,8 @@ def _fingerprint() -> str:
     digest = hashlib.sha256(inspect.getsource(sys.modules[__name__]).encode())
     for source in (*_DECLARATIONS, _chain, _bindings):
         digest.update(inspect.getsource(source).encode())
+    for rows in _ROWS.values():
+        digest.update(rows.py_func.source.encode() if numba is not None else rows.source.encode())
     return digest.hexdigest()[:16]
 
 
@@ -365,14 +387,39 @@ _prune_cache(_simulate, _simulate_period.__name__)
 _prune_cache(_rewards, window_reward_terms.__name__)
 
 
-def simulate_period(chain: Chain, sensor_decimation: int, estimators: tuple, amplitude_rad: float,
+def _block_of(record: tuple) -> np.ndarray:
+    """The ``(len(record), n)`` array whose rows are ``record``'s fields, in order (views of it).
+
+    Raises
+    ------
+    ValueError
+        Where the fields are not the rows of one array.
+    """
+    block = record[0].base
+    if block is None or block.ndim != 2 or block.shape[0] != len(record) or not block.flags.c_contiguous or any(
+            field.base is not block or field.ctypes.data != row.ctypes.data for field, row in zip(record, block)):
+        raise ValueError(f"the fields of {type(record).__name__} are not the rows of one C-contiguous array")
+    return block
+
+
+def plain_chain(chain: Chain) -> tuple:
+    """The records of ``chain`` as the compiled period takes them: one block per record of :data:`_BLOCK_RECORDS`
+    (:func:`_block_of`: their fields must be the rows of one array), the rest as plain tuples. Views of the same
+    arrays: the caller builds this once per set of records and passes it to every :func:`simulate_period`."""
+    st, subject, m, h, inp, sums = chain
+    return (_block_of(st), _block_of(subject), (_block_of(m.loops), tuple(m.table), tuple(m.const), m.index),
+            (_block_of(h.loops), tuple(h.table), tuple(h.const), h.index), tuple(inp), _block_of(sums))
+
+
+def simulate_period(records: tuple, sensor_decimation: int, estimators: tuple, amplitude_rad: float,
                     frequency_hz: float) -> None:
     """Run the compiled decision period of every episode (:func:`rl.chain.decision_period`), compiling on first use.
 
     Parameters
     ----------
-    chain : rl.chain.Chain
-        The records, advanced in place (``chain.inputs.reference`` unused: computed per episode).
+    records : tuple
+        :func:`plain_chain` of the :class:`rl.chain.Chain`, advanced in place (``chain.inputs.reference``
+        unused: computed per episode).
     sensor_decimation : int
         Servo samples per estimator update.
     estimators : tuple
@@ -381,12 +428,9 @@ def simulate_period(chain: Chain, sensor_decimation: int, estimators: tuple, amp
     amplitude_rad, frequency_hz : float
         The reference :func:`submodels.servo.reference_sine`.
     """
-    st, subject, m, h, inp, sums = chain
     ea, mm, out = estimators
-    plain_chain = (tuple(st), tuple(subject), (tuple(m.loops), tuple(m.table), tuple(m.const), m.index),
-                   (tuple(h.loops), tuple(h.table), tuple(h.const), h.index), tuple(inp), tuple(sums))
     plain_estimators = ((*ea[:10], tuple(ea.const), ea.work), tuple(mm), out)
-    _simulate(plain_chain, sensor_decimation, plain_estimators, amplitude_rad, frequency_hz)
+    _simulate(records, sensor_decimation, plain_estimators, amplitude_rad, frequency_hz)
 
 
 def reward_terms(position_deg: np.ndarray, reference_deg: np.ndarray, indicator: np.ndarray

@@ -57,11 +57,14 @@ class _SubjectTable:
         self.constants = stacked_constants([subject_constants(s, config.dt_plant_s) for s in subjects])
         #: the constants by field name, one entry per subject
         self.arrays = self.constants._asdict()
+        self._matrix = np.array(self.constants, dtype=float)     # (fields, subjects); ``delay`` exact as a float
         self.nonlinear = any(not s.plant.is_linear for s in subjects)
 
     def gather(self, index: np.ndarray):
-        """The constants of each episode's subject (``index``: subject of each episode): a record of arrays."""
-        return type(self.constants)(*(v[index] for v in self.constants))
+        """The constants of each episode's subject (``index``: subject of each episode): a record whose fields are
+        the rows of one ``(fields, n)`` array (as :func:`rl.kernel.plain_chain` takes it)."""
+        block = np.empty((self._matrix.shape[0], len(index)))
+        return type(self.constants)(*np.take(self._matrix, index, axis=1, out=block))
 
 
 class _NumpyEstimators:
@@ -237,6 +240,13 @@ class BatchedRehabSim:
         self.mean_machine_torque = np.zeros(n)
         self.mean_human_pd_torque = np.zeros(n)
         self.episode_return = np.zeros(n)
+        steps = self._servo_steps[0]
+        # what drives a decision period and its sums, refilled in place by each (the records hold views of them)
+        self._period_buffers = dict(noise=np.zeros((steps, 3, n)), v=np.zeros((2, n)),
+                                    index=np.zeros((2, n), dtype=np.int64),
+                                    reference=np.zeros(1) if self.compiled else np.zeros((steps, n)),
+                                    sums=np.zeros((len(_kernel.STAT_FIELDS), n)))
+        self._chain: _chain.Chain | None = None
 
     def _draw_subjects(self, mask: np.ndarray) -> None:
         m = int(mask.sum())
@@ -261,6 +271,7 @@ class BatchedRehabSim:
 
     def _reset_envs(self, mask: np.ndarray) -> None:
         cfg = self.config
+        self._chain = None              # the period records: rebuilt on the rebound arrays (_period_records)
         self._draw_subjects(mask)
         m = int(mask.sum())
         p = self.p
@@ -432,6 +443,29 @@ class BatchedRehabSim:
         new_h, new_m = self._observe()
         return np.where(done[:, None], new_h, obs_h), np.where(done[:, None], new_m, obs_m)
 
+    def _period_records(self) -> _chain.Chain:
+        """The records of :mod:`rl.chain` the decision periods take until the next reset.
+
+        Views of the simulator's and the banks' arrays (:class:`rl.kernel.ArrayBlock`, gathered here:
+        a reset rebinds some of them) and of the period's input and sum buffers, which each period
+        refills in place; the compiled path's plain tuples of them (:func:`rl.kernel.plain_chain`) are
+        built with them. A reset (:meth:`_reset_envs`) drops them.
+        """
+        if self._chain is None:
+            for block in (self._state_block, self._banks[0][0], self._banks[1][0]):
+                block.gather()
+            state, machine_loops, human_loops = self._records
+            (_, m_table, m_const), (_, h_table, h_const) = self._banks
+            buf = self._period_buffers
+            self._chain = _chain.Chain(
+                state, self.p, _chain.Bank(machine_loops, m_table, m_const, buf["index"][0]),
+                _chain.Bank(human_loops, h_table, h_const, buf["index"][1]),
+                _chain.PeriodInputs(buf["reference"], buf["v"][0], buf["v"][1], self._delay_r, buf["noise"],
+                                    self.step_count, self.config.dt_plant_s, self._table.nonlinear),
+                _chain.PeriodSums(*buf["sums"]))
+            self._plain_chain = _kernel.plain_chain(self._chain) if self.compiled else None
+        return self._chain
+
     def _simulate_period(self, v_before: np.ndarray, v_jump: np.ndarray, indicator: np.ndarray,
                          human_pd: np.ndarray, machine_pid: np.ndarray) -> dict[str, np.ndarray]:
         """Run one decision period (:func:`rl.chain.decision_period`, compiled or numpy); returns period statistics.
@@ -440,35 +474,26 @@ class BatchedRehabSim:
         """
         cfg = self.config
         (steps, dec), n = self._servo_steps, self.n
-        noise = self.rng.standard_normal((steps, 3, n))
-        sums = np.zeros((len(_kernel.STAT_FIELDS), n))
-        if self.compiled:
-            reference = np.zeros(1)         # the kernel computes each episode's
-        else:
-            samples = self.step_count[None, :] * cfg.dt_plant_s + np.arange(steps)[:, None] * cfg.dt_plant_s
-            reference = reference_angle_rad(samples, cfg)
-        for block in (self._state_block, self._banks[0][0], self._banks[1][0]):
-            block.gather()
-        state, machine_loops, human_loops = self._records
-        (_, m_table, m_const), (_, h_table, h_const) = self._banks
-        banks = (_chain.Bank(machine_loops, m_table, m_const, machine_pid),
-                 _chain.Bank(human_loops, h_table, h_const, human_pd))
-        chain = _chain.Chain(state, self.p, *banks,
-                             _chain.PeriodInputs(reference, v_before, v_jump, self._delay_r, noise, self.step_count,
-                                                 cfg.dt_plant_s, self._table.nonlinear),
-                             _chain.PeriodSums(*sums))
+        chain = self._period_records()
+        inp, buf = chain.inputs, self._period_buffers
+        self.rng.standard_normal(out=inp.noise)
+        inp.v_before[...], inp.v_jump[...] = v_before, v_jump
+        chain.machine.index[...], chain.human.index[...] = machine_pid, human_pd
+        buf["sums"].fill(0.0)
         if not self.compiled:
+            samples = self.step_count[None, :] * cfg.dt_plant_s + np.arange(steps)[:, None] * cfg.dt_plant_s
+            inp.reference[...] = reference_angle_rad(samples, cfg)
             _chain.decision_period(slice(None), chain, dec, _NumpyEstimators(self, indicator))
-            return self._period_stats(sums)
+            return self._period_stats(buf["sums"])
         updates = steps // dec
         est = np.empty((3, n))
         estimators = (self._kernel_estimator.args(updates), self._kernel_mmae.args(indicator, updates), est)
-        _kernel.simulate_period(chain, dec, estimators, np.deg2rad(cfg.amplitude_deg), cfg.frequency_hz)
+        _kernel.simulate_period(self._plain_chain, dec, estimators, np.deg2rad(cfg.amplitude_deg), cfg.frequency_hz)
         self._kernel_estimator.done(updates)
         if self.mmae is not None:
             self.model_probabilities = self._kernel_mmae.done(updates)
         self.est_angle, self.est_velocity, self.est_human = est[0], est[1], est[2]
-        return self._period_stats(sums)
+        return self._period_stats(buf["sums"])
 
     def _period_stats(self, sums: np.ndarray) -> dict[str, np.ndarray]:
         """Period means from the sums over its servo samples, rows :data:`rl.kernel.STAT_FIELDS` (and the torque
@@ -476,7 +501,7 @@ class BatchedRehabSim:
         means = sums / self._servo_steps[0]
         self.mean_machine_torque, self.mean_human_pd_torque = means[0], means[1]
         return dict(hit_stop=sums[6] > 0.0, motor_torque_nm=means[2], machine_torque_nm=means[0],
-                    human_pd_torque_nm=means[1], peak_motor_torque_nm=sums[3], tracking_sq_error_deg2=means[4],
+                    human_pd_torque_nm=means[1], peak_motor_torque_nm=sums[3].copy(), tracking_sq_error_deg2=means[4],
                     human_action_sq_n2=means[5])
 
     # ------------------------------------------------------------------------------------

@@ -161,3 +161,20 @@ def test_no_writable_cache_directory_compiles_in_memory():
 
 def test_fingerprint_names_the_cache_entry():
     assert kernel._simulate.dispatcher.py_func.__qualname__ == f"_simulate_period_{kernel._fingerprint()}"
+
+
+def test_the_compiled_period_takes_each_record_as_the_rows_of_one_array():
+    """The simulator's records are views of blocks (the kernel passes one array per record); a record whose fields
+    are separate arrays is refused, and each generated row constructor keeps the record's field order."""
+    sim = BatchedRehabSim(4, n_envs=3, seed=0, kernel="compiled")
+    sim.step(np.zeros(3, dtype=int), np.zeros(3, dtype=int))
+    plain = kernel.plain_chain(sim._period_records())
+    assert plain[0] is sim._state_block.block and plain[1].shape == (len(sim.p), 3)
+    np.testing.assert_array_equal(plain[1][list(type(sim.p)._fields).index("dp_max")], sim.p.dp_max)
+    with pytest.raises(ValueError, match="PlantState are not the rows of one C-contiguous array"):
+        kernel._block_of(kernel.PlantState(*(np.zeros(3) for _ in kernel.PlantState._fields)))
+    block = np.arange(2.0 * len(kernel.PeriodSums._fields)).reshape(-1, 2)
+    rows = kernel._ROWS[kernel.PeriodSums](block)
+    assert type(rows).__name__ == "PeriodSums" and rows.hit.tolist() == block[-1].tolist()
+    rows.peak_motor[0] = -1.0                                    # views: the kernel's writes reach the block
+    assert block[kernel.PeriodSums._fields.index("peak_motor"), 0] == -1.0
