@@ -40,7 +40,13 @@ its update, the first left out as warm-up; wall clock): the learners run one aft
 a machine whose load changes over minutes the whole-run ratios measure the load as much as the
 learners, and the fastest iteration of each is the least disturbed.
 
-Usage: ``python benchmarks/bench_ppo.py [--steps 96000] [--setting 4] [--seeds 0 1 2] [--skip-dummy]
+Time to a return (``--curve``): every learner's greedy return on the same 16 evaluation episodes after
+each training iteration, against its training wall clock (the evaluations' own time left out of every
+clock above). ``time_to_return`` per seed: the training seconds and decisions at which each learner's
+greedy return first reaches SB3's (batched ``VecEnv``) return at its full budget, null where it never
+does within the budget; ``ratio`` is ours over SB3's.
+
+Usage: ``python benchmarks/bench_ppo.py [--steps 96000] [--setting 4] [--seeds 0 1 2] [--skip-dummy] [--curve]
 [--baseline-ppo FILE [--baseline-kernel numpy]] [--out FILE.json]`` (the JSON is printed, and written to
 ``FILE.json`` with ``--out``).
 """
@@ -121,8 +127,44 @@ def timings(steps: int, wall: float, cpu: float, sim_s: float, update_s: float, 
             "decisions_per_cpu_s_best_iteration": float(batch / per_iteration[:, 1].min())}
 
 
-def clock() -> tuple[float, float]:
-    return time.perf_counter(), time.process_time()
+class TrainingClock:
+    """Wall and CPU time with the greedy evaluations of a return curve left out, and that curve.
+
+    ``curve``: whether :meth:`evaluate` records points (without it, it does nothing and the clock is the
+    plain one). ``points``: ``(training wall s, decisions, greedy return)`` after each iteration.
+    """
+
+    def __init__(self, setting: Any, curve: bool) -> None:
+        self.setting, self.curve = setting, curve
+        self.points: list[tuple[float, int, float]] = []
+        self._left_out = np.zeros(2)
+        self.t0 = self.now()
+
+    def now(self) -> tuple[float, float]:
+        """``(perf_counter, process_time)`` less the evaluations' time so far."""
+        return time.perf_counter() - self._left_out[0], time.process_time() - self._left_out[1]
+
+    def evaluate(self, policy: Callable[[Any], Any], decisions: int) -> None:
+        """A point of the curve: ``policy``'s greedy return on the evaluation episodes now (not timed)."""
+        if not self.curve:
+            return
+        start, train_s = (time.perf_counter(), time.process_time()), self.now()[0] - self.t0[0]
+        ev = run_episodes(policy, self.setting, episodes=EVAL_EPISODES, seed=EVAL_SEED)
+        self.points.append((train_s, int(decisions), float(ev.returns.mean())))
+        self._left_out += (time.perf_counter() - start[0], time.process_time() - start[1])
+
+    def elapsed(self) -> tuple[float, float]:
+        """Training wall and CPU seconds since the clock started."""
+        now = self.now()
+        return now[0] - self.t0[0], now[1] - self.t0[1]
+
+
+def time_to(points: list[tuple[float, int, float]], target: float) -> dict[str, float] | None:
+    """The first point of a return curve at or above ``target``: its training seconds and decisions (None: none)."""
+    for train_s, decisions, ret in points:
+        if ret >= target:
+            return {"train_s": train_s, "decisions": decisions}
+    return None
 
 
 def _import_file(name: str, path: Path) -> ModuleType:
@@ -176,31 +218,36 @@ def simulator_kernel(kernel: str | None) -> Iterator[None]:
             os.environ[KERNEL_ENV] = before
 
 
-def bench_ours(setting: int, steps: int, seed: int, learner: ModuleType = rl.ppo, kernel: str | None = None) -> dict:
-    """Our learner (``learner``: the module holding ``DualAgentPPO`` and ``PPOConfig``) on the batched simulator."""
+def bench_ours(setting: int, steps: int, seed: int, learner: ModuleType = rl.ppo, kernel: str | None = None,
+               curve: bool = False) -> dict:
+    """Our learner (``learner``: the module holding ``DualAgentPPO`` and ``PPOConfig``) on the batched simulator;
+    with ``curve`` its greedy return after every iteration (:class:`TrainingClock`)."""
     cfg = learner.PPOConfig(total_steps=steps, torch_threads=1)
     s = load_setting(setting)
     with simulator_kernel(kernel):
         env = make_env(s, SubjectModel(), cfg.num_envs, rollout_seed(seed, 0))
     sim = Stopwatch().time_steps([env.sim])
     ppo = learner.DualAgentPPO(env.obs_dims, env.n_actions, cfg, seed=seed)
-    t0, c0 = time.perf_counter(), time.process_time()
+    greedy = lambda obs: ppo.act(obs, greedy=True)      # noqa: E731
+    clock = TrainingClock(s, curve)
     last, update_s, marks = None, 0.0, []
     for u in range(cfg.num_updates):
-        marks.append(clock())
+        marks.append(clock.now())
         m = ppo.train_iteration(env, reset_seed=rollout_seed(seed, u))
         update_s += m["time/update_s"]
         last = m["charts/episodic_return"] if m["charts/episodic_return"] is not None else last
-    marks.append(clock())
-    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-    ev = run_episodes(lambda obs: ppo.act(obs, greedy=True), s, episodes=EVAL_EPISODES, seed=EVAL_SEED)
+        clock.evaluate(greedy, ppo.global_step)
+    marks.append(clock.now())
+    wall, cpu = clock.elapsed()
+    ev = run_episodes(greedy, s, episodes=EVAL_EPISODES, seed=EVAL_SEED)
     return {**timings(ppo.global_step, wall, cpu, sim.seconds, update_s, cfg.num_updates, marks),
             "final_train_return": last, "eval_return": float(ev.returns.mean()),
-            "eval_tracking_mse_deg2": float(ev.tracking_mse_deg2.mean())}
+            "eval_tracking_mse_deg2": float(ev.tracking_mse_deg2.mean()), "curve": clock.points}
 
 
-def iteration_clock():
-    """An SB3 callback that records :func:`clock` at the start of every rollout (``marks``)."""
+def iteration_clock(clock: TrainingClock, policy: Callable[[Any], Any]):
+    """An SB3 callback that records ``clock.now()`` at the start of every rollout (``marks``) and, after every
+    update, a point of ``clock``'s curve."""
     from stable_baselines3.common.callbacks import BaseCallback
 
     class IterationClock(BaseCallback):
@@ -209,7 +256,9 @@ def iteration_clock():
             self.marks: list[tuple[float, float]] = []
 
         def _on_rollout_start(self) -> None:
-            self.marks.append(clock())
+            if self.marks:                                  # after an update
+                clock.evaluate(policy, self.model.num_timesteps)
+            self.marks.append(clock.now())
 
         def _on_step(self) -> bool:
             return True
@@ -217,7 +266,7 @@ def iteration_clock():
     return IterationClock()
 
 
-def bench_sb3(setting: int, steps: int, seed: int, batched: bool) -> dict:
+def bench_sb3(setting: int, steps: int, seed: int, batched: bool, curve: bool = False) -> dict:
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor, VecNormalize
     from torch import nn
@@ -241,34 +290,36 @@ def bench_sb3(setting: int, steps: int, seed: int, batched: bool) -> dict:
                                    activation_fn=nn.Tanh))
     train = Stopwatch()
     model.train = train.wrap(model.train)
-    iterations = iteration_clock()
-    t0, c0 = time.perf_counter(), time.process_time()
-    model.learn(total_timesteps=steps, callback=iterations)
-    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-    iterations.marks.append((t0 + wall, c0 + cpu))
-    recent = [ep["r"] for ep in list(model.ep_info_buffer)[-cfg.num_envs:]]
-    venv.training = False
 
     def policy(obs):
         x = venv.normalize_obs(np.concatenate([obs["human"], obs["machine"]], axis=1).astype(np.float32))
         a, _ = model.predict(x, deterministic=True)
         return {"human": a[:, 0], "machine": a[:, 1]}
 
+    clock = TrainingClock(s, curve)
+    iterations = iteration_clock(clock, policy)
+    model.learn(total_timesteps=steps, callback=iterations)
+    clock.evaluate(policy, model.num_timesteps)            # after the last update
+    wall, cpu = clock.elapsed()
+    iterations.marks.append(clock.now())
+    recent = [ep["r"] for ep in list(model.ep_info_buffer)[-cfg.num_envs:]]
+    venv.training = False
     ev = run_episodes(policy, s, episodes=EVAL_EPISODES, seed=EVAL_SEED)
     updates = -(-int(model.num_timesteps) // (cfg.num_envs * cfg.num_steps))
     return {**timings(int(model.num_timesteps), wall, cpu, sim.seconds, train.seconds, updates, iterations.marks),
             "final_train_return": float(np.mean(recent)) if recent else None, "eval_return": float(ev.returns.mean()),
-            "eval_tracking_mse_deg2": float(ev.tracking_mse_deg2.mean())}
+            "eval_tracking_mse_deg2": float(ev.tracking_mse_deg2.mean()), "curve": clock.points}
 
 
 LEARNERS = ("ours", "sb3_batched_vecenv", "sb3_dummy_vecenv", "baseline")
 
 
-def bench_seed(setting: int, steps: int, seed: int, dummy: bool, baseline: tuple[ModuleType, str | None] | None
-               ) -> dict:
-    """Every learner on one seed, with ours' speed-ups over the others in the same run."""
-    run = {"ours": bench_ours(setting, steps, seed),
-           "sb3_batched_vecenv": bench_sb3(setting, steps, seed, batched=True)}
+def bench_seed(setting: int, steps: int, seed: int, dummy: bool, baseline: tuple[ModuleType, str | None] | None,
+               curve: bool = False) -> dict:
+    """Every learner on one seed, with ours' speed-ups over the others in the same run (and with ``curve`` the
+    time each takes to SB3's return)."""
+    run = {"ours": bench_ours(setting, steps, seed, curve=curve),
+           "sb3_batched_vecenv": bench_sb3(setting, steps, seed, batched=True, curve=curve)}
     if dummy:
         run["sb3_dummy_vecenv"] = bench_sb3(setting, steps, seed, batched=False)
     if baseline is not None:
@@ -281,6 +332,14 @@ def bench_seed(setting: int, steps: int, seed: int, dummy: bool, baseline: tuple
             run[f"learner_speedup_vs_{key}"] = run[key]["learner_s"] / ours["learner_s"]
             run[f"best_iteration_speedup_vs_{key}"] = (ours["decisions_per_s_best_iteration"]
                                                       / run[key]["decisions_per_s_best_iteration"])
+    if curve:
+        sb3 = run["sb3_batched_vecenv"]
+        target = sb3["curve"][-1][2]                         # SB3's greedy return at its full budget
+        reached = {k: time_to(run[k]["curve"], target) for k in ("ours", "sb3_batched_vecenv")}
+        run["time_to_return"] = {
+            "target_return": target, **reached,
+            "ratio": None if reached["ours"] is None else reached["ours"]["train_s"]
+            / reached["sb3_batched_vecenv"]["train_s"]}
     return run
 
 
@@ -305,6 +364,12 @@ def summarise(runs: dict[str, dict]) -> dict:
                 "speedup_vs_baseline", "cpu_speedup_vs_baseline", "best_iteration_speedup_vs_baseline"):
         if all(key in r for r in runs.values()):
             summary[f"mean_{key}"] = float(np.mean([r[key] for r in runs.values()]))
+    if all("time_to_return" in r for r in runs.values()):
+        reached = {seed: r["time_to_return"] for seed, r in runs.items()}
+        summary["time_to_return"] = {
+            "by_seed": reached,
+            "ours_at_most_sb3_in_every_seed": all(t["ratio"] is not None and t["ratio"] <= 1.0
+                                                  for t in reached.values())}
     return summary
 
 
@@ -315,6 +380,8 @@ def main() -> None:
     p.add_argument("--seeds", type=int, nargs="+", default=[0],
                    help="seeds; every learner runs on each, SB3 on DummyVecEnv only on the first (default 0)")
     p.add_argument("--skip-dummy", action="store_true", help="skip SB3 on DummyVecEnv (the slow one)")
+    p.add_argument("--curve", action="store_true",
+                   help="greedy return after every iteration, and the time each learner takes to SB3's final return")
     p.add_argument("--baseline-ppo", type=Path, help="also run the DualAgentPPO of this copy of an earlier rl/ppo.py")
     p.add_argument("--baseline-kernel", choices=("compiled", "numpy"),
                    help="simulator loop of the baseline learner (default: as configured)")
@@ -329,7 +396,7 @@ def main() -> None:
         out["baseline"] = {"ppo": str(args.baseline_ppo), "kernel": args.baseline_kernel}
     for i, seed in enumerate(args.seeds):
         out["runs"][str(seed)] = bench_seed(args.setting, args.steps, seed, dummy=i == 0 and not args.skip_dummy,
-                                            baseline=baseline)
+                                            baseline=baseline, curve=args.curve)
     out["summary"] = summarise(out["runs"])
     out["load_after"] = list(os.getloadavg())
     emit(out, args.out)
