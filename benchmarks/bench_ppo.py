@@ -47,7 +47,7 @@ greedy return first reaches SB3's (batched ``VecEnv``) return at its full budget
 does within the budget; ``ratio`` is ours over SB3's.
 
 Usage: ``python benchmarks/bench_ppo.py [--steps 96000] [--setting 4] [--seeds 0 1 2] [--skip-dummy] [--curve]
-[--baseline-ppo FILE [--baseline-kernel numpy]] [--out FILE.json]`` (the JSON is printed, and written to
+[--ours-ppo JSON] [--baseline-ppo FILE [--baseline-kernel numpy]] [--out FILE.json]`` (the JSON is printed, and written to
 ``FILE.json`` with ``--out``).
 """
 
@@ -56,6 +56,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import importlib.util
+import json
 import os
 import sys
 import time
@@ -219,10 +220,13 @@ def simulator_kernel(kernel: str | None) -> Iterator[None]:
 
 
 def bench_ours(setting: int, steps: int, seed: int, learner: ModuleType = rl.ppo, kernel: str | None = None,
-               curve: bool = False) -> dict:
+               curve: bool = False, overrides: dict[str, Any] | None = None) -> dict:
     """Our learner (``learner``: the module holding ``DualAgentPPO`` and ``PPOConfig``) on the batched simulator;
-    with ``curve`` its greedy return after every iteration (:class:`TrainingClock`)."""
+    with ``curve`` its greedy return after every iteration (:class:`TrainingClock`); ``overrides``: PPOConfig
+    fields changed from the shared hyper-parameters."""
     cfg = learner.PPOConfig(total_steps=steps, torch_threads=1)
+    if overrides:
+        cfg = learner.PPOConfig.from_dict({**cfg.to_dict(), **overrides}, where="--ours-ppo")
     s = load_setting(setting)
     with simulator_kernel(kernel):
         env = make_env(s, SubjectModel(), cfg.num_envs, rollout_seed(seed, 0))
@@ -315,10 +319,10 @@ LEARNERS = ("ours", "sb3_batched_vecenv", "sb3_dummy_vecenv", "baseline")
 
 
 def bench_seed(setting: int, steps: int, seed: int, dummy: bool, baseline: tuple[ModuleType, str | None] | None,
-               curve: bool = False) -> dict:
+               curve: bool = False, overrides: dict[str, Any] | None = None) -> dict:
     """Every learner on one seed, with ours' speed-ups over the others in the same run (and with ``curve`` the
     time each takes to SB3's return)."""
-    run = {"ours": bench_ours(setting, steps, seed, curve=curve),
+    run = {"ours": bench_ours(setting, steps, seed, curve=curve, overrides=overrides),
            "sb3_batched_vecenv": bench_sb3(setting, steps, seed, batched=True, curve=curve)}
     if dummy:
         run["sb3_dummy_vecenv"] = bench_sb3(setting, steps, seed, batched=False)
@@ -385,18 +389,20 @@ def main() -> None:
     p.add_argument("--baseline-ppo", type=Path, help="also run the DualAgentPPO of this copy of an earlier rl/ppo.py")
     p.add_argument("--baseline-kernel", choices=("compiled", "numpy"),
                    help="simulator loop of the baseline learner (default: as configured)")
+    p.add_argument("--ours-ppo", type=json.loads, default={}, metavar="JSON",
+                   help='our learner\'s PPOConfig fields changed from the shared ones, e.g. \'{"centralised_critic": true}\'')
     p.add_argument("--out", type=Path, help="also write the JSON to this file")
     args = p.parse_args()
     torch.set_num_threads(1)
     baseline = None if args.baseline_ppo is None else (load_learner(args.baseline_ppo), args.baseline_kernel)
     out = {"benchmark": "ppo_vs_sb3", "setting": args.setting, "env_steps": args.steps, "seeds": args.seeds,
            "machine": machine(), "load_before": list(os.getloadavg()), "torch_threads": 1,
-           "eval_episodes": EVAL_EPISODES, "runs": {}}
+           "eval_episodes": EVAL_EPISODES, "ours_ppo": args.ours_ppo, "runs": {}}
     if baseline is not None:
         out["baseline"] = {"ppo": str(args.baseline_ppo), "kernel": args.baseline_kernel}
     for i, seed in enumerate(args.seeds):
         out["runs"][str(seed)] = bench_seed(args.setting, args.steps, seed, dummy=i == 0 and not args.skip_dummy,
-                                            baseline=baseline, curve=args.curve)
+                                            baseline=baseline, curve=args.curve, overrides=args.ours_ppo)
     out["summary"] = summarise(out["runs"])
     out["load_after"] = list(os.getloadavg())
     emit(out, args.out)
