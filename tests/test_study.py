@@ -154,6 +154,9 @@ def test_strongest_subject_redesign_candidates_and_policy_comparison():
     chosen, skipped = study.redesign_candidates(rows, 1)
     assert [r["subject"] for r in chosen] == ["C"] and [r["subject"] for r in skipped] == ["B"]
     assert [r["subject"] for r in study.redesign_candidates(rows, None)[0]] == ["C", "B"]
+    later = _row("B", 2, 1, 5, gain=25.0, passed=False)          # every seed's failures, strongest subject first
+    assert [(r["subject"], r["seed"]) for r in study.redesign_candidates(rows + [later], None)[0]] == [
+        ("C", 0), ("B", 0), ("B", 1)]
     comp = study.compare_policies(rows)
     assert comp["failures"][SINGLE] == [2] and comp["failures"][MULTIPLE] == [1]
     assert comp["failures"]["verdict"] == "holds"
@@ -211,9 +214,10 @@ def test_two_subject_study_end_to_end_and_resumed(tmp_path):
             assert run.population["member_weights"] == "uniform"
     best = study.best_strategy(rows)
     failing = [r for r in rows if r["policy"] == best and not r["spec_passed"]]
-    failing.sort(key=lambda r: (-r["gain_n"], r["setting"]))
+    failing.sort(key=lambda r: (-r["gain_n"], r["setting"], r["subject"], r["seed"]))
     red = record["redesigns"]
-    assert [(d["subject"], d["setting"]) for d in red] == [(r["subject"], r["setting"]) for r in failing]
+    assert [(d["subject"], d["setting"], d["seed"]) for d in red] == [(r["subject"], r["setting"], r["seed"])
+                                                                      for r in failing]
     if red:
         first = red[0]
         assert first["outcome"] in ("passes after redesign", "still fails", "not redesigned")

@@ -27,10 +27,10 @@ what Step 3 (redesign) is for. :func:`run_study` runs that protocol on any set o
    tracking MSE, completion, rest share) and one simulated session
    (:func:`workbench.redesign_loop.simulate_session`, the same seed for every cell) checked against
    the design specification (:func:`workbench.session_spec.check_spec`).
-5. **Step 3** (:func:`redesign_task`): every failing (subject, setting) of the single-model
-   policy of the first seed goes once through :func:`workbench.redesign_loop.redesign` (re-identify
+5. **Step 3** (:func:`redesign_task`): every failing (subject, setting, seed) of the best strategy
+   (:func:`best_strategy`) goes once through :func:`workbench.redesign_loop.redesign` (re-identify
    from the session keeping the subject's plant and calibration, redesign the banks, retrain from
-   the policy, re-check), each in its own workspace ``OUT/redesign/<subject>-s<N>/``; at most
+   the policy, re-check), each in its own workspace ``OUT/redesign/<subject>-s<N>-seed<S>/``; at most
    ``max_redesigns`` of them, the strongest subjects first.
 
 Every stage writes its results as it goes (models, banks, run directories with checkpoints,
@@ -113,7 +113,7 @@ class StudyBudget:
     redesign_steps : int
         Retraining budget of each redesign (a warm start from the failing policy).
     max_redesigns : int or None
-        Redesigns run at most (None: every failure of the first seed's single-model policy).
+        Redesigns run at most (None: every failure of the best strategy, every seed).
     clusters : int
         Representatives per fold's model bank (fewer when the fold's bank has fewer models).
     own_steps : int or None
@@ -415,6 +415,7 @@ class RedesignTask:
     label: str
     subject: str
     setting: int
+    seed: int
     policy: str
     root: str
     recordings: tuple[str, ...]
@@ -448,7 +449,7 @@ def redesign_task(task: RedesignTask) -> dict[str, Any]:
     import_recordings(ws, task.recordings, command=COMMAND)
     model = ws.add_file(task.model_path, "models", "model", command=COMMAND,
                         parameters={"identified": "Step 0 of the study"})
-    data: dict[str, Any] = {"subject": task.subject, "setting": task.setting, "policy": task.policy,
+    data: dict[str, Any] = {"subject": task.subject, "setting": task.setting, "seed": task.seed, "policy": task.policy,
                             "session": task.session_csv,
                             "run_dir": task.run_dir, "workspace": str(ws.dir), "before": list(task.before)}
     try:
@@ -636,13 +637,12 @@ def best_strategy(rows: Sequence[Mapping[str, Any]]) -> str:
 
 def redesign_candidates(rows: Sequence[Mapping[str, Any]], max_redesigns: int | None, policy: str = SINGLE
                         ) -> tuple[list[Mapping[str, Any]], list[Mapping[str, Any]]]:
-    """The failing cells of ``policy`` in the first seed, strongest identified gain first: (run, skipped).
+    """The failing cells of ``policy`` in every seed, strongest identified gain first: (run, skipped).
 
     ``max_redesigns`` (None: no limit) splits them into those redesigned and those left out.
     """
-    seed0 = min((r["seed"] for r in rows), default=0)
-    failing = [r for r in rows if r["policy"] == policy and r["seed"] == seed0 and not r["spec_passed"]]
-    failing.sort(key=lambda r: (-abs(r["gain_n"]), r["setting"], r["subject"]))
+    failing = [r for r in rows if r["policy"] == policy and not r["spec_passed"]]
+    failing.sort(key=lambda r: (-abs(r["gain_n"]), r["setting"], r["subject"], r["seed"]))
     n = len(failing) if max_redesigns is None else max(0, int(max_redesigns))
     return failing[:n], failing[n:]
 
@@ -655,14 +655,15 @@ def redesign_stage(plan: StudyPlan, rows: Sequence[Mapping[str, Any]], progress:
     chosen, skipped = redesign_candidates(rows, plan.budget.max_redesigns, policy)
     tasks = []
     for r in chosen:
-        label = f"{r['subject']}-s{r['setting']}"
-        tasks.append(RedesignTask(f"redesign/{label}", r["subject"], r["setting"], policy,
+        label = f"{r['subject']}-s{r['setting']}-seed{r['seed']}"
+        tasks.append(RedesignTask(f"redesign/{label}", r["subject"], r["setting"], r["seed"], policy,
                                   str(plan.out / "redesign" / label), plan.recordings[r["subject"]],
                                   str(plan.out / "models" / f"{r['subject']}.json"), r["session"], r["run_dir"],
                                   plan.spec.to_dict(), plan.budget.redesign_steps, plan.budget.episodes,
                                   str(plan.out / "redesign" / f"{label}.json"), tuple(r["failing_checks"])))
     done = _run(plan, tasks, redesign_task, progress, "redesign")
-    left = [{"subject": r["subject"], "setting": r["setting"], "policy": policy, "outcome": "not redesigned",
+    left = [{"subject": r["subject"], "setting": r["setting"], "seed": r["seed"], "policy": policy,
+             "outcome": "not redesigned",
              "reason": f"over the limit of {plan.budget.max_redesigns} redesigns", "before": r["failing_checks"],
              "passed_after": None} for r in skipped]
     return done, left

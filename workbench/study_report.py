@@ -168,15 +168,16 @@ def _bank_training_note(study: Mapping[str, Any]) -> str:
 
 def redesign_table(redesigns: Sequence[Mapping[str, Any]]) -> Table:
     """Step 3 outcomes: before and after checks, the re-identified gain."""
-    recs = [{"subject": d["subject"], "setting": d["setting"], "policy": d.get("policy"), "outcome": d["outcome"],
+    recs = [{"subject": d["subject"], "setting": d["setting"], "seed": d.get("seed"), "policy": d.get("policy"),
+             "outcome": d["outcome"],
              "before": "; ".join(d.get("before") or []) or None,
              "after": None if d.get("after") is None else ("; ".join(d["after"]) or "every check passes"),
              "reidentified_gain_n": d.get("reidentified_gain_n"), "reason": d.get("reason"),
              "report": d.get("report")} for d in redesigns]
     return Table.from_records("redesign", "Redesign outcomes (Step 3)", recs, columns=(
-        "subject", "setting", "policy", "outcome", "before", "after", "reidentified_gain_n", "reason", "report"), note=(
-        "Each failing (subject, setting) of the best strategy (the fewest failures; first seed), strongest subject "
-        "first: "
+        "subject", "setting", "seed", "policy", "outcome", "before", "after", "reidentified_gain_n", "reason",
+        "report"), note=(
+        "Each failing (subject, setting, seed) of the best strategy (the fewest failures), strongest subject first: "
         "re-identified from its session (the subject's plant and calibration kept), banks redesigned, retrained "
         "from the failing policy, and the new design simulated on the re-identified model and re-checked."))
 
@@ -299,9 +300,9 @@ def _summary(study: Mapping[str, Any]) -> tuple[str, ...]:
     return (f"{n} subjects, identified from their recordings (Step 0). Single-model policy: trained on "
             f"{study['reference']}'s identified model (the paper's subject 1), one per setting and seed, tested on "
             f"every subject. Multiple-model policy: {folds}; each fold's policy is trained over a model bank of "
-            f"the subjects outside the fold (at most {b['clusters']} representatives, episodes drawn by cluster "
-            "weight, the agents observing the MMAE posterior over the bank) and tested on the fold's subjects, "
-            "so no subject is tested on a bank that contains it.",
+            f"the subjects outside the fold (at most {b['clusters']} representatives, the agents observing the "
+            "MMAE posterior over the bank) and tested on the fold's subjects, so no subject is tested on a bank "
+            "that contains it." + _bank_training_note(study),
             f"Settings {study['settings']}, {len(study['seeds'])} seed(s), {b['steps']} training decisions per "
             f"policy (both kinds alike), {b['episodes']} greedy evaluation episodes and one simulated session per "
             f"test, checked against the design specification '{study['spec']['name']}'.",
