@@ -47,8 +47,8 @@ greedy return first reaches SB3's (batched ``VecEnv``) return at its full budget
 does within the budget; ``ratio`` is ours over SB3's.
 
 Usage: ``python benchmarks/bench_ppo.py [--steps 96000] [--setting 4] [--seeds 0 1 2] [--skip-dummy] [--curve]
-[--ours-ppo JSON] [--baseline-ppo FILE [--baseline-kernel numpy]] [--out FILE.json]`` (the JSON is printed, and written to
-``FILE.json`` with ``--out``).
+[--ours-ppo JSON] [--baseline-ppo FILE [--baseline-kernel numpy]] [--out FILE.json]`` (the JSON is printed, and
+written to ``FILE.json`` with ``--out``).
 """
 
 from __future__ import annotations
@@ -390,7 +390,8 @@ def main() -> None:
     p.add_argument("--baseline-kernel", choices=("compiled", "numpy"),
                    help="simulator loop of the baseline learner (default: as configured)")
     p.add_argument("--ours-ppo", type=json.loads, default={}, metavar="JSON",
-                   help='our learner\'s PPOConfig fields changed from the shared ones, e.g. \'{"centralised_critic": true}\'')
+                   help="our learner's PPOConfig fields changed from the shared ones, "
+                        "e.g. '{\"centralised_critic\": true}'")
     p.add_argument("--out", type=Path, help="also write the JSON to this file")
     args = p.parse_args()
     torch.set_num_threads(1)

@@ -135,6 +135,7 @@ def run(args: argparse.Namespace) -> int:
     comp = stats["comparison"]["failures"]
     print("spec failures per seed: " + ", ".join(f"{p} {comp[p]}" for p in stats["comparison"]["policies"]))
     for d in record["redesigns"]:
-        print(f"redesign {d['subject']} setting {d['setting']}" + (f" seed {d['seed']}" if 'seed' in d else "") + f": {d['outcome']}")
+        seed = f" seed {d['seed']}" if "seed" in d else ""
+        print(f"redesign {d['subject']} setting {d['setting']}{seed}: {d['outcome']}")
     print(f"{paths['html']} ({record['wall_time_s']:.0f} s)")
     return exit_codes.OK
