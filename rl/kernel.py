@@ -240,17 +240,19 @@ estimators_update = _jit(estimators_update_py)
 _episode_period = _jit(with_globals(decision_period, {"update_estimators": estimators_update_py}))
 
 
+def _rows_source(record_type) -> str:
+    """Source of ``rows_<Record>(block) -> record_type(block[0], block[1], ...)``, generated from the field list."""
+    return (f"def rows_{record_type.__name__}(block):\n"
+            f"    return record_type({', '.join(f'block[{i}]' for i in range(len(record_type._fields)))})\n")
+
+
 def _rows_record(record_type):
-    """``rows(block) -> record_type(block[0], block[1], ...)``: the record whose fields are the rows of a
-    ``(len(fields), n)`` block, in the fields' order (compiled: a record of views). Generated from the field list, so
-    the order is the record's own; its source enters :func:`_fingerprint`."""
-    source = (f"def rows_{record_type.__name__}(block):\n"
-              f"    return record_type({', '.join(f'block[{i}]' for i in range(len(record_type._fields)))})\n")
+    """The record whose fields are the rows of a ``(len(fields), n)`` block, in the fields' order (compiled: a
+    record of views), from :func:`_rows_source`, so the order is the record's own; the source enters
+    :func:`_fingerprint`."""
     namespace = {"record_type": record_type}
-    exec(compile(source, f"<rl.kernel rows of {record_type.__name__}>", "exec"), namespace)
-    rows = namespace[f"rows_{record_type.__name__}"]
-    rows.source = source
-    return _jit(rows)
+    exec(compile(_rows_source(record_type), f"<rl.kernel rows of {record_type.__name__}>", "exec"), namespace)
+    return _jit(namespace[f"rows_{record_type.__name__}"])
 
 
 #: The records the plain chain passes as one block each (:func:`plain_chain`), and their row constructors.
@@ -303,8 +305,8 @@ def _fingerprint() -> str:
     digest = hashlib.sha256(inspect.getsource(sys.modules[__name__]).encode())
     for source in (*_DECLARATIONS, _chain, _bindings):
         digest.update(inspect.getsource(source).encode())
-    for rows in _ROWS.values():
-        digest.update(rows.py_func.source.encode() if numba is not None else rows.source.encode())
+    for record_type in _BLOCK_RECORDS:
+        digest.update(_rows_source(record_type).encode())
     return digest.hexdigest()[:16]
 
 

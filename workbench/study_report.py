@@ -159,7 +159,8 @@ def strategies_table(study: Mapping[str, Any], comp: Mapping[str, Any],
 
 
 def _bank_training_note(study: Mapping[str, Any]) -> str:
-    """How the bank policy drew its training episodes (``study["bank_training"]``; absent: the defaults)."""
+    """How the bank policy drew its training episodes (``study["bank_training"]``; absent in a record written before
+    the option existed, whose bank policies trained on cluster weights without copies)."""
     bt = {"member_weights": "cluster", "perturb": 0, **dict(study.get("bank_training") or {})}
     shares = "each member's cluster weight" if bt["member_weights"] == "cluster" else "an equal share per member"
     extra = f", and {bt['perturb']} perturbed copies of each member within its cluster's spread" if bt["perturb"] else ""
