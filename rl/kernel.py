@@ -280,24 +280,20 @@ _records = _jit(_records_py)
 def _simulate_period(plain_chain, sensor_decimation, plain_estimators, amplitude_rad, frequency_hz):
     """Every episode's decision period (:func:`rl.chain.decision_period`, compiled, one episode at a time).
 
-    ``chain.inputs.reference`` is unused: the reference of each episode is computed here (once for
-    the episodes in step, which share it); the estimators as for :func:`estimators_update_py`.
+    ``chain.inputs.reference`` is one episode's, ``(steps,)``: it is filled here with the reference
+    of each episode (once for the episodes in step, which share it); the estimators as for
+    :func:`estimators_update_py`.
     """
     chain, estimators = _records(plain_chain, plain_estimators)
     inp = chain.inputs
-    steps = inp.noise.shape[0]
-    ref_rad = np.empty(steps)
     ref_time0 = np.nan
     for e in range(inp.step_count.shape[0]):
         time0 = inp.step_count[e] * inp.dt_s
         if time0 != ref_time0:          # episodes in step share the reference (reset together)
-            for j in range(steps):
-                ref_rad[j] = reference_sine(time0 + j * inp.dt_s, amplitude_rad, frequency_hz)
+            for j in range(inp.reference.shape[0]):
+                inp.reference[j] = reference_sine(time0 + j * inp.dt_s, amplitude_rad, frequency_hz)
             ref_time0 = time0
-        inputs = PeriodInputs(ref_rad, inp.v_before, inp.v_jump, inp.delay_r, inp.noise, inp.step_count, inp.dt_s,
-                              inp.nonlinear)
-        _episode_period(e, Chain(chain.state, chain.subject, chain.machine, chain.human, inputs, chain.sums),
-                        sensor_decimation, estimators)
+        _episode_period(e, chain, sensor_decimation, estimators)
 
 
 def _fingerprint() -> str:
@@ -357,15 +353,15 @@ class Compiled:
             return self.dispatcher(*args)
 
 
-def _compile(func) -> Compiled | None:
+def _compile(func, **options) -> Compiled | None:
     """:class:`Compiled` of ``func`` (:func:`_simulate_period` or :func:`window_reward_terms`) with the declarations
     it calls bound to their compiled versions, under a name that carries :func:`_fingerprint` (which names its
-    on-disk cache entry); None without numba."""
+    on-disk cache entry), with ``numba.njit`` ``options``; None without numba."""
     if numba is None:
         return None
     target = _bound(func)
     target.__qualname__ = f"{func.__name__}_{_fingerprint()}"
-    return Compiled(target)
+    return Compiled(target, **options)
 
 
 def _prune_cache(compiled: Compiled | None, name: str) -> None:
@@ -383,7 +379,11 @@ def _prune_cache(compiled: Compiled | None, name: str) -> None:
         pass
 
 
-_simulate = _compile(_simulate_period)
+#: The decision period allocates nothing and only reads and writes the caller's arrays, which the caller holds for
+#: the whole call, so it is compiled without numba's runtime (``_nrt=False``): with the runtime, every array argument
+#: costs a runtime object at the call, and every array a record field or a view yields in the body an atomic
+#: increment and decrement of its reference count, together more time than the period's arithmetic at one episode.
+_simulate = _compile(_simulate_period, _nrt=False)
 _rewards = _compile(window_reward_terms)
 _prune_cache(_simulate, _simulate_period.__name__)
 _prune_cache(_rewards, window_reward_terms.__name__)
@@ -420,8 +420,8 @@ def simulate_period(records: tuple, sensor_decimation: int, estimators: tuple, a
     Parameters
     ----------
     records : tuple
-        :func:`plain_chain` of the :class:`rl.chain.Chain`, advanced in place (``chain.inputs.reference``
-        unused: computed per episode).
+        :func:`plain_chain` of the :class:`rl.chain.Chain`, advanced in place (``chain.inputs.reference``: a
+        ``(steps,)`` buffer the kernel fills with each episode's reference).
     sensor_decimation : int
         Servo samples per estimator update.
     estimators : tuple

@@ -241,10 +241,11 @@ class BatchedRehabSim:
         self.mean_human_pd_torque = np.zeros(n)
         self.episode_return = np.zeros(n)
         steps = self._servo_steps[0]
-        # what drives a decision period and its sums, refilled in place by each (the records hold views of them)
+        # what drives a decision period and its sums, refilled in place by each (the records hold views of them); the
+        # compiled period fills a reference of one episode, episode by episode
         self._period_buffers = dict(noise=np.zeros((steps, 3, n)), v=np.zeros((2, n)),
                                     index=np.zeros((2, n), dtype=np.int64),
-                                    reference=np.zeros(1) if self.compiled else np.zeros((steps, n)),
+                                    reference=np.zeros(steps) if self.compiled else np.zeros((steps, n)),
                                     sums=np.zeros((len(_kernel.STAT_FIELDS), n)))
         self._chain: _chain.Chain | None = None
 

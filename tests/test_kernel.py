@@ -178,3 +178,9 @@ def test_the_compiled_period_takes_each_record_as_the_rows_of_one_array():
     assert type(rows).__name__ == "PeriodSums" and rows.hit.tolist() == block[-1].tolist()
     rows.peak_motor[0] = -1.0                                    # views: the kernel's writes reach the block
     assert block[kernel.PeriodSums._fields.index("peak_motor"), 0] == -1.0
+
+
+def test_the_compiled_period_runs_without_numbas_runtime():
+    """The decision period allocates nothing, so it is compiled without numba's runtime (no reference counting of
+    the arrays its records hold, no runtime object per array argument)."""
+    assert kernel._simulate.dispatcher.targetoptions.get("_nrt") is False
