@@ -33,8 +33,8 @@ Where the time goes, per learner: ``sim_s`` inside the simulator's ``step`` (the
 :class:`rl.simulator.BatchedRehabSim` for every learner), ``update_s`` in the PPO updates (ours:
 :meth:`DualAgentPPO.update`; SB3: ``PPO.train``), ``rollout_overhead_s`` the rest of the rollouts
 (policies, buffers, wrappers). ``learner_s = wall_s - sim_s`` is what the learner itself costs, and
-``learner_speedup_vs_*`` its ratio between learners. ``cpu_speedup_vs_*`` compares decisions per
-second of the process's CPU time, which a busy machine disturbs less than the wall clock.
+``learner_speedup_vs_*`` the ratio of its cost per decision between learners. ``cpu_speedup_vs_*`` compares
+decisions per second of the process's CPU time, which a busy machine disturbs less than the wall clock.
 ``best_iteration_speedup_vs_*`` compares each learner's fastest training iteration (one rollout and
 its update, the first left out as warm-up; wall clock): the learners run one after the other, so on
 a machine whose load changes over minutes the whole-run ratios measure the load as much as the
@@ -44,11 +44,13 @@ Time to a return (``--curve``): every learner's greedy return on the same 16 eva
 each training iteration, against its training wall clock (the evaluations' own time left out of every
 clock above). ``time_to_return`` per seed: the training seconds and decisions at which each learner's
 greedy return first reaches SB3's (batched ``VecEnv``) return at its full budget, null where it never
-does within the budget; ``ratio`` is ours over SB3's.
+does within the budget; ``ratio`` is ours over SB3's. The race is in wall seconds, so ``--ours-steps N`` may give
+our learner a longer budget in decisions than SB3's (e.g. the decisions it runs in SB3's wall time); its learning
+rate then anneals over ``N``.
 
 Usage: ``python benchmarks/bench_ppo.py [--steps 96000] [--setting 4] [--seeds 0 1 2] [--skip-dummy] [--curve]
-[--ours-ppo JSON] [--baseline-ppo FILE [--baseline-kernel numpy]] [--out FILE.json]`` (the JSON is printed, and
-written to ``FILE.json`` with ``--out``).
+[--ours-ppo JSON] [--ours-steps N] [--baseline-ppo FILE [--baseline-kernel numpy]] [--out FILE.json]`` (the JSON
+is printed, and written to ``FILE.json`` with ``--out``).
 """
 
 from __future__ import annotations
@@ -319,10 +321,10 @@ LEARNERS = ("ours", "sb3_batched_vecenv", "sb3_dummy_vecenv", "baseline")
 
 
 def bench_seed(setting: int, steps: int, seed: int, dummy: bool, baseline: tuple[ModuleType, str | None] | None,
-               curve: bool = False, overrides: dict[str, Any] | None = None) -> dict:
+               curve: bool = False, overrides: dict[str, Any] | None = None, ours_steps: int | None = None) -> dict:
     """Every learner on one seed, with ours' speed-ups over the others in the same run (and with ``curve`` the
-    time each takes to SB3's return)."""
-    run = {"ours": bench_ours(setting, steps, seed, curve=curve, overrides=overrides),
+    time each takes to SB3's return); ours trains ``ours_steps`` decisions (None: ``steps``)."""
+    run = {"ours": bench_ours(setting, ours_steps or steps, seed, curve=curve, overrides=overrides),
            "sb3_batched_vecenv": bench_sb3(setting, steps, seed, batched=True, curve=curve)}
     if dummy:
         run["sb3_dummy_vecenv"] = bench_sb3(setting, steps, seed, batched=False)
@@ -333,7 +335,8 @@ def bench_seed(setting: int, steps: int, seed: int, dummy: bool, baseline: tuple
         if key in run:
             run[f"speedup_vs_{key}"] = ours["decisions_per_s"] / run[key]["decisions_per_s"]
             run[f"cpu_speedup_vs_{key}"] = ours["decisions_per_cpu_s"] / run[key]["decisions_per_cpu_s"]
-            run[f"learner_speedup_vs_{key}"] = run[key]["learner_s"] / ours["learner_s"]
+            run[f"learner_speedup_vs_{key}"] = ((run[key]["learner_s"] / run[key]["env_steps"])
+                                                / (ours["learner_s"] / ours["env_steps"]))
             run[f"best_iteration_speedup_vs_{key}"] = (ours["decisions_per_s_best_iteration"]
                                                       / run[key]["decisions_per_s_best_iteration"])
     if curve:
@@ -392,18 +395,23 @@ def main() -> None:
     p.add_argument("--ours-ppo", type=json.loads, default={}, metavar="JSON",
                    help="our learner's PPOConfig fields changed from the shared ones, "
                         "e.g. '{\"centralised_critic\": true}'")
+    p.add_argument("--ours-steps", type=int, metavar="N",
+                   help="environment steps of our learner alone (default --steps): with --curve, how far it may "
+                        "train to reach SB3's return")
     p.add_argument("--out", type=Path, help="also write the JSON to this file")
     args = p.parse_args()
     torch.set_num_threads(1)
     baseline = None if args.baseline_ppo is None else (load_learner(args.baseline_ppo), args.baseline_kernel)
     out = {"benchmark": "ppo_vs_sb3", "setting": args.setting, "env_steps": args.steps, "seeds": args.seeds,
            "machine": machine(), "load_before": list(os.getloadavg()), "torch_threads": 1,
-           "eval_episodes": EVAL_EPISODES, "ours_ppo": args.ours_ppo, "runs": {}}
+           "eval_episodes": EVAL_EPISODES, "ours_ppo": args.ours_ppo, "ours_steps": args.ours_steps or args.steps,
+           "runs": {}}
     if baseline is not None:
         out["baseline"] = {"ppo": str(args.baseline_ppo), "kernel": args.baseline_kernel}
     for i, seed in enumerate(args.seeds):
         out["runs"][str(seed)] = bench_seed(args.setting, args.steps, seed, dummy=i == 0 and not args.skip_dummy,
-                                            baseline=baseline, curve=args.curve, overrides=args.ours_ppo)
+                                            baseline=baseline, curve=args.curve, overrides=args.ours_ppo,
+                                            ours_steps=args.ours_steps)
     out["summary"] = summarise(out["runs"])
     out["load_after"] = list(os.getloadavg())
     emit(out, args.out)
