@@ -10,10 +10,12 @@ import os
 
 import pytest
 
+from identification.design import design_bank
 from identification.synthetic import SUBJECTS
 from rl.runs import TrainingRun
 from submodels.errors import InputError
 from submodels.io import read_json
+from submodels.settings import load_controller_bank, load_setting
 from submodels.subject import SubjectModel
 from workbench import pipeline, study, study_report
 from workbench.session_spec import SessionSpec, check_spec, evaluate_session
@@ -274,7 +276,15 @@ def test_own_and_fine_tuned_strategies_train_for_each_held_out_subject(tmp_path)
         assert run.subject["subject"] == r["subject"]                     # trained on the held-out subject's model
         if r["policy"] == study.OWN:
             assert run.global_step == r["per_subject_steps"] and not run.env_config["observed_models"]
+            # Step 0 for this subject: the human PD bank designed on its model; the setting's machine bank and reward
+            designed = load_controller_bank(record["controllers"][r["subject"]])
+            expected = design_bank(SubjectModel.load(plan.out / "models" / f"{r['subject']}.json"),
+                                   include_presets=False).setting()
+            trained, paper = run.setting_obj(), load_setting(4)
+            assert trained.human_pd == designed.human_pd == expected.human_pd != paper.human_pd
+            assert (trained.machine_pid, trained.reward) == (paper.machine_pid, paper.reward)
         else:
+            assert run.setting_obj().human_pd == load_setting(4).human_pd   # the paper's banks of the setting
             bank_run = TrainingRun.load(plan.out / "runs" / f"fold{r['fold']}" / "seed0" / "s4")
             bank = read_json(out_bank := plan.out / "modelbanks" / f"fold{r['fold']}.json")
             assert all(r["subject"] not in e["members"] for e in bank["entries"]), out_bank

@@ -9,7 +9,10 @@ what Step 3 (redesign) is for. :func:`run_study` runs that protocol on any set o
 *other* subjects' sub-models:
 
 1. **Step 0**: every subject's recordings are identified (:func:`identification.subject_fit.identify`,
-   jointly when a subject has several sessions) into ``OUT/models/<subject>.json``.
+   jointly when a subject has several sessions) into ``OUT/models/<subject>.json``; with the own-model
+   strategy, the sub-controller banks are designed on each subject's model (:func:`design_stage`,
+   ``OUT/controllers/<subject>.json``), and its own-model policies train with its human PD bank
+   (:func:`own_setting`).
 2. **Folds** (:func:`make_folds`): the subjects, in name order, are dealt round-robin into K
    folds; K = the number of subjects (the default) is leave-one-out. Fold k's model bank
    (:func:`fold_bank`, :func:`identification.bank.build_bank`) clusters the identified models of
@@ -57,6 +60,7 @@ from typing import Any, Callable, Mapping, NamedTuple, Sequence
 import numpy as np
 
 from identification.bank import ModelBank, build_bank
+from identification.design import design_bank
 from identification.subject_fit import identify
 from identification.recording import load_sidecar
 from rl.jobs import EvaluatePart, Job, TrainPart, run_job, run_jobs
@@ -67,7 +71,7 @@ from submodels.errors import InputError
 from submodels.model_bank import check_member_weights
 from submodels.io import jsonable, read_json, write_json_atomic
 from submodels.recording_file import base_name
-from submodels.settings import load_settings
+from submodels.settings import Setting, load_controller_bank, load_setting, load_settings
 from submodels.subject import SubjectModel
 from workbench.redesign_loop import RetrainOptions, redesign, simulate_session
 from workbench.robot.session_log import sidecar_paths
@@ -344,6 +348,27 @@ def identify_task(task: IdentifyTask) -> dict[str, Any]:
 
 
 @dataclass(frozen=True)
+class DesignTask:
+    """Step 0's bank design for one subject: both sub-controller banks designed on its identified model into
+    ``out`` (skipped when ``out`` exists)."""
+
+    label: str
+    subject: str
+    model: Mapping[str, Any]
+    out: str
+
+
+def design_task(task: DesignTask) -> dict[str, Any]:
+    """Design one subject's banks (:func:`identification.design.design_bank`); returns ``{"subject",
+    "controllers"}`` (the file's path)."""
+    out = Path(task.out)
+    if not out.is_file():
+        model = SubjectModel.from_dict(task.model, where=f"identified model of {task.subject}")
+        design_bank(model, include_presets=False, source=f"models/{task.subject}.json").save(out)
+    return {"subject": task.subject, "controllers": str(out)}
+
+
+@dataclass(frozen=True)
 class SessionTask:
     """One test: a trained policy on one subject's identified model (see :func:`session_task`)."""
 
@@ -496,6 +521,30 @@ def identify_stage(plan: StudyPlan, progress: StudyProgress) -> dict[str, Subjec
             for r in results}
 
 
+def design_stage(plan: StudyPlan, models: Mapping[str, SubjectModel], progress: StudyProgress) -> dict[str, str]:
+    """Step 0's bank design of every subject an own-model policy is trained for
+    (``OUT/controllers/<subject>.json``, :func:`design_task`); the files by subject (none without ``own``)."""
+    if OWN not in plan.strategies:
+        return {}
+    tasks = [DesignTask(f"design/{s}", s, models[s].to_dict(), str(plan.out / "controllers" / f"{s}.json"))
+             for s in plan.subjects]
+    return {r["subject"]: r["controllers"] for r in _run(plan, tasks, design_task, progress, "design")}
+
+
+def own_setting(number: int, controllers: str | Path) -> Setting:
+    """Paper setting ``number`` with its human PD bank replaced by the one designed on a subject's model
+    (``controllers``, a :func:`design_stage` file): the own-model policy's setting.
+
+    The human PD sub-controllers act through the subject's biofeedback (indicator -> pressure difference ->
+    torque), so their gains follow the subject's reaction; the machine PIDs act on the pedal alone and stay the
+    setting's, as in Step 3's redesign (:class:`workbench.redesign_loop.RetrainOptions` ``keep_machine_bank``),
+    and so does the reward.
+    """
+    base = load_setting(number)
+    return dataclasses.replace(base, human_pd=load_controller_bank(controllers).human_pd, paper_value=None,
+                               note=f"setting {number} with the human PD bank designed on the subject's model")
+
+
 def bank_stage(plan: StudyPlan, models: Mapping[str, SubjectModel]) -> list[dict[str, Any]]:
     """Every fold's model bank (``OUT/modelbanks/fold<k>.json``) of the subjects outside it."""
     banks = []
@@ -551,8 +600,11 @@ def _warm_part(prev_dir: str, model: Mapping[str, Any], steps: int) -> TrainPart
 
 
 def train_stage(plan: StudyPlan, models: Mapping[str, SubjectModel], banks: Sequence[Mapping[str, Any]],
-                progress: StudyProgress) -> dict[PolicyKey, str]:
+                progress: StudyProgress, controllers: Mapping[str, str] | None = None) -> dict[PolicyKey, str]:
     """Train every policy of the plan's strategies (resumable); their run directories by :class:`PolicyKey`.
+
+    An own-model policy trains on its subject's identified model with the human PD bank designed on that model
+    (``controllers``, :func:`design_stage`; :func:`own_setting`); the other strategies on the setting's banks.
 
     Training goes in rounds, each run starting from one finished in an earlier round: first the
     single-model, bank (also when only the fine-tuned policies are tested: they start from them) and
@@ -592,8 +644,10 @@ def train_stage(plan: StudyPlan, models: Mapping[str, SubjectModel], banks: Sequ
                     for i, p in enumerate(points):
                         key = PolicyKey(policy, fold, seed, n, s, None if p == points[-1] else p)
                         steps = p - (points[i - 1] if i else 0)
+                        setting = own_setting(n, controllers[s]) if policy == OWN and controllers else n
                         make = (functools.partial(_warm_part, prev, model, steps) if prev is not None else
-                                functools.partial(TrainPart, setting=n, model=model, steps=steps, seed=seed, **common))
+                                functools.partial(TrainPart, setting=setting, model=model, steps=steps, seed=seed,
+                                                  **common))
                         at(i + (policy == FINETUNE)).append((key, make))
                         prev = runs_dir(key)
     dirs: dict[PolicyKey, str] = {}
@@ -694,7 +748,8 @@ def run_study(plan: StudyPlan, *, progress: StudyProgress | None = None,
         f"{plan.budget.seeds} seed(s), {plan.budget.steps} steps per policy")
     models = timed("identify", lambda: identify_stage(plan, bar))
     banks = timed("banks", lambda: bank_stage(plan, models))
-    runs = timed("train", lambda: train_stage(plan, models, banks, bar))
+    controllers = timed("design", lambda: design_stage(plan, models, bar))
+    runs = timed("train", lambda: train_stage(plan, models, banks, bar, controllers))
     tested = timed("test", lambda: sessions_stage(plan, models, runs, bar))
     rows = [r for r in tested if not r["curve_point"]]
     curve_rows = [r for r in tested if r["curve_point"]]
@@ -711,7 +766,8 @@ def run_study(plan: StudyPlan, *, progress: StudyProgress | None = None,
             "per_subject_steps": {p: plan.budget.per_subject_steps(p) for p in plan.strategies},
             "budget": plan.budget.to_dict(), "spec": plan.spec.to_dict(), "env": dict(plan.env),
             "ppo": dict(plan.ppo), "workers": plan.workers, "backend": plan.backend, "rule": plan.rule,
-            "folds": banks, "rows": rows, "curve_rows": curve_rows, "redesigns": redesigns + left,
+            "folds": banks, "controllers": controllers, "rows": rows, "curve_rows": curve_rows,
+            "redesigns": redesigns + left,
             "timings_s": timings,
             "wall_time_s": time.perf_counter() - t_start,
             "load_average": {"start": load_start, "end": list(os.getloadavg()), "cpus": os.cpu_count()}}

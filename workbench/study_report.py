@@ -151,7 +151,7 @@ def strategies_table(study: Mapping[str, Any], comp: Mapping[str, Any],
     return Table.from_records("strategies", "A policy for a new subject: the strategies", recs, note=(
         "single-model: the policy trained on the reference subject, tested on every subject; multiple-model: the "
         "fold's policy trained over the bank of the other folds' subjects, zero-shot; own-model: trained on the "
-        "held-out subject's identified model; fine-tuned: the fold's bank policy warm-started on the held-out "
+        "held-out subject's identified model with the human PD bank designed on it (Step 0); fine-tuned: the fold's bank policy warm-started on the held-out "
         "subject's model. Decisions per new subject: the training a new subject costs (0 for a policy trained "
         "once, whose cost is amortised over the subjects it serves). Budget from its curve: the smallest tested "
         "budget whose mean pass rate is within one cell of its curve's best (where the curve stops improving). "
