@@ -310,6 +310,9 @@ def test_own_and_fine_tuned_strategies_train_for_each_held_out_subject(tmp_path)
     assert b"<svg" in (plan.out / "images" / "study-learning-curves.svg").read_bytes()[:2000]
     text = paths["md"].read_text()
     assert "A policy for a new subject: the strategies" in text and study.FINETUNE in text
+    assert "own-model: trained on the held-out subject's identified model with the human PD bank designed" in text
+    assert "identified model on the setting's banks" in study_report.strategies_table(
+        {k: v for k, v in record.items() if k != "controllers"}, study.compare_policies(rows)).note
     assert [o["verdict"] for o in read_json(paths["json"])["observations"]] == ["not tested"] * 3
 
 

@@ -151,11 +151,18 @@ def strategies_table(study: Mapping[str, Any], comp: Mapping[str, Any],
     return Table.from_records("strategies", "A policy for a new subject: the strategies", recs, note=(
         "single-model: the policy trained on the reference subject, tested on every subject; multiple-model: the "
         "fold's policy trained over the bank of the other folds' subjects, zero-shot; own-model: trained on the "
-        "held-out subject's identified model with the human PD bank designed on it (Step 0); fine-tuned: the fold's bank policy warm-started on the held-out "
-        "subject's model. Decisions per new subject: the training a new subject costs (0 for a policy trained "
-        "once, whose cost is amortised over the subjects it serves). Budget from its curve: the smallest tested "
+        f"held-out subject's identified model{_own_banks_note(study)}; fine-tuned: the fold's bank policy "
+        "warm-started on the held-out subject's model. Decisions per new subject: the training a new subject costs "
+        "(0 for a policy trained once, whose cost is amortised over the subjects it serves). Budget from its curve: the smallest tested "
         "budget whose mean pass rate is within one cell of its curve's best (where the curve stops improving). "
         "Interval: 95 % Student-t over seeds." + _bank_training_note(study)))
+
+
+def _own_banks_note(study: Mapping[str, Any]) -> str:
+    """Which human PD bank the own-model policies trained with: the one designed on their subject's model
+    (``study["controllers"]``), or, in a record written before the study designed them, the setting's."""
+    return (" with the human PD bank designed on it (Step 0)" if study.get("controllers") else
+            " on the setting's banks")
 
 
 def _bank_training_note(study: Mapping[str, Any]) -> str:
